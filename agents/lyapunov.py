@@ -1,0 +1,155 @@
+"""The potentials V, G, FO, MO, DC, R and the Lyapunov function L of model.md §3, in plain numpy.
+
+This is the readable reference: the compiled kernels in `kernel.py` are tested against it
+(the gradient against central differences of `lyapunov_coords`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .params import TH1, TH2, V, W1, W2, X, Y, FlockParams
+
+
+class DomainError(ValueError):
+    """A state outside the domain of L: a contact or a violated dynamic constraint."""
+
+
+def body_positions(state: np.ndarray, p: FlockParams) -> np.ndarray:
+    """(n, 2, 2): centre of body m (0 tractor, 1 trailer) of every robot, [i, m, (x, y)]."""
+    s = np.asarray(state, dtype=np.float64)
+    out = np.empty((s.shape[0], 2, 2))
+    out[:, 0, 0] = s[:, X]
+    out[:, 0, 1] = s[:, Y]
+    out[:, 1, 0] = s[:, X] - p.L1 / 2 * np.cos(s[:, TH1]) - p.h * np.cos(s[:, TH2])
+    out[:, 1, 1] = s[:, Y] - p.L1 / 2 * np.sin(s[:, TH1]) - p.h * np.sin(s[:, TH2])
+    return out
+
+
+def targets(tractor_xy: np.ndarray, p: FlockParams) -> np.ndarray:
+    """(n, 2): the leader's fixed target and the followers' ghost targets (x_1 - a_i, y_1 - b_i)."""
+    tgt = tractor_xy[0] - p.offsets
+    tgt[0] = p.target
+    return tgt
+
+
+@dataclass(frozen=True)
+class Potentials:
+    """Every term of L at one state (model.md §3)."""
+
+    V: np.ndarray  # (n,)
+    G: np.ndarray  # (n,)
+    FO: np.ndarray  # (n, 2, q)
+    MO: np.ndarray  # (n, 2, n, 2); MO[i, m, j, u], diagonal i == j set to +inf
+    DC: np.ndarray  # (n, 4); DC[:, 1] = +inf when steering is unbounded
+    R: np.ndarray  # (n,)
+    L: float
+
+
+def _dc(vel: np.ndarray, bend: np.ndarray, p: FlockParams) -> np.ndarray:
+    n = vel.shape[0]
+    dc = np.empty((n, 4))
+    dc[:, 0] = 0.5 * (p.v_max**2 - vel[:, 0] ** 2)
+    w1 = p.omega1_max
+    dc[:, 1] = np.inf if np.isinf(w1) else 0.5 * (w1**2 - vel[:, 1] ** 2)
+    dc[:, 2] = 0.5 * (p.omega2_max**2 - vel[:, 2] ** 2)
+    dc[:, 3] = 0.5 * (p.theta_max**2 - bend**2)
+    return dc
+
+
+def potentials_coords(
+    bodies: np.ndarray, theta: np.ndarray, vel: np.ndarray, p: FlockParams
+) -> Potentials:
+    """All potentials with body centres (n,2,2), headings (n,2) and (v, w1, w2) (n,3) independent."""
+    n = bodies.shape[0]
+    r = np.array(p.radii)
+    e = bodies[:, 0, :] - targets(bodies[:, 0, :], p)
+    V = 0.5 * (np.sum(e**2, axis=1) + np.sum(vel**2, axis=1))
+    G = 0.5 * (np.sum(e**2, axis=1) + np.sum((theta - p.headings) ** 2, axis=1))
+
+    obst = np.asarray(p.obstacles, dtype=np.float64).reshape(-1, 3)
+    diff = bodies[:, :, None, :] - obst[None, None, :, :2]
+    FO = 0.5 * (np.sum(diff**2, axis=-1) - (obst[None, None, :, 2] + r[None, :, None]) ** 2)
+
+    dij = bodies[:, :, None, None, :] - bodies[None, None, :, :, :]
+    MO = 0.5 * (np.sum(dij**2, axis=-1) - (r[:, None] + r[None, :])[None, :, None, :] ** 2)
+    idx = np.arange(n)
+    MO[idx, :, idx, :] = np.inf
+
+    DC = _dc(vel, theta[:, 1] - theta[:, 0], p)
+    gamma = np.asarray(p.gamma)
+    R = (
+        p.alpha * np.sum(1.0 / FO, axis=(1, 2))
+        + p.beta * np.sum(1.0 / MO, axis=(1, 2, 3))
+        + np.sum(gamma / DC, axis=1)
+    )
+    L = float(np.sum(V + G * R))
+    return Potentials(V=V, G=G, FO=FO, MO=MO, DC=DC, R=R, L=L)
+
+
+def potentials(state: np.ndarray, p: FlockParams) -> Potentials:
+    s = np.asarray(state, dtype=np.float64)
+    return potentials_coords(body_positions(s, p), s[:, [TH1, TH2]], s[:, [V, W1, W2]], p)
+
+
+def lyapunov_coords(bodies, theta, vel, p: FlockParams) -> float:
+    """L with the trailer coordinates independent (the form whose partials are f and g)."""
+    return potentials_coords(bodies, theta, vel, p).L
+
+
+def lyapunov(state: np.ndarray, p: FlockParams) -> float:
+    """L(s) of model.md §3. Meaningful only inside the domain (see `check_domain`)."""
+    return potentials(state, p).L
+
+
+BODY_NAMES = ("tractor", "trailer")
+DC_NAMES = (
+    "|v| < v_max",
+    "|omega1| < v_max/|rho_min|",
+    "|omega2| < omega2_max",
+    "|theta2 - theta1| < theta_max",
+)
+
+
+def domain_violations(state: np.ndarray, p: FlockParams, names=None) -> list[str]:
+    """Every constraint of the domain of L that `state` violates, each named in words."""
+    s = np.asarray(state, dtype=np.float64)
+    n = s.shape[0]
+    names = names or [f"A{i + 1}" for i in range(n)]
+    out: list[str] = []
+    bad = ~np.isfinite(s)
+    for i in range(n):
+        if bad[i].any():
+            out.append(f"robot {names[i]}: state is not finite")
+    if out:
+        return out
+    pot = potentials(s, p)
+    q = pot.FO.shape[2]
+    for i in range(n):
+        for m in range(2):
+            for lo in range(q):
+                if pot.FO[i, m, lo] <= 0:
+                    out.append(
+                        f"robot {names[i]}: {BODY_NAMES[m]} touches obstacle {lo + 1} (FO <= 0)"
+                    )
+        for j in range(i + 1, n):
+            for m in range(2):
+                for u in range(2):
+                    if pot.MO[i, m, j, u] <= 0:
+                        out.append(
+                            f"robots {names[i]} and {names[j]}: {BODY_NAMES[m]} of {names[i]}"
+                            f" touches {BODY_NAMES[u]} of {names[j]} (MO <= 0)"
+                        )
+        for k in range(4):
+            if pot.DC[i, k] <= 0:
+                out.append(f"robot {names[i]}: violates {DC_NAMES[k]} (DC_{k + 1} <= 0)")
+    return out
+
+
+def check_domain(state: np.ndarray, p: FlockParams, names=None) -> None:
+    """Raise DomainError naming each robot and violated constraint, if `state` is outside L's domain."""
+    problems = domain_violations(state, p, names)
+    if problems:
+        raise DomainError("state outside the domain of L: " + "; ".join(problems))

@@ -1,0 +1,458 @@
+"""Scenario files: a documented TOML format, strict validation, and the built-in scenarios.
+
+A scenario fixes the robots (shared geometry, limits, gains), their start states, the formation
+(ghost-target offsets), the leader's target, the obstacles, the time stepping and the communication
+settings. Every error names the field (and the robot, where there is one). See
+`docs/scenario-format.md` for the format.
+"""
+
+from __future__ import annotations
+
+import ast
+import math
+import operator
+import tomllib
+from dataclasses import asdict, dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..agents.lyapunov import domain_violations
+from ..agents.params import STATE_FIELDS, FlockParams
+
+PEER_MODELS = ("predict", "hold")
+
+
+class ScenarioError(ValueError):
+    """A malformed or infeasible scenario; the message names the field and robot."""
+
+
+@dataclass(frozen=True)
+class Geometry:
+    L1: float
+    L2: float
+    w: float
+    eps1: float
+    eps2: float
+    c: float
+
+
+@dataclass(frozen=True)
+class Limits:
+    v_max: float
+    phi_max: float
+    omega2_max: float
+    theta_max: float
+
+
+@dataclass(frozen=True)
+class Gains:
+    alpha: float
+    beta: float
+    gamma: tuple[float, float, float, float]
+    delta: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class Target:
+    x: float
+    y: float
+    radius: float
+    theta1: float = 0.0
+    theta2: float = 0.0
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    x: float
+    y: float
+    radius: float
+
+
+@dataclass(frozen=True)
+class Robot:
+    id: str
+    start: tuple[float, ...]  # x, y, theta1, theta2, v, omega1, omega2
+    offset: tuple[float, float] | None  # (a_i, b_i); None for the leader
+    headings: tuple[float, float]  # final headings (p_i3, p_i4)
+
+
+@dataclass(frozen=True)
+class Link:
+    """Overrides for one directed link src -> dst (what dst receives from src)."""
+
+    src: str
+    dst: str
+    delay: float | None = None
+    jitter: float | None = None
+    drop: float | None = None
+
+
+@dataclass(frozen=True)
+class Comm:
+    peer_model: str = "predict"
+    delay: float = 0.0  # seconds, rounded to whole ticks of H
+    jitter: float = 0.0  # seconds: extra delay drawn uniformly in [0, jitter], whole ticks
+    drop: float = 0.0  # probability that one message on a link is lost
+    seed: int = 0
+    links: tuple[Link, ...] = ()
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str
+    geometry: Geometry
+    limits: Limits
+    gains: Gains
+    target: Target
+    robots: tuple[Robot, ...]
+    obstacles: tuple[Obstacle, ...]
+    dt: float = 0.02
+    H: float = 0.1
+    t_max: float = 6000.0
+    comm: Comm = field(default_factory=Comm)
+
+    @property
+    def n(self) -> int:
+        return len(self.robots)
+
+    @property
+    def ids(self) -> list[str]:
+        return [r.id for r in self.robots]
+
+    @property
+    def substeps(self) -> int:
+        """RK4 steps of size dt in one communication period H."""
+        return int(round(self.H / self.dt))
+
+    def start_state(self) -> np.ndarray:
+        return np.array([r.start for r in self.robots], dtype=np.float64)
+
+    def flock_params(self) -> FlockParams:
+        g, lim, gn = self.geometry, self.limits, self.gains
+        offsets = np.array([r.offset or (0.0, 0.0) for r in self.robots], dtype=np.float64)
+        headings = np.array([r.headings for r in self.robots], dtype=np.float64)
+        obstacles = np.array([[o.x, o.y, o.radius] for o in self.obstacles], dtype=np.float64)
+        return FlockParams(
+            L1=g.L1, L2=g.L2, w=g.w, eps1=g.eps1, eps2=g.eps2, c=g.c,
+            alpha=gn.alpha, beta=gn.beta, gamma=gn.gamma, delta=gn.delta,
+            v_max=lim.v_max, phi_max=lim.phi_max, omega2_max=lim.omega2_max,
+            theta_max=lim.theta_max, target=(self.target.x, self.target.y),
+            target_radius=self.target.radius, offsets=offsets, headings=headings,
+            obstacles=obstacles.reshape(-1, 3),
+        )  # fmt: skip
+
+    def with_overrides(self, **kw: Any) -> Scenario:
+        """A copy with run settings (dt, H, t_max) or comm settings replaced, then re-validated."""
+        comm_keys = {"peer_model", "delay", "jitter", "drop", "seed"}
+        comm = replace(self.comm, **{k: v for k, v in kw.items() if k in comm_keys and v is not None})
+        top = {k: v for k, v in kw.items() if k not in comm_keys and v is not None}
+        sc = replace(self, comm=comm, **top)
+        return from_dict(to_dict(sc), source=f"{self.name} (with overrides)")
+
+
+# ---------------------------------------------------------------- reading and validation
+
+_OPS = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
+        ast.Div: operator.truediv, ast.Pow: operator.pow, ast.USub: operator.neg,
+        ast.UAdd: operator.pos}  # fmt: skip
+
+
+def _eval_expr(text: str) -> float:
+    """A number written as a short arithmetic expression with `pi`, e.g. "pi/360"."""
+
+    def ev(node: ast.AST) -> float:
+        if isinstance(node, ast.Expression):
+            return ev(node.body)
+        if isinstance(node, ast.Constant) and isinstance(node.value, int | float):
+            return float(node.value)
+        if isinstance(node, ast.Name) and node.id == "pi":
+            return math.pi
+        if isinstance(node, ast.BinOp) and type(node.op) in _OPS:
+            return _OPS[type(node.op)](ev(node.left), ev(node.right))
+        if isinstance(node, ast.UnaryOp) and type(node.op) in _OPS:
+            return _OPS[type(node.op)](ev(node.operand))
+        raise ValueError(text)
+
+    return ev(ast.parse(text, mode="eval"))
+
+
+class _Reader:
+    """Typed access to one TOML table that remembers its path for error messages."""
+
+    def __init__(self, data: Any, path: str, source: str, robot: str | None = None):
+        if not isinstance(data, dict):
+            who = f" (robot {robot})" if robot else ""
+            raise ScenarioError(
+                f"{source}: '{path}'{who} must be a table, got {type(data).__name__}"
+            )
+        self.data, self.path, self.source, self.robot = data, path, source, robot
+        self.used: set[str] = set()
+
+    def where(self, key: str) -> str:
+        return f"{self.path}.{key}" if self.path else key
+
+    def fail(self, key: str, msg: str) -> ScenarioError:
+        who = f" (robot {self.robot})" if self.robot else ""
+        return ScenarioError(f"{self.source}: '{self.where(key)}'{who} {msg}")
+
+    def has(self, key: str) -> bool:
+        return key in self.data
+
+    def raw(self, key: str, default: Any = ...) -> Any:
+        self.used.add(key)
+        if key not in self.data:
+            if default is ...:
+                raise self.fail(key, "is missing")
+            return default
+        return self.data[key]
+
+    def number(self, key: str, default: Any = ..., *, positive=False, nonneg=False) -> float:
+        val = self.raw(key, default)
+        return self.check_number(key, val, positive=positive, nonneg=nonneg)
+
+    def check_number(self, key: str, val: Any, *, positive=False, nonneg=False) -> float:
+        if isinstance(val, str):
+            try:
+                val = _eval_expr(val)
+            except (ValueError, SyntaxError, ZeroDivisionError):
+                raise self.fail(key, f"must be a number, got the string {val!r}") from None
+        if isinstance(val, bool) or not isinstance(val, int | float):
+            raise self.fail(key, f"must be a number, got {type(val).__name__} {val!r}")
+        val = float(val)
+        if not math.isfinite(val):
+            raise self.fail(key, f"must be finite, got {val}")
+        if positive and val <= 0:
+            raise self.fail(key, f"must be positive, got {val}")
+        if nonneg and val < 0:
+            raise self.fail(key, f"must not be negative, got {val}")
+        return val
+
+    def vector(self, key: str, length: int, default: Any = ..., **kw) -> tuple[float, ...]:
+        val = self.raw(key, default)
+        if not isinstance(val, list) or len(val) != length:
+            raise self.fail(key, f"must be a list of {length} numbers, got {val!r}")
+        return tuple(self.check_number(f"{key}[{k}]", x, **kw) for k, x in enumerate(val))
+
+    def string(self, key: str, default: Any = ...) -> str:
+        val = self.raw(key, default)
+        if not isinstance(val, str) or not val:
+            raise self.fail(key, f"must be a non-empty string, got {val!r}")
+        return val
+
+    def integer(self, key: str, default: Any = ...) -> int:
+        val = self.raw(key, default)
+        if isinstance(val, bool) or not isinstance(val, int):
+            raise self.fail(key, f"must be an integer, got {val!r}")
+        return val
+
+    def table(self, key: str, default: Any = ...) -> _Reader:
+        return _Reader(self.raw(key, default), self.where(key), self.source, self.robot)
+
+    def tables(self, key: str, default: Any = ...) -> list[_Reader]:
+        val = self.raw(key, default)
+        if not isinstance(val, list):
+            raise self.fail(key, f"must be an array of tables, got {type(val).__name__}")
+        return [_Reader(v, f"{self.where(key)}[{k}]", self.source) for k, v in enumerate(val)]
+
+    def done(self) -> None:
+        extra = sorted(set(self.data) - self.used)
+        if extra:
+            where = f"'{self.path}'" if self.path else "the top level"
+            raise ScenarioError(f"{self.source}: unknown key(s) {extra} in {where}")
+
+
+def from_dict(data: dict, source: str = "scenario") -> Scenario:
+    """Validate a parsed scenario; raise ScenarioError naming the field and robot on any problem."""
+    top = _Reader(data, "", source)
+    name = top.string("name")
+    description = top.raw("description", "")
+    if not isinstance(description, str):
+        raise top.fail("description", "must be a string")
+
+    t = top.table("robot")
+    geometry = Geometry(*(t.number(k, positive=True) for k in ("L1", "L2", "w", "eps1", "eps2")),
+                        c=t.number("c", nonneg=True))  # fmt: skip
+    t.done()
+    if 2 * geometry.c >= geometry.L2:
+        raise t.fail("c", f"must be smaller than L2/2 = {geometry.L2 / 2}, got {geometry.c}")
+
+    t = top.table("limits")
+    phi = t.number("phi_max", positive=True)
+    if phi > math.pi / 2 + 1e-12:
+        raise t.fail("phi_max", f"must be in (0, pi/2], got {phi}")
+    theta_max = t.number("theta_max", positive=True)
+    if theta_max >= math.pi / 2:
+        raise t.fail("theta_max", f"must be below pi/2 (model.md §3), got {theta_max}")
+    limits = Limits(v_max=t.number("v_max", positive=True), phi_max=min(phi, math.pi / 2),
+                    omega2_max=t.number("omega2_max", positive=True), theta_max=theta_max)  # fmt: skip
+    t.done()
+
+    t = top.table("gains")
+    gam = t.raw("gamma")
+    gamma = (t.vector("gamma", 4, positive=True) if isinstance(gam, list)
+             else (t.number("gamma", positive=True),) * 4)  # fmt: skip
+    gains = Gains(alpha=t.number("alpha", positive=True), beta=t.number("beta", positive=True),
+                  gamma=gamma, delta=t.vector("delta", 3, positive=True))  # fmt: skip
+    t.done()
+
+    t = top.table("target")
+    target = Target(x=t.number("x"), y=t.number("y"), radius=t.number("radius", positive=True),
+                    theta1=t.number("theta1", 0.0), theta2=t.number("theta2", 0.0))  # fmt: skip
+    t.done()
+
+    robot_tables = top.tables("robots")
+    if len(robot_tables) < 1:
+        raise ScenarioError(f"{source}: 'robots' must list at least one robot")
+    f = top.table("formation", {"offsets": []})
+    offs_raw = f.raw("offsets")
+    if not isinstance(offs_raw, list):
+        raise f.fail("offsets", "must be a list of [a, b] pairs, one per follower")
+    n = len(robot_tables)
+    if len(offs_raw) != n - 1:
+        raise f.fail(
+            "offsets",
+            f"has {len(offs_raw)} entries but the scenario has {n} robots: one [a, b] pair is"
+            f" needed for each of the {n - 1} followers (robots 2..{n})",
+        )
+    offsets: list[tuple[float, ...]] = []
+    for k, o in enumerate(offs_raw):
+        if not isinstance(o, list) or len(o) != 2:
+            raise f.fail(f"offsets[{k}]", f"must be a pair [a, b], got {o!r}")
+        offsets.append(tuple(f.check_number(f"offsets[{k}][{c}]", x) for c, x in enumerate(o)))
+    f.done()
+
+    robots: list[Robot] = []
+    seen: dict[str, int] = {}
+    for k, rt in enumerate(robot_tables):
+        rid = rt.string("id")
+        if rid in seen:
+            raise rt.fail("id", f"duplicates the id {rid!r} of robots[{seen[rid]}]")
+        seen[rid] = k
+        rt.robot = rid
+        st = rt.table("start")
+        start = tuple(st.number(name) for name in STATE_FIELDS)
+        st.done()
+        headings = rt.vector("headings", 2, [target.theta1, target.theta2])
+        rt.done()
+        robots.append(Robot(id=rid, start=start, offset=offsets[k - 1] if k else None,
+                            headings=headings))  # fmt: skip
+
+    obstacles = []
+    for ot in top.tables("obstacles", []):
+        obstacles.append(Obstacle(x=ot.number("x"), y=ot.number("y"),
+                                  radius=ot.number("radius", positive=True)))  # fmt: skip
+        ot.done()
+
+    t = top.table("run", {})
+    dt = t.number("dt", 0.02, positive=True)
+    H = t.number("H", 0.1, positive=True)
+    t_max = t.number("t_max", 6000.0, positive=True)
+    t.done()
+    ratio = H / dt
+    if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
+        raise ScenarioError(f"{source}: 'run.H' = {H} must be a whole multiple of 'run.dt' = {dt}")
+
+    comm = _read_comm(top.table("comm", {}), seen, source)
+    top.done()
+
+    sc = Scenario(name=name, description=description, geometry=geometry, limits=limits,
+                  gains=gains, target=target, robots=tuple(robots), obstacles=tuple(obstacles),
+                  dt=dt, H=H, t_max=t_max, comm=comm)  # fmt: skip
+    problems = domain_violations(sc.start_state(), sc.flock_params(), sc.ids)
+    if problems:
+        raise ScenarioError(
+            f"{source}: the start state is outside the domain of L: " + "; ".join(problems)
+        )
+    return sc
+
+
+def _read_comm(t: _Reader, ids: dict[str, int], source: str) -> Comm:
+    model = t.string("peer_model", "predict")
+    if model not in PEER_MODELS:
+        raise t.fail("peer_model", f"must be one of {list(PEER_MODELS)}, got {model!r}")
+    drop = t.number("drop", 0.0, nonneg=True)
+    if drop >= 1:
+        raise t.fail("drop", f"must be in [0, 1), got {drop}")
+    links = []
+    for lt in t.tables("links", []):
+        src, dst = lt.string("from"), lt.string("to")
+        for key, rid in (("from", src), ("to", dst)):
+            if rid not in ids:
+                raise lt.fail(key, f"names robot {rid!r}, which is not in the scenario")
+        if src == dst:
+            raise lt.fail("to", f"must differ from 'from' ({src!r})")
+        ldrop = lt.number("drop", None, nonneg=True) if lt.has("drop") else None
+        if ldrop is not None and ldrop >= 1:
+            raise lt.fail("drop", f"must be in [0, 1), got {ldrop}")
+        links.append(Link(src=src, dst=dst,
+                          delay=lt.number("delay", nonneg=True) if lt.has("delay") else None,
+                          jitter=lt.number("jitter", nonneg=True) if lt.has("jitter") else None,
+                          drop=ldrop))  # fmt: skip
+        lt.done()
+    comm = Comm(peer_model=model, delay=t.number("delay", 0.0, nonneg=True),
+                jitter=t.number("jitter", 0.0, nonneg=True), drop=drop,
+                seed=t.integer("seed", 0), links=tuple(links))  # fmt: skip
+    t.done()
+    return comm
+
+
+def to_dict(sc: Scenario) -> dict:
+    """The fully resolved scenario as a TOML-ready dict (inverse of `from_dict`)."""
+    out: dict[str, Any] = {"name": sc.name, "description": sc.description}
+    out["robot"] = asdict(sc.geometry)
+    out["limits"] = asdict(sc.limits)
+    out["gains"] = {"alpha": sc.gains.alpha, "beta": sc.gains.beta,
+                    "gamma": list(sc.gains.gamma), "delta": list(sc.gains.delta)}  # fmt: skip
+    out["target"] = asdict(sc.target)
+    out["formation"] = {"offsets": [list(r.offset) for r in sc.robots[1:]]}
+    out["robots"] = [
+        {"id": r.id, "headings": list(r.headings), "start": dict(zip(STATE_FIELDS, r.start))}
+        for r in sc.robots
+    ]
+    out["obstacles"] = [asdict(o) for o in sc.obstacles]
+    out["run"] = {"dt": sc.dt, "H": sc.H, "t_max": sc.t_max}
+    comm = {k: v for k, v in asdict(sc.comm).items() if k != "links"}
+    comm["links"] = [
+        {"from": lk.src, "to": lk.dst, **{k: getattr(lk, k) for k in ("delay", "jitter", "drop")
+                                          if getattr(lk, k) is not None}}
+        for lk in sc.comm.links
+    ]  # fmt: skip
+    out["comm"] = comm
+    return out
+
+
+def to_toml(sc: Scenario) -> str:
+    import tomli_w
+
+    return tomli_w.dumps(to_dict(sc))
+
+
+def builtin_names() -> list[str]:
+    files = resources.files("trailerflock.world.scenarios")
+    return sorted(p.name[:-5] for p in files.iterdir() if p.name.endswith(".toml"))
+
+
+def loads(text: str, source: str = "scenario") -> Scenario:
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+    return from_dict(data, source)
+
+
+def load(name_or_path: str | Path) -> Scenario:
+    """A built-in scenario by name, or a scenario file by path."""
+    text = str(name_or_path)
+    if text in builtin_names():
+        res = resources.files("trailerflock.world.scenarios") / f"{text}.toml"
+        return loads(res.read_text(), source=f"built-in scenario '{text}'")
+    path = Path(text)
+    if not path.exists():
+        raise ScenarioError(
+            f"no scenario named '{text}': not a built-in ({', '.join(builtin_names())}) and no such file"
+        )
+    return loads(path.read_text(), source=str(path))

@@ -1,0 +1,1 @@
+"""trailerflock.world.scenarios."""
