@@ -1,4 +1,4 @@
-"""Compiled kernels of the control law: exact gradient (f, g), sigma, closed-loop RK4, L, clearances.
+"""Compiled kernels of the control law: exact gradient (f, g), sigma, RK4, L, clearances.
 
 One fused pass per evaluation (model.md §4-5), compiled with numba and cached on disk. Every
 function takes the packed parameters of `FlockParams.packed()`: (sc, offsets, headings, obstacles).
@@ -23,7 +23,6 @@ from .params import (
     GAMMA2,
     GAMMA3,
     GAMMA4,
-    H,
     HALF_L1,
     R1,
     R2,
@@ -33,6 +32,7 @@ from .params import (
     VMAX,
     W1MAX,
     W2MAX,
+    H,
 )
 
 _JIT = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
@@ -177,9 +177,9 @@ def sigma(s, sc, off, hd, obst):
     for i in range(n):
         c1, s1 = math.cos(s[i, 2]), math.sin(s[i, 2])
         c2, s2 = math.cos(s[i, 3]), math.sin(s[i, 3])
-        out[i, 0] = -(sc[DELTA1] * s[i, 4] + (f[i, 0] + f[i, 2]) * c1 + (f[i, 1] + f[i, 3]) * s1) / g[
-            i, 2
-        ]
+        out[i, 0] = (
+            -(sc[DELTA1] * s[i, 4] + (f[i, 0] + f[i, 2]) * c1 + (f[i, 1] + f[i, 3]) * s1) / g[i, 2]
+        )
         out[i, 1] = -(sc[DELTA2] * s[i, 5] + hl * (f[i, 1] * c1 - f[i, 0] * s1) + g[i, 0]) / g[i, 3]
         out[i, 2] = -(sc[DELTA3] * s[i, 6] + h * (f[i, 2] * s2 - f[i, 3] * c2) + g[i, 1]) / g[i, 4]
     return out
@@ -208,19 +208,43 @@ def derivative(s, sc, off, hd, obst, moving):
 
 
 @njit(**_JIT)
-def integrate(s0, sc, off, hd, obst, moving, dt, steps):
+def feasible(s, sc, obst):
+    """True if s is finite and strictly inside every barrier (the domain of L)."""
+    for k in range(s.shape[0]):
+        for col in range(s.shape[1]):
+            if not np.isfinite(s[k, col]):
+                return False
+    c = clearances(s, sc, obst)
+    return c[0] > 0.0 and c[4] > 0.0 and c[9] > 0.0
+
+
+@njit(**_JIT)
+def rk4(s0, sc, off, hd, obst, moving, dt, steps, check):
     """`steps` classical RK4 steps of size dt, sigma re-evaluated at every stage.
 
-    Returns (final state, sigma at s0). Rows with moving[i] == False stay frozen ("hold").
+    Rows with moving[i] == False stay frozen ("hold"). With `check`, notes the first step whose
+    state leaves the domain of L. Returns (state, sigma at s0, that step or -1, state after it).
     """
     s = s0.copy()
     sg0 = sigma(s0, sc, off, hd, obst)
-    for _ in range(steps):
+    bad = -1
+    s_bad = s0.copy()
+    for k in range(steps):
         k1 = derivative(s, sc, off, hd, obst, moving)
         k2 = derivative(s + 0.5 * dt * k1, sc, off, hd, obst, moving)
         k3 = derivative(s + 0.5 * dt * k2, sc, off, hd, obst, moving)
         k4 = derivative(s + dt * k3, sc, off, hd, obst, moving)
         s = s + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        if check and bad < 0 and not feasible(s, sc, obst):
+            bad = k
+            s_bad = s.copy()
+    return s, sg0, bad, s_bad
+
+
+@njit(**_JIT)
+def integrate(s0, sc, off, hd, obst, moving, dt, steps):
+    """`steps` RK4 steps without domain checks; returns (final state, sigma at s0)."""
+    s, sg0, _, _ = rk4(s0, sc, off, hd, obst, moving, dt, steps, False)
     return s, sg0
 
 
@@ -291,5 +315,6 @@ def warm_up() -> None:
     obst = np.array([[5.0, 10.0, 1.0]])
     moving = np.ones(2, dtype=np.bool_)
     integrate(s, sc, off, off, obst, moving, 0.01, 1)
+    rk4(s, sc, off, off, obst, moving, 0.01, 1, True)
     lyapunov(s, sc, off, off, obst)
     clearances(s, sc, obst)

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .params import TH1, TH2, V, W1, W2, X, Y, FlockParams
+from .params import TH1, TH2, W1, W2, FlockParams, V, X, Y
 
 
 class DomainError(ValueError):
@@ -62,7 +62,7 @@ def _dc(vel: np.ndarray, bend: np.ndarray, p: FlockParams) -> np.ndarray:
 def potentials_coords(
     bodies: np.ndarray, theta: np.ndarray, vel: np.ndarray, p: FlockParams
 ) -> Potentials:
-    """All potentials with body centres (n,2,2), headings (n,2) and (v, w1, w2) (n,3) independent."""
+    """All potentials, with body centres (n,2,2), headings (n,2), (v, w1, w2) (n,3) independent."""
     n = bodies.shape[0]
     r = np.array(p.radii)
     e = bodies[:, 0, :] - targets(bodies[:, 0, :], p)
@@ -113,43 +113,48 @@ DC_NAMES = (
 )
 
 
-def domain_violations(state: np.ndarray, p: FlockParams, names=None) -> list[str]:
-    """Every constraint of the domain of L that `state` violates, each named in words."""
+def domain_violations(
+    state: np.ndarray, p: FlockParams, names=None, robot: int | None = None
+) -> list[str]:
+    """Every constraint of the domain of L that `state` violates, each named in words.
+
+    With `robot`, only the constraints that involve that robot.
+    """
     s = np.asarray(state, dtype=np.float64)
     n = s.shape[0]
     names = names or [f"A{i + 1}" for i in range(n)]
+    mine = (lambda *idx: True) if robot is None else (lambda *idx: robot in idx)
     out: list[str] = []
-    bad = ~np.isfinite(s)
     for i in range(n):
-        if bad[i].any():
+        if mine(i) and not np.isfinite(s[i]).all():
             out.append(f"robot {names[i]}: state is not finite")
-    if out:
+    if out or not np.isfinite(s).all():
         return out
     pot = potentials(s, p)
     q = pot.FO.shape[2]
     for i in range(n):
         for m in range(2):
             for lo in range(q):
-                if pot.FO[i, m, lo] <= 0:
+                if mine(i) and pot.FO[i, m, lo] <= 0:
                     out.append(
                         f"robot {names[i]}: {BODY_NAMES[m]} touches obstacle {lo + 1} (FO <= 0)"
                     )
         for j in range(i + 1, n):
             for m in range(2):
                 for u in range(2):
-                    if pot.MO[i, m, j, u] <= 0:
+                    if mine(i, j) and pot.MO[i, m, j, u] <= 0:
                         out.append(
                             f"robots {names[i]} and {names[j]}: {BODY_NAMES[m]} of {names[i]}"
                             f" touches {BODY_NAMES[u]} of {names[j]} (MO <= 0)"
                         )
         for k in range(4):
-            if pot.DC[i, k] <= 0:
+            if mine(i) and pot.DC[i, k] <= 0:
                 out.append(f"robot {names[i]}: violates {DC_NAMES[k]} (DC_{k + 1} <= 0)")
     return out
 
 
 def check_domain(state: np.ndarray, p: FlockParams, names=None) -> None:
-    """Raise DomainError naming each robot and violated constraint, if `state` is outside L's domain."""
+    """Raise DomainError naming each robot and violated constraint if `state` is outside L."""
     problems = domain_violations(state, p, names)
     if problems:
         raise DomainError("state outside the domain of L: " + "; ".join(problems))

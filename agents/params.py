@@ -1,8 +1,8 @@
 """The flock's parameters as the control law needs them: geometry, gains, limits, targets.
 
-`FlockParams` is built by `trailerflock.world.scenario.Scenario.flock_params()` and is the only thing
-the numerical core needs besides the state. `packed()` turns it into the flat arrays the compiled
-kernels take.
+`FlockParams` is built by `trailerflock.world.scenario.Scenario.flock_params()` and is the only
+thing the numerical core needs besides the state. `packed()` turns it into the flat arrays the
+compiled kernels take.
 """
 
 from __future__ import annotations

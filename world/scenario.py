@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from ..agents.delay import CommModel, LinkModel, seconds_to_ticks
 from ..agents.lyapunov import domain_violations
 from ..agents.params import STATE_FIELDS, FlockParams
 
@@ -145,10 +146,34 @@ class Scenario:
             obstacles=obstacles.reshape(-1, 3),
         )  # fmt: skip
 
+    def comm_model(self, *, strict: bool = False) -> CommModel:
+        """Per-link delay/jitter in ticks and drop rates, with the scenario's per-link overrides."""
+        c = self.comm
+
+        def ticks(sec: float, what: str) -> int:
+            try:
+                return seconds_to_ticks(sec, self.H, strict=strict, what=what)
+            except ValueError as exc:
+                raise ScenarioError(f"scenario {self.name}: {exc}") from None
+
+        base = LinkModel(ticks(c.delay, "comm.delay"), ticks(c.jitter, "comm.jitter"), c.drop)
+        links = [[base] * self.n for _ in range(self.n)]
+        index = {rid: k for k, rid in enumerate(self.ids)}
+        for lk in c.links:
+            old = links[index[lk.src]][index[lk.dst]]
+            links[index[lk.src]][index[lk.dst]] = LinkModel(
+                old.delay if lk.delay is None else ticks(lk.delay, "comm.links.delay"),
+                old.jitter if lk.jitter is None else ticks(lk.jitter, "comm.links.jitter"),
+                old.drop if lk.drop is None else lk.drop,
+            )
+        return CommModel(tuple(tuple(row) for row in links), c.seed)
+
     def with_overrides(self, **kw: Any) -> Scenario:
         """A copy with run settings (dt, H, t_max) or comm settings replaced, then re-validated."""
         comm_keys = {"peer_model", "delay", "jitter", "drop", "seed"}
-        comm = replace(self.comm, **{k: v for k, v in kw.items() if k in comm_keys and v is not None})
+        comm = replace(
+            self.comm, **{k: v for k, v in kw.items() if k in comm_keys and v is not None}
+        )
         top = {k: v for k, v in kw.items() if k not in comm_keys and v is not None}
         sc = replace(self, comm=comm, **top)
         return from_dict(to_dict(sc), source=f"{self.name} (with overrides)")
@@ -287,8 +312,12 @@ def from_dict(data: dict, source: str = "scenario") -> Scenario:
     theta_max = t.number("theta_max", positive=True)
     if theta_max >= math.pi / 2:
         raise t.fail("theta_max", f"must be below pi/2 (model.md §3), got {theta_max}")
-    limits = Limits(v_max=t.number("v_max", positive=True), phi_max=min(phi, math.pi / 2),
-                    omega2_max=t.number("omega2_max", positive=True), theta_max=theta_max)  # fmt: skip
+    limits = Limits(
+        v_max=t.number("v_max", positive=True),
+        phi_max=min(phi, math.pi / 2),
+        omega2_max=t.number("omega2_max", positive=True),
+        theta_max=theta_max,
+    )
     t.done()
 
     t = top.table("gains")
@@ -410,7 +439,11 @@ def to_dict(sc: Scenario) -> dict:
     out["target"] = asdict(sc.target)
     out["formation"] = {"offsets": [list(r.offset) for r in sc.robots[1:]]}
     out["robots"] = [
-        {"id": r.id, "headings": list(r.headings), "start": dict(zip(STATE_FIELDS, r.start))}
+        {
+            "id": r.id,
+            "headings": list(r.headings),
+            "start": dict(zip(STATE_FIELDS, r.start, strict=True)),
+        }
         for r in sc.robots
     ]
     out["obstacles"] = [asdict(o) for o in sc.obstacles]
@@ -453,6 +486,7 @@ def load(name_or_path: str | Path) -> Scenario:
     path = Path(text)
     if not path.exists():
         raise ScenarioError(
-            f"no scenario named '{text}': not a built-in ({', '.join(builtin_names())}) and no such file"
+            f"no scenario named '{text}': not a built-in ({', '.join(builtin_names())})"
+            " and no such file"
         )
     return loads(path.read_text(), source=str(path))

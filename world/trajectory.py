@@ -1,0 +1,151 @@
+"""The record of a run, tick by tick, and the files it is written to (design.md "Outputs").
+
+`trajectory.npz`: t (K,), state (K, n, 7), sigma (K, n, 3), lyapunov (K,), clearance (K, 2)
+(robot-obstacle, robot-robot), peer_age (K, n) (largest age in ticks of the peer information each
+agent used); row 0 is the start. sigma[k] is the acceleration applied over [t_k, t_k + H); the last
+row holds sigma evaluated on the final state. `summary.json` and `scenario.toml` beside it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..agents.lyapunov import targets
+from ..agents.params import FlockParams
+from .rules import Ending
+from .scenario import Scenario, to_toml
+
+
+def formation_errors(state: np.ndarray, p: FlockParams) -> np.ndarray:
+    """(n,) distance of each robot's tractor from its target (ghost target for followers)."""
+    tgt = targets(state[:, :2].copy(), p)
+    return np.hypot(state[:, 0] - tgt[:, 0], state[:, 1] - tgt[:, 1])
+
+
+@dataclass
+class TrajectoryLog:
+    """Grows by one row per tick; `arrays()` gives what trajectory.npz holds."""
+
+    n: int
+    t: list[float] = field(default_factory=list)
+    state: list[np.ndarray] = field(default_factory=list)
+    sigma: list[np.ndarray] = field(default_factory=list)
+    lyapunov: list[float] = field(default_factory=list)
+    clearance: list[tuple[float, float]] = field(default_factory=list)
+    peer_age: list[np.ndarray] = field(default_factory=list)
+
+    def append(self, t: float, state, L: float, clear: np.ndarray, peer_age=None) -> None:
+        self.t.append(float(t))
+        self.state.append(np.array(state, dtype=np.float64))
+        self.lyapunov.append(float(L))
+        self.clearance.append((float(clear[0]), float(clear[4])))
+        self.peer_age.append(
+            np.zeros(self.n, np.int64) if peer_age is None else np.asarray(peer_age, np.int64)
+        )
+
+    def applied(self, sigma) -> None:
+        """The sigma applied over the period that starts at the newest row."""
+        self.sigma.append(np.array(sigma, dtype=np.float64))
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def arrays(self, final_sigma: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        K = len(self.t)
+        sig = list(self.sigma[:K])
+        while len(sig) < K:
+            sig.append(final_sigma if final_sigma is not None else np.full((self.n, 3), np.nan))
+        return {
+            "t": np.array(self.t),
+            "state": np.array(self.state).reshape(K, self.n, 7),
+            "sigma": np.array(sig).reshape(K, self.n, 3),
+            "lyapunov": np.array(self.lyapunov),
+            "clearance": np.array(self.clearance).reshape(K, 2),
+            "peer_age": np.array(self.peer_age).reshape(K, self.n),
+        }
+
+
+def summarize(
+    arrays: dict[str, np.ndarray],
+    ending: Ending,
+    scenario: Scenario,
+    *,
+    wall_s: float,
+    mode: str,
+    extra: dict | None = None,
+) -> dict:
+    """summary.json: outcome, timing, clearances, formation error, communication settings."""
+    p = scenario.flock_params()
+    state = arrays["state"]
+    K = state.shape[0]
+    ticks = K - 1
+    L = arrays["lyapunov"]
+    rises = np.diff(L) / np.maximum(np.abs(L[:-1]), 1e-300) if K > 1 else np.zeros(0)
+    clear = arrays["clearance"]
+    ferr = formation_errors(state[-1], p)
+    age = arrays["peer_age"]
+    out = {
+        "scenario": scenario.name,
+        "mode": mode,
+        "outcome": ending.outcome,
+        "reason": ending.reason,
+        "t_end": float(arrays["t"][-1]),
+        "ticks": int(ticks),
+        "wall_s": round(wall_s, 3),
+        "ticks_per_s": round(ticks / wall_s, 1) if wall_s > 0 else None,
+        "min_clearance_obstacle": float(np.min(clear[:, 0])),
+        "min_clearance_obstacle_t": float(arrays["t"][int(np.argmin(clear[:, 0]))]),
+        "min_clearance_robot": float(np.min(clear[:, 1])),
+        "min_clearance_robot_t": float(arrays["t"][int(np.argmin(clear[:, 1]))]),
+        "formation_error": float(np.max(ferr[1:])) if scenario.n > 1 else 0.0,
+        "formation_errors": {rid: float(e) for rid, e in zip(scenario.ids, ferr, strict=True)},
+        "leader_distance_to_target": float(ferr[0]),
+        "lyapunov_start": float(L[0]),
+        "lyapunov_end": float(L[-1]),
+        "lyapunov_max_rel_rise": float(np.max(rises)) if rises.size else 0.0,
+        "peer_model": scenario.comm.peer_model,
+        "delay": scenario.comm.delay,
+        "jitter": scenario.comm.jitter,
+        "drop": scenario.comm.drop,
+        "seed": scenario.comm.seed,
+        "dt": scenario.dt,
+        "H": scenario.H,
+        "peer_age_ticks": {
+            "median": float(np.median(age[1:])) if K > 1 else 0.0,
+            "max": int(np.max(age[1:])) if K > 1 else 0,
+        },
+        "dropped_messages": {},
+    }
+    if ending.contact:
+        out["contact"] = ending.contact
+    if extra:
+        out.update(extra)
+    return out
+
+
+def _atomic_write(path: Path, write) -> None:
+    tmp = path.with_name(path.name + ".part")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def write_run(
+    directory: Path, arrays: dict[str, np.ndarray], summary: dict, scenario: Scenario
+) -> None:
+    """Write trajectory.npz, summary.json and scenario.toml (each atomically) into `directory`."""
+    directory.mkdir(parents=True, exist_ok=True)
+
+    def npz(tmp: Path) -> None:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+
+    _atomic_write(directory / "trajectory.npz", npz)
+    _atomic_write(
+        directory / "summary.json", lambda tmp: tmp.write_text(json.dumps(summary, indent=2))
+    )
+    _atomic_write(directory / "scenario.toml", lambda tmp: tmp.write_text(to_toml(scenario)))
