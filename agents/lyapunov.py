@@ -80,11 +80,12 @@ def potentials_coords(
 
     DC = _dc(vel, theta[:, 1] - theta[:, 0], p)
     gamma = np.asarray(p.gamma)
-    R = (
-        p.alpha * np.sum(1.0 / FO, axis=(1, 2))
-        + p.beta * np.sum(1.0 / MO, axis=(1, 2, 3))
-        + np.sum(gamma / DC, axis=1)
-    )
+    with np.errstate(divide="ignore"):
+        R = (
+            p.alpha * np.sum(1.0 / FO, axis=(1, 2))
+            + p.beta * np.sum(1.0 / MO, axis=(1, 2, 3))
+            + np.sum(gamma / DC, axis=1)
+        )
     L = float(np.sum(V + G * R))
     return Potentials(V=V, G=G, FO=FO, MO=MO, DC=DC, R=R, L=L)
 
