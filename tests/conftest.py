@@ -6,6 +6,7 @@ import copy
 
 import pytest
 from helpers import builtin_dict
+
 from trailerflock.world import scenario as S
 
 

@@ -6,6 +6,7 @@ import tomllib
 from importlib import resources
 
 import numpy as np
+
 from trailerflock.agents.lyapunov import domain_violations
 
 

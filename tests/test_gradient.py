@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 from helpers import random_feasible_state
+
 from trailerflock.agents import kernel
 from trailerflock.agents.lyapunov import body_positions, lyapunov, lyapunov_coords
 from trailerflock.agents.params import TH1, TH2, W1, W2, V
