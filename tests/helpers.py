@@ -2,8 +2,16 @@
 
 from __future__ import annotations
 
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
 import tomllib
 from importlib import resources
+from pathlib import Path
 
 import numpy as np
 
@@ -31,3 +39,117 @@ def random_feasible_state(p, rng: np.random.Generator, spread: float = 1.0) -> n
         if not domain_violations(s, p):
             return s
     raise RuntimeError("no feasible random state found")
+
+
+# ---------------------------------------------------------------- child processes
+
+CLI = [sys.executable, "-m", "trailerflock.world.cli"]
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(d.name))
+    return out
+
+
+def descendants(pid: int) -> list[int]:
+    """Every live descendant of `pid` (read from /proc)."""
+    found, todo = [], [pid]
+    while todo:
+        for c in _children(todo.pop()):
+            found.append(c)
+            todo.append(c)
+    return found
+
+
+def alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+class Launch:
+    """A `trailerflock run ...` child that the test can watch, signal and always clean up.
+
+    Every descendant seen while it runs, and every PID listed in its run.json, is killed in
+    `cleanup()` if still alive, so no process outlives a failing test.
+    """
+
+    def __init__(self, args: list[str], out: Path, env: dict | None = None):
+        self.out = out
+        self.seen: set[int] = set()
+        self.proc = subprocess.Popen(
+            [*CLI, "run", *args, "--out", str(out), "--quiet"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            stdin=subprocess.DEVNULL,
+            env={**os.environ, **(env or {})},
+        )
+
+    def info(self, timeout: float = 60.0) -> dict:
+        """run.json (run id, endpoint, PIDs) once the launcher has written it."""
+        path = self.out / "run.json"
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            self.snapshot()
+            if path.exists():
+                with contextlib.suppress(json.JSONDecodeError):
+                    data = json.loads(path.read_text())
+                    self.seen.update(data["pids"].values())
+                    return data
+            if self.proc.poll() is not None:
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"no run.json; launcher said: {self.proc.stderr.read().decode()}")
+
+    def wait_tick(self, tick: int, timeout: float = 120.0) -> None:
+        path = self.out / "progress.json"
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            self.snapshot()
+            with contextlib.suppress(OSError, json.JSONDecodeError, KeyError):
+                if json.loads(path.read_text())["tick"] >= tick:
+                    return
+            assert self.proc.poll() is None, "the run ended early"
+            time.sleep(0.05)
+        raise AssertionError(f"tick {tick} not reached")
+
+    def snapshot(self) -> None:
+        self.seen.update(descendants(self.proc.pid))
+
+    def wait(self, timeout: float = 300.0) -> tuple[int, str, str]:
+        try:
+            out, err = self.proc.communicate(timeout=timeout)
+        finally:
+            self.cleanup()
+        return self.proc.returncode, out.decode(), err.decode()
+
+    def leftovers(self) -> list[int]:
+        return [pid for pid in self.seen if alive(pid)]
+
+    def cleanup(self) -> None:
+        with contextlib.suppress(ProcessLookupError):
+            if self.proc.poll() is None:
+                self.proc.kill()
+        for pid in self.seen:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                if alive(pid):
+                    os.kill(pid, signal.SIGKILL)
+        with contextlib.suppress(Exception):
+            self.proc.wait(timeout=10)
+
+
+def load_run(out: Path) -> tuple[dict, dict]:
+    """(trajectory arrays, summary) of a finished run folder."""
+    with np.load(out / "trajectory.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    return arrays, json.loads((out / "summary.json").read_text())

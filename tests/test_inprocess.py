@@ -99,19 +99,42 @@ def test_predict_with_ideal_links_equals_per_agent_stepping(arrowhead):
 def test_cli_inprocess_writes_outputs(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.run(
-        [sys.executable, "-m", "trailerflock.world.cli", "run", "arrowhead", "--inprocess",
-         "--out", str(out), "--t-max", "20", "--quiet"],
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "trailerflock.world.cli",
+            "run",
+            "arrowhead",
+            "--inprocess",
+            "--out",
+            str(out),
+            "--t-max",
+            "20",
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 1, proc.stderr  # t_max is not convergence
     with np.load(out / "trajectory.npz") as z:
         assert z["state"].shape == (201, 6, 7)
         assert z["t"][-1] == pytest.approx(20.0)
         assert z["lyapunov"][0] == pytest.approx(2579.09, abs=0.01)
     summary = json.loads((out / "summary.json").read_text())
-    for key in ("outcome", "t_end", "ticks", "wall_s", "ticks_per_s", "min_clearance_obstacle",
-                "min_clearance_robot", "formation_error", "peer_model", "delay",
-                "dropped_messages"):  # fmt: skip
+    for key in (
+        "outcome",
+        "t_end",
+        "ticks",
+        "wall_s",
+        "ticks_per_s",
+        "min_clearance_obstacle",
+        "min_clearance_robot",
+        "formation_error",
+        "peer_model",
+        "delay",
+        "dropped_messages",
+    ):
         assert key in summary
     assert summary["outcome"] == "t_max" and summary["ticks"] == 200
     again = S.load(str(out / "scenario.toml"))
@@ -123,7 +146,9 @@ def test_cli_refuses_bad_scenario_with_clear_error(tmp_path):
     bad.write_text((S.to_toml(S.load("arrowhead"))).replace("v = 0.9", "v = 9.0", 1))
     proc = subprocess.run(
         [sys.executable, "-m", "trailerflock.world.cli", "run", str(bad), "--inprocess"],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2
     assert "violates |v| < v_max" in proc.stderr and "robot A2" in proc.stderr

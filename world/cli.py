@@ -31,9 +31,15 @@ def load_scenario(args: argparse.Namespace):
 
     sc = load(args.scenario)
     sc = sc.with_overrides(
-        t_max=args.t_max, dt=args.dt, H=args.H, peer_model=args.peer_model,
-        delay=args.delay, jitter=args.jitter, drop=args.drop, seed=args.seed,
-    )  # fmt: skip
+        t_max=args.t_max,
+        dt=args.dt,
+        H=args.H,
+        peer_model=args.peer_model,
+        delay=args.delay,
+        jitter=args.jitter,
+        drop=args.drop,
+        seed=args.seed,
+    )
     sc.comm_model(strict=args.strict_delay)
     return sc
 
@@ -83,10 +89,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect-viewer", metavar="URL", help="stream live to a Rerun viewer")
     p.add_argument("--serve-web", action="store_true", help="serve the Rerun web viewer")
     p.add_argument("--spawn", action="store_true", help="open a native Rerun viewer")
-    p.add_argument("--realtime", type=float, metavar="RATE",
-                   help="free-running: ticks paced at RATE x wall-clock time")  # fmt: skip
-    p.add_argument("--agent-timeout", type=float, default=10.0,
-                   help="seconds an agent may take for one tick (default 10)")  # fmt: skip
+    p.add_argument(
+        "--realtime",
+        type=float,
+        metavar="RATE",
+        help="free-running: ticks paced at RATE x wall-clock time",
+    )
+    p.add_argument(
+        "--agent-timeout",
+        type=float,
+        default=10.0,
+        help="seconds an agent may take for one tick (default 10)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=cmd_run)
 
@@ -97,6 +111,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", help="a run's output folder (holding trajectory.npz)")
     p.set_defaults(func=cmd_plot)
 
+    from ..agents import process as agent_process
+    from . import process as world_process
+    from . import router
+
+    roles = (
+        ("world", "the world process (started by `run`)", world_process),
+        (
+            "agent",
+            "one robot's agent process (started by `run`, or by hand on another host)",
+            agent_process,
+        ),
+        ("router", "a Zenoh router for multi-host runs", router),
+    )
+    for name, help_text, module in roles:
+        p = sub.add_parser(name, help=help_text)
+        module.add_arguments(p)
+        p.set_defaults(func=module.serve)
     return ap
 
 

@@ -138,13 +138,26 @@ class Scenario:
         headings = np.array([r.headings for r in self.robots], dtype=np.float64)
         obstacles = np.array([[o.x, o.y, o.radius] for o in self.obstacles], dtype=np.float64)
         return FlockParams(
-            L1=g.L1, L2=g.L2, w=g.w, eps1=g.eps1, eps2=g.eps2, c=g.c,
-            alpha=gn.alpha, beta=gn.beta, gamma=gn.gamma, delta=gn.delta,
-            v_max=lim.v_max, phi_max=lim.phi_max, omega2_max=lim.omega2_max,
-            theta_max=lim.theta_max, target=(self.target.x, self.target.y),
-            target_radius=self.target.radius, offsets=offsets, headings=headings,
+            L1=g.L1,
+            L2=g.L2,
+            w=g.w,
+            eps1=g.eps1,
+            eps2=g.eps2,
+            c=g.c,
+            alpha=gn.alpha,
+            beta=gn.beta,
+            gamma=gn.gamma,
+            delta=gn.delta,
+            v_max=lim.v_max,
+            phi_max=lim.phi_max,
+            omega2_max=lim.omega2_max,
+            theta_max=lim.theta_max,
+            target=(self.target.x, self.target.y),
+            target_radius=self.target.radius,
+            offsets=offsets,
+            headings=headings,
             obstacles=obstacles.reshape(-1, 3),
-        )  # fmt: skip
+        )
 
     def comm_model(self, *, strict: bool = False) -> CommModel:
         """Per-link delay/jitter in ticks and drop rates, with the scenario's per-link overrides."""
@@ -181,9 +194,15 @@ class Scenario:
 
 # ---------------------------------------------------------------- reading and validation
 
-_OPS = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
-        ast.Div: operator.truediv, ast.Pow: operator.pow, ast.USub: operator.neg,
-        ast.UAdd: operator.pos}  # fmt: skip
+_OPS = {
+    ast.Add: operator.add,
+    ast.Sub: operator.sub,
+    ast.Mult: operator.mul,
+    ast.Div: operator.truediv,
+    ast.Pow: operator.pow,
+    ast.USub: operator.neg,
+    ast.UAdd: operator.pos,
+}
 
 
 def _eval_expr(text: str) -> float:
@@ -299,8 +318,10 @@ def from_dict(data: dict, source: str = "scenario") -> Scenario:
         raise top.fail("description", "must be a string")
 
     t = top.table("robot")
-    geometry = Geometry(*(t.number(k, positive=True) for k in ("L1", "L2", "w", "eps1", "eps2")),
-                        c=t.number("c", nonneg=True))  # fmt: skip
+    geometry = Geometry(
+        *(t.number(k, positive=True) for k in ("L1", "L2", "w", "eps1", "eps2")),
+        c=t.number("c", nonneg=True),
+    )
     t.done()
     if 2 * geometry.c >= geometry.L2:
         raise t.fail("c", f"must be smaller than L2/2 = {geometry.L2 / 2}, got {geometry.c}")
@@ -322,15 +343,27 @@ def from_dict(data: dict, source: str = "scenario") -> Scenario:
 
     t = top.table("gains")
     gam = t.raw("gamma")
-    gamma = (t.vector("gamma", 4, positive=True) if isinstance(gam, list)
-             else (t.number("gamma", positive=True),) * 4)  # fmt: skip
-    gains = Gains(alpha=t.number("alpha", positive=True), beta=t.number("beta", positive=True),
-                  gamma=gamma, delta=t.vector("delta", 3, positive=True))  # fmt: skip
+    gamma = (
+        t.vector("gamma", 4, positive=True)
+        if isinstance(gam, list)
+        else (t.number("gamma", positive=True),) * 4
+    )
+    gains = Gains(
+        alpha=t.number("alpha", positive=True),
+        beta=t.number("beta", positive=True),
+        gamma=gamma,
+        delta=t.vector("delta", 3, positive=True),
+    )
     t.done()
 
     t = top.table("target")
-    target = Target(x=t.number("x"), y=t.number("y"), radius=t.number("radius", positive=True),
-                    theta1=t.number("theta1", 0.0), theta2=t.number("theta2", 0.0))  # fmt: skip
+    target = Target(
+        x=t.number("x"),
+        y=t.number("y"),
+        radius=t.number("radius", positive=True),
+        theta1=t.number("theta1", 0.0),
+        theta2=t.number("theta2", 0.0),
+    )
     t.done()
 
     robot_tables = top.tables("robots")
@@ -367,13 +400,15 @@ def from_dict(data: dict, source: str = "scenario") -> Scenario:
         st.done()
         headings = rt.vector("headings", 2, [target.theta1, target.theta2])
         rt.done()
-        robots.append(Robot(id=rid, start=start, offset=offsets[k - 1] if k else None,
-                            headings=headings))  # fmt: skip
+        robots.append(
+            Robot(id=rid, start=start, offset=offsets[k - 1] if k else None, headings=headings)
+        )
 
     obstacles = []
     for ot in top.tables("obstacles", []):
-        obstacles.append(Obstacle(x=ot.number("x"), y=ot.number("y"),
-                                  radius=ot.number("radius", positive=True)))  # fmt: skip
+        obstacles.append(
+            Obstacle(x=ot.number("x"), y=ot.number("y"), radius=ot.number("radius", positive=True))
+        )
         ot.done()
 
     t = top.table("run", {})
@@ -388,9 +423,20 @@ def from_dict(data: dict, source: str = "scenario") -> Scenario:
     comm = _read_comm(top.table("comm", {}), seen, source)
     top.done()
 
-    sc = Scenario(name=name, description=description, geometry=geometry, limits=limits,
-                  gains=gains, target=target, robots=tuple(robots), obstacles=tuple(obstacles),
-                  dt=dt, H=H, t_max=t_max, comm=comm)  # fmt: skip
+    sc = Scenario(
+        name=name,
+        description=description,
+        geometry=geometry,
+        limits=limits,
+        gains=gains,
+        target=target,
+        robots=tuple(robots),
+        obstacles=tuple(obstacles),
+        dt=dt,
+        H=H,
+        t_max=t_max,
+        comm=comm,
+    )
     problems = domain_violations(sc.start_state(), sc.flock_params(), sc.ids)
     if problems:
         raise ScenarioError(
@@ -417,14 +463,24 @@ def _read_comm(t: _Reader, ids: dict[str, int], source: str) -> Comm:
         ldrop = lt.number("drop", None, nonneg=True) if lt.has("drop") else None
         if ldrop is not None and ldrop >= 1:
             raise lt.fail("drop", f"must be in [0, 1), got {ldrop}")
-        links.append(Link(src=src, dst=dst,
-                          delay=lt.number("delay", nonneg=True) if lt.has("delay") else None,
-                          jitter=lt.number("jitter", nonneg=True) if lt.has("jitter") else None,
-                          drop=ldrop))  # fmt: skip
+        links.append(
+            Link(
+                src=src,
+                dst=dst,
+                delay=lt.number("delay", nonneg=True) if lt.has("delay") else None,
+                jitter=lt.number("jitter", nonneg=True) if lt.has("jitter") else None,
+                drop=ldrop,
+            )
+        )
         lt.done()
-    comm = Comm(peer_model=model, delay=t.number("delay", 0.0, nonneg=True),
-                jitter=t.number("jitter", 0.0, nonneg=True), drop=drop,
-                seed=t.integer("seed", 0), links=tuple(links))  # fmt: skip
+    comm = Comm(
+        peer_model=model,
+        delay=t.number("delay", 0.0, nonneg=True),
+        jitter=t.number("jitter", 0.0, nonneg=True),
+        drop=drop,
+        seed=t.integer("seed", 0),
+        links=tuple(links),
+    )
     t.done()
     return comm
 
@@ -434,8 +490,12 @@ def to_dict(sc: Scenario) -> dict:
     out: dict[str, Any] = {"name": sc.name, "description": sc.description}
     out["robot"] = asdict(sc.geometry)
     out["limits"] = asdict(sc.limits)
-    out["gains"] = {"alpha": sc.gains.alpha, "beta": sc.gains.beta,
-                    "gamma": list(sc.gains.gamma), "delta": list(sc.gains.delta)}  # fmt: skip
+    out["gains"] = {
+        "alpha": sc.gains.alpha,
+        "beta": sc.gains.beta,
+        "gamma": list(sc.gains.gamma),
+        "delta": list(sc.gains.delta),
+    }
     out["target"] = asdict(sc.target)
     out["formation"] = {"offsets": [list(r.offset) for r in sc.robots[1:]]}
     out["robots"] = [
@@ -450,10 +510,15 @@ def to_dict(sc: Scenario) -> dict:
     out["run"] = {"dt": sc.dt, "H": sc.H, "t_max": sc.t_max}
     comm = {k: v for k, v in asdict(sc.comm).items() if k != "links"}
     comm["links"] = [
-        {"from": lk.src, "to": lk.dst, **{k: getattr(lk, k) for k in ("delay", "jitter", "drop")
-                                          if getattr(lk, k) is not None}}
+        {
+            "from": lk.src,
+            "to": lk.dst,
+            **{
+                k: getattr(lk, k) for k in ("delay", "jitter", "drop") if getattr(lk, k) is not None
+            },
+        }
         for lk in sc.comm.links
-    ]  # fmt: skip
+    ]
     out["comm"] = comm
     return out
 

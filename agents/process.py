@@ -1,0 +1,225 @@
+"""The agent process: one robot, its own state, its view of the flock, and a short event loop.
+
+`trailerflock agent --run-id R --index I --scenario FILE --connect tcp/HOST:PORT` holds robot I's
+true state, subscribes to its peers' states and the world's ticks, applies the delay model to
+what it receives (`PeerBuffer`), advances with the run's peer model (`Stepper`) on every tick, and
+publishes its new state. A liveliness token tells the world at once when the process dies.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import queue
+import signal
+import sys
+import time
+
+import zenoh
+
+from ..protocol import codec, keys, session
+from ..protocol.messages import AgentState, Stop, Tick
+from .delay import PeerBuffer
+from .lyapunov import domain_violations
+from .stepping import Stepper
+
+
+class Agent:
+    """Robot `me`'s side of the lockstep protocol, free of I/O: messages in, messages out."""
+
+    def __init__(self, scenario, me: int, run_id: str, realtime: bool = False):
+        self.sc = scenario
+        self.me = me
+        self.run_id = run_id
+        self.realtime = realtime
+        self.stepper = Stepper(scenario.flock_params(), scenario.dt, scenario.substeps)
+        start = scenario.start_state()
+        self.buffer = PeerBuffer(me, scenario.comm_model(), start)
+        self.own = start[me].copy()
+        self.tick = 0  # the tick of self.own
+        self.ticks: collections.deque[int] = collections.deque()
+        self.peer_model = scenario.comm.peer_model
+
+    def first_message(self) -> AgentState:
+        n = self.sc.n
+        return AgentState(
+            self.run_id, self.me, 0, 0.0, tuple(self.own), (0.0, 0.0, 0.0), tuple([0] * n)
+        )
+
+    def on_state(self, msg: AgentState) -> None:
+        self.buffer.receive(msg.agent, msg.tick, msg.state)
+
+    def on_tick(self, msg: Tick) -> None:
+        if msg.tick >= self.tick and (not self.ticks or msg.tick > self.ticks[-1]):
+            self.ticks.append(msg.tick)
+
+    def ready(self) -> bool:
+        """True if the next announced tick can be computed now (lockstep: all peers are in)."""
+        if not self.ticks:
+            return False
+        return self.realtime or not self.buffer.missing(self.ticks[0])
+
+    def advance(self) -> AgentState:
+        """Compute the state for the tick after the next announced one."""
+        k = self.ticks.popleft()
+        if k != self.tick:
+            raise RuntimeError(f"agent {self.me}: tick {k} announced while at tick {self.tick}")
+        view, used = self.buffer.view(k, self.own)
+        step = self.stepper.advance(view, self.me, self.peer_model)
+        contact, contact_t = "", 0.0
+        if step.bad_step >= 0 and step.bad_state is not None:
+            p = self.stepper.params
+            problems = domain_violations(step.bad_state, p, self.sc.ids, robot=self.me)
+            if problems:
+                contact = "; ".join(problems)
+                contact_t = k * self.sc.H + (step.bad_step + 1) * self.sc.dt
+        self.own = step.state[self.me].copy()
+        self.tick = k + 1
+        used = used.copy()
+        used[self.me] = k
+        return AgentState(
+            self.run_id,
+            self.me,
+            self.tick,
+            self.tick * self.sc.H,
+            tuple(self.own.tolist()),
+            tuple(step.sigma[self.me].tolist()),
+            tuple(int(u) for u in used),
+            contact,
+            contact_t,
+        )
+
+
+def serve(args: argparse.Namespace) -> int:
+    """Run one agent until the world announces the end, the world disappears, or a signal."""
+    from ..world.scenario import load
+
+    sc = load(args.scenario)
+    me = resolve_index(sc, args.index)
+    run_id = keys.validate_run_id(args.run_id)
+    agent = Agent(sc, me, run_id, realtime=args.realtime)
+    agent.stepper.advance(sc.start_state(), me, agent.peer_model)  # load the kernels now
+    drops = codec.DropCounter()
+    events: queue.SimpleQueue = queue.SimpleQueue()
+    n = sc.n
+
+    def on_state(sample: zenoh.Sample) -> None:
+        msg = codec.decode_or_count(
+            sample.payload, drops, expect=AgentState, run_id=run_id, n_agents=n
+        )
+        if msg is None:
+            return
+        if keys.agent_index_from_key(run_id, str(sample.key_expr)) != msg.agent:
+            drops.add("key_mismatch", f"{sample.key_expr} carries agent {msg.agent}")
+            return
+        if msg.agent != me:
+            events.put(msg)
+
+    def on_tick(sample: zenoh.Sample) -> None:
+        msg = codec.decode_or_count(sample.payload, drops, expect=Tick, run_id=run_id)
+        if msg is not None:
+            events.put(msg)
+
+    def on_stop(sample: zenoh.Sample) -> None:
+        msg = codec.decode_or_count(sample.payload, drops, expect=Stop, run_id=run_id)
+        if msg is not None:
+            events.put(msg)
+
+    def on_world(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            events.put("world_lost")
+
+    stop_signal = []
+
+    def on_signal(signum, _frame) -> None:
+        stop_signal.append(signum)
+        events.put("signal")
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+
+    zs = session.open_session(
+        "client",
+        connect=args.connect,
+        config_file=args.zenoh_config,
+        connect_timeout=args.connect_timeout,
+    )
+    try:
+        subs = [
+            zs.declare_subscriber(keys.states_wildcard(run_id), on_state),
+            zs.declare_subscriber(keys.tick_key(run_id), on_tick),
+            zs.declare_subscriber(keys.stop_key(run_id), on_stop),
+            zs.liveliness().declare_subscriber(keys.liveliness_key(run_id, "world"), on_world),
+        ]
+        token = zs.liveliness().declare_token(keys.liveliness_key(run_id, "agent", me))
+        pub = zs.declare_publisher(
+            keys.state_key(run_id, me),
+            express=True,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
+        pub.put(codec.encode(agent.first_message()))
+        last_seen = time.monotonic()
+        while True:
+            try:
+                ev = events.get(timeout=1.0)
+            except queue.Empty:
+                if time.monotonic() - last_seen > args.idle_timeout:
+                    print(
+                        f"agent {sc.ids[me]}: nothing heard for {args.idle_timeout:.0f} s; exiting",
+                        file=sys.stderr,
+                    )
+                    return 3
+                continue
+            last_seen = time.monotonic()
+            if isinstance(ev, AgentState):
+                agent.on_state(ev)
+            elif isinstance(ev, Tick):
+                agent.on_tick(ev)
+            elif isinstance(ev, Stop) or ev in ("world_lost", "signal"):
+                break
+            while agent.ready():
+                pub.put(codec.encode(agent.advance()))
+        if drops.total:
+            print(f"agent {sc.ids[me]}: dropped {drops.counts()}", file=sys.stderr)
+        del token, subs, pub
+        return 0
+    finally:
+        zs.close()
+
+
+def resolve_index(sc, index: str) -> int:
+    """An agent is named by its 0-based index or by its robot id (e.g. "A3")."""
+    if index in sc.ids:
+        return sc.ids.index(index)
+    try:
+        k = int(index)
+    except ValueError:
+        k = -1
+    if not 0 <= k < sc.n:
+        raise SystemExit(
+            f"trailerflock agent: --id {index!r} is neither a robot id ({', '.join(sc.ids)})"
+            f" nor an index in 0..{sc.n - 1}"
+        )
+    return k
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--run-id", required=True, help="the run's id (shared by all its processes)")
+    p.add_argument("--id", dest="index", required=True, help="robot id (A3) or 0-based index")
+    p.add_argument("--scenario", required=True, help="scenario file (the resolved scenario.toml)")
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        required=True,
+        help="Zenoh endpoint of the router/world, e.g. tcp/127.0.0.1:7447",
+    )
+    p.add_argument("--zenoh-config", help="extra Zenoh json5 config (TLS, auth, ...)")
+    p.add_argument("--connect-timeout", type=float, default=10.0)
+    p.add_argument("--realtime", action="store_true", help="free-running: never wait for peers")
+    p.add_argument(
+        "--idle-timeout",
+        type=float,
+        default=60.0,
+        help="exit when nothing arrives for this many seconds",
+    )

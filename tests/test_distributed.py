@@ -1,0 +1,167 @@
+"""Agents as processes over Zenoh: bitwise equality with in-process runs, delay, faults, garbage."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import msgpack
+import numpy as np
+import pytest
+from helpers import Launch, load_run
+
+from trailerflock.protocol import codec, keys, session
+from trailerflock.protocol.messages import AgentState, Tick
+from trailerflock.world import inprocess
+from trailerflock.world import scenario as S
+
+
+def inprocess_state(name: str, **overrides) -> np.ndarray:
+    return inprocess.run(S.load(name).with_overrides(**overrides)).arrays["state"]
+
+
+def distributed(tmp_path, name: str, *extra: str, timeout: float = 300.0):
+    out = tmp_path / f"{name}-{len(list(tmp_path.iterdir()))}"
+    run = Launch([name, "--no-record", *extra], out)
+    rc, _, err = run.wait(timeout=timeout)
+    assert not run.leftovers(), "child processes left behind"
+    arrays, summary = load_run(out)
+    return rc, arrays, summary, err
+
+
+def test_zero_delay_predict_equals_inprocess_bitwise(tmp_path):
+    rc, arrays, summary, err = distributed(tmp_path, "arrowhead", "--t-max", "30")
+    assert summary["outcome"] == "t_max" and rc == 1, err
+    ref = inprocess.run(S.load("arrowhead").with_overrides(t_max=30.0)).arrays
+    assert arrays["state"].shape == (301, 6, 7)
+    for key in ("state", "sigma", "lyapunov", "t"):
+        assert np.array_equal(arrays[key], ref[key]), key
+    assert summary["mode"] == "distributed" and summary["dropped_messages"] == {}
+
+
+def test_other_builtin_equals_inprocess_bitwise(tmp_path):
+    name = next(n for n in S.builtin_names() if n != "arrowhead")
+    _, arrays, _, _ = distributed(tmp_path, name, "--t-max", "20")
+    assert np.array_equal(arrays["state"], inprocess_state(name, t_max=20.0))
+
+
+def test_delay_is_repeatable_and_matters(tmp_path):
+    args = ("--t-max", "20", "--delay", "0.3", "--jitter", "0.1", "--drop", "0.1", "--seed", "3")
+    _, a, sa, _ = distributed(tmp_path, "arrowhead", *args)
+    _, b, _, _ = distributed(tmp_path, "arrowhead", *args)
+    assert np.array_equal(a["state"], b["state"])
+    zero = inprocess_state("arrowhead", t_max=20.0)
+    assert not np.array_equal(a["state"], zero)
+    twin = inprocess_state("arrowhead", t_max=20.0, delay=0.3, jitter=0.1, drop=0.1, seed=3)
+    assert np.array_equal(a["state"], twin)
+    assert sa["delay"] == 0.3 and sa["peer_age_ticks"]["max"] >= 3
+
+
+def test_two_runs_at_once_do_not_see_each_other(tmp_path):
+    outs = [tmp_path / "a", tmp_path / "b"]
+    runs = [
+        Launch(["arrowhead", "--no-record", "--t-max", "15"], outs[0]),
+        Launch(["arrowhead", "--no-record", "--t-max", "15", "--delay", "0.2"], outs[1]),
+    ]
+    try:
+        results = [r.wait(timeout=300) for r in runs]
+    finally:
+        for r in runs:
+            r.cleanup()
+    for r in runs:
+        assert not r.leftovers()
+    assert all(rc == 1 for rc, _, _ in results), results
+    a, _ = load_run(outs[0])
+    b, _ = load_run(outs[1])
+    assert np.array_equal(a["state"], inprocess_state("arrowhead", t_max=15.0))
+    assert np.array_equal(b["state"], inprocess_state("arrowhead", t_max=15.0, delay=0.2))
+
+
+def test_sigkill_of_an_agent_is_agent_lost(tmp_path):
+    out = tmp_path / "kill"
+    run = Launch(["arrowhead", "--no-record", "--t-max", "500"], out)
+    try:
+        info = run.info()
+        run.wait_tick(40)
+        killed_at = time.time()
+        os.kill(info["pids"]["agent A3"], signal.SIGKILL)
+        rc, _, err = run.wait(timeout=60)
+    finally:
+        run.cleanup()
+    assert rc != 0
+    assert not run.leftovers(), "child processes left behind"
+    arrays, summary = load_run(out)
+    assert summary["outcome"] == "agent_lost"
+    assert "A3" in summary["reason"]
+    assert summary["ended_at_unix"] - killed_at < 2.0
+    K = arrays["t"].shape[0]
+    assert K - 1 == summary["ticks"] >= 40
+    assert np.all(np.isfinite(arrays["state"]))
+    ref = inprocess_state("arrowhead", t_max=(K - 1) * 0.1)
+    assert np.array_equal(arrays["state"], ref)
+
+
+def test_sigstop_of_an_agent_times_out(tmp_path):
+    out = tmp_path / "stop"
+    run = Launch(["arrowhead", "--no-record", "--t-max", "500", "--agent-timeout", "2"], out)
+    try:
+        info = run.info()
+        run.wait_tick(20)
+        os.kill(info["pids"]["agent A5"], signal.SIGSTOP)
+        rc, _, err = run.wait(timeout=60)
+    finally:
+        run.cleanup()
+    assert rc != 0
+    assert not run.leftovers()
+    _, summary = load_run(out)
+    assert summary["outcome"] == "agent_timeout"
+    assert "from A5 within 2 s" in summary["reason"]
+
+
+def test_garbage_on_the_wire_is_dropped_and_counted(tmp_path):
+    out = tmp_path / "garbage"
+    run = Launch(["arrowhead", "--no-record", "--t-max", "40"], out)
+    try:
+        info = run.info()
+        rid = info["run_id"]
+        zs = session.open_session("client", connect=[info["endpoint"]])
+        try:
+            run.wait_tick(5)
+            good = AgentState(rid, 1, 99999, 0.0, (0.0,) * 7, (0.0,) * 3, (0,) * 6)
+            wrong_version = msgpack.packb({**msgpack.unpackb(codec.encode(good)), "schema": 99})
+            unknown = codec.encode(AgentState(rid, 9, 10, 1.0, (0.0,) * 7, (0.0,) * 3, (0,) * 6))
+            for _ in range(3):
+                zs.put(keys.state_key(rid, 2), b"\x00garbage\xff")
+                zs.put(keys.state_key(rid, 1), wrong_version)
+                zs.put(keys.state_key(rid, 9), unknown)
+                zs.put(keys.tick_key(rid), b"not a tick")
+                zs.put(keys.tick_key(rid), codec.encode(Tick("someone-else", 3, 0.3)))
+                time.sleep(0.05)
+        finally:
+            zs.close()
+        rc, _, err = run.wait(timeout=300)
+    finally:
+        run.cleanup()
+    assert not run.leftovers()
+    arrays, summary = load_run(out)
+    assert summary["outcome"] == "t_max", err
+    assert np.array_equal(arrays["state"], inprocess_state("arrowhead", t_max=40.0))
+    drops = summary["dropped_messages"]
+    assert sum(drops.values()) >= 12, drops
+    assert len(drops) >= 3, drops
+
+
+@pytest.mark.parametrize("rate", [20.0])
+def test_realtime_run_reports_age_of_peer_information(tmp_path, rate):
+    rc, arrays, summary, err = distributed(tmp_path, "arrowhead", "--t-max", "10",
+                                           "--realtime", str(rate))  # fmt: skip
+    assert summary["outcome"] == "t_max", err
+    age = summary["peer_age_ticks"]
+    assert set(age) == {"median", "max"}
+    assert age["max"] >= age["median"] >= 0
+    assert summary["realtime"] == rate
+    assert arrays["state"].shape[0] == 101
+    assert np.all(np.isfinite(arrays["state"]))
+    # paced by the wall clock: 100 ticks of 0.1 s at 20x real time take at least 0.5 s
+    assert summary["wall_s"] >= 0.5
