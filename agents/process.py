@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import argparse
 import collections
-import queue
 import signal
 import sys
+import threading
 import time
 
 import zenoh
@@ -91,7 +91,12 @@ class Agent:
 
 
 def serve(args: argparse.Namespace) -> int:
-    """Run one agent until the world announces the end, the world disappears, or a signal."""
+    """Run one agent until the world announces the end, the world disappears, or a signal.
+
+    Messages are handled on Zenoh's callback threads under one lock; the state for the next tick
+    is computed and published as soon as the last input it needs arrives, with no hand-off to
+    another thread. The main thread only waits for the end.
+    """
     from ..world.scenario import load
 
     sc = load(args.scenario)
@@ -100,43 +105,54 @@ def serve(args: argparse.Namespace) -> int:
     agent = Agent(sc, me, run_id, realtime=args.realtime)
     agent.stepper.advance(sc.start_state(), me, agent.peer_model)  # load the kernels now
     drops = codec.DropCounter()
-    events: queue.SimpleQueue = queue.SimpleQueue()
+    lock = threading.Lock()
+    done = threading.Event()
+    why: list[str] = []
+    heard = [time.monotonic()]
+    pub = None
     n = sc.n
+
+    def pump() -> None:
+        while agent.ready():
+            pub.put(codec.encode(agent.advance()))
+
+    def end(reason: str) -> None:
+        why.append(reason)
+        done.set()
 
     def on_state(sample: zenoh.Sample) -> None:
         msg = codec.decode_or_count(
             sample.payload, drops, expect=AgentState, run_id=run_id, n_agents=n
         )
-        if msg is None:
+        if msg is None or msg.agent == me:
             return
         if keys.agent_index_from_key(run_id, str(sample.key_expr)) != msg.agent:
             drops.add("key_mismatch", f"{sample.key_expr} carries agent {msg.agent}")
             return
-        if msg.agent != me:
-            events.put(msg)
+        with lock:
+            heard[0] = time.monotonic()
+            agent.on_state(msg)
+            pump()
 
     def on_tick(sample: zenoh.Sample) -> None:
         msg = codec.decode_or_count(sample.payload, drops, expect=Tick, run_id=run_id)
         if msg is not None:
-            events.put(msg)
+            with lock:
+                heard[0] = time.monotonic()
+                agent.on_tick(msg)
+                pump()
 
     def on_stop(sample: zenoh.Sample) -> None:
         msg = codec.decode_or_count(sample.payload, drops, expect=Stop, run_id=run_id)
         if msg is not None:
-            events.put(msg)
+            end(f"the world ended the run: {msg.outcome}")
 
     def on_world(sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.DELETE:
-            events.put("world_lost")
+            end("the world disappeared")
 
-    stop_signal = []
-
-    def on_signal(signum, _frame) -> None:
-        stop_signal.append(signum)
-        events.put("signal")
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda signum, _f: end(signal.Signals(signum).name))
 
     zs = session.open_session(
         "client",
@@ -145,44 +161,31 @@ def serve(args: argparse.Namespace) -> int:
         connect_timeout=args.connect_timeout,
     )
     try:
-        subs = [
-            zs.declare_subscriber(keys.states_wildcard(run_id), on_state),
-            zs.declare_subscriber(keys.tick_key(run_id), on_tick),
-            zs.declare_subscriber(keys.stop_key(run_id), on_stop),
-            zs.liveliness().declare_subscriber(keys.liveliness_key(run_id, "world"), on_world),
-        ]
-        token = zs.liveliness().declare_token(keys.liveliness_key(run_id, "agent", me))
         pub = zs.declare_publisher(
             keys.state_key(run_id, me),
             express=True,
             congestion_control=zenoh.CongestionControl.BLOCK,
         )
-        pub.put(codec.encode(agent.first_message()))
-        last_seen = time.monotonic()
-        while True:
-            try:
-                ev = events.get(timeout=1.0)
-            except queue.Empty:
-                if time.monotonic() - last_seen > args.idle_timeout:
-                    print(
-                        f"agent {sc.ids[me]}: nothing heard for {args.idle_timeout:.0f} s; exiting",
-                        file=sys.stderr,
-                    )
-                    return 3
-                continue
-            last_seen = time.monotonic()
-            if isinstance(ev, AgentState):
-                agent.on_state(ev)
-            elif isinstance(ev, Tick):
-                agent.on_tick(ev)
-            elif isinstance(ev, Stop) or ev in ("world_lost", "signal"):
-                break
-            while agent.ready():
-                pub.put(codec.encode(agent.advance()))
+        subs = [
+            zs.declare_subscriber(
+                keys.states_wildcard(run_id), on_state, allowed_origin=zenoh.Locality.REMOTE
+            ),
+            zs.declare_subscriber(keys.tick_key(run_id), on_tick),
+            zs.declare_subscriber(keys.stop_key(run_id), on_stop),
+            zs.liveliness().declare_subscriber(keys.liveliness_key(run_id, "world"), on_world),
+        ]
+        token = zs.liveliness().declare_token(keys.liveliness_key(run_id, "agent", me))
+        with lock:
+            pub.put(codec.encode(agent.first_message()))
+        while not done.wait(1.0):
+            if time.monotonic() - heard[0] > args.idle_timeout:
+                end(f"nothing heard for {args.idle_timeout:g} s")
+        with lock:
+            del token, subs
+        print(f"agent {sc.ids[me]}: {why[0]} at tick {agent.tick}", file=sys.stderr)
         if drops.total:
             print(f"agent {sc.ids[me]}: dropped {drops.counts()}", file=sys.stderr)
-        del token, subs, pub
-        return 0
+        return 0 if why[0].startswith("the world ended") else 3
     finally:
         zs.close()
 

@@ -13,9 +13,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import queue
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -27,6 +27,7 @@ from ..protocol import codec, keys, session
 from ..protocol.messages import AgentState, Obstacles, Stop, Tick
 from .assembler import Assembler, Row
 from .progress import Progress
+from .router import remote_options
 from .rules import Ending, check_tick
 from .scenario import Scenario, load
 from .trajectory import TrajectoryLog, summarize, write_run
@@ -69,26 +70,170 @@ class Lockstep:
         return self.log.arrays(final_sigma=self.stepper.sigma(final))
 
 
+class WorldServer:
+    """The world's event handling. Agent states are handled on Zenoh's callback thread, and in
+    lockstep the next tick is announced right there, so a tick costs no thread hand-offs; the
+    main thread only watches the clock (timeouts, realtime pacing) and the end."""
+
+    def __init__(self, sc: Scenario, args: argparse.Namespace, out: Path, publish_tick):
+        self.sc = sc
+        self.args = args
+        self.out = out
+        self.publish_tick = publish_tick
+        self.world = Lockstep(sc)
+        self.lock = threading.Lock()
+        self.wake = threading.Event()
+        self.announced = -1
+        self.ending: Ending | None = None
+        self.ended_at: float | None = None
+        self.alive: set[tuple[str, int | None]] = set()
+        self.deadline = time.monotonic() + args.startup_timeout
+        self.lockstep_t0: float | None = None
+        self.next_progress = 0.0
+        self.bar = Progress(sc.t_max, sc.substeps, f"{sc.name} distributed", not args.quiet)
+
+    # -- called with the lock held
+    def _finish(self, ending: Ending) -> None:
+        if self.ending is None:
+            self.ending = ending
+            self.ended_at = time.time()
+            self.wake.set()
+
+    def _pump(self) -> None:
+        """Log every complete row, then announce the next tick if the lockstep allows it."""
+        while self.ending is None and (row := self.world.assembler.pop()) is not None:
+            ending = self.world.take(row)
+            self.deadline = time.monotonic() + self.args.agent_timeout
+            now = time.monotonic()
+            if now >= self.next_progress:
+                self.next_progress = now + 0.5
+                _write_json(self.out / "progress.json", {"tick": row.tick, "t": row.t})
+            if row.tick > 0:
+                log = self.world.log
+                self.bar.update(row.tick, row.t, log.lyapunov[-1], min(log.clearance[-1]))
+            if ending is not None:
+                self._finish(ending)
+        if self.ending is not None:
+            return
+        ready = self.world.assembler.next_tick - 1
+        if (
+            self.announced < 0
+            and self.args.expect_recorder
+            and ("recorder", None) not in self.alive
+        ):
+            return
+        if self.announced < ready and not (self.args.realtime and self.announced >= 0):
+            self._announce(ready)
+
+    def _announce(self, tick: int) -> None:
+        if tick == 0:
+            self.lockstep_t0 = time.perf_counter()
+        self.announced = tick
+        self.publish_tick(tick)
+
+    # -- callbacks (any thread)
+    def on_state(self, msg: AgentState) -> None:
+        with self.lock:
+            if self.ending is None:
+                self.world.assembler.add(msg)
+                self._pump()
+
+    def on_liveliness(self, role: str, index: int | None, alive: bool) -> None:
+        with self.lock:
+            if alive:
+                self.alive.add((role, index))
+                self._pump()
+                return
+            self.alive.discard((role, index))
+            if role == "agent" and self.ending is None:
+                k = max(self.world.assembler.next_tick - 1, 0)
+                rid = self.sc.ids[index]
+                self._finish(
+                    Ending(
+                        "agent_lost",
+                        k,
+                        k * self.sc.H,
+                        f"agent {rid} (index {index}) lost at t = {k * self.sc.H:.1f}:"
+                        " its liveliness token disappeared",
+                        {"agent": rid},
+                    )
+                )
+            self.wake.set()
+
+    def on_signal(self, name: str) -> None:
+        with self.lock:
+            k = max(self.world.assembler.next_tick - 1, 0)
+            self._finish(Ending("interrupted", k, k * self.sc.H, f"interrupted ({name})"))
+
+    # -- main thread
+    def run(self) -> Ending:
+        """Until the run ends: check the timeout and, free-running, pace the ticks."""
+        pace0 = None
+        while True:
+            with self.lock:
+                if self.ending is not None:
+                    return self.ending
+                now = time.monotonic()
+                wait = 0.25
+                if now > self.deadline:
+                    self._timeout()
+                    continue
+                if self.args.realtime and self.announced >= 0:
+                    pace0 = pace0 or time.perf_counter()
+                    due = pace0 + (self.announced + 1) * self.sc.H / self.args.realtime
+                    lag = self.announced - (self.world.assembler.next_tick - 1)
+                    if self.announced < self.world.last_tick and lag < MAX_REALTIME_LAG:
+                        if time.perf_counter() >= due:
+                            self._announce(self.announced + 1)
+                            continue
+                        wait = min(wait, due - time.perf_counter())
+            self.wake.wait(max(wait, 0.0))
+            self.wake.clear()
+
+    def _timeout(self) -> None:
+        missing = [self.sc.ids[i] for i in self.world.assembler.missing()]
+        k = self.world.assembler.next_tick
+        what = "start" if k == 0 else f"tick {k}"
+        limit = self.args.agent_timeout if k else self.args.startup_timeout
+        self._finish(
+            Ending(
+                "agent_timeout",
+                max(k - 1, 0),
+                max(k - 1, 0) * self.sc.H,
+                f"no state for {what} from {', '.join(missing)} within {limit:g} s",
+                {"missing": missing},
+            )
+        )
+
+    def wait_recorder_done(self, timeout: float) -> None:
+        """After Stop, wait until the recorder has written everything (its token disappears)."""
+        deadline = time.monotonic() + timeout
+        while ("recorder", None) in self.alive and time.monotonic() < deadline:
+            self.wake.wait(0.1)
+            self.wake.clear()
+
+
 def serve(args: argparse.Namespace) -> int:
     sc = load(args.scenario)
     run_id = keys.validate_run_id(args.run_id)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     n = sc.n
-    world = Lockstep(sc)
     warm_up()
     drops = codec.DropCounter()
-    events: queue.SimpleQueue = queue.SimpleQueue()
     prefix = keys.run_prefix(run_id)
+    tick_pub = None
+
+    def publish_tick(k: int) -> None:
+        tick_pub.put(codec.encode(Tick(run_id, k, k * sc.H)))
+
+    server = WorldServer(sc, args, out, publish_tick)
 
     def on_any(sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         index = keys.agent_index_from_key(run_id, key)
-        if index is None and key.startswith(prefix) and "/agent/" in key:
-            drops.add("unknown_agent", key)
-            return
         if index is None:
-            drops.add("foreign_key", key)
+            drops.add("unknown_agent" if "/agent/" in key else "foreign_key", key)
             return
         msg = codec.decode_or_count(
             sample.payload, drops, expect=AgentState, run_id=run_id, n_agents=n
@@ -98,135 +243,70 @@ def serve(args: argparse.Namespace) -> int:
         if msg.agent != index:
             drops.add("key_mismatch", f"{key} carries agent {msg.agent}")
             return
-        events.put(msg)
+        server.on_state(msg)
 
     def on_alive(sample: zenoh.Sample) -> None:
         role = keys.role_from_liveliness_key(run_id, str(sample.key_expr))
-        if role is None:
-            return
-        events.put(("alive" if sample.kind == zenoh.SampleKind.PUT else "lost", *role))
+        if role is not None:
+            server.on_liveliness(*role, sample.kind == zenoh.SampleKind.PUT)
 
-    def on_signal(signum, _frame) -> None:
-        events.put(("signal", signal.Signals(signum).name, None))
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, _f: server.on_signal(signal.Signals(signum).name))
 
     zs = session.open_session(
         "router",
         listen=args.listen,
         connect=args.connect,
         config_file=args.zenoh_config,
-        allow_remote=args.allow_remote,
+        **remote_options(args),
     )
-    alive: set[tuple[str, int | None]] = set()
-    bar = Progress(sc.t_max, sc.substeps, f"{sc.name} distributed", not args.quiet)
     t_start = time.perf_counter()
-    ending: Ending | None = None
-    ended_at = None
     try:
+        fast = dict(express=True, congestion_control=zenoh.CongestionControl.BLOCK)
+        tick_pub = zs.declare_publisher(keys.tick_key(run_id), **fast)
+        stop_pub = zs.declare_publisher(keys.stop_key(run_id), **fast)
         token = zs.liveliness().declare_token(keys.liveliness_key(run_id, "world"))
         sub = zs.declare_subscriber(f"{prefix}/**", on_any, allowed_origin=zenoh.Locality.REMOTE)
         live = zs.liveliness().declare_subscriber(
             keys.liveliness_wildcard(run_id), on_alive, history=True
         )
-        fast = dict(express=True, congestion_control=zenoh.CongestionControl.BLOCK)
-        tick_pub = zs.declare_publisher(keys.tick_key(run_id), **fast)
-        stop_pub = zs.declare_publisher(keys.stop_key(run_id), **fast)
         obst = Obstacles(run_id, tuple((o.x, o.y, o.radius) for o in sc.obstacles))
         zs.put(keys.obstacles_key(run_id), codec.encode(obst))
         print(f"READY {' '.join(args.listen)}", flush=True)
-
-        announced = -1
-        next_progress = 0.0
-        deadline = time.monotonic() + args.startup_timeout
-        pace0 = None
-        while ending is None:
-            row = world.assembler.pop()
-            if row is not None:
-                ending = world.take(row)
-                if time.monotonic() >= next_progress:
-                    next_progress = time.monotonic() + 0.5
-                    _write_json(out / "progress.json", {"tick": row.tick, "t": row.t})
-                if row.tick > 0:
-                    bar.update(
-                        row.tick, row.t, world.log.lyapunov[-1], min(world.log.clearance[-1])
-                    )
-                deadline = time.monotonic() + args.agent_timeout
-                continue
-            ready = world.assembler.next_tick - 1
-            want_recorder = args.expect_recorder and ("recorder", None) not in alive
-            if announced < ready and not (announced < 0 and want_recorder):
-                if args.realtime:
-                    pace0 = pace0 or time.perf_counter()
-                # lockstep: announce the newest complete tick
-                announced = ready
-                tick_pub.put(codec.encode(Tick(run_id, announced, announced * sc.H)))
-                continue
-            if args.realtime and announced >= 0 and announced < world.last_tick:
-                due = pace0 + (announced + 1) * sc.H / args.realtime
-                if time.perf_counter() >= due and announced - ready < MAX_REALTIME_LAG:
-                    announced += 1
-                    tick_pub.put(codec.encode(Tick(run_id, announced, announced * sc.H)))
-                    continue
-                wait = max(0.0, min(due - time.perf_counter(), 0.5))
-            else:
-                wait = 0.5
-            try:
-                ev = events.get(timeout=max(wait, 1e-4))
-            except queue.Empty:
-                if time.monotonic() > deadline:
-                    missing = [sc.ids[i] for i in world.assembler.missing()]
-                    k = world.assembler.next_tick
-                    what = "start" if k == 0 else f"tick {k}"
-                    ending = Ending(
-                        "agent_timeout",
-                        k,
-                        k * sc.H,
-                        f"no state for {what} from {', '.join(missing)} within"
-                        f" {args.agent_timeout if k else args.startup_timeout:g} s",
-                    )
-                continue
-            if isinstance(ev, AgentState):
-                world.assembler.add(ev)
-            elif ev[0] == "alive":
-                alive.add((ev[1], ev[2]))
-            elif ev[0] == "lost" and ev[1] == "agent":
-                k = world.assembler.next_tick - 1
-                ending = Ending(
-                    "agent_lost",
-                    k,
-                    max(k, 0) * sc.H,
-                    f"agent {sc.ids[ev[2]]} (index {ev[2]}) lost at t = "
-                    f"{max(k, 0) * sc.H:.1f}: its liveliness token disappeared",
-                    {"agent": sc.ids[ev[2]]},
-                )
-            elif ev[0] == "signal":
-                k = max(world.assembler.next_tick - 1, 0)
-                ending = Ending("interrupted", k, k * sc.H, f"interrupted ({ev[1]})")
-        ended_at = time.time()
+        ending = server.run()
         stop_pub.put(
             codec.encode(Stop(run_id, ending.tick, ending.t, ending.outcome, ending.reason))
         )
         if args.expect_recorder:
-            _wait_recorder_done(events, alive, timeout=args.recorder_timeout)
+            server.wait_recorder_done(timeout=args.recorder_timeout)
         del token, sub, live
     finally:
-        wall = time.perf_counter() - t_start
-        if ending is None:
-            k = max(world.assembler.next_tick - 1, 0)
-            ending = Ending("interrupted", k, k * sc.H, "the world process failed")
-        bar.close(f"{sc.name}: {ending.outcome} at t = {ending.t:.1f} ({ending.reason})")
-        if world.log.t:
-            arrays = world.arrays()
-            extra = {
-                "run_id": run_id,
-                "dropped_messages": drops.counts(),
-                "realtime": args.realtime,
-                "ended_at_unix": ended_at or time.time(),
-            }
-            summary = summarize(arrays, ending, sc, wall_s=wall, mode="distributed", extra=extra)
-            write_run(out, arrays, summary, sc)
+        with server.lock:
+            if server.ending is None:
+                server._finish(Ending("interrupted", 0, 0.0, "the world process failed"))
+            ending = server.ending
+            world = server.world
+            wall = time.perf_counter() - t_start
+            server.bar.close(f"{sc.name}: {ending.outcome} at t = {ending.t:.1f} ({ending.reason})")
+            if world.log.t:
+                arrays = world.arrays()
+                t0 = server.lockstep_t0
+                extra = {
+                    "run_id": run_id,
+                    "dropped_messages": drops.counts(),
+                    "realtime": args.realtime,
+                    "ended_at_unix": server.ended_at,
+                    "startup_s": round((t0 or time.perf_counter()) - t_start, 3),
+                    "lockstep_ticks_per_s": round(
+                        (len(world.log.t) - 1) / max(time.perf_counter() - t0, 1e-9), 1
+                    )
+                    if t0
+                    else None,
+                }
+                summary = summarize(
+                    arrays, ending, sc, wall_s=wall, mode="distributed", extra=extra
+                )
+                write_run(out, arrays, summary, sc)
         zs.close()
     return 0 if ending.outcome == "converged" else 1
 
@@ -237,20 +317,6 @@ def _write_json(path: Path, data: dict) -> None:
     os.replace(tmp, path)
 
 
-def _wait_recorder_done(events: queue.SimpleQueue, alive: set, timeout: float) -> None:
-    """After Stop, wait until the recorder has written everything (its token disappears)."""
-    deadline = time.monotonic() + timeout
-    while ("recorder", None) in alive and time.monotonic() < deadline:
-        try:
-            ev = events.get(timeout=0.1)
-        except queue.Empty:
-            continue
-        if isinstance(ev, tuple) and ev[0] == "lost" and ev[1] == "recorder":
-            alive.discard(("recorder", None))
-        elif isinstance(ev, tuple) and ev[0] == "alive":
-            alive.add((ev[1], ev[2]))
-
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run-id", required=True)
     p.add_argument("--scenario", required=True, help="scenario file (name or path)")
@@ -259,12 +325,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--listen",
         action="append",
         default=[],
-        help="Zenoh endpoint to listen on (default loopback only)",
+        help="Zenoh endpoint to listen on (default tcp/127.0.0.1 on a free port); naming a"
+        " non-loopback one here is the explicit opt-in to serve other hosts",
     )
     p.add_argument(
         "--allow-remote",
         action="store_true",
-        help="permit listen endpoints reachable from other hosts",
+        help="also permit the --zenoh-config file's non-loopback listen endpoints and its"
+        " multicast scouting",
     )
     p.add_argument("--connect", action="append", default=[], help="a router to connect to")
     p.add_argument("--zenoh-config", help="extra Zenoh json5 config (TLS, auth, ...)")
