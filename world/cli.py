@@ -111,9 +111,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", help="a run's output folder (holding trajectory.npz)")
     p.set_defaults(func=cmd_plot)
 
+    from . import sweep
+
+    sweep.register(sub)
+
     from ..agents import process as agent_process
     from . import process as world_process
-    from . import router
+    from . import record, router
 
     roles = (
         ("world", "the world process (started by `run`)", world_process),
@@ -122,6 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
             "one robot's agent process (started by `run`, or by hand on another host)",
             agent_process,
         ),
+        ("record", "the recorder process (started by `run`)", record),
         ("router", "a Zenoh router for multi-host runs", router),
     )
     for name, help_text, module in roles:

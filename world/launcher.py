@@ -158,7 +158,21 @@ def run_distributed(args: argparse.Namespace, scenario: Scenario, out: Path) -> 
 
 
 def run_inprocess(args: argparse.Namespace, scenario: Scenario, out: Path) -> dict:
-    result = inprocess.run(scenario, progress=not args.quiet)
+    observers = []
+    if not args.no_record:
+        from .record import InProcessRecording
+        from .recording import Recorder
+
+        out.mkdir(parents=True, exist_ok=True)
+        recorder = Recorder(
+            scenario,
+            out / "recording.rrd",
+            connect=args.connect_viewer,
+            serve_web=args.serve_web,
+            spawn=args.spawn,
+        )
+        observers.append(InProcessRecording(recorder))
+    result = inprocess.run(scenario, observers=observers, progress=not args.quiet)
     write_run(out, result.arrays, result.summary, scenario)
     return result.summary
 
