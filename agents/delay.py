@@ -109,13 +109,16 @@ class PeerBuffer:
         self.rows = np.array(start, dtype=np.float64, copy=True)
         self.used = np.zeros(n, dtype=np.int64)
         self.pending: list[dict[int, np.ndarray]] = [{} for _ in range(n)]
+        self._received: dict[int, int] = {}  # tick -> peers whose message of that tick is in
+        self._expected: dict[int, int] = {}  # tick -> peers whose message of that tick is not lost
 
     def receive(self, src: int, tick: int, state) -> None:
-        if src == self.me or tick <= self.used[src]:
+        if src == self.me or tick <= self.used[src] or tick in self.pending[src]:
             return
         arrival = self.comm.arrival(src, self.me, tick)
         if arrival is not None:
             self.pending[src][tick] = np.asarray(state, dtype=np.float64)
+            self._received[tick] = self._received.get(tick, 0) + 1
 
     def view(self, tick: int, own: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(flock view (n, 7), tick of each row used) at `tick`, with `own` as this agent's row."""
@@ -134,13 +137,17 @@ class PeerBuffer:
         self.used[self.me] = tick
         return self.rows.copy(), self.used.copy()
 
-    def missing(self, tick: int) -> list[int]:
-        """Peers whose message of `tick` has not been received (lockstep waits for these)."""
-        return [
-            j
-            for j in range(self.comm.n)
-            if j != self.me
-            and self.used[j] < tick
-            and tick not in self.pending[j]
-            and not self.comm.dropped(j, self.me, tick)
-        ]
+    def complete(self, tick: int) -> bool:
+        """True when every peer message of `tick` that is not lost has been received (lockstep
+        waits for this); O(1), since it runs on every incoming message."""
+        if tick == 0:
+            return True
+        if tick not in self._expected:
+            n, me = self.comm.n, self.me
+            self._expected[tick] = sum(
+                1 for j in range(n) if j != me and not self.comm.dropped(j, me, tick)
+            )
+            for old in [k for k in self._expected if k < tick]:
+                del self._expected[old]
+                self._received.pop(old, None)
+        return self._received.get(tick, 0) >= self._expected[tick]

@@ -57,7 +57,7 @@ class Agent:
         """True if the next announced tick can be computed now (lockstep: all peers are in)."""
         if not self.ticks:
             return False
-        return self.realtime or not self.buffer.missing(self.ticks[0])
+        return self.realtime or self.buffer.complete(self.ticks[0])
 
     def advance(self) -> AgentState:
         """Compute the state for the tick after the next announced one."""
