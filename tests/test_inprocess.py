@@ -11,6 +11,7 @@ import pytest
 
 from trailerflock.world import inprocess
 from trailerflock.world import scenario as S
+from trailerflock.world.events import detect_split_rejoin
 
 FORMATION_LIMIT = {"arrowhead": 0.6, "double_platoon": 0.5, "line": 0.5, "column": 0.5}
 
@@ -44,16 +45,9 @@ def test_builtin_converges_in_formation(name, results):
     p = sc.flock_params()
     assert np.hypot(lead[0] - p.target[0], lead[1] - p.target[1]) <= p.target_radius
     assert np.max(np.abs(arr["state"][-1, :, 4:7])) < 1e-3
-    # the flock split around obstacles: robots passed on both sides of some obstacle
-    ys = arr["state"][:, :, 1]
-    xs = arr["state"][:, :, 0]
-    split = False
-    for o in sc.obstacles:
-        near = np.abs(xs - o.x) < o.radius
-        above = np.any(near & (ys > o.y), axis=0)
-        below = np.any(near & (ys < o.y), axis=0)
-        split |= bool(np.any(above) and np.any(below))
-    assert split, "the flock never passed an obstacle on both sides"
+    # the flock formed, split around the obstacles, and rejoined (world/events.py's rule)
+    kinds = [kind for _, kind in detect_split_rejoin(arr["t"], arr["state"], p)]
+    assert "split" in kinds and "rejoin" in kinds[kinds.index("split") :], kinds
 
 
 def test_arrowhead_reaches_target_when_the_paper_says(arrowhead):

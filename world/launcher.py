@@ -192,6 +192,11 @@ def run_command(args: argparse.Namespace) -> int:
         f" obstacle {summary['min_clearance_obstacle']:.4f}"
     )
     print(f"wrote {out}/")
+    if getattr(args, "plots", False):
+        from .plots import plot_run
+
+        for path in plot_run(out, scenario):
+            print(f"wrote {path}")
     if summary["outcome"] != "converged":
         print(f"{summary['outcome']}: {summary['reason']}", file=sys.stderr)
     return 0 if summary["outcome"] == "converged" else 1
