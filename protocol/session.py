@@ -1,0 +1,361 @@
+"""Zenoh configuration, session opening, fast publishers and liveliness.
+
+Topology (chosen by ``benchmarks/zenoh_baseline.py`` on the 2-core development machine):
+the **world process opens a router-mode session** on ``tcp/127.0.0.1:<free port>``
+(:func:`open_router`) and **every agent and the recorder open a client session** connecting to
+it. No separate router binary or process.
+
+- Speed: in the bare tick/reply barrier it is as fast as a peer mesh (1.5-2.2 k ticks/s with 6
+  workers, ~0.5 k with 24), and a router in a third process (e.g. the launcher) costs an extra
+  hop, 30-50 % slower.
+- Robustness: a client's ``zenoh.open`` returns once it is connected to the router (it retries
+  for ``connect_timeout`` s, so agents may start before the world); declarations travel in
+  order on that one link, so a subscriber declared *before* the liveliness token is in place
+  when the world sees the token (tested). A peer mesh has to be formed by gossip first: with 24
+  peers and all-to-all traffic the barrier stalled because some peer links were missing when
+  the run started, and peers do not forward for each other.
+- A SIGKILLed client is seen by the router at once (TCP close): token loss arrives in ~3 ms.
+  If the world dies the clients lose everything: agents should watch ``alive/world``.
+
+Fast path (:func:`declare_fast_publisher`): ``express=True`` (no batching wait; clearly faster
+at 6 workers), ``CongestionControl.BLOCK`` (a lockstep run cannot afford a silently dropped
+message; no measurable cost), one priority for all traffic (Zenoh keeps order only within a
+priority). Subscribers: plain Python callbacks, which zenoh-python runs on its own Python
+thread ("indirect"); measured faster than ``handlers.Callback(indirect=False)`` and than a
+FIFO channel drained by a thread. ``transport/unicast/lowlatency`` gave no consistent gain
+(and every node must agree on it), so it is off.
+
+Each delivered sample costs roughly 50-60 µs of CPU in Python + Zenoh, so n x (n - 1)
+state deliveries per tick dominate at 24 agents (~50 ticks/s all-to-all); the world bundling
+the states into ``Tick.states`` makes it ~8x faster (``--bundle``).
+
+Config (:func:`make_config`): multicast scouting off, gossip single-hop, loopback listen
+endpoints only (unless ``allow_remote``), scouting delay 0 (otherwise opening a router blocks
+for 500 ms), timestamping and shared memory off (messages are small; no /dev/shm segments left
+behind by killed processes).
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import logging
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import zenoh
+
+log = logging.getLogger(__name__)
+
+Mode = Literal["peer", "client", "router"]
+LOOPBACK = "127.0.0.1"
+_MODES = ("peer", "client", "router")
+_LOCAL_PROTOCOLS = ("unixsock-stream", "unixpipe")
+_IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+
+
+class RemoteEndpointError(ValueError):
+    """A listen endpoint that is reachable from other hosts, without ``allow_remote``."""
+
+
+def free_port(host: str = LOOPBACK) -> int:
+    """A TCP port that is free on ``host`` right now (the OS picks it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def tcp_endpoint(port: int, host: str = LOOPBACK) -> str:
+    """``tcp/<host>:<port>`` (IPv6 hosts get brackets)."""
+    if ":" in host and not host.startswith("["):
+        host = f"[{host}]"
+    return f"tcp/{host}:{port}"
+
+
+def _endpoint_host(endpoint: str) -> tuple[str, str]:
+    proto, sep, rest = endpoint.partition("/")
+    if not sep:
+        raise ValueError(f"not a Zenoh endpoint (want proto/address): {endpoint!r}")
+    address = rest.split("?", 1)[0].split("#", 1)[0]
+    if address.startswith("["):
+        return proto.lower(), address[1 : address.find("]")]
+    return proto.lower(), address.rsplit(":", 1)[0]
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """True when ``endpoint`` can only be reached from this host (127.0.0.0/8, ::1,
+    localhost, or a Unix socket)."""
+    proto, host = _endpoint_host(endpoint)
+    if proto in _LOCAL_PROTOCOLS:
+        return True
+    if proto not in _IP_PROTOCOLS:
+        return False
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def check_listen_endpoints(endpoints: Iterable[str], *, allow_remote: bool = False) -> list[str]:
+    """Return the endpoints as a list; raise :class:`RemoteEndpointError` for a non-loopback one
+    unless ``allow_remote`` (what the CLI's ``--listen`` sets)."""
+    endpoints = list(endpoints)
+    if not allow_remote:
+        for ep in endpoints:
+            if not is_loopback_endpoint(ep):
+                raise RemoteEndpointError(
+                    f"refusing to listen on {ep!r}: it is reachable from other hosts; "
+                    "listen on tcp/127.0.0.1:PORT or pass allow_remote=True (--listen)"
+                )
+    return endpoints
+
+
+def _set(config: zenoh.Config, key: str, value: Any) -> None:
+    config.insert_json5(key, json.dumps(value))
+
+
+def _get(config: zenoh.Config, key: str) -> Any:
+    return json.loads(config.get_json(key))
+
+
+def make_config(
+    mode: Mode = "peer",
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    *,
+    config_file: str | Path | None = None,
+    allow_remote: bool = False,
+    connect_timeout: float = 5.0,
+    overrides: Mapping[str, Any] | None = None,
+) -> zenoh.Config:
+    """A Zenoh config for one trailerflock process.
+
+    Multicast scouting is off (on only if ``config_file`` enables it *and* ``allow_remote``);
+    gossip is single-hop; listen endpoints default to ``tcp/127.0.0.1:0`` for peers and routers
+    and to none for clients, and must be loopback unless ``allow_remote``. A client retries its
+    connect endpoints for ``connect_timeout`` seconds before ``zenoh.open`` fails.
+    ``overrides`` maps config paths (``"transport/unicast/lowlatency"``) to JSON values and is
+    applied last (listen endpoints set there are checked too).
+    """
+    if mode not in _MODES:
+        raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
+    config = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
+    default_listen = _get(zenoh.Config(), "listen/endpoints")
+    file_listen = _get(config, "listen/endpoints")
+    if listen:
+        endpoints = list(listen)
+    elif config_file and file_listen != default_listen:
+        endpoints = file_listen if isinstance(file_listen, list) else file_listen.get(mode, [])
+    else:
+        endpoints = [] if mode == "client" else [tcp_endpoint(0)]
+    _set(config, "mode", mode)
+    _set(config, "listen/endpoints", check_listen_endpoints(endpoints, allow_remote=allow_remote))
+    if connect:
+        _set(config, "connect/endpoints", list(connect))
+    multicast = _get(config, "scouting/multicast/enabled") if config_file else None
+    _set(config, "scouting/multicast/enabled", bool(multicast and allow_remote))
+    _set(config, "scouting/gossip/multihop", False)
+    _set(config, "scouting/delay", 0)
+    _set(config, "timestamping/enabled", False)
+    _set(config, "transport/shared_memory/enabled", False)
+    timeout_ms = max(1, int(connect_timeout * 1000))
+    _set(config, "connect/timeout_ms", timeout_ms)
+    _set(config, "connect/exit_on_failure", True)
+    _set(config, "connect/retry", {"period_init_ms": 20, "period_max_ms": 500,
+                                    "period_increase_factor": 2})
+    for key, value in (overrides or {}).items():
+        _set(config, key, value)
+    if overrides and "listen/endpoints" in overrides:
+        check_listen_endpoints(overrides["listen/endpoints"], allow_remote=allow_remote)
+    return config
+
+
+def open_session(
+    mode: Mode = "client",
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    *,
+    config_file: str | Path | None = None,
+    allow_remote: bool = False,
+    connect_timeout: float = 5.0,
+    overrides: Mapping[str, Any] | None = None,
+) -> zenoh.Session:
+    """``zenoh.open(make_config(...))``."""
+    config = make_config(
+        mode, listen, connect, config_file=config_file, allow_remote=allow_remote,
+        connect_timeout=connect_timeout, overrides=overrides,
+    )
+    return zenoh.open(config)
+
+
+def open_router(
+    host: str = LOOPBACK,
+    *,
+    attempts: int = 10,
+    allow_remote: bool = False,
+    overrides: Mapping[str, Any] | None = None,
+) -> tuple[zenoh.Session, str]:
+    """Open a router-mode session listening on a free TCP port of ``host``.
+
+    Returns ``(session, endpoint)``; clients connect to ``endpoint``. Retries with another port
+    when the one picked was taken in between (``free_port`` is inherently racy).
+    """
+    last: Exception | None = None
+    for _ in range(attempts):
+        endpoint = tcp_endpoint(free_port(host), host)
+        try:
+            session = open_session(
+                "router", [endpoint], allow_remote=allow_remote, overrides=overrides
+            )
+            return session, endpoint
+        except zenoh.ZError as exc:
+            if "in use" not in str(exc):
+                raise
+            last = exc
+    raise RuntimeError(f"no free port on {host} after {attempts} attempts: {last}")
+
+
+# ---------------------------------------------------------------- fast path
+
+
+def declare_fast_publisher(
+    session: zenoh.Session,
+    key: str,
+    *,
+    priority: zenoh.Priority = zenoh.Priority.DATA,
+) -> zenoh.Publisher:
+    """A publisher for lockstep traffic: ``express=True`` (no batching delay) and
+    ``CongestionControl.BLOCK`` (a full queue waits instead of silently losing a tick).
+
+    Use the same priority for ticks and states: Zenoh keeps order only within one priority.
+    """
+    return session.declare_publisher(
+        key,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        priority=priority,
+        express=True,
+        reliability=zenoh.Reliability.RELIABLE,
+    )
+
+
+def declare_subscriber(
+    session: zenoh.Session,
+    key_expr: str,
+    callback: Callable[[zenoh.Sample], None],
+) -> zenoh.Subscriber:
+    """Subscribe ``callback`` to ``key_expr``; an exception in it is logged, never propagated.
+
+    The callback runs on a Python thread owned by zenoh-python (one per subscriber, samples in
+    order), not on the caller's thread: share state with locks/events.
+    """
+
+    def safe(sample: zenoh.Sample) -> None:
+        try:
+            callback(sample)
+        except Exception:
+            log.exception("subscriber callback on %s failed", key_expr)
+
+    return session.declare_subscriber(key_expr, safe)
+
+
+# ---------------------------------------------------------------- liveliness
+
+LivelinessCallback = Callable[[str, bool], None]
+
+
+def declare_token(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:
+    """Declare a liveliness token; it vanishes when the session closes or the process dies."""
+    return session.liveliness().declare_token(key)
+
+
+def subscribe_liveliness(
+    session: zenoh.Session,
+    key_expr: str,
+    callback: LivelinessCallback,
+    *,
+    history: bool = True,
+) -> zenoh.Subscriber:
+    """Call ``callback(key, alive)`` whenever a token matching ``key_expr`` appears (True) or
+    disappears (False). With ``history``, tokens that already exist are reported first."""
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        try:
+            callback(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+        except Exception:
+            log.exception("liveliness callback on %s failed", key_expr)
+
+    return session.liveliness().declare_subscriber(key_expr, on_sample, history=history)
+
+
+class AliveSet:
+    """The liveliness tokens currently alive under ``key_expr``, and those that were lost.
+
+    ``wait_for(keys, timeout)`` blocks until all ``keys`` are alive; ``lost()`` lists the keys
+    that were alive once and are gone now. ``on_change(key, alive)`` is optional.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key_expr: str,
+        on_change: LivelinessCallback | None = None,
+    ) -> None:
+        self._cond = threading.Condition()
+        self._alive: set[str] = set()
+        self._lost: set[str] = set()
+        self._on_change = on_change
+        self._sub = subscribe_liveliness(session, key_expr, self._update, history=True)
+
+    def _update(self, key: str, alive: bool) -> None:
+        with self._cond:
+            if alive:
+                self._alive.add(key)
+                self._lost.discard(key)
+            elif key in self._alive:
+                self._alive.discard(key)
+                self._lost.add(key)
+            self._cond.notify_all()
+        if self._on_change is not None:
+            self._on_change(key, alive)
+
+    def alive(self) -> set[str]:
+        """Keys alive now."""
+        with self._cond:
+            return set(self._alive)
+
+    def lost(self) -> set[str]:
+        """Keys that were alive and disappeared (and did not come back)."""
+        with self._cond:
+            return set(self._lost)
+
+    def wait_for(self, keys: Iterable[str], timeout: float | None = None) -> bool:
+        """Block until every key in ``keys`` is alive; False on timeout."""
+        wanted = set(keys)
+        with self._cond:
+            return self._cond.wait_for(lambda: wanted <= self._alive, timeout)
+
+    def wait_lost(self, timeout: float | None = None) -> set[str]:
+        """Block until some key is lost (or timeout); returns the lost keys."""
+        with self._cond:
+            self._cond.wait_for(lambda: bool(self._lost), timeout)
+            return set(self._lost)
+
+    def close(self) -> None:
+        """Stop watching."""
+        self._sub.undeclare()
+
+
+def wait_until(predicate: Callable[[], bool], timeout: float, interval: float = 0.005) -> bool:
+    """Poll ``predicate`` until it is true or ``timeout`` seconds passed."""
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(interval)
+    return True
