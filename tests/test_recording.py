@@ -1,0 +1,439 @@
+"""The Rerun recording: entities, one row per tick, outputs, interruption, and what viewers show.
+
+The viewer tests need system tools the CI installs (see tests/viewer/README.md):
+    apt-get install -y mesa-vulkan-drivers chromium nodejs npm
+    (cd tests/viewer && npm ci)
+They fail with that message, not skip, when a tool is missing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from trailerflock.agents import kernel
+from trailerflock.world import scenario
+from trailerflock.world.recording import (
+    TICK_ENTITIES,
+    Recorder,
+    free_port,
+    repair_rrd,
+    rerun_cli,
+    robot_colors,
+    verify_rrd,
+)
+
+TICKS = 200
+VIEWER_DIR = Path(__file__).parent / "viewer"
+INSTALL = (
+    "the CI installs it with: apt-get install -y mesa-vulkan-drivers chromium nodejs npm"
+    " && (cd tests/viewer && npm ci)"
+)
+
+
+# ---------------------------------------------------------------- fixtures and helpers
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory) -> dict:
+    """A short arrowhead run (TICKS ticks, rows 0..TICKS-1) integrated with the kernel."""
+    sc = scenario.load("arrowhead")
+    pk = sc.flock_params().packed()
+    s, moving = sc.start_state(), np.ones(sc.n, dtype=bool)
+    t, S, SG, L = [], [], [], []
+    for k in range(TICKS):
+        new, sg = kernel.integrate(s, *pk, moving, sc.dt, sc.substeps)
+        t.append(k * sc.H), S.append(s), SG.append(sg), L.append(kernel.lyapunov(s, *pk))
+        s = new
+    arrays = {
+        "t": np.array(t),
+        "state": np.array(S),
+        "sigma": np.array(SG),
+        "lyapunov": np.array(L),
+    }
+    npz = tmp_path_factory.mktemp("run") / "trajectory.npz"
+    np.savez(npz, **arrays)
+    return {"scenario": sc, "npz": npz, **arrays}
+
+
+def log_run(rec: Recorder, run: dict, ticks: int = TICKS) -> None:
+    for k in range(ticks):
+        rec.log_tick(k, run["t"][k], run["state"][k], run["sigma"][k], run["lyapunov"][k])
+
+
+def tick_rows(path: Path) -> dict[str, list[int]]:
+    """Tick values of every temporal row, per entity path (leading '/' dropped)."""
+    from rerun.chunk import RrdReader
+
+    rows: dict[str, list[int]] = {}
+    with warnings.catch_warnings():  # files without a footer (`rerun --save`) read fine
+        warnings.simplefilter("ignore")
+        reader = RrdReader(path)
+    for chunk in reader.stream():
+        if chunk.is_static or "tick" not in chunk.timeline_names:
+            continue
+        ticks = chunk.to_record_batch().column("tick").to_pylist()
+        rows.setdefault(chunk.entity_path.lstrip("/"), []).extend(ticks)
+    return rows
+
+
+def static_entities(path: Path) -> set[str]:
+    from rerun.chunk import RrdReader
+
+    return {c.entity_path.lstrip("/") for c in RrdReader(path).stream() if c.is_static}
+
+
+def event_texts(path: Path) -> list[str]:
+    from rerun.chunk import RrdReader
+
+    out: list[str] = []
+    for chunk in RrdReader(path).stream():
+        if chunk.entity_path == "/events" and not chunk.is_static:
+            for cell in chunk.to_record_batch().column("TextLog:text").to_pylist():
+                out.extend(cell)
+    return out
+
+
+@contextlib.contextmanager
+def child(cmd: list[str], **kw) -> Iterator[subprocess.Popen]:
+    """A child process (its own session) that is killed with everything in it on the way out."""
+    proc = subprocess.Popen(cmd, start_new_session=True, **kw)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)  # leftovers of an exited child's session
+        proc.wait(timeout=30)
+
+
+def wait_listening(port: int, timeout: float = 30.0) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        with contextlib.suppress(OSError):
+            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"nothing listens on 127.0.0.1:{port} after {timeout} s")
+
+
+class Lines:
+    """Collects a child's stdout lines on a thread, so the test can wait for one."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self.proc, self.lines = proc, []
+        self.thread = threading.Thread(target=self._read, daemon=True)
+        self.thread.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip("\n"))
+
+    def wait_for(self, prefix: str, timeout: float = 60.0) -> str:
+        """The rest of the first line starting with `prefix` (fails on exit or timeout)."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for line in list(self.lines):
+                if line.startswith(prefix):
+                    return line[len(prefix) :].strip()
+            if self.proc.poll() is not None and not self.thread.is_alive():
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"no {prefix!r} line (exit {self.proc.poll()}): {self.text()}")
+
+    def text(self) -> str:
+        self.thread.join(timeout=0.5 if self.proc.poll() is None else 10)
+        return "\n".join(self.lines)
+
+
+def colour_counts(png: Path, box=(0.0, 0.06, 0.58, 0.55)) -> tuple[list[int], float]:
+    """Pixels near each robot's colour inside `box` (fractions of the image: the workspace view
+    of the blueprint), scaled to a 1400-px-wide image; and the fraction of near-white pixels."""
+    img = np.asarray(Image.open(png).convert("RGB")).astype(np.int32)
+    h, w, _ = img.shape
+    x0, y0, x1, y1 = box
+    region = img[int(y0 * h) : int(y1 * h), int(x0 * w) : int(x1 * w)]
+    scale = (1400 / w) ** 2
+    counts = [int(scale * (np.abs(region - c).sum(axis=-1) < 60).sum()) for c in robot_colors(6)]
+    white = float((region.min(axis=-1) > 235).mean())
+    return counts, white
+
+
+# ---------------------------------------------------------------- the file
+
+
+def test_entities_and_one_row_per_tick(run, tmp_path):
+    path = tmp_path / "recording.rrd"
+    with Recorder(run["scenario"], path, batch=64) as rec:
+        log_run(rec, run)
+    rows = tick_rows(path)
+    expected = set(TICK_ENTITIES) | {"workspace/ghost_targets", "plots/formation/error"}
+    assert expected <= set(rows), f"missing: {expected - set(rows)}"
+    for entity in expected:
+        assert sorted(rows[entity]) == list(range(TICKS)), entity
+    statics = static_entities(path)
+    for entity in (
+        "workspace",
+        "workspace/obstacles",
+        "workspace/target",
+        "workspace/tractors",
+        "plots/v",
+    ):
+        assert entity in statics, entity
+    ok, text = verify_rrd(path)
+    assert ok, text
+
+
+def test_timelines_and_values(run, tmp_path):
+    from rerun.chunk import RrdReader
+
+    path = tmp_path / "recording.rrd"
+    with Recorder(run["scenario"], path) as rec:
+        log_run(rec, run)
+    reader = RrdReader(path)
+    assert reader.blueprints(), "the blueprint is stored in the file"
+    for chunk in reader.stream():
+        if chunk.entity_path == "/plots/v" and not chunk.is_static:
+            batch = chunk.to_record_batch()
+            assert set(chunk.timeline_names) == {"tick", "sim_time"}
+            ticks = np.array(batch.column("tick").to_pylist())
+            sim = batch.column("sim_time").cast("int64").to_numpy() / 1e9
+            np.testing.assert_allclose(sim, ticks * run["scenario"].H, atol=1e-9)
+            v = np.array(batch.column("Scalars:scalars").to_pylist())
+            assert v.shape == (len(ticks), 6)  # one series per robot
+            np.testing.assert_allclose(v, run["state"][ticks, :, 4])
+
+
+def test_events_are_text_log_entries(run, tmp_path):
+    path = tmp_path / "recording.rrd"
+    with Recorder(run["scenario"], path) as rec:
+        log_run(rec, run)
+        rec.log_event(150, 15.0, "contact", "A2 touches A3")
+        with pytest.raises(ValueError, match="unknown event kind"):
+            rec.log_event(1, 0.1, "explosion", "?")
+    texts = event_texts(path)
+    assert "contact: A2 touches A3" in texts
+    assert "info: desired formation achieved" in texts  # found by events.py at t = 5.3
+
+
+def test_lone_robot_without_obstacles(tmp_path):
+    d = scenario.to_dict(scenario.load("arrowhead"))
+    d["obstacles"], d["robots"], d["formation"] = [], d["robots"][:1], {"offsets": []}
+    sc = scenario.from_dict(d)
+    path = tmp_path / "solo.rrd"
+    with Recorder(sc, path, batch=10) as rec:
+        for k in range(25):
+            rec.log_tick(k, k * sc.H, sc.start_state(), np.zeros((1, 3)), 1.0)
+    assert verify_rrd(path)[0]
+    assert sorted(tick_rows(path)["plots/clearance"]) == list(range(25))
+
+
+@pytest.mark.parametrize("handled", [True, False], ids=["caught", "uncaught"])
+def test_sigint_half_way_still_verifies(run, tmp_path, handled):
+    """Ctrl-C in the middle of a run: caught by the program (`with` closes the recorder) or not
+    (the recorder's atexit hook closes it); either way the file verifies, whole batches only."""
+    path = tmp_path / "cut.rrd"
+    loop = """
+for k in range(1_000_000):
+    j = k % len(T)
+    rec.log_tick(k, k * sc.H, S[j], SG[j], float(L[j]))
+    if k == 50:
+        print("READY", flush=True)
+    time.sleep(0.002)
+"""
+    body = (
+        "with Recorder(sc, path, batch=16, flush_s=0.05) as rec:\n    try:\n"
+        + textwrap.indent(loop, "        ")
+        + "    except KeyboardInterrupt:\n        print('INTERRUPTED', flush=True)\n"
+        if handled
+        else "rec = Recorder(sc, path, batch=16, flush_s=0.05)\n" + loop
+    )
+    code = f"""
+import time, numpy as np
+from pathlib import Path
+from trailerflock.world import scenario
+from trailerflock.world.recording import Recorder
+sc, d, path = scenario.load("arrowhead"), np.load({str(run["npz"])!r}), Path({str(path)!r})
+T, S, SG, L = d["t"], d["state"], d["sigma"], d["lyapunov"]
+{body}"""
+    with child([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True) as proc:
+        lines = Lines(proc)
+        lines.wait_for("READY")
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=60)
+        out = lines.text()
+    if handled:
+        assert proc.returncode == 0 and "INTERRUPTED" in out, (proc.returncode, out)
+    else:
+        assert proc.returncode == -signal.SIGINT, (proc.returncode, out)
+    ok, text = verify_rrd(path)
+    assert ok, text
+    rows = tick_rows(path)
+    count = len(rows["plots/v"])
+    assert count > 50
+    for entity in TICK_ENTITIES:  # whole batches only: the same ticks everywhere
+        assert sorted(rows[entity]) == list(range(count)), entity
+
+
+def test_hard_kill_keeps_data_and_repairs(run, tmp_path):
+    path = tmp_path / "killed.rrd"
+    code = f"""
+import os, signal, time, numpy as np
+from pathlib import Path
+from trailerflock.world import scenario
+from trailerflock.world.recording import Recorder
+sc, d = scenario.load("arrowhead"), np.load({str(run["npz"])!r})
+rec = Recorder(sc, Path({str(path)!r}), batch=50)
+for k in range(150):
+    rec.log_tick(k, d["t"][k], d["state"][k], d["sigma"][k], float(d["lyapunov"][k]))
+time.sleep(1.0)  # what was sent reaches the file on rerun's threads
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+    with child([sys.executable, "-c", code]) as proc:
+        proc.wait(timeout=60)
+    assert proc.returncode == -signal.SIGKILL
+    # rerun 0.41's verify wants the footer that close() writes; repair_rrd rebuilds it
+    assert repair_rrd(path)
+    assert verify_rrd(path)[0]
+    assert sorted(tick_rows(path)["plots/v"]) == list(range(150))
+
+
+def test_spawn_without_display_does_not_hang(run, tmp_path, monkeypatch, capsys):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    start = time.monotonic()
+    with Recorder(run["scenario"], tmp_path / "r.rrd", spawn=True) as rec:
+        log_run(rec, run, 10)
+    assert time.monotonic() - start < 5.0
+    err = capsys.readouterr().err
+    assert err.count("no display") == 1, err
+
+
+def test_connect_to_missing_viewer_warns_and_records(run, tmp_path, capsys):
+    url = f"rerun+http://127.0.0.1:{free_port()}/proxy"
+    with Recorder(run["scenario"], tmp_path / "r.rrd", connect=url) as rec:
+        log_run(rec, run, 20)
+    assert "no Rerun viewer listening" in capsys.readouterr().err
+    assert verify_rrd(tmp_path / "r.rrd")[0]
+
+
+def test_live_stream_to_a_headless_viewer(run, tmp_path):
+    port, saved = free_port(), tmp_path / "live.rrd"
+    cmd = [rerun_cli(), "--bind", "127.0.0.1", "--port", str(port), "--save", str(saved)]
+    with child(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE) as server:
+        wait_listening(port)
+        url = f"rerun+http://127.0.0.1:{port}/proxy"
+        with Recorder(run["scenario"], tmp_path / "file.rrd", connect=url) as rec:
+            log_run(rec, run)
+        time.sleep(1.0)
+        os.killpg(server.pid, signal.SIGINT)  # the `rerun` script and the viewer binary it runs
+        server.wait(timeout=30)
+    rows = tick_rows(saved)  # `rerun --save` writes no footer; the stream reads fine
+    for entity in TICK_ENTITIES:
+        assert sorted(rows[entity]) == list(range(TICKS)), entity
+    assert sorted(tick_rows(tmp_path / "file.rrd")["plots/v"]) == list(range(TICKS))
+
+
+# ---------------------------------------------------------------- what the viewers show
+
+
+def _need_vulkan() -> None:
+    icds = list(Path("/usr/share/vulkan/icd.d").glob("*.json"))
+    if not icds:
+        pytest.fail(f"no Vulkan driver for the headless Rerun viewer; {INSTALL}")
+
+
+def test_native_viewer_screenshot_shows_the_robots(run, tmp_path):
+    _need_vulkan()
+    path = tmp_path / "recording.rrd"
+    with Recorder(run["scenario"], path) as rec:
+        log_run(rec, run)
+    tries = []
+    for attempt in range(3):  # the viewer shoots after a fixed number of frames, loaded or not
+        png = tmp_path / f"native{attempt}.png"
+        cmd = [
+            rerun_cli(),
+            str(path),
+            "--headless",
+            "--bind",
+            "127.0.0.1",
+            "--port",
+            str(free_port()),
+            "--window-size",
+            "1400x900",
+            "--screenshot-to",
+            str(png),
+        ]
+        with child(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) as proc:
+            out, _ = proc.communicate(timeout=180)
+        if not png.exists():
+            tries.append(f"no screenshot (exit {proc.returncode}): {out[-2000:]}")
+            continue
+        counts, white = colour_counts(png)
+        if min(counts) >= 40 and white > 0.5:
+            shutil.copy(png, tmp_path / "native.png")
+            return
+        tries.append(f"colours {counts}, white {white:.2f}")
+    pytest.fail("the workspace view did not show every robot's colour: " + "; ".join(tries))
+
+
+def test_web_viewer_in_headless_chromium_shows_the_robots(run, tmp_path):
+    chromium = os.environ.get("CHROMIUM", "/usr/bin/chromium")
+    if not Path(chromium).exists() and not shutil.which("chromium"):
+        pytest.fail(f"no Chromium at {chromium}; {INSTALL}")
+    node = shutil.which("node")
+    if node is None:
+        pytest.fail(f"no node; {INSTALL}")
+    if not (VIEWER_DIR / "node_modules" / "playwright-core").exists():
+        pytest.fail(f"playwright-core is not installed in {VIEWER_DIR}; {INSTALL}")
+    code = f"""
+import sys, numpy as np
+from trailerflock.world import scenario
+from trailerflock.world.recording import Recorder
+sc, d = scenario.load("arrowhead"), np.load({str(run["npz"])!r})
+rec = Recorder(sc, None, serve_web=True)
+for k in range(len(d["t"])):
+    rec.log_tick(k, d["t"][k], d["state"][k], d["sigma"][k], float(d["lyapunov"][k]))
+rec.flush()
+print("URL", rec.web_url, flush=True)
+sys.stdin.read()
+rec.close()
+"""
+    png = tmp_path / "web.png"
+    with child(
+        [sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    ) as server:
+        url = Lines(server).wait_for("URL")
+        cmd = [node, "screenshot.mjs", url, str(png), "10000", "1400", "900"]
+        with child(
+            cmd,
+            cwd=VIEWER_DIR,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env={**os.environ, "CHROMIUM": chromium},
+        ) as browser:
+            out, _ = browser.communicate(timeout=300)
+        server.stdin.close()
+        server.wait(timeout=30)
+    assert browser.returncode == 0 and png.exists(), out[-3000:]
+    counts, white = colour_counts(png)
+    assert min(counts) >= 40 and white > 0.5, (counts, white, out[-2000:])

@@ -1,0 +1,25 @@
+// Open a page in headless Chromium, wait for it to render, save a screenshot.
+//   node screenshot.mjs URL OUT.png [WAIT_MS=10000] [WIDTH=1400] [HEIGHT=900]
+// Chromium: $CHROMIUM or /usr/bin/chromium (Debian's `chromium`). WebGL falls back to SwiftShader.
+import { chromium } from 'playwright-core';
+
+const [url, out, waitMs = '10000', width = '1400', height = '900'] = process.argv.slice(2);
+if (!url || !out) {
+  console.error('usage: node screenshot.mjs URL OUT.png [WAIT_MS] [WIDTH] [HEIGHT]');
+  process.exit(2);
+}
+const browser = await chromium.launch({
+  executablePath: process.env.CHROMIUM || '/usr/bin/chromium',
+  args: ['--no-sandbox', '--enable-unsafe-swiftshader', '--ignore-gpu-blocklist'],
+});
+try {
+  const page = await browser.newPage({ viewport: { width: Number(width), height: Number(height) } });
+  page.on('console', (msg) => console.log(`[page ${msg.type()}] ${msg.text()}`));
+  page.on('pageerror', (err) => console.log(`[page error] ${err}`));
+  await page.goto(url, { waitUntil: 'load', timeout: 60000 });
+  await page.waitForTimeout(Number(waitMs));
+  await page.screenshot({ path: out, timeout: 120000 });
+  console.log(`saved ${out}`);
+} finally {
+  await browser.close();
+}

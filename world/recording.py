@@ -1,0 +1,544 @@
+"""The Rerun recording of a run: workspace view, time series, events, and a blueprint.
+
+`Recorder` is used in-process by the run and by the recorder process. It buffers ticks in numpy
+arrays and sends them in batches with `send_columns` (one row per tick on every per-tick entity,
+on a `tick` sequence timeline and a `sim_time` duration timeline), so that recording costs about
+20 µs per tick. Batches leave every `batch` ticks or `flush_s` seconds, so a recording
+cut short holds everything up to its last batch. `close()` (also run by `with`, and at exit after
+an unhandled KeyboardInterrupt) writes the footer that `rerun rrd verify` needs; SIGINT is held
+back while a batch is being sent, so a batch is never half in the file. A writer killed hard
+(SIGKILL) leaves no footer: `repair_rrd` rewrites such a file so that it verifies.
+
+Entity paths (all batched: one entity per kind of thing, one instance per robot):
+
+    workspace/obstacles, workspace/target            static
+    workspace/tractors, trailers, hitches            oriented outlines (closed LineStrips2D)
+    workspace/discs                                  protective discs (Ellipses2D, 2 per robot)
+    workspace/ghost_targets                          ghost targets of the followers
+    workspace/robots                                 labels A1..An, just below each tractor
+    workspace/trails                                 tractor centres, shown with all history
+    plots/lyapunov/L, plots/lyapunov/dLdt            L; dL/dt numeric vs theoretical
+    plots/v, omega1, omega2, sigma1..3, theta1..2    one series per robot
+    plots/formation/error, plots/formation/distortion, plots/clearance
+    events                                           TextLog
+"""
+
+from __future__ import annotations
+
+import atexit
+import contextlib
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.parse
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pyarrow as pa
+import rerun as rr
+import rerun.blueprint as rrb
+
+from . import events as ev
+
+if TYPE_CHECKING:
+    from ..agents.params import FlockParams
+    from .scenario import Scenario
+
+_SCALARS = rr.Scalars.descriptor_scalars()
+EVENT_KINDS = ("split", "rejoin", "contact", "agent_lost", "info")
+_LEVELS = {"split": "WARN", "rejoin": "INFO", "contact": "CRITICAL", "agent_lost": "ERROR",
+           "info": "INFO"}  # fmt: skip
+
+# One colour per robot (tab10 without its grey, which is kept for obstacles), cycled for n > 9.
+PALETTE = np.array([
+    (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
+    (140, 86, 75), (227, 119, 194), (188, 189, 34), (23, 190, 207),
+], dtype=np.uint8)  # fmt: skip
+OBSTACLE_COLOR = (110, 110, 110)
+TARGET_COLOR = (230, 171, 2)
+
+TICK_ENTITIES = (
+    "workspace/tractors", "workspace/trailers", "workspace/hitches", "workspace/discs",
+    "workspace/robots", "workspace/trails", "plots/lyapunov/L", "plots/lyapunov/dLdt", "plots/v",
+    "plots/omega1", "plots/omega2", "plots/sigma1", "plots/sigma2", "plots/sigma3",
+    "plots/theta1", "plots/theta2", "plots/formation/distortion", "plots/clearance",
+)  # fmt: skip
+"""Entities with exactly one row per tick (plus ghost targets and formation error when n > 1)."""
+
+
+def robot_colors(n: int) -> np.ndarray:
+    """(n, 3) uint8: the colour of each robot, the same in the recording and the figures."""
+    return PALETTE[np.arange(n) % len(PALETTE)]
+
+
+def outlines(state: np.ndarray, p: FlockParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Closed outlines (..., n, 5, 2) of tractors and trailers, and drawbars (..., n, 2, 2).
+
+    Tractor: L1 x w rectangle centred at (x, y), heading theta1; trailer: L2 x w rectangle at the
+    trailer centre, heading theta2; drawbar: hitch (tractor rear axle) to the trailer's front.
+    """
+    s = np.asarray(state, dtype=np.float64)
+    b = ev.bodies(s, p)
+    u1 = np.stack([np.cos(s[..., 2]), np.sin(s[..., 2])], axis=-1)
+    u2 = np.stack([np.cos(s[..., 3]), np.sin(s[..., 3])], axis=-1)
+    corners = np.array([(1, 1), (1, -1), (-1, -1), (-1, 1), (1, 1)], dtype=np.float64)
+
+    def rect(centre: np.ndarray, u: np.ndarray, length: float) -> np.ndarray:
+        nrm = np.stack([-u[..., 1], u[..., 0]], axis=-1)
+        along = corners[:, 0, None] * (length / 2) * u[..., None, :]
+        across = corners[:, 1, None] * (p.w / 2) * nrm[..., None, :]
+        return centre[..., None, :] + along + across
+
+    hitch = b[..., 0, :] - p.L1 / 2 * u1
+    bar = np.stack([hitch, hitch - p.d * u2], axis=-2)
+    return rect(b[..., 0, :], u1, p.L1), rect(b[..., 1, :], u2, p.L2), bar
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that is free on `host` right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind((host, 0))
+        return int(sock.getsockname()[1])
+
+
+def _say(text: str) -> None:
+    print(f"trailerflock: {text}", file=sys.stderr, flush=True)
+
+
+def _reachable(url: str, timeout: float = 1.0) -> bool:
+    """Whether something accepts TCP connections at the host and port of a rerun+http URL."""
+    parts = urllib.parse.urlsplit(url)
+    if not parts.hostname or not parts.port:
+        return True  # let rerun resolve defaults and report
+    try:
+        socket.create_connection((parts.hostname, parts.port), timeout=timeout).close()
+    except OSError:
+        return False
+    return True
+
+
+def has_display() -> bool:
+    """Whether a native viewer could open a window ($DISPLAY or $WAYLAND_DISPLAY is set)."""
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+_VEC2 = pa.list_(pa.field("item", pa.float32(), nullable=False), 2)
+_STRIP = pa.list_(pa.field("item", _VEC2, nullable=False))
+
+
+class _Arrow:
+    """A ready-made arrow array used as a component batch (skips rerun's per-item conversion)."""
+
+    def __init__(self, array: pa.Array) -> None:
+        self.array = array
+
+    def as_arrow_array(self) -> pa.Array:
+        return self.array
+
+
+def _vec2(xy: np.ndarray) -> pa.Array:
+    flat = pa.array(np.ascontiguousarray(xy, dtype=np.float32).reshape(-1))
+    return pa.FixedSizeListArray.from_arrays(flat, type=_VEC2)
+
+
+def _strips(pts: np.ndarray) -> pa.Array:
+    """(N, P, 2) points as N line strips of P points each."""
+    count, per = pts.shape[0], pts.shape[1]
+    offsets = pa.array(np.arange(0, count * per + 1, per, dtype=np.int32))
+    return pa.ListArray.from_arrays(offsets, _vec2(pts.reshape(-1, 2)), type=_STRIP)
+
+
+def _column(descriptor: rr.ComponentDescriptor, array: pa.Array, rows: int) -> rr.ComponentColumn:
+    """`array` cut into `rows` equal rows."""
+    per = len(array) // rows
+    offsets = np.arange(0, rows * per + 1, per, dtype=np.int32)
+    return rr.ComponentColumn(descriptor, _Arrow(array), offsets=offsets)
+
+
+@contextlib.contextmanager
+def _sigint_deferred() -> Iterator[None]:
+    """Hold back SIGINT (Ctrl-C) until the block is done; a no-op outside the main thread."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[tuple[int, object]] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append((signum, frame)))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if caught and callable(previous):
+            previous(*caught[0])
+
+
+def rerun_cli() -> str:
+    """The `rerun` command of this environment (next to the Python executable, else on PATH)."""
+    local = Path(sys.executable).with_name("rerun")
+    return str(local) if local.exists() else (shutil.which("rerun") or "rerun")
+
+
+def verify_rrd(path: Path) -> tuple[bool, str]:
+    """Whether `rerun rrd verify` accepts the file, and what it said."""
+    out = subprocess.run([rerun_cli(), "rrd", "verify", str(path)], capture_output=True, text=True)
+    return out.returncode == 0, (out.stdout + out.stderr).strip()
+
+
+def repair_rrd(path: Path) -> bool:
+    """Rewrite a recording whose writer was killed hard (no footer) so that it verifies.
+
+    Everything sent before the kill is kept (`rerun rrd optimize`). True if the file verifies.
+    """
+    path = Path(path)
+    if verify_rrd(path)[0]:
+        return True
+    tmp = path.with_suffix(".repair.rrd")
+    done = subprocess.run(
+        [rerun_cli(), "rrd", "optimize", str(path), "-o", str(tmp)], capture_output=True
+    )
+    if done.returncode != 0 or not verify_rrd(tmp)[0]:
+        tmp.unlink(missing_ok=True)
+        return False
+    tmp.replace(path)
+    return True
+
+
+def workspace_bounds(sc: Scenario, margin: float = 5.0) -> tuple[list[float], list[float]]:
+    """x and y ranges that hold the start, the target and the obstacles, with a margin."""
+    pts = [(r.start[0], r.start[1], 0.0) for r in sc.robots]
+    pts += [(o.x, o.y, o.radius) for o in sc.obstacles] + [(sc.target.x, sc.target.y, 0.0)]
+    a = np.array(pts)
+    lo, hi = (a[:, :2] - a[:, 2:]).min(axis=0) - margin, (a[:, :2] + a[:, 2:]).max(axis=0) + margin
+    return [float(lo[0]), float(hi[0])], [float(lo[1]), float(hi[1])]
+
+
+def blueprint(sc: Scenario) -> rrb.Blueprint:
+    """Opens on the workspace (Spatial2DView) with events below and the time series beside it."""
+    history = rrb.VisibleTimeRanges(
+        [
+            rrb.VisibleTimeRange(
+                tl,
+                start=rrb.TimeRangeBoundary.infinite(),
+                end=rrb.TimeRangeBoundary.cursor_relative(),
+            )
+            for tl in ("tick", "sim_time")
+        ]
+    )
+    xr, yr = workspace_bounds(sc)
+    workspace = rrb.Spatial2DView(
+        origin="/",
+        contents="/workspace/**",
+        name="Workspace",
+        background=(255, 255, 255),
+        visual_bounds=rrb.VisualBounds2D(x_range=xr, y_range=[-yr[1], -yr[0]]),
+        overrides={"/workspace/trails": history},
+    )
+
+    def series(path: str, name: str, legend: bool = False) -> rrb.TimeSeriesView:
+        leg = rrb.PlotLegend(rrb.Corner2D.RightTop, visible=legend)
+        return rrb.TimeSeriesView(origin=f"/plots/{path}", name=name, plot_legend=leg)
+
+    key = rrb.Horizontal(
+        series("lyapunov/L", "Lyapunov function L"),
+        series("lyapunov/dLdt", "dL/dt", True),
+        series("formation", "formation error (m)", True),
+        series("clearance", "min clearance (m)", True),
+    )
+    per_robot = rrb.Grid(
+        series("v", "speed v", True),
+        series("omega1", "tractor rate ω1"),
+        series("theta1", "tractor heading θ1"),
+        series("omega2", "trailer rate ω2"),
+        series("theta2", "trailer heading θ2"),
+        series("sigma1", "control σ1"),
+        series("sigma2", "control σ2"),
+        series("sigma3", "control σ3"),
+        grid_columns=2,
+    )
+    left = rrb.Vertical(
+        workspace, key, rrb.TextLogView(origin="/events", name="Events"), row_shares=[3.2, 1.5, 0.8]
+    )
+    return rrb.Blueprint(
+        rrb.Horizontal(left, per_robot, column_shares=[3, 2]),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed", timeline="sim_time", play_state="following"),
+    )
+
+
+class Recorder:
+    """Writes a run to Rerun: an .rrd file and/or a live viewer (see the module docstring).
+
+    `path`: the .rrd file (None: no file). `connect`: also stream to a running viewer at
+    ``rerun+http://HOST:PORT/proxy``. `serve_web`: serve the web viewer on 127.0.0.1 (free ports;
+    the address is printed and kept in `web_url`; the server stops at `close`). `spawn`: open a
+    native viewer if there is a display, else print one line and go on.
+    Ticks are buffered and sent every `batch` ticks or `flush_s` seconds, whichever comes first.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        path: Path | None,
+        *,
+        connect: str | None = None,
+        serve_web: bool = False,
+        spawn: bool = False,
+        application_id: str = "trailerflock",
+        recording_id: str | None = None,
+        batch: int = 500,
+        flush_s: float = 0.5,
+    ) -> None:
+        self.scenario, self.path = scenario, None if path is None else Path(path)
+        self.params = scenario.flock_params()
+        self.n, self.batch, self.flush_s = scenario.n, int(batch), float(flush_s)
+        self.web_url: str | None = None
+        self.grpc_url: str | None = None
+        self.recording_id = recording_id or uuid.uuid4().hex
+        self._closed = False
+        self._rec = rr.RecordingStream(application_id, recording_id=self.recording_id)
+        sinks = self._sinks(connect, serve_web, spawn)
+        self.enabled = bool(sinks)
+        self._alloc()
+        self._tracker = ev.SplitRejoinTracker(self.params, scenario.H)
+        self._prev: tuple[float, float, float] | None = None  # t, L, dissipation of the last tick
+        if not self.enabled:
+            self._closed = True
+            return
+        self._rec.set_sinks(*sinks)
+        self._rec.send_blueprint(blueprint(scenario))
+        self._log_static()
+        if serve_web:
+            rr.serve_web_viewer(
+                web_port=self._web_port, open_browser=False, connect_to=self.grpc_url
+            )
+            _say(f"web viewer at {self.web_url}")
+        self._last_send = time.monotonic()
+        atexit.register(self.close)
+
+    # ------------------------------------------------------------------ outputs
+
+    def _sinks(self, connect: str | None, serve_web: bool, spawn: bool) -> list:
+        sinks: list = []
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            sinks.append(rr.FileSink(self.path))
+        if connect and _reachable(connect):
+            sinks.append(rr.GrpcSink(connect))
+        elif connect:
+            _say(
+                f"no Rerun viewer listening at {connect}: not streaming live (start one first,"
+                " e.g. `rerun --port PORT`)"
+            )
+        if serve_web:
+            port, self._web_port = free_port(), free_port()
+            sink = rr.GrpcServerSink("127.0.0.1", port)
+            self.grpc_url = sink.uri
+            url = urllib.parse.quote(self.grpc_url, safe="")
+            self.web_url = f"http://127.0.0.1:{self._web_port}/?url={url}"
+            sinks.append(sink)
+        if spawn:
+            if has_display():
+                port = free_port()
+                rr.spawn(port=port, connect=False, hide_welcome_screen=True)
+                sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{port}/proxy"))
+            else:
+                _say(
+                    "no display ($DISPLAY and $WAYLAND_DISPLAY unset): not opening a viewer;"
+                    " open the recording later with `rerun FILE.rrd`"
+                )
+        return sinks
+
+    def _log_static(self) -> None:
+        sc, p, n = self.scenario, self.params, self.n
+        col, ids = robot_colors(n), [str(i) for i in sc.ids]
+        faint = np.concatenate([col, np.full((n, 1), 90, np.uint8)], axis=1)
+        r1, r2 = p.radii
+        obst, tg = np.asarray(p.obstacles).reshape(-1, 3), sc.target
+        q, rings = len(obst), np.arange(0.05, 1.0, 0.04)
+        fill = np.repeat((obst[:, 2:3] * rings).reshape(-1, 1), 2, axis=1)
+        # fmt: off
+        items = [
+            # 2D views draw y downwards: the workspace frame flips it back (model y up).
+            ("workspace", rr.Transform3D(scale=(1.0, -1.0, 1.0))),
+            # filled discs as concentric rings (Points2D would be shaded like balls)
+            ("workspace/obstacles/fill", rr.Ellipses2D(
+                centers=np.repeat(obst[:, :2], len(rings), axis=0), half_sizes=fill,
+                colors=(200, 200, 200), line_radii=0.03 * obst[:, 2].max(initial=1.0),
+                draw_order=0.5)),
+            ("workspace/obstacles", rr.Ellipses2D(
+                centers=obst[:, :2], half_sizes=np.repeat(obst[:, 2:], 2, axis=1),
+                colors=OBSTACLE_COLOR, line_radii=0.1, draw_order=1.0)),
+            # labels on points: Ellipses2D labels ignore the flipping transform
+            ("workspace/obstacles/labels", rr.Points2D(
+                obst[:, :2], radii=0.01, colors=(30, 30, 30), show_labels=True,
+                labels=[f"FO {i + 1}" for i in range(q)], draw_order=2.0)),
+            ("workspace/target", rr.Ellipses2D(
+                centers=[(tg.x, tg.y)], half_sizes=[(tg.radius, tg.radius)], colors=TARGET_COLOR,
+                line_radii=0.08, draw_order=2.0)),
+            ("workspace/target/label", rr.Points2D(
+                [(tg.x, tg.y - tg.radius)], radii=0.01, colors=TARGET_COLOR, labels=["target"],
+                show_labels=True, draw_order=2.0)),
+            *[(f"workspace/{name}", rr.LineStrips2D.from_fields(
+                colors=col, radii=0.06, draw_order=30.0))
+              for name in ("tractors", "trailers", "hitches")],
+            ("workspace/discs", rr.Ellipses2D.from_fields(
+                half_sizes=[(r1, r1)] * n + [(r2, r2)] * n, colors=np.concatenate([faint, faint]),
+                line_radii=0.03, draw_order=20.0)),
+            ("workspace/ghost_targets", rr.Ellipses2D.from_fields(
+                half_sizes=[(0.3, 0.3)] * (n - 1), colors=col[1:], line_radii=0.05,
+                draw_order=25.0)),
+            ("workspace/robots", rr.Points2D.from_fields(
+                colors=col, radii=0.02, labels=ids, show_labels=True, draw_order=40.0)),
+            ("workspace/trails", rr.Points2D.from_fields(colors=col, radii=0.07, draw_order=10.0)),
+            *[(f"plots/{path}", rr.SeriesLines(colors=col, names=ids)) for path in
+              ("v", "omega1", "omega2", "sigma1", "sigma2", "sigma3", "theta1", "theta2")],
+            ("plots/formation/error", rr.SeriesLines(colors=col[1:], names=ids[1:])),
+            ("plots/formation/distortion", rr.SeriesLines(
+                colors=(150, 150, 150), names="distortion (shape)", widths=2.5)),
+            ("plots/lyapunov/L", rr.SeriesLines(colors=(31, 119, 180), names="L", widths=2.0)),
+            ("plots/lyapunov/dLdt", rr.SeriesLines(
+                colors=[(31, 119, 180), (214, 39, 40)], widths=[3.0, 1.5],
+                names=["dL/dt numeric (ΔL/Δt)", "−Σ(δ1v²+δ2ω1²+δ3ω2²), tick mean"])),
+            ("plots/clearance", rr.SeriesLines(
+                colors=[OBSTACLE_COLOR, (214, 39, 40)], names=["robot–obstacle", "robot–robot"])),
+        ]
+        # fmt: on
+        for path, archetype in items:
+            if q or not path.startswith("workspace/obstacles"):
+                self._rec.log(path, archetype, static=True)
+
+    # ------------------------------------------------------------------ ticks
+
+    def _alloc(self) -> None:
+        b, n = self.batch, self.n
+        self._k = np.empty(b, np.int64)
+        self._t = np.empty(b)
+        self._s = np.empty((b, n, 7))
+        self._sg = np.empty((b, n, 3))
+        self._L = np.empty(b)
+        self._fill = 0
+
+    def log_tick(
+        self, k: int, t: float, state: np.ndarray, sigma: np.ndarray, lyapunov: float
+    ) -> None:
+        """Record tick k at time t: state (n, 7), sigma (n, 3), L. Cheap: sent in batches."""
+        if self._closed:
+            return
+        i = self._fill
+        self._k[i], self._t[i], self._L[i] = k, t, lyapunov
+        self._s[i] = state
+        self._sg[i] = sigma
+        self._fill = i + 1
+        if self._fill == self.batch or time.monotonic() - self._last_send > self.flush_s:
+            self.flush()
+
+    def log_event(self, k: int, t: float, kind: str, text: str) -> None:
+        """An event (split, rejoin, contact, agent_lost, info) as a TextLog entry at tick k."""
+        if kind not in EVENT_KINDS:
+            raise ValueError(f"unknown event kind {kind!r}: expected one of {EVENT_KINDS}")
+        if self._closed:
+            return
+        idx = [rr.TimeColumn("tick", sequence=[k]), rr.TimeColumn("sim_time", duration=[t])]
+        cols = rr.TextLog.columns(text=[f"{kind}: {text}"], level=[_LEVELS[kind]])
+        self._rec.send_columns("events", idx, cols)
+
+    def flush(self) -> None:
+        """Send the buffered ticks and flush the sinks (without waiting for them)."""
+        m, self._fill = self._fill, 0
+        if m:
+            with _sigint_deferred():  # a batch is sent whole or not at all
+                self._send(m)
+        self._last_send = time.monotonic()
+
+    def _send(self, m: int) -> None:
+        p, n = self.params, self.n
+        # Copies: rerun keeps zero-copy views of the arrays it is given and encodes them later,
+        # so the reused buffers must not reach it.
+        k, t, L = self._k[:m].copy(), self._t[:m].copy(), self._L[:m].copy()
+        s, sg = self._s[:m].copy(), self._sg[:m].copy()
+        idx = [rr.TimeColumn("tick", sequence=k), rr.TimeColumn("sim_time", duration=t)]
+        send = self._rec.send_columns
+        strip_d = rr.LineStrips2D.descriptor_strips()
+        tractor, trailer, bar = outlines(s, p)
+        for name, pts in (("tractors", tractor), ("trailers", trailer), ("hitches", bar)):
+            strips = _strips(pts.reshape(m * n, -1, 2))
+            send(f"workspace/{name}", idx, [_column(strip_d, strips, m)])
+        b = ev.bodies(s, p)
+        centres = _vec2(np.concatenate([b[:, :, 0], b[:, :, 1]], axis=1))
+        send("workspace/discs", idx, [_column(rr.Ellipses2D.descriptor_centers(), centres, m)])
+        pos = rr.Points2D.descriptor_positions()
+        send("workspace/trails", idx, [_column(pos, _vec2(s[:, :, :2]), m)])
+        below = s[:, :, :2] - (0.0, p.radii[0] + 0.1)  # a label hangs below its anchor
+        send("workspace/robots", idx, [_column(pos, _vec2(below), m)])
+        if n > 1:
+            g = _vec2(ev.ghost_targets(s, p)[:, 1:])
+            send(
+                "workspace/ghost_targets", idx, [_column(rr.Ellipses2D.descriptor_centers(), g, m)]
+            )
+            self._scalars("plots/formation/error", idx, ev.formation_error(s, p))
+
+        d1, d2, d3 = p.delta
+        diss = (d1 * s[:, :, 4] ** 2 + d2 * s[:, :, 5] ** 2 + d3 * s[:, :, 6] ** 2).sum(axis=1)
+        t_prev = np.concatenate([[np.nan], t[:-1]])
+        L_prev = np.concatenate([[np.nan], L[:-1]])
+        diss_prev = np.concatenate([[np.nan], diss[:-1]])
+        if self._prev is not None:
+            t_prev[0], L_prev[0], diss_prev[0] = self._prev
+        self._prev = (float(t[-1]), float(L[-1]), float(diss[-1]))
+        numeric = (L - L_prev) / (t - t_prev)
+        theory = np.where(np.isnan(diss_prev), -diss, -0.5 * (diss + diss_prev))
+        self._scalars("plots/lyapunov/L", idx, L[:, None])
+        self._scalars("plots/lyapunov/dLdt", idx, np.stack([numeric, theory], axis=1))
+        for j, name in enumerate(("v", "omega1", "omega2")):
+            self._scalars(f"plots/{name}", idx, s[:, :, 4 + j])
+        for j in range(3):
+            self._scalars(f"plots/sigma{j + 1}", idx, sg[:, :, j])
+        self._scalars("plots/theta1", idx, s[:, :, 2])
+        self._scalars("plots/theta2", idx, s[:, :, 3])
+        dist = ev.distortion(s, p)
+        self._scalars("plots/formation/distortion", idx, dist[:, None])
+        c_obst, c_robot = ev.clearances(s, p)
+        clear = np.stack([c_obst, c_robot], axis=1)
+        self._scalars("plots/clearance", idx, np.where(np.isfinite(clear), clear, np.nan))
+        for ek, kind, et in self._tracker.feed(k, t, dist, c_obst):
+            text = {
+                ev.FORMED: "desired formation achieved",
+                ev.SPLIT: "the flock splits near the obstacles",
+                ev.REJOIN: "the flock rejoins its formation",
+            }[kind]
+            self.log_event(ek, et, "info" if kind == ev.FORMED else kind, text)
+
+    def _scalars(self, path: str, idx: list, values: np.ndarray) -> None:
+        flat = pa.array(np.array(values, dtype=np.float64).reshape(-1))  # always a copy
+        self._rec.send_columns(path, idx, [_column(_SCALARS, flat, values.shape[0])])
+
+    # ------------------------------------------------------------------ end
+
+    def close(self) -> None:
+        """Send the buffer, flush and close every sink (then the .rrd verifies); idempotent."""
+        if self._closed:
+            return
+        try:
+            self.flush()
+        finally:
+            self._closed = True
+            atexit.unregister(self.close)
+            try:
+                self._rec.flush(timeout_sec=10.0)
+            except RuntimeError as exc:  # a live viewer that went away; the file is complete
+                _say(f"recording: {exc}")
+            self._rec.disconnect()
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
