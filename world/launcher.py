@@ -151,6 +151,11 @@ def run_distributed(args: argparse.Namespace, scenario: Scenario, out: Path) -> 
     finally:
         kids.stop()
         signal.signal(signal.SIGTERM, previous)
+    rec = [p for name, p in kids.procs if name == "recorder"]
+    if rec and rec[0].returncode != 0 and (out / "recording.rrd").exists():
+        from .recording import repair_rrd
+
+        repair_rrd(out / "recording.rrd")  # the recorder was killed: keep what it wrote
     summary_path = out / "summary.json"
     if not summary_path.exists():
         raise RuntimeError(f"the world process wrote no summary (see {logs})")

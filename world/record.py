@@ -42,7 +42,10 @@ class RowLogger:
             self._log(self.pending, row.sigma)
         self.pending = row
 
-    def finish(self) -> None:
+    def finish(self, last_tick: int | None = None) -> None:
+        """Log the held-back row, unless it lies past the world's last tick."""
+        if self.pending is not None and last_tick is not None and self.pending.tick > last_tick:
+            self.pending = None
         if self.pending is not None:
             self._log(self.pending, self.stepper.sigma(self.pending.state))
             self.pending = None
@@ -87,6 +90,8 @@ def serve(args: argparse.Namespace) -> int:
         with lock:
             assembler.add(msg)
             while (row := assembler.pop()) is not None:
+                if stop and row.tick > stop[0].tick:
+                    break
                 rows.add(row)
             if stop and rows.pending is not None and rows.pending.tick >= stop[0].tick:
                 done.set()
@@ -124,7 +129,7 @@ def serve(args: argparse.Namespace) -> int:
                         break
                 time.sleep(0.01)
         with lock:
-            rows.finish()
+            rows.finish(stop[0].tick if stop else None)
             if stop and stop[0].outcome != "converged":
                 recorder.log_event(
                     stop[0].tick,
