@@ -1,0 +1,188 @@
+"""`trailerflock sweep`: the CSV and PNG it writes, determinism, agreement with `run`, bad input."""
+
+from __future__ import annotations
+
+import csv
+import json
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from trailerflock.world import cli, sweep
+
+CLI = [sys.executable, "-m", "trailerflock.world.cli"]
+SMALL = ["--delay", "0,0.2", "--peer-model", "predict,hold", "--t-max", "30", "--quiet"]
+
+
+def run_sweep(out: Path, *args: str) -> int:
+    return cli.main(["sweep", "arrowhead", *args, "--out", str(out)])
+
+
+def read_rows(path: Path) -> tuple[list[str], list[dict[str, str]]]:
+    with open(path, newline="") as fh:
+        reader = csv.DictReader(fh)
+        return list(reader.fieldnames or []), list(reader)
+
+
+def png_size(path: Path) -> tuple[int, int]:
+    head = path.read_bytes()[:24]
+    assert head[:8] == b"\x89PNG\r\n\x1a\n", "not a PNG"
+    return struct.unpack(">II", head[16:24])
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("sweep") / "small"
+    assert run_sweep(out, *SMALL, "--jobs", "1") == 0
+    return out
+
+
+def test_small_sweep_writes_one_row_per_combination(small):
+    header, rows = read_rows(small / "sweep.csv")
+    assert header == list(sweep.COLUMNS)
+    got = [(r["peer_model"], r["delay"]) for r in rows]
+    assert got == [("hold", "0.0"), ("hold", "0.2"), ("predict", "0.0"), ("predict", "0.2")]
+    for r in rows:
+        assert r["scenario"] == "arrowhead"
+        assert (r["jitter"], r["drop"], r["seed"]) == ("0.0", "0.0", "0")
+        assert r["outcome"] == "t_max" and float(r["t_end"]) == 30.0
+        assert r["t_contact"] == "" and r["t_converge"] == "" and r["contact_robots"] == ""
+        assert 0 < float(r["min_clearance_robot"]) < 1
+        assert float(r["min_clearance_obstacle"]) > 0
+    _, timing = read_rows(small / "sweep_timing.csv")
+    assert [(r["peer_model"], r["delay"]) for r in timing] == got
+    assert all(float(r["wall_s"]) >= 0 and r["ticks"] == "300" for r in timing)
+
+
+def test_small_sweep_writes_the_figure(small):
+    png = small / "sweep.png"
+    assert png.stat().st_size > 10_000
+    assert png_size(png) == tuple(round(v * sweep.DPI) for v in sweep.FIGSIZE)
+
+
+def test_same_seeds_give_identical_csv_bytes(small, tmp_path):
+    again = tmp_path / "again"
+    assert run_sweep(again, *SMALL, "--jobs", "2") == 0
+    assert (again / "sweep.csv").read_bytes() == (small / "sweep.csv").read_bytes()
+
+
+def test_seeds_apply_only_where_draws_are_made(tmp_path):
+    args = ["--delay", "0.1", "--drop", "0,0.1", "--seeds", "2", "--t-max", "30", "--quiet"]
+    assert run_sweep(tmp_path / "a", *args, "--jobs", "1") == 0
+    assert run_sweep(tmp_path / "b", *args, "--jobs", "1") == 0
+    a = (tmp_path / "a" / "sweep.csv").read_bytes()
+    assert a == (tmp_path / "b" / "sweep.csv").read_bytes()
+    _, rows = read_rows(tmp_path / "a" / "sweep.csv")
+    assert [(r["drop"], r["seed"]) for r in rows] == [("0.0", "0"), ("0.1", "0"), ("0.1", "1")]
+    key = "min_clearance_robot"
+    assert rows[1][key] != rows[2][key], "the two seeds drew the same losses"
+
+
+def test_row_agrees_with_trailerflock_run_inprocess(small, tmp_path):
+    out = tmp_path / "run"
+    cmd = [*CLI, "run", "arrowhead", "--inprocess", "--t-max", "30", "--out", str(out), "--quiet"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert (out / "summary.json").exists(), proc.stderr
+    s = json.loads((out / "summary.json").read_text())
+    _, rows = read_rows(small / "sweep.csv")
+    (row,) = [r for r in rows if r["peer_model"] == "predict" and r["delay"] == "0.0"]
+    assert row["outcome"] == s["outcome"]
+    for key in ("t_end", "min_clearance_robot", "min_clearance_obstacle", "lyapunov_max_rel_rise"):
+        assert float(row[key]) == s[key], key
+    assert float(row["formation_error_end"]) == s["formation_error"]
+
+
+def test_distributed_sweep_equals_the_inprocess_sweep(tmp_path):
+    args = ["--delay", "0.1", "--peer-model", "predict", "--t-max", "5", "--quiet"]
+    assert run_sweep(tmp_path / "inproc", *args, "--jobs", "1") == 0
+    assert run_sweep(tmp_path / "dist", *args, "--distributed") == 0
+    dist = (tmp_path / "dist" / "sweep.csv").read_bytes()
+    assert dist == (tmp_path / "inproc" / "sweep.csv").read_bytes()
+
+
+# ---------------------------------------------------------------- invalid arguments
+
+
+def refused(tmp_path: Path, capsys, *args: str) -> str:
+    """Run the sweep command with bad arguments: it must fail fast, non-zero, and write nothing."""
+    out = tmp_path / "out"
+    try:
+        rc = cli.main(["sweep", "arrowhead", "--t-max", "30", "--out", str(out), *args])
+    except SystemExit as exc:  # argparse usage errors
+        rc = exc.code
+    assert rc not in (0, None)
+    assert not (out / "sweep.csv").exists() and not out.exists()
+    err = capsys.readouterr().err
+    assert "error" in err
+    return err
+
+
+def test_bad_arguments_exit_non_zero_from_the_shell(tmp_path):
+    out = tmp_path / "out"
+    cmd = [*CLI, "sweep", "arrowhead", "--delay", "-0.5", "--out", str(out)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2
+    assert "trailerflock sweep: error: --delay must not be negative" in proc.stderr
+    assert not out.exists()
+
+
+def test_negative_delay_is_refused(tmp_path, capsys):
+    assert "--delay must not be negative, got -0.1" in refused(
+        tmp_path, capsys, "--delay", "0,-0.1"
+    )
+
+
+@pytest.mark.parametrize("drop", ["1", "1.5", "-0.1"])
+def test_drop_outside_the_unit_interval_is_refused(tmp_path, capsys, drop):
+    assert "--drop must be in [0, 1)" in refused(tmp_path, capsys, "--drop", f"0,{drop}")
+
+
+def test_delay_off_the_tick_grid_is_refused_with_strict_delay(tmp_path, capsys):
+    err = refused(tmp_path, capsys, "--delay", "0,0.15", "--strict-delay")
+    assert "0.15 s is not a whole multiple of H = 0.1 s" in err
+
+
+def test_unknown_peer_model_is_refused(tmp_path, capsys):
+    err = refused(tmp_path, capsys, "--peer-model", "predict,oracle")
+    assert "unknown peer model(s) ['oracle']" in err
+
+
+@pytest.mark.parametrize("text", ["0,,0.1", "0,fast", ""])
+def test_malformed_list_is_refused(tmp_path, capsys, text):
+    assert "comma-separated list of numbers" in refused(tmp_path, capsys, "--delay", text)
+
+
+# ---------------------------------------------------------------- pure parts
+
+
+def test_plan_runs_deterministic_combinations_once_and_sorts():
+    got = sweep.plan(["predict", "hold"], [0.2, 0.0], [0.0], [0.1, 0.0], seeds=2)
+    keys = [(s.peer_model, s.delay, s.drop, s.seed) for s in got]
+    assert keys == sorted(keys)
+    assert len(got) == 2 * 2 * (1 + 2)
+    assert all(s.seed == 0 for s in got if s.drop == 0)
+
+
+def test_contact_parts_reads_world_and_agent_reports():
+    rc = {"robots": ["A2", "A3"], "bodies": ["tractor", "trailer"]}
+    world = {"contact": {"robot_contact": rc}}
+    assert sweep.contact_parts(world) == (["A2", "A3"], ["tractor", "trailer"], None)
+    text = "robots A2 and A3: tractor of A2 touches tractor of A3 (MO <= 0)"
+    agent = {"contact": {"violations": [text], "t": 603.14, "detected_by": "A2"}}
+    assert sweep.contact_parts(agent) == (["A2", "A3"], ["tractor", "tractor"], None)
+    obst = {"contact": {"violations": ["robot A5: trailer touches obstacle 2 (FO <= 0)"]}}
+    assert sweep.contact_parts(obst) == (["A5"], ["trailer"], 2)
+
+
+def test_contact_place_names_both_sides_of_a_gap(arrowhead):
+    p, ids = arrowhead.flock_params(), arrowhead.ids
+    state = arrowhead.start_state()
+    state[1, :2], state[2, :2] = (38.5, 15.4), (38.5, 12.0)  # A2, A3 between the two discs
+    state[4, :2] = (40.0, 24.0)  # A5 just above the upper disc
+    x, y, near = sweep.contact_place(state, p, ids, ["A2", "A3"], [])
+    assert (x, y) == pytest.approx((38.5, 13.7))
+    assert near == "2 1"  # the lower disc is nearer, the upper one across the gap
+    assert sweep.contact_place(state, p, ids, ["A5"], ["tractor"])[2] == "1"

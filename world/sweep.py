@@ -1,0 +1,665 @@
+"""`trailerflock sweep`: delay and loss studies over a grid of communication settings.
+
+    trailerflock sweep arrowhead --delay 0,0.1,0.2,0.5 --drop 0,0.1 --peer-model predict,hold \\
+        [--jitter 0] [--seeds 3] [--jobs N] [--t-max T] [--strict-delay] [--distributed] --out DIR
+
+Every combination of peer model x delay x jitter x drop x seed is one run: in-process by default,
+spread over `--jobs` worker processes (default: all cores); with `--distributed`, each run is a
+`trailerflock run ... --no-record` child process (world + agents over Zenoh), one at a time.
+
+Seeds only drive the random draws of drops and jitter. A combination with drop = 0 and jitter = 0
+is deterministic, so it runs once, with seed 0, whatever `--seeds` says; every other combination
+runs with seeds 0..K-1.
+
+Outputs in DIR:
+
+- `sweep.csv`: one row per run (columns `COLUMNS`), sorted by the settings, floats written with
+  `repr`, empty cells for "does not apply". No wall-clock column: two sweeps with the same
+  settings write identical bytes.
+- `sweep_timing.csv`: the settings, ticks and wall_s of each run.
+- `sweep.png`: minimum clearance vs delay and time to converge vs delay, one line per peer model
+  and drop rate; runs that ended in a contact are marked with a cross.
+
+Columns of `sweep.csv` (times in s, lengths in m; clearance = distance minus protective radii):
+
+- settings: scenario, peer_model, delay, jitter, drop, seed; outcome and t_end as in summary.json.
+- t_contact: time of the first contact (inside an agent's RK4 step when an agent caught it).
+- contact_robots, contact_bodies: who touched ("A2 A3", "tractor tractor"); a broken dynamic
+  constraint (e.g. |v| < v_max) names one robot and no body. contact_obstacle: the obstacle
+  touched, if any. contact_x, contact_y: midpoint of the touching bodies at the last tick before
+  the contact; contact_near_obstacles: the obstacles nearest that point, nearest first (every one
+  within r1 of the nearest, so a contact in a gap names both sides). contact_reason: the text.
+- min_clearance_robot / _obstacle (and the _t of each): over the whole run, the contact tick
+  included (so negative for a contact the world caught).
+- t_converge: t_end of a converged run.
+- t_split, t_rejoin: the first `split` and the last `rejoin` of `events.detect_split_rejoin`
+  (formation distortion above r1 near an obstacle for 2 s; back below r1/2 for 2 s).
+  max_formation_error_after_rejoin: largest distance of a follower from its ghost target from
+  the rejoin to the end (it includes the followers' common lag behind a moving leader);
+  max_distortion_after_rejoin: the same for the shape error with that lag removed.
+- formation_error_end: summary.json's formation_error; lyapunov_max_rel_rise: the largest rise
+  of L between two ticks relative to L (negative: L fell at every tick).
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import csv
+import json
+import math
+import multiprocessing
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from itertools import product
+from pathlib import Path
+
+import numpy as np
+
+from . import events
+from .scenario import PEER_MODELS, Scenario, ScenarioError, to_toml
+
+COLUMNS = (
+    "scenario",
+    "peer_model",
+    "delay",
+    "jitter",
+    "drop",
+    "seed",
+    "outcome",
+    "t_end",
+    "t_contact",
+    "contact_robots",
+    "contact_bodies",
+    "contact_obstacle",
+    "contact_near_obstacles",
+    "contact_x",
+    "contact_y",
+    "contact_reason",
+    "min_clearance_robot",
+    "min_clearance_robot_t",
+    "min_clearance_obstacle",
+    "min_clearance_obstacle_t",
+    "t_converge",
+    "t_split",
+    "t_rejoin",
+    "max_formation_error_after_rejoin",
+    "max_distortion_after_rejoin",
+    "formation_error_end",
+    "lyapunov_max_rel_rise",
+)
+SETTING_COLUMNS = COLUMNS[:6]
+TIMING_COLUMNS = (*SETTING_COLUMNS, "ticks", "wall_s")
+
+
+class SweepError(ScenarioError):
+    """Invalid sweep arguments, or a run that produced no result."""
+
+
+@dataclass(frozen=True, order=True)
+class Setting:
+    """The communication settings of one run (the sort order of the CSV rows)."""
+
+    peer_model: str
+    delay: float
+    jitter: float
+    drop: float
+    seed: int
+
+    @property
+    def deterministic(self) -> bool:
+        return self.drop == 0 and self.jitter == 0
+
+
+# ---------------------------------------------------------------- arguments
+
+
+def float_list(text: str) -> tuple[float, ...]:
+    """'0,0.1,0.2' -> (0.0, 0.1, 0.2); argparse type (malformed lists are usage errors)."""
+    items = [s.strip() for s in text.split(",")]
+    if not items or any(not s for s in items):
+        raise argparse.ArgumentTypeError(
+            f"expected a comma-separated list of numbers, got {text!r}"
+        )
+    try:
+        values = tuple(float(s) for s in items)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a comma-separated list of numbers, got {text!r}"
+        ) from None
+    if not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"every value must be finite, got {text!r}")
+    return values
+
+
+def model_list(text: str) -> tuple[str, ...]:
+    """'predict,hold' -> ('predict', 'hold'); refuses a peer model that does not exist."""
+    items = tuple(s.strip() for s in text.split(","))
+    if any(not s for s in items):
+        raise argparse.ArgumentTypeError(
+            f"expected a comma-separated list of peer models: {text!r}"
+        )
+    unknown = [s for s in items if s not in PEER_MODELS]
+    if unknown:
+        raise argparse.ArgumentTypeError(
+            f"unknown peer model(s) {unknown}; choose from {', '.join(PEER_MODELS)}"
+        )
+    return items
+
+
+def check_ranges(delays: Iterable[float], jitters: Iterable[float], drops: Iterable[float]) -> None:
+    """Raise SweepError for a negative delay or jitter, or a drop rate outside [0, 1)."""
+    for name, values in (("--delay", delays), ("--jitter", jitters)):
+        bad = [v for v in values if v < 0]
+        if bad:
+            raise SweepError(f"{name} must not be negative, got {bad[0]!r}")
+    bad = [p for p in drops if not 0 <= p < 1]
+    if bad:
+        raise SweepError(f"--drop must be in [0, 1), got {bad[0]!r}")
+
+
+def plan(
+    peer_models: Iterable[str],
+    delays: Iterable[float],
+    jitters: Iterable[float],
+    drops: Iterable[float],
+    seeds: int,
+) -> list[Setting]:
+    """Every run of the grid, sorted; deterministic combinations (no drop, no jitter) once."""
+    if seeds < 1:
+        raise SweepError(f"--seeds must be at least 1, got {seeds}")
+    out = {
+        Setting(m, float(d), float(j), float(p), s)
+        for m, d, j, p, s in product(peer_models, delays, jitters, drops, range(seeds))
+    }
+    return sorted(st for st in out if st.seed == 0 or not st.deterministic)
+
+
+def configure(base: Scenario, setting: Setting) -> Scenario:
+    """The base scenario with this run's communication settings."""
+    return base.with_overrides(
+        peer_model=setting.peer_model,
+        delay=setting.delay,
+        jitter=setting.jitter,
+        drop=setting.drop,
+        seed=setting.seed,
+    )
+
+
+def validate(base: Scenario, settings: Sequence[Setting], *, strict: bool) -> None:
+    """Check every run's scenario before any run starts (strict: delays multiples of H)."""
+    for st in settings:
+        try:
+            configure(base, st).comm_model(strict=strict)
+        except ScenarioError as exc:
+            raise SweepError(str(exc)) from None
+
+
+# ---------------------------------------------------------------- one run -> one row
+
+_ROBOTS = re.compile(r"robots (\S+) and (\S+): (\w+) of \S+ touches (\w+) of")
+_OBSTACLE = re.compile(r"robot (\S+): (\w+) touches obstacle (\d+)")
+_CONSTRAINT = re.compile(r"robot (\S+): violates")
+
+
+def contact_parts(summary: dict) -> tuple[list[str], list[str], int | None]:
+    """(robots, bodies, obstacle number or None) of the first contact named in a summary."""
+    info = summary.get("contact") or {}
+    if "robot_contact" in info:
+        rc = info["robot_contact"]
+        return list(rc["robots"]), list(rc["bodies"]), None
+    if "obstacle_contact" in info:
+        oc = info["obstacle_contact"]
+        return [oc["robot"]], [oc["body"]], int(oc["obstacle"])
+    for text in info.get("violations", []):
+        if m := _ROBOTS.search(text):
+            return [m[1], m[2]], [m[3], m[4]], None
+        if m := _OBSTACLE.search(text):
+            return [m[1]], [m[2]], int(m[3])
+        if m := _CONSTRAINT.search(text):
+            return [m[1]], [], None
+    return [], [], None
+
+
+def contact_place(
+    state: np.ndarray, p, ids: Sequence[str], robots: Sequence[str], bodies: Sequence[str]
+) -> tuple[float, float, str]:
+    """(x, y) of the touching bodies' midpoint in `state`, and the obstacles near it.
+
+    The obstacles are named by number (1-based), nearest first: every obstacle whose surface is
+    within r1 of the nearest one's, so a contact in the gap between two discs names both.
+    """
+    b = events.bodies(state, p)
+    names = bodies or ["tractor"] * len(robots)
+    pts = [b[ids.index(r), 0 if m == "tractor" else 1] for r, m in zip(robots, names, strict=False)]
+    x, y = (float(v) for v in np.mean(pts, axis=0))
+    obst = np.asarray(p.obstacles, dtype=np.float64).reshape(-1, 3)
+    if not obst.shape[0]:
+        return x, y, ""
+    gap = np.hypot(obst[:, 0] - x, obst[:, 1] - y) - obst[:, 2]
+    near = [int(k) + 1 for k in np.argsort(gap, kind="stable") if gap[k] <= gap.min() + p.radii[0]]
+    return x, y, " ".join(map(str, near))
+
+
+def rejoin_metrics(arrays: dict, p) -> dict:
+    """t_split, t_rejoin and the formation error / distortion from the last rejoin on."""
+    t, state = arrays["t"], arrays["state"]
+    found = events.detect_split_rejoin(t, state, p)
+    splits = [k for k, kind in found if kind == events.SPLIT]
+    rejoins = [k for k, kind in found if kind == events.REJOIN]
+    out: dict = {"t_split": float(t[splits[0]]) if splits else None}
+    if not rejoins:
+        return {
+            **out,
+            "t_rejoin": None,
+            "max_formation_error_after_rejoin": None,
+            "max_distortion_after_rejoin": None,
+        }
+    k = rejoins[-1]
+    return {
+        **out,
+        "t_rejoin": float(t[k]),
+        "max_formation_error_after_rejoin": float(events.formation_error(state[k:], p).max()),
+        "max_distortion_after_rejoin": float(events.distortion(state[k:], p).max()),
+    }
+
+
+def make_row(scenario: Scenario, setting: Setting, arrays: dict, summary: dict) -> dict:
+    """The CSV row of one finished run (pure: from its arrays and summary.json)."""
+    p = scenario.flock_params()
+    contact = summary["outcome"] == "contact"
+    robots, bodies, obstacle = contact_parts(summary) if contact else ([], [], None)
+    x = y = None
+    near = ""
+    if robots and all(r in scenario.ids for r in robots):
+        before = arrays["state"][-2] if len(arrays["state"]) > 1 else arrays["state"][-1]
+        x, y, near = contact_place(before, p, scenario.ids, robots, bodies)
+    info = summary.get("contact") or {}
+    return {
+        "scenario": scenario.name,
+        "peer_model": setting.peer_model,
+        "delay": setting.delay,
+        "jitter": setting.jitter,
+        "drop": setting.drop,
+        "seed": setting.seed,
+        "outcome": summary["outcome"],
+        "t_end": float(summary["t_end"]),
+        "t_contact": float(info.get("t", summary["t_end"])) if contact else None,
+        "contact_robots": " ".join(robots),
+        "contact_bodies": " ".join(bodies),
+        "contact_obstacle": obstacle,
+        "contact_near_obstacles": near,
+        "contact_x": x,
+        "contact_y": y,
+        "contact_reason": summary["reason"] if contact else "",
+        "min_clearance_robot": float(summary["min_clearance_robot"]),
+        "min_clearance_robot_t": float(summary["min_clearance_robot_t"]),
+        "min_clearance_obstacle": float(summary["min_clearance_obstacle"]),
+        "min_clearance_obstacle_t": float(summary["min_clearance_obstacle_t"]),
+        "t_converge": float(summary["t_end"]) if summary["outcome"] == "converged" else None,
+        **rejoin_metrics(arrays, p),
+        "formation_error_end": float(summary["formation_error"]),
+        "lyapunov_max_rel_rise": float(summary["lyapunov_max_rel_rise"]),
+    }
+
+
+@dataclass(frozen=True)
+class Done:
+    setting: Setting
+    row: dict
+    ticks: int
+    wall_s: float
+
+
+def run_inprocess(base: Scenario, setting: Setting) -> Done:
+    """One run in this process (the worker function of the pool)."""
+    from . import inprocess
+
+    sc = configure(base, setting)
+    t0 = time.perf_counter()
+    result = inprocess.run(sc)
+    wall = time.perf_counter() - t0
+    row = make_row(sc, setting, result.arrays, result.summary)
+    return Done(setting, row, int(result.summary["ticks"]), wall)
+
+
+def run_distributed(base: Scenario, setting: Setting, workdir: Path) -> Done:
+    """One run as `trailerflock run FILE --no-record` (world + agents as child processes)."""
+    sc = configure(base, setting)
+    tag = f"{setting.peer_model}-d{setting.delay!r}-j{setting.jitter!r}-p{setting.drop!r}"
+    out = workdir / f"{tag}-s{setting.seed}"
+    scenario_file = workdir / "scenario.toml"
+    if not scenario_file.exists():
+        scenario_file.write_text(to_toml(base))
+    cmd = [
+        sys.executable,
+        "-m",
+        "trailerflock.world.cli",
+        "run",
+        str(scenario_file),
+        "--out",
+        str(out),
+        "--no-record",
+        "--quiet",
+        "--t-max",
+        repr(base.t_max),
+        "--peer-model",
+        setting.peer_model,
+        "--delay",
+        repr(setting.delay),
+        "--jitter",
+        repr(setting.jitter),
+        "--drop",
+        repr(setting.drop),
+        "--seed",
+        str(setting.seed),
+    ]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, stdin=subprocess.DEVNULL)
+    wall = time.perf_counter() - t0
+    if not (out / "summary.json").exists() or not (out / "trajectory.npz").exists():
+        raise SweepError(
+            f"run {tag} wrote no result (exit {proc.returncode}): {proc.stderr[-800:]}"
+        )
+    summary = json.loads((out / "summary.json").read_text())
+    with np.load(out / "trajectory.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    return Done(setting, make_row(sc, setting, arrays, summary), int(summary["ticks"]), wall)
+
+
+def _warm_up() -> None:
+    from ..agents.stepping import warm_up
+
+    warm_up()
+
+
+def run_all(
+    base: Scenario,
+    settings: Sequence[Setting],
+    *,
+    jobs: int,
+    distributed: bool,
+    progress: bool,
+) -> list[Done]:
+    """Run every setting (in parallel in-process, or one distributed run at a time)."""
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=len(settings),
+        unit="run",
+        desc=f"sweep {base.name}",
+        disable=not progress,
+        file=sys.stderr,
+        dynamic_ncols=True,
+    )
+    done: list[Done] = []
+
+    def finished(d: Done) -> None:
+        done.append(d)
+        bar.set_postfix_str(
+            f"{d.setting.peer_model} delay={d.setting.delay:g} "
+            f"drop={d.setting.drop:g}: {d.row['outcome']}"
+        )
+        bar.update(1)
+
+    try:
+        if distributed:
+            with tempfile.TemporaryDirectory(prefix="trailerflock-sweep-") as tmp:
+                for st in settings:
+                    finished(run_distributed(base, st, Path(tmp)))
+        elif jobs <= 1 or len(settings) <= 1:
+            _warm_up()
+            for st in settings:
+                finished(run_inprocess(base, st))
+        else:
+            ctx = multiprocessing.get_context("spawn")
+            with cf.ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_warm_up) as pool:
+                futures = [pool.submit(run_inprocess, base, st) for st in settings]
+                try:
+                    for fut in cf.as_completed(futures):
+                        finished(fut.result())
+                except BaseException:
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    raise
+    finally:
+        bar.close()
+    return sorted(done, key=lambda d: d.setting)
+
+
+# ---------------------------------------------------------------- files
+
+
+def cell(value) -> str:
+    """A CSV cell: repr for floats (round-trips exactly), empty for None."""
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+def write_table(path: Path, columns: Sequence[str], rows: Iterable[dict]) -> None:
+    """A CSV file with a header row; '\\n' line ends so the bytes do not depend on the platform."""
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(columns)
+        for row in rows:
+            w.writerow([cell(row[c]) for c in columns])
+
+
+def read_table(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _num(text: str) -> float:
+    return float(text) if text else math.nan
+
+
+def _clearance(row: dict) -> float:
+    """The run's closest approach: min of robot-robot and robot-obstacle clearance."""
+    return min(_num(row["min_clearance_robot"]), _num(row["min_clearance_obstacle"]))
+
+
+def series(rows: Sequence[dict]) -> tuple[list[float], list[float], list[float]]:
+    """(delays, worst clearance over seeds, mean time to converge over converged seeds)."""
+    delays = sorted({float(r["delay"]) for r in rows})
+    worst, conv = [], []
+    for d in delays:
+        at = [r for r in rows if float(r["delay"]) == d]
+        worst.append(min(_clearance(r) for r in at))
+        tc = [_num(r["t_converge"]) for r in at if r["t_converge"]]
+        conv.append(float(np.mean(tc)) if tc else math.nan)
+    return delays, worst, conv
+
+
+FIGSIZE, DPI = (12.0, 5.4), 110
+COLORS = {"predict": "tab:blue", "hold": "tab:orange"}
+STYLES = ("-", "--", ":", "-.")
+
+
+def plot(rows: Sequence[dict], path: Path, title: str = "") -> None:
+    """sweep.png: min clearance and time to converge vs delay, one line per (peer model, drop).
+
+    Lines go through the worst clearance and the mean convergence time over seeds; each run is
+    a dot, and a run that ended in a contact is a cross (in the right panel at its contact time).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=FIGSIZE, dpi=DPI)
+    drops = sorted({float(r["drop"]) for r in rows})
+    groups = sorted({(r["peer_model"], float(r["drop"])) for r in rows})
+    for k, (model, drop) in enumerate(groups):
+        group = [r for r in rows if r["peer_model"] == model and float(r["drop"]) == drop]
+        color = COLORS.get(model, f"C{k + 2}")
+        style = STYLES[drops.index(drop) % len(STYLES)]
+        delays, worst, conv = series(group)
+        ax1.plot(delays, worst, style, color=color, lw=1.5, label=f"{model}, drop {drop:g}")
+        ax2.plot(delays, conv, style, color=color, lw=1.5)
+        for r in group:
+            d = float(r["delay"])
+            if r["outcome"] == "contact":
+                mark = dict(marker="X", color=color, ms=10, mec="black", mew=0.8, ls="none")
+                ax1.plot(d, _clearance(r), **mark)
+                ax2.plot(d, _num(r["t_contact"]), **mark)
+            else:
+                ax1.plot(d, _clearance(r), "o", color=color, ms=5)
+                ax2.plot(d, _num(r["t_converge"]), "o", color=color, ms=5)
+    ax1.axhline(0.0, color="black", lw=0.8)
+    ax1.set_yscale("symlog", linthresh=1e-5)
+    ax1.margins(y=0.06)
+    ax1.set_ylabel("min clearance over the run [m] (symlog)")
+    ax1.set_title("closest approach (robot-robot or robot-obstacle)")
+    ax2.set_ylabel("time [s]")
+    ax2.set_title("time to converge (X: contact, at its time)")
+    n_conv = sum(r["outcome"] == "converged" for r in rows)
+    ax2.text(0.98, 0.5, f"converged: {n_conv} of {len(rows)} runs", transform=ax2.transAxes,
+             ha="right", va="center", fontsize=9, bbox=dict(fc="white", ec="0.7"))  # fmt: skip
+    for ax in (ax1, ax2):
+        ax.set_xlabel("delay on every link [s]")
+        ax.grid(True, alpha=0.3)
+    handles, labels = ax1.get_legend_handles_labels()
+    handles.append(plt.Line2D([], [], marker="X", color="0.6", mec="black", ms=9, ls="none"))
+    labels.append("run ended in a contact")
+    handles.append(plt.Line2D([], [], marker="o", color="0.4", ms=5, ls="none"))
+    labels.append("run without contact")
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 6), fontsize=9)
+    jit = sorted({float(r["jitter"]) for r in rows})
+    extra = f", jitter {', '.join(f'{j:g}' for j in jit)} s" if jit != [0.0] else ""
+    fig.suptitle(title + extra)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
+    fig.savefig(path)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------- command
+
+
+def sweep(
+    base: Scenario,
+    settings: Sequence[Setting],
+    out: Path,
+    *,
+    jobs: int,
+    distributed: bool = False,
+    progress: bool = True,
+) -> list[dict]:
+    """Run the sweep and write sweep.csv, sweep_timing.csv and sweep.png into `out`."""
+    done = run_all(base, settings, jobs=jobs, distributed=distributed, progress=progress)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = [d.row for d in done]
+    write_table(out / "sweep.csv", COLUMNS, rows)
+    timing = [
+        {**{c: d.row[c] for c in SETTING_COLUMNS}, "ticks": d.ticks, "wall_s": round(d.wall_s, 3)}
+        for d in done
+    ]
+    write_table(out / "sweep_timing.csv", TIMING_COLUMNS, timing)
+    mode = "distributed" if distributed else "in-process"
+    plot(
+        read_table(out / "sweep.csv"),
+        out / "sweep.png",
+        f"{base.name}: delay and loss sweep ({mode}, t_max {base.t_max:g} s)",
+    )
+    return rows
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from .scenario import load
+
+    try:
+        check_ranges(args.delay, args.jitter, args.drop)
+        if args.jobs is not None and args.jobs < 1:
+            raise SweepError(f"--jobs must be at least 1, got {args.jobs}")
+        base = load(args.scenario)
+        if args.t_max is not None:
+            if args.t_max <= 0:
+                raise SweepError(f"--t-max must be positive, got {args.t_max!r}")
+            base = base.with_overrides(t_max=args.t_max)
+        settings = plan(args.peer_model, args.delay, args.jitter, args.drop, args.seeds)
+        validate(base, settings, strict=args.strict_delay)
+    except (SweepError, ScenarioError) as exc:
+        print(f"trailerflock sweep: error: {exc}", file=sys.stderr)
+        return 2
+    out = args.out or Path("runs") / f"sweep-{base.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    jobs = args.jobs or os.cpu_count() or 1
+    rows = sweep(
+        base, settings, out, jobs=jobs, distributed=args.distributed, progress=not args.quiet
+    )
+    contacts = sum(r["outcome"] == "contact" for r in rows)
+    print(f"{len(rows)} runs, {contacts} ended in a contact; wrote {out}/sweep.csv, sweep.png")
+    return 0
+
+
+def register(sub) -> None:
+    """Add the `sweep` subcommand to the CLI's subparsers."""
+    p = sub.add_parser(
+        "sweep",
+        help="delay/loss study: run a grid of communication settings, write sweep.csv and .png",
+        description="Run every combination of peer model, delay, jitter, drop rate and seed"
+        " (in-process in parallel, or distributed one at a time) and write DIR/sweep.csv,"
+        " DIR/sweep_timing.csv and DIR/sweep.png.",
+    )
+    p.add_argument("scenario", help="a built-in name (see `trailerflock scenarios`) or a TOML path")
+    p.add_argument(
+        "--delay",
+        type=float_list,
+        default=(0.0,),
+        metavar="LIST",
+        help="delays on every link, seconds, comma-separated (default 0)",
+    )
+    p.add_argument(
+        "--jitter",
+        type=float_list,
+        default=(0.0,),
+        metavar="LIST",
+        help="extra random delay up to this many seconds, comma-separated (default 0)",
+    )
+    p.add_argument(
+        "--drop",
+        type=float_list,
+        default=(0.0,),
+        metavar="LIST",
+        help="message loss probabilities in [0, 1), comma-separated (default 0)",
+    )
+    p.add_argument(
+        "--peer-model",
+        type=model_list,
+        default=("predict",),
+        metavar="LIST",
+        help=f"peer models, comma-separated, from {', '.join(PEER_MODELS)} (default predict)",
+    )
+    p.add_argument(
+        "--seeds",
+        type=int,
+        default=1,
+        metavar="K",
+        help="seeds 0..K-1 for runs with drop or jitter (default 1)",
+    )
+    p.add_argument(
+        "--jobs", type=int, metavar="N", help="in-process worker processes (default: all cores)"
+    )
+    p.add_argument("--t-max", type=float, help="end time of every run (default: the scenario's)")
+    p.add_argument(
+        "--strict-delay",
+        action="store_true",
+        help="refuse a delay or jitter that is not a whole multiple of H",
+    )
+    p.add_argument(
+        "--distributed",
+        action="store_true",
+        help="each run as `trailerflock run --no-record` processes, one at a time",
+    )
+    p.add_argument(
+        "--out", type=Path, metavar="DIR", help="output folder (default: runs/sweep-NAME-TIMESTAMP)"
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_sweep)
