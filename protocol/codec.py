@@ -54,6 +54,8 @@ class DecodeError(ValueError):
     """A payload that is not a valid message for this run; ``reason`` is a short category."""
 
     def __init__(self, reason: str, detail: str = "") -> None:
+        if len(detail) > 300:  # a hostile payload must not make huge log lines
+            detail = detail[:300] + "..."
         super().__init__(f"{reason}: {detail}" if detail else reason)
         self.reason = reason
         self.detail = detail
@@ -246,6 +248,8 @@ def encode(msg: Message, *, check: bool = True) -> bytes:
     that receivers would drop (wrong lengths, non-finite values, bad run id type, ...)."""
     wire = _to_wire(msg)
     if check:
+        if type(msg.run_id) is not str:
+            raise ValueError(f"run_id must be a str, got {msg.run_id!r}")
         try:
             _validate(wire, type(msg), wire["run_id"], None)
         except DecodeError as exc:

@@ -5,9 +5,9 @@ the **world process opens a router-mode session** on ``tcp/127.0.0.1:<free port>
 (:func:`open_router`) and **every agent and the recorder open a client session** connecting to
 it. No separate router binary or process.
 
-- Speed: in the bare tick/reply barrier it is as fast as a peer mesh (1.5-2.2 k ticks/s with 6
-  workers, ~0.5 k with 24), and a router in a third process (e.g. the launcher) costs an extra
-  hop, 30-50 % slower.
+- Speed: in the bare tick/reply barrier it is as fast as a peer mesh (up to ~2.2 k ticks/s
+  with 6 workers, ~0.55 k with 24, on an idle 2-core machine); a router in a third process
+  (e.g. the launcher) adds a hop and was 25-45 % slower in every run.
 - Robustness: a client's ``zenoh.open`` returns once it is connected to the router (it retries
   for ``connect_timeout`` s, so agents may start before the world); declarations travel in
   order on that one link, so a subscriber declared *before* the liveliness token is in place
@@ -17,17 +17,20 @@ it. No separate router binary or process.
 - A SIGKILLed client is seen by the router at once (TCP close): token loss arrives in ~3 ms.
   If the world dies the clients lose everything: agents should watch ``alive/world``.
 
-Fast path (:func:`declare_fast_publisher`): ``express=True`` (no batching wait; clearly faster
-at 6 workers), ``CongestionControl.BLOCK`` (a lockstep run cannot afford a silently dropped
-message; no measurable cost), one priority for all traffic (Zenoh keeps order only within a
-priority). Subscribers: plain Python callbacks, which zenoh-python runs on its own Python
-thread ("indirect"); measured faster than ``handlers.Callback(indirect=False)`` and than a
-FIFO channel drained by a thread. ``transport/unicast/lowlatency`` gave no consistent gain
-(and every node must agree on it), so it is off.
+Fast path (:func:`declare_fast_publisher`): ``express=True`` (skip batching),
+``CongestionControl.BLOCK`` (a lockstep run cannot afford a silently dropped message), one
+priority for all traffic (Zenoh keeps order only within a priority). Subscribers: plain Python
+callbacks, which zenoh-python runs on its own Python thread ("indirect"). Against these,
+``express=False``, ``DROP``, ``handlers.Callback(indirect=False)``, FIFO channels drained by a
+thread and ``transport/unicast/lowlatency`` were all within the run-to-run noise (+-20 % on a
+shared machine) in the bare barrier; with all-to-all traffic the indirect callbacks were
+clearly fastest (730 vs 550 direct vs 420 channel ticks/s at 6 agents). lowlatency must also
+match on every node, so it stays off.
 
-Each delivered sample costs roughly 50-60 µs of CPU in Python + Zenoh, so n x (n - 1)
-state deliveries per tick dominate at 24 agents (~50 ticks/s all-to-all); the world bundling
-the states into ``Tick.states`` makes it ~8x faster (``--bundle``).
+Each delivered sample costs roughly 50-80 us of CPU in Python + Zenoh, so the n x (n - 1)
+state deliveries per tick dominate when every agent subscribes to every other (``--all-to-all``:
+~680 ticks/s at 6 agents, 43-51 at 24). The world bundling the states it collected into
+``Tick.states`` (one sample per agent per tick) gives ~2000 at 6 and ~420 at 24 (``--bundle``).
 
 Config (:func:`make_config`): multicast scouting off, gossip single-hop, loopback listen
 endpoints only (unless ``allow_remote``), scouting delay 0 (otherwise opening a router blocks
