@@ -135,10 +135,13 @@ def serve(args: argparse.Namespace) -> int:
             pump()
 
     def on_tick(sample: zenoh.Sample) -> None:
-        msg = codec.decode_or_count(sample.payload, drops, expect=Tick, run_id=run_id)
+        msg = codec.decode_or_count(sample.payload, drops, expect=Tick, run_id=run_id, n_agents=n)
         if msg is not None:
             with lock:
                 heard[0] = time.monotonic()
+                for st in msg.states:
+                    if st.agent != me:
+                        agent.on_state(st)
                 agent.on_tick(msg)
                 pump()
 
@@ -174,6 +177,12 @@ def serve(args: argparse.Namespace) -> int:
             zs.declare_subscriber(keys.stop_key(run_id), on_stop),
             zs.liveliness().declare_subscriber(keys.liveliness_key(run_id, "world"), on_world),
         ]
+        if args.wire == "p2p":
+            subs.append(
+                zs.declare_subscriber(
+                    keys.states_wildcard(run_id), on_state, allowed_origin=zenoh.Locality.REMOTE
+                )
+            )
         token = zs.liveliness().declare_token(keys.liveliness_key(run_id, "agent", me))
         with lock:
             pub.put(codec.encode(agent.first_message()))
@@ -220,6 +229,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-config", help="extra Zenoh json5 config (TLS, auth, ...)")
     p.add_argument("--connect-timeout", type=float, default=10.0)
     p.add_argument("--realtime", action="store_true", help="free-running: never wait for peers")
+    p.add_argument(
+        "--wire",
+        choices=("relay", "p2p"),
+        default="relay",
+        help="relay: peers' states come bundled in the world's ticks (fast);"
+        " p2p: subscribe to every peer's state",
+    )
     p.add_argument(
         "--idle-timeout",
         type=float,

@@ -158,8 +158,8 @@ def _bundle(d: dict, tick: int, n_agents: int | None) -> tuple[AgentState, ...]:
         if type(body) is not dict or body.keys() != _BODY_KEYS:
             raise _bad(f"each bundled state must be a map with fields {sorted(_BODY_KEYS)}")
         st = _state_body(body, d["run_id"], n_agents)
-        if st.tick != tick:
-            raise _bad(f"bundled state of agent {st.agent} is for tick {st.tick}, not {tick}")
+        if st.tick > tick:
+            raise _bad(f"bundled state of agent {st.agent} is for tick {st.tick}, after {tick}")
         out.append(st)
     if len({st.agent for st in out}) != len(out):
         raise _bad("bundled states name an agent twice")

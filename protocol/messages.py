@@ -50,11 +50,11 @@ class AgentState:
 class Tick:
     """World -> all: tick ``tick`` (time ``t``) has started; all states for it are in.
 
-    ``states`` optionally bundles those states (each with ``tick == tick``, at most one per
-    agent). In lockstep runs, agents that read their peers from the bundle receive one sample
-    per tick instead of n - 1, which is several times faster over Zenoh in Python (see
-    ``benchmarks/zenoh_baseline.py --bundle``). On the wire the bundled states omit ``type``,
-    ``schema`` and ``run_id``, which the Tick carries.
+    ``states`` optionally bundles the newest state of each agent the world has (at most one per
+    agent, none later than ``tick``; in lockstep all are for ``tick``). Agents that read their
+    peers from the bundle receive one sample per tick instead of n - 1, which is several times
+    faster over Zenoh in Python (see ``benchmarks/zenoh_baseline.py --bundle``). On the wire
+    the bundled states omit ``type``, ``schema`` and ``run_id``, which the Tick carries.
     """
 
     KIND: ClassVar[str] = "tick"

@@ -358,7 +358,9 @@ def test_bundled_states_in_tick():
     tick = Tick(RUN, 17, 1.7, tuple(_state(agent=i) for i in range(N)))
     assert decode(encode(tick), expect=Tick, run_id=RUN, n_agents=N) == tick
     d = _raw(tick)
-    d["states"][0]["tick"] = 16
+    d["states"][0]["tick"] = 16  # free-running: an agent's newest state may be older
+    assert decode(msgpack.packb(d), expect=Tick, run_id=RUN, n_agents=N).states[0].tick == 16
+    d["states"][0]["tick"] = 18  # but never from the future
     _expect_error(msgpack.packb(d), BAD_VALUE, expect=Tick)
     d = _raw(tick)
     d["states"][1]["agent"] = 0
@@ -375,8 +377,9 @@ def test_bundled_states_in_tick():
     _expect_error(msgpack.packb(d), BAD_VALUE, expect=Tick)
     with pytest.raises(ValueError, match="run"):
         encode(Tick(RUN, 17, 1.7, (_state(run_id="other"),)))
+    encode(Tick(RUN, 18, 1.8, (_state(),)))  # an older state is fine (free-running)
     with pytest.raises(ValueError):
-        encode(Tick(RUN, 18, 1.8, (_state(),)))  # the state is for tick 17
+        encode(Tick(RUN, 16, 1.6, (_state(),)))  # the state is for tick 17: from the future
 
 
 def test_ext_types_and_non_string_keys_are_rejected():

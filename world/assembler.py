@@ -21,6 +21,7 @@ class Row:
     sigma: np.ndarray  # (n, 3) applied over the period that ended at this tick (zeros at tick 0)
     peer_age: np.ndarray  # (n,) largest age, in ticks, of the peer states each agent used
     reports: list[tuple[int, float, str]]  # (agent, time, text) of violations agents met
+    msgs: tuple[AgentState, ...] = ()  # the agents' messages, in agent order
 
 
 class Assembler:
@@ -59,4 +60,4 @@ class Assembler:
         prev = k - 1
         age = np.array([max(0, prev - min(m.peer_ticks)) if k > 0 else 0 for m in msgs])
         reports = [(m.agent, m.contact_t, m.contact) for m in msgs if m.contact]
-        return Row(k, k * self.H, state, sigma, age, reports)
+        return Row(k, k * self.H, state, sigma, age, reports, tuple(msgs))

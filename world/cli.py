@@ -101,6 +101,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=10.0,
         help="seconds an agent may take for one tick (default 10)",
     )
+    p.add_argument(
+        "--wire",
+        choices=("relay", "p2p"),
+        default="relay",
+        help="relay (default): the world's ticks carry every agent's state;"
+        " p2p: agents subscribe to each other's states",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=cmd_run)
 

@@ -102,7 +102,8 @@ def run_distributed(args: argparse.Namespace, scenario: Scenario, out: Path) -> 
     record = not getattr(args, "no_record", True)
     realtime = getattr(args, "realtime", None)
     common = ["--run-id", run_id, "--scenario", str(resolved)]
-    world_cmd = [*CLI, "world", *common, "--listen", endpoint, "--out", str(out)]
+    wire = ["--wire", getattr(args, "wire", "relay")]
+    world_cmd = [*CLI, "world", *common, *wire, "--listen", endpoint, "--out", str(out)]
     world_cmd += ["--agent-timeout", str(getattr(args, "agent_timeout", 10.0))]
     if realtime:
         world_cmd += ["--realtime", str(realtime)]
@@ -116,7 +117,7 @@ def run_distributed(args: argparse.Namespace, scenario: Scenario, out: Path) -> 
         world = kids.start("world", world_cmd, None, stdout=subprocess.PIPE, stderr=None)
         _await_ready(world, timeout=60)
         for i, rid in enumerate(scenario.ids):
-            cmd = [*CLI, "agent", *common, "--id", str(i), "--connect", endpoint]
+            cmd = [*CLI, "agent", *common, *wire, "--id", str(i), "--connect", endpoint]
             if realtime:
                 cmd.append("--realtime")
             kids.start(f"agent {rid}", cmd, logs / f"agent-{rid}.log")

@@ -91,6 +91,8 @@ class WorldServer:
         self.lockstep_t0: float | None = None
         self.next_progress = 0.0
         self.bar = Progress(sc.t_max, sc.substeps, f"{sc.name} distributed", not args.quiet)
+        self.relay = args.wire == "relay"
+        self.latest: dict[int, AgentState] = {}  # newest state of each agent (relayed in ticks)
 
     # -- called with the lock held
     def _finish(self, ending: Ending) -> None:
@@ -126,16 +128,24 @@ class WorldServer:
             self._announce(ready)
 
     def _announce(self, tick: int) -> None:
+        """Publish Tick(tick); relaying, it carries the newest state of every agent (in
+        lockstep exactly the states of `tick`), so that agents need no peer subscriptions."""
         if tick == 0:
             self.lockstep_t0 = time.perf_counter()
         self.announced = tick
-        self.publish_tick(tick)
+        states = ()
+        if self.relay and tick > 0:
+            states = tuple(self.latest[i] for i in sorted(self.latest))
+        self.publish_tick(tick, states)
 
     # -- callbacks (any thread)
     def on_state(self, msg: AgentState) -> None:
         with self.lock:
             if self.ending is None:
                 self.world.assembler.add(msg)
+                old = self.latest.get(msg.agent)
+                if old is None or msg.tick > old.tick:
+                    self.latest[msg.agent] = msg
                 self._pump()
 
     def on_liveliness(self, role: str, index: int | None, alive: bool) -> None:
@@ -224,8 +234,8 @@ def serve(args: argparse.Namespace) -> int:
     prefix = keys.run_prefix(run_id)
     tick_pub = None
 
-    def publish_tick(k: int) -> None:
-        tick_pub.put(codec.encode(Tick(run_id, k, k * sc.H)))
+    def publish_tick(k: int, states: tuple[AgentState, ...]) -> None:
+        tick_pub.put(codec.encode(Tick(run_id, k, k * sc.H, states), check=False))
 
     server = WorldServer(sc, args, out, publish_tick)
 
@@ -351,6 +361,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="wait for the recorder before tick 0 and after the end",
     )
     p.add_argument("--recorder-timeout", type=float, default=30.0)
+    p.add_argument(
+        "--wire",
+        choices=("relay", "p2p"),
+        default="relay",
+        help="relay: ticks carry every agent's state (fast); p2p: agents subscribe to"
+        " each other's states",
+    )
     p.add_argument("--quiet", action="store_true")
 
 
