@@ -165,3 +165,12 @@ def test_realtime_run_reports_age_of_peer_information(tmp_path, rate):
     assert np.all(np.isfinite(arrays["state"]))
     # paced by the wall clock: 100 ticks of 0.1 s at 20x real time take at least 0.5 s
     assert summary["wall_s"] >= 0.5
+
+
+def test_p2p_wire_with_delay_equals_inprocess(tmp_path):
+    """Agents subscribing to each other directly give the same bits as the relayed wire."""
+    args = ("--t-max", "15", "--delay", "0.2", "--drop", "0.05", "--seed", "2", "--wire", "p2p")
+    rc, arrays, summary, err = distributed(tmp_path, "arrowhead", *args)
+    assert summary["outcome"] == "t_max", err
+    twin = inprocess_state("arrowhead", t_max=15.0, delay=0.2, drop=0.05, seed=2)
+    assert np.array_equal(arrays["state"], twin)
