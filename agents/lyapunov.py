@@ -18,20 +18,23 @@ class DomainError(ValueError):
 
 
 def body_positions(state: np.ndarray, p: FlockParams) -> np.ndarray:
-    """(n, 2, 2): centre of body m (0 tractor, 1 trailer) of every robot, [i, m, (x, y)]."""
+    """(..., n, 2, 2): centre of body m (0 tractor, 1 trailer) of every robot, [..., i, m, (x, y)];
+    any leading axes (e.g. time) are kept."""
     s = np.asarray(state, dtype=np.float64)
-    out = np.empty((s.shape[0], 2, 2))
-    out[:, 0, 0] = s[:, X]
-    out[:, 0, 1] = s[:, Y]
-    out[:, 1, 0] = s[:, X] - p.L1 / 2 * np.cos(s[:, TH1]) - p.h * np.cos(s[:, TH2])
-    out[:, 1, 1] = s[:, Y] - p.L1 / 2 * np.sin(s[:, TH1]) - p.h * np.sin(s[:, TH2])
+    out = np.empty(s.shape[:-1] + (2, 2))
+    out[..., 0, 0] = s[..., X]
+    out[..., 0, 1] = s[..., Y]
+    out[..., 1, 0] = s[..., X] - p.L1 / 2 * np.cos(s[..., TH1]) - p.h * np.cos(s[..., TH2])
+    out[..., 1, 1] = s[..., Y] - p.L1 / 2 * np.sin(s[..., TH1]) - p.h * np.sin(s[..., TH2])
     return out
 
 
 def targets(tractor_xy: np.ndarray, p: FlockParams) -> np.ndarray:
-    """(n, 2): the leader's fixed target and the followers' ghost targets (x_1 - a_i, y_1 - b_i)."""
-    tgt = tractor_xy[0] - p.offsets
-    tgt[0] = p.target
+    """(..., n, 2): the leader's fixed target and the followers' ghost targets (x_1 - a_i,
+    y_1 - b_i), from the tractor centres (..., n, 2)."""
+    xy = np.asarray(tractor_xy, dtype=np.float64)
+    tgt = xy[..., :1, :] - p.offsets
+    tgt[..., 0, :] = p.target
     return tgt
 
 

@@ -36,28 +36,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..agents.params import TH1, TH2, FlockParams, X, Y
+from ..agents.lyapunov import body_positions as bodies
+from ..agents.lyapunov import targets
+from ..agents.params import FlockParams, X, Y
 
 FORMED, SPLIT, REJOIN = "formed", "split", "rejoin"
 
 
-def bodies(state: np.ndarray, p: FlockParams) -> np.ndarray:
-    """(..., n, 2, 2): centres of tractor (m = 0) and trailer (m = 1), like `body_positions`."""
-    s = np.asarray(state, dtype=np.float64)
-    out = np.empty(s.shape[:-1] + (2, 2))
-    out[..., 0, 0] = s[..., X]
-    out[..., 0, 1] = s[..., Y]
-    out[..., 1, 0] = s[..., X] - p.L1 / 2 * np.cos(s[..., TH1]) - p.h * np.cos(s[..., TH2])
-    out[..., 1, 1] = s[..., Y] - p.L1 / 2 * np.sin(s[..., TH1]) - p.h * np.sin(s[..., TH2])
-    return out
-
-
 def ghost_targets(state: np.ndarray, p: FlockParams) -> np.ndarray:
     """(..., n, 2): the leader's fixed target (row 0) and every follower's ghost target."""
-    s = np.asarray(state, dtype=np.float64)
-    g = s[..., :1, X : Y + 1] - p.offsets
-    g[..., 0, :] = p.target
-    return g
+    return targets(np.asarray(state, dtype=np.float64)[..., X : Y + 1], p)
 
 
 def formation_error(state: np.ndarray, p: FlockParams) -> np.ndarray:

@@ -23,7 +23,7 @@ from .scenario import Scenario, to_toml
 
 def formation_errors(state: np.ndarray, p: FlockParams) -> np.ndarray:
     """(n,) distance of each robot's tractor from its target (ghost target for followers)."""
-    tgt = targets(state[:, :2].copy(), p)
+    tgt = targets(state[:, :2], p)
     return np.hypot(state[:, 0] - tgt[:, 0], state[:, 1] - tgt[:, 1])
 
 
