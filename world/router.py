@@ -4,9 +4,25 @@ from __future__ import annotations
 
 import argparse
 import signal
+import sys
 import threading
 
 from ..protocol import session
+
+
+def remote_options(args: argparse.Namespace) -> dict:
+    """``open_session`` options for the CLI's listen rules.
+
+    An endpoint named with ``--listen`` is itself the explicit opt-in to listen beyond loopback.
+    ``--allow-remote`` is still needed for a config file's own non-loopback endpoints and for its
+    multicast scouting (off otherwise, even when ``--listen`` is remote).
+    """
+    if args.allow_remote or not args.listen:
+        return {"allow_remote": args.allow_remote}
+    remote = [ep for ep in args.listen if not session.is_loopback_endpoint(ep)]
+    if remote:
+        print(f"listening beyond loopback on {', '.join(remote)}", file=sys.stderr, flush=True)
+    return {"allow_remote": True, "overrides": {"scouting/multicast/enabled": False}}
 
 
 def serve(args: argparse.Namespace) -> int:
@@ -16,7 +32,7 @@ def serve(args: argparse.Namespace) -> int:
         listen=listen,
         connect=args.connect,
         config_file=args.config,
-        allow_remote=args.allow_remote,
+        **remote_options(args),
     )
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -36,12 +52,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--listen",
         action="append",
         default=[],
-        help="endpoint, e.g. tcp/127.0.0.1:7447 (default); others need --allow-remote",
+        help="endpoint to listen on (default tcp/127.0.0.1:7447, or the --config file's);"
+        " naming a non-loopback one here is the explicit opt-in to serve other hosts",
     )
     p.add_argument(
         "--allow-remote",
         action="store_true",
-        help="permit listen endpoints reachable from other hosts",
+        help="also permit the --config file's non-loopback listen endpoints and its multicast"
+        " scouting",
     )
     p.add_argument("--connect", action="append", default=[], help="another router to join")
     p.add_argument("--config", help="Zenoh json5 config file (TLS, authentication, ...)")
