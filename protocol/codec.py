@@ -43,8 +43,15 @@ BAD_VALUE = "bad_value"
 UNKNOWN_AGENT = "unknown_agent"
 INTERNAL = "internal"
 REASONS = (
-    NOT_MSGPACK, NOT_MAP, BAD_SCHEMA, WRONG_TYPE, WRONG_RUN, BAD_FIELDS, BAD_VALUE,
-    UNKNOWN_AGENT, INTERNAL,
+    NOT_MSGPACK,
+    NOT_MAP,
+    BAD_SCHEMA,
+    WRONG_TYPE,
+    WRONG_RUN,
+    BAD_FIELDS,
+    BAD_VALUE,
+    UNKNOWN_AGENT,
+    INTERNAL,
 )
 
 M = TypeVar("M", Tick, AgentState, Obstacles, Stop)
@@ -183,7 +190,10 @@ def _build_stop(d: dict, n_agents: int | None) -> Stop:
     outcome = _str(d, "outcome")
     if not outcome:
         raise _bad("outcome must not be empty")
-    return Stop(d["run_id"], _int(d, "tick"), _finite(d, "t"), outcome, _str(d, "reason"))
+    tick = _int(d, "tick")
+    return Stop(
+        d["run_id"], tick, _finite(d, "t"), outcome, _str(d, "reason"), _bundle(d, tick, n_agents)
+    )
 
 
 def _wire_keys(cls: type) -> frozenset[str]:
@@ -209,36 +219,54 @@ def _floats(v: Any) -> tuple[float, ...]:
 
 def _body_to_wire(msg: AgentState) -> dict[str, Any]:
     return {
-        "agent": operator.index(msg.agent), "tick": operator.index(msg.tick),
-        "t": float(msg.t), "state": _floats(msg.state), "sigma": _floats(msg.sigma),
+        "agent": operator.index(msg.agent),
+        "tick": operator.index(msg.tick),
+        "t": float(msg.t),
+        "state": _floats(msg.state),
+        "sigma": _floats(msg.sigma),
         "peer_ticks": tuple(map(operator.index, msg.peer_ticks)),
-        "contact": msg.contact, "contact_t": float(msg.contact_t),
+        "contact": msg.contact,
+        "contact_t": float(msg.contact_t),
     }
+
+
+def _states_to_wire(msg: Tick | Stop) -> tuple[dict[str, Any], ...]:
+    for st in msg.states:
+        if not isinstance(st, AgentState) or st.run_id != msg.run_id:
+            kind = type(msg).__name__
+            raise ValueError(f"{kind}.states must be AgentStates of run {msg.run_id!r}")
+    return tuple(_body_to_wire(st) for st in msg.states)
 
 
 def _to_wire(msg: Message) -> dict[str, Any]:
     if isinstance(msg, AgentState):
-        return {"type": msg.KIND, "schema": msg.schema, "run_id": msg.run_id,
-                **_body_to_wire(msg)}
+        return {"type": msg.KIND, "schema": msg.schema, "run_id": msg.run_id, **_body_to_wire(msg)}
     if isinstance(msg, Tick):
-        for st in msg.states:
-            if not isinstance(st, AgentState) or st.run_id != msg.run_id:
-                raise ValueError(f"Tick.states must be AgentStates of run {msg.run_id!r}")
         return {
-            "type": msg.KIND, "schema": msg.schema, "run_id": msg.run_id,
-            "tick": operator.index(msg.tick), "t": float(msg.t),
-            "states": tuple(_body_to_wire(st) for st in msg.states),
+            "type": msg.KIND,
+            "schema": msg.schema,
+            "run_id": msg.run_id,
+            "tick": operator.index(msg.tick),
+            "t": float(msg.t),
+            "states": _states_to_wire(msg),
         }
     if isinstance(msg, Obstacles):
         return {
-            "type": msg.KIND, "schema": msg.schema, "run_id": msg.run_id,
+            "type": msg.KIND,
+            "schema": msg.schema,
+            "run_id": msg.run_id,
             "obstacles": tuple(_floats(o) for o in msg.obstacles),
         }
     if isinstance(msg, Stop):
         return {
-            "type": msg.KIND, "schema": msg.schema, "run_id": msg.run_id,
-            "tick": operator.index(msg.tick), "t": float(msg.t),
-            "outcome": msg.outcome, "reason": msg.reason,
+            "type": msg.KIND,
+            "schema": msg.schema,
+            "run_id": msg.run_id,
+            "tick": operator.index(msg.tick),
+            "t": float(msg.t),
+            "outcome": msg.outcome,
+            "reason": msg.reason,
+            "states": _states_to_wire(msg),
         }
     raise TypeError(f"not a trailerflock message: {type(msg).__name__}")
 

@@ -79,7 +79,10 @@ class Obstacles:
 
 @dataclass(frozen=True, slots=True)
 class Stop:
-    """World -> all: the run ended at ``tick``/``t`` with ``outcome`` (e.g. "converged")."""
+    """World -> all: the run ended at ``tick``/``t`` with ``outcome`` (e.g. "converged").
+
+    ``states`` optionally bundles the agents' states of the final tick, which no Tick announces
+    (the recorder logs the last row from it)."""
 
     KIND: ClassVar[str] = "stop"
 
@@ -88,6 +91,7 @@ class Stop:
     t: float
     outcome: str
     reason: str = ""
+    states: tuple[AgentState, ...] = ()
     schema: int = field(default=SCHEMA_VERSION, kw_only=True)
 
 

@@ -122,7 +122,7 @@ def run_distributed(args: argparse.Namespace, scenario: Scenario, out: Path) -> 
                 cmd.append("--realtime")
             kids.start(f"agent {rid}", cmd, logs / f"agent-{rid}.log")
         if record:
-            cmd = [*CLI, "record", *common, "--connect", endpoint, "--out", str(out)]
+            cmd = [*CLI, "record", *common, *wire, "--connect", endpoint, "--out", str(out)]
             for flag in ("connect_viewer", "serve_web", "spawn"):
                 value = getattr(args, flag, None)
                 if value:

@@ -92,6 +92,7 @@ class WorldServer:
         self.next_progress = 0.0
         self.bar = Progress(sc.t_max, sc.substeps, f"{sc.name} distributed", not args.quiet)
         self.relay = args.wire == "relay"
+        self.final_states: tuple[AgentState, ...] = ()  # the ending row, which no tick announces
         self.latest: dict[int, AgentState] = {}  # newest state of each agent (relayed in ticks)
 
     # -- called with the lock held
@@ -114,6 +115,7 @@ class WorldServer:
                 log = self.world.log
                 self.bar.update(row.tick, row.t, log.lyapunov[-1], min(log.clearance[-1]))
             if ending is not None:
+                self.final_states = row.msgs if np.isfinite(row.state).all() else ()
                 self._finish(ending)
         if self.ending is not None:
             return
@@ -285,7 +287,17 @@ def serve(args: argparse.Namespace) -> int:
         print(f"READY {' '.join(args.listen)}", flush=True)
         ending = server.run()
         stop_pub.put(
-            codec.encode(Stop(run_id, ending.tick, ending.t, ending.outcome, ending.reason))
+            codec.encode(
+                Stop(
+                    run_id,
+                    ending.tick,
+                    ending.t,
+                    ending.outcome,
+                    ending.reason,
+                    server.final_states,
+                ),
+                check=False,
+            )
         )
         if args.expect_recorder:
             server.wait_recorder_done(timeout=args.recorder_timeout)
@@ -298,6 +310,9 @@ def serve(args: argparse.Namespace) -> int:
             world = server.world
             wall = time.perf_counter() - t_start
             server.bar.close(f"{sc.name}: {ending.outcome} at t = {ending.t:.1f} ({ending.reason})")
+            if not world.log.t:  # ended before every start state came in: row 0 is the start
+                zero = Row(0, 0.0, sc.start_state(), np.zeros((n, 3)), np.zeros(n, np.int64), [])
+                world.take(zero)
             if world.log.t:
                 arrays = world.arrays()
                 t0 = server.lockstep_t0

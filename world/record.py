@@ -21,7 +21,7 @@ import zenoh
 
 from ..agents.stepping import Stepper
 from ..protocol import codec, keys, session
-from ..protocol.messages import AgentState, Stop
+from ..protocol.messages import AgentState, Stop, Tick
 from .assembler import Assembler, Row
 from .recording import Recorder
 from .scenario import load
@@ -81,6 +81,17 @@ def serve(args: argparse.Namespace) -> int:
     stop: list[Stop] = []
     drops = codec.DropCounter()
 
+    def take(states) -> None:
+        """Assemble and log rows (lock held), never past the world's last tick."""
+        for st in states:
+            assembler.add(st)
+        while (row := assembler.pop()) is not None:
+            if stop and row.tick > stop[0].tick:
+                break
+            rows.add(row)
+        if stop and (rows.pending is None or rows.pending.tick >= stop[0].tick):
+            done.set()
+
     def on_state(sample: zenoh.Sample) -> None:
         msg = codec.decode_or_count(
             sample.payload, drops, expect=AgentState, run_id=run_id, n_agents=sc.n
@@ -88,21 +99,20 @@ def serve(args: argparse.Namespace) -> int:
         if msg is None or keys.agent_index_from_key(run_id, str(sample.key_expr)) != msg.agent:
             return
         with lock:
-            assembler.add(msg)
-            while (row := assembler.pop()) is not None:
-                if stop and row.tick > stop[0].tick:
-                    break
-                rows.add(row)
-            if stop and rows.pending is not None and rows.pending.tick >= stop[0].tick:
-                done.set()
+            take((msg,))
+
+    def on_tick(sample: zenoh.Sample) -> None:
+        msg = codec.decode_or_count(sample.payload, drops, expect=Tick, run_id=run_id, n_agents=n)
+        if msg is not None:
+            with lock:
+                take(msg.states)
 
     def on_stop(sample: zenoh.Sample) -> None:
-        msg = codec.decode_or_count(sample.payload, drops, expect=Stop, run_id=run_id)
+        msg = codec.decode_or_count(sample.payload, drops, expect=Stop, run_id=run_id, n_agents=n)
         if msg is not None:
             with lock:
                 stop.append(msg)
-                if rows.pending is None or rows.pending.tick >= msg.tick:
-                    done.set()
+                take(msg.states)
 
     def on_world(sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.DELETE:
@@ -114,10 +124,12 @@ def serve(args: argparse.Namespace) -> int:
     zs = session.open_session("client", connect=args.connect, config_file=args.zenoh_config)
     try:
         subs = [
-            zs.declare_subscriber(keys.states_wildcard(run_id), on_state),
+            zs.declare_subscriber(keys.tick_key(run_id), on_tick),
             zs.declare_subscriber(keys.stop_key(run_id), on_stop),
             zs.liveliness().declare_subscriber(keys.liveliness_key(run_id, "world"), on_world),
         ]
+        if args.wire == "p2p":  # ticks carry no states: listen to the agents themselves
+            subs.append(zs.declare_subscriber(keys.states_wildcard(run_id), on_state))
         token = zs.liveliness().declare_token(keys.liveliness_key(run_id, "recorder"))
         while not done.wait(0.5):
             pass
@@ -169,6 +181,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="also stream live to a Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy",
     )
     p.add_argument("--serve-web", action="store_true", help="serve the Rerun web viewer")
+    p.add_argument(
+        "--wire",
+        choices=("relay", "p2p"),
+        default="relay",
+        help="relay: rows come bundled in the world's ticks; p2p: from the agents",
+    )
     p.add_argument("--spawn", action="store_true", help="open a native viewer (needs a display)")
 
 
