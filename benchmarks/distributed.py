@@ -56,21 +56,14 @@ def run(scenario_arg: str, out: Path) -> dict:
     return json.loads((out / "summary.json").read_text())
 
 
-def baseline(n: int, seconds: float) -> float | None:
-    """Ticks/s of the bare Zenoh barrier of benchmarks/zenoh_baseline.py with n workers."""
-    script = HERE / "zenoh_baseline.py"
-    if not script.exists():
-        return None
-    proc = subprocess.run(
-        [sys.executable, str(script), "--n", str(n), "--seconds", str(seconds), "--json"],
-        capture_output=True,
-        text=True,
-    )
-    try:
-        return float(json.loads(proc.stdout.strip().splitlines()[-1])[str(n)])
-    except (ValueError, IndexError, KeyError, json.JSONDecodeError):
-        print(f"  (baseline failed: {proc.stderr.strip()[-300:]})")
-        return None
+def baseline(n: int, seconds: float) -> float:
+    """Ticks/s of the bare Zenoh tick/reply barrier (benchmarks/zenoh_baseline.py) with n
+    workers, each tick carrying the n replies of the last one (what the relay wire does)."""
+    sys.path.insert(0, str(HERE))
+    import zenoh_baseline
+
+    rate, _cpu = zenoh_baseline.measure(n, zenoh_baseline.Settings(bundle=True), seconds)
+    return rate
 
 
 def main() -> None:
@@ -91,7 +84,7 @@ def main() -> None:
             s = run(str(path), tmp / f"out{n}")
             rate = s["lockstep_ticks_per_s"]
             base = None if args.no_baseline else baseline(n, 3.0)
-            ratio = f"{base / rate:6.2f}" if base and rate else "     -"
+            ratio = f"{base / rate:6.2f}" if base and rate else "     -"  # cost vs bare barrier
             base_s = f"{base:13.0f}" if base else f"{'-':>13}"
             print(f"{n:3d} {rate:17.0f} {base_s} {ratio} {s['startup_s']:10.1f}", flush=True)
         if not args.no_full:
