@@ -23,6 +23,8 @@ from .delay import PeerBuffer
 from .lyapunov import domain_violations
 from .stepping import Stepper
 
+WORLD_GRACE_S = 1.0  # how long a lost world token waits for the world's Stop
+
 
 class Agent:
     """Robot `me`'s side of the lockstep protocol, free of I/O: messages in, messages out."""
@@ -113,11 +115,11 @@ def serve(args: argparse.Namespace) -> int:
     n = sc.n
 
     def pump() -> None:
-        while agent.ready():
+        while agent.ready() and not done.is_set():  # (lock held) nothing once the end is known
             pub.put(codec.encode(agent.advance()))
 
     def end(reason: str) -> None:
-        why.append(reason)
+        why.append(reason)  # the first reason is the one reported
         done.set()
 
     def on_state(sample: zenoh.Sample) -> None:
@@ -151,8 +153,11 @@ def serve(args: argparse.Namespace) -> int:
             end(f"the world ended the run: {msg.outcome}")
 
     def on_world(sample: zenoh.Sample) -> None:
+        # the world drops its token right after its Stop, which may arrive a moment later
         if sample.kind == zenoh.SampleKind.DELETE:
-            end("the world disappeared")
+            timer = threading.Timer(WORLD_GRACE_S, end, args=("the world disappeared",))
+            timer.daemon = True
+            timer.start()
 
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda signum, _f: end(signal.Signals(signum).name))
@@ -189,7 +194,7 @@ def serve(args: argparse.Namespace) -> int:
         while not done.wait(1.0):
             if time.monotonic() - heard[0] > args.idle_timeout:
                 end(f"nothing heard for {args.idle_timeout:g} s")
-        with lock:
+        with lock:  # no callback is running or will publish after this
             del token, subs
         print(f"agent {sc.ids[me]}: {why[0]} at tick {agent.tick}", file=sys.stderr)
         if drops.total:
