@@ -21,6 +21,7 @@ from typing import Any, TypeVar
 import msgpack
 
 from .messages import (
+    MESSAGE_TYPES,
     SCHEMA_VERSION,
     SIGMA_DIM,
     STATE_DIM,
@@ -239,31 +240,21 @@ def _states_to_wire(msg: Tick | Stop) -> tuple[dict[str, Any], ...]:
 
 
 def _to_wire(msg: Message) -> dict[str, Any]:
+    if not isinstance(msg, MESSAGE_TYPES):
+        raise TypeError(f"not a trailerflock message: {type(msg).__name__}")
+    head = {"type": msg.KIND, "schema": msg.schema, "run_id": msg.run_id}
     if isinstance(msg, AgentState):
-        return {"type": msg.KIND, "schema": msg.schema, "run_id": msg.run_id, **_body_to_wire(msg)}
+        return {**head, **_body_to_wire(msg)}
     if isinstance(msg, Tick):
-        return {
-            "type": msg.KIND,
-            "schema": msg.schema,
-            "run_id": msg.run_id,
-            "tick": operator.index(msg.tick),
-            "t": float(msg.t),
-            "states": _states_to_wire(msg),
-        }
+        tick = {"tick": operator.index(msg.tick), "t": float(msg.t)}
+        return {**head, **tick, "states": _states_to_wire(msg)}
     if isinstance(msg, Obstacles):
-        return {
-            "type": msg.KIND,
-            "schema": msg.schema,
-            "run_id": msg.run_id,
-            "obstacles": tuple(_floats(o) for o in msg.obstacles),
-        }
+        return {**head, "obstacles": tuple(_floats(o) for o in msg.obstacles)}
     if isinstance(msg, Stop):
+        tick = {"tick": operator.index(msg.tick), "t": float(msg.t)}
         return {
-            "type": msg.KIND,
-            "schema": msg.schema,
-            "run_id": msg.run_id,
-            "tick": operator.index(msg.tick),
-            "t": float(msg.t),
+            **head,
+            **tick,
             "outcome": msg.outcome,
             "reason": msg.reason,
             "states": _states_to_wire(msg),
