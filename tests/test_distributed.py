@@ -152,7 +152,7 @@ def test_garbage_on_the_wire_is_dropped_and_counted(tmp_path):
     assert len(drops) >= 3, drops
 
 
-@pytest.mark.parametrize("rate", [20.0])
+@pytest.mark.parametrize("rate", [10.0])
 def test_realtime_run_reports_age_of_peer_information(tmp_path, rate):
     rc, arrays, summary, err = distributed(tmp_path, "arrowhead", "--t-max", "10",
                                            "--realtime", str(rate))  # fmt: skip
@@ -163,8 +163,8 @@ def test_realtime_run_reports_age_of_peer_information(tmp_path, rate):
     assert summary["realtime"] == rate
     assert arrays["state"].shape[0] == 101
     assert np.all(np.isfinite(arrays["state"]))
-    # paced by the wall clock: 100 ticks of 0.1 s at 20x real time take at least 0.5 s
-    assert summary["wall_s"] >= 0.5
+    # paced by the wall clock: at RATE x real time, never more than RATE / H ticks per second
+    assert summary["lockstep_ticks_per_s"] <= 1.05 * rate / 0.1
 
 
 def test_p2p_wire_with_delay_equals_inprocess(tmp_path):
