@@ -234,13 +234,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-config", help="extra Zenoh json5 config (TLS, auth, ...)")
     p.add_argument("--connect-timeout", type=float, default=10.0)
     p.add_argument("--realtime", action="store_true", help="free-running: never wait for peers")
-    p.add_argument(
-        "--wire",
-        choices=("relay", "p2p"),
-        default="relay",
-        help="relay: peers' states come bundled in the world's ticks (fast);"
-        " p2p: subscribe to every peer's state",
-    )
+    session.add_wire_argument(p)
     p.add_argument(
         "--idle-timeout",
         type=float,

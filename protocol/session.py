@@ -127,6 +127,20 @@ def _get(config: zenoh.Config, key: str) -> Any:
     return json.loads(config.get_json(key))
 
 
+WIRES = ("relay", "p2p")
+
+
+def add_wire_argument(parser: Any) -> None:
+    """The `--wire` option shared by every role: how peers' states travel in a run."""
+    parser.add_argument(
+        "--wire",
+        choices=WIRES,
+        default="relay",
+        help="relay (default): the world's ticks carry every agent's state, one sample per"
+        " agent per tick; p2p: agents (and the recorder) subscribe to each other's states",
+    )
+
+
 def make_config(
     mode: Mode = "peer",
     listen: Sequence[str] = (),
@@ -170,8 +184,11 @@ def make_config(
     timeout_ms = max(1, int(connect_timeout * 1000))
     _set(config, "connect/timeout_ms", timeout_ms)
     _set(config, "connect/exit_on_failure", True)
-    _set(config, "connect/retry", {"period_init_ms": 20, "period_max_ms": 500,
-                                    "period_increase_factor": 2})
+    _set(
+        config,
+        "connect/retry",
+        {"period_init_ms": 20, "period_max_ms": 500, "period_increase_factor": 2},
+    )
     for key, value in (overrides or {}).items():
         _set(config, key, value)
     if overrides and "listen/endpoints" in overrides:
@@ -191,8 +208,13 @@ def open_session(
 ) -> zenoh.Session:
     """``zenoh.open(make_config(...))``."""
     config = make_config(
-        mode, listen, connect, config_file=config_file, allow_remote=allow_remote,
-        connect_timeout=connect_timeout, overrides=overrides,
+        mode,
+        listen,
+        connect,
+        config_file=config_file,
+        allow_remote=allow_remote,
+        connect_timeout=connect_timeout,
+        overrides=overrides,
     )
     return zenoh.open(config)
 

@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+from ..protocol import session
 from .scenario import ScenarioError
 
 
@@ -101,13 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=10.0,
         help="seconds an agent may take for one tick (default 10)",
     )
-    p.add_argument(
-        "--wire",
-        choices=("relay", "p2p"),
-        default="relay",
-        help="relay (default): the world's ticks carry every agent's state;"
-        " p2p: agents subscribe to each other's states",
-    )
+    session.add_wire_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=cmd_run)
 

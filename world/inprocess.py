@@ -16,11 +16,13 @@ import numpy as np
 
 from ..agents.delay import PeerBuffer
 from ..agents.lyapunov import domain_violations
-from ..agents.stepping import Stepper
+from ..agents.params import FlockParams
+from .assembler import Row
+from .lockstep import Lockstep
 from .progress import Progress
-from .rules import Ending, check_tick
+from .rules import Ending
 from .scenario import Scenario
-from .trajectory import TrajectoryLog, summarize
+from .trajectory import summarize
 
 
 class Observer:
@@ -43,10 +45,10 @@ class RunResult:
 def agent_reports(
     step_bad: list[tuple[int, int, np.ndarray | None]],
     t: float,
+    p: FlockParams,
     scenario: Scenario,
 ) -> list[tuple[int, float, str]]:
     """(agent, time, text) for each agent whose interval left the domain of L for its own robot."""
-    p = scenario.flock_params()
     out = []
     for i, bad, bad_state in step_bad:
         if bad < 0 or bad_state is None:
@@ -66,18 +68,15 @@ def run(
 ) -> RunResult:
     """Run `scenario` to its end in this process; returns the trajectory, ending and summary."""
     n, H = scenario.n, scenario.H
-    p = scenario.flock_params()
-    stepper = Stepper(p, scenario.dt, scenario.substeps)
+    book = Lockstep(scenario)
+    p, stepper, log = book.p, book.stepper, book.log
     comm = scenario.comm_model()
     model = scenario.comm.peer_model
     central = comm.ideal and model == "predict"
     state = scenario.start_state()
     buffers = [PeerBuffer(i, comm, state) for i in range(n)]
-    log = TrajectoryLog(n)
-    clear = stepper.clearances(state)
-    log.append(0.0, state, stepper.lyapunov(state), clear)
+    book.take(Row(0, 0.0, state, np.zeros((n, 3)), np.zeros(n, np.int64), []))
     bar = Progress(scenario.t_max, scenario.substeps, f"{scenario.name} in-process", progress)
-    K = int(round(scenario.t_max / H))
     ending: Ending | None = None
     t0 = time.perf_counter()
     k = 0
@@ -103,26 +102,21 @@ def run(
                     for j in range(n):
                         if i != j:
                             buffers[i].receive(j, k + 1, new[j])
-            log.applied(sig)
             for ob in observers:
                 ob.tick(k, t, state, sig, log.lyapunov[-1])
-            reports = agent_reports(bads, t, scenario)
+            reports = agent_reports(bads, t, p, scenario)
             state = new
             k += 1
-            clear = stepper.clearances(state)
             t = k * H
-            ending = check_tick(k, t, state, clear, p, scenario.ids, K, reports)
-            if ending is not None and ending.outcome == "contact" and not np.isfinite(state).all():
-                break
-            log.append(t, state, stepper.lyapunov(state), clear, age)
-            bar.update(k, t, log.lyapunov[-1], min(clear[0], clear[4]))
+            ending = book.take(Row(k, t, state, sig, age, reports))
+            bar.update(k, t, log.lyapunov[-1], min(log.clearance[-1]))
             if ending is None and should_stop is not None and should_stop():
                 ending = Ending("interrupted", k, t, "stopped by the user")
     except KeyboardInterrupt:
         ending = Ending("interrupted", k, k * H, "interrupted (Ctrl-C)")
     wall = time.perf_counter() - t0
     final = log.state[-1]
-    arrays = log.arrays(final_sigma=stepper.sigma(final))
+    arrays = book.arrays()
     if len(log.sigma) < len(log.t):
         for ob in observers:
             ob.tick(len(log.t) - 1, log.t[-1], final, arrays["sigma"][-1], log.lyapunov[-1])

@@ -22,52 +22,18 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from ..agents.stepping import Stepper, warm_up
+from ..agents.stepping import warm_up
 from ..protocol import codec, keys, session
 from ..protocol.messages import AgentState, Obstacles, Stop, Tick
 from .assembler import Assembler, Row
+from .lockstep import Lockstep
 from .progress import Progress
 from .router import remote_options
-from .rules import Ending, check_tick
+from .rules import Ending
 from .scenario import Scenario, load
-from .trajectory import TrajectoryLog, summarize, write_run
+from .trajectory import summarize, write_run
 
 MAX_REALTIME_LAG = 50  # ticks the free-running clock may run ahead of the slowest agent
-
-
-class Lockstep:
-    """The world's bookkeeping, free of I/O: rows in, endings out."""
-
-    def __init__(self, scenario: Scenario):
-        self.sc = scenario
-        self.p = scenario.flock_params()
-        self.stepper = Stepper(self.p, scenario.dt, scenario.substeps)
-        self.assembler = Assembler(scenario.n, scenario.H)
-        self.log = TrajectoryLog(scenario.n)
-        self.last_tick = int(round(scenario.t_max / scenario.H))
-        self.ending: Ending | None = None
-
-    def take(self, row: Row) -> Ending | None:
-        """Log one complete row; return the ending if the run ends at it."""
-        if row.tick == 0:
-            start = self.sc.start_state()
-            self.log.append(
-                0.0, start, self.stepper.lyapunov(start), self.stepper.clearances(start)
-            )
-            return None
-        clear = self.stepper.clearances(row.state)
-        self.log.applied(row.sigma)
-        ending = check_tick(
-            row.tick, row.t, row.state, clear, self.p, self.sc.ids, self.last_tick, row.reports
-        )
-        if ending is not None and ending.outcome == "contact" and not np.isfinite(row.state).all():
-            return ending
-        self.log.append(row.t, row.state, self.stepper.lyapunov(row.state), clear, row.peer_age)
-        return ending
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        final = self.log.state[-1]
-        return self.log.arrays(final_sigma=self.stepper.sigma(final))
 
 
 class WorldServer:
@@ -81,6 +47,7 @@ class WorldServer:
         self.out = out
         self.publish_tick = publish_tick
         self.world = Lockstep(sc)
+        self.assembler = Assembler(sc.n, sc.H)
         self.lock = threading.Lock()
         self.wake = threading.Event()
         self.announced = -1
@@ -104,7 +71,7 @@ class WorldServer:
 
     def _pump(self) -> None:
         """Log every complete row, then announce the next tick if the lockstep allows it."""
-        while self.ending is None and (row := self.world.assembler.pop()) is not None:
+        while self.ending is None and (row := self.assembler.pop()) is not None:
             ending = self.world.take(row)
             self.deadline = time.monotonic() + self.args.agent_timeout
             now = time.monotonic()
@@ -119,7 +86,7 @@ class WorldServer:
                 self._finish(ending)
         if self.ending is not None:
             return
-        ready = self.world.assembler.next_tick - 1
+        ready = self.assembler.next_tick - 1
         if (
             self.announced < 0
             and self.args.expect_recorder
@@ -144,7 +111,7 @@ class WorldServer:
     def on_state(self, msg: AgentState) -> None:
         with self.lock:
             if self.ending is None:
-                self.world.assembler.add(msg)
+                self.assembler.add(msg)
                 old = self.latest.get(msg.agent)
                 if old is None or msg.tick > old.tick:
                     self.latest[msg.agent] = msg
@@ -158,7 +125,7 @@ class WorldServer:
                 return
             self.alive.discard((role, index))
             if role == "agent" and self.ending is None:
-                k = max(self.world.assembler.next_tick - 1, 0)
+                k = max(self.assembler.next_tick - 1, 0)
                 rid = self.sc.ids[index]
                 self._finish(
                     Ending(
@@ -174,7 +141,7 @@ class WorldServer:
 
     def on_signal(self, name: str) -> None:
         with self.lock:
-            k = max(self.world.assembler.next_tick - 1, 0)
+            k = max(self.assembler.next_tick - 1, 0)
             self._finish(Ending("interrupted", k, k * self.sc.H, f"interrupted ({name})"))
 
     # -- main thread
@@ -193,7 +160,7 @@ class WorldServer:
                 if self.args.realtime and self.announced >= 0:
                     pace0 = pace0 or time.perf_counter()
                     due = pace0 + (self.announced + 1) * self.sc.H / self.args.realtime
-                    lag = self.announced - (self.world.assembler.next_tick - 1)
+                    lag = self.announced - (self.assembler.next_tick - 1)
                     if self.announced < self.world.last_tick and lag < MAX_REALTIME_LAG:
                         if time.perf_counter() >= due:
                             self._announce(self.announced + 1)
@@ -203,8 +170,8 @@ class WorldServer:
             self.wake.clear()
 
     def _timeout(self) -> None:
-        missing = [self.sc.ids[i] for i in self.world.assembler.missing()]
-        k = self.world.assembler.next_tick
+        missing = [self.sc.ids[i] for i in self.assembler.missing()]
+        k = self.assembler.next_tick
         what = "start" if k == 0 else f"tick {k}"
         limit = self.args.agent_timeout if k else self.args.startup_timeout
         self._finish(
@@ -376,13 +343,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="wait for the recorder before tick 0 and after the end",
     )
     p.add_argument("--recorder-timeout", type=float, default=30.0)
-    p.add_argument(
-        "--wire",
-        choices=("relay", "p2p"),
-        default="relay",
-        help="relay: ticks carry every agent's state (fast); p2p: agents subscribe to"
-        " each other's states",
-    )
+    session.add_wire_argument(p)
     p.add_argument("--quiet", action="store_true")
 
 

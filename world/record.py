@@ -181,12 +181,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="also stream live to a Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy",
     )
     p.add_argument("--serve-web", action="store_true", help="serve the Rerun web viewer")
-    p.add_argument(
-        "--wire",
-        choices=("relay", "p2p"),
-        default="relay",
-        help="relay: rows come bundled in the world's ticks; p2p: from the agents",
-    )
+    session.add_wire_argument(p)
     p.add_argument("--spawn", action="store_true", help="open a native viewer (needs a display)")
 
 

@@ -1,0 +1,45 @@
+"""The bookkeeping of a run, free of I/O: each row of the flock is checked against the stop rules
+and logged. The world process and the in-process run share it, so both end and log alike."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..agents.stepping import Stepper
+from .assembler import Row
+from .rules import Ending, check_tick
+from .scenario import Scenario
+from .trajectory import TrajectoryLog
+
+
+class Lockstep:
+    """Rows of the flock in, the trajectory log and the ending out (world and in-process run)."""
+
+    def __init__(self, scenario: Scenario):
+        self.sc = scenario
+        self.p = scenario.flock_params()
+        self.stepper = Stepper(self.p, scenario.dt, scenario.substeps)
+        self.log = TrajectoryLog(scenario.n)
+        self.last_tick = int(round(scenario.t_max / scenario.H))
+
+    def take(self, row: Row) -> Ending | None:
+        """Log one complete row; return the ending if the run ends at it."""
+        if row.tick == 0:
+            start = self.sc.start_state()
+            self.log.append(
+                0.0, start, self.stepper.lyapunov(start), self.stepper.clearances(start)
+            )
+            return None
+        clear = self.stepper.clearances(row.state)
+        self.log.applied(row.sigma)
+        ending = check_tick(
+            row.tick, row.t, row.state, clear, self.p, self.sc.ids, self.last_tick, row.reports
+        )
+        if ending is not None and ending.outcome == "contact" and not np.isfinite(row.state).all():
+            return ending
+        self.log.append(row.t, row.state, self.stepper.lyapunov(row.state), clear, row.peer_age)
+        return ending
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        final = self.log.state[-1]
+        return self.log.arrays(final_sigma=self.stepper.sigma(final))
