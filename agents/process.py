@@ -175,9 +175,6 @@ def serve(args: argparse.Namespace) -> int:
             congestion_control=zenoh.CongestionControl.BLOCK,
         )
         subs = [
-            zs.declare_subscriber(
-                keys.states_wildcard(run_id), on_state, allowed_origin=zenoh.Locality.REMOTE
-            ),
             zs.declare_subscriber(keys.tick_key(run_id), on_tick),
             zs.declare_subscriber(keys.stop_key(run_id), on_stop),
             zs.liveliness().declare_subscriber(keys.liveliness_key(run_id, "world"), on_world),
