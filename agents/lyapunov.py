@@ -108,53 +108,16 @@ def lyapunov(state: np.ndarray, p: FlockParams) -> float:
     return potentials(state, p).L
 
 
-BODY_NAMES = ("tractor", "trailer")
-DC_NAMES = (
-    "|v| < v_max",
-    "|omega1| < v_max/|rho_min|",
-    "|omega2| < omega2_max",
-    "|theta2 - theta1| < theta_max",
-)
-
-
 def domain_violations(
     state: np.ndarray, p: FlockParams, names=None, robot: int | None = None
 ) -> list[str]:
     """Every constraint of the domain of L that `state` violates, each named in words.
 
-    With `robot`, only the constraints that involve that robot.
+    With `robot`, only the constraints that involve that robot (see `violations.violations`).
     """
-    s = np.asarray(state, dtype=np.float64)
-    n = s.shape[0]
-    names = names or [f"A{i + 1}" for i in range(n)]
-    mine = (lambda *idx: True) if robot is None else (lambda *idx: robot in idx)
-    out: list[str] = []
-    for i in range(n):
-        if mine(i) and not np.isfinite(s[i]).all():
-            out.append(f"robot {names[i]}: state is not finite")
-    if out or not np.isfinite(s).all():
-        return out
-    pot = potentials(s, p)
-    q = pot.FO.shape[2]
-    for i in range(n):
-        for m in range(2):
-            for lo in range(q):
-                if mine(i) and pot.FO[i, m, lo] <= 0:
-                    out.append(
-                        f"robot {names[i]}: {BODY_NAMES[m]} touches obstacle {lo + 1} (FO <= 0)"
-                    )
-        for j in range(i + 1, n):
-            for m in range(2):
-                for u in range(2):
-                    if mine(i, j) and pot.MO[i, m, j, u] <= 0:
-                        out.append(
-                            f"robots {names[i]} and {names[j]}: {BODY_NAMES[m]} of {names[i]}"
-                            f" touches {BODY_NAMES[u]} of {names[j]} (MO <= 0)"
-                        )
-        for k in range(4):
-            if mine(i) and pot.DC[i, k] <= 0:
-                out.append(f"robot {names[i]}: violates {DC_NAMES[k]} (DC_{k + 1} <= 0)")
-    return out
+    from .violations import violations
+
+    return [v.describe() for v in violations(state, p, names, robot)]
 
 
 def check_domain(state: np.ndarray, p: FlockParams, names=None) -> None:

@@ -19,13 +19,13 @@ from pathlib import Path
 
 import tomli_w
 
-CLI = [sys.executable, "-m", "trailerflock.world.cli"]
+CLI = [sys.executable, "-m", "trailerflock.experiment.cli"]
 HERE = Path(__file__).resolve().parent
 
 
 def grid_flock(n: int, ticks: int) -> dict:
     """The arrowhead's robots and gains, n of them in rows of three, each on its ghost target."""
-    text = (resources.files("trailerflock.world.scenarios") / "arrowhead.toml").read_text()
+    text = (resources.files("trailerflock.scenario.builtins") / "arrowhead.toml").read_text()
     sc = tomllib.loads(text)
     template = copy.deepcopy(sc["robots"][1])
     lead = (10.0 + 6.0 * ((n - 1) // 3 + 1), 14.0)

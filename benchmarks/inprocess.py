@@ -11,10 +11,10 @@ import time
 
 import numpy as np
 
+from trailerflock import scenario as S
 from trailerflock.agents import kernel
 from trailerflock.agents.stepping import warm_up
-from trailerflock.world import inprocess
-from trailerflock.world import scenario as S
+from trailerflock.experiment import inprocess
 
 
 def per_call(fn, reps: int) -> float:

@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
+from trailerflock import scenario
 from trailerflock.agents import kernel
-from trailerflock.world import scenario
-from trailerflock.world.recording import Recorder
+from trailerflock.recorder.recording import Recorder
 
 
 def trajectory(sc: scenario.Scenario, ticks: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

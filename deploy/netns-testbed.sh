@@ -70,7 +70,7 @@ out=${out:-runs/netns-$(date +%Y%m%d-%H%M%S)}
 mkdir -p "$out/logs"
 out=$(cd "$out" && pwd)
 python=$(command -v "$python") || die "no python interpreter $python (use --python)"
-cli=("$python" -m trailerflock.world.cli)
+cli=("$python" -m trailerflock.experiment.cli)
 
 # ------------------------------------------------------------------ cleanup (trap EXIT)
 pids=()

@@ -13,8 +13,8 @@ import argparse
 import hashlib
 import sys
 
-from trailerflock.world import cli
-from trailerflock.world.scenario import ScenarioError, to_toml
+from trailerflock.experiment import cli
+from trailerflock.scenario import ScenarioError, to_toml
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -44,6 +44,7 @@ import ipaddress
 import json
 import logging
 import socket
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -244,6 +245,21 @@ def open_router(
                 raise
             last = exc
     raise RuntimeError(f"no free port on {host} after {attempts} attempts: {last}")
+
+
+def remote_options(listen: Sequence[str], allow_remote: bool) -> dict:
+    """``open_session`` options for the CLI's listen rules.
+
+    An endpoint named with ``--listen`` is itself the explicit opt-in to listen beyond loopback.
+    ``--allow-remote`` is still needed for a config file's own non-loopback endpoints and for its
+    multicast scouting (off otherwise, even when ``--listen`` is remote).
+    """
+    if allow_remote or not listen:
+        return {"allow_remote": allow_remote}
+    remote = [ep for ep in listen if not is_loopback_endpoint(ep)]
+    if remote:
+        print(f"listening beyond loopback on {', '.join(remote)}", file=sys.stderr, flush=True)
+    return {"allow_remote": True, "overrides": {"scouting/multicast/enabled": False}}
 
 
 # ---------------------------------------------------------------- fast path

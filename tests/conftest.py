@@ -7,7 +7,7 @@ import copy
 import pytest
 from helpers import builtin_dict
 
-from trailerflock.world import scenario as S
+from trailerflock import scenario as S
 
 
 @pytest.fixture

@@ -19,7 +19,7 @@ from trailerflock.agents.lyapunov import domain_violations
 
 
 def builtin_dict(name: str = "arrowhead") -> dict:
-    text = (resources.files("trailerflock.world.scenarios") / f"{name}.toml").read_text()
+    text = (resources.files("trailerflock.scenario.builtins") / f"{name}.toml").read_text()
     return tomllib.loads(text)
 
 
@@ -43,7 +43,7 @@ def random_feasible_state(p, rng: np.random.Generator, spread: float = 1.0) -> n
 
 # ---------------------------------------------------------------- child processes
 
-CLI = [sys.executable, "-m", "trailerflock.world.cli"]
+CLI = [sys.executable, "-m", "trailerflock.experiment.cli"]
 
 
 def _children(pid: int) -> list[int]:

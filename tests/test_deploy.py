@@ -23,10 +23,10 @@ import pytest
 import zenoh
 from helpers import CLI, Launch, load_run
 
+from trailerflock import scenario as S
+from trailerflock.experiment import inprocess
 from trailerflock.protocol import codec, keys, session
 from trailerflock.protocol.messages import AgentState
-from trailerflock.world import inprocess
-from trailerflock.world import scenario as S
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
 IDS = S.load("arrowhead").ids

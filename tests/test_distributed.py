@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from helpers import Launch, load_run
 
+from trailerflock import scenario as S
+from trailerflock.experiment import inprocess
 from trailerflock.protocol import codec, keys, session
 from trailerflock.protocol.messages import AgentState, Tick
-from trailerflock.world import inprocess
-from trailerflock.world import scenario as S
 
 
 def inprocess_state(name: str, **overrides) -> np.ndarray:

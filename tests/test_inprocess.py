@@ -9,8 +9,8 @@ import sys
 import numpy as np
 import pytest
 
-from trailerflock.world import inprocess
-from trailerflock.world import scenario as S
+from trailerflock import scenario as S
+from trailerflock.experiment import inprocess
 from trailerflock.world.events import detect_split_rejoin
 
 FORMATION_LIMIT = {"arrowhead": 0.6, "double_platoon": 0.5, "line": 0.5, "column": 0.5}
@@ -96,7 +96,7 @@ def test_cli_inprocess_writes_outputs(tmp_path):
         [
             sys.executable,
             "-m",
-            "trailerflock.world.cli",
+            "trailerflock.experiment.cli",
             "run",
             "arrowhead",
             "--inprocess",
@@ -139,7 +139,7 @@ def test_cli_refuses_bad_scenario_with_clear_error(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text((S.to_toml(S.load("arrowhead"))).replace("v = 0.9", "v = 9.0", 1))
     proc = subprocess.run(
-        [sys.executable, "-m", "trailerflock.world.cli", "run", str(bad), "--inprocess"],
+        [sys.executable, "-m", "trailerflock.experiment.cli", "run", str(bad), "--inprocess"],
         capture_output=True,
         text=True,
         timeout=120,

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from trailerflock import scenario
 from trailerflock.agents import kernel
+from trailerflock.experiment.plots import plot_run, snapshots
+from trailerflock.recorder.recording import robot_colors
 from trailerflock.world import events as ev
-from trailerflock.world import scenario
-from trailerflock.world.plots import plot_run, snapshots
-from trailerflock.world.recording import robot_colors
 
 NAMES = ["workspace", "lyapunov", "speeds", "sigma_leader", "headings"]
 SPLIT_TICKS = 11_000  # t = 1100: past the split (t ~ 690) and the rejoin (t ~ 1000)

@@ -9,7 +9,7 @@ import numpy as np
 from helpers import Launch, load_run
 from test_recording import tick_rows
 
-from trailerflock.world.recording import TICK_ENTITIES, verify_rrd
+from trailerflock.recorder.recording import TICK_ENTITIES, verify_rrd
 
 
 def test_distributed_run_records_every_tick(tmp_path):

@@ -26,9 +26,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from trailerflock import scenario
 from trailerflock.agents import kernel
-from trailerflock.world import scenario
-from trailerflock.world.recording import (
+from trailerflock.recorder.recording import (
     TICK_ENTITIES,
     Recorder,
     free_port,
@@ -268,8 +268,8 @@ for k in range(1_000_000):
     code = f"""
 import time, numpy as np
 from pathlib import Path
-from trailerflock.world import scenario
-from trailerflock.world.recording import Recorder
+from trailerflock import scenario
+from trailerflock.recorder.recording import Recorder
 sc, d, path = scenario.load("arrowhead"), np.load({str(run["npz"])!r}), Path({str(path)!r})
 T, S, SG, L = d["t"], d["state"], d["sigma"], d["lyapunov"]
 {body}"""
@@ -298,8 +298,8 @@ def test_hard_kill_keeps_data_and_repairs(run, tmp_path):
     code = f"""
 import os, signal, time, numpy as np
 from pathlib import Path
-from trailerflock.world import scenario
-from trailerflock.world.recording import Recorder
+from trailerflock import scenario
+from trailerflock.recorder.recording import Recorder
 sc, d = scenario.load("arrowhead"), np.load({str(run["npz"])!r})
 rec = Recorder(sc, Path({str(path)!r}), batch=50)
 for k in range(150):
@@ -406,8 +406,8 @@ def test_web_viewer_in_headless_chromium_shows_the_robots(run, tmp_path):
         pytest.fail(f"playwright-core is not installed in {VIEWER_DIR}; {INSTALL}")
     code = f"""
 import sys, numpy as np
-from trailerflock.world import scenario
-from trailerflock.world.recording import Recorder
+from trailerflock import scenario
+from trailerflock.recorder.recording import Recorder
 sc, d = scenario.load("arrowhead"), np.load({str(run["npz"])!r})
 rec = Recorder(sc, None, serve_web=True)
 for k in range(len(d["t"])):

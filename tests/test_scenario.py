@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from trailerflock.world import scenario as S
+from trailerflock import scenario as S
 
 
 def err(data: dict) -> str:

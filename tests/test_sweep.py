@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from trailerflock.world import cli, sweep
+from trailerflock.experiment import cli, sweep
 
-CLI = [sys.executable, "-m", "trailerflock.world.cli"]
+CLI = [sys.executable, "-m", "trailerflock.experiment.cli"]
 SMALL = ["--delay", "0,0.2", "--peer-model", "predict,hold", "--t-max", "30", "--quiet"]
 
 

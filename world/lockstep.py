@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..agents.stepping import Stepper
+from ..scenario import Scenario
 from .assembler import Row
 from .rules import Ending, check_tick
-from .scenario import Scenario
 from .trajectory import TrajectoryLog
 
 

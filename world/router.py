@@ -4,25 +4,9 @@ from __future__ import annotations
 
 import argparse
 import signal
-import sys
 import threading
 
 from ..protocol import session
-
-
-def remote_options(args: argparse.Namespace) -> dict:
-    """``open_session`` options for the CLI's listen rules.
-
-    An endpoint named with ``--listen`` is itself the explicit opt-in to listen beyond loopback.
-    ``--allow-remote`` is still needed for a config file's own non-loopback endpoints and for its
-    multicast scouting (off otherwise, even when ``--listen`` is remote).
-    """
-    if args.allow_remote or not args.listen:
-        return {"allow_remote": args.allow_remote}
-    remote = [ep for ep in args.listen if not session.is_loopback_endpoint(ep)]
-    if remote:
-        print(f"listening beyond loopback on {', '.join(remote)}", file=sys.stderr, flush=True)
-    return {"allow_remote": True, "overrides": {"scouting/multicast/enabled": False}}
 
 
 def serve(args: argparse.Namespace) -> int:
@@ -32,7 +16,7 @@ def serve(args: argparse.Namespace) -> int:
         listen=listen,
         connect=args.connect,
         config_file=args.config,
-        **remote_options(args),
+        **session.remote_options(args.listen, args.allow_remote),
     )
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -12,8 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..agents.lyapunov import BODY_NAMES, domain_violations
+from ..agents.lyapunov import domain_violations
 from ..agents.params import FlockParams
+from ..agents.violations import BODY_NAMES
 
 REST_SPEED = 1e-3
 OUTCOMES = ("converged", "contact", "t_max", "agent_lost", "agent_timeout", "interrupted")

@@ -17,8 +17,8 @@ import numpy as np
 
 from ..agents.lyapunov import targets
 from ..agents.params import FlockParams
+from ..scenario import Scenario, to_toml
 from .rules import Ending
-from .scenario import Scenario, to_toml
 
 
 def formation_errors(state: np.ndarray, p: FlockParams) -> np.ndarray:

@@ -22,8 +22,7 @@ import numpy as np
 from ..agents.delay import CommModel, LinkModel, seconds_to_ticks
 from ..agents.lyapunov import domain_violations
 from ..agents.params import STATE_FIELDS, FlockParams
-
-PEER_MODELS = ("predict", "hold")
+from ..agents.stepping import PEER_MODELS
 
 
 class ScenarioError(ValueError):
@@ -530,7 +529,7 @@ def to_toml(sc: Scenario) -> str:
 
 
 def builtin_names() -> list[str]:
-    files = resources.files("trailerflock.world.scenarios")
+    files = resources.files("trailerflock.scenario.builtins")
     return sorted(p.name[:-5] for p in files.iterdir() if p.name.endswith(".toml"))
 
 
@@ -546,7 +545,7 @@ def load(name_or_path: str | Path) -> Scenario:
     """A built-in scenario by name, or a scenario file by path."""
     text = str(name_or_path)
     if text in builtin_names():
-        res = resources.files("trailerflock.world.scenarios") / f"{text}.toml"
+        res = resources.files("trailerflock.scenario.builtins") / f"{text}.toml"
         return loads(res.read_text(), source=f"built-in scenario '{text}'")
     path = Path(text)
     if not path.exists():

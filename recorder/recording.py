@@ -46,24 +46,17 @@ import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 
-from . import events as ev
+from ..world import events as ev
+from .palette import OBSTACLE_COLOR, TARGET_COLOR, robot_colors
 
 if TYPE_CHECKING:
     from ..agents.params import FlockParams
-    from .scenario import Scenario
+    from ..scenario import Scenario
 
 _SCALARS = rr.Scalars.descriptor_scalars()
 EVENT_KINDS = ("split", "rejoin", "contact", "agent_lost", "info")
 _LEVELS = {"split": "WARN", "rejoin": "INFO", "contact": "CRITICAL", "agent_lost": "ERROR",
            "info": "INFO"}  # fmt: skip
-
-# One colour per robot (tab10 without its grey, which is kept for obstacles), cycled for n > 9.
-PALETTE = np.array([
-    (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
-    (140, 86, 75), (227, 119, 194), (188, 189, 34), (23, 190, 207),
-], dtype=np.uint8)  # fmt: skip
-OBSTACLE_COLOR = (110, 110, 110)
-TARGET_COLOR = (230, 171, 2)
 
 TICK_ENTITIES = (
     "workspace/tractors", "workspace/trailers", "workspace/hitches", "workspace/discs",
@@ -72,11 +65,6 @@ TICK_ENTITIES = (
     "plots/theta1", "plots/theta2", "plots/formation/distortion", "plots/clearance",
 )  # fmt: skip
 """Entities with exactly one row per tick (plus ghost targets and formation error when n > 1)."""
-
-
-def robot_colors(n: int) -> np.ndarray:
-    """(n, 3) uint8: the colour of each robot, the same in the recording and the figures."""
-    return PALETTE[np.arange(n) % len(PALETTE)]
 
 
 def outlines(state: np.ndarray, p: FlockParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

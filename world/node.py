@@ -25,12 +25,11 @@ import zenoh
 from ..agents.stepping import warm_up
 from ..protocol import codec, keys, session
 from ..protocol.messages import AgentState, Obstacles, Stop, Tick
+from ..scenario import Scenario, load
 from .assembler import Assembler, Row
 from .lockstep import Lockstep
 from .progress import Progress
-from .router import remote_options
 from .rules import Ending
-from .scenario import Scenario, load
 from .trajectory import summarize, write_run
 
 MAX_REALTIME_LAG = 50  # ticks the free-running clock may run ahead of the slowest agent
@@ -237,7 +236,7 @@ def serve(args: argparse.Namespace) -> int:
         listen=args.listen,
         connect=args.connect,
         config_file=args.zenoh_config,
-        **remote_options(args),
+        **session.remote_options(args.listen, args.allow_remote),
     )
     t_start = time.perf_counter()
     try:

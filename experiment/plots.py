@@ -19,9 +19,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from . import events as ev
-from .recording import PALETTE
-from .scenario import Scenario, load
+from ..recorder.palette import PALETTE
+from ..scenario import Scenario, load
+from ..world import events as ev
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes

@@ -22,9 +22,9 @@ import zenoh
 from ..agents.stepping import Stepper
 from ..protocol import codec, keys, session
 from ..protocol.messages import AgentState, Stop, Tick
-from .assembler import Assembler, Row
+from ..scenario import load
+from ..world.assembler import Assembler, Row
 from .recording import Recorder
-from .scenario import load
 
 
 class RowLogger:

@@ -62,8 +62,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import events
-from .scenario import PEER_MODELS, Scenario, ScenarioError, to_toml
+from ..scenario import PEER_MODELS, Scenario, ScenarioError, to_toml
+from ..world import events
 
 COLUMNS = (
     "scenario",
@@ -340,7 +340,7 @@ def run_distributed(base: Scenario, setting: Setting, workdir: Path) -> Done:
     cmd = [
         sys.executable,
         "-m",
-        "trailerflock.world.cli",
+        "trailerflock.experiment.cli",
         "run",
         str(scenario_file),
         "--out",
@@ -573,7 +573,7 @@ def sweep(
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from .scenario import load
+    from ..scenario import load
 
     try:
         check_ranges(args.delay, args.jitter, args.drop)

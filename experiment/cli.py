@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from ..protocol import session
-from .scenario import ScenarioError
+from ..scenario import ScenarioError
 
 
 def _add_scenario_overrides(p: argparse.ArgumentParser) -> None:
@@ -28,7 +28,7 @@ def _add_scenario_overrides(p: argparse.ArgumentParser) -> None:
 
 def load_scenario(args: argparse.Namespace):
     """The scenario named on the command line with the command line's overrides applied."""
-    from .scenario import load
+    from ..scenario import load
 
     sc = load(args.scenario)
     sc = sc.with_overrides(
@@ -50,7 +50,7 @@ def default_out(name: str) -> Path:
 
 
 def cmd_scenarios(args: argparse.Namespace) -> int:
-    from .scenario import builtin_names, load
+    from ..scenario import builtin_names, load
 
     for name in builtin_names():
         sc = load(name)
@@ -117,9 +117,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     sweep.register(sub)
 
-    from ..agents import process as agent_process
-    from . import process as world_process
-    from . import record, router
+    from ..agents import node as agent_process
+    from ..recorder import node as record
+    from ..world import node as world_process
+    from ..world import router
 
     roles = (
         ("world", "the world process (started by `run`)", world_process),

@@ -22,11 +22,11 @@ from pathlib import Path
 
 from ..agents.stepping import warm_up
 from ..protocol import keys, session
+from ..scenario import Scenario, to_toml
+from ..world.trajectory import write_run
 from . import inprocess
-from .scenario import Scenario, to_toml
-from .trajectory import write_run
 
-CLI = [sys.executable, "-m", "trailerflock.world.cli"]
+CLI = [sys.executable, "-m", "trailerflock.experiment.cli"]
 
 
 @dataclass
@@ -154,7 +154,7 @@ def run_distributed(args: argparse.Namespace, scenario: Scenario, out: Path) -> 
         signal.signal(signal.SIGTERM, previous)
     rec = [p for name, p in kids.procs if name == "recorder"]
     if rec and rec[0].returncode != 0 and (out / "recording.rrd").exists():
-        from .recording import repair_rrd
+        from ..recorder.recording import repair_rrd
 
         repair_rrd(out / "recording.rrd")  # the recorder was killed: keep what it wrote
     summary_path = out / "summary.json"
@@ -166,8 +166,8 @@ def run_distributed(args: argparse.Namespace, scenario: Scenario, out: Path) -> 
 def run_inprocess(args: argparse.Namespace, scenario: Scenario, out: Path) -> dict:
     observers = []
     if not args.no_record:
-        from .record import InProcessRecording
-        from .recording import Recorder
+        from ..recorder.node import InProcessRecording
+        from ..recorder.recording import Recorder
 
         out.mkdir(parents=True, exist_ok=True)
         recorder = Recorder(

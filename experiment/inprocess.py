@@ -17,12 +17,12 @@ import numpy as np
 from ..agents.delay import PeerBuffer
 from ..agents.lyapunov import domain_violations
 from ..agents.params import FlockParams
-from .assembler import Row
-from .lockstep import Lockstep
-from .progress import Progress
-from .rules import Ending
-from .scenario import Scenario
-from .trajectory import summarize
+from ..scenario import Scenario
+from ..world.assembler import Row
+from ..world.lockstep import Lockstep
+from ..world.progress import Progress
+from ..world.rules import Ending
+from ..world.trajectory import summarize
 
 
 class Observer:

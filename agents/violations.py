@@ -1,0 +1,172 @@
+"""Leaving the domain of L, as data: which robots, which bodies, which bound, when, by how much.
+
+`violations(state, p, ids)` lists every barrier of L (model.md §3) that a state breaks, as
+`Violation` records; `Clearances` names the fields of `kernel.clearances`' closest approaches.
+The place that detects a violation builds the record, and the summary, the sweep and the
+recording read its fields: nothing downstream parses text.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from .params import FlockParams
+
+BODY_NAMES = ("tractor", "trailer")
+DC_NAMES = (
+    "|v| < v_max",
+    "|omega1| < v_max/|rho_min|",
+    "|omega2| < omega2_max",
+    "|theta2 - theta1| < theta_max",
+)
+KINDS = ("contact", "constraint", "not_finite")
+
+
+@dataclass(frozen=True)
+class Violation:
+    """One broken barrier of L.
+
+    kind: `contact` (two bodies, or a body and an obstacle, overlap), `constraint` (a dynamic
+    bound DC_s reached: `constraint` names it) or `not_finite`. `robots` are robot ids (one, or
+    the two that touch), `bodies` the body of each ("tractor"/"trailer"), `obstacle` the 1-based
+    obstacle number of a robot-obstacle contact. `value` is the barrier's value (FO, MO or DC,
+    <= 0 here). `t` is when, `detected_by` "world" or the id of the agent whose integration met it.
+    """
+
+    kind: str
+    robots: tuple[str, ...]
+    bodies: tuple[str, ...] = ()
+    obstacle: int | None = None
+    constraint: str = ""
+    value: float = math.nan
+    t: float = math.nan
+    detected_by: str = "world"
+
+    def describe(self) -> str:
+        """The violation in words (for logs and the summary's `reason`)."""
+        if self.kind == "not_finite":
+            return f"robot {self.robots[0]}: state is not finite"
+        if self.kind == "constraint":
+            k = DC_NAMES.index(self.constraint) + 1 if self.constraint in DC_NAMES else "?"
+            return f"robot {self.robots[0]}: violates {self.constraint} (DC_{k} <= 0)"
+        if self.obstacle is not None:
+            return (
+                f"robot {self.robots[0]}: {self.bodies[0]} touches obstacle {self.obstacle}"
+                " (FO <= 0)"
+            )
+        a, b = self.robots
+        return (
+            f"robots {a} and {b}: {self.bodies[0]} of {a} touches {self.bodies[1]} of {b}"
+            " (MO <= 0)"
+        )
+
+    def at(self, t: float, detected_by: str) -> Violation:
+        """The same violation, timed and attributed."""
+        return Violation(**{**asdict(self), "t": float(t), "detected_by": detected_by})
+
+    def as_dict(self) -> dict:
+        """Plain types only (msgpack and JSON): lists for tuples, None for no obstacle."""
+        d = asdict(self)
+        d["robots"], d["bodies"] = list(self.robots), list(self.bodies)
+        return d
+
+    @staticmethod
+    def from_dict(d: dict) -> Violation:
+        return Violation(
+            kind=str(d["kind"]),
+            robots=tuple(str(r) for r in d["robots"]),
+            bodies=tuple(str(b) for b in d.get("bodies", ())),
+            obstacle=None if d.get("obstacle") is None else int(d["obstacle"]),
+            constraint=str(d.get("constraint", "")),
+            value=float(d.get("value", math.nan)),
+            t=float(d.get("t", math.nan)),
+            detected_by=str(d.get("detected_by", "world")),
+        )
+
+
+def violations(
+    state: np.ndarray, p: FlockParams, ids=None, robot: int | None = None
+) -> list[Violation]:
+    """Every barrier of the domain of L that `state` breaks; with `robot`, only those that
+    involve that robot. Non-finite rows are reported alone (nothing else can be evaluated)."""
+    from .lyapunov import potentials
+
+    s = np.asarray(state, dtype=np.float64)
+    n = s.shape[0]
+    ids = list(ids) if ids is not None else [f"A{i + 1}" for i in range(n)]
+
+    def mine(*idx: int) -> bool:
+        return robot is None or robot in idx
+
+    out = [
+        Violation("not_finite", (ids[i],))
+        for i in range(n)
+        if mine(i) and not np.isfinite(s[i]).all()
+    ]
+    if out or not np.isfinite(s).all():
+        return out
+    pot = potentials(s, p)
+    q = pot.FO.shape[2]
+    for i in range(n):
+        for m in range(2):
+            for lo in range(q):
+                if mine(i) and pot.FO[i, m, lo] <= 0:
+                    out.append(
+                        Violation(
+                            "contact", (ids[i],), (BODY_NAMES[m],), lo + 1, "",
+                            float(pot.FO[i, m, lo]),
+                        )
+                    )  # fmt: skip
+        for j in range(i + 1, n):
+            for m in range(2):
+                for u in range(2):
+                    if mine(i, j) and pot.MO[i, m, j, u] <= 0:
+                        out.append(
+                            Violation(
+                                "contact", (ids[i], ids[j]), (BODY_NAMES[m], BODY_NAMES[u]),
+                                None, "", float(pot.MO[i, m, j, u]),
+                            )
+                        )  # fmt: skip
+        for k in range(4):
+            if mine(i) and pot.DC[i, k] <= 0:
+                out.append(
+                    Violation("constraint", (ids[i],), (), None, DC_NAMES[k], float(pot.DC[i, k]))
+                )
+    return out
+
+
+@dataclass(frozen=True)
+class Clearances:
+    """Closest approaches at one state (the fields of `kernel.clearances`' 12 numbers).
+
+    obstacle: min distance minus radii between a body and an obstacle, with its robot, body and
+    obstacle (0-based indices, -1 where there is none); robot: the same between two robots'
+    bodies; dynamic: min over robots and bounds of 1 - x²/bound², with its robot and bound.
+    """
+
+    obstacle: float
+    obstacle_robot: int
+    obstacle_body: int
+    obstacle_index: int
+    robot: float
+    robot_i: int
+    body_i: int
+    robot_j: int
+    body_j: int
+    dynamic: float
+    dynamic_robot: int
+    dynamic_bound: int
+
+    @staticmethod
+    def from_array(a: np.ndarray) -> Clearances:
+        v = [float(x) for x in a]
+        return Clearances(v[0], *map(int, v[1:4]), v[4], *map(int, v[5:9]), v[9],
+                          int(v[10]), int(v[11]))  # fmt: skip
+
+    @property
+    def inside(self) -> bool:
+        """True when the state is strictly inside every barrier of L."""
+        return self.obstacle > 0 and self.robot > 0 and self.dynamic > 0

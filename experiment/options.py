@@ -1,0 +1,44 @@
+"""How a run is carried out (not what runs: that is the Scenario), as one typed object.
+
+The CLI builds a `RunOptions` from its arguments, the Python API from keyword arguments; below
+them (launcher, in-process run, sweeps) nothing sees an argparse Namespace.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+WIRES = ("relay", "p2p")
+DEFAULT_AGENT_TIMEOUT = 10.0  # seconds an agent may take for one tick before the run ends
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """out: the run folder (default runs/NAME-TIMESTAMP); overwrite: replace a finished run
+    there; distributed: one process per robot over Zenoh (else the in-process reference);
+    record: write recording.rrd; connect_viewer / serve_web / spawn: live Rerun viewing;
+    realtime: free-running at this multiple of wall-clock time (None: lockstep);
+    agent_timeout: seconds one tick may take; wire: "relay" or "p2p"; progress: show a
+    progress line; plots: write the PNG figures at the end."""
+
+    out: Path | None = None
+    overwrite: bool = False
+    distributed: bool = True
+    record: bool = True
+    plots: bool = False
+    connect_viewer: str | None = None
+    serve_web: bool = False
+    spawn: bool = False
+    realtime: float | None = None
+    agent_timeout: float = DEFAULT_AGENT_TIMEOUT
+    wire: str = "relay"
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.wire not in WIRES:
+            raise ValueError(f"wire must be one of {WIRES}, got {self.wire!r}")
+        if self.agent_timeout <= 0:
+            raise ValueError(f"agent_timeout must be > 0 seconds, got {self.agent_timeout}")
+        if self.realtime is not None and not self.realtime > 0:
+            raise ValueError(f"realtime must be a rate > 0, got {self.realtime}")

@@ -1,0 +1,1 @@
+"""Built-in scenarios (package data): arrowhead, double_platoon, line, column."""

@@ -1,1 +1,0 @@
-"""trailerflock.world.scenarios."""
