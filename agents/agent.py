@@ -11,7 +11,7 @@ import collections
 from ..protocol.messages import AgentState, Tick
 from .delay import PeerBuffer
 from .lyapunov import domain_violations
-from .stepping import Stepper
+from .stepping import Stepper, make_peer_model
 
 
 class Agent:
@@ -28,7 +28,7 @@ class Agent:
         self.own = start[me].copy()
         self.tick = 0  # the tick of self.own
         self.ticks: collections.deque[int] = collections.deque()
-        self.peer_model = scenario.comm.peer_model
+        self.peer_model = make_peer_model(scenario.comm.peer_model, self.stepper, me)
 
     def first_message(self) -> AgentState:
         n = self.sc.n
@@ -55,7 +55,7 @@ class Agent:
         if k != self.tick:
             raise RuntimeError(f"agent {self.me}: tick {k} announced while at tick {self.tick}")
         view, used = self.buffer.view(k, self.own)
-        step = self.stepper.advance(view, self.me, self.peer_model)
+        step = self.peer_model.advance(view, used, k)
         contact, contact_t = "", 0.0
         if step.bad_step >= 0 and step.bad_state is not None:
             p = self.stepper.params

@@ -36,7 +36,7 @@ def serve(args: argparse.Namespace) -> int:
     me = resolve_index(sc, args.index)
     run_id = keys.validate_run_id(args.run_id)
     agent = Agent(sc, me, run_id, realtime=args.realtime)
-    agent.stepper.advance(sc.start_state(), me, agent.peer_model)  # load the kernels now
+    agent.stepper.advance(sc.start_state(), me, "hold")  # load the kernels now
     drops = codec.DropCounter()
     lock = threading.Lock()
     done = threading.Event()

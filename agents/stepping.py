@@ -11,6 +11,7 @@ RK4 step, so a contact between two ticks is caught, not skipped over.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -69,6 +70,32 @@ class Stepper:
     def clearances(self, state: np.ndarray) -> np.ndarray:
         sc, _, _, obst = self.packed
         return kernel.clearances(np.ascontiguousarray(state, dtype=np.float64), sc, obst)
+
+
+class PeerModel(Protocol):
+    """How one agent advances over a period from its view of the flock.
+
+    `view` (n, 7) is the flock as the agent knows it at `tick` (its own row true), `used` (n,)
+    the tick of each row. Models may keep state between calls (e.g. the history of views)."""
+
+    def advance(self, view: np.ndarray, used: np.ndarray, tick: int) -> Step: ...
+
+
+@dataclass
+class _Stateless:
+    stepper: Stepper
+    me: int
+    name: str
+
+    def advance(self, view: np.ndarray, used: np.ndarray, tick: int) -> Step:
+        return self.stepper.advance(view, self.me, self.name)
+
+
+def make_peer_model(name: str, stepper: Stepper, me: int) -> PeerModel:
+    """Agent `me`'s peer model `name` (one of PEER_MODELS), ready to advance views."""
+    if name not in PEER_MODELS:
+        raise ValueError(f"unknown peer model {name!r}; expected one of {PEER_MODELS}")
+    return _Stateless(stepper, me, name)
 
 
 def warm_up() -> None:
