@@ -170,3 +170,11 @@ class Clearances:
     def inside(self) -> bool:
         """True when the state is strictly inside every barrier of L."""
         return self.obstacle > 0 and self.robot > 0 and self.dynamic > 0
+
+
+def agent_violations(
+    bad_state: np.ndarray, p: FlockParams, ids, me: int, t: float
+) -> list[Violation]:
+    """What agent `me` reports when its own integration left the domain of L at time `t`: the
+    violations that involve its robot, timed and attributed to it."""
+    return [v.at(t, ids[me]) for v in violations(bad_state, p, ids, robot=me)]
