@@ -1,0 +1,220 @@
+"""How a process of a run notices that it must end: a signal, its parent's death, its router's loss.
+
+Each watcher calls its callback at most once, from its own daemon thread (signals: from the main
+thread), and never raises into the caller; the node decides what "end" means (the world ends the
+run as `interrupted`, an agent stops stepping, the recorder closes its recording).
+
+- `install_signal_handlers`: SIGINT and SIGTERM call back even when the process inherited SIGINT
+  as ignored (a background job: `cmd &`) or blocked, which Python alone does not undo.
+- `ParentWatch`: the launcher passes its pid (`--parent-pid`); the child learns of the
+  launcher's death at once through a pidfd (polling where pidfds are missing).
+- `RouterWatch`: a client whose router (the world) is SIGKILLed gets no liveliness DELETE, but
+  `session.info.routers_zid()` is empty within milliseconds; a thread polls it.
+- `exit_after`: a last resort that ends the process if an orderly end hangs.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import select
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterable
+from typing import Any
+
+SIGNALS = (signal.SIGINT, signal.SIGTERM)
+ROUTER_POLL_S = 0.1  # router loss is noticed within about 2 polls
+PARENT_POLL_S = 0.2  # only where pidfd_open is missing
+
+
+def install_signal_handlers(
+    callback: Callable[[str], None], signals: Iterable[int] = SIGNALS
+) -> None:
+    """Call `callback(signal name)` on each of `signals` (main thread only).
+
+    The handlers are installed whatever the inherited disposition (SIG_IGN included), and the
+    signals are unblocked in this thread's mask, which exec also inherits.
+    """
+    sigs = list(signals)
+    for sig in sigs:
+        signal.signal(sig, lambda signum, _frame: callback(signal.Signals(signum).name))
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, sigs)
+
+
+def interrupt_once(signals: Iterable[int] = SIGNALS) -> None:
+    """SIGINT/SIGTERM raise KeyboardInterrupt in the main thread the first time only; later ones
+    are noted on stderr, so that an orderly shutdown already under way is not cut short."""
+    fired: list[str] = []
+
+    def handler(name: str) -> None:
+        if fired:
+            print(f"({name} again: already stopping)", file=sys.stderr, flush=True)
+            return
+        fired.append(name)
+        raise KeyboardInterrupt(name)
+
+    install_signal_handlers(handler, signals)
+
+
+def add_arguments(parser: Any) -> None:
+    """The `--parent-pid` option every role takes (the launcher sets it)."""
+    parser.add_argument(
+        "--parent-pid",
+        type=int,
+        default=None,
+        metavar="PID",
+        help="end the run when process PID (the launcher) dies",
+    )
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether process `pid` exists and is not a zombie."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        except PermissionError:
+            return True
+        return True
+
+
+class _Once:
+    """A callback that runs at most once, whichever thread calls it."""
+
+    def __init__(self, callback: Callable[[], None]):
+        self._callback = callback
+        self._lock = threading.Lock()
+        self.fired = False
+
+    def __call__(self) -> None:
+        with self._lock:
+            if self.fired:
+                return
+            self.fired = True
+        self._callback()
+
+
+class ParentWatch:
+    """Calls `on_gone()` once process `pid` has ended (at once if it is already gone).
+
+    `pid=None` watches nothing (a role started by hand). Uses a pidfd, so the notice comes within
+    milliseconds of the parent's death and costs nothing while it lives.
+    """
+
+    def __init__(self, pid: int | None, on_gone: Callable[[], None]):
+        self.pid = pid
+        self._on_gone = _Once(on_gone)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        if pid is None:
+            return
+        if pid <= 0:
+            raise ValueError(f"parent pid must be > 0, got {pid}")
+        self._thread = threading.Thread(target=self._watch, name="parent-watch", daemon=True)
+        self._thread.start()
+
+    @property
+    def fired(self) -> bool:
+        return self._on_gone.fired
+
+    def _watch(self) -> None:
+        fd = None
+        with contextlib.suppress(AttributeError, OSError):
+            fd = os.pidfd_open(self.pid)
+        try:
+            if fd is not None and pid_alive(self.pid):
+                poller = select.poll()
+                poller.register(fd, select.POLLIN)
+                while not self._stop.is_set():
+                    if poller.poll(250):
+                        break
+            else:
+                while pid_alive(self.pid) and not self._stop.wait(PARENT_POLL_S):
+                    pass
+        finally:
+            if fd is not None:
+                os.close(fd)
+        if not self._stop.is_set():
+            self._on_gone()
+
+    def stop(self) -> None:
+        """Stop watching (the process is ending for another reason)."""
+        self._stop.set()
+
+
+class RouterWatch:
+    """Calls `on_lost()` once a client session has had a router and has none any more.
+
+    `session` is a Zenoh session (anything with `info.routers_zid()` and `is_closed()`). Two
+    empty polls in a row count as a loss; a closed session or `stop()` ends the watch silently.
+    """
+
+    def __init__(self, session: Any, on_lost: Callable[[], None], interval: float = ROUTER_POLL_S):
+        self.session = session
+        self.interval = interval
+        self._on_lost = _Once(on_lost)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="router-watch", daemon=True)
+        self._thread.start()
+
+    @property
+    def fired(self) -> bool:
+        return self._on_lost.fired
+
+    def _has_router(self) -> bool | None:
+        """True/False, or None once the session is closed (or cannot be asked)."""
+        try:
+            if self.session.is_closed():
+                return None
+            return bool(list(self.session.info.routers_zid()))
+        except Exception:
+            return None
+
+    def _watch(self) -> None:
+        had, empty = False, 0
+        while not self._stop.wait(self.interval if had else self.interval / 4):
+            now = self._has_router()
+            if now is None:
+                return
+            if now:
+                had, empty = True, 0
+                continue
+            empty += 1
+            if had and empty >= 2 and not self._stop.is_set():
+                self._on_lost()
+                return
+
+    def stop(self) -> None:
+        """Stop watching (before closing the session)."""
+        self._stop.set()
+
+
+def exit_after(seconds: float, code: int, why: str) -> threading.Timer:
+    """A daemon timer that ends the process with `code` (os._exit, no cleanup) after `seconds`,
+    saying `why` on stderr: for a child whose orderly end hangs once its run is over."""
+
+    def bail() -> None:
+        print(f"exiting: {why} (no orderly end within {seconds:g} s)", file=sys.stderr, flush=True)
+        os._exit(code)
+
+    timer = threading.Timer(seconds, bail)
+    timer.daemon = True
+    timer.start()
+    return timer
+
+
+def wait_gone(pids: Iterable[int], timeout: float) -> list[int]:
+    """Wait up to `timeout` s for every pid to end; the ones still alive."""
+    deadline = time.monotonic() + timeout
+    left = [p for p in pids if pid_alive(p)]
+    while left and time.monotonic() < deadline:
+        time.sleep(0.02)
+        left = [p for p in left if pid_alive(p)]
+    return left
