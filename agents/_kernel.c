@@ -1,0 +1,786 @@
+/* Compiled kernels of the control law (model.md §3-5, §8): f, g, sigma, RK4, L, clearances.
+ *
+ * A small CPython extension on plain float64 buffers (the buffer protocol, no numpy headers);
+ * `kernel.py` allocates the outputs and checks dtypes. Built with -ffp-contract=off and without
+ * -ffast-math: every sum runs in the order written here, so the same inputs give the same bits in
+ * every process. The loops follow the order of the former numba kernels.
+ *
+ * Own-row evaluation: with exactly one moving robot p (the `hold` model) only p's sigma is
+ * needed. For a follower it costs O(n) (its pair barriers, everyone's G); for the leader the
+ * R of every robot enters f_0, so R is O(n^2) but f, g and sigma are row 0 only. Each quantity is
+ * accumulated in the same order as in the full evaluation, so the row is bitwise the same.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+
+enum {
+    HALF_L1, HH, R1, R2, ALPHA, BETA, GAMMA1, GAMMA2, GAMMA3, GAMMA4,
+    DELTA1, DELTA2, DELTA3, VMAX, W1MAX, W2MAX, THMAX, TX, TY, N_SCALARS
+};
+
+typedef struct {
+    const double *sc, *off, *hd, *obst;
+    Py_ssize_t n, q;
+} Law;
+
+/* Scratch for one evaluation: bodies b (n,2,2), e (n,2), G, R (n), dc (n,4), fb (n,2,2), g (n,5),
+ * sg (n,3). */
+typedef struct {
+    double *b, *e, *G, *R, *dc, *fb, *g, *sg;
+} Work;
+
+#define S(s, i, c) ((s)[(i) * 7 + (c)])
+#define B(w, i, m, c) ((w)->b[((i) * 2 + (m)) * 2 + (c)])
+#define FB(w, i, m, c) ((w)->fb[((i) * 2 + (m)) * 2 + (c)])
+
+static double *work_alloc(Work *w, Py_ssize_t n)
+{
+    double *mem = malloc(sizeof(double) * (size_t)n * 29);
+    if (!mem)
+        return NULL;
+    w->b = mem;
+    w->e = w->b + 4 * n;
+    w->G = w->e + 2 * n;
+    w->R = w->G + n;
+    w->dc = w->R + n;
+    w->fb = w->dc + 4 * n;
+    w->g = w->fb + 4 * n;
+    w->sg = w->g + 5 * n;
+    return mem;
+}
+
+static void bodies(const double *s, const Law *L, Work *w)
+{
+    double hl = L->sc[HALF_L1], h = L->sc[HH];
+    for (Py_ssize_t i = 0; i < L->n; i++) {
+        double c1 = cos(S(s, i, 2)), s1 = sin(S(s, i, 2));
+        double c2 = cos(S(s, i, 3)), s2 = sin(S(s, i, 3));
+        B(w, i, 0, 0) = S(s, i, 0);
+        B(w, i, 0, 1) = S(s, i, 1);
+        B(w, i, 1, 0) = S(s, i, 0) - hl * c1 - h * c2;
+        B(w, i, 1, 1) = S(s, i, 1) - hl * s1 - h * s2;
+    }
+}
+
+/* e, G of every robot (O(n)). */
+static void errors(const double *s, const Law *L, Work *w)
+{
+    const double *sc = L->sc;
+    for (Py_ssize_t i = 0; i < L->n; i++) {
+        double *e = w->e + 2 * i;
+        if (i == 0) {
+            e[0] = S(s, 0, 0) - sc[TX];
+            e[1] = S(s, 0, 1) - sc[TY];
+        } else {
+            e[0] = S(s, i, 0) - (S(s, 0, 0) - L->off[2 * i]);
+            e[1] = S(s, i, 1) - (S(s, 0, 1) - L->off[2 * i + 1]);
+        }
+        double d3 = S(s, i, 2) - L->hd[2 * i];
+        double d4 = S(s, i, 3) - L->hd[2 * i + 1];
+        w->G[i] = 0.5 * (e[0] * e[0] + e[1] * e[1] + d3 * d3 + d4 * d4);
+    }
+}
+
+/* DC of robot i and R_i's obstacle and constraint terms; R[i] starts there. */
+static void own_terms(const double *s, const Law *L, Work *w, Py_ssize_t i)
+{
+    const double *sc = L->sc;
+    double r[2] = {sc[R1], sc[R2]};
+    double acc = 0.0;
+    for (int m = 0; m < 2; m++) {
+        for (Py_ssize_t lo = 0; lo < L->q; lo++) {
+            double dx = B(w, i, m, 0) - L->obst[3 * lo];
+            double dy = B(w, i, m, 1) - L->obst[3 * lo + 1];
+            double rr = L->obst[3 * lo + 2] + r[m];
+            acc += sc[ALPHA] / (0.5 * (dx * dx + dy * dy - rr * rr));
+        }
+    }
+    double v = S(s, i, 4), w1 = S(s, i, 5), w2 = S(s, i, 6);
+    double bend = S(s, i, 3) - S(s, i, 2);
+    double *dc = w->dc + 4 * i;
+    dc[0] = 0.5 * (sc[VMAX] * sc[VMAX] - v * v);
+    dc[1] = sc[W1MAX] < INFINITY ? 0.5 * (sc[W1MAX] * sc[W1MAX] - w1 * w1) : INFINITY;
+    dc[2] = 0.5 * (sc[W2MAX] * sc[W2MAX] - w2 * w2);
+    dc[3] = 0.5 * (sc[THMAX] * sc[THMAX] - bend * bend);
+    acc += sc[GAMMA1] / dc[0] + sc[GAMMA3] / dc[2] + sc[GAMMA4] / dc[3];
+    if (sc[W1MAX] < INFINITY)
+        acc += sc[GAMMA2] / dc[1];
+    w->R[i] = 0.0;
+    w->R[i] += acc;
+}
+
+static inline double pair_value(const Work *w, const double *r, Py_ssize_t i, int m,
+                                Py_ssize_t j, int u)
+{
+    double dx = B(w, i, m, 0) - B(w, j, u, 0);
+    double dy = B(w, i, m, 1) - B(w, j, u, 1);
+    double rr = r[m] + r[u];
+    return 0.5 * (dx * dx + dy * dy - rr * rr);
+}
+
+/* Bodies, e, G, DC and R of every robot (O(n^2)). */
+static void terms(const double *s, const Law *L, Work *w)
+{
+    Py_ssize_t n = L->n;
+    double r[2] = {L->sc[R1], L->sc[R2]}, beta = L->sc[BETA];
+    bodies(s, L, w);
+    errors(s, L, w);
+    for (Py_ssize_t i = 0; i < n; i++)
+        own_terms(s, L, w, i);
+    for (Py_ssize_t i = 0; i < n; i++)
+        for (Py_ssize_t j = i + 1; j < n; j++)
+            for (int m = 0; m < 2; m++)
+                for (int u = 0; u < 2; u++) {
+                    double val = pair_value(w, r, i, m, j, u);
+                    w->R[i] += beta / val;
+                    w->R[j] += beta / val;
+                }
+}
+
+/* Bodies, e, G of every robot, DC and R of robot p only (O(n)); the additions into R[p] come in
+ * the order of `terms`. */
+static void terms_row(const double *s, const Law *L, Work *w, Py_ssize_t p)
+{
+    Py_ssize_t n = L->n;
+    double r[2] = {L->sc[R1], L->sc[R2]}, beta = L->sc[BETA];
+    bodies(s, L, w);
+    errors(s, L, w);
+    own_terms(s, L, w, p);
+    for (Py_ssize_t i = 0; i < p; i++)
+        for (int m = 0; m < 2; m++)
+            for (int u = 0; u < 2; u++)
+                w->R[p] += beta / pair_value(w, r, i, m, p, u);
+    for (Py_ssize_t j = p + 1; j < n; j++)
+        for (int m = 0; m < 2; m++)
+            for (int u = 0; u < 2; u++)
+                w->R[p] += beta / pair_value(w, r, p, m, j, u);
+}
+
+static void g_row(const double *s, const Law *L, Work *w, Py_ssize_t i)
+{
+    const double *sc = L->sc;
+    const double *dc = w->dc + 4 * i;
+    double *g = w->g + 5 * i;
+    double G = w->G[i], R = w->R[i];
+    double bend = S(s, i, 3) - S(s, i, 2);
+    double kb = G * sc[GAMMA4] * bend / (dc[3] * dc[3]);
+    g[0] = R * (S(s, i, 2) - L->hd[2 * i]) - kb;
+    g[1] = R * (S(s, i, 3) - L->hd[2 * i + 1]) + kb;
+    g[2] = 1.0 + G * sc[GAMMA1] / (dc[0] * dc[0]);
+    g[3] = sc[W1MAX] < INFINITY ? 1.0 + G * sc[GAMMA2] / (dc[1] * dc[1]) : 1.0;
+    g[4] = 1.0 + G * sc[GAMMA3] / (dc[2] * dc[2]);
+}
+
+static void obstacle_forces(const Law *L, Work *w, Py_ssize_t i)
+{
+    double r[2] = {L->sc[R1], L->sc[R2]}, alpha = L->sc[ALPHA];
+    for (int m = 0; m < 2; m++)
+        for (Py_ssize_t lo = 0; lo < L->q; lo++) {
+            double dx = B(w, i, m, 0) - L->obst[3 * lo];
+            double dy = B(w, i, m, 1) - L->obst[3 * lo + 1];
+            double rr = L->obst[3 * lo + 2] + r[m];
+            double fo = 0.5 * (dx * dx + dy * dy - rr * rr);
+            double c = w->G[i] * alpha / (fo * fo);
+            FB(w, i, m, 0) -= c * dx;
+            FB(w, i, m, 1) -= c * dy;
+        }
+}
+
+/* f (in w->fb) and g of every robot, after `terms`. */
+static void gradient_all(const double *s, const Law *L, Work *w)
+{
+    Py_ssize_t n = L->n;
+    double r[2] = {L->sc[R1], L->sc[R2]}, beta = L->sc[BETA];
+    memset(w->fb, 0, sizeof(double) * 4 * (size_t)n);
+    for (Py_ssize_t i = 0; i < n; i++)
+        for (int k = 0; k < 2; k++)
+            FB(w, i, 0, k) = (1.0 + w->R[i]) * w->e[2 * i + k];
+    for (Py_ssize_t k_ = 1; k_ < n; k_++)
+        for (int k = 0; k < 2; k++)
+            FB(w, 0, 0, k) -= (1.0 + w->R[k_]) * w->e[2 * k_ + k];
+    for (Py_ssize_t i = 0; i < n; i++)
+        obstacle_forces(L, w, i);
+    for (Py_ssize_t i = 0; i < n; i++)
+        for (Py_ssize_t j = i + 1; j < n; j++) {
+            double gij = w->G[i] + w->G[j];
+            for (int m = 0; m < 2; m++)
+                for (int u = 0; u < 2; u++) {
+                    double val = pair_value(w, r, i, m, j, u);
+                    double c = gij * beta / (val * val);
+                    double dx = B(w, i, m, 0) - B(w, j, u, 0);
+                    double dy = B(w, i, m, 1) - B(w, j, u, 1);
+                    FB(w, i, m, 0) -= c * dx;
+                    FB(w, i, m, 1) -= c * dy;
+                    FB(w, j, u, 0) += c * dx;
+                    FB(w, j, u, 1) += c * dy;
+                }
+        }
+    for (Py_ssize_t i = 0; i < n; i++)
+        g_row(s, L, w, i);
+}
+
+/* f and g of robot p only, after `terms_row(p)` (or `terms` when p is the leader). */
+static void gradient_row(const double *s, const Law *L, Work *w, Py_ssize_t p)
+{
+    Py_ssize_t n = L->n;
+    double r[2] = {L->sc[R1], L->sc[R2]}, beta = L->sc[BETA];
+    memset(w->fb + 4 * p, 0, sizeof(double) * 4);
+    for (int k = 0; k < 2; k++)
+        FB(w, p, 0, k) = (1.0 + w->R[p]) * w->e[2 * p + k];
+    if (p == 0)
+        for (Py_ssize_t k_ = 1; k_ < n; k_++)
+            for (int k = 0; k < 2; k++)
+                FB(w, 0, 0, k) -= (1.0 + w->R[k_]) * w->e[2 * k_ + k];
+    obstacle_forces(L, w, p);
+    for (Py_ssize_t i = 0; i < p; i++) {
+        double gij = w->G[i] + w->G[p];
+        for (int m = 0; m < 2; m++)
+            for (int u = 0; u < 2; u++) {
+                double val = pair_value(w, r, i, m, p, u);
+                double c = gij * beta / (val * val);
+                double dx = B(w, i, m, 0) - B(w, p, u, 0);
+                double dy = B(w, i, m, 1) - B(w, p, u, 1);
+                FB(w, p, u, 0) += c * dx;
+                FB(w, p, u, 1) += c * dy;
+            }
+    }
+    for (Py_ssize_t j = p + 1; j < n; j++) {
+        double gij = w->G[p] + w->G[j];
+        for (int m = 0; m < 2; m++)
+            for (int u = 0; u < 2; u++) {
+                double val = pair_value(w, r, p, m, j, u);
+                double c = gij * beta / (val * val);
+                double dx = B(w, p, m, 0) - B(w, j, u, 0);
+                double dy = B(w, p, m, 1) - B(w, j, u, 1);
+                FB(w, p, m, 0) -= c * dx;
+                FB(w, p, m, 1) -= c * dy;
+            }
+    }
+    g_row(s, L, w, p);
+}
+
+static void sigma_row(const double *s, const Law *L, Work *w, Py_ssize_t i)
+{
+    const double *sc = L->sc;
+    double hl = sc[HALF_L1], h = sc[HH];
+    double c1 = cos(S(s, i, 2)), s1 = sin(S(s, i, 2));
+    double c2 = cos(S(s, i, 3)), s2 = sin(S(s, i, 3));
+    double f0 = FB(w, i, 0, 0), f1 = FB(w, i, 0, 1), f2 = FB(w, i, 1, 0), f3 = FB(w, i, 1, 1);
+    const double *g = w->g + 5 * i;
+    double *out = w->sg + 3 * i;
+    out[0] = -(sc[DELTA1] * S(s, i, 4) + (f0 + f2) * c1 + (f1 + f3) * s1) / g[2];
+    out[1] = -(sc[DELTA2] * S(s, i, 5) + hl * (f1 * c1 - f0 * s1) + g[0]) / g[3];
+    out[2] = -(sc[DELTA3] * S(s, i, 6) + h * (f2 * s2 - f3 * c2) + g[1]) / g[4];
+}
+
+/* sigma of every robot into w->sg. */
+static void sigma_all(const double *s, const Law *L, Work *w)
+{
+    terms(s, L, w);
+    gradient_all(s, L, w);
+    for (Py_ssize_t i = 0; i < L->n; i++)
+        sigma_row(s, L, w, i);
+}
+
+/* sigma of robot p only into w->sg row p. */
+static void sigma_one(const double *s, const Law *L, Work *w, Py_ssize_t p)
+{
+    if (p == 0)
+        terms(s, L, w);
+    else
+        terms_row(s, L, w, p);
+    gradient_row(s, L, w, p);
+    sigma_row(s, L, w, p);
+}
+
+static void kinematics(const double *s, const Law *L, const double *sg, double *out,
+                       Py_ssize_t i)
+{
+    double hl = L->sc[HALF_L1];
+    double c1 = cos(S(s, i, 2)), s1 = sin(S(s, i, 2));
+    double v = S(s, i, 4), w1 = S(s, i, 5);
+    S(out, i, 0) = v * c1 - hl * w1 * s1;
+    S(out, i, 1) = v * s1 + hl * w1 * c1;
+    S(out, i, 2) = w1;
+    S(out, i, 3) = S(s, i, 6);
+    S(out, i, 4) = sg[3 * i];
+    S(out, i, 5) = sg[3 * i + 1];
+    S(out, i, 6) = sg[3 * i + 2];
+}
+
+/* ds/dt into out (n,7); frozen rows zero. own >= 0: robot `own` is the only one moving. */
+static void derivative(const double *s, const Law *L, Work *w, const unsigned char *moving,
+                       Py_ssize_t own, double *out)
+{
+    memset(out, 0, sizeof(double) * 7 * (size_t)L->n);
+    if (own >= 0) {
+        sigma_one(s, L, w, own);
+        kinematics(s, L, w->sg, out, own);
+        return;
+    }
+    sigma_all(s, L, w);
+    for (Py_ssize_t i = 0; i < L->n; i++)
+        if (moving[i])
+            kinematics(s, L, w->sg, out, i);
+}
+
+/* Closest approaches (see kernel.clearances) over every term (only = skip = -1), over the terms
+ * of robot `only`, or over the terms that do not involve robot `skip`. */
+static void clearances(const double *s, const Law *L, Work *w, Py_ssize_t only, Py_ssize_t skip,
+                       double *out)
+{
+    Py_ssize_t n = L->n;
+    const double *sc = L->sc;
+    double r[2] = {sc[R1], sc[R2]};
+    bodies(s, L, w);
+    for (int k = 0; k < 12; k++)
+        out[k] = -1.0;
+    out[0] = out[4] = out[9] = INFINITY;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        if (i == skip)
+            continue;
+        int mine = only < 0 || i == only;
+        if (mine)
+            for (int m = 0; m < 2; m++)
+                for (Py_ssize_t lo = 0; lo < L->q; lo++) {
+                    double dx = B(w, i, m, 0) - L->obst[3 * lo];
+                    double dy = B(w, i, m, 1) - L->obst[3 * lo + 1];
+                    double c = sqrt(dx * dx + dy * dy) - L->obst[3 * lo + 2] - r[m];
+                    if (c < out[0]) {
+                        out[0] = c;
+                        out[1] = (double)i;
+                        out[2] = m;
+                        out[3] = (double)lo;
+                    }
+                }
+        for (Py_ssize_t j = i + 1; j < n; j++) {
+            if (j == skip || !(mine || j == only))
+                continue;
+            for (int m = 0; m < 2; m++)
+                for (int u = 0; u < 2; u++) {
+                    double dx = B(w, i, m, 0) - B(w, j, u, 0);
+                    double dy = B(w, i, m, 1) - B(w, j, u, 1);
+                    double c = sqrt(dx * dx + dy * dy) - r[m] - r[u];
+                    if (c < out[4]) {
+                        out[4] = c;
+                        out[5] = (double)i;
+                        out[6] = m;
+                        out[7] = (double)j;
+                        out[8] = u;
+                    }
+                }
+        }
+        if (!mine)
+            continue;
+        double vals[4] = {S(s, i, 4), S(s, i, 5), S(s, i, 6), S(s, i, 3) - S(s, i, 2)};
+        double bounds[4] = {sc[VMAX], sc[W1MAX], sc[W2MAX], sc[THMAX]};
+        for (int k = 0; k < 4; k++)
+            if (bounds[k] < INFINITY) {
+                double marg = 1.0 - (vals[k] * vals[k]) / (bounds[k] * bounds[k]);
+                if (marg < out[9] || marg != marg) {
+                    out[9] = marg;
+                    out[10] = (double)i;
+                    out[11] = k;
+                }
+            }
+    }
+}
+
+/* Inside the domain of L: the rows (all, only `only`, or all but `skip`) finite and every barrier
+ * among those terms positive. */
+static int feasible(const double *s, const Law *L, Work *w, Py_ssize_t only, Py_ssize_t skip)
+{
+    for (Py_ssize_t i = 0; i < L->n; i++) {
+        if (i == skip || (only >= 0 && i != only))
+            continue;
+        for (int c = 0; c < 7; c++)
+            if (!isfinite(S(s, i, c)))
+                return 0;
+    }
+    double out[12];
+    clearances(s, L, w, only, skip, out);
+    return out[0] > 0.0 && out[4] > 0.0 && out[9] > 0.0;
+}
+
+static double lyapunov(const double *s, const Law *L, Work *w)
+{
+    terms(s, L, w);
+    double total = 0.0;
+    for (Py_ssize_t i = 0; i < L->n; i++) {
+        double vv = S(s, i, 4) * S(s, i, 4) + S(s, i, 5) * S(s, i, 5) + S(s, i, 6) * S(s, i, 6);
+        const double *e = w->e + 2 * i;
+        total += 0.5 * (e[0] * e[0] + e[1] * e[1] + vv) + w->G[i] * w->R[i];
+    }
+    return total;
+}
+
+/* ------------------------------------------------------------------ Python bindings */
+
+typedef struct {
+    Py_buffer view[10];
+    int used;
+} Buffers;
+
+static void release(Buffers *bs)
+{
+    for (int k = 0; k < bs->used; k++)
+        PyBuffer_Release(&bs->view[k]);
+    bs->used = 0;
+}
+
+/* Borrow obj's buffer as `count` doubles (count < 0: any whole number of doubles). */
+static double *doubles(Buffers *bs, PyObject *obj, Py_ssize_t count, int writable,
+                       const char *name, Py_ssize_t *got)
+{
+    Py_buffer *v = &bs->view[bs->used];
+    if (PyObject_GetBuffer(obj, v, writable ? PyBUF_WRITABLE : PyBUF_SIMPLE) < 0)
+        return NULL;
+    bs->used++;
+    if (v->len % (Py_ssize_t)sizeof(double) ||
+        (count >= 0 && v->len != count * (Py_ssize_t)sizeof(double))) {
+        PyErr_Format(PyExc_ValueError, "%s: %zd bytes, expected %zd doubles", name, v->len,
+                     count);
+        return NULL;
+    }
+    if (got)
+        *got = v->len / (Py_ssize_t)sizeof(double);
+    return (double *)v->buf;
+}
+
+static unsigned char *bytes_of(Buffers *bs, PyObject *obj, Py_ssize_t count, const char *name)
+{
+    Py_buffer *v = &bs->view[bs->used];
+    if (PyObject_GetBuffer(obj, v, PyBUF_SIMPLE) < 0)
+        return NULL;
+    bs->used++;
+    if (v->len != count) {
+        PyErr_Format(PyExc_ValueError, "%s: %zd bytes, expected %zd", name, v->len, count);
+        return NULL;
+    }
+    return (unsigned char *)v->buf;
+}
+
+/* Parse (s, sc, off, hd, obst) into a Law; s gives n, obst gives q. */
+static const double *law_of(Buffers *bs, PyObject *const *args, Law *L)
+{
+    Py_ssize_t ns, nq;
+    const double *s = doubles(bs, args[0], -1, 0, "state", &ns);
+    if (!s)
+        return NULL;
+    if (ns % 7 || ns == 0) {
+        PyErr_SetString(PyExc_ValueError, "state: expected (n, 7) doubles");
+        return NULL;
+    }
+    L->n = ns / 7;
+    if (!(L->sc = doubles(bs, args[1], N_SCALARS, 0, "scalars", NULL)) ||
+        !(L->off = doubles(bs, args[2], 2 * L->n, 0, "offsets", NULL)) ||
+        !(L->hd = doubles(bs, args[3], 2 * L->n, 0, "headings", NULL)) ||
+        !(L->obst = doubles(bs, args[4], -1, 0, "obstacles", &nq)))
+        return NULL;
+    if (nq % 3) {
+        PyErr_SetString(PyExc_ValueError, "obstacles: expected (q, 3) doubles");
+        return NULL;
+    }
+    L->q = nq / 3;
+    return s;
+}
+
+/* -1 if several (or no) robots move, else the one that does. */
+static Py_ssize_t single_mover(const unsigned char *moving, Py_ssize_t n)
+{
+    Py_ssize_t who = -1;
+    for (Py_ssize_t i = 0; i < n; i++)
+        if (moving[i]) {
+            if (who >= 0)
+                return -1;
+            who = i;
+        }
+    return who;
+}
+
+static int check_nargs(Py_ssize_t nargs, Py_ssize_t want, const char *name)
+{
+    if (nargs == want)
+        return 1;
+    PyErr_Format(PyExc_TypeError, "%s takes %zd arguments (%zd given)", name, want, nargs);
+    return 0;
+}
+
+#define NOMEM()                 \
+    do {                        \
+        release(&bs);           \
+        return PyErr_NoMemory(); \
+    } while (0)
+
+/* gradient(s, sc, off, hd, obst, f_out, g_out) */
+static PyObject *py_gradient(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Buffers bs = {.used = 0};
+    Law L;
+    Work w;
+    double *f, *g, *mem;
+    const double *s;
+    if (!check_nargs(nargs, 7, "gradient") || !(s = law_of(&bs, args, &L)) ||
+        !(f = doubles(&bs, args[5], 4 * L.n, 1, "f", NULL)) ||
+        !(g = doubles(&bs, args[6], 5 * L.n, 1, "g", NULL)))
+        goto fail;
+    if (!(mem = work_alloc(&w, L.n)))
+        NOMEM();
+    Py_BEGIN_ALLOW_THREADS
+    terms(s, &L, &w);
+    gradient_all(s, &L, &w);
+    memcpy(f, w.fb, sizeof(double) * 4 * (size_t)L.n);
+    memcpy(g, w.g, sizeof(double) * 5 * (size_t)L.n);
+    Py_END_ALLOW_THREADS
+    free(mem);
+    release(&bs);
+    Py_RETURN_NONE;
+fail:
+    release(&bs);
+    return NULL;
+}
+
+/* sigma(s, sc, off, hd, obst, out) */
+static PyObject *py_sigma(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Buffers bs = {.used = 0};
+    Law L;
+    Work w;
+    double *out, *mem;
+    const double *s;
+    if (!check_nargs(nargs, 6, "sigma") || !(s = law_of(&bs, args, &L)) ||
+        !(out = doubles(&bs, args[5], 3 * L.n, 1, "out", NULL)))
+        goto fail;
+    if (!(mem = work_alloc(&w, L.n)))
+        NOMEM();
+    Py_BEGIN_ALLOW_THREADS
+    sigma_all(s, &L, &w);
+    memcpy(out, w.sg, sizeof(double) * 3 * (size_t)L.n);
+    Py_END_ALLOW_THREADS
+    free(mem);
+    release(&bs);
+    Py_RETURN_NONE;
+fail:
+    release(&bs);
+    return NULL;
+}
+
+/* derivative(s, sc, off, hd, obst, moving, own_row, out) */
+static PyObject *py_derivative(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Buffers bs = {.used = 0};
+    Law L;
+    Work w;
+    double *out, *mem;
+    const double *s;
+    const unsigned char *moving;
+    if (!check_nargs(nargs, 8, "derivative") || !(s = law_of(&bs, args, &L)) ||
+        !(moving = bytes_of(&bs, args[5], L.n, "moving")) ||
+        !(out = doubles(&bs, args[7], 7 * L.n, 1, "out", NULL)))
+        goto fail;
+    int own_row = PyObject_IsTrue(args[6]);
+    if (own_row < 0)
+        goto fail;
+    if (!(mem = work_alloc(&w, L.n)))
+        NOMEM();
+    Py_ssize_t own = own_row ? single_mover(moving, L.n) : -1;
+    Py_BEGIN_ALLOW_THREADS
+    derivative(s, &L, &w, moving, own, out);
+    Py_END_ALLOW_THREADS
+    free(mem);
+    release(&bs);
+    Py_RETURN_NONE;
+fail:
+    release(&bs);
+    return NULL;
+}
+
+/* rk4(s0, sc, off, hd, obst, moving, dt, steps, check, own_row, s_out, sg_out, bad_out) -> bad */
+static PyObject *py_rk4(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Buffers bs = {.used = 0};
+    Law L;
+    Work w;
+    double *s, *sg0, *s_bad, *mem;
+    const double *s0;
+    const unsigned char *moving;
+    if (!check_nargs(nargs, 13, "rk4") || !(s0 = law_of(&bs, args, &L)) ||
+        !(moving = bytes_of(&bs, args[5], L.n, "moving")) ||
+        !(s = doubles(&bs, args[10], 7 * L.n, 1, "s_out", NULL)) ||
+        !(sg0 = doubles(&bs, args[11], 3 * L.n, 1, "sg_out", NULL)) ||
+        !(s_bad = doubles(&bs, args[12], 7 * L.n, 1, "bad_out", NULL)))
+        goto fail;
+    double dt = PyFloat_AsDouble(args[6]);
+    long steps = PyLong_AsLong(args[7]);
+    int check = PyObject_IsTrue(args[8]);
+    int own_row = PyObject_IsTrue(args[9]);
+    if (PyErr_Occurred() || check < 0 || own_row < 0)
+        goto fail;
+    Py_ssize_t n = L.n, len = 7 * n;
+    Py_ssize_t own = own_row ? single_mover(moving, n) : -1;
+    if (!(mem = work_alloc(&w, n)))
+        NOMEM();
+    double *k = malloc(sizeof(double) * (size_t)len * 5);
+    if (!k) {
+        free(mem);
+        NOMEM();
+    }
+    double *k1 = k, *k2 = k + len, *k3 = k + 2 * len, *k4 = k + 3 * len, *tmp = k + 4 * len;
+    long bad = -1;
+    Py_BEGIN_ALLOW_THREADS
+    memcpy(s, s0, sizeof(double) * (size_t)len);
+    memcpy(s_bad, s0, sizeof(double) * (size_t)len);
+    if (own >= 0) {
+        sigma_one(s0, &L, &w, own);
+        for (Py_ssize_t x = 0; x < 3 * n; x++)
+            sg0[x] = NAN;
+        memcpy(sg0 + 3 * own, w.sg + 3 * own, sizeof(double) * 3);
+    } else {
+        sigma_all(s0, &L, &w);
+        memcpy(sg0, w.sg, sizeof(double) * 3 * (size_t)n);
+    }
+    /* Under one mover the other rows stay frozen: their part of the domain check is s0's. */
+    int others_ok = own >= 0 && check ? feasible(s0, &L, &w, -1, own) : 1;
+    double half = 0.5 * dt, sixth = dt / 6.0;
+    for (long step = 0; step < steps; step++) {
+        derivative(s, &L, &w, moving, own, k1);
+        for (Py_ssize_t x = 0; x < len; x++)
+            tmp[x] = s[x] + half * k1[x];
+        derivative(tmp, &L, &w, moving, own, k2);
+        for (Py_ssize_t x = 0; x < len; x++)
+            tmp[x] = s[x] + half * k2[x];
+        derivative(tmp, &L, &w, moving, own, k3);
+        for (Py_ssize_t x = 0; x < len; x++)
+            tmp[x] = s[x] + dt * k3[x];
+        derivative(tmp, &L, &w, moving, own, k4);
+        for (Py_ssize_t x = 0; x < len; x++)
+            s[x] = s[x] + sixth * (k1[x] + 2.0 * k2[x] + 2.0 * k3[x] + k4[x]);
+        if (check && bad < 0) {
+            int ok = own >= 0 ? others_ok && feasible(s, &L, &w, own, -1)
+                              : feasible(s, &L, &w, -1, -1);
+            if (!ok) {
+                bad = step;
+                memcpy(s_bad, s, sizeof(double) * (size_t)len);
+            }
+        }
+    }
+    Py_END_ALLOW_THREADS
+    free(k);
+    free(mem);
+    release(&bs);
+    return PyLong_FromLong(bad);
+fail:
+    release(&bs);
+    return NULL;
+}
+
+/* lyapunov(s, sc, off, hd, obst) -> float */
+static PyObject *py_lyapunov(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Buffers bs = {.used = 0};
+    Law L;
+    Work w;
+    double *mem, total;
+    const double *s;
+    if (!check_nargs(nargs, 5, "lyapunov") || !(s = law_of(&bs, args, &L)))
+        goto fail;
+    if (!(mem = work_alloc(&w, L.n)))
+        NOMEM();
+    total = lyapunov(s, &L, &w);
+    free(mem);
+    release(&bs);
+    return PyFloat_FromDouble(total);
+fail:
+    release(&bs);
+    return NULL;
+}
+
+/* Parse (s, sc, obst) for the geometric kernels. */
+static const double *geometry_of(Buffers *bs, PyObject *const *args, Law *L)
+{
+    Py_ssize_t ns, nq;
+    const double *s = doubles(bs, args[0], -1, 0, "state", &ns);
+    if (!s)
+        return NULL;
+    if (ns % 7 || ns == 0) {
+        PyErr_SetString(PyExc_ValueError, "state: expected (n, 7) doubles");
+        return NULL;
+    }
+    L->n = ns / 7;
+    if (!(L->sc = doubles(bs, args[1], N_SCALARS, 0, "scalars", NULL)) ||
+        !(L->obst = doubles(bs, args[2], -1, 0, "obstacles", &nq)))
+        return NULL;
+    if (nq % 3) {
+        PyErr_SetString(PyExc_ValueError, "obstacles: expected (q, 3) doubles");
+        return NULL;
+    }
+    L->q = nq / 3;
+    L->off = L->hd = NULL;
+    return s;
+}
+
+/* clearances(s, sc, obst, out) */
+static PyObject *py_clearances(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Buffers bs = {.used = 0};
+    Law L;
+    Work w;
+    double *out, *mem;
+    const double *s;
+    if (!check_nargs(nargs, 4, "clearances") || !(s = geometry_of(&bs, args, &L)) ||
+        !(out = doubles(&bs, args[3], 12, 1, "out", NULL)))
+        goto fail;
+    if (!(mem = work_alloc(&w, L.n)))
+        NOMEM();
+    clearances(s, &L, &w, -1, -1, out);
+    free(mem);
+    release(&bs);
+    Py_RETURN_NONE;
+fail:
+    release(&bs);
+    return NULL;
+}
+
+/* feasible(s, sc, obst) -> bool */
+static PyObject *py_feasible(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Buffers bs = {.used = 0};
+    Law L;
+    Work w;
+    double *mem;
+    const double *s;
+    if (!check_nargs(nargs, 3, "feasible") || !(s = geometry_of(&bs, args, &L)))
+        goto fail;
+    if (!(mem = work_alloc(&w, L.n)))
+        NOMEM();
+    int ok = feasible(s, &L, &w, -1, -1);
+    free(mem);
+    release(&bs);
+    return PyBool_FromLong(ok);
+fail:
+    release(&bs);
+    return NULL;
+}
+
+static PyMethodDef methods[] = {
+    {"gradient", (PyCFunction)(void (*)(void))py_gradient, METH_FASTCALL, "f, g into outputs."},
+    {"sigma", (PyCFunction)(void (*)(void))py_sigma, METH_FASTCALL, "sigma into out."},
+    {"derivative", (PyCFunction)(void (*)(void))py_derivative, METH_FASTCALL, "ds/dt."},
+    {"rk4", (PyCFunction)(void (*)(void))py_rk4, METH_FASTCALL, "RK4 steps; the bad step."},
+    {"lyapunov", (PyCFunction)(void (*)(void))py_lyapunov, METH_FASTCALL, "L(s)."},
+    {"clearances", (PyCFunction)(void (*)(void))py_clearances, METH_FASTCALL, "Clearances."},
+    {"feasible", (PyCFunction)(void (*)(void))py_feasible, METH_FASTCALL, "In the domain."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "_kernel", "Compiled kernels of the control law.", -1, methods,
+};
+
+PyMODINIT_FUNC PyInit__kernel(void)
+{
+    return PyModule_Create(&module);
+}
