@@ -17,6 +17,7 @@ from trailerflock.world.journal import (
     Journal,
     JournalError,
     JournalHeader,
+    count_records,
     read_journal,
     record_dtype,
 )
@@ -73,7 +74,7 @@ def test_a_file_cut_anywhere_reads_as_its_complete_ticks(tmp_path):
     for cut in sorted({start, start + 1, start + size - 1, start + 4 * size + 17, len(data) - 1}):
         (tmp_path / "cut.bin").write_bytes(data[:cut])
         got = read_journal(tmp_path / "cut.bin")
-        assert got.ticks == (cut - start) // size, cut
+        assert got.ticks == (cut - start) // size == count_records(tmp_path / "cut.bin"), cut
         assert got.torn_bytes == (cut - start) % size
         want = np.array(log.state).reshape(-1, N, 7)[: got.ticks]
         np.testing.assert_array_equal(got.arrays()["state"], want)
@@ -113,6 +114,7 @@ def test_records_out_of_order_are_not_taken(tmp_path):
 )
 def test_not_a_journal_is_one_clear_error(tmp_path, data, message):
     (tmp_path / "j.bin").write_bytes(data)
+    assert count_records(tmp_path / "j.bin") == 0
     with pytest.raises(JournalError, match=message):
         read_journal(tmp_path / "j.bin")
 

@@ -298,3 +298,21 @@ def read_journal(path: Path) -> JournalContents:
             break
         good += 1
     return JournalContents(header, records[:good].copy(), len(body) - good * dtype.itemsize)
+
+
+def count_records(path: Path) -> int:
+    """How many whole records `path` holds now, from its size alone (cheap, for watching a
+    run); 0 for a missing or unreadable file. `read_journal` is the one that checks them."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(len(MAGIC) + _LEN.size)
+            if len(head) < len(MAGIC) + _LEN.size or not head.startswith(MAGIC):
+                return 0
+            (size,) = _LEN.unpack_from(head, len(MAGIC))
+            fh.seek(len(head))
+            meta = json.loads(fh.read(size).decode())
+            total = os.fstat(fh.fileno()).st_size
+    except (OSError, ValueError):
+        return 0
+    body = total - len(head) - size
+    return max(body, 0) // int(meta["record_size"])
