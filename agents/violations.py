@@ -34,6 +34,7 @@ class Violation:
     the two that touch), `bodies` the body of each ("tractor"/"trailer"), `obstacle` the 1-based
     obstacle number of a robot-obstacle contact. `value` is the barrier's value (FO, MO or DC,
     <= 0 here). `t` is when, `detected_by` "world" or the id of the agent whose integration met it.
+    `x`, `y`: where, the midpoint of the touching bodies (a robot's tractor for a constraint).
     """
 
     kind: str
@@ -44,6 +45,13 @@ class Violation:
     value: float = math.nan
     t: float = math.nan
     detected_by: str = "world"
+    x: float = math.nan
+    y: float = math.nan
+
+    @property
+    def between_robots(self) -> bool:
+        """True for a contact between two robots (which an agent only sees in its prediction)."""
+        return self.kind == "contact" and len(self.robots) == 2
 
     def describe(self) -> str:
         """The violation in words (for logs and the summary's `reason`)."""
@@ -68,22 +76,31 @@ class Violation:
         return Violation(**{**asdict(self), "t": float(t), "detected_by": detected_by})
 
     def as_dict(self) -> dict:
-        """Plain types only (msgpack and JSON): lists for tuples, None for no obstacle."""
+        """Plain types only (msgpack and JSON): lists for tuples, None for no obstacle or NaN."""
         d = asdict(self)
         d["robots"], d["bodies"] = list(self.robots), list(self.bodies)
+        for key in ("value", "t", "x", "y"):
+            if math.isnan(d[key]):
+                d[key] = None
         return d
 
     @staticmethod
     def from_dict(d: dict) -> Violation:
+        def num(key: str) -> float:
+            v = d.get(key)
+            return math.nan if v is None else float(v)
+
         return Violation(
             kind=str(d["kind"]),
             robots=tuple(str(r) for r in d["robots"]),
             bodies=tuple(str(b) for b in d.get("bodies", ())),
             obstacle=None if d.get("obstacle") is None else int(d["obstacle"]),
             constraint=str(d.get("constraint", "")),
-            value=float(d.get("value", math.nan)),
-            t=float(d.get("t", math.nan)),
+            value=num("value"),
+            t=num("t"),
             detected_by=str(d.get("detected_by", "world")),
+            x=num("x"),
+            y=num("y"),
         )
 
 
@@ -92,7 +109,7 @@ def violations(
 ) -> list[Violation]:
     """Every barrier of the domain of L that `state` breaks; with `robot`, only those that
     involve that robot. Non-finite rows are reported alone (nothing else can be evaluated)."""
-    from .lyapunov import potentials
+    from .lyapunov import body_positions, potentials
 
     s = np.asarray(state, dtype=np.float64)
     n = s.shape[0]
@@ -109,7 +126,13 @@ def violations(
     if out or not np.isfinite(s).all():
         return out
     pot = potentials(s, p)
+    b = body_positions(s, p)
     q = pot.FO.shape[2]
+
+    def mid(*pairs: tuple[int, int]) -> tuple[float, float]:
+        x, y = np.mean([b[i, m] for i, m in pairs], axis=0)
+        return float(x), float(y)
+
     for i in range(n):
         for m in range(2):
             for lo in range(q):
@@ -117,7 +140,7 @@ def violations(
                     out.append(
                         Violation(
                             "contact", (ids[i],), (BODY_NAMES[m],), lo + 1, "",
-                            float(pot.FO[i, m, lo]),
+                            float(pot.FO[i, m, lo]), *(math.nan, "world"), *mid((i, m)),
                         )
                     )  # fmt: skip
         for j in range(i + 1, n):
@@ -127,14 +150,16 @@ def violations(
                         out.append(
                             Violation(
                                 "contact", (ids[i], ids[j]), (BODY_NAMES[m], BODY_NAMES[u]),
-                                None, "", float(pot.MO[i, m, j, u]),
+                                None, "", float(pot.MO[i, m, j, u]), *(math.nan, "world"),
+                                *mid((i, m), (j, u)),
                             )
                         )  # fmt: skip
         for k in range(4):
             if mine(i) and pot.DC[i, k] <= 0:
                 out.append(
-                    Violation("constraint", (ids[i],), (), None, DC_NAMES[k], float(pot.DC[i, k]))
-                )
+                    Violation("constraint", (ids[i],), (), None, DC_NAMES[k], float(pot.DC[i, k]),
+                              math.nan, "world", *mid((i, 0)))
+                )  # fmt: skip
     return out
 
 

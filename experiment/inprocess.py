@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..agents.delay import PeerBuffer
-from ..agents.lyapunov import domain_violations
 from ..agents.params import FlockParams
+from ..agents.violations import Violation, agent_violations
 from ..scenario import Scenario
 from ..world.assembler import Row
 from ..world.lockstep import Lockstep
@@ -47,15 +47,12 @@ def agent_reports(
     t: float,
     p: FlockParams,
     scenario: Scenario,
-) -> list[tuple[int, float, str]]:
-    """(agent, time, text) for each agent whose interval left the domain of L for its own robot."""
+) -> list[Violation]:
+    """The violations of each agent whose interval left the domain of L for its own robot."""
     out = []
     for i, bad, bad_state in step_bad:
-        if bad < 0 or bad_state is None:
-            continue
-        problems = domain_violations(bad_state, p, scenario.ids, robot=i)
-        if problems:
-            out.append((i, t + (bad + 1) * scenario.dt, "; ".join(problems)))
+        if bad >= 0 and bad_state is not None:
+            out += agent_violations(bad_state, p, scenario.ids, i, t + (bad + 1) * scenario.dt)
     return out
 
 

@@ -23,12 +23,17 @@ Outputs in DIR:
 Columns of `sweep.csv` (times in s, lengths in m; clearance = distance minus protective radii):
 
 - settings: scenario, peer_model, delay, jitter, drop, seed; outcome and t_end as in summary.json.
-- t_contact: time of the first contact (inside an agent's RK4 step when an agent caught it).
-- contact_robots, contact_bodies: who touched ("A2 A3", "tractor tractor"); a broken dynamic
-  constraint (e.g. |v| < v_max) names one robot and no body. contact_obstacle: the obstacle
-  touched, if any. contact_x, contact_y: midpoint of the touching bodies at the last tick before
-  the contact; contact_near_obstacles: the obstacles nearest that point, nearest first (every one
-  within r1 of the nearest, so a contact in a gap names both sides). contact_reason: the text.
+- outcome: as in summary.json: converged, t_max, or a failure: contact (bodies overlap in the
+  true flock), constraint (a dynamic bound reached), prediction (two robots overlap only in an
+  agent's integration from a stale view), not_finite.
+- t_contact: time of the failure (inside an agent's RK4 step when an agent caught it).
+- contact_robots, contact_bodies: who ("A2 A3", "tractor tractor"); a broken dynamic constraint
+  names one robot and no body, and contact_constraint names the bound (e.g. |v| < v_max).
+  contact_obstacle: the obstacle touched, if any. contact_detected_by: "world" or the agent
+  whose integration met it. contact_x, contact_y: midpoint of the touching bodies when it
+  happened (a robot's tractor for a constraint); contact_near_obstacles: the obstacles nearest
+  that point, nearest first (every one within r1 of the nearest, so a contact in a gap names
+  both sides). contact_reason: the summary's reason.
 - min_clearance_robot / _obstacle (and the _t of each): over the whole run, the contact tick
   included (so negative for a contact the world caught).
 - t_converge: t_end of a converged run.
@@ -50,7 +55,6 @@ import json
 import math
 import multiprocessing
 import os
-import re
 import subprocess
 import sys
 import tempfile
@@ -62,8 +66,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..agents.violations import Violation
 from ..scenario import PEER_MODELS, Scenario, ScenarioError, to_toml
 from ..world import events
+from ..world.rules import FAILURES
 
 COLUMNS = (
     "scenario",
@@ -78,6 +84,8 @@ COLUMNS = (
     "contact_robots",
     "contact_bodies",
     "contact_obstacle",
+    "contact_constraint",
+    "contact_detected_by",
     "contact_near_obstacles",
     "contact_x",
     "contact_y",
@@ -115,6 +123,16 @@ class Setting:
     @property
     def deterministic(self) -> bool:
         return self.drop == 0 and self.jitter == 0
+
+    def columns(self) -> dict:
+        """The setting columns of the CSV."""
+        return {
+            "peer_model": self.peer_model,
+            "delay": self.delay,
+            "jitter": self.jitter,
+            "drop": self.drop,
+            "seed": self.seed,
+        }
 
 
 # ---------------------------------------------------------------- arguments
@@ -203,48 +221,33 @@ def validate(base: Scenario, settings: Sequence[Setting], *, strict: bool) -> No
 
 # ---------------------------------------------------------------- one run -> one row
 
-_ROBOTS = re.compile(r"robots (\S+) and (\S+): (\w+) of \S+ touches (\w+) of")
-_OBSTACLE = re.compile(r"robot (\S+): (\w+) touches obstacle (\d+)")
-_CONSTRAINT = re.compile(r"robot (\S+): violates")
 
-
-def contact_parts(summary: dict) -> tuple[list[str], list[str], int | None]:
-    """(robots, bodies, obstacle number or None) of the first contact named in a summary."""
-    info = summary.get("contact") or {}
-    if "robot_contact" in info:
-        rc = info["robot_contact"]
-        return list(rc["robots"]), list(rc["bodies"]), None
-    if "obstacle_contact" in info:
-        oc = info["obstacle_contact"]
-        return [oc["robot"]], [oc["body"]], int(oc["obstacle"])
-    for text in info.get("violations", []):
-        if m := _ROBOTS.search(text):
-            return [m[1], m[2]], [m[3], m[4]], None
-        if m := _OBSTACLE.search(text):
-            return [m[1]], [m[2]], int(m[3])
-        if m := _CONSTRAINT.search(text):
-            return [m[1]], [], None
-    return [], [], None
+def first_violation(summary: dict) -> Violation | None:
+    """The violation that ended a run (summary.json's `violation`), or None."""
+    d = summary.get("violation")
+    return Violation.from_dict(d) if d else None
 
 
 def contact_place(
     state: np.ndarray, p, ids: Sequence[str], robots: Sequence[str], bodies: Sequence[str]
-) -> tuple[float, float, str]:
-    """(x, y) of the touching bodies' midpoint in `state`, and the obstacles near it.
-
-    The obstacles are named by number (1-based), nearest first: every obstacle whose surface is
-    within r1 of the nearest one's, so a contact in the gap between two discs names both.
-    """
+) -> tuple[float, float]:
+    """(x, y) of the touching bodies' midpoint in `state` (a robot's tractor without bodies)."""
     b = events.bodies(state, p)
     names = bodies or ["tractor"] * len(robots)
     pts = [b[ids.index(r), 0 if m == "tractor" else 1] for r, m in zip(robots, names, strict=False)]
     x, y = (float(v) for v in np.mean(pts, axis=0))
+    return x, y
+
+
+def near_obstacles(x: float, y: float, p) -> str:
+    """The obstacles near (x, y) by number (1-based), nearest first: every obstacle whose surface
+    is within r1 of the nearest one's, so a contact in the gap between two discs names both."""
     obst = np.asarray(p.obstacles, dtype=np.float64).reshape(-1, 3)
     if not obst.shape[0]:
-        return x, y, ""
+        return ""
     gap = np.hypot(obst[:, 0] - x, obst[:, 1] - y) - obst[:, 2]
     near = [int(k) + 1 for k in np.argsort(gap, kind="stable") if gap[k] <= gap.min() + p.radii[0]]
-    return x, y, " ".join(map(str, near))
+    return " ".join(map(str, near))
 
 
 def rejoin_metrics(arrays: dict, p) -> dict:
@@ -273,31 +276,32 @@ def rejoin_metrics(arrays: dict, p) -> dict:
 def make_row(scenario: Scenario, setting: Setting, arrays: dict, summary: dict) -> dict:
     """The CSV row of one finished run (pure: from its arrays and summary.json)."""
     p = scenario.flock_params()
-    contact = summary["outcome"] == "contact"
-    robots, bodies, obstacle = contact_parts(summary) if contact else ([], [], None)
+    v = first_violation(summary)
     x = y = None
     near = ""
-    if robots and all(r in scenario.ids for r in robots):
-        before = arrays["state"][-2] if len(arrays["state"]) > 1 else arrays["state"][-1]
-        x, y, near = contact_place(before, p, scenario.ids, robots, bodies)
-    info = summary.get("contact") or {}
+    if v is not None and all(r in scenario.ids for r in v.robots):
+        if math.isfinite(v.x) and math.isfinite(v.y):
+            x, y = v.x, v.y
+        else:
+            before = arrays["state"][-2] if len(arrays["state"]) > 1 else arrays["state"][-1]
+            x, y = contact_place(before, p, scenario.ids, v.robots, v.bodies)
+        near = near_obstacles(x, y, p)
+    failed = summary["outcome"] in FAILURES
     return {
         "scenario": scenario.name,
-        "peer_model": setting.peer_model,
-        "delay": setting.delay,
-        "jitter": setting.jitter,
-        "drop": setting.drop,
-        "seed": setting.seed,
+        **setting.columns(),
         "outcome": summary["outcome"],
         "t_end": float(summary["t_end"]),
-        "t_contact": float(info.get("t", summary["t_end"])) if contact else None,
-        "contact_robots": " ".join(robots),
-        "contact_bodies": " ".join(bodies),
-        "contact_obstacle": obstacle,
+        "t_contact": (v.t if math.isfinite(v.t) else float(summary["t_end"])) if v else None,
+        "contact_robots": " ".join(v.robots) if v else "",
+        "contact_bodies": " ".join(v.bodies) if v else "",
+        "contact_obstacle": v.obstacle if v else None,
+        "contact_constraint": v.constraint if v else "",
+        "contact_detected_by": v.detected_by if v else "",
         "contact_near_obstacles": near,
         "contact_x": x,
         "contact_y": y,
-        "contact_reason": summary["reason"] if contact else "",
+        "contact_reason": summary["reason"] if failed else "",
         "min_clearance_robot": float(summary["min_clearance_robot"]),
         "min_clearance_robot_t": float(summary["min_clearance_robot_t"]),
         "min_clearance_obstacle": float(summary["min_clearance_obstacle"]),

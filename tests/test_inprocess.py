@@ -64,8 +64,7 @@ def test_hold_peer_model_ends_cleanly_with_follower_contact(arrowhead):
     s = r.summary
     assert s["outcome"] == "contact"
     assert np.all(np.isfinite(r.arrays["state"]))
-    touch = s["contact"]["robot_contact"]
-    assert sorted(touch["robots"]) == ["A2", "A3"]
+    assert sorted(s["violation"]["robots"]) == ["A2", "A3"]
     assert 550 < s["t_end"] < 700
     assert 35 < r.arrays["state"][-1, 1, 0] < 45  # in the gap between the obstacles at x = 40
 

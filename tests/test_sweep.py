@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from trailerflock.agents.violations import Violation
 from trailerflock.experiment import cli, sweep
 
 CLI = [sys.executable, "-m", "trailerflock.experiment.cli"]
@@ -166,15 +167,12 @@ def test_plan_runs_deterministic_combinations_once_and_sorts():
     assert all(s.seed == 0 for s in got if s.drop == 0)
 
 
-def test_contact_parts_reads_world_and_agent_reports():
-    rc = {"robots": ["A2", "A3"], "bodies": ["tractor", "trailer"]}
-    world = {"contact": {"robot_contact": rc}}
-    assert sweep.contact_parts(world) == (["A2", "A3"], ["tractor", "trailer"], None)
-    text = "robots A2 and A3: tractor of A2 touches tractor of A3 (MO <= 0)"
-    agent = {"contact": {"violations": [text], "t": 603.14, "detected_by": "A2"}}
-    assert sweep.contact_parts(agent) == (["A2", "A3"], ["tractor", "tractor"], None)
-    obst = {"contact": {"violations": ["robot A5: trailer touches obstacle 2 (FO <= 0)"]}}
-    assert sweep.contact_parts(obst) == (["A5"], ["trailer"], 2)
+def test_first_violation_reads_the_summary_fields():
+    v = Violation("contact", ("A2", "A3"), ("tractor", "trailer"), value=-0.01, t=603.14,
+                  detected_by="A2", x=38.5, y=13.7)  # fmt: skip
+    summary = json.loads(json.dumps({"violation": v.as_dict()}))
+    assert sweep.first_violation(summary) == v
+    assert sweep.first_violation({"outcome": "converged"}) is None
 
 
 def test_contact_place_names_both_sides_of_a_gap(arrowhead):
@@ -182,7 +180,7 @@ def test_contact_place_names_both_sides_of_a_gap(arrowhead):
     state = arrowhead.start_state()
     state[1, :2], state[2, :2] = (38.5, 15.4), (38.5, 12.0)  # A2, A3 between the two discs
     state[4, :2] = (40.0, 24.0)  # A5 just above the upper disc
-    x, y, near = sweep.contact_place(state, p, ids, ["A2", "A3"], [])
+    x, y = sweep.contact_place(state, p, ids, ["A2", "A3"], [])
     assert (x, y) == pytest.approx((38.5, 13.7))
-    assert near == "2 1"  # the lower disc is nearer, the upper one across the gap
-    assert sweep.contact_place(state, p, ids, ["A5"], ["tractor"])[2] == "1"
+    assert sweep.near_obstacles(x, y, p) == "2 1"  # the lower disc nearer, the upper across
+    assert sweep.near_obstacles(*sweep.contact_place(state, p, ids, ["A5"], ["tractor"]), p) == "1"

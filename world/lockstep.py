@@ -8,7 +8,7 @@ import numpy as np
 from ..agents.stepping import Stepper
 from ..scenario import Scenario
 from .assembler import Row
-from .rules import Ending, check_tick
+from .rules import Ending, as_violations, check_tick, views_exact
 from .trajectory import TrajectoryLog
 
 
@@ -33,9 +33,11 @@ class Lockstep:
         clear = self.stepper.clearances(row.state)
         self.log.applied(row.sigma)
         ending = check_tick(
-            row.tick, row.t, row.state, clear, self.p, self.sc.ids, self.last_tick, row.reports
-        )
-        if ending is not None and ending.outcome == "contact" and not np.isfinite(row.state).all():
+            row.tick, row.t, row.state, clear, self.p, self.sc.ids, self.last_tick,
+            as_violations(row.reports, self.sc.ids),
+            exact=views_exact(self.sc.comm.peer_model, row.peer_age),
+        )  # fmt: skip
+        if ending is not None and not np.isfinite(row.state).all():
             return ending
         self.log.append(row.t, row.state, self.stepper.lyapunov(row.state), clear, row.peer_age)
         return ending

@@ -1,32 +1,64 @@
 """Stop conditions of a run, shared by the in-process run and the world process.
 
-A run ends as `converged` (leader inside its target disc and every speed below 1e-3), `contact`
-(a barrier of L reached zero: a robot touched an obstacle or another robot, or broke a dynamic
-constraint), `t_max`, or (distributed only) `agent_lost` / `agent_timeout` / `interrupted`.
+A run ends as
+
+- `converged`: leader inside its target disc and every speed below 1e-3;
+- `contact`: bodies overlap in the true flock: the world's check of a tick, or an agent's own
+  robot touching an obstacle inside its own integration (its own trajectory is true);
+- `constraint`: a dynamic bound DC_s of a robot reached (the `Violation` names which), in the
+  true flock or in an agent's integration of its own robot;
+- `not_finite`: a state that is not a number;
+- `prediction`: two robots overlap inside an agent's integration while its view was stale,
+  and the true flock at the tick did not touch. It ends the run: from that step on the agent's
+  control law is evaluated outside the domain of L (the barrier terms change sign), so the
+  commands it applies are no longer the law of the paper;
+- `t_max`, or (distributed only) `agent_lost` / `agent_timeout` / `interrupted`.
+
+A robot-robot overlap an agent meets while every agent's view was current under a model that
+integrates its peers is a `contact`: every agent then integrates the true flock.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
-from ..agents.lyapunov import domain_violations
 from ..agents.params import FlockParams
-from ..agents.violations import BODY_NAMES
+from ..agents.violations import BODY_NAMES, DC_NAMES, Clearances, Violation, violations
 
 REST_SPEED = 1e-3
-OUTCOMES = ("converged", "contact", "t_max", "agent_lost", "agent_timeout", "interrupted")
+OUTCOMES = (
+    "converged",
+    "contact",
+    "constraint",
+    "not_finite",
+    "prediction",
+    "t_max",
+    "agent_lost",
+    "agent_timeout",
+    "interrupted",
+)
+FAILURES = ("contact", "constraint", "not_finite", "prediction")  # endings at a broken barrier
 
 
 @dataclass(frozen=True)
 class Ending:
+    """How and when a run ended; `violations` the broken barriers behind a failure ending,
+    the deciding one first."""
+
     outcome: str
     tick: int
     t: float
     reason: str
-    contact: dict = field(default_factory=dict)
+    violations: tuple[Violation, ...] = ()
+
+    @property
+    def violation(self) -> Violation | None:
+        return self.violations[0] if self.violations else None
 
 
 def converged(state: np.ndarray, p: FlockParams) -> bool:
@@ -36,25 +68,47 @@ def converged(state: np.ndarray, p: FlockParams) -> bool:
     return dist <= p.target_radius and float(np.max(np.abs(state[:, 4:7]))) < REST_SPEED
 
 
-def contact_details(
-    state: np.ndarray, p: FlockParams, clear: np.ndarray, ids: list[str], robot: int | None = None
-) -> dict:
-    """Which robots and bodies touched (from `kernel.clearances` output) and every violation."""
-    info: dict = {"violations": domain_violations(state, p, ids, robot)}
-    if clear[0] <= 0:
-        info["obstacle_contact"] = {
-            "robot": ids[int(clear[1])],
-            "body": BODY_NAMES[int(clear[2])],
-            "obstacle": int(clear[3]) + 1,
-            "clearance": float(clear[0]),
-        }
-    if clear[4] <= 0:
-        info["robot_contact"] = {
-            "robots": [ids[int(clear[5])], ids[int(clear[7])]],
-            "bodies": [BODY_NAMES[int(clear[6])], BODY_NAMES[int(clear[8])]],
-            "clearance": float(clear[4]),
-        }
-    return info
+def views_exact(peer_model: str, peer_age: np.ndarray) -> bool:
+    """True when every agent integrated the true flock over the period: every row it used was
+    current and its model moves its peers (anything but 'hold')."""
+    return peer_model != "hold" and not np.any(np.asarray(peer_age))
+
+
+def outcome_of(v: Violation, exact: bool = True) -> str:
+    """The ending a violation stands for (`prediction` for a robot-robot overlap met inside an
+    agent's integration from a stale view)."""
+    if v.kind == "contact" and v.between_robots and v.detected_by != "world" and not exact:
+        return "prediction"
+    return v.kind
+
+
+_SEVERITY = {"contact": 0, "not_finite": 1, "constraint": 2, "prediction": 3}
+
+
+def _ending(found: Sequence[Violation], tick: int, exact: bool, where: str) -> Ending:
+    ranked = sorted(found, key=lambda v: (_SEVERITY[outcome_of(v, exact)], v.t))
+    first = ranked[0]
+    outcome = outcome_of(first, exact)
+    reason = first.describe()
+    if first.detected_by != "world":
+        what = "prediction" if outcome == "prediction" else "integration"
+        reason += f" (inside {first.detected_by}'s {what}{where})"
+    return Ending(outcome, tick, first.t, reason, tuple(ranked))
+
+
+def _from_clearances(clear: Clearances, ids: Sequence[str], t: float) -> Violation:
+    """A violation read off the closest approaches (when the potentials found none)."""
+    if clear.robot <= 0:
+        return Violation("contact", (ids[clear.robot_i], ids[clear.robot_j]),
+                         (BODY_NAMES[clear.body_i], BODY_NAMES[clear.body_j]),
+                         value=clear.robot, t=t)  # fmt: skip
+    if clear.obstacle <= 0:
+        return Violation("contact", (ids[clear.obstacle_robot],),
+                         (BODY_NAMES[clear.obstacle_body],), clear.obstacle_index + 1,
+                         value=clear.obstacle, t=t)  # fmt: skip
+    bound = DC_NAMES[clear.dynamic_bound]
+    return Violation("constraint", (ids[clear.dynamic_robot],), constraint=bound,
+                     value=clear.dynamic, t=t)  # fmt: skip
 
 
 def check_tick(
@@ -65,24 +119,57 @@ def check_tick(
     p: FlockParams,
     ids: list[str],
     last_tick: int,
-    reports: list[tuple[int, float, str]] = (),
+    reports: Sequence[Violation] = (),
+    *,
+    exact: bool = False,
 ) -> Ending | None:
-    """The ending at this tick, if any. `reports`: (agent, time, text) of violations that agents met
-    inside their own integration interval, which count as contacts too."""
-    finite = bool(np.isfinite(state).all())
-    inside = finite and clear[0] > 0 and clear[4] > 0 and clear[9] > 0
-    if not inside:
-        info = contact_details(state, p, clear, ids) if finite else {"violations": []}
-        if not finite:
-            info["violations"] = domain_violations(state, p, ids)
-        info.update(t=t, tick=tick, detected_by="world")
-        return Ending("contact", tick, t, "; ".join(info["violations"]) or "left the domain", info)
+    """The ending at this tick, if any.
+
+    `reports`: the violations agents met inside their own integration over the period that
+    ended at this tick (timed, `detected_by` the agent); `exact`: every agent integrated the
+    true flock over that period (`views_exact`)."""
+    if not np.isfinite(state).all():
+        found = [v.at(t, "world") for v in violations(state, p, ids)]
+        return _ending(found or [Violation("not_finite", (ids[0],), t=t)], tick, exact, "")
+    c = Clearances.from_array(clear)
+    if not c.inside:
+        found = [v.at(t, "world") for v in violations(state, p, ids)]
+        return _ending(found or [_from_clearances(c, ids, t)], tick, exact, "")
     if reports:
-        agent, t_bad, text = min(reports, key=lambda r: r[1])
-        info = {"violations": [text], "t": t_bad, "tick": tick, "detected_by": ids[agent]}
-        return Ending("contact", tick, t_bad, f"{text} (inside {ids[agent]}'s integration)", info)
+        where = "" if exact else ", from a stale view; the true flock did not touch at the tick"
+        return _ending(list(reports), tick, exact, where)
     if converged(state, p):
         return Ending("converged", tick, t, "leader in its target disc and the flock at rest")
     if tick >= last_tick:
         return Ending("t_max", tick, t, f"reached t_max = {t:g}")
     return None
+
+
+# ------------------------------------------------- until the agents send Violation records
+
+_ROBOTS = re.compile(r"robots (\S+) and (\S+): (\w+) of \S+ touches (\w+) of")
+_OBSTACLE = re.compile(r"robot (\S+): (\w+) touches obstacle (\d+)")
+_CONSTRAINT = re.compile(r"robot (\S+): violates (.+) \(DC_")
+_NOT_FINITE = re.compile(r"robot (\S+): state is not finite")
+
+
+def as_violations(reports: Sequence, ids: Sequence[str]) -> list[Violation]:
+    """Rows' reports as Violation records: records pass through; an older (agent, t, text)
+    report (the text of `Violation.describe`, joined by '; ') is read back."""
+    out: list[Violation] = []
+    for r in reports:
+        if isinstance(r, Violation):
+            out.append(r)
+            continue
+        agent, t, text = r
+        by = ids[agent]
+        for part in text.split("; "):
+            if m := _ROBOTS.search(part):
+                out.append(Violation("contact", (m[1], m[2]), (m[3], m[4]), t=t, detected_by=by))
+            elif m := _OBSTACLE.search(part):
+                out.append(Violation("contact", (m[1],), (m[2],), int(m[3]), t=t, detected_by=by))
+            elif m := _CONSTRAINT.search(part):
+                out.append(Violation("constraint", (m[1],), constraint=m[2], t=t, detected_by=by))
+            elif m := _NOT_FINITE.search(part):
+                out.append(Violation("not_finite", (m[1],), t=t, detected_by=by))
+    return out

@@ -121,8 +121,9 @@ def summarize(
         },
         "dropped_messages": {},
     }
-    if ending.contact:
-        out["contact"] = ending.contact
+    if ending.violations:
+        out["violation"] = ending.violations[0].as_dict()
+        out["violations"] = [v.as_dict() for v in ending.violations]
     if extra:
         out.update(extra)
     return out
