@@ -28,25 +28,36 @@ from typing import Any
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 ROUTER_POLL_S = 0.1  # router loss is noticed within about 2 polls
 PARENT_POLL_S = 0.2  # only where pidfd_open is missing
+PARENT_GRACE_S = 1.0  # a child whose launcher died waits this long for the world's Stop
+
+
+Handlers = dict[int, Any]
 
 
 def install_signal_handlers(
     callback: Callable[[str], None], signals: Iterable[int] = SIGNALS
-) -> None:
-    """Call `callback(signal name)` on each of `signals` (main thread only).
+) -> Handlers:
+    """Call `callback(signal name)` on each of `signals`; returns the previous handlers.
 
     The handlers are installed whatever the inherited disposition (SIG_IGN included), and the
-    signals are unblocked in this thread's mask, which exec also inherits.
+    signals are unblocked in this thread's mask, which exec also inherits. Main thread only.
     """
     sigs = list(signals)
-    for sig in sigs:
-        signal.signal(sig, lambda signum, _frame: callback(signal.Signals(signum).name))
+    previous = {
+        sig: signal.signal(sig, lambda signum, _frame: callback(signal.Signals(signum).name))
+        for sig in sigs
+    }
     signal.pthread_sigmask(signal.SIG_UNBLOCK, sigs)
+    return previous
 
 
-def interrupt_once(signals: Iterable[int] = SIGNALS) -> None:
+def interrupt_once(signals: Iterable[int] = SIGNALS) -> Handlers:
     """SIGINT/SIGTERM raise KeyboardInterrupt in the main thread the first time only; later ones
-    are noted on stderr, so that an orderly shutdown already under way is not cut short."""
+    are noted on stderr, so that an orderly shutdown already under way is not cut short.
+    Returns the previous handlers (for `restore_handlers`); outside the main thread, does
+    nothing (signals are the main thread's)."""
+    if threading.current_thread() is not threading.main_thread():
+        return {}
     fired: list[str] = []
 
     def handler(name: str) -> None:
@@ -56,7 +67,13 @@ def interrupt_once(signals: Iterable[int] = SIGNALS) -> None:
         fired.append(name)
         raise KeyboardInterrupt(name)
 
-    install_signal_handlers(handler, signals)
+    return install_signal_handlers(handler, signals)
+
+
+def restore_handlers(previous: Handlers) -> None:
+    """Put back the handlers `install_signal_handlers` or `interrupt_once` replaced."""
+    for sig, handler in previous.items():
+        signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
 
 
 def add_arguments(parser: Any) -> None:
@@ -194,6 +211,14 @@ class RouterWatch:
     def stop(self) -> None:
         """Stop watching (before closing the session)."""
         self._stop.set()
+
+
+def start_timer(seconds: float, fn: Callable[..., Any], *args: Any) -> threading.Timer:
+    """Call `fn(*args)` after `seconds` on a daemon thread (e.g. a grace period before ending)."""
+    timer = threading.Timer(seconds, fn, args=args)
+    timer.daemon = True
+    timer.start()
+    return timer
 
 
 def exit_after(seconds: float, code: int, why: str) -> threading.Timer:
