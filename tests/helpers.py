@@ -84,7 +84,7 @@ class Launch:
     `cleanup()` if still alive, so no process outlives a failing test.
     """
 
-    def __init__(self, args: list[str], out: Path, env: dict | None = None):
+    def __init__(self, args: list[str], out: Path, env: dict | None = None, **popen):
         self.out = out
         self.seen: set[int] = set()
         self.proc = subprocess.Popen(
@@ -93,6 +93,7 @@ class Launch:
             stderr=subprocess.PIPE,
             stdin=subprocess.DEVNULL,
             env={**os.environ, **(env or {})},
+            **popen,
         )
 
     def info(self, timeout: float = 60.0) -> dict:
