@@ -1,7 +1,8 @@
 /* Compiled kernels of the control law (model.md §3-5, §8): f, g, sigma, RK4, L, clearances.
  *
- * A small CPython extension on plain float64 buffers (the buffer protocol, no numpy headers);
- * `kernel.py` allocates the outputs and checks dtypes. Built with -ffp-contract=off and without
+ * A small CPython extension on C-contiguous float64 (and bool) buffers: the buffer protocol, no
+ * numpy headers. Wrong dtypes, layouts and sizes are refused; `kernel.py` allocates the outputs
+ * and converts inputs only when they are refused. Built with -ffp-contract=off and without
  * -ffast-math: every sum runs in the order written here, so the same inputs give the same bits in
  * every process. The loops follow the order of the former numba kernels.
  *
@@ -431,14 +432,28 @@ static void release(Buffers *bs)
     bs->used = 0;
 }
 
+/* Whether a buffer's struct format is `code` in native order ("d", "=d", "<d" on x86). */
+static int is_format(const Py_buffer *v, const char *code)
+{
+    const char *f = v->format ? v->format : "B";
+    if (f[0] == '@' || f[0] == '=' || (f[0] == '<' && PY_LITTLE_ENDIAN))
+        f++;
+    return strcmp(f, code) == 0;
+}
+
 /* Borrow obj's buffer as `count` doubles (count < 0: any whole number of doubles). */
 static double *doubles(Buffers *bs, PyObject *obj, Py_ssize_t count, int writable,
                        const char *name, Py_ssize_t *got)
 {
     Py_buffer *v = &bs->view[bs->used];
-    if (PyObject_GetBuffer(obj, v, writable ? PyBUF_WRITABLE : PyBUF_SIMPLE) < 0)
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, v, flags) < 0)
         return NULL;
     bs->used++;
+    if (!is_format(v, "d") || v->itemsize != (Py_ssize_t)sizeof(double)) {
+        PyErr_Format(PyExc_TypeError, "%s: expected contiguous float64", name);
+        return NULL;
+    }
     if (v->len % (Py_ssize_t)sizeof(double) ||
         (count >= 0 && v->len != count * (Py_ssize_t)sizeof(double))) {
         PyErr_Format(PyExc_ValueError, "%s: %zd bytes, expected %zd doubles", name, v->len,
@@ -453,9 +468,13 @@ static double *doubles(Buffers *bs, PyObject *obj, Py_ssize_t count, int writabl
 static unsigned char *bytes_of(Buffers *bs, PyObject *obj, Py_ssize_t count, const char *name)
 {
     Py_buffer *v = &bs->view[bs->used];
-    if (PyObject_GetBuffer(obj, v, PyBUF_SIMPLE) < 0)
+    if (PyObject_GetBuffer(obj, v, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
         return NULL;
     bs->used++;
+    if (!is_format(v, "?") || v->itemsize != 1) {
+        PyErr_Format(PyExc_TypeError, "%s: expected contiguous bool", name);
+        return NULL;
+    }
     if (v->len != count) {
         PyErr_Format(PyExc_ValueError, "%s: %zd bytes, expected %zd", name, v->len, count);
         return NULL;

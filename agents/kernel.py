@@ -16,13 +16,11 @@ import numpy as np
 
 from . import _kernel
 
+_REFUSED = (TypeError, ValueError, BufferError)  # not contiguous float64 (or bool): convert
+
 
 def _f64(a) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.float64)
-
-
-def _flags(moving) -> np.ndarray:
-    return np.ascontiguousarray(moving, dtype=np.bool_)
 
 
 def _law(s, sc, off, hd, obst):
@@ -31,18 +29,21 @@ def _law(s, sc, off, hd, obst):
 
 def gradient(s, sc, off, hd, obst) -> tuple[np.ndarray, np.ndarray]:
     """Exact f (n, 4) and g (n, 5) of model.md §4 at flock state s (n, 7)."""
-    law = _law(s, sc, off, hd, obst)
-    n = law[0].shape[0]
-    f, g = np.empty((n, 4)), np.empty((n, 5))
-    _kernel.gradient(*law, f, g)
+    f, g = np.empty((len(s), 4)), np.empty((len(s), 5))
+    try:
+        _kernel.gradient(s, sc, off, hd, obst, f, g)
+    except _REFUSED:
+        _kernel.gradient(*_law(s, sc, off, hd, obst), f, g)
     return f, g
 
 
 def sigma(s, sc, off, hd, obst) -> np.ndarray:
     """The accelerations sigma (n, 3) of the control law (model.md §5) at flock state s."""
-    law = _law(s, sc, off, hd, obst)
-    out = np.empty((law[0].shape[0], 3))
-    _kernel.sigma(*law, out)
+    out = np.empty((len(s), 3))
+    try:
+        _kernel.sigma(s, sc, off, hd, obst, out)
+    except _REFUSED:
+        _kernel.sigma(*_law(s, sc, off, hd, obst), out)
     return out
 
 
@@ -50,15 +51,21 @@ def derivative(s, sc, off, hd, obst, moving, own_row: bool = True) -> np.ndarray
     """Closed-loop ds/dt (n, 7); rows with moving[i] == False are frozen (zero derivative).
 
     `own_row=False` forces the full O(n^2) evaluation even when one robot moves (for tests)."""
-    law = _law(s, sc, off, hd, obst)
-    out = np.empty((law[0].shape[0], 7))
-    _kernel.derivative(*law, _flags(moving), own_row, out)
+    out = np.empty((len(s), 7))
+    try:
+        _kernel.derivative(s, sc, off, hd, obst, moving, own_row, out)
+    except _REFUSED:
+        flags = np.ascontiguousarray(moving, dtype=np.bool_)
+        _kernel.derivative(*_law(s, sc, off, hd, obst), flags, own_row, out)
     return out
 
 
 def feasible(s, sc, obst) -> bool:
     """True if s is finite and strictly inside every barrier (the domain of L)."""
-    return _kernel.feasible(_f64(s), _f64(sc), _f64(obst))
+    try:
+        return _kernel.feasible(s, sc, obst)
+    except _REFUSED:
+        return _kernel.feasible(_f64(s), _f64(sc), _f64(obst))
 
 
 def rk4(
@@ -71,12 +78,14 @@ def rk4(
     With one moving robot only its row of sigma at s0 is evaluated; the other rows are NaN
     (`own_row=False` evaluates them all).
     """
-    law = _law(s0, sc, off, hd, obst)
-    n = law[0].shape[0]
+    n = len(s0)
     s, sg0, s_bad = np.empty((n, 7)), np.empty((n, 3)), np.empty((n, 7))
-    bad = _kernel.rk4(
-        *law, _flags(moving), float(dt), int(steps), bool(check), own_row, s, sg0, s_bad
-    )
+    rest = (float(dt), int(steps), bool(check), own_row, s, sg0, s_bad)
+    try:
+        bad = _kernel.rk4(s0, sc, off, hd, obst, moving, *rest)
+    except _REFUSED:
+        flags = np.ascontiguousarray(moving, dtype=np.bool_)
+        bad = _kernel.rk4(*_law(s0, sc, off, hd, obst), flags, *rest)
     return s, sg0, bad, s_bad
 
 
@@ -88,7 +97,10 @@ def integrate(s0, sc, off, hd, obst, moving, dt: float, steps: int):
 
 def lyapunov(s, sc, off, hd, obst) -> float:
     """L(s) (model.md §3), the compiled twin of `lyapunov.lyapunov`."""
-    return _kernel.lyapunov(*_law(s, sc, off, hd, obst))
+    try:
+        return _kernel.lyapunov(s, sc, off, hd, obst)
+    except _REFUSED:
+        return _kernel.lyapunov(*_law(s, sc, off, hd, obst))
 
 
 def clearances(s, sc, obst) -> np.ndarray:
@@ -101,7 +113,10 @@ def clearances(s, sc, obst) -> np.ndarray:
     Indices are -1 where there is nothing to measure.
     """
     out = np.empty(12)
-    _kernel.clearances(_f64(s), _f64(sc), _f64(obst), out)
+    try:
+        _kernel.clearances(s, sc, obst, out)
+    except _REFUSED:
+        _kernel.clearances(_f64(s), _f64(sc), _f64(obst), out)
     return out
 
 

@@ -109,3 +109,14 @@ def test_bad_buffers_are_refused(arrowhead):
         kernel._kernel.sigma(s, pk[0][:5], *pk[1:], np.empty((s.shape[0], 3)))
     with pytest.raises(ValueError):
         kernel._kernel.sigma(s, *pk, np.empty((s.shape[0], 2)))
+
+
+def test_other_layouts_are_converted(arrowhead):
+    """Lists, Fortran order and int flags go through the conversion path to the same bits."""
+    pk = arrowhead.flock_params().packed()
+    s = arrowhead.start_state()
+    ref = kernel.rk4(s, *pk, np.ones(s.shape[0], dtype=np.bool_), 0.02, 5, True)[0]
+    for state, moving in ((s.tolist(), [1] * s.shape[0]), (np.asfortranarray(s), None)):
+        moving = np.ones(s.shape[0], dtype=np.bool_) if moving is None else moving
+        assert kernel.rk4(state, *pk, moving, 0.02, 5, True)[0].tobytes() == ref.tobytes()
+    assert kernel.sigma(s[:, :7:1].copy(order="F"), *pk).tobytes() == kernel.sigma(s, *pk).tobytes()
