@@ -12,7 +12,7 @@ import ast
 import math
 import operator
 import tomllib
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -25,8 +25,19 @@ from ..agents.params import STATE_FIELDS, FlockParams
 from ..agents.stepping import PEER_MODELS
 
 
-class ScenarioError(ValueError):
+class InputError(ValueError):
+    """Bad input of any kind (scenario, run folder, run option); the message names the field.
+
+    The CLI prints it as one `trailerflock: error:` line and exits with status 2."""
+
+
+class ScenarioError(InputError):
     """A malformed or infeasible scenario; the message names the field and robot."""
+
+
+MAX_MAGNITUDE = 1e9  # largest |number| accepted: beyond it squares of lengths lose all precision
+MAX_SUBSTEPS = 100_000  # largest H / dt: more RK4 steps per period would never finish a tick
+RUN_KEYS = ("t_max", "dt", "H")
 
 
 @dataclass(frozen=True)
@@ -180,15 +191,47 @@ class Scenario:
             )
         return CommModel(tuple(tuple(row) for row in links), c.seed)
 
-    def with_overrides(self, **kw: Any) -> Scenario:
-        """A copy with run settings (dt, H, t_max) or comm settings replaced, then re-validated."""
-        comm_keys = {"peer_model", "delay", "jitter", "drop", "seed"}
-        comm = replace(
-            self.comm, **{k: v for k, v in kw.items() if k in comm_keys and v is not None}
-        )
-        top = {k: v for k, v in kw.items() if k not in comm_keys and v is not None}
-        sc = replace(self, comm=comm, **top)
-        return from_dict(to_dict(sc), source=f"{self.name} (with overrides)")
+    def with_time(
+        self, *, t_max: float | None = None, dt: float | None = None, H: float | None = None
+    ) -> Scenario:
+        """A copy with the [run] settings replaced (None keeps one), validated like TOML."""
+        return self._with({"run": {"t_max": t_max, "dt": dt, "H": H}})
+
+    def with_comm(self, **settings: Any) -> Scenario:
+        """A copy with [comm] keys replaced (peer_model, delay, jitter, drop, seed, links, ...;
+        None keeps one), validated like TOML: an unknown key or a bad value raises ScenarioError."""
+        return self._with({"comm": settings})
+
+    def with_overrides(self, **settings: Any) -> Scenario:
+        """A copy with run settings (t_max, dt, H) and comm settings replaced (None keeps one)."""
+        run = {k: v for k, v in settings.items() if k in RUN_KEYS}
+        comm = {k: v for k, v in settings.items() if k not in RUN_KEYS}
+        return self._with({"run": run, "comm": comm})
+
+    def _with(self, sections: dict[str, dict[str, Any]]) -> Scenario:
+        data = to_dict(self)
+        for section, values in sections.items():
+            data[section].update({k: _plain(v) for k, v in values.items() if v is not None})
+        return from_dict(data, source=f"{self.name} (with overrides)")
+
+    def to_dict(self) -> dict:
+        """The fully resolved scenario as a TOML-ready dict."""
+        return to_dict(self)
+
+    def to_toml(self) -> str:
+        """The fully resolved scenario as TOML text (what a run writes to scenario.toml)."""
+        return to_toml(self)
+
+
+def _plain(value: Any) -> Any:
+    """numpy scalars and tuples as the Python values TOML would give (so validation sees them)."""
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, tuple | list):
+        return [_plain(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    return value
 
 
 # ---------------------------------------------------------------- reading and validation
@@ -261,13 +304,17 @@ class _Reader:
         if isinstance(val, str):
             try:
                 val = _eval_expr(val)
-            except (ValueError, SyntaxError, ZeroDivisionError):
-                raise self.fail(key, f"must be a number, got the string {val!r}") from None
+            except (ValueError, SyntaxError, ZeroDivisionError, OverflowError, RecursionError):
+                raise self.fail(key, f"must be a number, got the string {_short(val)}") from None
         if isinstance(val, bool) or not isinstance(val, int | float):
-            raise self.fail(key, f"must be a number, got {type(val).__name__} {val!r}")
-        val = float(val)
-        if not math.isfinite(val):
+            raise self.fail(key, f"must be a number, got {type(val).__name__} {_short(val)}")
+        if isinstance(val, float) and not math.isfinite(val):
             raise self.fail(key, f"must be finite, got {val}")
+        if abs(val) > MAX_MAGNITUDE:
+            raise self.fail(
+                key, f"must be at most {MAX_MAGNITUDE:g} in magnitude, got {_short(val)}"
+            )
+        val = float(val)
         if positive and val <= 0:
             raise self.fail(key, f"must be positive, got {val}")
         if nonneg and val < 0:
@@ -277,19 +324,21 @@ class _Reader:
     def vector(self, key: str, length: int, default: Any = ..., **kw) -> tuple[float, ...]:
         val = self.raw(key, default)
         if not isinstance(val, list) or len(val) != length:
-            raise self.fail(key, f"must be a list of {length} numbers, got {val!r}")
+            raise self.fail(key, f"must be a list of {length} numbers, got {_short(val)}")
         return tuple(self.check_number(f"{key}[{k}]", x, **kw) for k, x in enumerate(val))
 
     def string(self, key: str, default: Any = ...) -> str:
         val = self.raw(key, default)
         if not isinstance(val, str) or not val:
-            raise self.fail(key, f"must be a non-empty string, got {val!r}")
+            raise self.fail(key, f"must be a non-empty string, got {_short(val)}")
         return val
 
     def integer(self, key: str, default: Any = ...) -> int:
         val = self.raw(key, default)
         if isinstance(val, bool) or not isinstance(val, int):
-            raise self.fail(key, f"must be an integer, got {val!r}")
+            raise self.fail(key, f"must be an integer, got {_short(val)}")
+        if not 0 <= val < 2**63:
+            raise self.fail(key, f"must be an integer in [0, 2**63), got {_short(val)}")
         return val
 
     def table(self, key: str, default: Any = ...) -> _Reader:
@@ -308,13 +357,22 @@ class _Reader:
             raise ScenarioError(f"{self.source}: unknown key(s) {extra} in {where}")
 
 
+def _short(value: Any, limit: int = 60) -> str:
+    """repr of a bad value, cut so that an error stays one readable line."""
+    if isinstance(value, int) and abs(value) >= 10**30:
+        return f"an integer of {int(abs(value).bit_length() * math.log10(2)) + 1} digits"
+    text = repr(value)
+    text = text.replace("\n", "\\n")
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def from_dict(data: dict, source: str = "scenario") -> Scenario:
     """Validate a parsed scenario; raise ScenarioError naming the field and robot on any problem."""
     top = _Reader(data, "", source)
     name = top.string("name")
     description = top.raw("description", "")
     if not isinstance(description, str):
-        raise top.fail("description", "must be a string")
+        raise top.fail("description", f"must be a string, got {type(description).__name__}")
 
     t = top.table("robot")
     geometry = Geometry(
@@ -416,6 +474,10 @@ def from_dict(data: dict, source: str = "scenario") -> Scenario:
     t_max = t.number("t_max", 6000.0, positive=True)
     t.done()
     ratio = H / dt
+    if ratio > MAX_SUBSTEPS:
+        raise ScenarioError(
+            f"{source}: 'run.H' / 'run.dt' = {H} / {dt} must be at most {MAX_SUBSTEPS} RK4 steps"
+        )
     if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
         raise ScenarioError(f"{source}: 'run.H' = {H} must be a whole multiple of 'run.dt' = {dt}")
 
@@ -534,11 +596,17 @@ def builtin_names() -> list[str]:
 
 
 def loads(text: str, source: str = "scenario") -> Scenario:
+    """A scenario from TOML text; any problem is a ScenarioError naming `source` and the field."""
     try:
         data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
-    return from_dict(data, source)
+    except ValueError as exc:  # TOMLDecodeError, or an integer of more than 4300 digits
+        raise ScenarioError(f"{source}: not valid TOML: {_short(str(exc), 200)}") from None
+    except RecursionError:
+        raise ScenarioError(f"{source}: not valid TOML: nested too deeply") from None
+    try:
+        return from_dict(data, source)
+    except RecursionError:
+        raise ScenarioError(f"{source}: a value is nested too deeply") from None
 
 
 def load(name_or_path: str | Path) -> Scenario:
@@ -548,9 +616,26 @@ def load(name_or_path: str | Path) -> Scenario:
         res = resources.files("trailerflock.scenario.builtins") / f"{text}.toml"
         return loads(res.read_text(), source=f"built-in scenario '{text}'")
     path = Path(text)
-    if not path.exists():
+    try:
+        exists = path.exists()
+    except (OSError, ValueError):
+        exists = False
+    if not exists:
         raise ScenarioError(
-            f"no scenario named '{text}': not a built-in ({', '.join(builtin_names())})"
+            f"no scenario named {_short(text)}: not a built-in ({', '.join(builtin_names())})"
             " and no such file"
         )
-    return loads(path.read_text(), source=str(path))
+    if path.is_dir():
+        raise ScenarioError(f"{path}: is a folder, not a scenario file")
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot be read: {exc.strerror}") from None
+    try:
+        content = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(
+            f"{path}: not a TOML text file: byte 0x{raw[exc.start]:02x} at offset {exc.start}"
+            " is not UTF-8"
+        ) from None
+    return loads(content, source=str(path))
