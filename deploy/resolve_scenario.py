@@ -20,10 +20,10 @@ from trailerflock.scenario import ScenarioError, to_toml
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="resolve_scenario", description=__doc__.split("\n\n")[0])
     ap.add_argument("scenario", help="a built-in name or a TOML path")
-    cli._add_scenario_overrides(ap)
+    cli.add_scenario_arguments(ap)
     args = ap.parse_args(argv)
     try:
-        text = to_toml(cli.load_scenario(args))
+        text = to_toml(cli.scenario_from_args(args))
     except ScenarioError as exc:
         print(f"resolve_scenario: {exc}", file=sys.stderr)
         return 2

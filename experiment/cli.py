@@ -1,22 +1,27 @@
 """The `trailerflock` command: run, scenarios, plot, sweep, and the process roles (world, agent,
-record, router) that the launcher starts."""
+record, router) that the launcher starts.
+
+`run`, `scenarios` and `plot` are a thin layer over the Python API (experiment/api.py):
+arguments -> scenario copies and RunOptions -> API call -> printed lines. Bad input of any kind
+(an `InputError`) is one `trailerflock: error:` line and exit status 2."""
 
 from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 from ..protocol import session
-from ..scenario import ScenarioError
+from ..scenario import PEER_MODELS, InputError, Scenario
+from .options import RunOptions
 
 
-def _add_scenario_overrides(p: argparse.ArgumentParser) -> None:
+def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
+    """The scenario overrides of `trailerflock run` (also used by deploy/resolve_scenario.py)."""
     p.add_argument("--t-max", type=float, help="end time (default: the scenario's)")
     p.add_argument("--dt", type=float, help="RK4 step (default: the scenario's, 0.02)")
     p.add_argument("--H", type=float, help="communication period (default: the scenario's, 0.1)")
-    p.add_argument("--peer-model", choices=("predict", "hold"), help="how agents model peers")
+    p.add_argument("--peer-model", choices=PEER_MODELS, help="how agents model peers")
     p.add_argument("--delay", type=float, help="delay on every link, seconds (rounded to ticks)")
     p.add_argument("--jitter", type=float, help="extra random delay up to this many seconds")
     p.add_argument("--drop", type=float, help="probability that a message on a link is lost")
@@ -26,15 +31,13 @@ def _add_scenario_overrides(p: argparse.ArgumentParser) -> None:
     )
 
 
-def load_scenario(args: argparse.Namespace):
-    """The scenario named on the command line with the command line's overrides applied."""
+def scenario_from_args(args: argparse.Namespace) -> Scenario:
+    """The scenario named on the command line with its overrides applied, validated like TOML
+    (with --strict-delay: every delay a whole multiple of H)."""
     from ..scenario import load
 
     sc = load(args.scenario)
-    sc = sc.with_overrides(
-        t_max=args.t_max,
-        dt=args.dt,
-        H=args.H,
+    sc = sc.with_time(t_max=args.t_max, dt=args.dt, H=args.H).with_comm(
         peer_model=args.peer_model,
         delay=args.delay,
         jitter=args.jitter,
@@ -45,8 +48,24 @@ def load_scenario(args: argparse.Namespace):
     return sc
 
 
-def default_out(name: str) -> Path:
-    return Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
+def run_options(args: argparse.Namespace) -> RunOptions:
+    """The RunOptions of `trailerflock run`'s arguments (OptionError for a value out of range)."""
+    from . import api
+
+    return api.options(
+        out=args.out,
+        overwrite=args.overwrite,
+        distributed=not args.inprocess,
+        record=not args.no_record,
+        plots=args.plots,
+        connect_viewer=args.connect_viewer,
+        serve_web=args.serve_web,
+        spawn=args.spawn,
+        realtime=args.realtime,
+        agent_timeout=args.agent_timeout,
+        wire=args.wire,
+        progress=not args.quiet,
+    )
 
 
 def cmd_scenarios(args: argparse.Namespace) -> int:
@@ -59,15 +78,28 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from . import launcher
+    from . import api
 
-    return launcher.run_command(args)
+    res = api.run_with(scenario_from_args(args), run_options(args))
+    s = res.summary
+    print(
+        f"{s['outcome']} at t = {s['t_end']:.1f} after {s['ticks']} ticks"
+        f" ({s['wall_s']:.1f} s); formation error {s['formation_error']:.3f};"
+        f" min clearance robot {s['min_clearance_robot']:.4f},"
+        f" obstacle {s['min_clearance_obstacle']:.4f}"
+    )
+    print(f"wrote {res.folder}/")
+    for path in res.figures:
+        print(f"wrote {path}")
+    if not res.converged:
+        print(f"{res.outcome}: {res.reason}", file=sys.stderr)
+    return 0 if res.converged else 1
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from .plots import plot_run
+    from . import api
 
-    for path in plot_run(Path(args.dir)):
+    for path in api.open_run(args.dir).plot():
         print(path)
     return 0
 
@@ -83,8 +115,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run a scenario (distributed by default)")
     p.add_argument("scenario", help="a built-in name (see `trailerflock scenarios`) or a TOML path")
     p.add_argument("--inprocess", action="store_true", help="one process, no Zenoh (reference)")
-    p.add_argument("--out", type=Path, help="output folder (default: runs/NAME-TIMESTAMP)")
-    _add_scenario_overrides(p)
+    p.add_argument(
+        "--out", type=Path, help="output folder (default: runs/NAME-TIMESTAMP); never overwritten"
+    )
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace the run that --out already holds"
+    )
+    add_scenario_arguments(p)
     p.add_argument("--plots", action="store_true", help="write the PNG figures at the end")
     p.add_argument("--no-record", action="store_true", help="skip the Rerun recording")
     p.add_argument("--connect-viewer", metavar="URL", help="stream live to a Rerun viewer")
@@ -113,9 +150,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", help="a run's output folder (holding trajectory.npz)")
     p.set_defaults(func=cmd_plot)
 
-    from . import sweep
+    from . import margin, sweep
 
     sweep.register(sub)
+    margin.register(sub)
 
     from ..agents import node as agent_process
     from ..recorder import node as record
@@ -144,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except ScenarioError as exc:
+    except InputError as exc:
         print(f"trailerflock: error: {exc}", file=sys.stderr)
         return 2
 

@@ -146,7 +146,9 @@ def test_H_must_be_multiple_of_dt(arrowhead_dict):
 
 def test_unknown_peer_model(arrowhead_dict):
     arrowhead_dict["comm"]["peer_model"] = "telepathy"
-    assert "'comm.peer_model' must be one of ['predict', 'hold']" in err(arrowhead_dict)
+    msg = err(arrowhead_dict)
+    assert f"'comm.peer_model' must be one of {list(S.PEER_MODELS)}, got 'telepathy'" in msg
+    assert "'predict', 'hold'" in msg
 
 
 def test_link_naming_unknown_robot(arrowhead_dict):

@@ -11,7 +11,29 @@ from typing import Any
 
 __version__ = "0.1.0"
 
-_API = {}  # name -> module that defines it; filled by the experiment layer's API
+_API = {  # name -> module that defines it (the experiment layer's API)
+    name: "trailerflock.experiment.api"
+    for name in (
+        "InputError",
+        "OptionError",
+        "Result",
+        "RunFolderError",
+        "RunOptions",
+        "Scenario",
+        "ScenarioError",
+        "SweepResult",
+        "builtin_names",
+        "from_dict",
+        "load",
+        "loads",
+        "open_run",
+        "options",
+        "run",
+        "sweep",
+        "to_dict",
+        "to_toml",
+    )
+}
 
 
 def __getattr__(name: str) -> Any:

@@ -1,0 +1,377 @@
+"""The Python API (`import trailerflock`): scenarios, runs, results, sweeps.
+
+    sc = trailerflock.load("line").with_comm(delay=0.2, peer_model="hold")
+    res = trailerflock.run(sc.with_time(t_max=200))     # in-process; distributed=True for Zenoh
+    res.outcome, res.summary["min_clearance_robot"], res.state.shape
+    res.to_dataframe(); res.plot(); res.show()
+
+Bad input raises an `InputError` (`ScenarioError`, `RunFolderError`, `OptionError`) whose message
+is the line the CLI prints after `trailerflock: error:`. The CLI is a thin layer over this module.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+
+from ..agents.params import STATE_FIELDS
+from ..scenario import (
+    InputError,
+    Scenario,
+    ScenarioError,
+    builtin_names,
+    from_dict,
+    load,
+    loads,
+    to_dict,
+    to_toml,
+)
+from . import runfolder
+from .options import DEFAULT_AGENT_TIMEOUT, RunOptions
+from .runfolder import RunFolderError
+
+__all__ = [
+    "as_scenario",
+    "InputError",
+    "OptionError",
+    "Result",
+    "RunFolderError",
+    "RunOptions",
+    "Scenario",
+    "ScenarioError",
+    "SweepResult",
+    "builtin_names",
+    "from_dict",
+    "load",
+    "loads",
+    "open_run",
+    "options",
+    "run",
+    "run_with",
+    "sweep",
+    "to_dict",
+    "to_toml",
+]
+
+ARRAYS = ("t", "state", "sigma", "lyapunov", "clearance", "peer_age")
+SIGMA_FIELDS = ("sigma1", "sigma2", "sigma3")
+
+
+class OptionError(InputError):
+    """A run or sweep option out of range (agent timeout, realtime rate, wire, jobs, ...)."""
+
+
+def _pandas():
+    try:
+        import pandas
+    except ImportError:
+        raise ImportError(
+            "to_dataframe() needs pandas, which is not installed: pip install pandas"
+        ) from None
+    return pandas
+
+
+@dataclass
+class Result:
+    """A finished run: its outcome, summary.json, and trajectory.npz as numpy arrays.
+
+    t (K,), state (K, n, 7) = x, y, theta1, theta2, v, omega1, omega2, sigma (K, n, 3),
+    lyapunov (K,), clearance (K, 2) = (robot-obstacle, robot-robot), peer_age (K, n) in ticks;
+    row 0 is the start, then one row per tick H. `folder` holds the files."""
+
+    outcome: str
+    reason: str
+    summary: dict
+    folder: Path
+    scenario: Scenario
+    t: np.ndarray
+    state: np.ndarray
+    sigma: np.ndarray
+    lyapunov: np.ndarray
+    clearance: np.ndarray
+    peer_age: np.ndarray
+    figures: list[Path] = field(default_factory=list)
+
+    @property
+    def converged(self) -> bool:
+        return self.outcome == "converged"
+
+    @property
+    def recording(self) -> Path | None:
+        """recording.rrd of this run, or None for a run without a recording."""
+        path = self.folder / "recording.rrd"
+        return path if path.exists() else None
+
+    def to_dataframe(self):
+        """A pandas DataFrame, one row per (tick, robot): tick, t, robot, the state, sigma,
+        peer_age, and the tick's lyapunov, clearance_obstacle and clearance_robot."""
+        pd = _pandas()
+        K, n = self.state.shape[:2]
+        ids = self.scenario.ids
+        cols: dict[str, Any] = {
+            "tick": np.repeat(np.arange(K), n),
+            "t": np.repeat(self.t, n),
+            "robot": np.tile(np.array(ids, dtype=object), K),
+        }
+        for k, name in enumerate(STATE_FIELDS):
+            cols[name] = self.state[:, :, k].reshape(-1)
+        for k, name in enumerate(SIGMA_FIELDS):
+            cols[name] = self.sigma[:, :, k].reshape(-1)
+        cols["peer_age"] = self.peer_age.reshape(-1)
+        cols["lyapunov"] = np.repeat(self.lyapunov, n)
+        cols["clearance_obstacle"] = np.repeat(self.clearance[:, 0], n)
+        cols["clearance_robot"] = np.repeat(self.clearance[:, 1], n)
+        return pd.DataFrame(cols)
+
+    def plot(self) -> list[Path]:
+        """Write the paper's figures (PNG) into the run folder; return their paths."""
+        from .plots import plot_run
+
+        self.figures = plot_run(self.folder, self.scenario)
+        return self.figures
+
+    def show(self, *, width: int | None = None, height: int | None = None) -> None:
+        """Open the recording in a notebook cell (needs rerun's notebook support)."""
+        path = self.recording
+        if path is None:
+            raise RunFolderError(f"{self.folder} holds no recording.rrd (the run had record=False)")
+        import rerun as rr
+        from rerun import notebook
+
+        if not notebook.HAS_NOTEBOOK:
+            raise ImportError(
+                "showing a recording in a notebook needs rerun's notebook support, which is not"
+                f" installed: pip install rerun-notebook (or watch it with `rerun {path}`)"
+            )
+        rec = rr.RecordingStream("trailerflock", recording_id=self.folder.name)
+        rec.notebook_show(width=width, height=height)
+        rec.log_file_from_path(path)
+
+
+@dataclass
+class SweepResult:
+    """A finished sweep: one row per run (the columns of sweep.csv), and its folder."""
+
+    rows: list[dict]
+    folder: Path
+
+    @property
+    def figure(self) -> Path:
+        return self.folder / "sweep.png"
+
+    def to_dataframe(self):
+        """The rows as a pandas DataFrame (columns as in sweep.csv)."""
+        from .sweep import COLUMNS
+
+        return _pandas().DataFrame(self.rows, columns=list(COLUMNS))
+
+
+# ---------------------------------------------------------------- scenarios and options
+
+
+def as_scenario(source: Scenario | str | Path | dict) -> Scenario:
+    """A Scenario from a Scenario, a built-in name, a TOML path, or a dict (validated)."""
+    if isinstance(source, Scenario):
+        return source
+    if isinstance(source, dict):
+        return from_dict(source)
+    if isinstance(source, str | Path):
+        return load(source)
+    raise ScenarioError(
+        f"a scenario must be a Scenario, a name, a path or a dict, got {type(source).__name__}"
+    )
+
+
+def options(**settings: Any) -> RunOptions:
+    """RunOptions from keyword arguments; a bad value raises OptionError naming it."""
+    known = {f.name for f in fields(RunOptions)}
+    unknown = sorted(set(settings) - known)
+    if unknown:
+        raise OptionError(f"unknown run option(s) {unknown}; known: {sorted(known)}")
+    try:
+        return RunOptions(**settings)
+    except (ValueError, TypeError) as exc:
+        raise OptionError(str(exc)) from None
+
+
+# ---------------------------------------------------------------- runs
+
+
+def _inprocess(sc: Scenario, opts: RunOptions, folder: Path) -> None:
+    from ..world.trajectory import write_run
+    from . import inprocess
+
+    observers = []
+    if opts.record:
+        from ..recorder.node import InProcessRecording
+        from ..recorder.recording import Recorder
+
+        recorder = Recorder(
+            sc,
+            folder / "recording.rrd",
+            connect=opts.connect_viewer,
+            serve_web=opts.serve_web,
+            spawn=opts.spawn,
+        )
+        observers.append(InProcessRecording(recorder))
+    result = inprocess.run(sc, observers=observers, progress=opts.progress)
+    write_run(folder, result.arrays, result.summary, sc)
+
+
+def _distributed(sc: Scenario, opts: RunOptions, folder: Path) -> None:
+    from . import launcher
+
+    args = SimpleNamespace(
+        no_record=not opts.record,
+        realtime=opts.realtime,
+        wire=opts.wire,
+        agent_timeout=opts.agent_timeout,
+        quiet=not opts.progress,
+        connect_viewer=opts.connect_viewer,
+        serve_web=opts.serve_web,
+        spawn=opts.spawn,
+    )
+    launcher.run_distributed(args, sc, folder)
+
+
+def run_with(sc: Scenario, opts: RunOptions, *, strict_delay: bool = False) -> Result:
+    """Run `sc` as `opts` says, in a folder claimed for the run (see runfolder); the Result."""
+    sc.comm_model(strict=strict_delay)
+    from ..agents.stepping import warm_up
+
+    with runfolder.claim(opts.out, sc.name, overwrite=opts.overwrite) as claim:
+        warm_up()
+        (_distributed if opts.distributed else _inprocess)(sc, opts, claim.path)
+        result = open_run(claim.path)
+        if opts.plots:
+            result.plot()
+    return result
+
+
+def run(
+    scenario: Scenario | str | Path,
+    *,
+    distributed: bool = False,
+    out: Path | str | None = None,
+    overwrite: bool = False,
+    record: bool = True,
+    plots: bool = False,
+    progress: bool = False,
+    strict_delay: bool = False,
+    realtime: float | None = None,
+    agent_timeout: float = DEFAULT_AGENT_TIMEOUT,
+    wire: str = "relay",
+    connect_viewer: str | None = None,
+    serve_web: bool = False,
+    spawn: bool = False,
+) -> Result:
+    """Run a scenario (a Scenario, built-in name or TOML path) to its end; return the Result.
+
+    In this process by default (the bitwise reference), or with `distributed=True` as world,
+    agent and recorder processes over Zenoh. The files go to `out` (default runs/NAME-TIMESTAMP),
+    which must not hold another run unless `overwrite`. `strict_delay` refuses delays that are
+    not whole multiples of H; the other settings are those of `trailerflock run`."""
+    sc = as_scenario(scenario)
+    opts = options(
+        out=None if out is None else Path(out),
+        overwrite=overwrite,
+        distributed=distributed,
+        record=record,
+        plots=plots,
+        connect_viewer=connect_viewer,
+        serve_web=serve_web,
+        spawn=spawn,
+        realtime=realtime,
+        agent_timeout=agent_timeout,
+        wire=wire,
+        progress=progress,
+    )
+    return run_with(sc, opts, strict_delay=strict_delay)
+
+
+def open_run(folder: Path | str) -> Result:
+    """The Result of a finished run, read from its folder."""
+    folder = Path(folder)
+    missing = [
+        name
+        for name in ("trajectory.npz", "summary.json", "scenario.toml")
+        if not (folder / name).is_file()
+    ]
+    if missing:
+        raise RunFolderError(f"{folder} holds no finished run (no {', '.join(missing)})")
+    try:
+        summary = json.loads((folder / "summary.json").read_text())
+        with np.load(folder / "trajectory.npz") as z:
+            arrays = {k: z[k] for k in ARRAYS}
+    except (OSError, ValueError, KeyError) as exc:
+        raise RunFolderError(f"{folder}: the run's files cannot be read ({exc})") from None
+    sc = load(folder / "scenario.toml")
+    return Result(
+        outcome=str(summary["outcome"]),
+        reason=str(summary.get("reason", "")),
+        summary=summary,
+        folder=folder,
+        scenario=sc,
+        **arrays,
+    )
+
+
+# ---------------------------------------------------------------- sweeps
+
+
+def _values(value: Any) -> tuple:
+    return tuple(value) if isinstance(value, Iterable) and not isinstance(value, str) else (value,)
+
+
+def sweep(
+    scenario: Scenario | str | Path,
+    *,
+    delay: float | Iterable[float] = 0.0,
+    jitter: float | Iterable[float] = 0.0,
+    drop: float | Iterable[float] = 0.0,
+    peer_model: str | Iterable[str] = "predict",
+    seeds: int = 1,
+    t_max: float | None = None,
+    jobs: int | None = None,
+    distributed: bool = False,
+    strict_delay: bool = False,
+    out: Path | str | None = None,
+    overwrite: bool = False,
+    progress: bool = False,
+) -> SweepResult:
+    """Run every combination of peer model x delay x jitter x drop x seed (see
+    `trailerflock sweep`); the rows of sweep.csv, also written with sweep.png into `out`
+    (default runs/sweep-NAME-TIMESTAMP)."""
+    import os
+
+    from . import sweep as sw
+
+    base = as_scenario(scenario)
+    if t_max is not None:
+        base = base.with_time(t_max=t_max)
+    delays, jitters, drops = _values(delay), _values(jitter), _values(drop)
+    models = _values(peer_model)
+    unknown = [m for m in models if not isinstance(m, str) or m not in sw.PEER_MODELS]
+    if unknown:
+        raise OptionError(f"unknown peer model(s) {unknown}; choose from {list(sw.PEER_MODELS)}")
+    if jobs is not None and jobs < 1:
+        raise OptionError(f"jobs must be at least 1, got {jobs}")
+    sw.check_ranges(delays, jitters, drops)
+    settings = sw.plan(models, delays, jitters, drops, seeds)
+    sw.validate(base, settings, strict=strict_delay)
+    with runfolder.claim(out, f"sweep-{base.name}", overwrite=overwrite) as claim:
+        rows = sw.sweep(
+            base,
+            settings,
+            claim.path,
+            jobs=jobs or os.cpu_count() or 1,
+            distributed=distributed,
+            progress=progress,
+        )
+    return SweepResult(rows=rows, folder=claim.path)

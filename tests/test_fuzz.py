@@ -1,0 +1,310 @@
+"""Fuzzed input: every bad scenario file or --out is one `trailerflock: error:` line, exit 2.
+
+A seeded generator mutates the built-in scenarios (values replaced by numbers out of range,
+non-finite or huge ones, strings, lists, tables, deep nesting; keys deleted or added; the TOML
+text truncated, bytes inserted, binary garbage). Each case either runs (in-process, t_max of a
+few ticks, no recording: exit 0 or 1 with the run's files) or fails with exactly one error line
+on stderr and exit status 2. A few cases also run as real subprocesses, to see that no
+traceback ever reaches the terminal.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import random
+import subprocess
+import tomllib
+from importlib import resources
+from pathlib import Path
+
+import pytest
+import tomli_w
+from helpers import CLI
+
+from trailerflock.experiment import cli
+
+SEED = 20240611
+N_CASES = 240
+T_MAX = 0.3  # three ticks of H = 0.1
+
+NASTY_VALUES = [
+    -1,
+    0,
+    -0.0,
+    1e308,
+    -1e308,
+    1e-308,
+    float("inf"),
+    float("-inf"),
+    float("nan"),
+    10**400,
+    -(10**30),
+    2**64,
+    True,
+    "",
+    "abc",
+    "pi/0",
+    "9**9**9",
+    "(" * 400 + "1" + ")" * 400,
+    "1e999",
+    "\x00",
+    "ü" * 3,
+    [],
+    [1.0],
+    [1.0, 2.0, 3.0, 4.0, 5.0],
+    [[[[[]]]]],
+    ["a", "b"],
+    {},
+    {"x": 1.0},
+    {"nested": {"deeper": {"deepest": [1, [2, [3]]]}}},
+]
+
+
+def _builtin_text(name: str) -> str:
+    return (resources.files("trailerflock.scenario.builtins") / f"{name}.toml").read_text()
+
+
+def _short_run(name: str) -> dict:
+    data = tomllib.loads(_builtin_text(name))
+    data["run"]["t_max"] = T_MAX
+    return data
+
+
+def _paths(node, prefix=()):
+    """Every key path into a parsed TOML document (tables and arrays of tables)."""
+    if isinstance(node, dict):
+        for k, v in node.items():
+            yield (*prefix, k)
+            yield from _paths(v, (*prefix, k))
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            if isinstance(v, dict | list):
+                yield (*prefix, i)
+                yield from _paths(v, (*prefix, i))
+
+
+def _parent(data, path):
+    node = data
+    for k in path[:-1]:
+        node = node[k]
+    return node
+
+
+def _deep(depth: int):
+    value = 1.0
+    for _ in range(depth):
+        value = [value]
+    return value
+
+
+def _mutate_data(rng: random.Random, data: dict) -> tuple[str, bytes]:
+    """One structural mutation of a parsed scenario; (description, TOML bytes)."""
+    paths = [p for p in _paths(data) if p[-1] != "t_max"]
+    path = rng.choice(paths)
+    parent = _parent(data, path)
+    kind = rng.choice(("value", "value", "value", "delete", "add", "deep"))
+    where = ".".join(map(str, path))
+    if kind == "value":
+        value = rng.choice(NASTY_VALUES)
+        parent[path[-1]] = value
+        what = f"{where} = {value!r:.40}"
+    elif kind == "delete":
+        if isinstance(parent, list):
+            parent.pop(path[-1])
+        else:
+            del parent[path[-1]]
+        what = f"delete {where}"
+    elif kind == "add":
+        target = parent[path[-1]] if isinstance(parent[path[-1]], dict) else data
+        target[rng.choice(("extra", "X", "v_max2", "omega"))] = rng.choice(NASTY_VALUES[:12])
+        what = f"add a key near {where}"
+    else:
+        parent[path[-1]] = _deep(rng.choice((50, 200)))
+        what = f"{where} nested deeply"
+    return what, tomli_w.dumps(data).encode()
+
+
+def _mutate_text(rng: random.Random, text: str) -> tuple[str, bytes]:
+    """One mutation of the TOML text itself; (description, file bytes)."""
+    raw = text.encode()
+    kind = rng.choice(("truncate", "insert", "line", "binary", "deep", "bigint"))
+    k = rng.randrange(len(raw))
+    if kind == "truncate":
+        return f"truncated at byte {k}", raw[:k]
+    if kind == "insert":
+        junk = bytes(
+            rng.choice((b"\xff", b"\xc3", b"\x00", b"[", b"=", b'"', b"\n[[", b"\xfe\xff"))
+        )
+        return f"bytes {junk!r} at {k}", raw[:k] + junk + raw[k:]
+    if kind == "line":
+        lines = text.splitlines()
+        i = rng.randrange(len(lines))
+        lines[i] = rng.choice(("x = ", "[robots", "= 1", "name = 'dup'", lines[i] + lines[i]))
+        return f"line {i + 1} garbled", "\n".join(lines).encode()
+    if kind == "binary":
+        return "binary file", bytes(rng.randrange(256) for _ in range(rng.randrange(1, 2000)))
+    if kind == "deep":
+        d = rng.choice((1000, 5000))
+        return f"array nested {d} deep", text.encode() + b"\nextra = " + b"[" * d + b"]" * d
+    return "an integer of 5000 digits", text.replace("dt = 0.02", "dt = 1" + "0" * 5000).encode()
+
+
+def cases() -> list[tuple[str, bytes]]:
+    rng = random.Random(SEED)
+    out = []
+    for k in range(N_CASES):
+        name = ("line", "arrowhead", "column")[k % 3]
+        if rng.random() < 0.7:
+            what, content = _mutate_data(rng, _short_run(name))
+        else:
+            text = tomli_w.dumps(_short_run(name))
+            what, content = _mutate_text(rng, text)
+        out.append((f"{k:03d} {name}: {what}", content))
+    return out
+
+
+CASES = cases()
+
+
+def run_cli(argv: list[str]) -> tuple[int, str, str]:
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = cli.main(argv)
+    return rc, out.getvalue(), err.getvalue()
+
+
+def check_one_line(rc: int, err: str) -> str:
+    lines = err.splitlines()
+    assert rc == 2, f"exit {rc}, stderr {err!r}"
+    assert len(lines) == 1, f"expected one line, got {err!r}"
+    assert lines[0].startswith("trailerflock: error: "), lines[0]
+    assert "Traceback" not in err
+    return lines[0]
+
+
+def test_enough_distinct_cases():
+    assert len(CASES) >= 200
+    assert len({content for _, content in CASES}) >= 200
+
+
+@pytest.mark.parametrize("what,content", CASES, ids=[c[0][:60] for c in CASES])
+def test_mutated_scenario_runs_or_fails_with_one_line(what, content, tmp_path):
+    path = tmp_path / "scenario.toml"
+    path.write_bytes(content)
+    out = tmp_path / "out"
+    rc, stdout, err = run_cli(
+        ["run", str(path), "--inprocess", "--no-record", "--quiet", "--out", str(out)]
+    )
+    if rc in (0, 1):
+        assert (out / "summary.json").is_file(), f"{what}: exit {rc} but no summary"
+        assert (out / "trajectory.npz").is_file()
+        assert "wrote" in stdout
+        return
+    line = check_one_line(rc, err)
+    assert str(path) in line or "scenario" in line, f"{what}: the file is not named: {line}"
+
+
+def test_the_generator_finds_both_kinds(tmp_path):
+    """The cases are not all refused (some mutations stay valid) nor all accepted."""
+    ran = refused = 0
+    for k, (_, content) in enumerate(CASES[:60]):
+        path = tmp_path / f"{k}.toml"
+        path.write_bytes(content)
+        rc, _, _ = run_cli(
+            [
+                "run",
+                str(path),
+                "--inprocess",
+                "--no-record",
+                "--quiet",
+                "--out",
+                str(tmp_path / f"o{k}"),
+            ]
+        )
+        ran += rc in (0, 1)
+        refused += rc == 2
+    assert ran >= 3 and refused >= 30, (ran, refused)
+
+
+@pytest.mark.parametrize(
+    "value,field",
+    [
+        ("1e308", "robot.L1"),
+        ("inf", "target.x"),
+        ("nan", "gains.alpha"),
+        ("1" + "0" * 400, "limits.v_max"),
+        ('"9**9**9"', "run.dt"),
+        ("[1.0, 2.0]", "obstacles[0].radius"),
+        ("-3", "comm.seed"),
+        ('"abc"', "robots[1].start.v"),
+        ("{ a = 1 }", "gains.beta"),
+    ],
+)
+def test_bad_value_names_the_field(value, field, tmp_path):
+    text = _builtin_text("line")
+    section, key = field.rsplit(".", 1)
+    data = tomllib.loads(text)
+    parent = data
+    for part in section.replace("]", "").replace("[", ".").split("."):
+        parent = parent[int(part)] if part.isdigit() else parent[part]
+    parent[key] = "@@@"
+    path = tmp_path / "bad.toml"
+    path.write_text(tomli_w.dumps(data).replace('"@@@"', value))
+    rc, _, err = run_cli(["run", str(path), "--inprocess", "--no-record", "--out", str(tmp_path)])
+    line = check_one_line(rc, err)
+    assert f"'{field}'" in line, line
+
+
+def _subprocess(args: list[str], cwd: Path) -> tuple[int, str]:
+    proc = subprocess.run(
+        [*CLI, *args],
+        capture_output=True,
+        text=True,
+        stdin=subprocess.DEVNULL,
+        timeout=120,
+        cwd=cwd,
+    )
+    return proc.returncode, proc.stderr
+
+
+def _edge_cases(tmp_path: Path) -> list[tuple[list[str], str]]:
+    """(arguments after `run`, text the error line must hold) for files and folders."""
+    latin = tmp_path / "latin1.toml"
+    latin.write_bytes(_builtin_text("line").replace("Figure 6", "Figur\xe9 6").encode("latin-1"))
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(bytes(range(256)) * 4)
+    truncated = tmp_path / "truncated.toml"
+    truncated.write_text(_builtin_text("line")[:1500])
+    a_file = tmp_path / "a_file"
+    a_file.write_text("not a folder")
+    return [
+        ([str(latin)], "not UTF-8"),
+        ([str(binary)], "binary.toml"),
+        (["line", "--out", str(a_file)], "is a file"),
+        (["line", "--out", "/sys/fs/trailerflock-test-out"], "cannot create"),
+        ([str(truncated)], "not valid TOML"),
+        (["line", "--out", str(a_file / "sub")], "cannot create"),
+        (["line", "--agent-timeout", "-1"], "agent_timeout"),
+        (["line", "--realtime", "0"], "realtime"),
+        (["line", "--delay", "inf"], "'comm.delay'"),
+        (["line", "--t-max", "1e400"], "'run.t_max'"),
+        ([str(tmp_path)], "is a folder"),
+    ]
+
+
+def test_files_and_folders_fail_with_one_line(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for args, needle in _edge_cases(tmp_path):
+        rc, _, err = run_cli(["run", *args, "--inprocess", "--no-record", "--quiet"])
+        line = check_one_line(rc, err)
+        assert needle in line, (args, line)
+    assert not (tmp_path / "runs").exists(), "a refused run left a folder behind"
+
+
+def test_real_processes_never_print_a_traceback(tmp_path):
+    for args, needle in _edge_cases(tmp_path)[:4]:
+        rc, err = _subprocess(["run", *args, "--inprocess", "--no-record", "--quiet"], tmp_path)
+        line = check_one_line(rc, err)
+        assert needle in line, (args, line)
+    assert not (tmp_path / "runs").exists(), "a refused run left a folder behind"
