@@ -2,15 +2,25 @@
 
 Everything is a pure function of (seed, link, tick), so lockstep runs are deterministic and the
 in-process reference reproduces a distributed run exactly. The message of peer j for tick k
-reaches agent i at tick k + D_ji + J_ji(k) unless it is dropped (probability p_ji); the start
-state (tick 0) is known to everyone from the scenario and is never dropped. At tick k agent i
-uses, for each peer, the newest message that has arrived by then; a drop means it keeps the last.
+reaches agent i at tick k + D_ji + J_ji(k) unless it is lost; the start state (tick 0) is known to
+everyone from the scenario and is never lost. At tick k agent i uses, for each peer, the newest
+message that has arrived by then; a loss means it keeps the last.
+
+A message is lost by any of
+- an independent drop (probability p_ji);
+- a Gilbert-Elliott burst: a two-state Markov chain per link (good/bad, one step per tick) with a
+  loss probability in each state (`Burst`);
+- range: the sender's tractor (in the message) farther than `range` from the receiver's own
+  tractor at that tick, or inside it with probability (d / range) ** range_exponent.
+Drops and bursts depend on (seed, link, tick) only, so the receiver knows in advance which
+messages will never come (`PeerBuffer.complete` stays exact); a range loss needs the message, so
+the transport delivers it and the receiver discards it on reading.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -32,7 +42,49 @@ def uniform(seed: int, stream: int, src: int, dst: int, tick: int) -> float:
     return (x >> 11) * (1.0 / (1 << 53))
 
 
-STREAM_DROP, STREAM_JITTER = 1, 2
+STREAM_DROP, STREAM_JITTER, STREAM_BURST, STREAM_BURST_LOSS, STREAM_RANGE = 1, 2, 3, 4, 5
+
+
+@dataclass(frozen=True)
+class Burst:
+    """Gilbert-Elliott loss on one link: per tick the chain moves good -> bad with probability
+    `to_bad` and bad -> good with `to_good`; a message is lost with `loss_good` / `loss_bad`."""
+
+    to_bad: float
+    to_good: float
+    loss_good: float = 0.0
+    loss_bad: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("to_bad", "to_good", "loss_good", "loss_bad"):
+            v = getattr(self, name)
+            if not (isinstance(v, float | int) and 0.0 <= v <= 1.0):
+                raise ValueError(f"{name} must be a probability in [0, 1], got {v!r}")
+        if self.to_bad + self.to_good <= 0:
+            raise ValueError("to_bad and to_good cannot both be 0")
+        if self.mean_loss >= 1:
+            raise ValueError("loses every message (mean loss 1)")
+
+    @property
+    def p_bad(self) -> float:
+        """Stationary probability of the bad state."""
+        return self.to_bad / (self.to_bad + self.to_good)
+
+    @property
+    def mean_loss(self) -> float:
+        """Stationary loss rate."""
+        return (1 - self.p_bad) * self.loss_good + self.p_bad * self.loss_bad
+
+    @property
+    def mean_burst(self) -> float:
+        """Stationary mean length (messages) of a run of consecutive losses:
+        P(loss) / P(loss, then no loss)."""
+        pb = self.p_bad
+        lg, lb = self.loss_good, self.loss_bad
+        nxt_g = (1 - self.to_bad) * (1 - lg) + self.to_bad * (1 - lb)  # P(no loss next | good)
+        nxt_b = self.to_good * (1 - lg) + (1 - self.to_good) * (1 - lb)
+        end = (1 - pb) * lg * nxt_g + pb * lb * nxt_b
+        return math.inf if end == 0 else self.mean_loss / end
 
 
 @dataclass(frozen=True)
@@ -40,10 +92,23 @@ class LinkModel:
     delay: int = 0  # ticks
     jitter: int = 0  # ticks: extra delay uniform in {0, ..., jitter}
     drop: float = 0.0
+    burst: Burst | None = None
+    range: float = math.inf  # m: messages from a sender farther than this are lost
+    range_exponent: float = 0.0  # > 0: inside the range, lost with probability (d/range)^this
 
     @property
     def ideal(self) -> bool:
-        return self.delay == 0 and self.jitter == 0 and self.drop == 0.0
+        return (
+            self.delay == 0
+            and self.jitter == 0
+            and self.drop == 0.0
+            and self.burst is None
+            and math.isinf(self.range)
+        )
+
+    @property
+    def ranged(self) -> bool:
+        return not math.isinf(self.range)
 
 
 def seconds_to_ticks(seconds: float, H: float, *, strict: bool = False, what: str = "delay") -> int:
@@ -62,6 +127,7 @@ class CommModel:
 
     links: tuple[tuple[LinkModel, ...], ...]  # links[src][dst]
     seed: int = 0
+    _chains: dict = field(default_factory=dict, compare=False, repr=False)  # (src, dst) -> bad
 
     @property
     def n(self) -> int:
@@ -74,12 +140,49 @@ class CommModel:
     def link(self, src: int, dst: int) -> LinkModel:
         return self.links[src][dst]
 
+    def bad_state(self, src: int, dst: int, tick: int) -> bool:
+        """The Gilbert-Elliott state of link src -> dst at `tick` (>= 1): True for bad. The
+        chain starts from its stationary law at tick 1; states are kept as they are drawn."""
+        b = self.links[src][dst].burst
+        chain = self._chains.setdefault((src, dst), bytearray(b"\x00"))  # index 0 unused
+        while len(chain) <= tick:
+            k = len(chain)
+            u = uniform(self.seed, STREAM_BURST, src, dst, k)
+            p_next_bad = b.p_bad if k == 1 else (1 - b.to_good if chain[k - 1] else b.to_bad)
+            chain.append(1 if u < p_next_bad else 0)
+        return bool(chain[tick])
+
+    def burst_lost(self, src: int, dst: int, tick: int) -> bool:
+        b = self.links[src][dst].burst
+        if b is None or tick <= 0:
+            return False
+        p = b.loss_bad if self.bad_state(src, dst, tick) else b.loss_good
+        return p > 0 and uniform(self.seed, STREAM_BURST_LOSS, src, dst, tick) < p
+
     def dropped(self, src: int, dst: int, tick: int) -> bool:
+        """True if src's message of `tick` never reaches dst (independent drop or burst); known
+        in advance, from (seed, link, tick) alone."""
+        if tick <= 0:
+            return False
         p = self.links[src][dst].drop
-        return tick > 0 and p > 0 and uniform(self.seed, STREAM_DROP, src, dst, tick) < p
+        if p > 0 and uniform(self.seed, STREAM_DROP, src, dst, tick) < p:
+            return True
+        return self.burst_lost(src, dst, tick)
+
+    def out_of_range(self, src: int, dst: int, tick: int, distance: float) -> bool:
+        """True if src's message of `tick`, sent from `distance` m away, is lost by range."""
+        lk = self.links[src][dst]
+        if tick <= 0 or not lk.ranged:
+            return False
+        if not distance <= lk.range:
+            return True
+        if lk.range_exponent > 0:
+            p = (distance / lk.range) ** lk.range_exponent
+            return uniform(self.seed, STREAM_RANGE, src, dst, tick) < p
+        return False
 
     def arrival(self, src: int, dst: int, tick: int) -> int | None:
-        """Tick at which dst can first use src's message of `tick`; None if it is lost."""
+        """Tick at which dst can first use src's message of `tick`; None if it is dropped."""
         if tick == 0:
             return 0
         if self.dropped(src, dst, tick):
@@ -90,16 +193,57 @@ class CommModel:
             extra = int(uniform(self.seed, STREAM_JITTER, src, dst, tick) * (lk.jitter + 1))
         return tick + lk.delay + extra
 
+    def loss_stats(self, ticks: int) -> LossStats | None:
+        """Measured drop-and-burst loss over ticks 1..`ticks` of every link with a burst model,
+        beside the stationary values; None when no link has one."""
+        bursty = [(j, i) for j in range(self.n) for i in range(self.n)
+                  if j != i and self.links[j][i].burst is not None]  # fmt: skip
+        if not bursty or ticks < 1:
+            return None
+        lost = runs = total = 0
+        for j, i in bursty:
+            prev = False
+            for k in range(1, ticks + 1):
+                cur = self.dropped(j, i, k)
+                lost += cur
+                runs += cur and not prev
+                prev = cur
+            total += ticks
+        bs = [self.links[j][i].burst for j, i in bursty]
+        return LossStats(
+            links=len(bursty),
+            messages=total,
+            loss=lost / total,
+            mean_burst=lost / runs if runs else 0.0,
+            stationary_loss=float(np.mean([b.mean_loss for b in bs])),
+            stationary_burst=float(np.mean([b.mean_burst for b in bs])),
+        )
+
     @staticmethod
     def uniform_links(n: int, link: LinkModel, seed: int = 0) -> CommModel:
         return CommModel(tuple(tuple(link for _ in range(n)) for _ in range(n)), seed)
+
+
+@dataclass(frozen=True)
+class LossStats:
+    """Loss by drops and bursts on the links with a burst model, as measured over a run and as
+    the parameters' stationary values (means over those links); bursts are runs of losses."""
+
+    links: int
+    messages: int
+    loss: float
+    mean_burst: float
+    stationary_loss: float
+    stationary_burst: float
 
 
 class PeerBuffer:
     """What one agent knows of its peers: received messages, and the newest usable one of each.
 
     `receive` stores a peer's state for a tick; `view(k)` returns the flock as this agent sees it
-    at tick k (its own row is filled in by the caller) and the tick of every row it used.
+    at tick k (its own row is filled in by the caller) and the tick of every row it used. A
+    ranged link's message is judged when it becomes usable, against this agent's own position
+    at the message's tick (so `view` should be called at every tick, as the agents do).
     """
 
     def __init__(self, me: int, comm: CommModel, start: np.ndarray):
@@ -111,6 +255,11 @@ class PeerBuffer:
         self.pending: list[dict[int, np.ndarray]] = [{} for _ in range(n)]
         self._received: dict[int, int] = {}  # tick -> peers whose message of that tick is in
         self._expected: dict[int, int] = {}  # tick -> peers whose message of that tick is not lost
+        into_me = [comm.link(j, me) for j in range(n) if j != me]
+        self._ranged = any(lk.ranged for lk in into_me)
+        self._lag = max((lk.delay + lk.jitter for lk in into_me), default=0) + 2
+        self._own_xy: dict[int, tuple[float, float]] = {}  # tick -> own tractor (ranged links)
+        self.range_lost = 0  # messages discarded by range
 
     def receive(self, src: int, tick: int, state) -> None:
         if src == self.me or tick <= self.used[src] or tick in self.pending[src]:
@@ -120,14 +269,30 @@ class PeerBuffer:
             self.pending[src][tick] = np.asarray(state, dtype=np.float64)
             self._received[tick] = self._received.get(tick, 0) + 1
 
+    def _in_range(self, src: int, m: int, msg: np.ndarray, now: tuple[float, float]) -> bool:
+        x, y = self._own_xy.get(m, now)
+        lost = self.comm.out_of_range(src, self.me, m, math.hypot(msg[0] - x, msg[1] - y))
+        self.range_lost += lost
+        return not lost
+
     def view(self, tick: int, own: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(flock view (n, 7), tick of each row used) at `tick`, with `own` as this agent's row."""
+        now = (float(own[0]), float(own[1]))
+        if self._ranged:
+            self._own_xy[tick] = now
+            for old in [k for k in self._own_xy if k < tick - self._lag]:
+                del self._own_xy[old]
         for src, box in enumerate(self.pending):
             if src == self.me or not box:
                 continue
-            ready = [m for m in box if self.comm.arrival(src, self.me, m) <= tick]
+            ready = sorted(m for m in box if self.comm.arrival(src, self.me, m) <= tick)
+            if ready and self.comm.link(src, self.me).ranged:
+                for m in ready:
+                    if not self._in_range(src, m, box[m], now):
+                        del box[m]
+                ready = [m for m in ready if m in box]
             if ready:
-                newest = max(ready)
+                newest = ready[-1]
                 if newest > self.used[src]:
                     self.rows[src] = box[newest]
                     self.used[src] = newest

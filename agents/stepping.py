@@ -1,10 +1,20 @@
-"""Advancing robots over one communication period H: the two peer models of design.md.
+"""Advancing robots over one communication period H: the peer models of design.md.
 
 - `predict`: integrate the whole flock's closed loop from the agent's view, keep its own row.
   With no delay every agent computes the centralized RK4 solution bit for bit.
 - `hold`: peers frozen at their last received state; only the agent's own robot moves.
+- `compensate`: like `predict`, after bringing every stale row forward to the present: the
+  agent keeps the flock as it last knew it at each past tick, starts from the oldest row of its
+  view, and integrates the whole flock's closed loop tick by tick up to now, setting at every
+  tick the true rows it knows for that tick (its own, and each peer row received for it). With
+  no delay it is `predict` bit for bit; when the peers' true motion is the model's, the
+  forwarded rows are exact.
+- `inflate`: `compensate`, with every robot's protective discs grown by what the stalest peer
+  row can be off (v_max times its age, at most a quarter of the agent's current closest
+  robot-robot clearance), so the agent keeps a wider berth while its information is old.
+  Obstacle discs shrink by as much, so robot-obstacle barriers are unchanged.
 
-Both re-evaluate sigma at every RK4 stage (model.md §8) and check every barrier after every
+All re-evaluate sigma at every RK4 stage (model.md §8) and check every barrier after every
 RK4 step, so a contact between two ticks is caught, not skipped over.
 """
 
@@ -16,9 +26,10 @@ from typing import Protocol
 import numpy as np
 
 from . import kernel
-from .params import FlockParams
+from .params import R1, R2, FlockParams
+from .violations import Clearances
 
-PEER_MODELS = ("predict", "hold")
+PEER_MODELS = ("predict", "hold", "compensate", "inflate")
 
 
 @dataclass(frozen=True)
@@ -56,10 +67,26 @@ class Stepper:
             return self._run(view, self._only[me])
         raise ValueError(f"unknown peer model {peer_model!r}; expected one of {PEER_MODELS}")
 
-    def _run(self, view: np.ndarray, moving: np.ndarray) -> Step:
+    def _run(self, view: np.ndarray, moving: np.ndarray, packed=None) -> Step:
         s0 = np.ascontiguousarray(view, dtype=np.float64)
-        s, sg, bad, s_bad = kernel.rk4(s0, *self.packed, moving, self.dt, self.substeps, True)
+        law = packed or self.packed
+        s, sg, bad, s_bad = kernel.rk4(s0, *law, moving, self.dt, self.substeps, True)
         return Step(state=s, sigma=sg, bad_step=int(bad), bad_state=s_bad if bad >= 0 else None)
+
+    def period(self, flock: np.ndarray) -> np.ndarray:
+        """The whole flock's closed loop over one period H, without barrier checks."""
+        s0 = np.ascontiguousarray(flock, dtype=np.float64)
+        return kernel.integrate(s0, *self.packed, self._all, self.dt, self.substeps)[0]
+
+    def inflated(self, margin: float) -> tuple[np.ndarray, ...]:
+        """Packed parameters with both protective radii grown by `margin` and the obstacles'
+        radii shrunk by as much (robot-obstacle barriers unchanged)."""
+        sc, off, hd, obst = self.packed
+        sc, obst = sc.copy(), obst.copy()
+        sc[R1] += margin
+        sc[R2] += margin
+        obst[:, 2] -= margin
+        return sc, off, hd, obst
 
     def sigma(self, state: np.ndarray) -> np.ndarray:
         return kernel.sigma(np.ascontiguousarray(state, dtype=np.float64), *self.packed)
@@ -91,10 +118,75 @@ class _Stateless:
         return self.stepper.advance(view, self.me, self.name)
 
 
+class Compensate:
+    """The `compensate` peer model of agent `me` (module docstring); `inflate` with `inflate`.
+
+    `known[m]` is the flock as the agent knows it at tick m: true rows where it has them (its
+    own, and the peer rows received for m), the forwarded estimate elsewhere. A call recomputes
+    from the oldest tick that got a new row since the last call, so with a constant delay of D
+    ticks it integrates D + 1 periods. Rows more than `horizon` ticks old are not revisited:
+    the estimate forwarded so far stands for them (e.g. a peer out of range)."""
+
+    def __init__(self, stepper: Stepper, me: int, inflate: bool = False, horizon: int = 300):
+        self.stepper = stepper
+        self.me = me
+        self.inflate = inflate
+        self.horizon = horizon
+        self.known: dict[int, np.ndarray] = {}
+        self.true: dict[int, dict[int, np.ndarray]] = {}  # tick -> robot -> true row
+        self.last: np.ndarray | None = None  # the ticks of the rows of the previous call
+
+    def forward(self, view: np.ndarray, used: np.ndarray, tick: int) -> np.ndarray:
+        """The flock at `tick`: every stale row of `view` brought forward to the present."""
+        used = np.asarray(used, dtype=np.int64)
+        floor = tick - self.horizon
+        new = np.ones(used.shape, dtype=bool) if self.last is None else used != self.last
+        fresh = [j for j in np.flatnonzero(new & (used >= floor)).tolist()]
+        for j in fresh:
+            self.true.setdefault(int(used[j]), {})[j] = np.array(view[j], dtype=np.float64)
+        self.last = used.copy()
+        begin = min([int(used[j]) for j in fresh] + [tick])
+        if begin == tick and int(used.min()) >= tick:  # every row current: nothing to forward
+            self.known = {tick: np.array(view, dtype=np.float64)}
+            self.true = {tick: self.true.get(tick, {})}
+            return view
+        if begin not in self.known:  # e.g. only its own row is new: forward the last estimate
+            begin = max((m for m in self.known if m < begin), default=begin)
+        base = self.known.get(begin)
+        flock = np.array(view if base is None else base, dtype=np.float64)
+        for m in range(begin, tick + 1):
+            if m > begin:
+                flock = self.stepper.period(flock)
+            for j, row in self.true.get(m, {}).items():
+                flock[j] = row
+            self.known[m] = flock.copy()
+        keep = max(int(used.min()), floor)
+        for old in [m for m in self.known if m < keep]:
+            del self.known[old]
+        for old in [m for m in self.true if m < keep]:
+            del self.true[old]
+        flock[self.me] = view[self.me]
+        return flock
+
+    def advance(self, view: np.ndarray, used: np.ndarray, tick: int) -> Step:
+        flock = self.forward(view, used, tick)
+        age = tick - int(np.delete(used, self.me).min()) if used.size > 1 else 0
+        if not self.inflate or age <= 0:
+            return self.stepper.flock(flock)
+        p = self.stepper.params
+        clear = Clearances.from_array(self.stepper.clearances(flock))
+        margin = min(p.v_max * age * self.stepper.dt * self.stepper.substeps, clear.robot / 4)
+        if margin <= 0:
+            return self.stepper.flock(flock)
+        return self.stepper._run(flock, self.stepper._all, self.stepper.inflated(margin))
+
+
 def make_peer_model(name: str, stepper: Stepper, me: int) -> PeerModel:
     """Agent `me`'s peer model `name` (one of PEER_MODELS), ready to advance views."""
     if name not in PEER_MODELS:
         raise ValueError(f"unknown peer model {name!r}; expected one of {PEER_MODELS}")
+    if name in ("compensate", "inflate"):
+        return Compensate(stepper, me, inflate=name == "inflate")
     return _Stateless(stepper, me, name)
 
 

@@ -16,6 +16,7 @@ import numpy as np
 
 from ..agents.delay import PeerBuffer
 from ..agents.params import FlockParams
+from ..agents.stepping import make_peer_model
 from ..agents.violations import Violation, agent_violations
 from ..scenario import Scenario
 from ..world.assembler import Row
@@ -72,6 +73,7 @@ def run(
     central = comm.ideal and model == "predict"
     state = scenario.start_state()
     buffers = [PeerBuffer(i, comm, state) for i in range(n)]
+    models = [make_peer_model(model, stepper, i) for i in range(n)]
     book.take(Row(0, 0.0, state, np.zeros((n, 3)), np.zeros(n, np.int64), []))
     bar = Progress(scenario.t_max, scenario.substeps, f"{scenario.name} in-process", progress)
     ending: Ending | None = None
@@ -91,7 +93,7 @@ def run(
                 bads, age = [], np.zeros(n, np.int64)
                 for i in range(n):
                     view, used = buffers[i].view(k, state[i])
-                    step = stepper.advance(view, i, model)
+                    step = models[i].advance(view, used, k)
                     new[i], sig[i] = step.state[i], step.sigma[i]
                     bads.append((i, step.bad_step, step.bad_state))
                     age[i] = k - int(used.min())

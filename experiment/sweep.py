@@ -60,14 +60,15 @@ import sys
 import tempfile
 import time
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from itertools import product
 from pathlib import Path
 
 import numpy as np
 
+from ..agents.delay import Burst
 from ..agents.violations import Violation
-from ..scenario import PEER_MODELS, Scenario, ScenarioError, to_toml
+from ..scenario import PEER_MODELS, Scenario, ScenarioError, from_dict, to_dict, to_toml
 from ..world import events
 from ..world.rules import FAILURES
 
@@ -77,6 +78,8 @@ COLUMNS = (
     "delay",
     "jitter",
     "drop",
+    "burst",
+    "range",
     "seed",
     "outcome",
     "t_end",
@@ -102,7 +105,7 @@ COLUMNS = (
     "formation_error_end",
     "lyapunov_max_rel_rise",
 )
-SETTING_COLUMNS = COLUMNS[:6]
+SETTING_COLUMNS = COLUMNS[:8]
 TIMING_COLUMNS = (*SETTING_COLUMNS, "ticks", "wall_s")
 
 
@@ -118,11 +121,13 @@ class Setting:
     delay: float
     jitter: float
     drop: float
-    seed: int
+    burst: tuple[float, ...] = ()  # (to_bad, to_good) of a Gilbert-Elliott model; () for none
+    range: float = math.inf  # m
+    seed: int = 0
 
     @property
     def deterministic(self) -> bool:
-        return self.drop == 0 and self.jitter == 0
+        return self.drop == 0 and self.jitter == 0 and not self.burst
 
     def columns(self) -> dict:
         """The setting columns of the CSV."""
@@ -131,6 +136,8 @@ class Setting:
             "delay": self.delay,
             "jitter": self.jitter,
             "drop": self.drop,
+            "burst": burst_text(self.burst),
+            "range": None if math.isinf(self.range) else self.range,
             "seed": self.seed,
         }
 
@@ -153,6 +160,42 @@ def float_list(text: str) -> tuple[float, ...]:
         ) from None
     if not all(math.isfinite(v) for v in values):
         raise argparse.ArgumentTypeError(f"every value must be finite, got {text!r}")
+    return values
+
+
+def burst_text(burst: Sequence[float]) -> str:
+    """(to_bad, to_good) -> 'TO_BAD:TO_GOOD'; () -> ''."""
+    return ":".join(repr(float(v)) for v in burst)
+
+
+def burst_list(text: str) -> tuple[tuple[float, ...], ...]:
+    """'none,0.05:0.5' -> ((), (0.05, 0.5)); argparse type. Each burst is TO_BAD:TO_GOOD (the
+    probabilities of entering and leaving the bad state; every message lost in it)."""
+    out = []
+    for item in (s.strip() for s in text.split(",")):
+        if item == "none":
+            out.append(())
+            continue
+        try:
+            vals = tuple(float(v) for v in item.split(":"))
+        except ValueError:
+            vals = ()
+        if len(vals) != 2 or not all(0 <= v <= 1 for v in vals) or sum(vals) == 0:
+            raise argparse.ArgumentTypeError(
+                f"a burst is 'none' or TO_BAD:TO_GOOD with probabilities in [0, 1], got {item!r}"
+            )
+        out.append(vals)
+    return tuple(out)
+
+
+def range_list(text: str) -> tuple[float, ...]:
+    """'inf,30' -> (inf, 30.0): link ranges in m (inf: unlimited); argparse type."""
+    try:
+        values = tuple(float(s) for s in text.split(","))
+    except ValueError:
+        values = ()
+    if not values or not all(v > 0 for v in values):
+        raise argparse.ArgumentTypeError(f"expected positive ranges in m (or inf), got {text!r}")
     return values
 
 
@@ -188,26 +231,33 @@ def plan(
     jitters: Iterable[float],
     drops: Iterable[float],
     seeds: int,
+    bursts: Iterable[tuple[float, ...]] = ((),),
+    ranges: Iterable[float] = (math.inf,),
 ) -> list[Setting]:
-    """Every run of the grid, sorted; deterministic combinations (no drop, no jitter) once."""
+    """Every run of the grid, sorted; deterministic combinations (no random draws) once."""
     if seeds < 1:
         raise SweepError(f"--seeds must be at least 1, got {seeds}")
+    grid = product(peer_models, delays, jitters, drops, bursts, ranges, range(seeds))
     out = {
-        Setting(m, float(d), float(j), float(p), s)
-        for m, d, j, p, s in product(peer_models, delays, jitters, drops, range(seeds))
+        Setting(m, float(d), float(j), float(p), tuple(b), float(r), s)
+        for m, d, j, p, b, r, s in grid
     }
     return sorted(st for st in out if st.seed == 0 or not st.deterministic)
 
 
 def configure(base: Scenario, setting: Setting) -> Scenario:
-    """The base scenario with this run's communication settings."""
-    return base.with_overrides(
+    """The base scenario with this run's communication settings (validated like TOML)."""
+    comm = replace(
+        base.comm,
         peer_model=setting.peer_model,
         delay=setting.delay,
         jitter=setting.jitter,
         drop=setting.drop,
         seed=setting.seed,
+        burst=Burst(*setting.burst) if setting.burst else None,
+        range=None if math.isinf(setting.range) else setting.range,
     )
+    return from_dict(to_dict(replace(base, comm=comm)), source=f"{base.name} ({setting})")
 
 
 def validate(base: Scenario, settings: Sequence[Setting], *, strict: bool) -> None:
@@ -334,13 +384,16 @@ def run_inprocess(base: Scenario, setting: Setting) -> Done:
 
 
 def run_distributed(base: Scenario, setting: Setting, workdir: Path) -> Done:
-    """One run as `trailerflock run FILE --no-record` (world + agents as child processes)."""
+    """One run as `trailerflock run FILE --no-record` (world + agents as child processes), with
+    this run's resolved scenario as FILE."""
     sc = configure(base, setting)
-    tag = f"{setting.peer_model}-d{setting.delay!r}-j{setting.jitter!r}-p{setting.drop!r}"
-    out = workdir / f"{tag}-s{setting.seed}"
-    scenario_file = workdir / "scenario.toml"
-    if not scenario_file.exists():
-        scenario_file.write_text(to_toml(base))
+    tag = (
+        f"{setting.peer_model}-d{setting.delay!r}-j{setting.jitter!r}-p{setting.drop!r}"
+        f"-b{burst_text(setting.burst) or 'none'}-r{setting.range!r}-s{setting.seed}"
+    )
+    out = workdir / tag
+    scenario_file = workdir / f"{tag}.toml"
+    scenario_file.write_text(to_toml(sc))
     cmd = [
         sys.executable,
         "-m",
@@ -351,18 +404,6 @@ def run_distributed(base: Scenario, setting: Setting, workdir: Path) -> Done:
         str(out),
         "--no-record",
         "--quiet",
-        "--t-max",
-        repr(base.t_max),
-        "--peer-model",
-        setting.peer_model,
-        "--delay",
-        repr(setting.delay),
-        "--jitter",
-        repr(setting.jitter),
-        "--drop",
-        repr(setting.drop),
-        "--seed",
-        str(setting.seed),
     ]
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, stdin=subprocess.DEVNULL)
@@ -484,8 +525,19 @@ def series(rows: Sequence[dict]) -> tuple[list[float], list[float], list[float]]
 
 
 FIGSIZE, DPI = (12.0, 5.4), 110
-COLORS = {"predict": "tab:blue", "hold": "tab:orange"}
+COLORS = {"predict": "tab:blue", "hold": "tab:orange", "compensate": "tab:green",
+          "inflate": "tab:purple"}  # fmt: skip
 STYLES = ("-", "--", ":", "-.")
+
+
+def link_label(row: dict) -> str:
+    """'drop 0.1', with the burst and range settings where they apply."""
+    out = f"drop {float(row['drop']):g}"
+    if row.get("burst"):
+        out += f", burst {row['burst']}"
+    if row.get("range"):
+        out += f", range {float(row['range']):g} m"
+    return out
 
 
 def plot(rows: Sequence[dict], path: Path, title: str = "") -> None:
@@ -500,18 +552,18 @@ def plot(rows: Sequence[dict], path: Path, title: str = "") -> None:
     import matplotlib.pyplot as plt
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=FIGSIZE, dpi=DPI)
-    drops = sorted({float(r["drop"]) for r in rows})
-    groups = sorted({(r["peer_model"], float(r["drop"])) for r in rows})
-    for k, (model, drop) in enumerate(groups):
-        group = [r for r in rows if r["peer_model"] == model and float(r["drop"]) == drop]
+    links = sorted({link_label(r) for r in rows})
+    groups = sorted({(r["peer_model"], link_label(r)) for r in rows})
+    for k, (model, link) in enumerate(groups):
+        group = [r for r in rows if r["peer_model"] == model and link_label(r) == link]
         color = COLORS.get(model, f"C{k + 2}")
-        style = STYLES[drops.index(drop) % len(STYLES)]
+        style = STYLES[links.index(link) % len(STYLES)]
         delays, worst, conv = series(group)
-        ax1.plot(delays, worst, style, color=color, lw=1.5, label=f"{model}, drop {drop:g}")
+        ax1.plot(delays, worst, style, color=color, lw=1.5, label=f"{model}, {link}")
         ax2.plot(delays, conv, style, color=color, lw=1.5)
         for r in group:
             d = float(r["delay"])
-            if r["outcome"] == "contact":
+            if r["outcome"] in FAILURES:
                 mark = dict(marker="X", color=color, ms=10, mec="black", mew=0.8, ls="none")
                 ax1.plot(d, _clearance(r), **mark)
                 ax2.plot(d, _num(r["t_contact"]), **mark)
@@ -533,7 +585,7 @@ def plot(rows: Sequence[dict], path: Path, title: str = "") -> None:
         ax.grid(True, alpha=0.3)
     handles, labels = ax1.get_legend_handles_labels()
     handles.append(plt.Line2D([], [], marker="X", color="0.6", mec="black", ms=9, ls="none"))
-    labels.append("run ended in a contact")
+    labels.append("run ended at a broken barrier (contact, constraint, prediction)")
     handles.append(plt.Line2D([], [], marker="o", color="0.4", ms=5, ls="none"))
     labels.append("run without contact")
     fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 6), fontsize=9)
@@ -588,7 +640,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             if args.t_max <= 0:
                 raise SweepError(f"--t-max must be positive, got {args.t_max!r}")
             base = base.with_overrides(t_max=args.t_max)
-        settings = plan(args.peer_model, args.delay, args.jitter, args.drop, args.seeds)
+        settings = plan(
+            args.peer_model, args.delay, args.jitter, args.drop, args.seeds, args.burst, args.range
+        )
         validate(base, settings, strict=args.strict_delay)
     except (SweepError, ScenarioError) as exc:
         print(f"trailerflock sweep: error: {exc}", file=sys.stderr)
@@ -598,8 +652,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     rows = sweep(
         base, settings, out, jobs=jobs, distributed=args.distributed, progress=not args.quiet
     )
-    contacts = sum(r["outcome"] == "contact" for r in rows)
-    print(f"{len(rows)} runs, {contacts} ended in a contact; wrote {out}/sweep.csv, sweep.png")
+    counts = {k: sum(r["outcome"] == k for r in rows) for k in FAILURES}
+    ended = ", ".join(f"{v} {k}" for k, v in counts.items() if v) or "none at a broken barrier"
+    print(f"{len(rows)} runs ({ended}); wrote {out}/sweep.csv, sweep.png")
     return 0
 
 
@@ -633,6 +688,23 @@ def register(sub) -> None:
         default=(0.0,),
         metavar="LIST",
         help="message loss probabilities in [0, 1), comma-separated (default 0)",
+    )
+    p.add_argument(
+        "--burst",
+        type=burst_list,
+        default=((),),
+        metavar="LIST",
+        help="Gilbert-Elliott burst loss on every link, comma-separated: 'none' or TO_BAD:TO_GOOD"
+        " (per-message probabilities of entering / leaving the bad state, which loses every"
+        " message), e.g. none,0.02:0.2 (default none)",
+    )
+    p.add_argument(
+        "--range",
+        type=range_list,
+        default=(math.inf,),
+        metavar="LIST",
+        help="link ranges in m, comma-separated: a message from a robot farther away is lost"
+        " (default inf)",
     )
     p.add_argument(
         "--peer-model",

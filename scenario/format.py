@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from ..agents.delay import CommModel, LinkModel, seconds_to_ticks
+from ..agents.delay import Burst, CommModel, LinkModel, seconds_to_ticks
 from ..agents.lyapunov import domain_violations
 from ..agents.params import STATE_FIELDS, FlockParams
 from ..agents.stepping import PEER_MODELS
@@ -99,6 +99,9 @@ class Link:
     delay: float | None = None
     jitter: float | None = None
     drop: float | None = None
+    burst: Burst | None = None
+    range: float | None = None
+    range_exponent: float | None = None
 
 
 @dataclass(frozen=True)
@@ -109,6 +112,9 @@ class Comm:
     drop: float = 0.0  # probability that one message on a link is lost
     seed: int = 0
     links: tuple[Link, ...] = ()
+    burst: Burst | None = None  # Gilbert-Elliott burst loss on every link
+    range: float | None = None  # m: messages from a robot farther away are lost (None: no limit)
+    range_exponent: float = 0.0  # > 0: inside the range, lost with probability (d/range)^this
 
 
 @dataclass(frozen=True)
@@ -179,7 +185,14 @@ class Scenario:
             except ValueError as exc:
                 raise ScenarioError(f"scenario {self.name}: {exc}") from None
 
-        base = LinkModel(ticks(c.delay, "comm.delay"), ticks(c.jitter, "comm.jitter"), c.drop)
+        base = LinkModel(
+            ticks(c.delay, "comm.delay"),
+            ticks(c.jitter, "comm.jitter"),
+            c.drop,
+            c.burst,
+            math.inf if c.range is None else c.range,
+            c.range_exponent,
+        )
         links = [[base] * self.n for _ in range(self.n)]
         index = {rid: k for k, rid in enumerate(self.ids)}
         for lk in c.links:
@@ -188,6 +201,9 @@ class Scenario:
                 old.delay if lk.delay is None else ticks(lk.delay, "comm.links.delay"),
                 old.jitter if lk.jitter is None else ticks(lk.jitter, "comm.links.jitter"),
                 old.drop if lk.drop is None else lk.drop,
+                old.burst if lk.burst is None else lk.burst,
+                old.range if lk.range is None else lk.range,
+                old.range_exponent if lk.range_exponent is None else lk.range_exponent,
             )
         return CommModel(tuple(tuple(row) for row in links), c.seed)
 
@@ -506,6 +522,32 @@ def from_dict(data: dict, source: str = "scenario") -> Scenario:
     return sc
 
 
+def _read_burst(t: _Reader) -> Burst | None:
+    """[comm.burst] or a link's `burst`: to_bad, to_good, loss_good (0), loss_bad (1)."""
+    if not t.has("burst"):
+        return None
+    b = t.table("burst")
+    vals = {}
+    for key, default in (("to_bad", ...), ("to_good", ...), ("loss_good", 0.0), ("loss_bad", 1.0)):
+        vals[key] = b.number(key, default, nonneg=True)
+        if vals[key] > 1:
+            raise b.fail(key, f"must be a probability in [0, 1], got {vals[key]}")
+    b.done()
+    try:
+        return Burst(**vals)
+    except ValueError as exc:
+        raise t.fail("burst", str(exc)) from None
+
+
+def _read_range(t: _Reader, need_range: bool) -> tuple[float | None, float | None]:
+    """`range` (m, positive) and `range_exponent` (>= 0; with need_range, only with a range)."""
+    rng = t.number("range", positive=True) if t.has("range") else None
+    exp = t.number("range_exponent", nonneg=True) if t.has("range_exponent") else None
+    if exp and rng is None and need_range:
+        raise t.fail("range_exponent", "needs a 'range'")
+    return rng, exp
+
+
 def _read_comm(t: _Reader, ids: dict[str, int], source: str) -> Comm:
     model = t.string("peer_model", "predict")
     if model not in PEER_MODELS:
@@ -513,6 +555,7 @@ def _read_comm(t: _Reader, ids: dict[str, int], source: str) -> Comm:
     drop = t.number("drop", 0.0, nonneg=True)
     if drop >= 1:
         raise t.fail("drop", f"must be in [0, 1), got {drop}")
+    rng, exp = _read_range(t, True)
     links = []
     for lt in t.tables("links", []):
         src, dst = lt.string("from"), lt.string("to")
@@ -524,6 +567,7 @@ def _read_comm(t: _Reader, ids: dict[str, int], source: str) -> Comm:
         ldrop = lt.number("drop", None, nonneg=True) if lt.has("drop") else None
         if ldrop is not None and ldrop >= 1:
             raise lt.fail("drop", f"must be in [0, 1), got {ldrop}")
+        lrange, lexp = _read_range(lt, False)
         links.append(
             Link(
                 src=src,
@@ -531,6 +575,9 @@ def _read_comm(t: _Reader, ids: dict[str, int], source: str) -> Comm:
                 delay=lt.number("delay", nonneg=True) if lt.has("delay") else None,
                 jitter=lt.number("jitter", nonneg=True) if lt.has("jitter") else None,
                 drop=ldrop,
+                burst=_read_burst(lt),
+                range=lrange,
+                range_exponent=lexp,
             )
         )
         lt.done()
@@ -541,6 +588,9 @@ def _read_comm(t: _Reader, ids: dict[str, int], source: str) -> Comm:
         drop=drop,
         seed=t.integer("seed", 0),
         links=tuple(links),
+        burst=_read_burst(t),
+        range=rng,
+        range_exponent=0.0 if exp is None else exp,
     )
     t.done()
     return comm
@@ -569,13 +619,19 @@ def to_dict(sc: Scenario) -> dict:
     ]
     out["obstacles"] = [asdict(o) for o in sc.obstacles]
     out["run"] = {"dt": sc.dt, "H": sc.H, "t_max": sc.t_max}
-    comm = {k: v for k, v in asdict(sc.comm).items() if k != "links"}
+    comm = {
+        k: v
+        for k, v in asdict(sc.comm).items()
+        if k != "links" and v is not None and not (k == "range_exponent" and v == 0)
+    }
     comm["links"] = [
         {
             "from": lk.src,
             "to": lk.dst,
             **{
-                k: getattr(lk, k) for k in ("delay", "jitter", "drop") if getattr(lk, k) is not None
+                k: v
+                for k, v in asdict(lk).items()
+                if k not in ("src", "dst") and v is not None
             },
         }
         for lk in sc.comm.links

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -112,6 +112,8 @@ def summarize(
         "delay": scenario.comm.delay,
         "jitter": scenario.comm.jitter,
         "drop": scenario.comm.drop,
+        "burst": asdict(scenario.comm.burst) if scenario.comm.burst else None,
+        "range": scenario.comm.range,
         "seed": scenario.comm.seed,
         "dt": scenario.dt,
         "H": scenario.H,
@@ -121,6 +123,9 @@ def summarize(
         },
         "dropped_messages": {},
     }
+    stats = scenario.comm_model().loss_stats(int(ticks))
+    if stats is not None:
+        out["burst_loss"] = asdict(stats)
     if ending.violations:
         out["violation"] = ending.violations[0].as_dict()
         out["violations"] = [v.as_dict() for v in ending.violations]
