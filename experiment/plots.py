@@ -359,3 +359,45 @@ def _workspace(ax: Axes, sc: Scenario, p: FlockParams, t, state, events, outcome
     ax.set_ylabel("z2 (m)")
     ax.set_title(f"{sc.name}: trails and formation snapshots (FO: fixed obstacle)")
     ax.legend(loc="upper left", ncol=min(sc.n, 6), fontsize=12, framealpha=0.9)
+
+
+MARGIN_MODELS = ("hold", "predict", "compensate", "inflate")
+MARGIN_COLORS = {"hold": "tab:orange", "predict": "tab:blue", "compensate": "tab:green",
+                 "inflate": "tab:purple"}  # fmt: skip
+MARGIN_HATCH = ("", "//", "..", "xx")
+
+
+def plot_margins(rows: list[dict], path: Path, max_delay: int, title: str = "") -> Path:
+    """Delay margin per formation and peer model (one bar per link setting), as a PNG.
+
+    `rows`: dicts with form, model, link, margin (ticks; -1: fails at delay 0) and capped. A
+    capped bar reaches `max_delay` with an arrow on top; a bar below zero means no margin."""
+    plt = _pyplot()
+    forms = list(dict.fromkeys(r["form"] for r in rows))
+    models = [m for m in MARGIN_MODELS if any(r["model"] == m for r in rows)]
+    links = list(dict.fromkeys(r["link"] for r in rows))
+    fig, ax = plt.subplots(figsize=(14, 6.5), dpi=100)
+    width = 0.8 / (len(models) * len(links))
+    for r in rows:
+        slot = models.index(r["model"]) * len(links) + links.index(r["link"])
+        x = forms.index(r["form"]) - 0.4 + (slot + 0.5) * width
+        h = r["margin"] + 1  # bar height: delays that succeed, 0 .. margin
+        hatch = MARGIN_HATCH[links.index(r["link"]) % 4]
+        ax.bar(x, max(h, 0.08), width * 0.92, color=MARGIN_COLORS[r["model"]], hatch=hatch,
+               edgecolor="black", lw=0.6)  # fmt: skip
+        label = f"≥{r['margin']}" if r["capped"] else str(r["margin"]) if h > 0 else "none"
+        ax.text(x, max(h, 0.08) + 0.15, label, ha="center", va="bottom", fontsize=9)
+    ax.set_xticks(range(len(forms)), forms)
+    ax.set_ylim(0, max_delay + 2.5)
+    ax.set_ylabel("delays that succeed: margin + 1 (ticks of H = 0.1 s)")
+    handles = [plt.Rectangle((0, 0), 1, 1, color=MARGIN_COLORS[m]) for m in models]
+    handles += [plt.Rectangle((0, 0), 1, 1, fc="white", ec="black", hatch=MARGIN_HATCH[k % 4])
+                for k in range(len(links))]  # fmt: skip
+    ax.legend(handles, [*models, *links], ncol=2, fontsize=11, loc="upper left")
+    ax.set_title(title or "delay margin (largest delay in ticks with no failure)")
+    ax.grid(True, axis="y", alpha=0.3)
+    ax.grid(False, axis="x")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path

@@ -1,13 +1,17 @@
 """`trailerflock sweep`: delay and loss studies over a grid of communication settings.
 
-    trailerflock sweep arrowhead --delay 0,0.1,0.2,0.5 --drop 0,0.1 --peer-model predict,hold \\
-        [--jitter 0] [--seeds 3] [--jobs N] [--t-max T] [--strict-delay] [--distributed] --out DIR
+    trailerflock sweep arrowhead --delay 0,0.1,0.2,0.5 --drop 0,0.1 \\
+        --peer-model predict,hold,compensate [--jitter 0] [--burst none,0.025:0.225] \\
+        [--range inf,30] [--seeds 3] [--jobs N] [--t-max T] [--strict-delay] [--distributed] \\
+        --out DIR
 
-Every combination of peer model x delay x jitter x drop x seed is one run: in-process by default,
-spread over `--jobs` worker processes (default: all cores); with `--distributed`, each run is a
-`trailerflock run ... --no-record` child process (world + agents over Zenoh), one at a time.
+Every combination of peer model x delay x jitter x drop x burst x range x seed is one run:
+in-process by default, spread over `--jobs` worker processes (default: all cores); with
+`--distributed`, each run is a `trailerflock run FILE --no-record` child process (world + agents
+over Zenoh) on the run's resolved scenario, one at a time. A burst is TO_BAD:TO_GOOD of a
+Gilbert-Elliott model whose bad state loses every message (docs/scenario-format.md).
 
-Seeds only drive the random draws of drops and jitter. A combination with drop = 0 and jitter = 0
+Seeds only drive the random draws of drops, bursts and jitter. A combination with none of them
 is deterministic, so it runs once, with seed 0, whatever `--seeds` says; every other combination
 runs with seeds 0..K-1.
 
@@ -18,11 +22,12 @@ Outputs in DIR:
   settings write identical bytes.
 - `sweep_timing.csv`: the settings, ticks and wall_s of each run.
 - `sweep.png`: minimum clearance vs delay and time to converge vs delay, one line per peer model
-  and drop rate; runs that ended in a contact are marked with a cross.
+  and link setting; runs that ended at a broken barrier are marked with a cross.
 
 Columns of `sweep.csv` (times in s, lengths in m; clearance = distance minus protective radii):
 
-- settings: scenario, peer_model, delay, jitter, drop, seed; outcome and t_end as in summary.json.
+- settings: scenario, peer_model, delay, jitter, drop, burst (TO_BAD:TO_GOOD, empty for none),
+  range (m, empty for unlimited), seed; outcome and t_end as in summary.json.
 - outcome: as in summary.json: converged, t_max, or a failure: contact (bodies overlap in the
   true flock), constraint (a dynamic bound reached), prediction (two robots overlap only in an
   agent's integration from a stale view), not_finite.

@@ -134,3 +134,21 @@ def test_clearances_match_the_kernel(split_run, arrowhead):
         ref = kernel.clearances(s, sc, obst)
         assert c_obst[j] == pytest.approx(ref[0], abs=1e-9)
         assert c_robot[j] == pytest.approx(ref[4], abs=1e-9)
+
+
+def test_margin_figure(tmp_path):
+    from trailerflock.experiment.plots import plot_margins
+
+    rows = [
+        {"form": f, "model": m, "link": lk, "margin": mg, "capped": mg == 10}
+        for f in ("arrowhead", "line")
+        for m, mg in (("hold", -1), ("predict", 0), ("compensate", 10))
+        for lk in ("none", "drop 0.1")
+    ]
+    png = plot_margins(rows, tmp_path / "margin.png", 10)
+    with Image.open(png) as im:
+        assert im.size == (1400, 650)
+        px = np.asarray(im.convert("RGB")).reshape(-1, 3)
+    green = np.all(np.abs(px.astype(int) - (44, 160, 44)) < 8, axis=1).sum()
+    orange = np.all(np.abs(px.astype(int) - (255, 127, 14)) < 8, axis=1).sum()
+    assert green > 20 * max(orange, 1)  # capped compensate bars tower over hold's stubs
