@@ -160,21 +160,27 @@ class Journal:
         self._logged = max(self._logged, upto)
 
     def _pack(self, rows: list[tuple]) -> bytes:
-        n = self.header.n
-        rec = np.zeros(len(rows), self.dtype)
-        for k, (tick, t, wall, state, sigma, age, L, clear) in enumerate(rows):
-            r = rec[k]
-            r["tick"], r["t"], r["wall"], r["lyapunov"] = tick, t, wall, L
-            r["state"] = state
-            r["sigma_before"] = np.full((n, 3), np.nan) if sigma is None else sigma
-            r["peer_age"] = 0 if age is None else age
-            r["clearance"] = clear
+        """Records for `rows`, column by column (a few us a row), each with its CRC."""
+        n, m = self.header.n, len(rows)
+        tick, t, wall, state, sigma, age, L, clear = zip(*rows, strict=True)
+        nan = np.full((n, 3), np.nan)
+        rec = np.zeros(m, self.dtype)
+        rec["tick"], rec["t"], rec["wall"], rec["lyapunov"] = tick, t, wall, L
+        rec["state"] = np.asarray(state, dtype=np.float64).reshape(m, n, 7)
+        rec["sigma_before"] = np.asarray(
+            [nan if s is None else s for s in sigma], dtype=np.float64
+        ).reshape(m, n, 3)
+        rec["peer_age"] = np.asarray(
+            [np.zeros(n, np.int64) if a is None else a for a in age], dtype=np.int64
+        ).reshape(m, n)
+        rec["clearance"] = np.asarray(clear, dtype=np.float64).reshape(m, 2)
         raw = bytearray(rec.tobytes())
         size, at = self.dtype.itemsize, self._crc_at
-        for k in range(len(rows)):
+        view = memoryview(raw)
+        for k in range(m):
             base = k * size
-            crc = zlib.crc32(memoryview(raw)[base : base + at])
-            raw[base + at : base + at + 4] = _LEN.pack(crc)
+            _LEN.pack_into(raw, base + at, zlib.crc32(view[base : base + at]))
+        view.release()
         return bytes(raw)
 
     # -- writing
