@@ -53,7 +53,9 @@ EXPECTED = {
 @dataclass
 class Trial:
     """One trial: what was killed and when (`killed_tick`: journal records at the kill), how the
-    run ended, seconds from the kill until its last process was gone, what went wrong."""
+    run ended, seconds from the kill until its last process was gone (`exits`: per process;
+    `world_end_s`: until the world decided the ending), what went wrong. `missed`: the run had
+    ended on its own before the kill landed (no evidence either way; the trial is drawn again)."""
 
     index: int
     role: str
@@ -64,8 +66,11 @@ class Trial:
     outcome: str = "missed"
     ticks: int | None = None
     end_s: float | None = None
+    world_end_s: float | None = None
+    exits: dict[str, float] = field(default_factory=dict)
     leftovers: list[int] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
+    missed: bool = False
 
     @property
     def ok(self) -> bool:
@@ -99,7 +104,7 @@ def _alive(pid: int) -> bool:
         return False
 
 
-def _check_folder(out: Path, H: float, trial: Trial) -> None:
+def _check_folder(out: Path, H: float, trial: Trial, killed_unix: float) -> None:
     try:
         summary = json.loads((out / "summary.json").read_text())
         with np.load(out / "trajectory.npz") as z:
@@ -108,6 +113,11 @@ def _check_folder(out: Path, H: float, trial: Trial) -> None:
         trial.problems.append(f"folder does not load: {exc}")
         return
     trial.outcome, trial.ticks = summary["outcome"], summary["ticks"]
+    ended = summary.get("ended_at_unix")
+    if ended is not None:
+        trial.world_end_s = round(ended - killed_unix, 3)
+        if summary["outcome"] in ("t_max", "converged") and ended <= killed_unix:
+            trial.missed = True
     if t.shape[0] != summary["ticks"] + 1 or abs(t[-1] - summary["t_end"]) > 1e-9:
         trial.problems.append(f"trajectory has {t.shape[0]} rows, summary {summary['ticks']} ticks")
     if t.shape[0] > 1 and np.max(np.abs(np.diff(t) - H)) > 1e-9:
@@ -161,16 +171,21 @@ def run_trial(trial: Trial, args: argparse.Namespace, out: Path, rng: random.Ran
                 scanned = time.monotonic() + 0.3
             time.sleep(0.002)
         if launcher.poll() is not None or reached < trial.target_tick + 1:
+            trial.missed = True
             trial.problems.append("missed: the run ended before the kill")
             return trial
         trial.killed_tick = reached - 1
-        killed = time.monotonic()
+        names = {pid: name for name, pid in pids.items()} | {launcher.pid: "launcher"}
+        killed, killed_unix = time.monotonic(), time.time()
         os.kill(victim, getattr(signal, trial.signal))
         limit = killed + args.patience
         while time.monotonic() < limit:
             if launcher.poll() is None and time.monotonic() > scanned:
                 seen |= _descendants(launcher.pid)
                 scanned = time.monotonic() + 0.3
+            for pid, name in names.items():
+                if name not in trial.exits and not _alive(pid):
+                    trial.exits[name] = round(time.monotonic() - killed, 3)
             if launcher.poll() is not None and not any(_alive(p) for p in seen):
                 break
             time.sleep(0.01)
@@ -188,9 +203,11 @@ def run_trial(trial: Trial, args: argparse.Namespace, out: Path, rng: random.Ran
         trial.problems.append(f"processes left: {trial.leftovers}")
     if trial.end_s > args.deadline:
         trial.problems.append(f"ended {trial.end_s:.2f} s after the kill (> {args.deadline:g})")
-    _check_folder(out, sc.H, trial)
+    _check_folder(out, sc.H, trial, killed_unix)
     expected = EXPECTED[(trial.role, trial.signal)]
-    if trial.outcome != expected:
+    if trial.missed:
+        trial.problems.append(f"missed: the run ended ({trial.outcome}) before the kill")
+    elif trial.outcome != expected:
         trial.problems.append(f"outcome {trial.outcome}, expected {expected}")
     return trial
 
@@ -247,15 +264,21 @@ def main(argv: list[str] | None = None) -> int:
     done = []
     for trial in trials:
         out = base / f"trial-{trial.index:02d}-{trial.role}-{trial.signal}"
-        if out.exists():
-            shutil.rmtree(out)
-        run_trial(trial, args, out, rng)
+        for attempt in range(3):  # a miss says nothing: draw an earlier tick and go again
+            if out.exists():
+                shutil.rmtree(out)
+            run_trial(trial, args, out, rng)
+            if not trial.missed or attempt == 2:
+                break
+            print(f"     #{trial.index:02d} missed (run over before the kill): again", flush=True)
+            trial = Trial(trial.index, trial.role, trial.signal, max(5, trial.target_tick // 2))
         done.append(trial)
         status = "ok  " if trial.ok else "FAIL"
         print(
             f"{status} #{trial.index:02d} {trial.signal} {trial.victim or trial.role:9s}"
             f" at tick {trial.killed_tick} -> {trial.outcome} (tick {trial.ticks}),"
-            f" ended in {trial.end_s} s"
+            f" ended in {trial.end_s} s (world decided at {trial.world_end_s} s,"
+            f" last exit {max(trial.exits, key=trial.exits.get, default='-')})"
             + (f"; {'; '.join(trial.problems)}" if trial.problems else ""),
             flush=True,
         )

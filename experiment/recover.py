@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,17 +49,28 @@ class Recovered:
     torn_bytes: int = 0
 
 
-def _recording_state(out: Path, check: bool) -> str:
-    """ "ok" (verifies, after a repair if its writer was killed), "unreadable", "missing", or
-    "unchecked" when not asked to check (each check runs the `rerun` CLI, ~0.5 s)."""
+def _recording_state(out: Path, check: str) -> str:
+    """What became of recording.rrd. `check`: "verify" (verify, repair if needed), "repair"
+    (its writer was killed: rewrite it at once, one `rerun` call of the three a verified repair
+    costs), "none". Returns "ok", "repaired", "unreadable", "missing" or "unchecked"."""
     path = out / RECORDING
     if not path.exists():
         return "missing"
-    if not check:
-        return "unchecked"
-    from ..recorder.recording import repair_rrd
+    from ..recorder.recording import repair_rrd, rerun_cli
 
-    return "ok" if repair_rrd(path) else "unreadable"
+    if check == "verify":
+        return "ok" if repair_rrd(path) else "unreadable"
+    if check == "repair":
+        tmp = path.with_suffix(".repair.rrd")
+        done = subprocess.run(
+            [rerun_cli(), "rrd", "optimize", str(path), "-o", str(tmp)], capture_output=True
+        )
+        if done.returncode != 0:
+            tmp.unlink(missing_ok=True)
+            return "unreadable"
+        tmp.replace(path)
+        return "repaired"
+    return "unchecked"
 
 
 def recover(
@@ -66,10 +78,10 @@ def recover(
     outcome: str = "world_lost",
     reason: str | None = None,
     *,
-    repair_recording: bool = True,
+    recording: str = "verify",
 ) -> Recovered:
     """Write the run files of `out` from its journal unless summary.json is there already;
-    with `repair_recording`, check recording.rrd and repair it if its writer was killed."""
+    `recording` says what to do with recording.rrd (see `_recording_state`)."""
     out = Path(out)
     if not out.is_dir():
         raise RecoverError(f"{out}: no such run folder")
@@ -86,7 +98,7 @@ def recover(
             str(done.get("outcome")),
             int(done.get("ticks", 0)),
             float(done.get("t_end", 0.0)),
-            _recording_state(out, repair_recording),
+            _recording_state(out, recording),
         )
     torn, wall, created = 0, 0.0, None
     if journal.exists():
@@ -128,7 +140,7 @@ def recover(
     summary.update(extra)
     write_run(out, arrays, summary, sc)
     journal.unlink(missing_ok=True)
-    return Recovered(out, status, outcome, tick, t, _recording_state(out, repair_recording), torn)
+    return Recovered(out, status, outcome, tick, t, _recording_state(out, recording), torn)
 
 
 def _arrays(sc: Scenario, contents) -> dict[str, np.ndarray]:
@@ -150,10 +162,10 @@ def _run_id(out: Path) -> str | None:
         return None
 
 
-def finish_run(out: Path, *, repair_recording: bool = True) -> dict:
-    """The launcher's last step: recover the folder if the world wrote no summary, repair the
+def finish_run(out: Path, *, recorder_killed: bool = False) -> dict:
+    """The launcher's last step: recover the folder if the world wrote no summary, rewrite the
     recording if its writer was killed; returns summary.json's contents."""
-    recover(out, repair_recording=repair_recording)
+    recover(out, recording="repair" if recorder_killed else "none")
     return json.loads((Path(out) / SUMMARY).read_text())
 
 
