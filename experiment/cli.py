@@ -150,10 +150,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", help="a run's output folder (holding trajectory.npz)")
     p.set_defaults(func=cmd_plot)
 
-    from . import margin, sweep
+    from . import margin, recover, sweep
 
     sweep.register(sub)
     margin.register(sub)
+    recover.register(sub)
 
     from ..agents import node as agent_process
     from ..recorder import node as record
