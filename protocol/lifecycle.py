@@ -213,6 +213,41 @@ class RouterWatch:
         self._stop.set()
 
 
+class Watches:
+    """The watchers of one node process (see `watch`); `stop()` before closing its session."""
+
+    def __init__(self, *watchers: ParentWatch | RouterWatch | None):
+        self.watchers = [w for w in watchers if w is not None]
+
+    def stop(self) -> None:
+        for w in self.watchers:
+            w.stop()
+
+
+def watch(
+    session: Any = None,
+    parent_pid: int | None = None,
+    *,
+    on_router_lost: Callable[[], None] | None = None,
+    on_parent_gone: Callable[[], None] | None = None,
+    parent_grace: float = 0.0,
+) -> Watches:
+    """A node's watchers in one call: its router (a client `session`, if `on_router_lost`) and
+    its parent (`parent_pid`, if `on_parent_gone`, called `parent_grace` s after the death, so
+    that the world's Stop can come first)."""
+    router = RouterWatch(session, on_router_lost) if on_router_lost is not None else None
+    parent = None
+    if on_parent_gone is not None and parent_pid is not None:
+        gone = on_parent_gone
+        if parent_grace > 0:
+
+            def gone() -> None:
+                start_timer(parent_grace, on_parent_gone)
+
+        parent = ParentWatch(parent_pid, gone)
+    return Watches(router, parent)
+
+
 def start_timer(seconds: float, fn: Callable[..., Any], *args: Any) -> threading.Timer:
     """Call `fn(*args)` after `seconds` on a daemon thread (e.g. a grace period before ending)."""
     timer = threading.Timer(seconds, fn, args=args)
