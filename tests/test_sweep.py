@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
+import math
 import struct
 import subprocess
 import sys
@@ -11,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from trailerflock.agents.delay import Burst
 from trailerflock.agents.violations import Violation
 from trailerflock.experiment import cli, sweep
 
@@ -184,3 +187,23 @@ def test_contact_place_names_both_sides_of_a_gap(arrowhead):
     assert (x, y) == pytest.approx((38.5, 13.7))
     assert sweep.near_obstacles(x, y, p) == "2 1"  # the lower disc nearer, the upper across
     assert sweep.near_obstacles(*sweep.contact_place(state, p, ids, ["A5"], ["tractor"]), p) == "1"
+
+
+def test_burst_and_range_settings_plan_and_configure(arrowhead):
+    assert sweep.burst_list("none,0.05:0.5") == ((), (0.05, 0.5))
+    assert sweep.range_list("inf,30") == (math.inf, 30.0)
+    for bad in ("0.5", "0.1:2", "0:0", "a:b"):
+        with pytest.raises(argparse.ArgumentTypeError, match="TO_BAD:TO_GOOD"):
+            sweep.burst_list(bad)
+    got = sweep.plan(["compensate"], [0.1], [0.0], [0.0], 2, [(), (0.05, 0.5)], [math.inf, 30.0])
+    assert [(s.burst, s.range, s.seed) for s in got] == [
+        ((), 30.0, 0), ((), math.inf, 0),
+        ((0.05, 0.5), 30.0, 0), ((0.05, 0.5), 30.0, 1),
+        ((0.05, 0.5), math.inf, 0), ((0.05, 0.5), math.inf, 1),
+    ]  # fmt: skip
+    sc = sweep.configure(arrowhead, got[2])
+    assert sc.comm.peer_model == "compensate" and sc.comm.range == 30.0
+    assert sc.comm_model().link(0, 1).burst == Burst(0.05, 0.5)
+    cols = got[2].columns()
+    assert (cols["burst"], cols["range"]) == ("0.05:0.5", 30.0)
+    assert got[1].columns()["range"] is None and got[1].columns()["burst"] == ""
