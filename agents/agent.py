@@ -1,23 +1,36 @@
 """The pure agent: robot `me`'s side of the lockstep protocol, free of I/O.
 
 Messages in (peers' states, the world's ticks), messages out (its own state for the next tick).
-The agent process (`node.py`) and the in-process run drive the same objects.
+The agent process (`node.py`) and the in-process run drive the same objects, so the delay model
+(`PeerBuffer`), the peer model and the reports exist once.
 """
 
 from __future__ import annotations
 
 import collections
 
-from ..protocol.messages import AgentState, Tick
+import numpy as np
+
+from ..protocol.messages import AgentState, StateBlock, Tick
 from .delay import PeerBuffer
-from .lyapunov import domain_violations
-from .stepping import Stepper, make_peer_model
+from .stepping import PeerModel, Step, Stepper, make_peer_model
+from .violations import agent_violations
 
 
 class Agent:
-    """Robot `me`'s side of the lockstep protocol, free of I/O: messages in, messages out."""
+    """Robot `me`'s side of the lockstep protocol, free of I/O: messages in, messages out.
 
-    def __init__(self, scenario, me: int, run_id: str, realtime: bool = False):
+    `peer_model` replaces the scenario's (the in-process run shares one 'predict' step between
+    agents whose views are the same)."""
+
+    def __init__(
+        self,
+        scenario,
+        me: int,
+        run_id: str,
+        realtime: bool = False,
+        peer_model: PeerModel | None = None,
+    ):
         self.sc = scenario
         self.me = me
         self.run_id = run_id
@@ -28,18 +41,30 @@ class Agent:
         self.own = start[me].copy()
         self.tick = 0  # the tick of self.own
         self.ticks: collections.deque[int] = collections.deque()
-        self.peer_model = make_peer_model(scenario.comm.peer_model, self.stepper, me)
+        self.peer_model = peer_model or make_peer_model(scenario.comm.peer_model, self.stepper, me)
 
     def first_message(self) -> AgentState:
+        """The start state (tick 0), published once before the first Tick."""
         n = self.sc.n
         return AgentState(
-            self.run_id, self.me, 0, 0.0, tuple(self.own), (0.0, 0.0, 0.0), tuple([0] * n)
+            self.run_id, self.me, 0, 0.0, self.own, np.zeros(3), np.zeros(n, np.int64)
         )
 
     def on_state(self, msg: AgentState) -> None:
+        """A peer's state (p2p wire)."""
         self.buffer.receive(msg.agent, msg.tick, msg.state)
 
+    def on_block(self, block: StateBlock) -> None:
+        """Peers' states bundled in a Tick (relay wire)."""
+        me, receive, state = self.me, self.buffer.receive, block.state
+        for r, (j, k) in enumerate(zip(block.agent.tolist(), block.tick.tolist(), strict=True)):
+            if j != me:
+                receive(j, k, state[r])
+
     def on_tick(self, msg: Tick) -> None:
+        """The world's Tick: its bundled states, then the tick to compute from."""
+        if len(msg.states):
+            self.on_block(msg.states)
         if msg.tick >= self.tick and (not self.ticks or msg.tick > self.ticks[-1]):
             self.ticks.append(msg.tick)
 
@@ -56,25 +81,26 @@ class Agent:
             raise RuntimeError(f"agent {self.me}: tick {k} announced while at tick {self.tick}")
         view, used = self.buffer.view(k, self.own)
         step = self.peer_model.advance(view, used, k)
-        contact, contact_t = "", 0.0
-        if step.bad_step >= 0 and step.bad_state is not None:
-            p = self.stepper.params
-            problems = domain_violations(step.bad_state, p, self.sc.ids, robot=self.me)
-            if problems:
-                contact = "; ".join(problems)
-                contact_t = k * self.sc.H + (step.bad_step + 1) * self.sc.dt
         self.own = step.state[self.me].copy()
         self.tick = k + 1
-        used = used.copy()
         used[self.me] = k
         return AgentState(
             self.run_id,
             self.me,
             self.tick,
             self.tick * self.sc.H,
-            tuple(self.own.tolist()),
-            tuple(step.sigma[self.me].tolist()),
-            tuple(int(u) for u in used),
-            contact,
-            contact_t,
+            self.own,
+            step.sigma[self.me].copy(),
+            used,
+            report(self.sc, self.stepper, self.me, k, step),
         )
+
+
+def report(scenario, stepper: Stepper, me: int, k: int, step: Step) -> tuple[dict, ...]:
+    """What agent `me` reports of its step from tick `k`: the violations of the domain of L that
+    involve its robot, met inside its integration (as `Violation.as_dict()` maps)."""
+    if step.bad_step < 0 or step.bad_state is None:
+        return ()
+    t = k * scenario.H + (step.bad_step + 1) * scenario.dt
+    found = agent_violations(step.bad_state, stepper.params, scenario.ids, me, t)
+    return tuple(v.as_dict() for v in found)

@@ -1,135 +1,175 @@
-"""The agent process: one robot, its own state, its view of the flock, and a short event loop.
+"""The agent process: one robot over Zenoh, a shell around the pure `Agent` (agent.py).
 
-`trailerflock agent --run-id R --index I --scenario FILE --connect tcp/HOST:PORT` holds robot I's
-true state, subscribes to its peers' states and the world's ticks, applies the delay model to
-what it receives (`PeerBuffer`), advances with the run's peer model (`Stepper`) on every tick, and
-publishes its new state. A liveliness token tells the world at once when the process dies.
+`python -m trailerflock.agents.node --run-id R --id I --scenario FILE --connect tcp/HOST:PORT`
+(or `trailerflock agent ...`) subscribes to the world's ticks (and, on the p2p wire, to its peers'
+states), turns their bytes into messages for its `Agent`, and publishes the state the agent
+computes. A liveliness token tells the world at once when the process dies. This module imports
+only the wire, the agents' core and the scenario format, so an agent process stays lean.
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
+import contextlib
 import signal
 import sys
 import threading
 import time
+from dataclasses import dataclass, field
 
 import zenoh
 
 from ..protocol import codec, keys, session
 from ..protocol.messages import AgentState, Stop, Tick
+from ..protocol.session import SessionOptions
 from .agent import Agent
 
 WORLD_GRACE_S = 1.0  # how long a lost world token waits for the world's Stop
 
 
-def serve(args: argparse.Namespace) -> int:
-    """Run one agent until the world announces the end, the world disappears, or a signal.
+@dataclass(frozen=True)
+class AgentOptions:
+    """run_id: the run's id; index: the robot, by id ("A3") or 0-based index; scenario: the
+    resolved scenario file; realtime: free-running, never wait for peers; idle_timeout: exit when
+    nothing arrives for this many seconds."""
 
-    Messages are handled on Zenoh's callback threads under one lock; the state for the next tick
-    is computed and published as soon as the last input it needs arrives, with no hand-off to
-    another thread. The main thread only waits for the end.
-    """
-    from ..scenario import load
+    run_id: str
+    index: str
+    scenario: str
+    session: SessionOptions = field(default_factory=SessionOptions)
+    realtime: bool = False
+    idle_timeout: float = 60.0
 
-    sc = load(args.scenario)
-    me = resolve_index(sc, args.index)
-    run_id = keys.validate_run_id(args.run_id)
-    agent = Agent(sc, me, run_id, realtime=args.realtime)
-    agent.stepper.advance(sc.start_state(), me, "hold")  # load the kernels now
-    drops = codec.DropCounter()
-    lock = threading.Lock()
-    done = threading.Event()
-    why: list[str] = []
-    heard = [time.monotonic()]
-    pub = None
-    n = sc.n
-
-    def pump() -> None:
-        while agent.ready() and not done.is_set():  # (lock held) nothing once the end is known
-            pub.put(codec.encode(agent.advance()))
-
-    def end(reason: str) -> None:
-        why.append(reason)  # the first reason is the one reported
-        done.set()
-
-    def on_state(sample: zenoh.Sample) -> None:
-        msg = codec.decode_or_count(
-            sample.payload, drops, expect=AgentState, run_id=run_id, n_agents=n
+    @staticmethod
+    def from_args(args: argparse.Namespace) -> AgentOptions:
+        return AgentOptions(
+            run_id=keys.validate_run_id(args.run_id),
+            index=args.index,
+            scenario=args.scenario,
+            session=SessionOptions.from_args(args),
+            realtime=args.realtime,
+            idle_timeout=args.idle_timeout,
         )
-        if msg is None or msg.agent == me:
-            return
-        if keys.agent_index_from_key(run_id, str(sample.key_expr)) != msg.agent:
-            drops.add("key_mismatch", f"{sample.key_expr} carries agent {msg.agent}")
-            return
-        with lock:
-            heard[0] = time.monotonic()
-            agent.on_state(msg)
-            pump()
 
-    def on_tick(sample: zenoh.Sample) -> None:
-        msg = codec.decode_or_count(sample.payload, drops, expect=Tick, run_id=run_id, n_agents=n)
+
+class AgentNode:
+    """Bytes in, messages to the Agent, its messages out as bytes. Handlers run on Zenoh's
+    callback threads under one lock; the next state is published as soon as the last input it
+    needs arrives, with no hand-off to another thread. The main thread only waits for the end."""
+
+    def __init__(self, opts: AgentOptions):
+        from ..scenario import load
+
+        self.opts = opts
+        self.sc = sc = load(opts.scenario)
+        self.me = resolve_index(sc, opts.index)
+        self.run_id = opts.run_id
+        self.agent = Agent(sc, self.me, opts.run_id, realtime=opts.realtime)
+        self.agent.stepper.advance(sc.start_state(), self.me, "hold")  # load the kernels now
+        self.drops = codec.DropCounter()
+        self.delivered: collections.Counter[str] = collections.Counter()  # samples by kind
+        self.per_tick: collections.Counter[int] = collections.Counter()  # peer states by tick
+        self.lock = threading.Lock()
+        self.done = threading.Event()
+        self.why: list[str] = []
+        self.heard = time.monotonic()
+        self.pub: zenoh.Publisher | None = None
+
+    # ---------------------------------------------------------------- handlers
+
+    def on_tick(self, sample: zenoh.Sample) -> None:
+        msg = codec.decode_or_count(
+            sample.payload, self.drops, expect=Tick, run_id=self.run_id, n_agents=self.sc.n
+        )
         if msg is not None:
-            with lock:
-                heard[0] = time.monotonic()
-                for st in msg.states:
-                    if st.agent != me:
-                        agent.on_state(st)
-                agent.on_tick(msg)
-                pump()
+            with self.lock:
+                self.delivered["tick"] += 1
+                self.heard = time.monotonic()
+                self.agent.on_tick(msg)
+                self._pump()
 
-    def on_stop(sample: zenoh.Sample) -> None:
-        msg = codec.decode_or_count(sample.payload, drops, expect=Stop, run_id=run_id)
+    def on_state(self, sample: zenoh.Sample) -> None:
+        msg = codec.decode_or_count(
+            sample.payload, self.drops, expect=AgentState, run_id=self.run_id, n_agents=self.sc.n
+        )
+        if msg is None or msg.agent == self.me:
+            return
+        if keys.agent_index_from_key(self.run_id, str(sample.key_expr)) != msg.agent:
+            self.drops.add("key_mismatch", f"{sample.key_expr} carries agent {msg.agent}")
+            return
+        with self.lock:
+            self.delivered["state"] += 1
+            self.per_tick[msg.tick] += 1
+            self.heard = time.monotonic()
+            self.agent.on_state(msg)
+            self._pump()
+
+    def on_stop(self, sample: zenoh.Sample) -> None:
+        msg = codec.decode_or_count(sample.payload, self.drops, expect=Stop, run_id=self.run_id)
         if msg is not None:
-            end(f"the world ended the run: {msg.outcome}")
+            self.end(f"the world ended the run: {msg.outcome}")
 
-    def on_world(sample: zenoh.Sample) -> None:
+    def on_world(self, sample: zenoh.Sample) -> None:
         # the world drops its token right after its Stop, which may arrive a moment later
         if sample.kind == zenoh.SampleKind.DELETE:
-            timer = threading.Timer(WORLD_GRACE_S, end, args=("the world disappeared",))
+            timer = threading.Timer(WORLD_GRACE_S, self.end, args=("the world disappeared",))
             timer.daemon = True
             timer.start()
 
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda signum, _f: end(signal.Signals(signum).name))
+    def end(self, reason: str) -> None:
+        self.why.append(reason)  # the first reason is the one reported
+        self.done.set()
 
-    zs = session.open_session(
-        "client",
-        connect=args.connect,
-        config_file=args.zenoh_config,
-        connect_timeout=args.connect_timeout,
-    )
-    try:
-        pub = zs.declare_publisher(
-            keys.state_key(run_id, me),
-            express=True,
-            congestion_control=zenoh.CongestionControl.BLOCK,
-        )
-        subs = [
-            zs.declare_subscriber(keys.tick_key(run_id), on_tick),
-            zs.declare_subscriber(keys.stop_key(run_id), on_stop),
-            zs.liveliness().declare_subscriber(keys.liveliness_key(run_id, "world"), on_world),
-        ]
-        if args.wire == "p2p":
-            subs.append(
-                zs.declare_subscriber(
-                    keys.states_wildcard(run_id), on_state, allowed_origin=zenoh.Locality.REMOTE
-                )
+    def _pump(self) -> None:
+        """(lock held) Publish every state the agent can compute now; nothing once it ended."""
+        while self.agent.ready() and not self.done.is_set():
+            self.pub.put(codec.encode(self.agent.advance(), check=False))
+
+    # ---------------------------------------------------------------- main thread
+
+    def wait_end(self) -> None:
+        while not self.done.wait(1.0):
+            if time.monotonic() - self.heard > self.opts.idle_timeout:
+                self.end(f"nothing heard for {self.opts.idle_timeout:g} s")
+
+    def serve(self) -> int:
+        """Run until the world announces the end, the world disappears, or a signal."""
+        rid, me, opts = self.run_id, self.me, self.opts
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda signum, _f: self.end(signal.Signals(signum).name))
+        p2p = opts.session.wire == "p2p"
+        with (
+            session.open_node(opts.session, "client") as zs,
+            session.declare_fast_publisher(zs, keys.state_key(rid, me)) as self.pub,
+            session.declare_subscriber(zs, keys.tick_key(rid), self.on_tick),
+            session.declare_subscriber(zs, keys.stop_key(rid), self.on_stop),
+            session.watch_liveliness(zs, keys.liveliness_key(rid, "world"), self.on_world),
+            session.declare_subscriber(
+                zs, keys.states_wildcard(rid), self.on_state, remote_only=True
             )
-        token = zs.liveliness().declare_token(keys.liveliness_key(run_id, "agent", me))
-        with lock:
-            pub.put(codec.encode(agent.first_message()))
-        while not done.wait(1.0):
-            if time.monotonic() - heard[0] > args.idle_timeout:
-                end(f"nothing heard for {args.idle_timeout:g} s")
-        with lock:  # no callback is running or will publish after this
-            del token, subs
-        print(f"agent {sc.ids[me]}: {why[0]} at tick {agent.tick}", file=sys.stderr)
-        if drops.total:
-            print(f"agent {sc.ids[me]}: dropped {drops.counts()}", file=sys.stderr)
-        return 0 if why[0].startswith("the world ended") else 3
-    finally:
-        zs.close()
+            if p2p  # on the relay wire the ticks carry the peers' states
+            else contextlib.nullcontext(),
+            session.declare_token(zs, keys.liveliness_key(rid, "agent", me)),
+        ):
+            with self.lock:
+                self.pub.put(codec.encode(self.agent.first_message()))
+            self.wait_end()
+            with self.lock:  # no handler publishes after this
+                self.done.set()
+        return self.report()
+
+    def report(self) -> int:
+        """The final log lines (the reason, samples delivered by kind, drops); the exit code."""
+        rid, why = self.sc.ids[self.me], self.why[0]
+        counts = " ".join(f"{k}={self.delivered[k]}" for k in ("tick", "state"))
+        inner = [self.per_tick[k] for k in range(1, self.agent.tick)]  # ticks all peers reached
+        counts += f" state_per_tick={min(inner)}-{max(inner)}" if inner else " state_per_tick=-"
+        print(f"agent {rid}: {why} at tick {self.agent.tick}", file=sys.stderr)
+        print(f"agent {rid}: delivered {counts}", file=sys.stderr)
+        if self.drops.total:
+            print(f"agent {rid}: dropped {self.drops.counts()}", file=sys.stderr)
+        return 0 if why.startswith("the world ended") else 3
 
 
 def resolve_index(sc, index: str) -> int:
@@ -152,20 +192,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run-id", required=True, help="the run's id (shared by all its processes)")
     p.add_argument("--id", dest="index", required=True, help="robot id (A3) or 0-based index")
     p.add_argument("--scenario", required=True, help="scenario file (the resolved scenario.toml)")
-    p.add_argument(
-        "--connect",
-        action="append",
-        default=[],
-        required=True,
-        help="Zenoh endpoint of the router/world, e.g. tcp/127.0.0.1:7447",
-    )
-    p.add_argument("--zenoh-config", help="extra Zenoh json5 config (TLS, auth, ...)")
-    p.add_argument("--connect-timeout", type=float, default=10.0)
+    session.add_session_arguments(p, connect_required=True)
     p.add_argument("--realtime", action="store_true", help="free-running: never wait for peers")
-    session.add_wire_argument(p)
     p.add_argument(
         "--idle-timeout",
         type=float,
         default=60.0,
         help="exit when nothing arrives for this many seconds",
     )
+
+
+def serve(args: argparse.Namespace) -> int:
+    """`trailerflock agent`: the parsed command line to a running agent."""
+    return AgentNode(AgentOptions.from_args(args)).serve()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="trailerflock agent")
+    add_arguments(ap)
+    return serve(ap.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

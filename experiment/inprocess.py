@@ -1,29 +1,36 @@
-"""The in-process run: the same agent step code as the distributed run, with no Zenoh.
+"""The in-process run: the agents of the distributed run, with an in-memory bus for Zenoh.
 
-Every agent's view is formed by the same `PeerBuffer` the agent process uses, and advanced by the
-same `Stepper`, so with the same scenario this run is the bitwise reference for distributed runs.
-With ideal links and the 'predict' model all views equal the true flock, and one centralized
-step serves every agent (the result is identical; it just is not computed n times).
+Each robot is the same pure `Agent` (agents/agent.py) the agent processes run: it receives the
+world's `Tick` with every agent's bundled state, applies the delay model in its `PeerBuffer`,
+advances with its peer model and answers with its `AgentState`, all through a `Bus`; the rows
+are assembled and checked by the world's own `Assembler` and `Lockstep`. With the same scenario
+this run is therefore the bitwise reference for distributed runs.
+
+Shortcut: with ideal links and the 'predict' model every agent's view is the true flock and every
+agent integrates the same flock, so one centralized step gives every agent's row (bit for bit
+the same, tested; it just is not computed n times).
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from ..agents.delay import PeerBuffer
-from ..agents.params import FlockParams
-from ..agents.stepping import make_peer_model
-from ..agents.violations import Violation, agent_violations
+from ..agents.agent import Agent, report
+from ..agents.violations import Violation
+from ..protocol.messages import EMPTY_BLOCK, Tick
 from ..scenario import Scenario
-from ..world.assembler import Row
+from ..world.assembler import Assembler, Row, start_row
 from ..world.lockstep import Lockstep
 from ..world.progress import Progress
 from ..world.rules import Ending
 from ..world.trajectory import summarize
+from .bus import Bus
+
+RUN_ID = "inprocess"
 
 
 class Observer:
@@ -43,74 +50,96 @@ class RunResult:
     summary: dict
 
 
-def agent_reports(
-    step_bad: list[tuple[int, int, np.ndarray | None]],
-    t: float,
-    p: FlockParams,
-    scenario: Scenario,
-) -> list[Violation]:
-    """The violations of each agent whose interval left the domain of L for its own robot."""
-    out = []
-    for i, bad, bad_state in step_bad:
-        if bad >= 0 and bad_state is not None:
-            out += agent_violations(bad_state, p, scenario.ids, i, t + (bad + 1) * scenario.dt)
-    return out
+class AgentFlock:
+    """The n agents on a bus: `step(row)` announces the row's tick, returns the next row."""
+
+    def __init__(self, scenario: Scenario):
+        self.H = scenario.H
+        self.bus = Bus()
+        self.agents = [Agent(scenario, i, RUN_ID) for i in range(scenario.n)]
+        self.assembler = Assembler(scenario.n, scenario.H)
+        self.bus.subscribe("state", self.assembler.add)
+        for agent in self.agents:
+            self.bus.subscribe("tick", self._handler(agent))
+            self.bus.publish("state", agent.first_message())
+        self.bus.drain()
+        self.assembler.pop()  # row 0: every agent's start state
+
+    def _handler(self, agent: Agent) -> Callable[[Tick], None]:
+        def on_tick(msg: Tick) -> None:
+            agent.on_tick(msg)
+            while agent.ready():
+                self.bus.publish("state", agent.advance())
+
+        return on_tick
+
+    def step(self, row: Row) -> Row:
+        k = row.tick
+        states = row.states if row.states is not None else EMPTY_BLOCK
+        self.bus.publish("tick", Tick(RUN_ID, k, k * self.H, states))
+        self.bus.drain()
+        nxt = self.assembler.pop()
+        if nxt is None:
+            raise RuntimeError(f"agents {self.assembler.missing()} did not answer tick {k}")
+        return nxt
+
+
+class CentralFlock:
+    """The shortcut for ideal links under 'predict': one step of the whole flock per tick."""
+
+    def __init__(self, scenario: Scenario, book: Lockstep):
+        self.sc = scenario
+        self.stepper = book.stepper
+        self.age = np.zeros(scenario.n, np.int64)
+
+    def step(self, row: Row) -> Row:
+        k, sc = row.tick, self.sc
+        step = self.stepper.flock(row.state)
+        reports: list[Violation] = []
+        if step.bad_step >= 0:
+            for i in range(sc.n):
+                reports += map(Violation.from_dict, report(sc, self.stepper, i, k, step))
+        return Row(k + 1, (k + 1) * sc.H, step.state, step.sigma, self.age, reports)
+
+
+def shortcut_applies(scenario: Scenario) -> bool:
+    """True when one centralized step equals every agent's own (ideal links, 'predict')."""
+    return scenario.comm.peer_model == "predict" and scenario.comm_model().ideal
 
 
 def run(
     scenario: Scenario,
     *,
-    observers: list[Observer] = (),
+    observers: Sequence[Observer] = (),
     progress: bool = False,
     should_stop: Callable[[], bool] | None = None,
+    shortcut: bool = True,
 ) -> RunResult:
-    """Run `scenario` to its end in this process; returns the trajectory, ending and summary."""
-    n, H = scenario.n, scenario.H
+    """Run `scenario` to its end in this process; returns the trajectory arrays, the ending and
+    the summary (the dict of summary.json). `observers` see every tick (the recorder is one);
+    `should_stop()` true ends the run as `interrupted`, as does Ctrl-C. `shortcut=False` drives
+    the agents even where one centralized step would do (see the module docstring)."""
+    H = scenario.H
     book = Lockstep(scenario)
-    p, stepper, log = book.p, book.stepper, book.log
-    comm = scenario.comm_model()
-    model = scenario.comm.peer_model
-    central = comm.ideal and model == "predict"
-    state = scenario.start_state()
-    buffers = [PeerBuffer(i, comm, state) for i in range(n)]
-    models = [make_peer_model(model, stepper, i) for i in range(n)]
-    book.take(Row(0, 0.0, state, np.zeros((n, 3)), np.zeros(n, np.int64), []))
+    row = start_row(scenario)
+    book.take(row)
+    log = book.log
+    flock = CentralFlock(scenario, book) if shortcut and shortcut_applies(scenario) else None
+    flock = flock or AgentFlock(scenario)
     bar = Progress(scenario.t_max, scenario.substeps, f"{scenario.name} in-process", progress)
     ending: Ending | None = None
     t0 = time.perf_counter()
     k = 0
     try:
         while ending is None:
-            t = k * H
-            if central:
-                step = stepper.flock(state)
-                new, sig = step.state, step.sigma
-                bads = [(i, step.bad_step, step.bad_state) for i in range(n)]
-                age = np.zeros(n, np.int64)
-            else:
-                new = np.empty_like(state)
-                sig = np.empty((n, 3))
-                bads, age = [], np.zeros(n, np.int64)
-                for i in range(n):
-                    view, used = buffers[i].view(k, state[i])
-                    step = models[i].advance(view, used, k)
-                    new[i], sig[i] = step.state[i], step.sigma[i]
-                    bads.append((i, step.bad_step, step.bad_state))
-                    age[i] = k - int(used.min())
-                for i in range(n):
-                    for j in range(n):
-                        if i != j:
-                            buffers[i].receive(j, k + 1, new[j])
+            nxt = flock.step(row)
             for ob in observers:
-                ob.tick(k, t, state, sig, log.lyapunov[-1])
-            reports = agent_reports(bads, t, p, scenario)
-            state = new
-            k += 1
-            t = k * H
-            ending = book.take(Row(k, t, state, sig, age, reports))
-            bar.update(k, t, log.lyapunov[-1], min(log.clearance[-1]))
+                ob.tick(k, k * H, row.state, nxt.sigma, log.lyapunov[-1])
+            row, k = nxt, k + 1
+            ending = book.take(row)
+            bar.update(k, row.t, log.lyapunov[-1], min(log.clearance[-1]))
             if ending is None and should_stop is not None and should_stop():
-                ending = Ending("interrupted", k, t, "stopped by the user")
+                ending = Ending("interrupted", k, row.t, "stopped by the user")
     except KeyboardInterrupt:
         ending = Ending("interrupted", k, k * H, "interrupted (Ctrl-C)")
     wall = time.perf_counter() - t0

@@ -1,6 +1,8 @@
-"""`trailerflock run`: the in-process run, or world + agents + recorder as child processes.
+"""Running a scenario: in this process, or as world + agents + recorder child processes.
 
-The distributed launcher picks a fresh run id and a free loopback port, starts the world (a Zenoh
+`run_distributed(scenario, options)` and `run_inprocess(scenario, options)` take a Scenario and
+experiment/options.RunOptions, write the run folder and return the summary. The distributed
+launcher picks a fresh run id and a free loopback port, starts the world (a Zenoh
 router on that port), then one agent process per robot and the recorder (Zenoh clients), shows
 the world's progress line, and forwards Ctrl-C to the world so that it ends the run and writes
 its files. Whatever happens, no child process outlives the launcher.
@@ -19,14 +21,15 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 
-from ..agents.stepping import warm_up
 from ..protocol import keys, session
 from ..scenario import Scenario, to_toml
 from ..world.trajectory import write_run
 from . import inprocess
+from .options import DEFAULT_AGENT_TIMEOUT, RunOptions
 
-CLI = [sys.executable, "-m", "trailerflock.experiment.cli"]
+NODE = [sys.executable, "-m"]  # each child runs its role's module: python -m trailerflock.ROLE.node
 
 
 @dataclass
@@ -90,55 +93,64 @@ def _raise_interrupt(*_) -> None:
     raise KeyboardInterrupt
 
 
-def run_distributed(args: argparse.Namespace, scenario: Scenario, out: Path) -> dict:
-    """World + n agents (+ recorder) as child processes; returns the world's summary."""
-    out.mkdir(parents=True, exist_ok=True)
+def _child_commands(
+    scenario: Scenario, options: RunOptions, run_id: str, endpoint: str, resolved: Path, out: Path
+) -> tuple[list[str], list[list[str]], list[str] | None]:
+    """The command lines of the world, the agents and (if recording) the recorder."""
+    common = ["--run-id", run_id, "--scenario", str(resolved), "--wire", options.wire]
+    world = [*NODE, "trailerflock.world.node", *common, "--listen", endpoint, "--out", str(out)]
+    world += ["--agent-timeout", repr(options.agent_timeout)]
+    if options.realtime:
+        world += ["--realtime", repr(options.realtime)]
+    if options.record:
+        world.append("--expect-recorder")
+    if not options.progress:
+        world.append("--quiet")
+    agent = [*NODE, "trailerflock.agents.node", *common, "--connect", endpoint]
+    agents = [[*agent, "--id", str(i)] + (["--realtime"] if options.realtime else [])
+              for i in range(scenario.n)]  # fmt: skip
+    recorder = None
+    if options.record:
+        recorder = [*NODE, "trailerflock.recorder.node", *common, "--connect", endpoint]
+        recorder += ["--out", str(out)]
+        if options.connect_viewer:
+            recorder += ["--connect-viewer", options.connect_viewer]
+        recorder += ["--serve-web"] * options.serve_web + ["--spawn"] * options.spawn
+    return world, agents, recorder
+
+
+def run_distributed(scenario: Scenario, options: RunOptions, out: Path | None = None) -> dict:
+    """Run `scenario` as world + one agent process per robot (+ the recorder) over Zenoh.
+
+    The run folder is `out`, else `options.out`, else runs/NAME-TIMESTAMP; it receives
+    scenario.toml, run.json (run id, endpoint, PIDs), progress.json, logs/, trajectory.npz,
+    summary.json and (if `options.record`) recording.rrd. Returns the world's summary (the
+    dict of summary.json). Ctrl-C (or SIGTERM) ends the run as `interrupted`, files written.
+    """
+    if isinstance(scenario, argparse.Namespace | SimpleNamespace):  # the older (args, sc, out)
+        scenario, options, out = options, _legacy_options(scenario), out
+    out = Path(out or options.out or _default_out(scenario.name))
     logs = out / "logs"
-    logs.mkdir(exist_ok=True)
+    logs.mkdir(parents=True, exist_ok=True)
     resolved = out / "scenario.toml"
     resolved.write_text(to_toml(scenario))
     run_id = keys.new_run_id()
     endpoint = session.tcp_endpoint(session.free_port())
-    record = not getattr(args, "no_record", True)
-    realtime = getattr(args, "realtime", None)
-    common = ["--run-id", run_id, "--scenario", str(resolved)]
-    wire = ["--wire", getattr(args, "wire", "relay")]
-    world_cmd = [*CLI, "world", *common, *wire, "--listen", endpoint, "--out", str(out)]
-    world_cmd += ["--agent-timeout", str(getattr(args, "agent_timeout", 10.0))]
-    if realtime:
-        world_cmd += ["--realtime", str(realtime)]
-    if record:
-        world_cmd.append("--expect-recorder")
-    if getattr(args, "quiet", False):
-        world_cmd.append("--quiet")
+    world_cmd, agent_cmds, recorder_cmd = _child_commands(
+        scenario, options, run_id, endpoint, resolved, out
+    )
     kids = Children()
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         world = kids.start("world", world_cmd, None, stdout=subprocess.PIPE, stderr=None)
         _await_ready(world, timeout=60)
-        for i, rid in enumerate(scenario.ids):
-            cmd = [*CLI, "agent", *common, *wire, "--id", str(i), "--connect", endpoint]
-            if realtime:
-                cmd.append("--realtime")
+        for rid, cmd in zip(scenario.ids, agent_cmds, strict=True):
             kids.start(f"agent {rid}", cmd, logs / f"agent-{rid}.log")
-        if record:
-            cmd = [*CLI, "record", *common, *wire, "--connect", endpoint, "--out", str(out)]
-            for flag in ("connect_viewer", "serve_web", "spawn"):
-                value = getattr(args, flag, None)
-                if value:
-                    cmd += [f"--{flag.replace('_', '-')}"] + ([] if value is True else [value])
-            kids.start("recorder", cmd, logs / "recorder.log")
-        (out / "run.json").write_text(
-            json.dumps(
-                {
-                    "run_id": run_id,
-                    "endpoint": endpoint,
-                    "pids": {name: proc.pid for name, proc in kids.procs},
-                    "launcher_pid": os.getpid(),
-                },
-                indent=2,
-            )
-        )
+        if recorder_cmd:
+            kids.start("recorder", recorder_cmd, logs / "recorder.log")
+        info = {"run_id": run_id, "endpoint": endpoint, "launcher_pid": os.getpid(),
+                "pids": {name: proc.pid for name, proc in kids.procs}}  # fmt: skip
+        (out / "run.json").write_text(json.dumps(info, indent=2))
         try:
             world.wait()
         except KeyboardInterrupt:
@@ -146,9 +158,9 @@ def run_distributed(args: argparse.Namespace, scenario: Scenario, out: Path) -> 
             if world.poll() is None:
                 os.killpg(world.pid, signal.SIGINT)
             world.wait(timeout=60)
-        recorder = [p for name, p in kids.procs if name == "recorder"]
-        if recorder:
-            recorder[0].wait(timeout=60)
+        for name, proc in kids.procs:
+            if name == "recorder":
+                proc.wait(timeout=60)
     finally:
         kids.stop()
         signal.signal(signal.SIGTERM, previous)
@@ -163,9 +175,30 @@ def run_distributed(args: argparse.Namespace, scenario: Scenario, out: Path) -> 
     return json.loads(summary_path.read_text())
 
 
-def run_inprocess(args: argparse.Namespace, scenario: Scenario, out: Path) -> dict:
+def _default_out(name: str) -> Path:
+    return Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def _legacy_options(args) -> RunOptions:
+    return RunOptions(
+        record=not getattr(args, "no_record", True),
+        realtime=getattr(args, "realtime", None) or None,
+        wire=getattr(args, "wire", "relay"),
+        agent_timeout=getattr(args, "agent_timeout", None) or DEFAULT_AGENT_TIMEOUT,
+        progress=not getattr(args, "quiet", False),
+        connect_viewer=getattr(args, "connect_viewer", None),
+        serve_web=bool(getattr(args, "serve_web", False)),
+        spawn=bool(getattr(args, "spawn", False)),
+    )
+
+
+def run_inprocess(scenario: Scenario, options: RunOptions, out: Path | None = None) -> dict:
+    """Run `scenario` in this process (`inprocess.run`), recording if `options.record`; writes
+    trajectory.npz, summary.json, scenario.toml (and recording.rrd) into the run folder (`out`,
+    else `options.out`, else runs/NAME-TIMESTAMP) and returns the summary."""
+    out = Path(out or options.out or _default_out(scenario.name))
     observers = []
-    if not args.no_record:
+    if options.record:
         from ..recorder.node import InProcessRecording
         from ..recorder.recording import Recorder
 
@@ -173,36 +206,11 @@ def run_inprocess(args: argparse.Namespace, scenario: Scenario, out: Path) -> di
         recorder = Recorder(
             scenario,
             out / "recording.rrd",
-            connect=args.connect_viewer,
-            serve_web=args.serve_web,
-            spawn=args.spawn,
+            connect=options.connect_viewer,
+            serve_web=options.serve_web,
+            spawn=options.spawn,
         )
         observers.append(InProcessRecording(recorder))
-    result = inprocess.run(scenario, observers=observers, progress=not args.quiet)
+    result = inprocess.run(scenario, observers=observers, progress=options.progress)
     write_run(out, result.arrays, result.summary, scenario)
     return result.summary
-
-
-def run_command(args: argparse.Namespace) -> int:
-    from .cli import default_out, load_scenario
-
-    scenario = load_scenario(args)
-    out = args.out or default_out(scenario.name)
-    warm_up()
-    runner = run_inprocess if args.inprocess else run_distributed
-    summary = runner(args, scenario, out)
-    print(
-        f"{summary['outcome']} at t = {summary['t_end']:.1f} after {summary['ticks']} ticks"
-        f" ({summary['wall_s']:.1f} s); formation error {summary['formation_error']:.3f};"
-        f" min clearance robot {summary['min_clearance_robot']:.4f},"
-        f" obstacle {summary['min_clearance_obstacle']:.4f}"
-    )
-    print(f"wrote {out}/")
-    if getattr(args, "plots", False):
-        from .plots import plot_run
-
-        for path in plot_run(out, scenario):
-            print(f"wrote {path}")
-    if summary["outcome"] != "converged":
-        print(f"{summary['outcome']}: {summary['reason']}", file=sys.stderr)
-    return 0 if summary["outcome"] == "converged" else 1

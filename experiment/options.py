@@ -9,8 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-WIRES = ("relay", "p2p")
-DEFAULT_AGENT_TIMEOUT = 10.0  # seconds an agent may take for one tick before the run ends
+from ..protocol.messages import DEFAULT_AGENT_TIMEOUT, WIRES
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,11 @@
 """msgpack codec for :mod:`.messages`, with strict validation on decode.
 
-Wire form: a msgpack map ``{"type": KIND, "schema": 1, <field>: <value>, ...}`` with exactly
-the dataclass fields; floats are float64 (bit-exact round trip), vectors are arrays.
+Wire form: a msgpack map ``{"type": KIND, "schema": 2, "run_id": ..., <field>: <value>, ...}``
+with exactly the dataclass fields. Per-tick numbers travel as little-endian ``bin`` blocks
+(float64 and int64, bit-exact) read with one ``numpy.frombuffer`` each; a Tick's or Stop's
+``states`` is one block map for all agents (:class:`~.messages.StateBlock`). Validation stays
+cheap and complete: lengths, schema, run id, agent range and order, tick bounds, finite values,
+and the shape of agents' reports (a short list of small maps with str keys).
 
 ``decode`` raises :class:`DecodeError` (its ``reason`` is one of :data:`REASONS`) for anything
 wrong. Inside Zenoh callbacks use :func:`decode_or_count`, which never raises: it counts the
@@ -10,7 +14,6 @@ drop in a :class:`DropCounter` and returns None.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import operator
 import threading
@@ -19,8 +22,10 @@ from math import isfinite
 from typing import Any, TypeVar
 
 import msgpack
+import numpy as np
 
 from .messages import (
+    EMPTY_BLOCK,
     MESSAGE_TYPES,
     SCHEMA_VERSION,
     SIGMA_DIM,
@@ -28,6 +33,7 @@ from .messages import (
     AgentState,
     Message,
     Obstacles,
+    StateBlock,
     Stop,
     Tick,
 )
@@ -55,7 +61,12 @@ REASONS = (
     INTERNAL,
 )
 
+MAX_REPORTS = 64  # violations in one agent's report
+MAX_REPORT_KEYS = 16
+MAX_TEXT = 200  # characters of a str in a report
+
 M = TypeVar("M", Tick, AgentState, Obstacles, Stop)
+F8, I4 = np.dtype("<f8"), np.dtype("<i4")  # ticks and agent indices fit in 32 bits
 
 
 class DecodeError(ValueError):
@@ -72,6 +83,7 @@ class DecodeError(ValueError):
 # ---------------------------------------------------------------- validation helpers
 
 _FLOAT_TYPES = {n: (float,) * n for n in range(16)}
+_SCALARS = (str, int, float, bool, type(None))
 
 
 def _bad(detail: str) -> DecodeError:
@@ -99,26 +111,54 @@ def _str(d: dict, name: str) -> str:
     return v
 
 
-def _vec(d: dict, name: str, n: int) -> tuple[float, ...]:
+def _block(d: dict, name: str, dtype: np.dtype, count: int | None) -> np.ndarray:
+    """A bin field of ``count`` values of ``dtype`` (any whole number if None), read-only."""
     v = d[name]
-    if (
-        type(v) is not tuple
-        or len(v) != n
-        or tuple(map(type, v)) != _FLOAT_TYPES[n]
-        or not all(map(isfinite, v))
-    ):
-        raise _bad(f"{name} must be {n} finite floats, got {v!r}")
-    return v
+    if type(v) is not bytes:
+        raise _bad(f"{name} must be a bin of {dtype.str} values, got {type(v).__name__}")
+    size = len(v)
+    if (count is not None and size != count * dtype.itemsize) or size % dtype.itemsize:
+        raise _bad(f"{name} must hold {count} {dtype.str} values, got {size} bytes")
+    return np.frombuffer(v, dtype)
 
 
-def _ticks(d: dict, name: str, n_agents: int | None) -> tuple[int, ...]:
-    v = d[name]
-    if type(v) is not tuple or (n_agents is not None and len(v) != n_agents):
-        raise _bad(f"{name} must be an array of length n_agents={n_agents}, got {v!r}")
-    for x in v:
-        if type(x) is not int or x < -1:
-            raise _bad(f"{name} entries must be ints >= -1, got {x!r}")
-    return v
+# Checks of small arrays through `tolist()`: several times cheaper than numpy reductions at
+# these sizes (a few to a few hundred values), which is what a tick costs.
+
+
+def _all_finite(a: np.ndarray, name: str) -> np.ndarray:
+    if not all(map(isfinite, a.tolist() if a.ndim == 1 else a.ravel().tolist())):
+        raise _bad(f"{name} must be finite, got {a.tolist()!r}")
+    return a
+
+
+def _ticks_ok(a: np.ndarray, name: str) -> np.ndarray:
+    if a.size and min(a.tolist()) < -1:
+        raise _bad(f"{name} entries must be >= -1, got {a.tolist()!r}")
+    return a
+
+
+def _report(v: Any, name: str = "report") -> tuple[dict, ...]:
+    """A short list of small maps with str keys and plain values (str, number, bool, None, or
+    a short list of str): the violations an agent met (``Violation.as_dict()``)."""
+    if type(v) is not tuple or len(v) > MAX_REPORTS:
+        raise _bad(f"{name} must be a list of at most {MAX_REPORTS} maps")
+    if not v:
+        return ()
+    out = []
+    for item in v:
+        if type(item) is not dict or len(item) > MAX_REPORT_KEYS:
+            raise _bad(f"{name} entries must be maps of at most {MAX_REPORT_KEYS} fields")
+        for key, x in item.items():
+            if type(key) is not str or len(key) > 32:
+                raise _bad(f"{name} keys must be short strs, got {key!r}")
+            if type(x) is tuple:
+                if len(x) > 4 or any(type(s) is not str or len(s) > MAX_TEXT for s in x):
+                    raise _bad(f"{name}.{key} must be a short list of short strs")
+            elif type(x) not in _SCALARS or (type(x) is str and len(x) > MAX_TEXT):
+                raise _bad(f"{name}.{key} must be a plain value, got {type(x).__name__}")
+        out.append({k: list(x) if type(x) is tuple else x for k, x in item.items()})
+    return tuple(out)  # lists as lists, like Violation.as_dict()
 
 
 def _obstacle_list(d: dict) -> tuple[tuple[float, float, float], ...]:
@@ -140,47 +180,54 @@ def _obstacle_list(d: dict) -> tuple[tuple[float, float, float], ...]:
 # ---------------------------------------------------------------- per-type builders
 
 
-def _state_body(d: Any, run_id: str, n_agents: int | None) -> AgentState:
+def _build_state(d: dict, n_agents: int | None) -> AgentState:
     agent = _int(d, "agent")
     if n_agents is not None and agent >= n_agents:
         raise DecodeError(UNKNOWN_AGENT, f"agent {agent} not in [0, {n_agents})")
     return AgentState(
-        run_id,
+        d["run_id"],
         agent,
         _int(d, "tick"),
         _finite(d, "t"),
-        _vec(d, "state", STATE_DIM),
-        _vec(d, "sigma", SIGMA_DIM),
-        _ticks(d, "peer_ticks", n_agents),
-        _str(d, "contact"),
-        _finite(d, "contact_t"),
+        _all_finite(_block(d, "state", F8, STATE_DIM), "state"),
+        _all_finite(_block(d, "sigma", F8, SIGMA_DIM), "sigma"),
+        _ticks_ok(_block(d, "peer_ticks", I4, n_agents), "peer_ticks"),
+        _report(d["report"]),
     )
 
 
-def _bundle(d: dict, tick: int, n_agents: int | None) -> tuple[AgentState, ...]:
-    v = d["states"]
-    if type(v) is not tuple:
-        raise _bad("states must be an array")
-    out = []
-    for body in v:
-        if type(body) is not dict or body.keys() != _BODY_KEYS:
-            raise _bad(f"each bundled state must be a map with fields {sorted(_BODY_KEYS)}")
-        st = _state_body(body, d["run_id"], n_agents)
-        if st.tick > tick:
-            raise _bad(f"bundled state of agent {st.agent} is for tick {st.tick}, after {tick}")
-        out.append(st)
-    if len({st.agent for st in out}) != len(out):
-        raise _bad("bundled states name an agent twice")
-    return tuple(out)
+_BLOCK_KEYS = frozenset(("agent", "tick", "t", "state", "sigma"))
+
+
+def _state_block(d: dict, tick: int, n_agents: int | None) -> StateBlock:
+    b = d["states"]
+    if type(b) is not dict or b.keys() != _BLOCK_KEYS:
+        raise _bad(f"states must be a map with fields {sorted(_BLOCK_KEYS)}")
+    agent = _block(b, "agent", I4, None)
+    m = agent.shape[0]
+    if m == 0 and all(b[k] == b"" for k in _BLOCK_KEYS):
+        return EMPTY_BLOCK
+    listed = agent.tolist()
+    if m and (listed[0] < 0 or listed != sorted(set(listed))):
+        raise _bad(f"bundled agents must be distinct and increasing, got {listed}")
+    if n_agents is not None and m and listed[-1] >= n_agents:
+        raise DecodeError(UNKNOWN_AGENT, f"agent {listed[-1]} not in [0, {n_agents})")
+    ticks = _block(b, "tick", I4, m)
+    tl = ticks.tolist()
+    if m and (min(tl) < 0 or max(tl) > tick):
+        raise _bad(f"bundled ticks must be in [0, {tick}], got {tl}")
+    return StateBlock(
+        agent,
+        ticks,
+        _all_finite(_block(b, "t", F8, m), "states.t"),
+        _all_finite(_block(b, "state", F8, m * STATE_DIM), "states.state").reshape(m, STATE_DIM),
+        _all_finite(_block(b, "sigma", F8, m * SIGMA_DIM), "states.sigma").reshape(m, SIGMA_DIM),
+    )
 
 
 def _build_tick(d: dict, n_agents: int | None) -> Tick:
     tick = _int(d, "tick")
-    return Tick(d["run_id"], tick, _finite(d, "t"), _bundle(d, tick, n_agents))
-
-
-def _build_state(d: dict, n_agents: int | None) -> AgentState:
-    return _state_body(d, d["run_id"], n_agents)
+    return Tick(d["run_id"], tick, _finite(d, "t"), _state_block(d, tick, n_agents))
 
 
 def _build_obstacles(d: dict, n_agents: int | None) -> Obstacles:
@@ -193,12 +240,13 @@ def _build_stop(d: dict, n_agents: int | None) -> Stop:
         raise _bad("outcome must not be empty")
     tick = _int(d, "tick")
     return Stop(
-        d["run_id"], tick, _finite(d, "t"), outcome, _str(d, "reason"), _bundle(d, tick, n_agents)
+        d["run_id"],
+        tick,
+        _finite(d, "t"),
+        outcome,
+        _str(d, "reason"),
+        _state_block(d, tick, n_agents),
     )
-
-
-def _wire_keys(cls: type) -> frozenset[str]:
-    return frozenset(f.name for f in dataclasses.fields(cls)) | {"type"}
 
 
 _BUILDERS: dict[type, Callable[[dict, int | None], Any]] = {
@@ -207,36 +255,32 @@ _BUILDERS: dict[type, Callable[[dict, int | None], Any]] = {
     Obstacles: _build_obstacles,
     Stop: _build_stop,
 }
-_KEYS: dict[type, frozenset[str]] = {cls: _wire_keys(cls) for cls in _BUILDERS}
-_BODY_KEYS = _KEYS[AgentState] - {"type", "schema", "run_id"}
+_KEYS: dict[type, frozenset[str]] = {
+    Tick: frozenset(("type", "schema", "run_id", "tick", "t", "states")),
+    AgentState: frozenset(
+        ("type", "schema", "run_id", "agent", "tick", "t", "state", "sigma", "peer_ticks")
+        + ("report",)
+    ),
+    Obstacles: frozenset(("type", "schema", "run_id", "obstacles")),
+    Stop: frozenset(("type", "schema", "run_id", "tick", "t", "outcome", "reason", "states")),
+}
 
 
 # ---------------------------------------------------------------- encode
 
 
-def _floats(v: Any) -> tuple[float, ...]:
-    return tuple(map(float, v))
+def _bin(v: Any, dtype: np.dtype) -> bytes:
+    return np.ascontiguousarray(v, dtype=dtype).tobytes()
 
 
-def _body_to_wire(msg: AgentState) -> dict[str, Any]:
+def _block_to_wire(b: StateBlock) -> dict[str, Any]:
     return {
-        "agent": operator.index(msg.agent),
-        "tick": operator.index(msg.tick),
-        "t": float(msg.t),
-        "state": _floats(msg.state),
-        "sigma": _floats(msg.sigma),
-        "peer_ticks": tuple(map(operator.index, msg.peer_ticks)),
-        "contact": msg.contact,
-        "contact_t": float(msg.contact_t),
+        "agent": _bin(b.agent, I4),
+        "tick": _bin(b.tick, I4),
+        "t": _bin(b.t, F8),
+        "state": _bin(b.state, F8),
+        "sigma": _bin(b.sigma, F8),
     }
-
-
-def _states_to_wire(msg: Tick | Stop) -> tuple[dict[str, Any], ...]:
-    for st in msg.states:
-        if not isinstance(st, AgentState) or st.run_id != msg.run_id:
-            kind = type(msg).__name__
-            raise ValueError(f"{kind}.states must be AgentStates of run {msg.run_id!r}")
-    return tuple(_body_to_wire(st) for st in msg.states)
 
 
 def _to_wire(msg: Message) -> dict[str, Any]:
@@ -244,36 +288,42 @@ def _to_wire(msg: Message) -> dict[str, Any]:
         raise TypeError(f"not a trailerflock message: {type(msg).__name__}")
     head = {"type": msg.KIND, "schema": msg.schema, "run_id": msg.run_id}
     if isinstance(msg, AgentState):
-        return {**head, **_body_to_wire(msg)}
-    if isinstance(msg, Tick):
-        tick = {"tick": operator.index(msg.tick), "t": float(msg.t)}
-        return {**head, **tick, "states": _states_to_wire(msg)}
-    if isinstance(msg, Obstacles):
-        return {**head, "obstacles": tuple(_floats(o) for o in msg.obstacles)}
-    if isinstance(msg, Stop):
-        tick = {"tick": operator.index(msg.tick), "t": float(msg.t)}
         return {
             **head,
-            **tick,
-            "outcome": msg.outcome,
-            "reason": msg.reason,
-            "states": _states_to_wire(msg),
+            "agent": operator.index(msg.agent),
+            "tick": operator.index(msg.tick),
+            "t": float(msg.t),
+            "state": _bin(msg.state, F8),
+            "sigma": _bin(msg.sigma, F8),
+            "peer_ticks": _bin(msg.peer_ticks, I4),
+            "report": list(msg.report),
         }
-    raise TypeError(f"not a trailerflock message: {type(msg).__name__}")
+    if isinstance(msg, Obstacles):
+        return {**head, "obstacles": [tuple(map(float, o)) for o in msg.obstacles]}
+    states = msg.states
+    if not isinstance(states, StateBlock):
+        if not all(isinstance(st, AgentState) and st.run_id == msg.run_id for st in states):
+            kind = type(msg).__name__
+            raise ValueError(f"{kind}.states must be a StateBlock or AgentStates of {msg.run_id!r}")
+        states = StateBlock.of(sorted(states, key=lambda st: st.agent))
+    body = {"tick": operator.index(msg.tick), "t": float(msg.t)}
+    if isinstance(msg, Stop):
+        body.update(outcome=msg.outcome, reason=msg.reason)
+    return {**head, **body, "states": _block_to_wire(states)}
 
 
 def encode(msg: Message, *, check: bool = True) -> bytes:
     """msgpack bytes of ``msg``. With ``check`` (default) refuse, with ``ValueError``, a message
     that receivers would drop (wrong lengths, non-finite values, bad run id type, ...)."""
-    wire = _to_wire(msg)
+    payload = msgpack.packb(_to_wire(msg), use_bin_type=True)
     if check:
         if type(msg.run_id) is not str:
             raise ValueError(f"run_id must be a str, got {msg.run_id!r}")
         try:
-            _validate(wire, type(msg), wire["run_id"], None)
+            decode(payload, expect=type(msg), run_id=msg.run_id)
         except DecodeError as exc:
             raise ValueError(f"cannot encode {type(msg).__name__}: {exc}") from None
-    return msgpack.packb(wire, use_bin_type=True)
+    return payload
 
 
 # ---------------------------------------------------------------- decode
@@ -310,7 +360,7 @@ def decode(
     """Decode and validate one message of type ``expect`` for ``run_id``.
 
     With ``n_agents``, an :class:`AgentState` must name an agent in [0, n_agents) and carry
-    n_agents peer ticks. Raises :class:`DecodeError`.
+    n_agents peer ticks (bundled states likewise). Raises :class:`DecodeError`.
     """
     if expect not in _BUILDERS:
         raise TypeError(f"not a trailerflock message type: {expect!r}")

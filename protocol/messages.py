@@ -1,35 +1,72 @@
 """Message types on the wire (frozen dataclasses; :mod:`.codec` turns them into msgpack maps).
 
 Every message carries ``schema`` (keyword-only, defaults to :data:`SCHEMA_VERSION`) and its
-``run_id``. Floats are Python floats (float64 on the wire, bit-exact); vectors are tuples.
-``codec.encode`` also accepts lists, numpy arrays and numpy scalars in the vector fields and
-converts them; decoded messages always hold plain tuples, floats and ints.
+``run_id``. Numbers that travel every tick are numpy arrays (float64 / int64, little-endian
+msgpack ``bin`` on the wire: bit-exact, one ``numpy.frombuffer`` to read); the codec also accepts
+lists and tuples there when encoding. Decoded arrays are read-only views of the payload.
 
 Lockstep protocol: the world publishes ``Tick(k)`` once every agent's state for tick k is in;
 each agent then integrates over one communication period and publishes its ``AgentState`` for
 tick k + 1. Tick 0 is the start state at t = 0.
+
+An agent's ``report`` lists the barrier violations its own integration met, each a small map
+with str keys (``Violation.as_dict()`` of ``agents/violations.py``; the protocol layer keeps it a
+map, the world rebuilds the records with ``Violation.from_dict``).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import ClassVar
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields
+from typing import Any, ClassVar
 
-SCHEMA_VERSION = 1
+import numpy as np
+
+SCHEMA_VERSION = 2
+WIRES = ("relay", "p2p")  # relay: Ticks bundle every agent's state; p2p: agents hear each other
+DEFAULT_AGENT_TIMEOUT = 10.0  # seconds an agent may take for one tick before the world ends the run
 STATE_DIM = 7  # x, y, theta1, theta2, v, omega1, omega2
 SIGMA_DIM = 3  # sigma1, sigma2, sigma3
 
-Vec = tuple[float, ...]
+Report = tuple[Mapping[str, Any], ...]
 
 
-@dataclass(frozen=True, slots=True)
-class AgentState:
+def _same(a: Any, b: Any) -> bool:
+    """Bitwise equality of message fields: float arrays by shape and float64 bytes (so -0.0 and
+    0.0 differ, and a NaN equals itself), integer arrays by value (their width is the wire's)."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        if a is None or b is None:
+            return False
+        a, b = np.asarray(a), np.asarray(b)
+        if a.shape != b.shape or (a.dtype.kind == "f") != (b.dtype.kind == "f"):
+            return False
+        if a.dtype.kind == "f":
+            return a.astype(np.float64).tobytes() == b.astype(np.float64).tobytes()
+        return bool(np.array_equal(a, b))
+    return a == b
+
+
+class _Equal:
+    """`==` field by field, arrays bit for bit (dataclass equality cannot compare arrays)."""
+
+    __slots__ = ()
+
+    def __eq__(self, other: object) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        return all(_same(getattr(self, f.name), getattr(other, f.name)) for f in fields(self))
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class AgentState(_Equal):
     """Agent -> all: robot ``agent``'s state at tick ``tick`` (time ``t``).
 
-    ``state`` is (x, y, theta1, theta2, v, omega1, omega2); ``sigma`` the control used to reach
-    it. ``peer_ticks[j]`` is the tick of robot j's state the agent used (length n_agents; its own
-    entry is its own previous tick; -1 means "none"). ``contact`` describes a barrier violation met
-    inside the integration interval ("" if none) and ``contact_t`` when it happened.
+    ``state`` (7,) is (x, y, theta1, theta2, v, omega1, omega2); ``sigma`` (3,) the control used
+    to reach it. ``peer_ticks[j]`` (n,) is the tick of robot j's state the agent used (its own
+    entry is its own previous tick; -1 means "none"). ``report``: the violations met inside the
+    integration interval (empty if none), as maps.
     """
 
     KIND: ClassVar[str] = "agent_state"
@@ -38,23 +75,87 @@ class AgentState:
     agent: int
     tick: int
     t: float
-    state: Vec
-    sigma: Vec
-    peer_ticks: tuple[int, ...]
-    contact: str = ""
-    contact_t: float = 0.0
+    state: np.ndarray
+    sigma: np.ndarray
+    peer_ticks: np.ndarray
+    report: Report = ()
     schema: int = field(default=SCHEMA_VERSION, kw_only=True)
 
 
-@dataclass(frozen=True, slots=True)
-class Tick:
+@dataclass(frozen=True, slots=True, eq=False)
+class StateBlock(_Equal):
+    """Several agents' states as one set of arrays: row r is agent ``agent[r]``, agents in
+    increasing order. ``peer_ticks`` and ``reports`` ((agent, report) for the agents whose report
+    is not empty) are the world's: a Tick or Stop carries only agent, tick, t, state and sigma,
+    all that its receivers use (`carried()`), so they decode as None and ()."""
+
+    agent: np.ndarray  # (m,) int
+    tick: np.ndarray  # (m,) int
+    t: np.ndarray  # (m,) float64
+    state: np.ndarray  # (m, 7) float64
+    sigma: np.ndarray  # (m, 3) float64
+    peer_ticks: np.ndarray | None = None  # (m, n) int
+    reports: tuple[tuple[int, Report], ...] = ()
+
+    def carried(self) -> StateBlock:
+        """The block as a Tick or Stop carries it on the wire."""
+        return StateBlock(self.agent, self.tick, self.t, self.state, self.sigma)
+
+    def __len__(self) -> int:
+        return int(self.agent.shape[0])
+
+    @staticmethod
+    def of(states: Sequence[AgentState]) -> StateBlock:
+        """The block of ``states`` (one per agent, in increasing agent order)."""
+        if not states:
+            return EMPTY_BLOCK
+        return StateBlock(
+            np.array([s.agent for s in states], dtype=np.int64),
+            np.array([s.tick for s in states], dtype=np.int64),
+            np.array([s.t for s in states], dtype=np.float64),
+            np.array([s.state for s in states], dtype=np.float64).reshape(-1, STATE_DIM),
+            np.array([s.sigma for s in states], dtype=np.float64).reshape(-1, SIGMA_DIM),
+            np.array([s.peer_ticks for s in states], dtype=np.int64).reshape(len(states), -1),
+            tuple((s.agent, tuple(s.report)) for s in states if s.report),
+        )
+
+    def states(self, run_id: str) -> tuple[AgentState, ...]:
+        """The block as one AgentState per row."""
+        reports = dict(self.reports)
+        none = np.zeros(0, np.int64)
+        return tuple(
+            AgentState(
+                run_id,
+                a,
+                k,
+                t,
+                self.state[r],
+                self.sigma[r],
+                none if self.peer_ticks is None else self.peer_ticks[r],
+                reports.get(a, ()),
+            )
+            for r, (a, k, t) in enumerate(
+                zip(self.agent.tolist(), self.tick.tolist(), self.t.tolist(), strict=True)
+            )
+        )
+
+
+EMPTY_BLOCK = StateBlock(
+    np.zeros(0, np.int64),
+    np.zeros(0, np.int64),
+    np.zeros(0),
+    np.zeros((0, STATE_DIM)),
+    np.zeros((0, SIGMA_DIM)),
+)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Tick(_Equal):
     """World -> all: tick ``tick`` (time ``t``) has started; all states for it are in.
 
-    ``states`` optionally bundles the newest state of each agent the world has (at most one per
-    agent, none later than ``tick``; in lockstep all are for ``tick``). Agents that read their
-    peers from the bundle receive one sample per tick instead of n - 1, which is several times
-    faster over Zenoh in Python (see ``benchmarks/zenoh_baseline.py --bundle``). On the wire
-    the bundled states omit ``type``, ``schema`` and ``run_id``, which the Tick carries.
+    ``states`` bundles the newest state of each agent the world has (at most one per agent, none
+    later than ``tick``; in lockstep all are for ``tick``), so that an agent receives one sample
+    per tick instead of n - 1 (the relay wire); on the p2p wire it is empty.
     """
 
     KIND: ClassVar[str] = "tick"
@@ -62,12 +163,12 @@ class Tick:
     run_id: str
     tick: int
     t: float
-    states: tuple[AgentState, ...] = ()
+    states: StateBlock = field(default_factory=lambda: EMPTY_BLOCK)
     schema: int = field(default=SCHEMA_VERSION, kw_only=True)
 
 
-@dataclass(frozen=True, slots=True)
-class Obstacles:
+@dataclass(frozen=True, slots=True, eq=False)
+class Obstacles(_Equal):
     """World -> all: the disc obstacles, each (x, y, radius) with radius > 0."""
 
     KIND: ClassVar[str] = "obstacles"
@@ -77,12 +178,12 @@ class Obstacles:
     schema: int = field(default=SCHEMA_VERSION, kw_only=True)
 
 
-@dataclass(frozen=True, slots=True)
-class Stop:
+@dataclass(frozen=True, slots=True, eq=False)
+class Stop(_Equal):
     """World -> all: the run ended at ``tick``/``t`` with ``outcome`` (e.g. "converged").
 
-    ``states`` optionally bundles the agents' states of the final tick, which no Tick announces
-    (the recorder logs the last row from it)."""
+    ``states`` bundles the agents' states of the final tick, which no Tick announces (the
+    recorder logs the last row from it)."""
 
     KIND: ClassVar[str] = "stop"
 
@@ -91,7 +192,7 @@ class Stop:
     t: float
     outcome: str
     reason: str = ""
-    states: tuple[AgentState, ...] = ()
+    states: StateBlock = field(default_factory=lambda: EMPTY_BLOCK)
     schema: int = field(default=SCHEMA_VERSION, kw_only=True)
 
 

@@ -45,13 +45,14 @@ import json
 import logging
 import socket
 import sys
-import threading
-import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 import zenoh
+
+from .messages import WIRES
 
 log = logging.getLogger(__name__)
 
@@ -126,20 +127,6 @@ def _set(config: zenoh.Config, key: str, value: Any) -> None:
 
 def _get(config: zenoh.Config, key: str) -> Any:
     return json.loads(config.get_json(key))
-
-
-WIRES = ("relay", "p2p")
-
-
-def add_wire_argument(parser: Any) -> None:
-    """The `--wire` option shared by every role: how peers' states travel in a run."""
-    parser.add_argument(
-        "--wire",
-        choices=WIRES,
-        default="relay",
-        help="relay (default): the world's ticks carry every agent's state, one sample per"
-        " agent per tick; p2p: agents (and the recorder) subscribe to each other's states",
-    )
 
 
 def make_config(
@@ -247,6 +234,111 @@ def open_router(
     raise RuntimeError(f"no free port on {host} after {attempts} attempts: {last}")
 
 
+@dataclass(frozen=True)
+class SessionOptions:
+    """How a process joins a run's Zenoh network; the same options for every role.
+
+    connect: endpoints to connect to (a router or the world); listen: endpoints to listen on
+    (naming a non-loopback one is the explicit opt-in to serve other hosts); allow_remote: also
+    permit the config file's non-loopback endpoints and multicast scouting; zenoh_config: a
+    json5 file (TLS, authentication, ...); wire: "relay" (the world's ticks carry every agent's
+    state) or "p2p" (agents subscribe to each other); connect_timeout: seconds a client retries.
+    """
+
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    allow_remote: bool = False
+    zenoh_config: str | None = None
+    wire: str = "relay"
+    connect_timeout: float = 10.0
+
+    def __post_init__(self) -> None:
+        if self.wire not in WIRES:
+            raise ValueError(f"wire must be one of {WIRES}, got {self.wire!r}")
+
+    @staticmethod
+    def from_args(args: Any) -> SessionOptions:
+        """From the parsed options of :func:`add_session_arguments`."""
+        return SessionOptions(
+            connect=tuple(args.connect),
+            listen=tuple(args.listen),
+            allow_remote=args.allow_remote,
+            zenoh_config=args.zenoh_config,
+            wire=getattr(args, "wire", "relay"),
+            connect_timeout=args.connect_timeout,
+        )
+
+
+def add_session_arguments(
+    parser: Any, *, connect_required: bool = False, wire: bool = True, listen_default: str = ""
+) -> None:
+    """The command-line options shared by every role (see :class:`SessionOptions`)."""
+    where = listen_default or "tcp/127.0.0.1 on a free port"
+    parser.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        required=connect_required,
+        help="Zenoh endpoint to connect to (the router or the world), e.g. tcp/127.0.0.1:7447",
+    )
+    parser.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        help=f"Zenoh endpoint to listen on (default {where}); naming a non-loopback one here"
+        " is the explicit opt-in to serve other hosts",
+    )
+    parser.add_argument(
+        "--allow-remote",
+        action="store_true",
+        help="also permit the config file's non-loopback listen endpoints and its multicast"
+        " scouting",
+    )
+    parser.add_argument(
+        "--zenoh-config",
+        "--config",
+        dest="zenoh_config",
+        help="extra Zenoh json5 config file (TLS, authentication, ...)",
+    )
+    parser.add_argument(
+        "--connect-timeout",
+        type=float,
+        default=10.0,
+        help="seconds to keep trying the --connect endpoints (default 10)",
+    )
+    if wire:
+        add_wire_argument(parser)
+
+
+def add_wire_argument(parser: Any) -> None:
+    """The `--wire` option (every role, and `trailerflock run`): how peers' states travel."""
+    parser.add_argument(
+        "--wire",
+        choices=WIRES,
+        default="relay",
+        help="relay (default): the world's ticks carry every agent's state, one sample per"
+        " agent per tick; p2p: agents (and the recorder) subscribe to each other's states",
+    )
+
+
+def open_node(
+    opts: SessionOptions, mode: Mode, *, default_listen: Sequence[str] = ()
+) -> zenoh.Session:
+    """The session of one trailerflock process (use it as ``with open_node(...) as zs:``).
+
+    ``default_listen`` applies when ``opts.listen`` is empty (the router's well-known port).
+    """
+    listen = list(opts.listen) or list(default_listen)
+    return open_session(
+        mode,
+        listen,
+        list(opts.connect),
+        config_file=opts.zenoh_config,
+        connect_timeout=opts.connect_timeout,
+        **remote_options(opts.listen, opts.allow_remote),
+    )
+
+
 def remote_options(listen: Sequence[str], allow_remote: bool) -> dict:
     """``open_session`` options for the CLI's listen rules.
 
@@ -289,11 +381,15 @@ def declare_subscriber(
     session: zenoh.Session,
     key_expr: str,
     callback: Callable[[zenoh.Sample], None],
+    *,
+    remote_only: bool = False,
 ) -> zenoh.Subscriber:
     """Subscribe ``callback`` to ``key_expr``; an exception in it is logged, never propagated.
+    With ``remote_only``, samples published by this session itself are not delivered.
 
     The callback runs on a Python thread owned by zenoh-python (one per subscriber, samples in
-    order), not on the caller's thread: share state with locks/events.
+    order), not on the caller's thread: share state with locks/events. Use the subscriber as a
+    context manager (``with declare_subscriber(...):``) to undeclare it on exit.
     """
 
     def safe(sample: zenoh.Sample) -> None:
@@ -302,12 +398,11 @@ def declare_subscriber(
         except Exception:
             log.exception("subscriber callback on %s failed", key_expr)
 
-    return session.declare_subscriber(key_expr, safe)
+    origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
+    return session.declare_subscriber(key_expr, safe, allowed_origin=origin)
 
 
 # ---------------------------------------------------------------- liveliness
-
-LivelinessCallback = Callable[[str, bool], None]
 
 
 def declare_token(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:
@@ -315,88 +410,21 @@ def declare_token(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:
     return session.liveliness().declare_token(key)
 
 
-def subscribe_liveliness(
+def watch_liveliness(
     session: zenoh.Session,
     key_expr: str,
-    callback: LivelinessCallback,
+    callback: Callable[[zenoh.Sample], None],
     *,
     history: bool = True,
 ) -> zenoh.Subscriber:
-    """Call ``callback(key, alive)`` whenever a token matching ``key_expr`` appears (True) or
-    disappears (False). With ``history``, tokens that already exist are reported first."""
+    """Call ``callback(sample)`` whenever a token matching ``key_expr`` appears
+    (``sample.kind`` PUT) or disappears (DELETE); with ``history``, tokens that exist already are
+    reported first. Exceptions in the callback are logged, never propagated."""
 
-    def on_sample(sample: zenoh.Sample) -> None:
+    def safe(sample: zenoh.Sample) -> None:
         try:
-            callback(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            callback(sample)
         except Exception:
             log.exception("liveliness callback on %s failed", key_expr)
 
-    return session.liveliness().declare_subscriber(key_expr, on_sample, history=history)
-
-
-class AliveSet:
-    """The liveliness tokens currently alive under ``key_expr``, and those that were lost.
-
-    ``wait_for(keys, timeout)`` blocks until all ``keys`` are alive; ``lost()`` lists the keys
-    that were alive once and are gone now. ``on_change(key, alive)`` is optional.
-    """
-
-    def __init__(
-        self,
-        session: zenoh.Session,
-        key_expr: str,
-        on_change: LivelinessCallback | None = None,
-    ) -> None:
-        self._cond = threading.Condition()
-        self._alive: set[str] = set()
-        self._lost: set[str] = set()
-        self._on_change = on_change
-        self._sub = subscribe_liveliness(session, key_expr, self._update, history=True)
-
-    def _update(self, key: str, alive: bool) -> None:
-        with self._cond:
-            if alive:
-                self._alive.add(key)
-                self._lost.discard(key)
-            elif key in self._alive:
-                self._alive.discard(key)
-                self._lost.add(key)
-            self._cond.notify_all()
-        if self._on_change is not None:
-            self._on_change(key, alive)
-
-    def alive(self) -> set[str]:
-        """Keys alive now."""
-        with self._cond:
-            return set(self._alive)
-
-    def lost(self) -> set[str]:
-        """Keys that were alive and disappeared (and did not come back)."""
-        with self._cond:
-            return set(self._lost)
-
-    def wait_for(self, keys: Iterable[str], timeout: float | None = None) -> bool:
-        """Block until every key in ``keys`` is alive; False on timeout."""
-        wanted = set(keys)
-        with self._cond:
-            return self._cond.wait_for(lambda: wanted <= self._alive, timeout)
-
-    def wait_lost(self, timeout: float | None = None) -> set[str]:
-        """Block until some key is lost (or timeout); returns the lost keys."""
-        with self._cond:
-            self._cond.wait_for(lambda: bool(self._lost), timeout)
-            return set(self._lost)
-
-    def close(self) -> None:
-        """Stop watching."""
-        self._sub.undeclare()
-
-
-def wait_until(predicate: Callable[[], bool], timeout: float, interval: float = 0.005) -> bool:
-    """Poll ``predicate`` until it is true or ``timeout`` seconds passed."""
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() >= deadline:
-            return False
-        time.sleep(interval)
-    return True
+    return session.liveliness().declare_subscriber(key_expr, safe, history=history)

@@ -1,30 +1,64 @@
 """The recorder process: subscribes to a run and writes its Rerun recording.
 
-`trailerflock record --run-id R --scenario FILE --connect tcp/HOST:PORT --out DIR` assembles the
-agents' states into rows (the same `Assembler` the world uses), and logs every tick to
-`DIR/recording.rrd` (and live to a viewer with --connect-viewer/--serve-web/--spawn). Its
-liveliness token tells the world that it is listening (the world announces tick 0 only then) and,
-when it disappears after the end, that every tick is in the file.
+`python -m trailerflock.recorder.node --run-id R --scenario FILE --connect tcp/HOST:PORT --out
+DIR` (or `trailerflock record ...`) takes the rows of the flock from the world's bundled ticks
+(on the p2p wire it assembles them from the agents' states with the world's `Assembler`) and logs
+every tick to `DIR/recording.rrd` (and live to a viewer with --connect-viewer/--serve-web/
+--spawn). Handlers only queue rows; the main thread writes them. Its liveliness token tells the
+world that it is listening (the world announces tick 0 only then) and, when it disappears after
+the end, that every tick is in the file.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import signal
 import sys
 import threading
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import zenoh
 
 from ..agents.stepping import Stepper
 from ..protocol import codec, keys, session
 from ..protocol.messages import AgentState, Stop, Tick
+from ..protocol.session import SessionOptions
 from ..scenario import load
-from ..world.assembler import Assembler, Row
+from ..world.assembler import Assembler, Row, start_row
 from .recording import Recorder
+
+WRITE_PERIOD_S = 0.2  # the main thread logs queued rows this often
+LAST_ROWS_WAIT_S = 5.0  # after the Stop, how long the last rows may take to arrive
+
+
+@dataclass(frozen=True)
+class RecorderOptions:
+    """run_id: the run's id; scenario: the resolved scenario file; out: folder for
+    recording.rrd; connect_viewer / serve_web / spawn: live viewing (a viewer URL, the web
+    viewer, a native viewer)."""
+
+    run_id: str
+    scenario: str
+    out: Path
+    session: SessionOptions = field(default_factory=SessionOptions)
+    connect_viewer: str | None = None
+    serve_web: bool = False
+    spawn: bool = False
+
+    @staticmethod
+    def from_args(args: argparse.Namespace) -> RecorderOptions:
+        return RecorderOptions(
+            run_id=keys.validate_run_id(args.run_id),
+            scenario=args.scenario,
+            out=Path(args.out),
+            session=SessionOptions.from_args(args),
+            connect_viewer=args.connect_viewer,
+            serve_web=args.serve_web,
+            spawn=args.spawn,
+        )
 
 
 class RowLogger:
@@ -56,107 +90,122 @@ class RowLogger:
         self.logged = row.tick
 
 
-def serve(args: argparse.Namespace) -> int:
-    sc = load(args.scenario)
-    run_id = keys.validate_run_id(args.run_id)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    stepper = Stepper(sc.flock_params(), sc.dt, sc.substeps)
-    stepper.lyapunov(sc.start_state())
-    recorder = Recorder(
-        sc,
-        out / "recording.rrd",
-        connect=args.connect_viewer,
-        serve_web=args.serve_web,
-        spawn=args.spawn,
-        recording_id=run_id,
-    )
-    rows = RowLogger(recorder, stepper)
-    # the start state is in the scenario; agents published theirs before we subscribed
-    n = sc.n
-    rows.add(Row(0, 0.0, sc.start_state(), np.zeros((n, 3)), np.zeros(n, np.int64), []))
-    assembler = Assembler(n, sc.H, first_tick=1)
-    lock = threading.Lock()
-    done = threading.Event()
-    stop: list[Stop] = []
-    drops = codec.DropCounter()
+class RecorderNode:
+    """Handlers (`on_*`, Zenoh threads) turn samples into rows and queue them; `serve()`'s main
+    thread logs the queue to the recording a few times a second."""
 
-    def take(states) -> None:
-        """Assemble and log rows (lock held), never past the world's last tick."""
-        for st in states:
-            assembler.add(st)
-        while (row := assembler.pop()) is not None:
-            if stop and row.tick > stop[0].tick:
-                break
-            rows.add(row)
-        if stop and (rows.pending is None or rows.pending.tick >= stop[0].tick):
-            done.set()
+    def __init__(self, opts: RecorderOptions):
+        self.opts = opts
+        self.sc = sc = load(opts.scenario)
+        self.run_id = opts.run_id
+        self.stepper = Stepper(sc.flock_params(), sc.dt, sc.substeps)
+        self.stepper.lyapunov(sc.start_state())  # load the kernels now
+        self.assembler = Assembler(sc.n, sc.H, first_tick=1)
+        self.queue: list[Row] = [start_row(sc)]  # agents published tick 0 before we listened
+        self.assembled = 0  # the newest row queued
+        self.stop: Stop | None = None
+        self.drops = codec.DropCounter()
+        self.lock = threading.Lock()
+        self.done = threading.Event()
 
-    def on_state(sample: zenoh.Sample) -> None:
+    # ---------------------------------------------------------------- handlers (any thread)
+
+    def on_tick(self, sample: zenoh.Sample) -> None:
         msg = codec.decode_or_count(
-            sample.payload, drops, expect=AgentState, run_id=run_id, n_agents=sc.n
+            sample.payload, self.drops, expect=Tick, run_id=self.run_id, n_agents=self.sc.n
         )
-        if msg is None or keys.agent_index_from_key(run_id, str(sample.key_expr)) != msg.agent:
+        if msg is not None and len(msg.states):
+            with self.lock:
+                self.assembler.add_block(msg.states, self.run_id)
+                self._take()
+
+    def on_state(self, sample: zenoh.Sample) -> None:
+        msg = codec.decode_or_count(
+            sample.payload, self.drops, expect=AgentState, run_id=self.run_id, n_agents=self.sc.n
+        )
+        if msg is None or keys.agent_index_from_key(self.run_id, str(sample.key_expr)) != msg.agent:
             return
-        with lock:
-            take((msg,))
+        with self.lock:
+            self.assembler.add(msg)
+            self._take()
 
-    def on_tick(sample: zenoh.Sample) -> None:
-        msg = codec.decode_or_count(sample.payload, drops, expect=Tick, run_id=run_id, n_agents=n)
+    def on_stop(self, sample: zenoh.Sample) -> None:
+        msg = codec.decode_or_count(
+            sample.payload, self.drops, expect=Stop, run_id=self.run_id, n_agents=self.sc.n
+        )
         if msg is not None:
-            with lock:
-                take(msg.states)
+            with self.lock:
+                self.stop = msg
+                if len(msg.states):
+                    self.assembler.add_block(msg.states, self.run_id)
+                self._take()
 
-    def on_stop(sample: zenoh.Sample) -> None:
-        msg = codec.decode_or_count(sample.payload, drops, expect=Stop, run_id=run_id, n_agents=n)
-        if msg is not None:
-            with lock:
-                stop.append(msg)
-                take(msg.states)
-
-    def on_world(sample: zenoh.Sample) -> None:
+    def on_world(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.DELETE:
-            done.set()
+            self.done.set()
 
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: done.set())
+    def _take(self) -> None:
+        """(lock held) Queue the complete rows, never past the world's last tick."""
+        while (row := self.assembler.pop()) is not None:
+            if self.stop is not None and row.tick > self.stop.tick:
+                break
+            self.queue.append(row)
+            self.assembled = row.tick
+        if self._complete():
+            self.done.set()
 
-    zs = session.open_session("client", connect=args.connect, config_file=args.zenoh_config)
-    try:
-        subs = [
-            zs.declare_subscriber(keys.tick_key(run_id), on_tick),
-            zs.declare_subscriber(keys.stop_key(run_id), on_stop),
-            zs.liveliness().declare_subscriber(keys.liveliness_key(run_id, "world"), on_world),
-        ]
-        if args.wire == "p2p":  # ticks carry no states: listen to the agents themselves
-            subs.append(zs.declare_subscriber(keys.states_wildcard(run_id), on_state))
-        token = zs.liveliness().declare_token(keys.liveliness_key(run_id, "recorder"))
-        while not done.wait(0.5):
-            pass
-        if stop:  # the last rows may still be on their way
-            deadline = time.monotonic() + 5.0
-            while time.monotonic() < deadline:
-                with lock:
-                    if rows.pending is None or rows.pending.tick >= stop[0].tick:
-                        break
-                time.sleep(0.01)
-        with lock:
-            rows.finish(stop[0].tick if stop else None)
-            if stop and stop[0].outcome != "converged":
-                recorder.log_event(
-                    stop[0].tick,
-                    stop[0].t,
-                    _event_kind(stop[0].outcome),
-                    f"{stop[0].outcome}: {stop[0].reason}",
-                )
-            recorder.close()
-        del subs
-        token.undeclare()
-        print(f"recorder: wrote {out / 'recording.rrd'} up to tick {rows.logged}", file=sys.stderr)
+    def _complete(self) -> bool:
+        return self.stop is not None and self.assembled >= self.stop.tick
+
+    # ---------------------------------------------------------------- main thread
+
+    def write(self, rows: RowLogger) -> None:
+        """Log the queued rows (main thread)."""
+        with self.lock:
+            queued, self.queue = self.queue, []
+        for row in queued:
+            rows.add(row)
+
+    def serve(self) -> int:
+        """Record until the run is complete, the world disappears, or a signal."""
+        rid, opts = self.run_id, self.opts
+        opts.out.mkdir(parents=True, exist_ok=True)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: self.done.set())
+        p2p = opts.session.wire == "p2p"
+        with (
+            Recorder(self.sc, opts.out / "recording.rrd", connect=opts.connect_viewer,
+                     serve_web=opts.serve_web, spawn=opts.spawn, recording_id=rid) as recorder,
+            session.open_node(opts.session, "client") as zs,
+            session.declare_subscriber(zs, keys.tick_key(rid), self.on_tick),
+            session.declare_subscriber(zs, keys.stop_key(rid), self.on_stop),
+            session.watch_liveliness(zs, keys.liveliness_key(rid, "world"), self.on_world),
+            session.declare_subscriber(zs, keys.states_wildcard(rid), self.on_state)
+            if p2p  # ticks carry no states: listen to the agents themselves
+            else contextlib.nullcontext(),
+            session.declare_token(zs, keys.liveliness_key(rid, "recorder")),
+        ):  # fmt: skip
+            rows = RowLogger(recorder, self.stepper)
+            while not self.done.wait(WRITE_PERIOD_S):
+                self.write(rows)
+            deadline = time.monotonic() + LAST_ROWS_WAIT_S
+            while self.stop is not None and not self._complete() and time.monotonic() < deadline:
+                time.sleep(0.01)  # the last rows may still be on their way
+            self.write(rows)
+            self.finish(rows, recorder)
+        # the token is gone now: the world, which waits for that, knows everything is in the file
+        print(f"recorder: wrote {opts.out / 'recording.rrd'} up to tick {rows.logged}",
+              file=sys.stderr)  # fmt: skip
         return 0
-    finally:
+
+    def finish(self, rows: RowLogger, recorder: Recorder) -> None:
+        """The last row, the ending as an event, and the file closed."""
+        stop = self.stop
+        rows.finish(stop.tick if stop else None)
+        if stop is not None and stop.outcome != "converged":
+            text = f"{stop.outcome}: {stop.reason}"
+            recorder.log_event(stop.tick, stop.t, _event_kind(stop.outcome), text)
         recorder.close()
-        zs.close()
 
 
 def _event_kind(outcome: str) -> str:
@@ -166,23 +215,20 @@ def _event_kind(outcome: str) -> str:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run-id", required=True)
     p.add_argument("--scenario", required=True, help="scenario file (the resolved scenario.toml)")
-    p.add_argument(
-        "--connect",
-        action="append",
-        default=[],
-        required=True,
-        help="Zenoh endpoint of the router/world",
-    )
     p.add_argument("--out", required=True, help="folder for recording.rrd")
-    p.add_argument("--zenoh-config", help="extra Zenoh json5 config (TLS, auth, ...)")
+    session.add_session_arguments(p, connect_required=True)
     p.add_argument(
         "--connect-viewer",
         metavar="URL",
         help="also stream live to a Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy",
     )
     p.add_argument("--serve-web", action="store_true", help="serve the Rerun web viewer")
-    session.add_wire_argument(p)
     p.add_argument("--spawn", action="store_true", help="open a native viewer (needs a display)")
+
+
+def serve(args: argparse.Namespace) -> int:
+    """`trailerflock record`: the parsed command line to a running recorder."""
+    return RecorderNode(RecorderOptions.from_args(args)).serve()
 
 
 class InProcessRecording:
@@ -199,3 +245,13 @@ class InProcessRecording:
 
     def close(self) -> None:
         self.recorder.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="trailerflock record")
+    add_arguments(ap)
+    return serve(ap.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -174,3 +174,34 @@ def test_p2p_wire_with_delay_equals_inprocess(tmp_path):
     assert summary["outcome"] == "t_max", err
     twin = inprocess_state("arrowhead", t_max=15.0, delay=0.2, drop=0.05, seed=2)
     assert np.array_equal(arrays["state"], twin)
+
+
+def _deliveries(out) -> dict[str, dict[str, str]]:
+    """Each agent's final `delivered tick=.. state=.. state_per_tick=lo-hi` line, parsed."""
+    found = {}
+    for log in sorted((out / "logs").glob("agent-*.log")):
+        line = next(x for x in log.read_text().splitlines() if ": delivered " in x)
+        found[log.stem] = dict(kv.split("=") for kv in line.split(": delivered ")[1].split())
+    return found
+
+
+@pytest.mark.parametrize("wire", ["relay", "p2p"])
+def test_each_agent_receives_each_message_once(tmp_path, wire):
+    """Counted in the agent processes: relay, one Tick per tick and no peer state; p2p, also
+    exactly n - 1 peer states for every tick (a duplicate subscription doubles them)."""
+    out = tmp_path / wire
+    run = Launch(["arrowhead", "--no-record", "--t-max", "5", "--wire", wire], out)
+    rc, _, err = run.wait(timeout=300)
+    assert not run.leftovers()
+    _, summary = load_run(out)
+    assert summary["outcome"] == "t_max" and summary["ticks"] == 50, err
+    counts = _deliveries(out)
+    assert len(counts) == 6, counts
+    for agent, c in counts.items():
+        assert int(c["tick"]) == 50, (agent, c)  # Ticks 0..49 (tick 50 ends the run)
+        if wire == "relay":
+            assert c["state"] == "0" and c["state_per_tick"] == "0-0", (agent, c)
+        else:
+            assert c["state_per_tick"] == "5-5", (agent, c)  # n - 1 = 5, never more
+            assert 5 * 49 <= int(c["state"]) <= 5 * 51, (agent, c)
+

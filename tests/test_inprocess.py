@@ -81,12 +81,38 @@ def test_delay_is_deterministic_and_changes_the_run(arrowhead):
 
 
 def test_predict_with_ideal_links_equals_per_agent_stepping(arrowhead):
-    """The centralized shortcut must equal what every agent computes from its own view."""
+    """The centralized shortcut must equal what every agent computes from its own view, bit for
+    bit, in every array and in the ending."""
     sc = arrowhead.with_overrides(t_max=5.0)
-    fast = inprocess.run(sc).arrays["state"]
-    # a 1e-300 drop probability never drops but disables the shortcut
-    slow = inprocess.run(sc.with_overrides(drop=1e-300)).arrays["state"]
-    assert np.array_equal(fast, slow)
+    assert inprocess.shortcut_applies(sc)
+    fast = inprocess.run(sc)
+    slow = inprocess.run(sc, shortcut=False)
+    for key in fast.arrays:
+        assert np.array_equal(fast.arrays[key], slow.arrays[key]), key
+    assert fast.ending == slow.ending
+    # a 1e-300 drop probability never drops, but the links are not ideal: no shortcut either
+    lossy = sc.with_overrides(drop=1e-300)
+    assert not inprocess.shortcut_applies(lossy)
+    assert np.array_equal(fast.arrays["state"], inprocess.run(lossy).arrays["state"])
+
+
+def test_shortcut_and_agents_report_the_same_violations(arrowhead):
+    """A period that leaves the domain of L inside the integration: the centralized step and the
+    agents on the bus give the same row, with the same reports (made by `agent.report`)."""
+    from trailerflock.world.assembler import start_row
+    from trailerflock.world.lockstep import Lockstep
+
+    d = S.to_dict(arrowhead)
+    r1 = arrowhead.flock_params().radii[0]
+    d["robots"][0]["start"].update(x=40 - 2.5 - r1 - 0.02, y=20.0, theta1=0.0, theta2=0.0, v=0.6)
+    sc = S.from_dict(d)  # the leader just short of obstacle 1, heading into it
+    central = inprocess.CentralFlock(sc, Lockstep(sc)).step(start_row(sc))
+    agents = inprocess.AgentFlock(sc).step(start_row(sc))
+    assert central.reports and central.reports == agents.reports
+    assert {v.detected_by for v in agents.reports} == {"A1"}
+    assert 0 < agents.reports[0].t <= sc.H
+    for key in ("state", "sigma", "peer_age"):
+        assert np.array_equal(getattr(central, key), getattr(agents, key)), key
 
 
 def test_cli_inprocess_writes_outputs(tmp_path):

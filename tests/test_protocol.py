@@ -9,6 +9,7 @@ import time
 from dataclasses import replace
 
 import msgpack
+import numpy as np
 import pytest
 
 from trailerflock.protocol import keys
@@ -27,7 +28,15 @@ from trailerflock.protocol.codec import (
     decode_or_count,
     encode,
 )
-from trailerflock.protocol.messages import SCHEMA_VERSION, AgentState, Obstacles, Stop, Tick
+from trailerflock.protocol.messages import (
+    EMPTY_BLOCK,
+    SCHEMA_VERSION,
+    AgentState,
+    Obstacles,
+    StateBlock,
+    Stop,
+    Tick,
+)
 
 RUN = "test-run_1"
 N = 6
@@ -37,32 +46,44 @@ def _bits(x: float) -> bytes:
     return struct.pack("<d", x)
 
 
+REPORT = (
+    {"kind": "contact", "robots": ["A3", "A4"], "bodies": ["trailer", "tractor"],
+     "obstacle": None, "constraint": "", "value": -1e-9, "t": 620.0125,
+     "detected_by": "A3", "x": 40.5, "y": None},
+)  # fmt: skip
+
+
 def _state(**kw) -> AgentState:
     base = dict(
         run_id=RUN,
         agent=2,
         tick=17,
         t=1.7000000000000002,
-        state=(10.0, 14.000000000000002, 0.1, -0.2, 0.5, math.pi / 360, 5e-324),
-        sigma=(-1.2345678901234567e-300, 3.0, 1 / 3),
-        peer_ticks=(16, 16, 16, 15, 16, -1),
-        contact="",
-        contact_t=0.0,
+        state=np.array([10.0, 14.000000000000002, 0.1, -0.2, 0.5, math.pi / 360, 5e-324]),
+        sigma=np.array([-1.2345678901234567e-300, 3.0, 1 / 3]),
+        peer_ticks=np.array([16, 16, 16, 15, 16, -1], dtype=np.int64),
+        report=(),
     )
     base.update(kw)
     return AgentState(**base)
 
 
+def _block(*states: AgentState) -> StateBlock:
+    return StateBlock.of(states)
+
+
 MESSAGES = [
     Tick(RUN, 0, 0.0),
-    Tick(RUN, 17, 1.7000000000000002, (_state(agent=0), _state(agent=2, contact="x"))),
+    Tick(RUN, 17, 1.7000000000000002, _block(_state(agent=0), _state(agent=2, report=REPORT))),
     Tick(RUN, 123456, 12345.600000000001),
     _state(),
-    _state(contact="A2 trailer touched A3 tractor (MO=-1e-9)", contact_t=620.0125),
+    _state(report=REPORT),
     Obstacles(RUN, ((40.0, 20.0, 2.5), (40.0, 8.0, 2.5))),
     Obstacles(RUN, ()),
     Stop(RUN, 36000, 3600.0, "converged", "leader in target disc, flock at rest"),
-]
+    Stop(RUN, 5, 0.5, "contact", "A3 touched A4", _block(*(_state(agent=i, tick=5)
+                                                           for i in range(N)))),
+]  # fmt: skip
 
 
 def _raw(msg) -> dict:
@@ -150,64 +171,107 @@ def test_zenoh_key_expressions_match():
 
 
 def _leaves(obj) -> list:
-    """Every scalar inside a message, depth first (floats as their 8 bytes)."""
+    """Every scalar inside a message, depth first (floats as their 8 bytes, arrays as dtype and
+    bytes)."""
     if hasattr(obj, "__dataclass_fields__"):
         return [x for name in obj.__dataclass_fields__ for x in _leaves(getattr(obj, name))]
-    if isinstance(obj, tuple):
+    if isinstance(obj, np.ndarray) and obj.dtype.kind == "f":
+        return [(obj.dtype.str, obj.shape, obj.tobytes())]
+    if isinstance(obj, np.ndarray):  # integers: the wire's width is its own
+        return [("int", obj.shape, obj.tolist())]
+    if isinstance(obj, tuple | list):
         return [x for v in obj for x in _leaves(v)]
+    if isinstance(obj, dict):
+        return [x for k in sorted(obj) for x in [k, *_leaves(obj[k])]]
     return [(type(obj), _bits(obj) if isinstance(obj, float) else obj)]
+
+
+def _carried(msg):
+    """`msg` as the wire carries it (a bundle has no peer ticks or reports)."""
+    return replace(msg, states=msg.states.carried()) if hasattr(msg, "states") else msg
 
 
 @pytest.mark.parametrize("msg", MESSAGES, ids=lambda m: type(m).__name__)
 def test_round_trip_is_bit_exact(msg):
     out = decode(encode(msg), expect=type(msg), run_id=RUN, n_agents=N)
+    msg = _carried(msg)
     assert out == msg
     assert type(out) is type(msg)
     assert out.schema == SCHEMA_VERSION
     assert _leaves(out) == _leaves(msg)
 
 
+def test_equality_is_bitwise():
+    assert _state() == _state()
+    assert _state() != _state(state=_state().state + 1e-15)
+    assert _state() != _state(report=REPORT)
+    assert _state(sigma=np.array([-0.0, 0.0, 0.0])) != _state(sigma=np.zeros(3))
+
+
 def test_round_trip_of_special_floats():
-    odd = (-0.0, 5e-324, 1.7976931348623157e308, -2.2250738585072014e-308, 0.1 + 0.2,
-           math.pi, -1e-320)
-    msg = _state(state=odd, t=-0.0, contact_t=1e308)
+    odd = np.array([-0.0, 5e-324, 1.7976931348623157e308, -2.2250738585072014e-308, 0.1 + 0.2,
+                    math.pi, -1e-320])  # fmt: skip
+    msg = _state(state=odd, t=-0.0)
     out = decode(encode(msg), expect=AgentState, run_id=RUN, n_agents=N)
     assert _leaves(out) == _leaves(msg)
     assert math.copysign(1.0, out.state[0]) == -1.0
 
 
-def test_floats_are_float64_on_the_wire():
-    payload = encode(_state())
+def test_numbers_travel_as_binary_blocks():
+    """float64 and int32 blocks, little-endian: the state's 7 floats are its 56 bytes."""
+    msg = _state()
+    raw = _raw(msg)
+    assert raw["state"] == msg.state.astype("<f8").tobytes() and len(raw["state"]) == 56
+    assert raw["sigma"] == msg.sigma.astype("<f8").tobytes()
+    assert raw["peer_ticks"] == msg.peer_ticks.astype("<i4").tobytes()
+    payload = encode(msg)
     assert b"\xca" not in payload  # msgpack float32 marker never used ...
-    assert payload.count(b"\xcb") == 1 + 7 + 3 + 1  # ... float64 for t, state, sigma, contact_t
+    assert payload.count(b"\xcb") == 1  # ... and t is the only float outside the blocks
+    tick = Tick(RUN, 17, 1.7, _block(*(_state(agent=i) for i in range(N))))
+    block = _raw(tick)["states"]
+    assert sorted(block) == ["agent", "sigma", "state", "t", "tick"]  # what receivers use
+    assert len(block["state"]) == 8 * 7 * N and len(block["agent"]) == 4 * N
+    assert len(encode(tick)) < 700  # six states in one sample
+
+
+def test_decoded_blocks_are_arrays_of_the_payload():
+    tick = Tick(RUN, 17, 1.7, _block(*(_state(agent=i) for i in range(N))))
+    out = decode(encode(tick), expect=Tick, run_id=RUN, n_agents=N)
+    assert out.states.state.shape == (N, 7) and out.states.state.dtype == np.float64
+    assert out.states.peer_ticks is None and out.states.reports == ()  # the world's only
+    assert not out.states.state.flags.writeable  # a view of the payload, never copied
+    again = out.states.states(RUN)
+    assert [s.agent for s in again] == list(range(N))
+    assert again[3].state.tobytes() == _state(agent=3).state.tobytes()
 
 
 def test_encode_accepts_numpy_and_lists():
-    np = pytest.importorskip("numpy")
     msg = _state(
-        state=np.array(_state().state),
-        sigma=list(_state().sigma),
-        peer_ticks=np.array(_state().peer_ticks),
+        state=list(_state().state),
+        sigma=tuple(_state().sigma),
+        peer_ticks=list(_state().peer_ticks),
         agent=np.int64(2),
         t=np.float64(1.7000000000000002),
     )
     out = decode(encode(msg), expect=AgentState, run_id=RUN, n_agents=N)
     assert out == _state()
-    assert all(type(x) is float for x in out.state)
-    assert all(type(x) is int for x in out.peer_ticks)
+    assert type(out.agent) is int and type(out.t) is float
+    assert out.state.dtype == np.float64 and out.peer_ticks.dtype.kind == "i"
 
 
 def test_encode_refuses_what_receivers_would_drop():
     for bad in (
-        _state(state=(1.0,) * 6),
-        _state(state=(math.nan,) + (1.0,) * 6),
-        _state(sigma=(math.inf, 0.0, 0.0)),
+        _state(state=np.ones(6)),
+        _state(state=np.array([math.nan] + [1.0] * 6)),
+        _state(sigma=np.array([math.inf, 0.0, 0.0])),
         _state(tick=-1),
-        _state(peer_ticks=(0, -2)),
+        _state(peer_ticks=np.array([0, -2])),
+        _state(report=({"kind": 3.0j},)),
+        _state(report=({"kind": "contact", "robots": [["nested"]]},)),
         Obstacles(RUN, ((1.0, 2.0, 0.0),)),
         Stop(RUN, 1, 0.1, ""),
     ):
-        with pytest.raises(ValueError):
+        with pytest.raises((ValueError, TypeError)):
             encode(bad)
     with pytest.raises(TypeError):
         encode(_state(tick=1.5))  # a float tick is not an index
@@ -215,11 +279,22 @@ def test_encode_refuses_what_receivers_would_drop():
         encode(Tick(None, 1, 0.1))
     with pytest.raises(TypeError):
         encode({"type": "tick"})
+    with pytest.raises(ValueError, match="run"):
+        encode(Tick(RUN, 17, 1.7, (_state(run_id="other"),)))
+
+
+def test_bundles_may_be_given_as_agent_states():
+    states = tuple(_state(agent=i) for i in (3, 0, 1))
+    assert encode(Tick(RUN, 17, 1.7, states)) == encode(Tick(RUN, 17, 1.7, _block(*sorted(
+        states, key=lambda st: st.agent))))  # fmt: skip
 
 
 def test_error_details_are_bounded():
     d = _raw(_state())
     d["state"] = [1.0] * 100000
+    err = _expect_error(msgpack.packb(d), BAD_VALUE)
+    assert len(str(err)) < 400
+    d["state"] = np.full(100000, math.nan).tobytes()
     err = _expect_error(msgpack.packb(d), BAD_VALUE)
     assert len(str(err)) < 400
 
@@ -242,7 +317,7 @@ def test_msgpack_but_not_a_map(obj):
     _expect_error(msgpack.packb(obj), NOT_MAP)
 
 
-@pytest.mark.parametrize("version", [0, 2, -1, "1", 1.0, None, True])
+@pytest.mark.parametrize("version", [0, 1, 3, -1, "2", 2.0, None, True])
 def test_wrong_schema_version(version):
     d = _raw(_state())
     d["schema"] = version
@@ -250,8 +325,9 @@ def test_wrong_schema_version(version):
     del d["schema"]
     _expect_error(msgpack.packb(d), BAD_SCHEMA)
     # a future version is reported as such even if its fields changed
-    _expect_error(msgpack.packb({"schema": 2, "type": "agent_state", "x": 1}), BAD_SCHEMA)
-    _expect_error(encode(replace(_state(), schema=2), check=False), BAD_SCHEMA)
+    _expect_error(msgpack.packb({"schema": 3, "type": "agent_state", "x": 1}), BAD_SCHEMA)
+    _expect_error(encode(replace(_state(), schema=3), check=False), BAD_SCHEMA)
+    _expect_error(encode(replace(_state(), schema=1), check=False), BAD_SCHEMA)  # the old lists
 
 
 def test_wrong_message_type():
@@ -277,9 +353,9 @@ def test_wrong_run_id():
 
 
 def test_unknown_agent_index():
-    payload = encode(_state(agent=N, peer_ticks=(0,) * N))
+    payload = encode(_state(agent=N, peer_ticks=np.zeros(N, np.int64)))
     _expect_error(payload, UNKNOWN_AGENT)
-    bigger = encode(_state(agent=N, peer_ticks=(0,) * (N + 1)))
+    bigger = encode(_state(agent=N, peer_ticks=np.zeros(N + 1, np.int64)))
     assert decode(bigger, expect=AgentState, run_id=RUN, n_agents=N + 1).agent == N
     assert decode(payload, expect=AgentState, run_id=RUN).agent == N  # n_agents unknown
     d = _raw(_state())
@@ -298,6 +374,14 @@ def test_missing_and_extra_fields():
     assert "extra" in str(err)
 
 
+def _f8(*v) -> bytes:
+    return np.array(v, dtype="<f8").tobytes()
+
+
+def _i4(*v) -> bytes:
+    return np.array(v, dtype="<i4").tobytes()
+
+
 @pytest.mark.parametrize(
     "field, value",
     [
@@ -310,29 +394,41 @@ def test_missing_and_extra_fields():
         ("t", "1.0"),
         ("t", math.nan),
         ("t", math.inf),
-        ("state", [1.0] * 6),
-        ("state", [1.0] * 8),
-        ("state", [1.0] * 6 + [1]),
-        ("state", [1.0] * 6 + [math.nan]),
-        ("state", [1.0] * 6 + [-math.inf]),
+        ("state", [1.0] * 7),  # an array, not a block
+        ("state", _f8(*[1.0] * 6)),
+        ("state", _f8(*[1.0] * 8)),
+        ("state", _f8(*[1.0] * 6) + b"\x00"),
+        ("state", _f8(*[1.0] * 6, math.nan)),
+        ("state", _f8(*[1.0] * 6, -math.inf)),
         ("state", "1234567"),
         ("state", {"x": 1.0}),
-        ("sigma", [0.0, 0.0]),
+        ("state", None),
+        ("sigma", _f8(0.0, 0.0)),
         ("sigma", [0.0, 0.0, None]),
-        ("peer_ticks", [1, 2, 3]),
-        ("peer_ticks", [1.0] * N),
-        ("peer_ticks", [0, 0, 0, 0, 0, -2]),
+        ("sigma", _f8(0.0, 0.0, math.nan)),
+        ("peer_ticks", _i4(1, 2, 3)),
+        ("peer_ticks", _i4(*[1] * N) + b"\x00"),
+        ("peer_ticks", _i4(*[1] * N) * 2),
+        ("peer_ticks", _i4(0, 0, 0, 0, 0, -2)),
+        ("peer_ticks", [1] * N),
         ("peer_ticks", 5),
-        ("contact", None),
-        ("contact", b"bytes"),
-        ("contact_t", math.nan),
-        ("contact_t", 0),
+        ("report", None),
+        ("report", "A2 touched A3"),
+        ("report", [1, 2]),
+        ("report", [{"kind": "contact", "k" * 33: 2}]),
+        ("report", [{"kind": b"bytes"}]),
+        ("report", [{"kind": {"nested": 1}}]),
+        ("report", [{"robots": ["A1", 2]}]),
+        ("report", [{"robots": ["A1"] * 5}]),
+        ("report", [{"kind": "x" * 201}]),
+        ("report", [{f"k{i}": 0 for i in range(17)}]),
+        ("report", [{"kind": "contact"}] * 65),
     ],
 )
 def test_wrong_field_types(field, value):
     d = _raw(_state())
     d[field] = value
-    _expect_error(msgpack.packb(d, use_bin_type=True), BAD_VALUE)
+    _expect_error(msgpack.packb(d, use_bin_type=True, strict_types=False), BAD_VALUE)
 
 
 @pytest.mark.parametrize(
@@ -355,31 +451,48 @@ def test_wrong_field_types_other_messages(msg, field, value):
 
 
 def test_bundled_states_in_tick():
-    tick = Tick(RUN, 17, 1.7, tuple(_state(agent=i) for i in range(N)))
-    assert decode(encode(tick), expect=Tick, run_id=RUN, n_agents=N) == tick
-    d = _raw(tick)
-    d["states"][0]["tick"] = 16  # free-running: an agent's newest state may be older
-    assert decode(msgpack.packb(d), expect=Tick, run_id=RUN, n_agents=N).states[0].tick == 16
-    d["states"][0]["tick"] = 18  # but never from the future
-    _expect_error(msgpack.packb(d), BAD_VALUE, expect=Tick)
-    d = _raw(tick)
-    d["states"][1]["agent"] = 0
-    err = _expect_error(msgpack.packb(d), BAD_VALUE, expect=Tick)
-    assert "twice" in str(err)
-    d = _raw(tick)
-    d["states"][1]["run_id"] = RUN
-    _expect_error(msgpack.packb(d), BAD_VALUE, expect=Tick)
-    d = _raw(tick)
-    d["states"][2]["agent"] = N
-    _expect_error(msgpack.packb(d), UNKNOWN_AGENT, expect=Tick)
+    tick = Tick(RUN, 17, 1.7, _block(*(_state(agent=i, report=REPORT * (i == 4))
+                                      for i in range(N))))  # fmt: skip
+    assert tick.states.reports == ((4, REPORT),)  # the world's row keeps the reports ...
+    out = decode(encode(tick), expect=Tick, run_id=RUN, n_agents=N)
+    assert out == _carried(tick) and out.states.reports == ()  # ... the tick does not carry them
+
+    def tampered(**changes) -> bytes:
+        d = _raw(tick)
+        d["states"].update(changes)
+        return msgpack.packb(d, use_bin_type=True)
+
+    # free-running: an agent's newest state may be older
+    older = tampered(tick=_i4(16, *[17] * (N - 1)))
+    assert decode(older, expect=Tick, run_id=RUN, n_agents=N).states.tick[0] == 16
+    for bad, reason in [
+        (dict(tick=_i4(18, *[17] * (N - 1))), BAD_VALUE),  # never from the future
+        (dict(tick=_i4(*[17] * (N - 1))), BAD_VALUE),  # one tick short
+        (dict(agent=_i4(0, 0, 2, 3, 4, 5)), BAD_VALUE),  # an agent twice
+        (dict(agent=_i4(1, 0, 2, 3, 4, 5)), BAD_VALUE),  # out of order
+        (dict(agent=_i4(-1, 1, 2, 3, 4, 5)), BAD_VALUE),
+        (dict(agent=_i4(0, 1, 2, 3, 4, N)), UNKNOWN_AGENT),
+        (dict(state=_f8(*[1.0] * (7 * N - 1))), BAD_VALUE),
+        (dict(state=_f8(*[1.0] * (7 * N - 1), math.nan)), BAD_VALUE),
+        (dict(sigma=_f8(*[0.0] * (3 * N - 1), math.inf)), BAD_VALUE),
+        (dict(t=_f8(*[1.7] * (N - 1), math.nan)), BAD_VALUE),
+        (dict(agent=_f8(*range(N))), BAD_VALUE),  # 8-byte values where 4 are due
+        (dict(tick=[17] * N), BAD_VALUE),
+        (dict(peer_ticks=_i4(*[0] * (N * N))), BAD_VALUE),  # not carried
+        (dict(reports=[]), BAD_VALUE),
+        (dict(run_id=RUN), BAD_VALUE),  # bundled states carry no header
+    ]:
+        _expect_error(tampered(**bad), reason, expect=Tick)
     d = _raw(tick)
     d["states"] = [1, 2]
     _expect_error(msgpack.packb(d), BAD_VALUE, expect=Tick)
-    with pytest.raises(ValueError, match="run"):
-        encode(Tick(RUN, 17, 1.7, (_state(run_id="other"),)))
-    encode(Tick(RUN, 18, 1.8, (_state(),)))  # an older state is fine (free-running)
+    d["states"] = None
+    _expect_error(msgpack.packb(d), BAD_VALUE, expect=Tick)
+    encode(Tick(RUN, 18, 1.8, _block(_state())))  # an older state is fine (free-running)
     with pytest.raises(ValueError):
-        encode(Tick(RUN, 16, 1.6, (_state(),)))  # the state is for tick 17: from the future
+        encode(Tick(RUN, 16, 1.6, _block(_state())))  # the state is for tick 17: from the future
+    empty = decode(encode(Tick(RUN, 3, 0.3)), expect=Tick, run_id=RUN, n_agents=N)
+    assert empty.states is EMPTY_BLOCK and len(empty.states) == 0
 
 
 def test_ext_types_and_non_string_keys_are_rejected():
@@ -424,7 +537,7 @@ def test_drop_counter_is_thread_safe():
 
 
 def test_decode_is_fast():
-    state = _state(peer_ticks=tuple(range(24)))
+    state = _state(peer_ticks=np.arange(24, dtype=np.int64))
     payload = encode(state)
     n = 5000
     t0 = time.perf_counter()
@@ -432,9 +545,10 @@ def test_decode_is_fast():
         decode(payload, expect=AgentState, run_id=RUN, n_agents=24)
     per_call = (time.perf_counter() - t0) / n
     assert per_call < 100e-6, f"{per_call * 1e6:.1f} µs per AgentState decode"
-    bundle = encode(Tick(RUN, 17, 1.7, tuple(replace(state, agent=i) for i in range(24))))
+    block = _block(*(replace(state, agent=i) for i in range(24)))
+    bundle = encode(Tick(RUN, 17, 1.7, block))
     t0 = time.perf_counter()
-    for _ in range(200):
+    for _ in range(1000):
         decode(bundle, expect=Tick, run_id=RUN, n_agents=24)
-    per_call = (time.perf_counter() - t0) / 200
+    per_call = (time.perf_counter() - t0) / 1000
     assert per_call < 24 * 100e-6, f"{per_call * 1e6:.1f} µs per 24-state Tick decode"

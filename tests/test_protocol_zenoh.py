@@ -27,6 +27,32 @@ from trailerflock.protocol.messages import AgentState, Tick
 PY = sys.executable
 
 
+def wait_until(predicate, timeout: float, interval: float = 0.005) -> bool:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(interval)
+    return True
+
+
+class Tokens:
+    """The liveliness tokens under a key expression: those alive, those lost (watch_liveliness)."""
+
+    def __init__(self, session: zenoh.Session, key_expr: str) -> None:
+        self.alive: set[str] = set()
+        self.lost: set[str] = set()
+        self.sub = zs.watch_liveliness(session, key_expr, self._update)
+
+    def _update(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.alive.add(key)
+        elif key in self.alive:
+            self.alive.discard(key)
+            self.lost.add(key)
+
+
 @pytest.fixture
 def router() -> Iterator[tuple[zenoh.Session, str]]:
     sess, endpoint = zs.open_router()
@@ -174,7 +200,7 @@ def test_client_router_round_trip_and_drops(router):
         for counter, got, done in results:
             assert done.wait(5)
             assert got == [(keys.state_key(run, 1), msg)]
-            assert zs.wait_until(lambda counter=counter: counter.total == 1, 2)
+            assert wait_until(lambda counter=counter: counter.total == 1, 2)
             assert counter.counts() == {"not_msgpack": 1}
     finally:
         other.close()
@@ -204,7 +230,7 @@ def test_two_runs_on_different_ports_are_isolated():
         client_a.put(keys.tick_key(run_a), encode(Tick(run_a, 1, 0.1)))
         router_a.put(keys.state_key(run_a, 0), b"x")
         client_b.put(keys.tick_key(run_b), encode(Tick(run_b, 1, 0.1)))
-        assert zs.wait_until(lambda: len(seen["a"]) >= 4 and len(seen["b"]) >= 2, 5), seen
+        assert wait_until(lambda: len(seen["a"]) >= 4 and len(seen["b"]) >= 2, 5), seen
         time.sleep(0.3)
         assert sorted(seen["a"]) == sorted([keys.tick_key(run_a), keys.state_key(run_a, 0)] * 2)
         assert seen["b"] == [keys.tick_key(run_b)] * 2
@@ -229,14 +255,15 @@ def test_tick_published_right_after_token_reaches_the_child(router):
     print("got" if got.wait(10) else "missed", flush=True)
     """
     n = 4
-    alive = zs.AliveSet(sess, keys.liveliness_wildcard(run, "agent"))
+    tokens = Tokens(sess, keys.liveliness_wildcard(run, "agent"))
     procs = [_child(code, endpoint, run, str(i)) for i in range(n)]
     try:
-        assert alive.wait_for([keys.liveliness_key(run, "agent", i) for i in range(n)], 30)
+        wanted = {keys.liveliness_key(run, "agent", i) for i in range(n)}
+        assert wait_until(lambda: wanted <= tokens.alive, 30)
         zs.declare_fast_publisher(sess, keys.tick_key(run)).put(encode(Tick(run, 0, 0.0)))
         assert [_readline(p, 15) for p in procs] == ["got"] * n
     finally:
-        alive.close()
+        tokens.sub.undeclare()
         _reap(procs)
 
 
@@ -248,20 +275,19 @@ def test_liveliness_loss_on_sigkill_is_seen_within_2s(router):
     run = keys.new_run_id()
     key = keys.liveliness_key(run, "agent", 0)
     events: list[tuple[str, bool, float]] = []
-    changed = threading.Event()
 
-    def on_change(k: str, alive: bool) -> None:
-        events.append((k, alive, time.monotonic()))
-        changed.set()
+    def on_change(sample: zenoh.Sample) -> None:
+        alive = sample.kind == zenoh.SampleKind.PUT
+        events.append((str(sample.key_expr), alive, time.monotonic()))
 
-    sub = zs.subscribe_liveliness(sess, keys.liveliness_wildcard(run), on_change)
+    sub = zs.watch_liveliness(sess, keys.liveliness_wildcard(run), on_change)
     proc = _child(TOKEN_HOLDER, endpoint, key)
     try:
         assert _readline(proc, 30) == "ready"
-        assert zs.wait_until(lambda: (key, True) in [(k, a) for k, a, _ in events], 5)
+        assert wait_until(lambda: (key, True) in [(k, a) for k, a, _ in events], 5)
         t_kill = time.monotonic()
         os.kill(proc.pid, signal.SIGKILL)
-        assert zs.wait_until(lambda: any(not a for _, a, _ in events), 2.0), events
+        assert wait_until(lambda: any(not a for _, a, _ in events), 2.0), events
         k, alive, t_seen = next(e for e in events if not e[1])
         assert k == key and not alive
         assert t_seen - t_kill < 2.0
@@ -271,30 +297,6 @@ def test_liveliness_loss_on_sigkill_is_seen_within_2s(router):
         _reap([proc])
 
 
-def test_alive_set_tracks_tokens_of_a_killed_peer_session():
-    """Same with peers (no router): one peer listens, the child connects to it."""
-    port = zs.free_port()
-    endpoint = zs.tcp_endpoint(port)
-    sess = zs.open_session("peer", [endpoint])
-    run = keys.new_run_id()
-    key = keys.liveliness_key(run, "recorder")
-    code = TOKEN_HOLDER.replace('"client"', '"peer"')
-    alive = zs.AliveSet(sess, keys.liveliness_wildcard(run))
-    proc = _child(code, endpoint, key)
-    try:
-        assert _readline(proc, 30) == "ready"
-        assert alive.wait_for([key], 5)
-        t_kill = time.monotonic()
-        proc.send_signal(signal.SIGKILL)
-        assert alive.wait_lost(2.0) == {key}
-        assert time.monotonic() - t_kill < 2.0
-        assert alive.alive() == set()
-    finally:
-        alive.close()
-        _reap([proc])
-        sess.close()
-
-
 def test_undeclared_token_and_history(router):
     sess, endpoint = router
     run = keys.new_run_id()
@@ -302,11 +304,12 @@ def test_undeclared_token_and_history(router):
     try:
         token = zs.declare_token(client, keys.liveliness_key(run, "world"))
         time.sleep(0.2)
-        alive = zs.AliveSet(sess, keys.liveliness_wildcard(run))  # history: sees it at once
-        assert alive.wait_for([keys.liveliness_key(run, "world")], 5)
+        tokens = Tokens(sess, keys.liveliness_wildcard(run))  # history: sees it at once
+        key = keys.liveliness_key(run, "world")
+        assert wait_until(lambda: key in tokens.alive, 5)
         token.undeclare()
-        assert alive.wait_lost(5) == {keys.liveliness_key(run, "world")}
-        alive.close()
+        assert wait_until(lambda: tokens.lost == {key}, 5)
+        tokens.sub.undeclare()
     finally:
         client.close()
 

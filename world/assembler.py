@@ -2,6 +2,7 @@
 
 A row for tick k is complete when every agent's state for tick k is in. The message for tick k + 1
 carries the sigma applied over [t_k, t_k + H) and the ticks of the peer states used for it.
+Row 0 is the scenario's start state (`start_row`), which every agent knows.
 """
 
 from __future__ import annotations
@@ -10,7 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..protocol.messages import AgentState
+from ..agents.violations import Violation
+from ..protocol.messages import AgentState, StateBlock
+from ..scenario import Scenario
 
 
 @dataclass(frozen=True)
@@ -20,8 +23,24 @@ class Row:
     state: np.ndarray  # (n, 7) at this tick
     sigma: np.ndarray  # (n, 3) applied over the period that ended at this tick (zeros at tick 0)
     peer_age: np.ndarray  # (n,) largest age, in ticks, of the peer states each agent used
-    reports: list[tuple[int, float, str]]  # (agent, time, text) of violations agents met
-    msgs: tuple[AgentState, ...] = ()  # the agents' messages, in agent order
+    reports: list[Violation]  # the violations agents met inside their integration
+    states: StateBlock | None = None  # the agents' states, in agent order (None for row 0)
+
+
+def start_row(scenario: Scenario) -> Row:
+    """Row 0: the start state at t = 0, before any control was applied."""
+    n = scenario.n
+    return Row(0, 0.0, scenario.start_state(), np.zeros((n, 3)), np.zeros(n, np.int64), [])
+
+
+def row_of_block(block: StateBlock, k: int, H: float) -> Row:
+    """The row of tick `k` from a block holding every agent's state for `k`, in agent order."""
+    if k > 0 and block.peer_ticks is not None and block.peer_ticks.size:
+        age = np.maximum(0, (k - 1) - block.peer_ticks.min(axis=1))
+    else:  # row 0, or a bundle relayed without them (the recorder)
+        age = np.zeros(len(block))
+    reports = [Violation.from_dict(v) for _, rep in block.reports for v in rep]
+    return Row(k, k * H, block.state, block.sigma, age.astype(np.int64), reports, block)
 
 
 class Assembler:
@@ -32,32 +51,39 @@ class Assembler:
         self.H = H
         self.next_tick = first_tick
         self._rows: dict[int, dict[int, AgentState]] = {}
+        self._blocks: dict[int, StateBlock] = {}
 
     def add(self, msg: AgentState) -> None:
         if msg.tick < self.next_tick:
             return
         self._rows.setdefault(msg.tick, {}).setdefault(msg.agent, msg)
 
+    def add_block(self, block: StateBlock, run_id: str) -> None:
+        """Every state of a bundle; a complete lockstep bundle is kept whole (no re-assembly)."""
+        if len(block) == self.n and block.tick[0] == block.tick[-1]:
+            k = int(block.tick[0])
+            if (block.tick == k).all() and k >= self.next_tick and k not in self._rows:
+                self._blocks.setdefault(k, block)
+                return
+        for msg in block.states(run_id):
+            self.add(msg)
+
     def missing(self) -> list[int]:
         """Agents whose state for the next tick has not arrived."""
+        if self.next_tick in self._blocks:
+            return []
         got = self._rows.get(self.next_tick, {})
         return [i for i in range(self.n) if i not in got]
 
-    def newest_complete(self) -> int:
-        return self.next_tick - 1
-
     def pop(self) -> Row | None:
         """The next complete row, or None if some agent's state for it is still missing."""
-        got = self._rows.get(self.next_tick)
-        if got is None or len(got) < self.n:
-            return None
-        del self._rows[self.next_tick]
         k = self.next_tick
+        block = self._blocks.pop(k, None)
+        if block is None:
+            got = self._rows.get(k)
+            if got is None or len(got) < self.n:
+                return None
+            block = StateBlock.of([got[i] for i in range(self.n)])
+        self._rows.pop(k, None)
         self.next_tick += 1
-        msgs = [got[i] for i in range(self.n)]
-        state = np.array([m.state for m in msgs], dtype=np.float64)
-        sigma = np.array([m.sigma for m in msgs], dtype=np.float64)
-        prev = k - 1
-        age = np.array([max(0, prev - min(m.peer_ticks)) if k > 0 else 0 for m in msgs])
-        reports = [(m.agent, m.contact_t, m.contact) for m in msgs if m.contact]
-        return Row(k, k * self.H, state, sigma, age, reports, tuple(msgs))
+        return row_of_block(block, k, self.H)

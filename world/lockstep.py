@@ -7,7 +7,7 @@ import numpy as np
 
 from ..agents.stepping import Stepper
 from ..scenario import Scenario
-from .assembler import Row
+from .assembler import Row, start_row
 from .rules import Ending, as_violations, check_tick, views_exact
 from .trajectory import TrajectoryLog
 
@@ -22,10 +22,15 @@ class Lockstep:
         self.log = TrajectoryLog(scenario.n)
         self.last_tick = int(round(scenario.t_max / scenario.H))
 
+    def start(self) -> None:
+        """Log row 0 (the start state), unless a row is logged already."""
+        if not self.log.t:
+            self.take(start_row(self.sc))
+
     def take(self, row: Row) -> Ending | None:
         """Log one complete row; return the ending if the run ends at it."""
         if row.tick == 0:
-            start = self.sc.start_state()
+            start = row.state
             self.log.append(
                 0.0, start, self.stepper.lyapunov(start), self.stepper.clearances(start)
             )

@@ -1,49 +1,72 @@
-"""`trailerflock router`: a Zenoh router as a Python session in router mode (no zenohd needed)."""
+"""`trailerflock router`: a Zenoh router as a Python session in router mode (no zenohd needed).
+
+`python -m trailerflock.world.router [--listen tcp/HOST:PORT] [--config FILE]` forwards between
+the world, agents and recorder of multi-host runs until SIGINT or SIGTERM.
+"""
 
 from __future__ import annotations
 
 import argparse
 import signal
+import sys
 import threading
+from dataclasses import dataclass, field
 
 from ..protocol import session
+from ..protocol.session import SessionOptions
+
+DEFAULT_PORT = 7447
 
 
-def serve(args: argparse.Namespace) -> int:
-    listen = args.listen or ([] if args.config else [session.tcp_endpoint(7447)])
-    zs = session.open_session(
-        "router",
-        listen=listen,
-        connect=args.connect,
-        config_file=args.config,
-        **session.remote_options(args.listen, args.allow_remote),
-    )
-    done = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: done.set())
-    print(
-        f"trailerflock router {zs.zid()} listening on {', '.join(listen) or 'config'}", flush=True
-    )
-    try:
-        done.wait()
-    finally:
-        zs.close()
-    return 0
+@dataclass(frozen=True)
+class RouterOptions:
+    """session: where to listen (default tcp/127.0.0.1:7447 unless the config file names
+    endpoints) and which routers to join."""
+
+    session: SessionOptions = field(default_factory=SessionOptions)
+
+    @staticmethod
+    def from_args(args: argparse.Namespace) -> RouterOptions:
+        return RouterOptions(SessionOptions.from_args(args))
+
+
+class RouterNode:
+    """A router session that only waits for the end (`on_signal`)."""
+
+    def __init__(self, opts: RouterOptions):
+        self.opts = opts
+        self.done = threading.Event()
+
+    def on_signal(self, name: str) -> None:
+        self.done.set()
+
+    def serve(self) -> int:
+        opts = self.opts.session
+        default = [] if opts.zenoh_config else [session.tcp_endpoint(DEFAULT_PORT)]
+        listen = list(opts.listen) or default
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda signum, _f: self.on_signal(signal.Signals(signum).name))
+        with session.open_node(opts, "router", default_listen=default) as zs:
+            where = ", ".join(listen) or "config"
+            print(f"trailerflock router {zs.zid()} listening on {where}", flush=True)
+            self.done.wait()
+        return 0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--listen",
-        action="append",
-        default=[],
-        help="endpoint to listen on (default tcp/127.0.0.1:7447, or the --config file's);"
-        " naming a non-loopback one here is the explicit opt-in to serve other hosts",
-    )
-    p.add_argument(
-        "--allow-remote",
-        action="store_true",
-        help="also permit the --config file's non-loopback listen endpoints and its multicast"
-        " scouting",
-    )
-    p.add_argument("--connect", action="append", default=[], help="another router to join")
-    p.add_argument("--config", help="Zenoh json5 config file (TLS, authentication, ...)")
+    session.add_session_arguments(p, wire=False, listen_default=f"tcp/127.0.0.1:{DEFAULT_PORT}")
+
+
+def serve(args: argparse.Namespace) -> int:
+    """`trailerflock router`: the parsed command line to a running router."""
+    return RouterNode(RouterOptions.from_args(args)).serve()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="trailerflock router")
+    add_arguments(ap)
+    return serve(ap.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
