@@ -2,12 +2,13 @@
 
 `Recorder` is used in-process by the run and by the recorder process. It buffers ticks in numpy
 arrays and sends them in batches with `send_columns` (one row per tick on every per-tick entity,
-on a `tick` sequence timeline and a `sim_time` duration timeline), so that recording costs about
-20 µs per tick. Batches leave every `batch` ticks or `flush_s` seconds, so a recording
-cut short holds everything up to its last batch. `close()` (also run by `with`, and at exit after
-an unhandled KeyboardInterrupt) writes the footer that `rerun rrd verify` needs; SIGINT is held
-back while a batch is being sent, so a batch is never half in the file. A writer killed hard
-(SIGKILL) leaves no footer: `repair_rrd` rewrites such a file so that it verifies.
+on a `tick` sequence timeline and a `sim_time` duration timeline). Batches leave every `batch`
+ticks or `flush_s` seconds, so a recording cut short holds everything up to its last batch.
+`close()` (also run by `with`, and at exit after an unhandled KeyboardInterrupt) writes the
+footer that `rerun rrd verify` needs, then merges the file's chunks (one per batch and entity)
+into few (`rerun rrd optimize`). SIGINT is held back while a batch is being sent, so a batch is
+never half in the file. A writer killed hard (SIGKILL) leaves no footer: `repair_rrd` rewrites
+such a file so that it verifies.
 
 Entity paths (all batched: one entity per kind of thing, one instance per robot):
 
@@ -198,6 +199,24 @@ def repair_rrd(path: Path) -> bool:
     return True
 
 
+def compact_rrd(path: Path) -> bool:
+    """Merge a closed recording's chunks into few large ones (`rerun rrd optimize`), in place.
+
+    The file is replaced only by a complete optimized copy; True if it was compacted.
+    """
+    path = Path(path)
+    tmp = path.with_suffix(".compact.rrd")
+    done = subprocess.run(
+        [rerun_cli(), "rrd", "optimize", "--profile", "object-store", str(path), "-o", str(tmp)],
+        capture_output=True,
+    )
+    if done.returncode != 0 or not tmp.exists() or tmp.stat().st_size == 0:
+        tmp.unlink(missing_ok=True)
+        return False
+    tmp.replace(path)
+    return True
+
+
 def workspace_bounds(sc: Scenario, margin: float = 5.0) -> tuple[list[float], list[float]]:
     """x and y ranges that hold the start, the target and the obstacles, with a margin."""
     pts = [(r.start[0], r.start[1], 0.0) for r in sc.robots]
@@ -269,6 +288,8 @@ class Recorder:
     the address is printed and kept in `web_url`; the server stops at `close`). `spawn`: open a
     native viewer if there is a display, else print one line and go on.
     Ticks are buffered and sent every `batch` ticks or `flush_s` seconds, whichever comes first.
+    `compact`: at `close`, merge the file's many small chunks (one per batch and entity) into few
+    (`compact_rrd`); a file cut short (SIGKILL) keeps its batches as they were sent.
     """
 
     def __init__(
@@ -281,12 +302,14 @@ class Recorder:
         spawn: bool = False,
         application_id: str = "trailerflock",
         recording_id: str | None = None,
-        batch: int = 500,
+        batch: int = 4096,
         flush_s: float = 0.5,
+        compact: bool = True,
     ) -> None:
         self.scenario, self.path = scenario, None if path is None else Path(path)
         self.params = scenario.flock_params()
         self.n, self.batch, self.flush_s = scenario.n, int(batch), float(flush_s)
+        self.compact = compact
         self.web_url: str | None = None
         self.grpc_url: str | None = None
         self.recording_id = recording_id or uuid.uuid4().hex
@@ -511,7 +534,8 @@ class Recorder:
     # ------------------------------------------------------------------ end
 
     def close(self) -> None:
-        """Send the buffer, flush and close every sink (then the .rrd verifies); idempotent."""
+        """Send the buffer, flush and close every sink (then the .rrd verifies), compact the
+        file; idempotent."""
         if self._closed:
             return
         try:
@@ -524,6 +548,8 @@ class Recorder:
             except RuntimeError as exc:  # a live viewer that went away; the file is complete
                 _say(f"recording: {exc}")
             self._rec.disconnect()
+        if self.compact and self.path is not None and self.path.exists():
+            compact_rrd(self.path)
 
     def __enter__(self) -> Recorder:
         return self

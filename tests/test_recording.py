@@ -201,6 +201,40 @@ def test_entities_and_one_row_per_tick(run, tmp_path):
     assert ok, text
 
 
+def temporal_chunks(path: Path) -> dict[str, int]:
+    """How many temporal chunks each entity has."""
+    from rerun.chunk import RrdReader
+
+    count: dict[str, int] = {}
+    for chunk in RrdReader(path).stream():
+        if not chunk.is_static:
+            name = chunk.entity_path.lstrip("/")
+            count[name] = count.get(name, 0) + 1
+    return count
+
+
+@pytest.mark.parametrize("compact", [True, False])
+def test_close_compacts_the_file(run, tmp_path, compact):
+    """Batches of 16 ticks: 13 chunks per entity as sent; one each after the compaction at
+    close, with every tick still there once and the file still verifying."""
+    path = tmp_path / "recording.rrd"
+    with Recorder(run["scenario"], path, batch=16, compact=compact) as rec:
+        log_run(rec, run)
+    chunks = temporal_chunks(path)
+    if compact:
+        assert all(chunks[e] == 1 for e in TICK_ENTITIES), chunks
+    else:
+        assert all(chunks[e] == -(-TICKS // 16) for e in TICK_ENTITIES), chunks
+    rows = tick_rows(path)
+    for entity in TICK_ENTITIES:
+        assert sorted(rows[entity]) == list(range(TICKS)), entity
+    from rerun.chunk import RrdReader
+
+    assert RrdReader(path).blueprints(), "the blueprint survives the compaction"
+    ok, text = verify_rrd(path)
+    assert ok, text
+
+
 def test_timelines_and_values(run, tmp_path):
     from rerun.chunk import RrdReader
 
