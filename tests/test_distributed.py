@@ -205,3 +205,24 @@ def test_each_agent_receives_each_message_once(tmp_path, wire):
             assert c["state_per_tick"] == "5-5", (agent, c)  # n - 1 = 5, never more
             assert 5 * 49 <= int(c["state"]) <= 5 * 51, (agent, c)
 
+
+
+def test_an_agent_process_imports_only_the_wire_the_core_and_the_scenario():
+    """`python -m trailerflock.agents.node` stays lean: no experiment layer, world, recorder,
+    Rerun, plotting or progress bars in an agent process."""
+    code = (
+        "import sys, runpy\n"
+        "sys.argv = ['agent', '--help']\n"
+        "try:\n    runpy.run_module('trailerflock.agents.node', run_name='__main__')\n"
+        "except SystemExit:\n    pass\n"
+        "heavy = ('rerun', 'matplotlib', 'tqdm', 'pyarrow', 'pandas')\n"
+        "up = ('trailerflock.experiment', 'trailerflock.world', 'trailerflock.recorder')\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in heavy or m.startswith(up)))\n"
+    )
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout
+    assert "trailerflock.agents.node" in out.stdout or "--run-id" in out.stdout

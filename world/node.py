@@ -47,7 +47,7 @@ from .rules import Ending
 from .trajectory import summarize, write_run
 
 MAX_REALTIME_LAG = 50  # ticks the free-running clock may run ahead of the slowest agent
-PROGRESS_PERIOD_S = 0.25  # the progress line and progress.json, at most this often
+PROGRESS_PERIOD_S = 0.5  # the progress line and progress.json, at most this often
 
 
 @dataclass(frozen=True)
