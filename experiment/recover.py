@@ -162,10 +162,14 @@ def _run_id(out: Path) -> str | None:
         return None
 
 
-def finish_run(out: Path, *, recorder_killed: bool = False) -> dict:
-    """The launcher's last step: recover the folder if the world wrote no summary, rewrite the
-    recording if its writer was killed; returns summary.json's contents."""
-    recover(out, recording="repair" if recorder_killed else "none")
+def finish_run(out: Path, *, recorder_killed: bool = False, interrupted: str | None = None) -> dict:
+    """The launcher's last step: recover the folder if the world wrote no summary (outcome
+    `world_lost`, or `interrupted` with reason `interrupted` when the launcher was stopped
+    before the world could write), rewrite the recording if its writer was killed; returns
+    summary.json's contents."""
+    outcome = "interrupted" if interrupted else "world_lost"
+    mode = "repair" if recorder_killed else "none"
+    recover(out, outcome, interrupted, recording=mode)
     return json.loads((Path(out) / SUMMARY).read_text())
 
 

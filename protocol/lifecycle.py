@@ -70,6 +70,13 @@ def interrupt_once(signals: Iterable[int] = SIGNALS) -> Handlers:
     return install_signal_handlers(handler, signals)
 
 
+def current_handlers(signals: Iterable[int] = SIGNALS) -> Handlers:
+    """The handlers in place now, to restore later. Take them *before* `interrupt_once` inside
+    a `try`: a signal that was pending while blocked is delivered the moment it unblocks, so
+    the KeyboardInterrupt may come from `interrupt_once` itself."""
+    return {sig: signal.getsignal(sig) for sig in signals}
+
+
 def restore_handlers(previous: Handlers) -> None:
     """Put back the handlers `install_signal_handlers` or `interrupt_once` replaced."""
     for sig, handler in previous.items():

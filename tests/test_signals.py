@@ -185,16 +185,17 @@ def test_background_run_is_interrupted_with_files_written(tmp_path, sig):
 
 
 def test_background_inprocess_run_is_interrupted(tmp_path):
+    """The in-process run (dt 0.001: minutes long) stops on SIGINT although it is ignored."""
     out = tmp_path / "inproc"
     proc = subprocess.Popen(
-        [*CLI, "run", "arrowhead", "--inprocess", "--no-record", "--t-max", "100000"]
+        [*CLI, "run", "arrowhead", "--inprocess", "--no-record", "--dt", "0.001", "--quiet"]
         + ["--out", str(out)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         preexec_fn=_ignore_and_block_sigint,
     )
     try:
-        time.sleep(8.0)
+        time.sleep(6.0)
         assert proc.poll() is None, proc.stderr.read().decode()
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=30)
@@ -202,5 +203,6 @@ def test_background_inprocess_run_is_interrupted(tmp_path):
         proc.kill()
         proc.wait()
     assert not alive(proc.pid)
-    _, summary = load_run(out)
-    assert summary["outcome"] == "interrupted"
+    arrays, summary = load_run(out)
+    assert summary["outcome"] == "interrupted" and summary["ticks"] > 0
+    assert arrays["t"].shape[0] == summary["ticks"] + 1
