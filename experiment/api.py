@@ -15,7 +15,6 @@ import json
 from collections.abc import Iterable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -203,51 +202,16 @@ def options(**settings: Any) -> RunOptions:
 # ---------------------------------------------------------------- runs
 
 
-def _inprocess(sc: Scenario, opts: RunOptions, folder: Path) -> None:
-    from ..world.trajectory import write_run
-    from . import inprocess
-
-    observers = []
-    if opts.record:
-        from ..recorder.node import InProcessRecording
-        from ..recorder.recording import Recorder
-
-        recorder = Recorder(
-            sc,
-            folder / "recording.rrd",
-            connect=opts.connect_viewer,
-            serve_web=opts.serve_web,
-            spawn=opts.spawn,
-        )
-        observers.append(InProcessRecording(recorder))
-    result = inprocess.run(sc, observers=observers, progress=opts.progress)
-    write_run(folder, result.arrays, result.summary, sc)
-
-
-def _distributed(sc: Scenario, opts: RunOptions, folder: Path) -> None:
-    from . import launcher
-
-    args = SimpleNamespace(
-        no_record=not opts.record,
-        realtime=opts.realtime,
-        wire=opts.wire,
-        agent_timeout=opts.agent_timeout,
-        quiet=not opts.progress,
-        connect_viewer=opts.connect_viewer,
-        serve_web=opts.serve_web,
-        spawn=opts.spawn,
-    )
-    launcher.run_distributed(args, sc, folder)
-
-
 def run_with(sc: Scenario, opts: RunOptions, *, strict_delay: bool = False) -> Result:
     """Run `sc` as `opts` says, in a folder claimed for the run (see runfolder); the Result."""
     sc.comm_model(strict=strict_delay)
     from ..agents.stepping import warm_up
+    from . import launcher
 
     with runfolder.claim(opts.out, sc.name, overwrite=opts.overwrite) as claim:
         warm_up()
-        (_distributed if opts.distributed else _inprocess)(sc, opts, claim.path)
+        runner = launcher.run_distributed if opts.distributed else launcher.run_inprocess
+        runner(sc, opts, claim.path)
         result = open_run(claim.path)
         if opts.plots:
             result.plot()
