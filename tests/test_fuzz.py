@@ -308,3 +308,29 @@ def test_real_processes_never_print_a_traceback(tmp_path):
         line = check_one_line(rc, err)
         assert needle in line, (args, line)
     assert not (tmp_path / "runs").exists(), "a refused run left a folder behind"
+
+
+def _leaves(node, path=""):
+    """(path as the error messages write it, parent, key) of every leaf value."""
+    items = node.items() if isinstance(node, dict) else enumerate(node)
+    for k, v in items:
+        where = f"{path}[{k}]" if isinstance(node, list) else (f"{path}.{k}" if path else k)
+        if isinstance(v, dict | list) and v and not (isinstance(v, list) and k == "gamma"):
+            yield from _leaves(v, where)
+        else:
+            yield where, node, k
+
+
+def test_a_wrong_type_at_every_key_names_that_key(tmp_path):
+    data = tomllib.loads(_builtin_text("line"))
+    leaves = list(_leaves(data))
+    assert len(leaves) > 80
+    for k, (where, _, _) in enumerate(leaves):
+        mutated = tomllib.loads(_builtin_text("line"))
+        _, parent, key = next(leaf for leaf in _leaves(mutated) if leaf[0] == where)
+        parent[key] = {"wrong": 1} if not isinstance(parent[key], dict) else "wrong"
+        path = tmp_path / f"{k}.toml"
+        path.write_text(tomli_w.dumps(mutated))
+        rc, _, err = run_cli(["run", str(path), "--inprocess", "--no-record", "--quiet"])
+        line = check_one_line(rc, err)
+        assert f"'{where}'" in line, (where, line)
