@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import collections
 import contextlib
-import signal
 import sys
 import threading
 import time
@@ -20,7 +19,7 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from ..protocol import codec, keys, session
+from ..protocol import codec, keys, lifecycle, session
 from ..protocol.messages import AgentState, Stop, Tick
 from ..protocol.session import SessionOptions
 from .agent import Agent
@@ -40,6 +39,7 @@ class AgentOptions:
     session: SessionOptions = field(default_factory=SessionOptions)
     realtime: bool = False
     idle_timeout: float = 60.0
+    parent_pid: int | None = None
 
     @staticmethod
     def from_args(args: argparse.Namespace) -> AgentOptions:
@@ -50,6 +50,7 @@ class AgentOptions:
             session=SessionOptions.from_args(args),
             realtime=args.realtime,
             idle_timeout=args.idle_timeout,
+            parent_pid=args.parent_pid,
         )
 
 
@@ -136,8 +137,7 @@ class AgentNode:
     def serve(self) -> int:
         """Run until the world announces the end, the world disappears, or a signal."""
         rid, me, opts = self.run_id, self.me, self.opts
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, lambda signum, _f: self.end(signal.Signals(signum).name))
+        lifecycle.install_signal_handlers(self.end)
         p2p = opts.session.wire == "p2p"
         with (
             session.open_node(opts.session, "client") as zs,
@@ -152,9 +152,17 @@ class AgentNode:
             else contextlib.nullcontext(),
             session.declare_token(zs, keys.liveliness_key(rid, "agent", me)),
         ):
+            watches = lifecycle.watch(
+                zs,
+                opts.parent_pid,
+                on_router_lost=lambda: self.end("the world's router was lost"),
+                on_parent_gone=lambda: self.end("the launcher died"),
+                parent_grace=lifecycle.PARENT_GRACE_S,
+            )
             with self.lock:
                 self.pub.put(codec.encode(self.agent.first_message()))
             self.wait_end()
+            watches.stop()
             with self.lock:  # no handler publishes after this
                 self.done.set()
         return self.report()
@@ -189,6 +197,7 @@ def resolve_index(sc, index: str) -> int:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    lifecycle.add_arguments(p)
     p.add_argument("--run-id", required=True, help="the run's id (shared by all its processes)")
     p.add_argument("--id", dest="index", required=True, help="robot id (A3) or 0-based index")
     p.add_argument("--scenario", required=True, help="scenario file (the resolved scenario.toml)")

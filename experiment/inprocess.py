@@ -21,6 +21,7 @@ import numpy as np
 
 from ..agents.agent import Agent, report
 from ..agents.violations import Violation
+from ..protocol import lifecycle
 from ..protocol.messages import EMPTY_BLOCK, Tick
 from ..scenario import Scenario
 from ..world.assembler import Assembler, Row, start_row
@@ -130,7 +131,9 @@ def run(
     ending: Ending | None = None
     t0 = time.perf_counter()
     k = 0
+    previous = lifecycle.current_handlers()
     try:
+        lifecycle.interrupt_once()  # SIGINT/SIGTERM end the run, even in a background job
         while ending is None:
             nxt = flock.step(row)
             for ob in observers:
@@ -140,8 +143,10 @@ def run(
             bar.update(k, row.t, log.lyapunov[-1], min(log.clearance[-1]))
             if ending is None and should_stop is not None and should_stop():
                 ending = Ending("interrupted", k, row.t, "stopped by the user")
-    except KeyboardInterrupt:
-        ending = Ending("interrupted", k, k * H, "interrupted (Ctrl-C)")
+    except KeyboardInterrupt as exc:
+        ending = Ending("interrupted", k, k * H, f"interrupted ({str(exc) or 'Ctrl-C'})")
+    finally:
+        lifecycle.restore_handlers(previous)
     wall = time.perf_counter() - t0
     final = log.state[-1]
     arrays = book.arrays()

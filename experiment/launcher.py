@@ -23,10 +23,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from types import SimpleNamespace
 
-from ..protocol import keys, session
+from ..protocol import keys, lifecycle, session
 from ..scenario import Scenario, to_toml
 from ..world.trajectory import write_run
-from . import inprocess
+from . import inprocess, recover
 from .options import DEFAULT_AGENT_TIMEOUT, RunOptions
 
 NODE = [sys.executable, "-m"]  # each child runs its role's module: python -m trailerflock.ROLE.node
@@ -89,15 +89,12 @@ def _await_ready(proc: subprocess.Popen, timeout: float) -> None:
         raise RuntimeError(f"the world process did not start (exit status {proc.poll()})")
 
 
-def _raise_interrupt(*_) -> None:
-    raise KeyboardInterrupt
-
-
 def _child_commands(
     scenario: Scenario, options: RunOptions, run_id: str, endpoint: str, resolved: Path, out: Path
 ) -> tuple[list[str], list[list[str]], list[str] | None]:
     """The command lines of the world, the agents and (if recording) the recorder."""
     common = ["--run-id", run_id, "--scenario", str(resolved), "--wire", options.wire]
+    common += ["--parent-pid", str(os.getpid())]  # children end the run if the launcher dies
     world = [*NODE, "trailerflock.world.node", *common, "--listen", endpoint, "--out", str(out)]
     world += ["--agent-timeout", repr(options.agent_timeout)]
     if options.realtime:
@@ -140,8 +137,9 @@ def run_distributed(scenario: Scenario, options: RunOptions, out: Path | None = 
         scenario, options, run_id, endpoint, resolved, out
     )
     kids = Children()
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    previous, interrupted = lifecycle.current_handlers(), None
     try:
+        lifecycle.interrupt_once()  # SIGINT too, even if inherited as ignored
         world = kids.start("world", world_cmd, None, stdout=subprocess.PIPE, stderr=None)
         _await_ready(world, timeout=60)
         for rid, cmd in zip(scenario.ids, agent_cmds, strict=True):
@@ -157,22 +155,24 @@ def run_distributed(scenario: Scenario, options: RunOptions, out: Path | None = 
             print("\ninterrupted: stopping the run and writing its files", file=sys.stderr)
             if world.poll() is None:
                 os.killpg(world.pid, signal.SIGINT)
-            world.wait(timeout=60)
-        for name, proc in kids.procs:
-            if name == "recorder":
-                proc.wait(timeout=60)
+            with contextlib.suppress(subprocess.TimeoutExpired):  # stopped below
+                world.wait(timeout=60)
+        for name, proc in kids.procs:  # (a world that died wrote nothing: stop the rest now)
+            if name == "recorder" and (out / "summary.json").exists():
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    proc.wait(timeout=60)
+    except KeyboardInterrupt:
+        interrupted = "interrupted while the run was starting"
+        print(f"\n{interrupted}: stopping it", file=sys.stderr)
     finally:
         kids.stop()
-        signal.signal(signal.SIGTERM, previous)
+        lifecycle.restore_handlers(previous)
     rec = [p for name, p in kids.procs if name == "recorder"]
-    if rec and rec[0].returncode != 0 and (out / "recording.rrd").exists():
-        from ..recorder.recording import repair_rrd
-
-        repair_rrd(out / "recording.rrd")  # the recorder was killed: keep what it wrote
-    summary_path = out / "summary.json"
-    if not summary_path.exists():
-        raise RuntimeError(f"the world process wrote no summary (see {logs})")
-    return json.loads(summary_path.read_text())
+    try:  # the world's files, or recovered from its journal (outcome world_lost)
+        killed = bool(rec and rec[0].returncode != 0)
+        return recover.finish_run(out, recorder_killed=killed, interrupted=interrupted)
+    except recover.RecoverError as exc:
+        raise RuntimeError(f"the run left no files: {exc} (see {logs})") from exc
 
 
 def _default_out(name: str) -> Path:

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import signal
 import sys
 import threading
 import time
@@ -23,7 +22,7 @@ from pathlib import Path
 import zenoh
 
 from ..agents.stepping import Stepper
-from ..protocol import codec, keys, session
+from ..protocol import codec, keys, lifecycle, session
 from ..protocol.messages import AgentState, Stop, Tick
 from ..protocol.session import SessionOptions
 from ..scenario import load
@@ -47,6 +46,7 @@ class RecorderOptions:
     connect_viewer: str | None = None
     serve_web: bool = False
     spawn: bool = False
+    parent_pid: int | None = None
 
     @staticmethod
     def from_args(args: argparse.Namespace) -> RecorderOptions:
@@ -58,6 +58,7 @@ class RecorderOptions:
             connect_viewer=args.connect_viewer,
             serve_web=args.serve_web,
             spawn=args.spawn,
+            parent_pid=args.parent_pid,
         )
 
 
@@ -170,8 +171,7 @@ class RecorderNode:
         """Record until the run is complete, the world disappears, or a signal."""
         rid, opts = self.run_id, self.opts
         opts.out.mkdir(parents=True, exist_ok=True)
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: self.done.set())
+        lifecycle.install_signal_handlers(lambda _name: self.done.set())
         p2p = opts.session.wire == "p2p"
         with (
             Recorder(self.sc, opts.out / "recording.rrd", connect=opts.connect_viewer,
@@ -186,12 +186,20 @@ class RecorderNode:
             session.declare_token(zs, keys.liveliness_key(rid, "recorder")),
         ):  # fmt: skip
             rows = RowLogger(recorder, self.stepper)
+            watches = lifecycle.watch(
+                zs,
+                opts.parent_pid,
+                on_router_lost=self.done.set,
+                on_parent_gone=self.done.set,
+                parent_grace=lifecycle.PARENT_GRACE_S,
+            )
             while not self.done.wait(WRITE_PERIOD_S):
                 self.write(rows)
             deadline = time.monotonic() + LAST_ROWS_WAIT_S
             while self.stop is not None and not self._complete() and time.monotonic() < deadline:
                 time.sleep(0.01)  # the last rows may still be on their way
             self.write(rows)
+            watches.stop()
             self.finish(rows, recorder)
         # the token is gone now: the world, which waits for that, knows everything is in the file
         print(f"recorder: wrote {opts.out / 'recording.rrd'} up to tick {rows.logged}",
@@ -213,6 +221,7 @@ def _event_kind(outcome: str) -> str:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    lifecycle.add_arguments(p)
     p.add_argument("--run-id", required=True)
     p.add_argument("--scenario", required=True, help="scenario file (the resolved scenario.toml)")
     p.add_argument("--out", required=True, help="folder for recording.rrd")

@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import sys
 import threading
 import time
@@ -28,7 +27,7 @@ import numpy as np
 import zenoh
 
 from ..agents.stepping import warm_up
-from ..protocol import codec, keys, session
+from ..protocol import codec, keys, lifecycle, session
 from ..protocol.messages import (
     DEFAULT_AGENT_TIMEOUT,
     EMPTY_BLOCK,
@@ -39,8 +38,9 @@ from ..protocol.messages import (
     Tick,
 )
 from ..protocol.session import SessionOptions
-from ..scenario import load
+from ..scenario import load, to_toml
 from .assembler import Assembler
+from .journal import JOURNAL_NAME, Journal, JournalHeader
 from .lockstep import Lockstep
 from .progress import Progress
 from .rules import Ending
@@ -68,6 +68,7 @@ class WorldOptions:
     expect_recorder: bool = False
     recorder_timeout: float = 30.0
     progress: bool = True
+    parent_pid: int | None = None
 
     @staticmethod
     def from_args(args: argparse.Namespace) -> WorldOptions:
@@ -82,6 +83,7 @@ class WorldOptions:
             expect_recorder=args.expect_recorder,
             recorder_timeout=args.recorder_timeout,
             progress=not args.quiet,
+            parent_pid=args.parent_pid,
         )
 
 
@@ -109,6 +111,7 @@ class WorldNode:
         self.last_block: StateBlock = EMPTY_BLOCK  # the newest complete row's states
         self.latest: dict[int, AgentState] = {}  # newest state of each agent (free-running)
         self.tick_pub: zenoh.Publisher | None = None
+        self.journal: Journal | None = None  # completed ticks on disk, for `recover`
         self.bar = Progress(sc.t_max, sc.substeps, f"{sc.name} distributed", opts.progress)
 
     # ---------------------------------------------------------------- handlers (any thread)
@@ -147,6 +150,10 @@ class WorldNode:
                 return
             self.alive.discard(role)
             kind, index = role
+            if kind == "recorder" and self.opts.expect_recorder and self.ending is None:
+                k = max(self.assembler.next_tick - 1, 0)
+                why = "the recorder process was lost: ticks after it would not be recorded"
+                self._finish(Ending("recorder_lost", k, k * self.sc.H, why))
             if kind == "agent" and self.ending is None:
                 k = max(self.assembler.next_tick - 1, 0)
                 rid = self.sc.ids[index]
@@ -154,6 +161,9 @@ class WorldNode:
                 why += ": its liveliness token disappeared"
                 self._finish(Ending("agent_lost", k, k * self.sc.H, why))
             self.wake.set()
+
+    def _parent_gone(self) -> None:
+        self.on_signal("the launcher died")
 
     def on_signal(self, name: str) -> None:
         with self.lock:
@@ -172,6 +182,8 @@ class WorldNode:
         """Log every complete row, then announce the next tick if the lockstep allows it."""
         while self.ending is None and (row := self.assembler.pop()) is not None:
             ending = self.book.take(row)
+            if self.journal is not None:
+                self.journal.follow(self.book.log)
             if self.announced >= 0:  # before tick 0 the startup deadline holds
                 self.deadline = time.monotonic() + self.opts.agent_timeout
             if row.states is not None:
@@ -290,15 +302,21 @@ class WorldNode:
             }
             arrays = book.arrays()
             summary = summarize(arrays, ending, sc, wall_s=wall, mode="distributed", extra=extra)
+            if self.journal is not None:
+                self.journal.flush()
             write_run(self.opts.out, arrays, summary, sc)
+            if self.journal is not None:
+                self.journal.close(remove=True)  # the run's files hold every tick now
         return 0 if ending.outcome == "converged" else 1
 
     def serve(self) -> int:
         """Run the world until the run ends; write its files whatever happens."""
         rid, opts = self.run_id, self.opts
         opts.out.mkdir(parents=True, exist_ok=True)
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda signum, _f: self.on_signal(signal.Signals(signum).name))
+        lifecycle.install_signal_handlers(self.on_signal)
+        header = JournalHeader(rid, self.sc.name, self.sc.n, self.sc.H, to_toml(self.sc))
+        self.journal = Journal(opts.out / JOURNAL_NAME, header)
+        lifecycle.watch(parent_pid=opts.parent_pid, on_parent_gone=self._parent_gone)
         try:
             with (
                 session.open_node(opts.session, "router") as zs,
@@ -343,6 +361,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--recorder-timeout", type=float, default=30.0)
     p.add_argument("--quiet", action="store_true")
+    lifecycle.add_arguments(p)
 
 
 def serve(args: argparse.Namespace) -> int:

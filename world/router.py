@@ -7,12 +7,11 @@ the world, agents and recorder of multi-host runs until SIGINT or SIGTERM.
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import threading
 from dataclasses import dataclass, field
 
-from ..protocol import session
+from ..protocol import lifecycle, session
 from ..protocol.session import SessionOptions
 
 DEFAULT_PORT = 7447
@@ -44,8 +43,7 @@ class RouterNode:
         opts = self.opts.session
         default = [] if opts.zenoh_config else [session.tcp_endpoint(DEFAULT_PORT)]
         listen = list(opts.listen) or default
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda signum, _f: self.on_signal(signal.Signals(signum).name))
+        lifecycle.install_signal_handlers(self.on_signal)  # also if inherited ignored/blocked
         with session.open_node(opts, "router", default_listen=default) as zs:
             where = ", ".join(listen) or "config"
             print(f"trailerflock router {zs.zid()} listening on {where}", flush=True)
