@@ -1,7 +1,14 @@
-"""Benchmark: lockstep ticks/s of distributed runs for n = 6, 12 and 24 agent processes, against a
-bare Zenoh tick/reply barrier with the same number of workers, and the full distributed arrowhead.
+"""Benchmark: distributed runs for n = 6, 12 and 24 agent processes, against a bare Zenoh
+tick/reply barrier with the same number of workers, and the full distributed arrowhead.
 
-Usage: python benchmarks/distributed.py [--ticks 400] [--sizes 6,12,24] [--no-full] [--no-baseline]
+Per n (and peer model): lockstep ticks/s of the protocol, the bare barrier's ticks/s in the same
+run (benchmarks/zenoh_baseline.py), their ratio, startup, CPU ms per tick of each role (world,
+one agent, recorder; from /proc/<pid>/stat over the lockstep phase), and resident MB per agent
+(/proc/<pid>/status VmRSS). Then `trailerflock run arrowhead --quiet` timed as a user runs it.
+PIDs come from the run folder's run.json; ticks from its journal (else progress.json).
+
+Usage: python benchmarks/distributed.py [--ticks 1500] [--sizes 6,12,24] [--models 24:hold]
+                                         [--no-record] [--no-full] [--no-baseline]
 """
 
 from __future__ import annotations
@@ -9,11 +16,13 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import os
 import subprocess
 import sys
 import tempfile
 import time
 import tomllib
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
@@ -21,9 +30,11 @@ import tomli_w
 
 CLI = [sys.executable, "-m", "trailerflock.experiment.cli"]
 HERE = Path(__file__).resolve().parent
+TARGETS = "targets: full arrowhead <= 30 s; ratio <= 1.5x (n=6), <= 2x (n=12); n=24 hold >= 300," \
+    " predict >= 100 ticks/s; startup <= 3 s; agent <= 120 MB"
 
 
-def grid_flock(n: int, ticks: int) -> dict:
+def grid_flock(n: int, ticks: int, peer_model: str = "predict") -> dict:
     """The arrowhead's robots and gains, n of them in rows of three, each on its ghost target."""
     text = (resources.files("trailerflock.scenario.builtins") / "arrowhead.toml").read_text()
     sc = tomllib.loads(text)
@@ -44,16 +55,117 @@ def grid_flock(n: int, ticks: int) -> dict:
     sc["target"].update(x=lead[0] + 200.0)
     sc["obstacles"] = []
     sc["run"]["t_max"] = ticks * sc["run"]["H"]
+    sc.setdefault("comm", {})["peer_model"] = peer_model
     return sc
 
 
-def run(scenario_arg: str, out: Path) -> dict:
-    subprocess.run(
-        [*CLI, "run", scenario_arg, "--no-record", "--quiet", "--out", str(out)],
-        check=False,
-        capture_output=True,
-    )
-    return json.loads((out / "summary.json").read_text())
+# ---------------------------------------------------------------- /proc
+
+
+def cpu_s(pid: int) -> float | None:
+    """user + system CPU seconds of a live process, None once it is gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def rss_mb(pid: int) -> float | None:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return None
+
+
+def role(name: str) -> str:
+    """world, agent, recorder (or the name itself) from a run.json process name."""
+    low = name.lower()
+    for r in ("agent", "recorder", "world", "router"):
+        if r in low:
+            return r
+    return low
+
+
+def ticks_done(out: Path) -> int:
+    """Completed ticks: the journal's records, else the tick of progress.json."""
+    try:
+        from trailerflock.world.journal import JOURNAL_NAME, count_records
+
+        k = count_records(out / JOURNAL_NAME)
+        if k:
+            return k
+    except ImportError:
+        pass
+    try:
+        return int(json.loads((out / "progress.json").read_text())["tick"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return 0
+
+
+@dataclass
+class Sample:
+    t: float
+    tick: int
+    cpu: dict[int, float]
+    rss: dict[int, float]
+
+
+@dataclass
+class Measured:
+    summary: dict
+    wall: float
+    cpu_ms: dict[str, float] = field(default_factory=dict)  # role -> ms per tick (per process)
+    rss: dict[str, float] = field(default_factory=dict)  # role -> MB (mean over its processes)
+    rss_max_agent: float = 0.0
+
+
+def watched_run(args: list[str], out: Path, warm_ticks: int = 20) -> Measured:
+    """Run the CLI with `args`, sampling /proc of every process named in run.json."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen([*CLI, "run", *args, "--quiet", "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    pids: dict[str, int] = {}
+    samples: list[Sample] = []
+    while proc.poll() is None:
+        time.sleep(0.2)
+        if not pids:
+            try:
+                pids = {k: int(v) for k, v in json.loads((out / "run.json").read_text())["pids"]
+                        .items()}
+            except (OSError, ValueError, KeyError):
+                continue
+        tick = ticks_done(out)
+        cpu = {p: c for p in pids.values() if (c := cpu_s(p)) is not None}
+        rss = {p: r for p in pids.values() if (r := rss_mb(p)) is not None}
+        if len(cpu) == len(rss) == len(pids):  # all alive (a zombie has no VmRSS)
+            samples.append(Sample(time.perf_counter(), tick, cpu, rss))
+    err = proc.stderr.read() if proc.stderr else ""
+    wall = time.perf_counter() - t0
+    try:
+        summary = json.loads((out / "summary.json").read_text())
+    except (OSError, ValueError):
+        raise RuntimeError(f"run {args} left no summary.json: {err[-2000:]}") from None
+    m = Measured(summary, wall)
+    lock = [s for s in samples if s.tick >= warm_ticks]
+    if len(lock) >= 2 and lock[-1].tick > lock[0].tick:
+        a, b = lock[0], lock[-1]
+        per: dict[str, list[float]] = {}
+        mem: dict[str, list[float]] = {}
+        for name, pid in pids.items():
+            ms = 1e3 * (b.cpu[pid] - a.cpu[pid]) / (b.tick - a.tick)
+            per.setdefault(role(name), []).append(ms)
+            if pid in b.rss:
+                mem.setdefault(role(name), []).append(b.rss[pid])
+        m.cpu_ms = {r: sum(v) / len(v) for r, v in per.items()}
+        m.rss = {r: sum(v) / len(v) for r, v in mem.items()}
+        m.rss_max_agent = max(mem.get("agent", [0.0]))
+    return m
 
 
 def baseline(n: int, seconds: float) -> float:
@@ -66,35 +178,57 @@ def baseline(n: int, seconds: float) -> float:
     return rate
 
 
+def fmt(x: float | None, spec: str) -> str:
+    return format(x, spec) if x is not None else "-"
+
+
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--ticks", type=int, default=400)
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ticks", type=int, default=1500)
     ap.add_argument("--sizes", default="6,12,24")
+    ap.add_argument("--models", default="24:hold",
+                    help="extra n:peer_model runs besides predict (comma separated)")
+    ap.add_argument("--no-record", action="store_true", help="runs without the recorder")
     ap.add_argument("--no-full", action="store_true", help="skip the full arrowhead run")
     ap.add_argument("--no-baseline", action="store_true")
     args = ap.parse_args()
+    runs = [(int(x), "predict") for x in args.sizes.split(",") if x]
+    for item in filter(None, args.models.split(",")):
+        n, model = item.split(":")
+        runs.append((int(n), model))
+    record = ["--no-record"] if args.no_record else []
+    print(TARGETS)
+    print(f"{'n':>3} {'model':>7} {'ticks/s':>8} {'barrier':>8} {'ratio':>6} {'startup s':>9}"
+          f" {'world ms':>8} {'agent ms':>8} {'rec ms':>7} {'agent MB':>8} {'max MB':>7}")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        print(
-            f"{'n':>3} {'protocol ticks/s':>17} {'bare barrier':>13} {'ratio':>6} {'startup s':>10}"
-        )
-        for n in (int(x) for x in args.sizes.split(",")):
-            path = tmp / f"grid{n}.toml"
-            path.write_text(tomli_w.dumps(grid_flock(n, args.ticks)))
-            s = run(str(path), tmp / f"out{n}")
-            rate = s["lockstep_ticks_per_s"]
-            base = None if args.no_baseline else baseline(n, 3.0)
-            ratio = f"{base / rate:6.2f}" if base and rate else "     -"  # cost vs bare barrier
-            base_s = f"{base:13.0f}" if base else f"{'-':>13}"
-            print(f"{n:3d} {rate:17.0f} {base_s} {ratio} {s['startup_s']:10.1f}", flush=True)
+        bases: dict[int, float] = {}
+        for n, model in runs:
+            path = tmp / f"grid{n}-{model}.toml"
+            path.write_text(tomli_w.dumps(grid_flock(n, args.ticks, model)))
+            m = watched_run([str(path), *record], tmp / f"out{n}-{model}")
+            rate = m.summary.get("lockstep_ticks_per_s")
+            if not args.no_baseline and n not in bases:
+                bases[n] = baseline(n, 3.0)
+            base = bases.get(n)
+            ratio = base / rate if base and rate else None
+            print(f"{n:3d} {model:>7} {fmt(rate, '8.0f')} {fmt(base, '8.0f')} {fmt(ratio, '6.2f')}"
+                  f" {fmt(m.summary.get('startup_s'), '9.1f')}"
+                  f" {fmt(m.cpu_ms.get('world'), '8.2f')} {fmt(m.cpu_ms.get('agent'), '8.2f')}"
+                  f" {fmt(m.cpu_ms.get('recorder'), '7.2f')} {fmt(m.rss.get('agent'), '8.0f')}"
+                  f" {fmt(m.rss_max_agent or None, '7.0f')}", flush=True)
         if not args.no_full:
-            t0 = time.perf_counter()
-            s = run("arrowhead", tmp / "full")
-            wall = time.perf_counter() - t0
+            m = watched_run(["arrowhead"], tmp / "full")
+            s = m.summary
             print(
-                f"full distributed arrowhead: {s['outcome']} at t = {s['t_end']:.1f},"
-                f" {s['ticks']} ticks, {wall:.1f} s wall (launcher), {s['wall_s']:.1f} s world,"
-                f" {s['lockstep_ticks_per_s']:.0f} ticks/s in lockstep"
+                f"full distributed arrowhead (recorder on): {s['outcome']} at t = {s['t_end']:.1f},"
+                f" {s['ticks']} ticks, {m.wall:.1f} s wall (CLI), startup {s['startup_s']:.1f} s,"
+                f" {s['lockstep_ticks_per_s']:.0f} ticks/s in lockstep; CPU ms/tick"
+                f" world {fmt(m.cpu_ms.get('world'), '.2f')}, agent"
+                f" {fmt(m.cpu_ms.get('agent'), '.2f')}, recorder"
+                f" {fmt(m.cpu_ms.get('recorder'), '.2f')}; agent {fmt(m.rss.get('agent'), '.0f')}"
+                f" MB",
+                flush=True,
             )
 
 
