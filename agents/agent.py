@@ -56,10 +56,10 @@ class Agent:
 
     def on_block(self, block: StateBlock) -> None:
         """Peers' states bundled in a Tick (relay wire)."""
-        me, receive, state = self.me, self.buffer.receive, block.state
-        for r, (j, k) in enumerate(zip(block.agent.tolist(), block.tick.tolist(), strict=True)):
+        me, receive = self.me, self.buffer.receive
+        for j, k, row in zip(block.agent.tolist(), block.tick.tolist(), block.state, strict=True):
             if j != me:
-                receive(j, k, state[r])
+                receive(j, k, row)
 
     def on_tick(self, msg: Tick) -> None:
         """The world's Tick: its bundled states, then the tick to compute from."""

@@ -109,13 +109,14 @@ class StateBlock(_Equal):
         """The block of ``states`` (one per agent, in increasing agent order)."""
         if not states:
             return EMPTY_BLOCK
+        m = len(states)
         return StateBlock(
             np.array([s.agent for s in states], dtype=np.int64),
             np.array([s.tick for s in states], dtype=np.int64),
             np.array([s.t for s in states], dtype=np.float64),
-            np.array([s.state for s in states], dtype=np.float64).reshape(-1, STATE_DIM),
-            np.array([s.sigma for s in states], dtype=np.float64).reshape(-1, SIGMA_DIM),
-            np.array([s.peer_ticks for s in states], dtype=np.int64).reshape(len(states), -1),
+            np.concatenate([s.state for s in states], dtype=np.float64).reshape(m, STATE_DIM),
+            np.concatenate([s.sigma for s in states], dtype=np.float64).reshape(m, SIGMA_DIM),
+            np.concatenate([s.peer_ticks for s in states], dtype=np.int64).reshape(m, -1),
             tuple((s.agent, tuple(s.report)) for s in states if s.report),
         )
 
