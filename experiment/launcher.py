@@ -10,7 +10,6 @@ its files. Whatever happens, no child process outlives the launcher.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import os
@@ -21,13 +20,12 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import SimpleNamespace
 
 from ..protocol import keys, lifecycle, session
 from ..scenario import Scenario, to_toml
 from ..world.trajectory import write_run
 from . import inprocess, recover
-from .options import DEFAULT_AGENT_TIMEOUT, RunOptions
+from .options import RunOptions
 
 NODE = [sys.executable, "-m"]  # each child runs its role's module: python -m trailerflock.ROLE.node
 
@@ -124,8 +122,6 @@ def run_distributed(scenario: Scenario, options: RunOptions, out: Path | None = 
     summary.json and (if `options.record`) recording.rrd. Returns the world's summary (the
     dict of summary.json). Ctrl-C (or SIGTERM) ends the run as `interrupted`, files written.
     """
-    if isinstance(scenario, argparse.Namespace | SimpleNamespace):  # the older (args, sc, out)
-        scenario, options, out = options, _legacy_options(scenario), out
     out = Path(out or options.out or _default_out(scenario.name))
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
@@ -177,19 +173,6 @@ def run_distributed(scenario: Scenario, options: RunOptions, out: Path | None = 
 
 def _default_out(name: str) -> Path:
     return Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
-
-
-def _legacy_options(args) -> RunOptions:
-    return RunOptions(
-        record=not getattr(args, "no_record", True),
-        realtime=getattr(args, "realtime", None) or None,
-        wire=getattr(args, "wire", "relay"),
-        agent_timeout=getattr(args, "agent_timeout", None) or DEFAULT_AGENT_TIMEOUT,
-        progress=not getattr(args, "quiet", False),
-        connect_viewer=getattr(args, "connect_viewer", None),
-        serve_web=bool(getattr(args, "serve_web", False)),
-        spawn=bool(getattr(args, "spawn", False)),
-    )
 
 
 def run_inprocess(scenario: Scenario, options: RunOptions, out: Path | None = None) -> dict:
