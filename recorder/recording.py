@@ -5,10 +5,10 @@ arrays and sends them in batches with `send_columns` (one row per tick on every 
 on a `tick` sequence timeline and a `sim_time` duration timeline). Batches leave every `batch`
 ticks or `flush_s` seconds, so a recording cut short holds everything up to its last batch.
 `close()` (also run by `with`, and at exit after an unhandled KeyboardInterrupt) writes the
-footer that `rerun rrd verify` needs, then merges the file's chunks (one per batch and entity)
-into few (`rerun rrd optimize`). SIGINT is held back while a batch is being sent, so a batch is
-never half in the file. A writer killed hard (SIGKILL) leaves no footer: `repair_rrd` rewrites
-such a file so that it verifies.
+footer that `rerun rrd verify` needs, then writes the file again from the batches it sent, in
+few large chunks instead of one per batch and entity. SIGINT is held back while a batch is being
+sent, so a batch is never half in the file. A writer killed hard (SIGKILL) leaves no footer:
+`repair_rrd` rewrites such a file so that it verifies.
 
 Entity paths (all batched: one entity per kind of thing, one instance per robot):
 
@@ -199,6 +199,9 @@ def repair_rrd(path: Path) -> bool:
     return True
 
 
+CHUNK_BYTES = 2 << 20  # the size of one compacted chunk (rerun's object-store profile)
+
+
 def compact_rrd(path: Path) -> bool:
     """Merge a closed recording's chunks into few large ones (`rerun rrd optimize`), in place.
 
@@ -288,8 +291,9 @@ class Recorder:
     the address is printed and kept in `web_url`; the server stops at `close`). `spawn`: open a
     native viewer if there is a display, else print one line and go on.
     Ticks are buffered and sent every `batch` ticks or `flush_s` seconds, whichever comes first.
-    `compact`: at `close`, merge the file's many small chunks (one per batch and entity) into few
-    (`compact_rrd`); a file cut short (SIGKILL) keeps its batches as they were sent.
+    `compact`: at `close`, write the file again from what was sent, in few large chunks instead
+    of one per batch and entity; a file cut short (SIGKILL) keeps its batches as they were sent
+    (`compact_rrd` merges them offline).
     """
 
     def __init__(
@@ -309,7 +313,11 @@ class Recorder:
         self.scenario, self.path = scenario, None if path is None else Path(path)
         self.params = scenario.flock_params()
         self.n, self.batch, self.flush_s = scenario.n, int(batch), float(flush_s)
-        self.compact = compact
+        self.compact = compact and self.path is not None
+        self.application_id = application_id
+        # what went to the file, per entity path: (ticks, times, descriptor, array, rows) per batch
+        self._kept: dict[str, list[tuple]] = {}
+        self._events: list[tuple[int, float, str, str]] = []
         self.web_url: str | None = None
         self.grpc_url: str | None = None
         self.recording_id = recording_id or uuid.uuid4().hex
@@ -325,7 +333,7 @@ class Recorder:
             return
         self._rec.set_sinks(*sinks)
         self._rec.send_blueprint(blueprint(scenario))
-        self._log_static()
+        self._log_static(self._rec)
         if serve_web:
             rr.serve_web_viewer(
                 web_port=self._web_port, open_browser=False, connect_to=self.grpc_url
@@ -367,7 +375,7 @@ class Recorder:
                 )
         return sinks
 
-    def _log_static(self) -> None:
+    def _log_static(self, rec: rr.RecordingStream) -> None:
         sc, p, n = self.scenario, self.params, self.n
         col, ids = robot_colors(n), [str(i) for i in sc.ids]
         faint = np.concatenate([col, np.full((n, 1), 90, np.uint8)], axis=1)
@@ -424,7 +432,7 @@ class Recorder:
         # fmt: on
         for path, archetype in items:
             if q or not path.startswith("workspace/obstacles"):
-                self._rec.log(path, archetype, static=True)
+                rec.log(path, archetype, static=True)
 
     # ------------------------------------------------------------------ ticks
 
@@ -460,6 +468,8 @@ class Recorder:
         idx = [rr.TimeColumn("tick", sequence=[k]), rr.TimeColumn("sim_time", duration=[t])]
         cols = rr.TextLog.columns(text=[f"{kind}: {text}"], level=[_LEVELS[kind]])
         self._rec.send_columns("events", idx, cols)
+        if self.compact:
+            self._events.append((k, t, f"{kind}: {text}", _LEVELS[kind]))
 
     def flush(self) -> None:
         """Send the buffered ticks and flush the sinks (without waiting for them)."""
@@ -475,25 +485,22 @@ class Recorder:
         # so the reused buffers must not reach it.
         k, t, L = self._k[:m].copy(), self._t[:m].copy(), self._L[:m].copy()
         s, sg = self._s[:m].copy(), self._sg[:m].copy()
-        idx = [rr.TimeColumn("tick", sequence=k), rr.TimeColumn("sim_time", duration=t)]
-        send = self._rec.send_columns
+        idx = (k, t, [rr.TimeColumn("tick", sequence=k), rr.TimeColumn("sim_time", duration=t)])
+        send = self._put
         strip_d = rr.LineStrips2D.descriptor_strips()
         tractor, trailer, bar = outlines(s, p)
         for name, pts in (("tractors", tractor), ("trailers", trailer), ("hitches", bar)):
-            strips = _strips(pts.reshape(m * n, -1, 2))
-            send(f"workspace/{name}", idx, [_column(strip_d, strips, m)])
+            send(f"workspace/{name}", idx, strip_d, _strips(pts.reshape(m * n, -1, 2)), m)
         b = ev.bodies(s, p)
         centres = _vec2(np.concatenate([b[:, :, 0], b[:, :, 1]], axis=1))
-        send("workspace/discs", idx, [_column(rr.Ellipses2D.descriptor_centers(), centres, m)])
+        send("workspace/discs", idx, rr.Ellipses2D.descriptor_centers(), centres, m)
         pos = rr.Points2D.descriptor_positions()
-        send("workspace/trails", idx, [_column(pos, _vec2(s[:, :, :2]), m)])
+        send("workspace/trails", idx, pos, _vec2(s[:, :, :2]), m)
         below = s[:, :, :2] - (0.0, p.radii[0] + 0.1)  # a label hangs below its anchor
-        send("workspace/robots", idx, [_column(pos, _vec2(below), m)])
+        send("workspace/robots", idx, pos, _vec2(below), m)
         if n > 1:
             g = _vec2(ev.ghost_targets(s, p)[:, 1:])
-            send(
-                "workspace/ghost_targets", idx, [_column(rr.Ellipses2D.descriptor_centers(), g, m)]
-            )
+            send("workspace/ghost_targets", idx, rr.Ellipses2D.descriptor_centers(), g, m)
             self._scalars("plots/formation/error", idx, ev.formation_error(s, p))
 
         d1, d2, d3 = p.delta
@@ -527,9 +534,50 @@ class Recorder:
             }[kind]
             self.log_event(ek, et, "info" if kind == ev.FORMED else kind, text)
 
-    def _scalars(self, path: str, idx: list, values: np.ndarray) -> None:
+    def _scalars(self, path: str, idx: tuple, values: np.ndarray) -> None:
         flat = pa.array(np.array(values, dtype=np.float64).reshape(-1))  # always a copy
-        self._rec.send_columns(path, idx, [_column(_SCALARS, flat, values.shape[0])])
+        self._put(path, idx, _SCALARS, flat, values.shape[0])
+
+    def _put(self, path: str, idx: tuple, descriptor, array: pa.Array, rows: int) -> None:
+        """Send one batch of one entity (and keep it for the compacted rewrite at close)."""
+        k, t, columns = idx
+        self._rec.send_columns(path, columns, [_column(descriptor, array, rows)])
+        if self.compact:
+            self._kept.setdefault(path, []).append((k, t, descriptor, array, rows))
+
+    def _rewrite(self) -> None:
+        """Write the whole run again, in few large chunks, and put it in place of the file.
+
+        Everything comes from what was sent (no re-computation): the blueprint, the static
+        entities, every entity's batches concatenated and cut at about CHUNK_BYTES, the events.
+        """
+        assert self.path is not None
+        tmp = self.path.with_suffix(".compact.rrd")
+        rec = rr.RecordingStream(self.application_id, recording_id=self.recording_id)
+        rec.set_sinks(rr.FileSink(tmp))
+        rec.send_blueprint(blueprint(self.scenario))
+        self._log_static(rec)
+        for path, pieces in self._kept.items():
+            k = np.concatenate([piece[0] for piece in pieces])
+            t = np.concatenate([piece[1] for piece in pieces])
+            array = pa.concat_arrays([piece[3] for piece in pieces])
+            rows = len(k)
+            per = len(array) // rows
+            step = max(1, int(CHUNK_BYTES * rows / max(array.nbytes + 16 * rows, 1)))
+            for a in range(0, rows, step):
+                b = min(rows, a + step)
+                idx = [rr.TimeColumn("tick", sequence=k[a:b]),
+                       rr.TimeColumn("sim_time", duration=t[a:b])]  # fmt: skip
+                part = array.slice(a * per, (b - a) * per)
+                rec.send_columns(path, idx, [_column(pieces[0][2], part, b - a)])
+        if self._events:
+            ek, et, text, level = zip(*self._events, strict=True)
+            idx = [rr.TimeColumn("tick", sequence=list(ek)),
+                   rr.TimeColumn("sim_time", duration=list(et))]  # fmt: skip
+            rec.send_columns("events", idx, rr.TextLog.columns(text=text, level=level))
+        rec.flush(timeout_sec=60.0)
+        rec.disconnect()
+        tmp.replace(self.path)
 
     # ------------------------------------------------------------------ end
 
@@ -548,8 +596,10 @@ class Recorder:
             except RuntimeError as exc:  # a live viewer that went away; the file is complete
                 _say(f"recording: {exc}")
             self._rec.disconnect()
-        if self.compact and self.path is not None and self.path.exists():
-            compact_rrd(self.path)
+        if self.compact and self._kept:
+            with _sigint_deferred():  # the file is replaced whole or not at all
+                self._rewrite()
+            self._kept, self._events = {}, []
 
     def __enter__(self) -> Recorder:
         return self
