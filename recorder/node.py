@@ -108,6 +108,7 @@ class RecorderNode:
         self.drops = codec.DropCounter()
         self.lock = threading.Lock()
         self.done = threading.Event()
+        self.cut_short = False  # the launcher died: finish without compacting the file
 
     # ---------------------------------------------------------------- handlers (any thread)
 
@@ -144,6 +145,11 @@ class RecorderNode:
     def on_world(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.DELETE:
             self.done.set()
+
+    def _launcher_gone(self) -> None:
+        """Finish fast; end on our own if the world's Stop does not come within a grace."""
+        self.cut_short = True
+        lifecycle.start_timer(lifecycle.PARENT_GRACE_S, self.done.set)
 
     def _take(self) -> None:
         """(lock held) Queue the complete rows, never past the world's last tick."""
@@ -190,8 +196,7 @@ class RecorderNode:
                 zs,
                 opts.parent_pid,
                 on_router_lost=self.done.set,
-                on_parent_gone=self.done.set,
-                parent_grace=lifecycle.PARENT_GRACE_S,
+                on_parent_gone=self._launcher_gone,
             )
             while not self.done.wait(WRITE_PERIOD_S):
                 self.write(rows)
@@ -209,6 +214,8 @@ class RecorderNode:
     def finish(self, rows: RowLogger, recorder: Recorder) -> None:
         """The last row, the ending as an event, and the file closed."""
         stop = self.stop
+        if stop is None or stop.outcome == "interrupted" or self.cut_short:
+            recorder.compact = False  # cut short (world or launcher lost, a signal): end now
         rows.finish(stop.tick if stop else None)
         if stop is not None and stop.outcome != "converged":
             text = f"{stop.outcome}: {stop.reason}"
