@@ -56,6 +56,8 @@ def _recording_state(out: Path, check: str) -> str:
     path = out / RECORDING
     if not path.exists():
         return "missing"
+    if check == "none":
+        return "unchecked"  # (and no import of rerun, seconds on a busy machine)
     from ..recorder.recording import repair_rrd, rerun_cli
 
     if check == "verify":
