@@ -300,7 +300,8 @@ for k in range(1_000_000):
         else "rec = Recorder(sc, path, batch=16, flush_s=0.05)\n" + loop
     )
     code = f"""
-import time, numpy as np
+import signal, time, numpy as np
+signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a foreground program
 from pathlib import Path
 from trailerflock import scenario
 from trailerflock.recorder.recording import Recorder
