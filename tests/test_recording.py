@@ -109,10 +109,17 @@ def event_texts(path: Path) -> list[str]:
     return out
 
 
+def _foreground_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @contextlib.contextmanager
 def child(cmd: list[str], **kw) -> Iterator[subprocess.Popen]:
-    """A child process (its own session) that is killed with everything in it on the way out."""
-    proc = subprocess.Popen(cmd, start_new_session=True, **kw)
+    """A child process (its own session) that is killed with everything in it on the way out.
+
+    It gets SIGINT's default disposition, as a program started in a terminal would, even when
+    the test suite itself runs as a background job (which inherits SIGINT as ignored)."""
+    proc = subprocess.Popen(cmd, start_new_session=True, preexec_fn=_foreground_sigint, **kw)
     try:
         yield proc
     finally:
@@ -300,8 +307,7 @@ for k in range(1_000_000):
         else "rec = Recorder(sc, path, batch=16, flush_s=0.05)\n" + loop
     )
     code = f"""
-import signal, time, numpy as np
-signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a foreground program
+import time, numpy as np
 from pathlib import Path
 from trailerflock import scenario
 from trailerflock.recorder.recording import Recorder
