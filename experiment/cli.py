@@ -13,7 +13,7 @@ from pathlib import Path
 
 from ..protocol import session
 from ..scenario import PEER_MODELS, InputError, Scenario
-from .options import RunOptions
+from .options import DEFAULT_AGENT_TIMEOUT, RunOptions
 
 
 def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
@@ -136,8 +136,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--agent-timeout",
         type=float,
-        default=10.0,
-        help="seconds an agent may take for one tick (default 10)",
+        default=DEFAULT_AGENT_TIMEOUT,
+        help=f"seconds an agent may take for one tick (default {DEFAULT_AGENT_TIMEOUT:g})",
     )
     session.add_wire_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress line")

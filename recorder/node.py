@@ -27,7 +27,7 @@ from ..protocol.messages import AgentState, Stop, Tick
 from ..protocol.session import SessionOptions
 from ..scenario import load
 from ..world.assembler import Assembler, Row, start_row
-from .recording import Recorder
+from .recording import EVENT_KINDS, Recorder
 
 WRITE_PERIOD_S = 0.2  # the main thread logs queued rows this often
 LAST_ROWS_WAIT_S = 5.0  # after the Stop, how long the last rows may take to arrive
@@ -224,7 +224,8 @@ class RecorderNode:
 
 
 def _event_kind(outcome: str) -> str:
-    return outcome if outcome in ("contact", "agent_lost") else "info"
+    """The recording's event kind (its log level) for a run's ending."""
+    return outcome if outcome in EVENT_KINDS else "info"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

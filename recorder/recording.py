@@ -55,9 +55,11 @@ if TYPE_CHECKING:
     from ..scenario import Scenario
 
 _SCALARS = rr.Scalars.descriptor_scalars()
-EVENT_KINDS = ("split", "rejoin", "contact", "agent_lost", "info")
-_LEVELS = {"split": "WARN", "rejoin": "INFO", "contact": "CRITICAL", "agent_lost": "ERROR",
+_LEVELS = {"split": "WARN", "rejoin": "INFO", "contact": "CRITICAL", "constraint": "CRITICAL",
+           "prediction": "ERROR", "not_finite": "CRITICAL", "agent_lost": "ERROR",
+           "agent_timeout": "ERROR", "recorder_lost": "ERROR", "world_lost": "ERROR",
            "info": "INFO"}  # fmt: skip
+EVENT_KINDS = tuple(_LEVELS)
 
 TICK_ENTITIES = (
     "workspace/tractors", "workspace/trailers", "workspace/hitches", "workspace/discs",

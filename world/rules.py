@@ -40,6 +40,8 @@ OUTCOMES = (
     "t_max",
     "agent_lost",
     "agent_timeout",
+    "recorder_lost",
+    "world_lost",
     "interrupted",
 )
 FAILURES = ("contact", "constraint", "not_finite", "prediction")  # endings at a broken barrier
