@@ -289,3 +289,12 @@ def test_distributed_run_through_the_api_is_bitwise_the_reference(line, referenc
     assert res.summary["mode"] != "inprocess"
     assert np.array_equal(res.state, reference["state"])
     assert json.loads((tmp_path / "d" / "summary.json").read_text())["outcome"] == "t_max"
+
+
+def test_the_package_root_offers_exactly_the_api():
+    """`trailerflock`'s lazy names are the API module's public names, no more, no fewer."""
+    import trailerflock
+    from trailerflock.experiment import api
+
+    assert set(trailerflock._API) == set(api.__all__)
+    assert all(getattr(trailerflock, name) is getattr(api, name) for name in api.__all__)
