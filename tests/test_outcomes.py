@@ -105,14 +105,3 @@ def test_views_exact():
     assert rules.views_exact("compensate", np.zeros(3, int))
     assert not rules.views_exact("hold", np.zeros(3, int))
     assert not rules.views_exact("predict", np.array([0, 1, 0]))
-
-
-def test_older_text_reports_are_read_back(arrowhead):
-    text = ("robots A2 and A3: tractor of A2 touches trailer of A3 (MO <= 0); "
-            "robot A2: violates |v| < v_max (DC_1 <= 0)")  # fmt: skip
-    got = rules.as_violations([(1, 0.5, text)], arrowhead.ids)
-    assert got == [
-        Violation("contact", ("A2", "A3"), ("tractor", "trailer"), t=0.5, detected_by="A2"),
-        Violation("constraint", ("A2",), constraint="|v| < v_max", t=0.5, detected_by="A2"),
-    ]
-    assert rules.as_violations(got, arrowhead.ids) == got

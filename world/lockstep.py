@@ -8,7 +8,7 @@ import numpy as np
 from ..agents.stepping import Stepper
 from ..scenario import Scenario
 from .assembler import Row, start_row
-from .rules import Ending, as_violations, check_tick, views_exact
+from .rules import Ending, check_tick, views_exact
 from .trajectory import TrajectoryLog
 
 
@@ -39,7 +39,7 @@ class Lockstep:
         self.log.applied(row.sigma)
         ending = check_tick(
             row.tick, row.t, row.state, clear, self.p, self.sc.ids, self.last_tick,
-            as_violations(row.reports, self.sc.ids),
+            row.reports,
             exact=views_exact(self.sc.comm.peer_model, row.peer_age),
         )  # fmt: skip
         if ending is not None and not np.isfinite(row.state).all():

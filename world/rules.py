@@ -21,7 +21,6 @@ integrates its peers is a `contact`: every agent then integrates the true flock.
 from __future__ import annotations
 
 import math
-import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -145,33 +144,3 @@ def check_tick(
     if tick >= last_tick:
         return Ending("t_max", tick, t, f"reached t_max = {t:g}")
     return None
-
-
-# ------------------------------------------------- until the agents send Violation records
-
-_ROBOTS = re.compile(r"robots (\S+) and (\S+): (\w+) of \S+ touches (\w+) of")
-_OBSTACLE = re.compile(r"robot (\S+): (\w+) touches obstacle (\d+)")
-_CONSTRAINT = re.compile(r"robot (\S+): violates (.+) \(DC_")
-_NOT_FINITE = re.compile(r"robot (\S+): state is not finite")
-
-
-def as_violations(reports: Sequence, ids: Sequence[str]) -> list[Violation]:
-    """Rows' reports as Violation records: records pass through; an older (agent, t, text)
-    report (the text of `Violation.describe`, joined by '; ') is read back."""
-    out: list[Violation] = []
-    for r in reports:
-        if isinstance(r, Violation):
-            out.append(r)
-            continue
-        agent, t, text = r
-        by = ids[agent]
-        for part in text.split("; "):
-            if m := _ROBOTS.search(part):
-                out.append(Violation("contact", (m[1], m[2]), (m[3], m[4]), t=t, detected_by=by))
-            elif m := _OBSTACLE.search(part):
-                out.append(Violation("contact", (m[1],), (m[2],), int(m[3]), t=t, detected_by=by))
-            elif m := _CONSTRAINT.search(part):
-                out.append(Violation("constraint", (m[1],), constraint=m[2], t=t, detected_by=by))
-            elif m := _NOT_FINITE.search(part):
-                out.append(Violation("not_finite", (m[1],), t=t, detected_by=by))
-    return out
