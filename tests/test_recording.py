@@ -403,36 +403,37 @@ def _need_vulkan() -> None:
 
 
 def test_native_viewer_screenshot_shows_the_robots(run, tmp_path):
+    """The headless viewer opens the file; once it reports nothing left to load, the workspace
+    view shows every robot in its colour. (`--screenshot-to` shoots after a fixed number of
+    frames, loaded or not, so the screenshot is asked for over the viewer's control API.)"""
     _need_vulkan()
+    from rerun.experimental import ViewerClient
+
     path = tmp_path / "recording.rrd"
     with Recorder(run["scenario"], path) as rec:
         log_run(rec, run)
+    port = free_port()
+    cmd = [rerun_cli(), "--headless", "--bind", "127.0.0.1", "--port", str(port)]
+    cmd += ["--window-size", "1400x900"]
     tries = []
-    for attempt in range(3):  # the viewer shoots after a fixed number of frames, loaded or not
-        png = tmp_path / f"native{attempt}.png"
-        cmd = [
-            rerun_cli(),
-            str(path),
-            "--headless",
-            "--bind",
-            "127.0.0.1",
-            "--port",
-            str(free_port()),
-            "--window-size",
-            "1400x900",
-            "--screenshot-to",
-            str(png),
-        ]
-        with child(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) as proc:
-            out, _ = proc.communicate(timeout=180)
-        if not png.exists():
-            tries.append(f"no screenshot (exit {proc.returncode}): {out[-2000:]}")
-            continue
-        counts, white = colour_counts(png)
-        if min(counts) >= 40 and white > 0.5:
-            shutil.copy(png, tmp_path / "native.png")
-            return
-        tries.append(f"colours {counts}, white {white:.2f}")
+    with child(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE) as proc:
+        wait_listening(port, timeout=120)
+        viewer = ViewerClient.connect(f"rerun+http://127.0.0.1:{port}/proxy")
+        viewer.open(str(path))
+        end = time.monotonic() + 120
+        while viewer.get_state().loading and time.monotonic() < end:
+            time.sleep(0.2)
+        assert not viewer.get_state().loading, "the viewer still loads the recording after 120 s"
+        for attempt in range(5):  # a few frames may pass between loading and painting
+            png = tmp_path / f"native{attempt}.png"
+            png.write_bytes(viewer.take_screenshot())
+            counts, white = colour_counts(png)
+            if min(counts) >= 40 and white > 0.5:
+                shutil.copy(png, tmp_path / "native.png")
+                return
+            tries.append(f"colours {counts}, white {white:.2f}")
+            time.sleep(1.0)
+        assert proc.poll() is None, "the viewer exited"
     pytest.fail("the workspace view did not show every robot's colour: " + "; ".join(tries))
 
 
