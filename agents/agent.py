@@ -41,6 +41,7 @@ class Agent:
         self.own = start[me].copy()
         self.tick = 0  # the tick of self.own
         self.ticks: collections.deque[int] = collections.deque()
+        self._robots = list(range(scenario.n))
         self.peer_model = peer_model or make_peer_model(scenario.comm.peer_model, self.stepper, me)
 
     def first_message(self) -> AgentState:
@@ -56,6 +57,11 @@ class Agent:
 
     def on_block(self, block: StateBlock) -> None:
         """Peers' states bundled in a Tick (relay wire)."""
+        ticks = block.tick.tolist()
+        if len(ticks) == self.sc.n and ticks.count(ticks[0]) == len(ticks):
+            if block.agent.tolist() == self._robots:  # a lockstep row
+                self.buffer.receive_row(ticks[0], block.state)
+                return
         me, receive = self.me, self.buffer.receive
         for j, k, row in zip(block.agent.tolist(), block.tick.tolist(), block.state, strict=True):
             if j != me:

@@ -251,23 +251,49 @@ class PeerBuffer:
         self.comm = comm
         n = start.shape[0]
         self.rows = np.array(start, dtype=np.float64, copy=True)
-        self.used = np.zeros(n, dtype=np.int64)
+        self.used = [0] * n  # tick of each row (a list: read on every message)
         self.pending: list[dict[int, np.ndarray]] = [{} for _ in range(n)]
         self._received: dict[int, int] = {}  # tick -> peers whose message of that tick is in
         self._expected: dict[int, int] = {}  # tick -> peers whose message of that tick is not lost
         into_me = [comm.link(j, me) for j in range(n) if j != me]
-        self._ranged = any(lk.ranged for lk in into_me)
+        # an ideal link delivers every message at its own tick: no draws, no range test
+        self._ideal = [j != me and comm.link(j, me).ideal for j in range(n)]
+        self._lossy = [j for j in range(n) if j != me and not self._ideal[j]]
+        self._ranged_from = [j != me and comm.link(j, me).ranged for j in range(n)]
+        self._ranged = any(self._ranged_from)
         self._lag = max((lk.delay + lk.jitter for lk in into_me), default=0) + 2
         self._own_xy: dict[int, tuple[float, float]] = {}  # tick -> own tractor (ranged links)
         self.range_lost = 0  # messages discarded by range
+        self._row: tuple[int, np.ndarray] | None = None  # a whole lockstep row (receive_row)
 
     def receive(self, src: int, tick: int, state) -> None:
+        if self._row is not None:
+            self._spill()
         if src == self.me or tick <= self.used[src] or tick in self.pending[src]:
             return
-        arrival = self.comm.arrival(src, self.me, tick)
-        if arrival is not None:
+        if self._ideal[src] or self.comm.arrival(src, self.me, tick) is not None:
             self.pending[src][tick] = np.asarray(state, dtype=np.float64)
             self._received[tick] = self._received.get(tick, 0) + 1
+
+    def receive_row(self, tick: int, states: np.ndarray) -> None:
+        """Every robot's state at `tick` (n rows, in robot order; a lockstep bundle): the same
+        as `receive` of each peer's row, kept whole when every link into this agent is ideal
+        and nothing else is buffered, so that `view` takes it with one copy."""
+        if self._lossy or self._row is not None or any(self.pending) or max(self.used) >= tick:
+            for src in range(len(states)):
+                if src != self.me:
+                    self.receive(src, tick, states[src])
+            return
+        self._row = (tick, states)
+        self._received[tick] = self._received.get(tick, 0) + len(states) - 1
+
+    def _spill(self) -> None:
+        """The kept row as per-peer messages, before anything else is buffered."""
+        tick, states = self._row
+        self._row = None
+        for src, box in enumerate(self.pending):
+            if src != self.me:
+                box[tick] = np.asarray(states[src], dtype=np.float64)
 
     def _in_range(self, src: int, m: int, msg: np.ndarray, now: tuple[float, float]) -> bool:
         x, y = self._own_xy.get(m, now)
@@ -277,30 +303,39 @@ class PeerBuffer:
 
     def view(self, tick: int, own: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(flock view (n, 7), tick of each row used) at `tick`, with `own` as this agent's row."""
-        now = (float(own[0]), float(own[1]))
+        now = (float(own[0]), float(own[1])) if self._ranged else None
         if self._ranged:
             self._own_xy[tick] = now
             for old in [k for k in self._own_xy if k < tick - self._lag]:
                 del self._own_xy[old]
+        arrival, me, used = self.comm.arrival, self.me, self.used
+        if self._row is not None and self._row[0] <= tick:
+            k, states = self._row
+            self._row = None
+            self.rows[:] = states
+            self.used[:] = [k] * len(used)
         for src, box in enumerate(self.pending):
-            if src == self.me or not box:
+            if src == me or not box:
                 continue
-            ready = sorted(m for m in box if self.comm.arrival(src, self.me, m) <= tick)
-            if ready and self.comm.link(src, self.me).ranged:
+            if self._ideal[src]:
+                ready = sorted(m for m in box if m <= tick)
+            else:
+                ready = sorted(m for m in box if arrival(src, me, m) <= tick)
+            if ready and self._ranged_from[src]:
                 for m in ready:
                     if not self._in_range(src, m, box[m], now):
                         del box[m]
                 ready = [m for m in ready if m in box]
             if ready:
                 newest = ready[-1]
-                if newest > self.used[src]:
+                if newest > used[src]:
                     self.rows[src] = box[newest]
-                    self.used[src] = newest
-                for m in [m for m in box if m <= self.used[src]]:
+                    used[src] = newest
+                for m in [m for m in box if m <= used[src]]:
                     del box[m]
-        self.rows[self.me] = own
-        self.used[self.me] = tick
-        return self.rows.copy(), self.used.copy()
+        self.rows[me] = own
+        used[me] = tick
+        return self.rows.copy(), np.array(used, dtype=np.int64)
 
     def complete(self, tick: int) -> bool:
         """True when every peer message of `tick` that is not lost has been received (lockstep
@@ -308,10 +343,9 @@ class PeerBuffer:
         if tick == 0:
             return True
         if tick not in self._expected:
-            n, me = self.comm.n, self.me
-            self._expected[tick] = sum(
-                1 for j in range(n) if j != me and not self.comm.dropped(j, me, tick)
-            )
+            me, dropped = self.me, self.comm.dropped
+            lost = sum(1 for j in self._lossy if dropped(j, me, tick))
+            self._expected[tick] = self.comm.n - 1 - lost
             for old in [k for k in self._expected if k < tick]:
                 del self._expected[old]
                 self._received.pop(old, None)
