@@ -14,6 +14,7 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
+#include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -27,21 +28,47 @@ typedef struct {
     Py_ssize_t n, q;
 } Law;
 
-/* Scratch for one evaluation: bodies b (n,2,2), e (n,2), G, R (n), dc (n,4), fb (n,2,2), g (n,5),
- * sg (n,3). */
+/* Scratch for one call: bodies b (n,2,2), e (n,2), G, R (n), dc (n,4), fb (n,2,2), g (n,5),
+ * sg (n,3); the RK4 stages k (5, n, 7) when asked for.
+ *
+ * Caches, each filled and read within one evaluation or keyed so that a hit gives the very
+ * bits a recomputation would:
+ * - trig (n,4): cos, sin of theta1 and theta2 of robot i, valid while the bits of those angles
+ *   are key[2i], key[2i+1] (`bodies` fills it; `sigma_row` and `kinematics` read it). It lives
+ *   over the whole call, so frozen rows and the state checked after an RK4 step (the next
+ *   step's first stage) are not evaluated again.
+ * - pc: per pair of robots i < j (in the order of the loops) and body pair (m, u), 2m + u:
+ *   dx, dy and the barrier value, written by `terms` / `terms_row` and read by the gradient of
+ *   the same evaluation.
+ * - oc (n,2,q): dx, dy and the barrier value of each body and obstacle, written by `own_terms`
+ *   and read by `obstacle_forces` of the same evaluation. */
 typedef struct {
-    double *b, *e, *G, *R, *dc, *fb, *g, *sg;
+    double *b, *e, *G, *R, *dc, *fb, *g, *sg, *trig, *pc, *oc, *k;
+    uint64_t *key;
+    unsigned char *known;
+    void *heap;
 } Work;
 
 #define S(s, i, c) ((s)[(i) * 7 + (c)])
 #define B(w, i, m, c) ((w)->b[((i) * 2 + (m)) * 2 + (c)])
 #define FB(w, i, m, c) ((w)->fb[((i) * 2 + (m)) * 2 + (c)])
 
-static double *work_alloc(Work *w, Py_ssize_t n)
+/* Room on the stack of the bindings: enough for a few dozen robots and obstacles. */
+#define LOCAL_DOUBLES 4096
+
+/* Lay out the scratch of n robots and q obstacles (with the RK4 stages if `stages`) in `local`
+ * (LOCAL_DOUBLES doubles) or, if it does not fit, on the heap (w->heap; `work_free`). */
+static int work_init(Work *w, Py_ssize_t n, Py_ssize_t q, int stages, double *local)
 {
-    double *mem = malloc(sizeof(double) * (size_t)n * 29);
-    if (!mem)
-        return NULL;
+    size_t un = (size_t)n, uq = (size_t)q;
+    size_t need = 32 * un + 6 * un * (un - 1) + 6 * un * uq + (stages ? 35 * un : 0);
+    double *mem = local;
+    w->heap = NULL;
+    if (need > LOCAL_DOUBLES) {
+        if (!(mem = malloc(sizeof(double) * need)))
+            return 0;
+        w->heap = mem;
+    }
     w->b = mem;
     w->e = w->b + 4 * n;
     w->G = w->e + 2 * n;
@@ -50,15 +77,44 @@ static double *work_alloc(Work *w, Py_ssize_t n)
     w->fb = w->dc + 4 * n;
     w->g = w->fb + 4 * n;
     w->sg = w->g + 5 * n;
-    return mem;
+    w->trig = w->sg + 3 * n;
+    w->key = (uint64_t *)(w->trig + 4 * n);
+    w->pc = (double *)(w->key + 2 * n);
+    w->oc = w->pc + 6 * n * (n - 1);
+    w->k = w->oc + 6 * n * q;
+    w->known = (unsigned char *)(w->k + (stages ? 35 * n : 0));
+    memset(w->known, 0, un);
+    return 1;
 }
 
+static void work_free(Work *w)
+{
+    free(w->heap);
+    w->heap = NULL;
+}
+
+/* Bodies of every robot; cos and sin of its angles into w->trig unless they are there. */
 static void bodies(const double *s, const Law *L, Work *w)
 {
     double hl = L->sc[HALF_L1], h = L->sc[HH];
     for (Py_ssize_t i = 0; i < L->n; i++) {
-        double c1 = cos(S(s, i, 2)), s1 = sin(S(s, i, 2));
-        double c2 = cos(S(s, i, 3)), s2 = sin(S(s, i, 3));
+        double *t = w->trig + 4 * i;
+        uint64_t k1, k2;
+        memcpy(&k1, &S(s, i, 2), sizeof k1);
+        memcpy(&k2, &S(s, i, 3), sizeof k2);
+        if (!w->known[i] || w->key[2 * i] != k1 || w->key[2 * i + 1] != k2) {
+            /* as locals: t may alias s, and cos and sin of one argument fuse into sincos */
+            double th1 = S(s, i, 2), th2 = S(s, i, 3);
+            double c1 = cos(th1), s1 = sin(th1), c2 = cos(th2), s2 = sin(th2);
+            t[0] = c1;
+            t[1] = s1;
+            t[2] = c2;
+            t[3] = s2;
+            w->key[2 * i] = k1;
+            w->key[2 * i + 1] = k2;
+            w->known[i] = 1;
+        }
+        double c1 = t[0], s1 = t[1], c2 = t[2], s2 = t[3];
         B(w, i, 0, 0) = S(s, i, 0);
         B(w, i, 0, 1) = S(s, i, 1);
         B(w, i, 1, 0) = S(s, i, 0) - hl * c1 - h * c2;
@@ -91,12 +147,17 @@ static void own_terms(const double *s, const Law *L, Work *w, Py_ssize_t i)
     const double *sc = L->sc;
     double r[2] = {sc[R1], sc[R2]};
     double acc = 0.0;
+    double *oc = w->oc + 6 * i * L->q;
     for (int m = 0; m < 2; m++) {
-        for (Py_ssize_t lo = 0; lo < L->q; lo++) {
+        for (Py_ssize_t lo = 0; lo < L->q; lo++, oc += 3) {
             double dx = B(w, i, m, 0) - L->obst[3 * lo];
             double dy = B(w, i, m, 1) - L->obst[3 * lo + 1];
             double rr = L->obst[3 * lo + 2] + r[m];
-            acc += sc[ALPHA] / (0.5 * (dx * dx + dy * dy - rr * rr));
+            double fo = 0.5 * (dx * dx + dy * dy - rr * rr);
+            oc[0] = dx;
+            oc[1] = dy;
+            oc[2] = fo;
+            acc += sc[ALPHA] / fo;
         }
     }
     double v = S(s, i, 4), w1 = S(s, i, 5), w2 = S(s, i, 6);
@@ -113,13 +174,27 @@ static void own_terms(const double *s, const Law *L, Work *w, Py_ssize_t i)
     w->R[i] += acc;
 }
 
-static inline double pair_value(const Work *w, const double *r, Py_ssize_t i, int m,
-                                Py_ssize_t j, int u)
+/* The pc entry of robots i < j among n. */
+static inline double *pair_slot(const Work *w, Py_ssize_t n, Py_ssize_t i, Py_ssize_t j)
 {
-    double dx = B(w, i, m, 0) - B(w, j, u, 0);
-    double dy = B(w, i, m, 1) - B(w, j, u, 1);
-    double rr = r[m] + r[u];
-    return 0.5 * (dx * dx + dy * dy - rr * rr);
+    return w->pc + 12 * (i * (2 * n - i - 1) / 2 + (j - i - 1));
+}
+
+/* dx, dy and the barrier value of the four body pairs of robots i < j into pc. */
+static inline const double *pair_terms(const Work *w, const double *r, Py_ssize_t i,
+                                       Py_ssize_t j, double *pc)
+{
+    for (int m = 0; m < 2; m++)
+        for (int u = 0; u < 2; u++) {
+            double *x = pc + 3 * (2 * m + u);
+            double dx = B(w, i, m, 0) - B(w, j, u, 0);
+            double dy = B(w, i, m, 1) - B(w, j, u, 1);
+            double rr = r[m] + r[u];
+            x[0] = dx;
+            x[1] = dy;
+            x[2] = 0.5 * (dx * dx + dy * dy - rr * rr);
+        }
+    return pc;
 }
 
 /* Bodies, e, G, DC and R of every robot (O(n^2)). */
@@ -131,14 +206,16 @@ static void terms(const double *s, const Law *L, Work *w)
     errors(s, L, w);
     for (Py_ssize_t i = 0; i < n; i++)
         own_terms(s, L, w, i);
+    double *pc = w->pc;
     for (Py_ssize_t i = 0; i < n; i++)
-        for (Py_ssize_t j = i + 1; j < n; j++)
-            for (int m = 0; m < 2; m++)
-                for (int u = 0; u < 2; u++) {
-                    double val = pair_value(w, r, i, m, j, u);
-                    w->R[i] += beta / val;
-                    w->R[j] += beta / val;
-                }
+        for (Py_ssize_t j = i + 1; j < n; j++, pc += 12) {
+            pair_terms(w, r, i, j, pc);
+            for (int k = 0; k < 4; k++) { /* k = 2m + u */
+                double q = beta / pc[3 * k + 2];
+                w->R[i] += q;
+                w->R[j] += q;
+            }
+        }
 }
 
 /* Bodies, e, G of every robot, DC and R of robot p only (O(n)); the additions into R[p] come in
@@ -150,14 +227,16 @@ static void terms_row(const double *s, const Law *L, Work *w, Py_ssize_t p)
     bodies(s, L, w);
     errors(s, L, w);
     own_terms(s, L, w, p);
-    for (Py_ssize_t i = 0; i < p; i++)
-        for (int m = 0; m < 2; m++)
-            for (int u = 0; u < 2; u++)
-                w->R[p] += beta / pair_value(w, r, i, m, p, u);
-    for (Py_ssize_t j = p + 1; j < n; j++)
-        for (int m = 0; m < 2; m++)
-            for (int u = 0; u < 2; u++)
-                w->R[p] += beta / pair_value(w, r, p, m, j, u);
+    for (Py_ssize_t i = 0; i < p; i++) {
+        const double *pc = pair_terms(w, r, i, p, pair_slot(w, n, i, p));
+        for (int k = 0; k < 4; k++)
+            w->R[p] += beta / pc[3 * k + 2];
+    }
+    for (Py_ssize_t j = p + 1; j < n; j++) {
+        const double *pc = pair_terms(w, r, p, j, pair_slot(w, n, p, j));
+        for (int k = 0; k < 4; k++)
+            w->R[p] += beta / pc[3 * k + 2];
+    }
 }
 
 static void g_row(const double *s, const Law *L, Work *w, Py_ssize_t i)
@@ -175,26 +254,25 @@ static void g_row(const double *s, const Law *L, Work *w, Py_ssize_t i)
     g[4] = 1.0 + G * sc[GAMMA3] / (dc[2] * dc[2]);
 }
 
+/* After `own_terms(i)` of the same evaluation (its oc). */
 static void obstacle_forces(const Law *L, Work *w, Py_ssize_t i)
 {
-    double r[2] = {L->sc[R1], L->sc[R2]}, alpha = L->sc[ALPHA];
+    double alpha = L->sc[ALPHA];
+    const double *oc = w->oc + 6 * i * L->q;
     for (int m = 0; m < 2; m++)
-        for (Py_ssize_t lo = 0; lo < L->q; lo++) {
-            double dx = B(w, i, m, 0) - L->obst[3 * lo];
-            double dy = B(w, i, m, 1) - L->obst[3 * lo + 1];
-            double rr = L->obst[3 * lo + 2] + r[m];
-            double fo = 0.5 * (dx * dx + dy * dy - rr * rr);
+        for (Py_ssize_t lo = 0; lo < L->q; lo++, oc += 3) {
+            double dx = oc[0], dy = oc[1], fo = oc[2];
             double c = w->G[i] * alpha / (fo * fo);
             FB(w, i, m, 0) -= c * dx;
             FB(w, i, m, 1) -= c * dy;
         }
 }
 
-/* f (in w->fb) and g of every robot, after `terms`. */
+/* f (in w->fb) and g of every robot, after `terms` (its pc and oc). */
 static void gradient_all(const double *s, const Law *L, Work *w)
 {
     Py_ssize_t n = L->n;
-    double r[2] = {L->sc[R1], L->sc[R2]}, beta = L->sc[BETA];
+    double beta = L->sc[BETA];
     memset(w->fb, 0, sizeof(double) * 4 * (size_t)n);
     for (Py_ssize_t i = 0; i < n; i++)
         for (int k = 0; k < 2; k++)
@@ -204,15 +282,16 @@ static void gradient_all(const double *s, const Law *L, Work *w)
             FB(w, 0, 0, k) -= (1.0 + w->R[k_]) * w->e[2 * k_ + k];
     for (Py_ssize_t i = 0; i < n; i++)
         obstacle_forces(L, w, i);
+    const double *pc = w->pc;
     for (Py_ssize_t i = 0; i < n; i++)
-        for (Py_ssize_t j = i + 1; j < n; j++) {
+        for (Py_ssize_t j = i + 1; j < n; j++, pc += 12) {
             double gij = w->G[i] + w->G[j];
             for (int m = 0; m < 2; m++)
                 for (int u = 0; u < 2; u++) {
-                    double val = pair_value(w, r, i, m, j, u);
+                    const double *x = pc + 3 * (2 * m + u);
+                    double val = x[2];
                     double c = gij * beta / (val * val);
-                    double dx = B(w, i, m, 0) - B(w, j, u, 0);
-                    double dy = B(w, i, m, 1) - B(w, j, u, 1);
+                    double dx = x[0], dy = x[1];
                     FB(w, i, m, 0) -= c * dx;
                     FB(w, i, m, 1) -= c * dy;
                     FB(w, j, u, 0) += c * dx;
@@ -223,11 +302,12 @@ static void gradient_all(const double *s, const Law *L, Work *w)
         g_row(s, L, w, i);
 }
 
-/* f and g of robot p only, after `terms_row(p)` (or `terms` when p is the leader). */
+/* f and g of robot p only, after `terms_row(p)` (or `terms` when p is the leader): its pc entries
+ * of p's pairs and oc of p. */
 static void gradient_row(const double *s, const Law *L, Work *w, Py_ssize_t p)
 {
     Py_ssize_t n = L->n;
-    double r[2] = {L->sc[R1], L->sc[R2]}, beta = L->sc[BETA];
+    double beta = L->sc[BETA];
     memset(w->fb + 4 * p, 0, sizeof(double) * 4);
     for (int k = 0; k < 2; k++)
         FB(w, p, 0, k) = (1.0 + w->R[p]) * w->e[2 * p + k];
@@ -238,24 +318,26 @@ static void gradient_row(const double *s, const Law *L, Work *w, Py_ssize_t p)
     obstacle_forces(L, w, p);
     for (Py_ssize_t i = 0; i < p; i++) {
         double gij = w->G[i] + w->G[p];
+        const double *pc = pair_slot(w, n, i, p);
         for (int m = 0; m < 2; m++)
             for (int u = 0; u < 2; u++) {
-                double val = pair_value(w, r, i, m, p, u);
+                const double *x = pc + 3 * (2 * m + u);
+                double val = x[2];
                 double c = gij * beta / (val * val);
-                double dx = B(w, i, m, 0) - B(w, p, u, 0);
-                double dy = B(w, i, m, 1) - B(w, p, u, 1);
+                double dx = x[0], dy = x[1];
                 FB(w, p, u, 0) += c * dx;
                 FB(w, p, u, 1) += c * dy;
             }
     }
     for (Py_ssize_t j = p + 1; j < n; j++) {
         double gij = w->G[p] + w->G[j];
+        const double *pc = pair_slot(w, n, p, j);
         for (int m = 0; m < 2; m++)
             for (int u = 0; u < 2; u++) {
-                double val = pair_value(w, r, p, m, j, u);
+                const double *x = pc + 3 * (2 * m + u);
+                double val = x[2];
                 double c = gij * beta / (val * val);
-                double dx = B(w, p, m, 0) - B(w, j, u, 0);
-                double dy = B(w, p, m, 1) - B(w, j, u, 1);
+                double dx = x[0], dy = x[1];
                 FB(w, p, m, 0) -= c * dx;
                 FB(w, p, m, 1) -= c * dy;
             }
@@ -263,12 +345,13 @@ static void gradient_row(const double *s, const Law *L, Work *w, Py_ssize_t p)
     g_row(s, L, w, p);
 }
 
+/* After `bodies(s)` of the same evaluation (its trig). */
 static void sigma_row(const double *s, const Law *L, Work *w, Py_ssize_t i)
 {
     const double *sc = L->sc;
     double hl = sc[HALF_L1], h = sc[HH];
-    double c1 = cos(S(s, i, 2)), s1 = sin(S(s, i, 2));
-    double c2 = cos(S(s, i, 3)), s2 = sin(S(s, i, 3));
+    const double *t = w->trig + 4 * i;
+    double c1 = t[0], s1 = t[1], c2 = t[2], s2 = t[3];
     double f0 = FB(w, i, 0, 0), f1 = FB(w, i, 0, 1), f2 = FB(w, i, 1, 0), f3 = FB(w, i, 1, 1);
     const double *g = w->g + 5 * i;
     double *out = w->sg + 3 * i;
@@ -297,11 +380,12 @@ static void sigma_one(const double *s, const Law *L, Work *w, Py_ssize_t p)
     sigma_row(s, L, w, p);
 }
 
-static void kinematics(const double *s, const Law *L, const double *sg, double *out,
-                       Py_ssize_t i)
+/* After `bodies(s)` of the same evaluation (its trig). */
+static void kinematics(const double *s, const Law *L, const Work *w, double *out, Py_ssize_t i)
 {
+    const double *sg = w->sg;
     double hl = L->sc[HALF_L1];
-    double c1 = cos(S(s, i, 2)), s1 = sin(S(s, i, 2));
+    double c1 = w->trig[4 * i], s1 = w->trig[4 * i + 1];
     double v = S(s, i, 4), w1 = S(s, i, 5);
     S(out, i, 0) = v * c1 - hl * w1 * s1;
     S(out, i, 1) = v * s1 + hl * w1 * c1;
@@ -319,13 +403,13 @@ static void derivative(const double *s, const Law *L, Work *w, const unsigned ch
     memset(out, 0, sizeof(double) * 7 * (size_t)L->n);
     if (own >= 0) {
         sigma_one(s, L, w, own);
-        kinematics(s, L, w->sg, out, own);
+        kinematics(s, L, w, out, own);
         return;
     }
     sigma_all(s, L, w);
     for (Py_ssize_t i = 0; i < L->n; i++)
         if (moving[i])
-            kinematics(s, L, w->sg, out, i);
+            kinematics(s, L, w, out, i);
 }
 
 /* Closest approaches (see kernel.clearances) over every term (only = skip = -1), over the terms
@@ -540,13 +624,14 @@ static PyObject *py_gradient(PyObject *self, PyObject *const *args, Py_ssize_t n
     Buffers bs = {.used = 0};
     Law L;
     Work w;
-    double *f, *g, *mem;
+    double local[LOCAL_DOUBLES];
+    double *f, *g;
     const double *s;
     if (!check_nargs(nargs, 7, "gradient") || !(s = law_of(&bs, args, &L)) ||
         !(f = doubles(&bs, args[5], 4 * L.n, 1, "f", NULL)) ||
         !(g = doubles(&bs, args[6], 5 * L.n, 1, "g", NULL)))
         goto fail;
-    if (!(mem = work_alloc(&w, L.n)))
+    if (!work_init(&w, L.n, L.q, 0, local))
         NOMEM();
     Py_BEGIN_ALLOW_THREADS
     terms(s, &L, &w);
@@ -554,7 +639,7 @@ static PyObject *py_gradient(PyObject *self, PyObject *const *args, Py_ssize_t n
     memcpy(f, w.fb, sizeof(double) * 4 * (size_t)L.n);
     memcpy(g, w.g, sizeof(double) * 5 * (size_t)L.n);
     Py_END_ALLOW_THREADS
-    free(mem);
+    work_free(&w);
     release(&bs);
     Py_RETURN_NONE;
 fail:
@@ -568,18 +653,19 @@ static PyObject *py_sigma(PyObject *self, PyObject *const *args, Py_ssize_t narg
     Buffers bs = {.used = 0};
     Law L;
     Work w;
-    double *out, *mem;
+    double local[LOCAL_DOUBLES];
+    double *out;
     const double *s;
     if (!check_nargs(nargs, 6, "sigma") || !(s = law_of(&bs, args, &L)) ||
         !(out = doubles(&bs, args[5], 3 * L.n, 1, "out", NULL)))
         goto fail;
-    if (!(mem = work_alloc(&w, L.n)))
+    if (!work_init(&w, L.n, L.q, 0, local))
         NOMEM();
     Py_BEGIN_ALLOW_THREADS
     sigma_all(s, &L, &w);
     memcpy(out, w.sg, sizeof(double) * 3 * (size_t)L.n);
     Py_END_ALLOW_THREADS
-    free(mem);
+    work_free(&w);
     release(&bs);
     Py_RETURN_NONE;
 fail:
@@ -593,7 +679,8 @@ static PyObject *py_derivative(PyObject *self, PyObject *const *args, Py_ssize_t
     Buffers bs = {.used = 0};
     Law L;
     Work w;
-    double *out, *mem;
+    double local[LOCAL_DOUBLES];
+    double *out;
     const double *s;
     const unsigned char *moving;
     if (!check_nargs(nargs, 8, "derivative") || !(s = law_of(&bs, args, &L)) ||
@@ -603,13 +690,13 @@ static PyObject *py_derivative(PyObject *self, PyObject *const *args, Py_ssize_t
     int own_row = PyObject_IsTrue(args[6]);
     if (own_row < 0)
         goto fail;
-    if (!(mem = work_alloc(&w, L.n)))
+    if (!work_init(&w, L.n, L.q, 0, local))
         NOMEM();
     Py_ssize_t own = own_row ? single_mover(moving, L.n) : -1;
     Py_BEGIN_ALLOW_THREADS
     derivative(s, &L, &w, moving, own, out);
     Py_END_ALLOW_THREADS
-    free(mem);
+    work_free(&w);
     release(&bs);
     Py_RETURN_NONE;
 fail:
@@ -623,7 +710,8 @@ static PyObject *py_rk4(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     Buffers bs = {.used = 0};
     Law L;
     Work w;
-    double *s, *sg0, *s_bad, *mem;
+    double local[LOCAL_DOUBLES];
+    double *s, *sg0, *s_bad;
     const double *s0;
     const unsigned char *moving;
     if (!check_nargs(nargs, 13, "rk4") || !(s0 = law_of(&bs, args, &L)) ||
@@ -640,13 +728,9 @@ static PyObject *py_rk4(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
         goto fail;
     Py_ssize_t n = L.n, len = 7 * n;
     Py_ssize_t own = own_row ? single_mover(moving, n) : -1;
-    if (!(mem = work_alloc(&w, n)))
+    if (!work_init(&w, n, L.q, 1, local))
         NOMEM();
-    double *k = malloc(sizeof(double) * (size_t)len * 5);
-    if (!k) {
-        free(mem);
-        NOMEM();
-    }
+    double *k = w.k;
     double *k1 = k, *k2 = k + len, *k3 = k + 2 * len, *k4 = k + 3 * len, *tmp = k + 4 * len;
     long bad = -1;
     Py_BEGIN_ALLOW_THREADS
@@ -687,8 +771,7 @@ static PyObject *py_rk4(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
         }
     }
     Py_END_ALLOW_THREADS
-    free(k);
-    free(mem);
+    work_free(&w);
     release(&bs);
     return PyLong_FromLong(bad);
 fail:
@@ -702,14 +785,15 @@ static PyObject *py_lyapunov(PyObject *self, PyObject *const *args, Py_ssize_t n
     Buffers bs = {.used = 0};
     Law L;
     Work w;
-    double *mem, total;
+    double local[LOCAL_DOUBLES];
+    double total;
     const double *s;
     if (!check_nargs(nargs, 5, "lyapunov") || !(s = law_of(&bs, args, &L)))
         goto fail;
-    if (!(mem = work_alloc(&w, L.n)))
+    if (!work_init(&w, L.n, L.q, 0, local))
         NOMEM();
     total = lyapunov(s, &L, &w);
-    free(mem);
+    work_free(&w);
     release(&bs);
     return PyFloat_FromDouble(total);
 fail:
@@ -747,15 +831,16 @@ static PyObject *py_clearances(PyObject *self, PyObject *const *args, Py_ssize_t
     Buffers bs = {.used = 0};
     Law L;
     Work w;
-    double *out, *mem;
+    double local[LOCAL_DOUBLES];
+    double *out;
     const double *s;
     if (!check_nargs(nargs, 4, "clearances") || !(s = geometry_of(&bs, args, &L)) ||
         !(out = doubles(&bs, args[3], 12, 1, "out", NULL)))
         goto fail;
-    if (!(mem = work_alloc(&w, L.n)))
+    if (!work_init(&w, L.n, L.q, 0, local))
         NOMEM();
     clearances(s, &L, &w, -1, -1, out);
-    free(mem);
+    work_free(&w);
     release(&bs);
     Py_RETURN_NONE;
 fail:
@@ -769,14 +854,14 @@ static PyObject *py_feasible(PyObject *self, PyObject *const *args, Py_ssize_t n
     Buffers bs = {.used = 0};
     Law L;
     Work w;
-    double *mem;
+    double local[LOCAL_DOUBLES];
     const double *s;
     if (!check_nargs(nargs, 3, "feasible") || !(s = geometry_of(&bs, args, &L)))
         goto fail;
-    if (!(mem = work_alloc(&w, L.n)))
+    if (!work_init(&w, L.n, L.q, 0, local))
         NOMEM();
     int ok = feasible(s, &L, &w, -1, -1);
-    free(mem);
+    work_free(&w);
     release(&bs);
     return PyBool_FromLong(ok);
 fail:
