@@ -180,21 +180,25 @@ static inline double *pair_slot(const Work *w, Py_ssize_t n, Py_ssize_t i, Py_ss
     return w->pc + 12 * (i * (2 * n - i - 1) / 2 + (j - i - 1));
 }
 
-/* dx, dy and the barrier value of the four body pairs of robots i < j into pc. */
-static inline const double *pair_terms(const Work *w, const double *r, Py_ssize_t i,
-                                       Py_ssize_t j, double *pc)
+/* dx, dy and the barrier value of the four body pairs (m, u) of robots i < j into pc, the values
+ * also into v (k = 2m + u). */
+static inline void pair_terms(const Work *w, const double *r, Py_ssize_t i, Py_ssize_t j,
+                              double *pc, double *v)
 {
+    double bi[4], bj[4], x[12];
+    memcpy(bi, w->b + 4 * i, sizeof bi);
+    memcpy(bj, w->b + 4 * j, sizeof bj);
     for (int m = 0; m < 2; m++)
         for (int u = 0; u < 2; u++) {
-            double *x = pc + 3 * (2 * m + u);
-            double dx = B(w, i, m, 0) - B(w, j, u, 0);
-            double dy = B(w, i, m, 1) - B(w, j, u, 1);
+            int k = 2 * m + u;
+            double dx = bi[2 * m] - bj[2 * u];
+            double dy = bi[2 * m + 1] - bj[2 * u + 1];
             double rr = r[m] + r[u];
-            x[0] = dx;
-            x[1] = dy;
-            x[2] = 0.5 * (dx * dx + dy * dy - rr * rr);
+            x[3 * k] = dx;
+            x[3 * k + 1] = dy;
+            v[k] = x[3 * k + 2] = 0.5 * (dx * dx + dy * dy - rr * rr);
         }
-    return pc;
+    memcpy(pc, x, sizeof x);
 }
 
 /* Bodies, e, G, DC and R of every robot (O(n^2)). */
@@ -206,16 +210,22 @@ static void terms(const double *s, const Law *L, Work *w)
     errors(s, L, w);
     for (Py_ssize_t i = 0; i < n; i++)
         own_terms(s, L, w, i);
-    double *pc = w->pc;
-    for (Py_ssize_t i = 0; i < n; i++)
+    /* R[i] collects the terms of (i, j > i) only while row i runs: a local, same order */
+    double *pc = w->pc, *R = w->R;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double Ri = R[i];
         for (Py_ssize_t j = i + 1; j < n; j++, pc += 12) {
-            pair_terms(w, r, i, j, pc);
+            double v[4], Rj = R[j];
+            pair_terms(w, r, i, j, pc, v);
             for (int k = 0; k < 4; k++) { /* k = 2m + u */
-                double q = beta / pc[3 * k + 2];
-                w->R[i] += q;
-                w->R[j] += q;
+                double q = beta / v[k];
+                Ri += q;
+                Rj += q;
             }
+            R[j] = Rj;
         }
+        R[i] = Ri;
+    }
 }
 
 /* Bodies, e, G of every robot, DC and R of robot p only (O(n)); the additions into R[p] come in
@@ -227,16 +237,18 @@ static void terms_row(const double *s, const Law *L, Work *w, Py_ssize_t p)
     bodies(s, L, w);
     errors(s, L, w);
     own_terms(s, L, w, p);
+    double Rp = w->R[p], v[4];
     for (Py_ssize_t i = 0; i < p; i++) {
-        const double *pc = pair_terms(w, r, i, p, pair_slot(w, n, i, p));
+        pair_terms(w, r, i, p, pair_slot(w, n, i, p), v);
         for (int k = 0; k < 4; k++)
-            w->R[p] += beta / pc[3 * k + 2];
+            Rp += beta / v[k];
     }
     for (Py_ssize_t j = p + 1; j < n; j++) {
-        const double *pc = pair_terms(w, r, p, j, pair_slot(w, n, p, j));
+        pair_terms(w, r, p, j, pair_slot(w, n, p, j), v);
         for (int k = 0; k < 4; k++)
-            w->R[p] += beta / pc[3 * k + 2];
+            Rp += beta / v[k];
     }
+    w->R[p] = Rp;
 }
 
 static void g_row(const double *s, const Law *L, Work *w, Py_ssize_t i)
@@ -282,22 +294,30 @@ static void gradient_all(const double *s, const Law *L, Work *w)
             FB(w, 0, 0, k) -= (1.0 + w->R[k_]) * w->e[2 * k_ + k];
     for (Py_ssize_t i = 0; i < n; i++)
         obstacle_forces(L, w, i);
+    /* FB of robot i takes the terms of (i, j > i) only while row i runs: locals, same order */
     const double *pc = w->pc;
-    for (Py_ssize_t i = 0; i < n; i++)
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double fi[4];
+        memcpy(fi, w->fb + 4 * i, sizeof fi);
         for (Py_ssize_t j = i + 1; j < n; j++, pc += 12) {
-            double gij = w->G[i] + w->G[j];
+            double gij = w->G[i] + w->G[j], fj[4], x[12];
+            memcpy(fj, w->fb + 4 * j, sizeof fj);
+            memcpy(x, pc, sizeof x);
             for (int m = 0; m < 2; m++)
                 for (int u = 0; u < 2; u++) {
-                    const double *x = pc + 3 * (2 * m + u);
-                    double val = x[2];
+                    int k = 2 * m + u;
+                    double val = x[3 * k + 2];
                     double c = gij * beta / (val * val);
-                    double dx = x[0], dy = x[1];
-                    FB(w, i, m, 0) -= c * dx;
-                    FB(w, i, m, 1) -= c * dy;
-                    FB(w, j, u, 0) += c * dx;
-                    FB(w, j, u, 1) += c * dy;
+                    double dx = x[3 * k], dy = x[3 * k + 1];
+                    fi[2 * m] -= c * dx;
+                    fi[2 * m + 1] -= c * dy;
+                    fj[2 * u] += c * dx;
+                    fj[2 * u + 1] += c * dy;
                 }
+            memcpy(w->fb + 4 * j, fj, sizeof fj);
         }
+        memcpy(w->fb + 4 * i, fi, sizeof fi);
+    }
     for (Py_ssize_t i = 0; i < n; i++)
         g_row(s, L, w, i);
 }
@@ -316,32 +336,35 @@ static void gradient_row(const double *s, const Law *L, Work *w, Py_ssize_t p)
             for (int k = 0; k < 2; k++)
                 FB(w, 0, 0, k) -= (1.0 + w->R[k_]) * w->e[2 * k_ + k];
     obstacle_forces(L, w, p);
+    double fp[4], x[12];
+    memcpy(fp, w->fb + 4 * p, sizeof fp);
     for (Py_ssize_t i = 0; i < p; i++) {
         double gij = w->G[i] + w->G[p];
-        const double *pc = pair_slot(w, n, i, p);
+        memcpy(x, pair_slot(w, n, i, p), sizeof x);
         for (int m = 0; m < 2; m++)
             for (int u = 0; u < 2; u++) {
-                const double *x = pc + 3 * (2 * m + u);
-                double val = x[2];
+                int k = 2 * m + u;
+                double val = x[3 * k + 2];
                 double c = gij * beta / (val * val);
-                double dx = x[0], dy = x[1];
-                FB(w, p, u, 0) += c * dx;
-                FB(w, p, u, 1) += c * dy;
+                double dx = x[3 * k], dy = x[3 * k + 1];
+                fp[2 * u] += c * dx;
+                fp[2 * u + 1] += c * dy;
             }
     }
     for (Py_ssize_t j = p + 1; j < n; j++) {
         double gij = w->G[p] + w->G[j];
-        const double *pc = pair_slot(w, n, p, j);
+        memcpy(x, pair_slot(w, n, p, j), sizeof x);
         for (int m = 0; m < 2; m++)
             for (int u = 0; u < 2; u++) {
-                const double *x = pc + 3 * (2 * m + u);
-                double val = x[2];
+                int k = 2 * m + u;
+                double val = x[3 * k + 2];
                 double c = gij * beta / (val * val);
-                double dx = x[0], dy = x[1];
-                FB(w, p, m, 0) -= c * dx;
-                FB(w, p, m, 1) -= c * dy;
+                double dx = x[3 * k], dy = x[3 * k + 1];
+                fp[2 * m] -= c * dx;
+                fp[2 * m + 1] -= c * dy;
             }
     }
+    memcpy(w->fb + 4 * p, fp, sizeof fp);
     g_row(s, L, w, p);
 }
 

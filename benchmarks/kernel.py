@@ -1,9 +1,11 @@
 """Benchmark: each compiled kernel on the arrowhead's six robots (with and without obstacles).
 
-Usage: python benchmarks/kernel.py [--so PATH] [--rounds N]
-`--so` times another build of the extension (e.g. a saved copy of the previous one) through the
-same Python wrappers. Prints the best of N rounds per function, in microseconds of process CPU
-time per call (on a shared machine CPU time leaves out the time spent waiting for a core).
+Usage: python benchmarks/kernel.py [--against PATH] [--rounds N]
+Prints the best of N rounds per function, in microseconds of this thread's CPU time per call (on a
+shared machine CPU time leaves out the time spent waiting for a core). `--against` loads another
+build of the extension (e.g. a saved copy of the previous one) into the same process and
+alternates the rounds between the two, through the same Python wrappers, so both see the same
+load.
 """
 
 from __future__ import annotations
@@ -30,14 +32,11 @@ def load_so(path: str):
     return mod
 
 
-def best(fn, reps: int, rounds: int) -> float:
-    times = []
-    for _ in range(rounds):
-        t0 = time.process_time()
-        for _ in range(reps):
-            fn()
-        times.append((time.process_time() - t0) / reps)
-    return min(times) * 1e6
+def once(fn, reps: int) -> float:
+    t0 = time.thread_time()
+    for _ in range(reps):
+        fn()
+    return (time.thread_time() - t0) / reps * 1e6
 
 
 def cases(sc):
@@ -48,33 +47,44 @@ def cases(sc):
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--so", help="path of another build of _kernel to time")
-    ap.add_argument("--rounds", type=int, default=7)
+    ap.add_argument("--against", help="path of another build of _kernel to time alongside")
+    ap.add_argument("--rounds", type=int, default=15)
     args = ap.parse_args()
-    if args.so:
-        kernel._kernel = load_so(args.so)
-    print(f"kernel: {kernel._kernel.__file__}")
+    builds = {"this": kernel._kernel}
+    if args.against:
+        builds["other"] = load_so(args.against)
+    for label, mod in builds.items():
+        print(f"{label}: {mod.__file__}")
     sc = S.load("arrowhead")
     s = sc.start_state()
-    n, r = sc.n, args.rounds
+    n = sc.n
     allm = np.ones(n, dtype=np.bool_)
+    print(f"{'us per call':22s}" + "".join(f"{b:>10s}" for b in builds))
     for label, p in cases(sc):
         pk = p.packed()
         st = Stepper(p, sc.dt, sc.substeps)
         rows = {
-            "sigma": (lambda pk=pk: kernel.sigma(s, *pk), 5000),
-            "gradient": (lambda pk=pk: kernel.gradient(s, *pk), 5000),
-            "derivative": (lambda pk=pk: kernel.derivative(s, *pk, allm), 5000),
-            "lyapunov": (lambda pk=pk: kernel.lyapunov(s, *pk), 5000),
-            "clearances": (lambda pk=pk: kernel.clearances(s, pk[0], pk[3]), 5000),
-            "feasible": (lambda pk=pk: kernel.feasible(s, pk[0], pk[3]), 5000),
-            "flock (predict)": (lambda st=st: st.flock(s), 1000),
-            "hold (leader)": (lambda st=st: st.advance(s, 0, "hold"), 2000),
-            "hold (follower)": (lambda st=st: st.advance(s, 3, "hold"), 2000),
+            "sigma": (lambda pk=pk: kernel.sigma(s, *pk), 1000),
+            "gradient": (lambda pk=pk: kernel.gradient(s, *pk), 1000),
+            "derivative": (lambda pk=pk: kernel.derivative(s, *pk, allm), 1000),
+            "lyapunov": (lambda pk=pk: kernel.lyapunov(s, *pk), 1000),
+            "clearances": (lambda pk=pk: kernel.clearances(s, pk[0], pk[3]), 1000),
+            "feasible": (lambda pk=pk: kernel.feasible(s, pk[0], pk[3]), 1000),
+            "flock (predict)": (lambda st=st: st.flock(s), 200),
+            "hold (leader)": (lambda st=st: st.advance(s, 0, "hold"), 300),
+            "hold (follower)": (lambda st=st: st.advance(s, 3, "hold"), 300),
         }
         print(f"-- {label}, n = {n}")
         for name, (fn, reps) in rows.items():
-            print(f"{name:18s} {best(fn, reps, r):8.2f} us")
+            best = dict.fromkeys(builds, float("inf"))
+            for _ in range(args.rounds):
+                for b, mod in builds.items():
+                    kernel._kernel = mod
+                    best[b] = min(best[b], once(fn, reps))
+            kernel._kernel = builds["this"]
+            cells = "".join(f"{best[b]:10.2f}" for b in builds)
+            ratio = f"   x{best['other'] / best['this']:.2f}" if "other" in best else ""
+            print(f"{name:22s}{cells}{ratio}")
 
 
 if __name__ == "__main__":
