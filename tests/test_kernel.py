@@ -120,3 +120,44 @@ def test_other_layouts_are_converted(arrowhead):
         moving = np.ones(s.shape[0], dtype=np.bool_) if moving is None else moving
         assert kernel.rk4(state, *pk, moving, 0.02, 5, True)[0].tobytes() == ref.tobytes()
     assert kernel.sigma(s[:, :7:1].copy(order="F"), *pk).tobytes() == kernel.sigma(s, *pk).tobytes()
+
+
+def rk4_by_stages(s, pk, moving, dt, steps):
+    """RK4 as separate derivative calls (fresh scratch each), with rk4's operand order."""
+    half, sixth = 0.5 * dt, dt / 6.0
+    states = []
+    for _ in range(steps):
+        k1 = kernel.derivative(s, *pk, moving)
+        k2 = kernel.derivative(s + half * k1, *pk, moving)
+        k3 = kernel.derivative(s + half * k2, *pk, moving)
+        k4 = kernel.derivative(s + dt * k3, *pk, moving)
+        s = s + sixth * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        states.append(s)
+    return states
+
+
+@pytest.mark.parametrize("which", ["table1", "crowded"])
+def test_rk4_is_its_stages_bit_for_bit(arrowhead, which):
+    """One rk4 call reuses cos/sin across its stages (frozen rows, the checked state) and
+    terms within an evaluation: its state, sigma at s0 and first bad step are those of
+    independent evaluations."""
+    p = arrowhead.flock_params()
+    p = crowded(p) if which == "crowded" else p
+    pk = p.packed()
+    rng = np.random.default_rng(11)
+    for trial in range(6):
+        s = random_feasible_state(p, rng, spread=1.5)
+        if trial % 2:  # omega1 = 0: the first stage moves theta2 but leaves theta1's bits
+            s[::2, 5] = 0.0
+        for moving in [np.ones(p.n, dtype=np.bool_)] + [one_hot(p.n, i) for i in (0, 4)]:
+            st, sg, bad, s_bad = kernel.rk4(s, *pk, moving, 0.05, 8, True)
+            states = rk4_by_stages(s, pk, moving, 0.05, 8)
+            assert st.tobytes() == states[-1].tobytes()
+            sg_ref = kernel.sigma(s, *pk)
+            rows = moving if moving.sum() == 1 else slice(None)
+            assert sg[rows].tobytes() == sg_ref[rows].tobytes()
+            ok = [kernel.feasible(x, pk[0], pk[3]) for x in states]
+            first = ok.index(False) if False in ok else -1
+            assert bad == first
+            if bad >= 0:
+                assert s_bad.tobytes() == states[bad].tobytes()
