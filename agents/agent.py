@@ -58,10 +58,10 @@ class Agent:
     def on_block(self, block: StateBlock) -> None:
         """Peers' states bundled in a Tick (relay wire)."""
         ticks = block.tick.tolist()
-        if len(ticks) == self.sc.n and ticks.count(ticks[0]) == len(ticks):
-            if block.agent.tolist() == self._robots:  # a lockstep row
-                self.buffer.receive_row(ticks[0], block.state)
-                return
+        n = len(ticks)
+        if n == self.sc.n and ticks.count(ticks[0]) == n and block.agent.tolist() == self._robots:
+            self.buffer.receive_row(ticks[0], block.state)  # a lockstep row
+            return
         me, receive = self.me, self.buffer.receive
         for j, k, row in zip(block.agent.tolist(), block.tick.tolist(), block.state, strict=True):
             if j != me:
