@@ -121,3 +121,36 @@ def test_range_and_burst_in_the_scenario_format(arrowhead):
         else:
             with pytest.raises(S.ScenarioError, match=msg):
                 S.from_dict(bad)
+
+
+@pytest.mark.parametrize(
+    "link", [LinkModel(), LinkModel(delay=2, jitter=1, drop=0.2)], ids=["ideal", "lossy"]
+)
+def test_a_whole_row_is_the_same_as_each_peer_row(link):
+    """`receive_row` (a lockstep bundle, kept whole on ideal links) gives the views and the
+    completeness that receiving every peer's row on its own gives, also when single peer
+    messages (the p2p wire, a late duplicate, a row from the future) come in between."""
+    n, me = 5, 2
+    rng = np.random.default_rng(3)
+    comm = CommModel.uniform_links(n, link, seed=11)
+    whole, single = (PeerBuffer(me, comm, np.zeros((n, 7))) for _ in range(2))
+    for k in range(1, 200):
+        states = rng.normal(size=(n, 7))
+        extra = []
+        if k % 7 == 0:
+            extra.append((1, k + 1, rng.normal(size=7)))  # a peer already at the next tick
+        if k % 11 == 0:
+            extra.append((3, k - 1, rng.normal(size=7)))  # a late duplicate
+        order = rng.permutation(len(extra) + 1)
+        for item in order:
+            if item == len(extra):
+                whole.receive_row(k, states)
+                for j in range(n):
+                    single.receive(j, k, states[j])
+            else:
+                whole.receive(*extra[item])
+                single.receive(*extra[item])
+        assert whole.complete(k) == single.complete(k)
+        own = rng.normal(size=7)
+        (va, ua), (vb, ub) = whole.view(k, own), single.view(k, own)
+        assert np.array_equal(va, vb) and np.array_equal(ua, ub), k

@@ -552,3 +552,64 @@ def test_decode_is_fast():
         decode(bundle, expect=Tick, run_id=RUN, n_agents=24)
     per_call = (time.perf_counter() - t0) / 1000
     assert per_call < 24 * 100e-6, f"{per_call * 1e6:.1f} µs per 24-state Tick decode"
+
+
+# ---------------------------------------------------------------- fast paths == full checks
+
+
+def _outcome(payload: bytes, expect: type, n_agents: int | None):
+    """The decoded message, or the reason it is dropped."""
+    try:
+        return decode(payload, expect=expect, run_id=RUN, n_agents=n_agents)
+    except DecodeError as exc:
+        return exc.reason
+
+
+def _mutations(rng: np.random.Generator, wire: dict) -> list[dict]:
+    """Per-tick message maps with one field (or one bundled field) changed."""
+    nasty = [-1, 0, 2, 7, 99, True, 1.5, math.nan, math.inf, "x", b"", b"\x00" * 8, (), None]
+    out = []
+    for key in wire:
+        for v in nasty:
+            out.append({**wire, key: v})
+        if isinstance(wire[key], bytes) and wire[key]:
+            raw = bytearray(wire[key])
+            for _ in range(4):  # a float64 or int32 word overwritten with nan, inf or junk
+                at = int(rng.integers(0, len(raw) // 4)) * 4
+                word = rng.choice([b"\x00\x00\xf8\x7f", b"\x00\x00\xf0\x7f", b"\xff\xff\xff\xff"])
+                out.append({**wire, key: bytes(raw[:at] + word + raw[at + 4 :])})
+            out.append({**wire, key: bytes(raw[:-4])})
+        if isinstance(wire[key], dict):
+            out += [{**wire, key: m} for m in _mutations(rng, wire[key])]
+    return out
+
+
+def test_fast_paths_decide_like_the_full_checks(monkeypatch):
+    """The per-tick fast paths accept exactly what the full checks accept, with the same
+    message; what they pass on is named by the full checks (forced here by switching them off)."""
+    from trailerflock.protocol import codec
+
+    rng = np.random.default_rng(7)
+    row = tuple(_state(agent=i, peer_ticks=np.array([16, 16, 16])) for i in range(3))
+    messages = [
+        (_state(peer_ticks=np.array([16, -1, 16])), AgentState),
+        (Tick(RUN, 17, 1.7, _block(*row)), Tick),
+        (Tick(RUN, 17, 1.7, _block(row[0], row[2])), Tick),  # not a whole row: full path
+    ]
+    cases = 0
+    for msg, kind in messages:
+        wire = msgpack.unpackb(encode(msg), raw=False)
+        for d in [wire, *_mutations(rng, wire)]:
+            payload = msgpack.packb(d, use_bin_type=True)
+            for n_agents in (None, 3, 2):
+                fast = _outcome(payload, kind, n_agents)
+                with monkeypatch.context() as m:
+                    m.setattr(codec, "_fast_state", lambda d, n: None)
+                    m.setattr(codec, "_fast_block", lambda d, k, n: None)
+                    full = _outcome(payload, kind, n_agents)
+                assert type(fast) is type(full) and fast == full, (d, n_agents, fast, full)
+                cases += 1
+    assert cases > 1000
+    ok = _outcome(encode(messages[1][0]), Tick, 3)
+    assert ok == Tick(RUN, 17, 1.7, _block(*row).carried())
+    assert codec._fast_block(msgpack.unpackb(encode(messages[1][0]), raw=False), 17, 3)
