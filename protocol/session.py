@@ -22,10 +22,12 @@ Fast path (:func:`declare_fast_publisher`): ``express=True`` (skip batching),
 priority for all traffic (Zenoh keeps order only within a priority). Subscribers: plain Python
 callbacks, which zenoh-python runs on its own Python thread ("indirect"). Against these,
 ``express=False``, ``DROP``, ``handlers.Callback(indirect=False)``, FIFO channels drained by a
-thread and ``transport/unicast/lowlatency`` were all within the run-to-run noise (+-20 % on a
-shared machine) in the bare barrier; with all-to-all traffic the indirect callbacks were
-clearly fastest (730 vs 550 direct vs 420 channel ticks/s at 6 agents). lowlatency must also
-match on every node, so it stays off.
+thread were all within the run-to-run noise (+-20 % on a shared machine) in the bare barrier;
+with all-to-all traffic the indirect callbacks were clearly fastest (730 vs 550 direct vs 420
+channel ticks/s at 6 agents). ``transport/unicast/lowlatency`` (with QoS off) is on by default
+(:data:`LOWLATENCY`): in the bundled barrier at 6 workers it gave 1048 / 1189 against 739 / 886
+ticks/s and ~20 % less CPU per tick, and a node without it still connects (it is negotiated
+per link).
 
 Each delivered sample costs roughly 50-80 us of CPU in Python + Zenoh, so the n x (n - 1)
 state deliveries per tick dominate when every agent subscribes to every other (``--all-to-all``:
@@ -129,6 +131,13 @@ def _get(config: zenoh.Config, key: str) -> Any:
     return json.loads(config.get_json(key))
 
 
+# The low-latency unicast transport (no batching, no QoS priorities: trailerflock uses one
+# priority) costs about 20 % less CPU per delivered sample and gives the bare barrier ~1.3x the
+# ticks/s. It is negotiated per link: a peer without it still connects, over the default one.
+LOWLATENCY = True
+_LOWLATENCY = {"transport/unicast/lowlatency": True, "transport/unicast/qos/enabled": False}
+
+
 def make_config(
     mode: Mode = "peer",
     listen: Sequence[str] = (),
@@ -169,6 +178,9 @@ def make_config(
     _set(config, "scouting/delay", 0)
     _set(config, "timestamping/enabled", False)
     _set(config, "transport/shared_memory/enabled", False)
+    if LOWLATENCY and all(_get(config, k) == _get(zenoh.Config(), k) for k in _LOWLATENCY):
+        for key, value in _LOWLATENCY.items():  # unless a config file chose its transport
+            _set(config, key, value)
     timeout_ms = max(1, int(connect_timeout * 1000))
     _set(config, "connect/timeout_ms", timeout_ms)
     _set(config, "connect/exit_on_failure", True)
