@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import operator
+import sys
 import threading
 from collections.abc import Callable
 from math import isfinite
@@ -24,6 +25,13 @@ from typing import Any, TypeVar
 import msgpack
 import numpy as np
 
+try:  # the compiled checker of well-formed per-tick messages (little-endian hosts)
+    from . import _wire
+
+    if sys.byteorder != "little":
+        _wire = None
+except ImportError:  # pragma: no cover - a source tree without the built extension
+    _wire = None
 from .messages import (
     EMPTY_BLOCK,
     MESSAGE_TYPES,
@@ -464,11 +472,47 @@ def decode(
     """
     if expect not in _BUILDERS:
         raise TypeError(f"not a trailerflock message type: {expect!r}")
+    if n_agents is not None and (expect is AgentState or expect is Tick) and _wire is not None:
+        fast = _wire_state(payload, run_id, n_agents) if expect is AgentState else _wire_tick(
+            payload, run_id, n_agents
+        )
+        if fast is not None:
+            return fast
     try:
         d = msgpack.unpackb(payload, raw=False, use_list=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated types
         raise DecodeError(NOT_MSGPACK, f"{type(exc).__name__}: {exc}") from None
     return _validate(d, expect, run_id, n_agents)
+
+
+def _wire_state(payload: Any, run_id: str, n_agents: int) -> AgentState | None:
+    """A well-formed AgentState read by the compiled checker (`_wire.c`), else None."""
+    got = _wire.state(payload, run_id, n_agents)
+    if got is None:
+        return None
+    agent, tick, t, floats, peer_ticks = got
+    f = np.frombuffer(floats, F8)
+    return AgentState(
+        run_id, agent, tick, t, f[:STATE_DIM], f[STATE_DIM:], np.frombuffer(peer_ticks, I4), ()
+    )
+
+
+def _wire_tick(payload: Any, run_id: str, n_agents: int) -> Tick | None:
+    """A well-formed lockstep Tick (agents 0..m-1 bundled) read by `_wire.c`, else None."""
+    got = _wire.tick(payload, run_id, n_agents)
+    if got is None:
+        return None
+    tick, t, m, ticks, floats = got
+    f = np.frombuffer(floats, F8)
+    cut = m + m * STATE_DIM
+    block = StateBlock(
+        np.frombuffer(_arange_bin(m), I4),
+        np.frombuffer(ticks, I4),
+        f[:m],
+        f[m:cut].reshape(m, STATE_DIM),
+        f[cut:].reshape(m, SIGMA_DIM),
+    )
+    return Tick(run_id, tick, t, block)
 
 
 # ---------------------------------------------------------------- drops

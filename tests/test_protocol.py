@@ -585,8 +585,9 @@ def _mutations(rng: np.random.Generator, wire: dict) -> list[dict]:
 
 
 def test_fast_paths_decide_like_the_full_checks(monkeypatch):
-    """The per-tick fast paths accept exactly what the full checks accept, with the same
-    message; what they pass on is named by the full checks (forced here by switching them off)."""
+    """The per-tick fast paths (compiled, `_wire.c`, and in Python) accept exactly what the full
+    checks accept, with the same message; what they pass on is named by the full checks (forced
+    here by switching the fast paths off)."""
     from trailerflock.protocol import codec
 
     rng = np.random.default_rng(7)
@@ -596,20 +597,35 @@ def test_fast_paths_decide_like_the_full_checks(monkeypatch):
         (Tick(RUN, 17, 1.7, _block(*row)), Tick),
         (Tick(RUN, 17, 1.7, _block(row[0], row[2])), Tick),  # not a whole row: full path
     ]
-    cases = 0
+    cases = accepted = 0
     for msg, kind in messages:
         wire = msgpack.unpackb(encode(msg), raw=False)
-        for d in [wire, *_mutations(rng, wire)]:
-            payload = msgpack.packb(d, use_bin_type=True)
+        payloads = [msgpack.packb(d, use_bin_type=True) for d in [wire, *_mutations(rng, wire)]]
+        payloads.append(msgpack.packb(dict(reversed(list(wire.items()))), use_bin_type=True))
+        raw = encode(msg)
+        payloads += [raw + b"\x00", raw[:-1], raw[:10], b"", b"\x80"]
+        for _ in range(400):  # bytes flipped anywhere: headers, keys, lengths, numbers
+            flipped = bytearray(raw)
+            for at in rng.integers(0, len(raw), size=int(rng.integers(1, 3))):
+                flipped[at] = int(rng.integers(0, 256))
+            payloads.append(bytes(flipped))
+        for payload in payloads:
+            d = payload
             for n_agents in (None, 3, 2):
-                fast = _outcome(payload, kind, n_agents)
+                compiled = _outcome(payload, kind, n_agents)
                 with monkeypatch.context() as m:
+                    m.setattr(codec, "_wire", None)
+                    fast = _outcome(payload, kind, n_agents)
                     m.setattr(codec, "_fast_state", lambda d, n: None)
                     m.setattr(codec, "_fast_block", lambda d, k, n: None)
                     full = _outcome(payload, kind, n_agents)
-                assert type(fast) is type(full) and fast == full, (d, n_agents, fast, full)
+                for got in (compiled, fast):
+                    assert type(got) is type(full) and got == full, (d, n_agents, got, full)
                 cases += 1
-    assert cases > 1000
+                accepted += not isinstance(full, str)
+    assert cases > 3000 and 300 < accepted < cases - 1000, (cases, accepted)
     ok = _outcome(encode(messages[1][0]), Tick, 3)
     assert ok == Tick(RUN, 17, 1.7, _block(*row).carried())
     assert codec._fast_block(msgpack.unpackb(encode(messages[1][0]), raw=False), 17, 3)
+    assert codec._wire is not None and codec._wire_tick(encode(messages[1][0]), RUN, 3) == ok
+    assert codec._wire_state(encode(messages[0][0]), RUN, 3) == messages[0][0]

@@ -1,0 +1,422 @@
+/* Fast decoding of the two per-tick messages (codec.py): a well-formed AgentState or lockstep
+ * Tick, checked in one pass over its msgpack bytes.
+ *
+ * Each function accepts only payloads that the full Python checks accept (exact key set, types,
+ * schema, run id, ranges, lengths, finite floats, nothing after the map) and returns their
+ * fields; for anything else it returns None, and the caller decodes with msgpack and the full
+ * checks, which name what is wrong. So this file can only make decoding faster, never decide
+ * differently (tests/test_protocol.py compares both over mutated messages).
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+#define SCHEMA 2
+#define STATE_DIM 7
+#define SIGMA_DIM 3
+
+typedef struct {
+    const unsigned char *p, *end;
+} Reader;
+
+static int take(Reader *r, Py_ssize_t n, const unsigned char **out)
+{
+    if (r->end - r->p < n)
+        return 0;
+    *out = r->p;
+    r->p += n;
+    return 1;
+}
+
+static uint64_t be(const unsigned char *b, int n)
+{
+    uint64_t v = 0;
+    for (int i = 0; i < n; i++)
+        v = (v << 8) | b[i];
+    return v;
+}
+
+/* A msgpack int (not bool) that fits in int64; 0 if the next item is something else. */
+static int read_int(Reader *r, int64_t *out)
+{
+    const unsigned char *b;
+    if (!take(r, 1, &b))
+        return 0;
+    unsigned char c = b[0];
+    if (c <= 0x7f) {
+        *out = c;
+        return 1;
+    }
+    if (c >= 0xe0) {
+        *out = (int8_t)c;
+        return 1;
+    }
+    int size;
+    int sign;
+    switch (c) {
+    case 0xcc: size = 1; sign = 0; break;
+    case 0xcd: size = 2; sign = 0; break;
+    case 0xce: size = 4; sign = 0; break;
+    case 0xcf: size = 8; sign = 0; break;
+    case 0xd0: size = 1; sign = 1; break;
+    case 0xd1: size = 2; sign = 1; break;
+    case 0xd2: size = 4; sign = 1; break;
+    case 0xd3: size = 8; sign = 1; break;
+    default: return 0;
+    }
+    if (!take(r, size, &b))
+        return 0;
+    uint64_t u = be(b, size);
+    if (!sign) {
+        if (u > (uint64_t)INT64_MAX)
+            return 0;
+        *out = (int64_t)u;
+    } else if (size == 1) {
+        *out = (int8_t)u;
+    } else if (size == 2) {
+        *out = (int16_t)u;
+    } else if (size == 4) {
+        *out = (int32_t)u;
+    } else {
+        *out = (int64_t)u;
+    }
+    return 1;
+}
+
+/* A msgpack float64 that is finite. */
+static int read_finite(Reader *r, double *out)
+{
+    const unsigned char *b;
+    if (!take(r, 1, &b) || b[0] != 0xcb || !take(r, 8, &b))
+        return 0;
+    uint64_t u = be(b, 8);
+    double v;
+    memcpy(&v, &u, 8);
+    if (!isfinite(v))
+        return 0;
+    *out = v;
+    return 1;
+}
+
+/* A msgpack str (its bytes; valid UTF-8 is checked by the caller's comparison). */
+static int read_str(Reader *r, const unsigned char **s, Py_ssize_t *len)
+{
+    const unsigned char *b;
+    if (!take(r, 1, &b))
+        return 0;
+    unsigned char c = b[0];
+    Py_ssize_t n;
+    if ((c & 0xe0) == 0xa0) {
+        n = c & 0x1f;
+    } else if (c == 0xd9 || c == 0xda || c == 0xdb) {
+        int size = c == 0xd9 ? 1 : (c == 0xda ? 2 : 4);
+        if (!take(r, size, &b))
+            return 0;
+        n = (Py_ssize_t)be(b, size);
+    } else {
+        return 0;
+    }
+    *len = n;
+    return take(r, n, s);
+}
+
+static int read_bin(Reader *r, const unsigned char **s, Py_ssize_t *len)
+{
+    const unsigned char *b;
+    if (!take(r, 1, &b))
+        return 0;
+    unsigned char c = b[0];
+    if (c != 0xc4 && c != 0xc5 && c != 0xc6)
+        return 0;
+    int size = c == 0xc4 ? 1 : (c == 0xc5 ? 2 : 4);
+    if (!take(r, size, &b))
+        return 0;
+    Py_ssize_t n = (Py_ssize_t)be(b, size);
+    *len = n;
+    return take(r, n, s);
+}
+
+/* The size of a map header. */
+static int read_map(Reader *r, Py_ssize_t *len)
+{
+    const unsigned char *b;
+    if (!take(r, 1, &b))
+        return 0;
+    unsigned char c = b[0];
+    if ((c & 0xf0) == 0x80) {
+        *len = c & 0x0f;
+        return 1;
+    }
+    if (c == 0xde || c == 0xdf) {
+        int size = c == 0xde ? 2 : 4;
+        if (!take(r, size, &b))
+            return 0;
+        *len = (Py_ssize_t)be(b, size);
+        return 1;
+    }
+    return 0;
+}
+
+/* Index of the key `s` in `names`, or -1. */
+static int key_index(const unsigned char *s, Py_ssize_t n, const char *const *names, int count)
+{
+    for (int i = 0; i < count; i++)
+        if ((Py_ssize_t)strlen(names[i]) == n && memcmp(names[i], s, (size_t)n) == 0)
+            return i;
+    return -1;
+}
+
+static int all_finite(const unsigned char *b, Py_ssize_t count)
+{
+    for (Py_ssize_t i = 0; i < count; i++) {
+        double v;
+        memcpy(&v, b + 8 * i, 8); /* little-endian hosts only: checked at import */
+        if (!isfinite(v))
+            return 0;
+    }
+    return 1;
+}
+
+static int32_t i4(const unsigned char *b, Py_ssize_t i)
+{
+    int32_t v;
+    memcpy(&v, b + 4 * i, 4);
+    return v;
+}
+
+static int same_str(const unsigned char *s, Py_ssize_t n, const char *want, Py_ssize_t wn)
+{
+    return n == wn && memcmp(s, want, (size_t)n) == 0;
+}
+
+static int read_head(Reader *r, int key, const char *kind, const char *run, Py_ssize_t run_len)
+{
+    const unsigned char *s;
+    Py_ssize_t n;
+    int64_t v;
+    if (key == 0)
+        return read_str(r, &s, &n) && same_str(s, n, kind, (Py_ssize_t)strlen(kind));
+    if (key == 1)
+        return read_int(r, &v) && v == SCHEMA;
+    return read_str(r, &s, &n) && same_str(s, n, run, run_len);
+}
+
+static const char *const STATE_KEYS[] = {
+    "type", "schema", "run_id", "agent", "tick", "t", "state", "sigma", "peer_ticks", "report",
+};
+
+/* state(payload, run_id, n_agents) -> (agent, tick, t, state+sigma bytes, peer_ticks bytes)
+ * or None. */
+static PyObject *py_state(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer view;
+    const char *run;
+    Py_ssize_t run_len, n_agents;
+    if (nargs != 3 || !PyUnicode_Check(args[1])) {
+        PyErr_SetString(PyExc_TypeError, "state(payload, run_id: str, n_agents: int)");
+        return NULL;
+    }
+    run = PyUnicode_AsUTF8AndSize(args[1], &run_len);
+    n_agents = PyLong_AsSsize_t(args[2]);
+    if (!run || (n_agents == -1 && PyErr_Occurred()))
+        return NULL;
+    if (PyObject_GetBuffer(args[0], &view, PyBUF_SIMPLE) < 0)
+        return NULL;
+    Reader r = {view.buf, (const unsigned char *)view.buf + view.len};
+    Py_ssize_t entries;
+    int seen = 0, ok = read_map(&r, &entries) && entries == 10;
+    int64_t agent = -1, tick = -1;
+    double t = 0.0;
+    const unsigned char *st = NULL, *sg = NULL, *pt = NULL, *s;
+    Py_ssize_t len, pt_len = 0;
+    for (Py_ssize_t e = 0; ok && e < entries; e++) {
+        int key = read_str(&r, &s, &len) ? key_index(s, len, STATE_KEYS, 10) : -1;
+        if (key < 0 || (seen >> key) & 1) {
+            ok = 0;
+            break;
+        }
+        seen |= 1 << key;
+        switch (key) {
+        case 0: case 1: case 2:
+            ok = read_head(&r, key, "agent_state", run, run_len);
+            break;
+        case 3:
+            ok = read_int(&r, &agent) && agent >= 0 && agent < n_agents;
+            break;
+        case 4:
+            ok = read_int(&r, &tick) && tick >= 0;
+            break;
+        case 5:
+            ok = read_finite(&r, &t);
+            break;
+        case 6:
+            ok = read_bin(&r, &st, &len) && len == 8 * STATE_DIM && all_finite(st, STATE_DIM);
+            break;
+        case 7:
+            ok = read_bin(&r, &sg, &len) && len == 8 * SIGMA_DIM && all_finite(sg, SIGMA_DIM);
+            break;
+        case 8:
+            ok = read_bin(&r, &pt, &pt_len) && pt_len == 4 * n_agents;
+            for (Py_ssize_t i = 0; ok && i < n_agents; i++)
+                ok = i4(pt, i) >= -1;
+            break;
+        case 9: {
+            const unsigned char *b;
+            ok = take(&r, 1, &b) && b[0] == 0x90; /* an empty report */
+            break;
+        }
+        }
+    }
+    ok = ok && r.p == r.end;
+    PyObject *out = NULL;
+    if (ok) {
+        PyObject *floats = PyBytes_FromStringAndSize(NULL, 8 * (STATE_DIM + SIGMA_DIM));
+        if (floats) {
+            memcpy(PyBytes_AS_STRING(floats), st, 8 * STATE_DIM);
+            memcpy(PyBytes_AS_STRING(floats) + 8 * STATE_DIM, sg, 8 * SIGMA_DIM);
+            out = Py_BuildValue("(LLdNy#)", (long long)agent, (long long)tick, t, floats,
+                                (const char *)pt, pt_len);
+        }
+    } else {
+        out = Py_NewRef(Py_None);
+    }
+    PyBuffer_Release(&view);
+    return out;
+}
+
+static const char *const TICK_KEYS[] = {"type", "schema", "run_id", "tick", "t", "states"};
+static const char *const BLOCK_KEYS[] = {"agent", "tick", "t", "state", "sigma"};
+
+/* The bundle of a Tick: agents 0..m-1 (1 <= m <= n_agents), ticks in [0, tick], finite. */
+static int read_block(Reader *r, int64_t tick, Py_ssize_t n_agents, Py_ssize_t *m_out,
+                      const unsigned char **ticks, const unsigned char **floats)
+{
+    Py_ssize_t entries, len[5] = {0};
+    const unsigned char *bin[5] = {NULL}, *s;
+    Py_ssize_t slen;
+    int seen = 0;
+    if (!read_map(r, &entries) || entries != 5)
+        return 0;
+    for (Py_ssize_t e = 0; e < 5; e++) {
+        int key = read_str(r, &s, &slen) ? key_index(s, slen, BLOCK_KEYS, 5) : -1;
+        if (key < 0 || (seen >> key) & 1 || !read_bin(r, &bin[key], &len[key]))
+            return 0;
+        seen |= 1 << key;
+    }
+    Py_ssize_t m = len[0] / 4;
+    if (m < 1 || m > n_agents || len[0] != 4 * m || len[1] != 4 * m || len[2] != 8 * m
+        || len[3] != 8 * m * STATE_DIM || len[4] != 8 * m * SIGMA_DIM)
+        return 0;
+    for (Py_ssize_t i = 0; i < m; i++) {
+        int32_t k = i4(bin[1], i);
+        if (i4(bin[0], i) != i || k < 0 || k > tick)
+            return 0;
+    }
+    if (!all_finite(bin[2], m) || !all_finite(bin[3], m * STATE_DIM)
+        || !all_finite(bin[4], m * SIGMA_DIM))
+        return 0;
+    *m_out = m;
+    *ticks = bin[1];
+    floats[0] = bin[2];
+    floats[1] = bin[3];
+    floats[2] = bin[4];
+    return 1;
+}
+
+/* tick(payload, run_id, n_agents) -> (tick, t, m, ticks bytes, t+state+sigma bytes) or None. */
+static PyObject *py_tick(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer view;
+    const char *run;
+    Py_ssize_t run_len, n_agents;
+    if (nargs != 3 || !PyUnicode_Check(args[1])) {
+        PyErr_SetString(PyExc_TypeError, "tick(payload, run_id: str, n_agents: int)");
+        return NULL;
+    }
+    run = PyUnicode_AsUTF8AndSize(args[1], &run_len);
+    n_agents = PyLong_AsSsize_t(args[2]);
+    if (!run || (n_agents == -1 && PyErr_Occurred()))
+        return NULL;
+    if (PyObject_GetBuffer(args[0], &view, PyBUF_SIMPLE) < 0)
+        return NULL;
+    Reader r = {view.buf, (const unsigned char *)view.buf + view.len};
+    Py_ssize_t entries, len, m = 0;
+    int seen = 0, ok = read_map(&r, &entries) && entries == 6;
+    int64_t tick = -1;
+    double t = 0.0;
+    const unsigned char *s, *ticks = NULL, *floats[3] = {NULL}, *block_at = NULL;
+    for (Py_ssize_t e = 0; ok && e < entries; e++) {
+        int key = read_str(&r, &s, &len) ? key_index(s, len, TICK_KEYS, 6) : -1;
+        if (key < 0 || (seen >> key) & 1) {
+            ok = 0;
+            break;
+        }
+        seen |= 1 << key;
+        switch (key) {
+        case 0: case 1: case 2:
+            ok = read_head(&r, key, "tick", run, run_len);
+            break;
+        case 3:
+            ok = read_int(&r, &tick) && tick >= 0;
+            break;
+        case 4:
+            ok = read_finite(&r, &t);
+            break;
+        case 5: /* the bundle's ticks are bounded by the tick: read it after the map */
+            block_at = r.p;
+            {
+                Py_ssize_t skip;
+                Reader probe = r;
+                ok = read_map(&probe, &skip) && skip == 5;
+                for (Py_ssize_t i = 0; ok && i < 5; i++) {
+                    const unsigned char *b;
+                    ok = read_str(&probe, &b, &len) && read_bin(&probe, &b, &len);
+                }
+                r.p = probe.p;
+            }
+            break;
+        }
+    }
+    ok = ok && r.p == r.end;
+    if (ok) {
+        Reader block = {block_at, r.end};
+        ok = read_block(&block, tick, n_agents, &m, &ticks, floats);
+    }
+    PyObject *out = NULL;
+    if (ok) {
+        PyObject *tk = PyBytes_FromStringAndSize((const char *)ticks, 4 * m);
+        PyObject *f = PyBytes_FromStringAndSize(NULL, 8 * m * (1 + STATE_DIM + SIGMA_DIM));
+        if (tk && f) {
+            char *dst = PyBytes_AS_STRING(f);
+            memcpy(dst, floats[0], 8 * m);
+            memcpy(dst + 8 * m, floats[1], 8 * m * STATE_DIM);
+            memcpy(dst + 8 * m * (1 + STATE_DIM), floats[2], 8 * m * SIGMA_DIM);
+            out = Py_BuildValue("(LdnNN)", (long long)tick, t, m, tk, f);
+        } else {
+            Py_XDECREF(tk);
+            Py_XDECREF(f);
+        }
+    } else {
+        out = Py_NewRef(Py_None);
+    }
+    PyBuffer_Release(&view);
+    return out;
+}
+
+static PyMethodDef methods[] = {
+    {"state", (PyCFunction)(void (*)(void))py_state, METH_FASTCALL, "A well-formed AgentState."},
+    {"tick", (PyCFunction)(void (*)(void))py_tick, METH_FASTCALL, "A well-formed lockstep Tick."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "_wire", "Fast decoding of well-formed per-tick messages.", -1,
+    methods,
+};
+
+PyMODINIT_FUNC PyInit__wire(void)
+{
+    return PyModule_Create(&module);
+}
