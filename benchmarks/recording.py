@@ -1,6 +1,7 @@
 """Cost of the Rerun recorder per tick: log 36,000 arrowhead ticks to an .rrd file.
 
     python benchmarks/recording.py [--ticks 36000] [--batch 500] [--out DIR] [--trajectory NPZ]
+        [--verify]
 
 Feeds `Recorder.log_tick` with a real arrowhead trajectory (integrated here for 1,000 ticks and
 cycled, or read from a `trajectory.npz`), then closes the recorder. Prints wall-clock and CPU
@@ -10,6 +11,7 @@ time (all threads of this process, rerun's included) per tick and in total, and 
 from __future__ import annotations
 
 import argparse
+import re
 import subprocess
 import sys
 import tempfile
@@ -41,6 +43,9 @@ def main() -> int:
     ap.add_argument("--batch", type=int, default=500, help="ticks per send (Recorder batch)")
     ap.add_argument("--out", type=Path, default=None, help="keep the .rrd in this folder")
     ap.add_argument("--trajectory", type=Path, default=None, help="a trajectory.npz to replay")
+    ap.add_argument(
+        "--verify", action="store_true", help="also run `rerun rrd verify` (slow on big files)"
+    )
     args = ap.parse_args()
 
     sc = scenario.load("arrowhead")
@@ -62,10 +67,17 @@ def main() -> int:
         rec.close()
         wall3, cpu3 = time.perf_counter(), time.process_time()
         size = path.stat().st_size
-        verify = subprocess.run(
-            [str(Path(sys.executable).with_name("rerun")), "rrd", "verify", str(path)],
-            capture_output=True,
-        )
+        cli = str(Path(sys.executable).with_name("rerun"))
+        stats = subprocess.run(
+            [cli, "rrd", "stats", "--no-decode", str(path)], capture_output=True, text=True
+        ).stdout
+        bound = re.search(r"theoretical lower bound:\s*(\d+)", stats)
+        effective = re.search(r"effective:\s*(\d+)", stats)
+        verify_rc: int | str = "skipped"
+        if args.verify:
+            verify_rc = subprocess.run(
+                [cli, "rrd", "verify", str(path)], capture_output=True
+            ).returncode
     per = 1e6 / args.ticks
     print(f"recorder: {args.ticks} ticks of {sc.name} (n = {sc.n}), batch {args.batch}")
     print(f"  open      {wall1 - wall0:8.3f} s wall  {cpu1 - cpu0:8.3f} s cpu")
@@ -77,8 +89,10 @@ def main() -> int:
         f"  total     {total_w:8.3f} s wall ({total_w * per:.1f} µs/tick)  "
         f"{total_c:8.3f} s cpu ({total_c * per:.1f} µs/tick)"
     )
-    print(f"  file      {size / 1e6:8.1f} MB   rerun rrd verify: rc {verify.returncode}")
-    return 0 if verify.returncode == 0 else 1
+    print(f"  file      {size / 1e6:8.1f} MB   rerun rrd verify: rc {verify_rc}")
+    if bound and effective:
+        print(f"  chunks    {effective[1]} (lower bound {bound[1]}, `rerun rrd stats`)")
+    return 0 if verify_rc in (0, "skipped") else 1
 
 
 if __name__ == "__main__":

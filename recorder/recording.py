@@ -55,6 +55,9 @@ if TYPE_CHECKING:
     from ..scenario import Scenario
 
 _SCALARS = rr.Scalars.descriptor_scalars()
+_STRIPS_D = rr.LineStrips2D.descriptor_strips()
+_CENTERS_D = rr.Ellipses2D.descriptor_centers()
+_POSITIONS_D = rr.Points2D.descriptor_positions()
 _LEVELS = {"split": "WARN", "rejoin": "INFO", "contact": "CRITICAL", "constraint": "CRITICAL",
            "prediction": "ERROR", "not_finite": "CRITICAL", "agent_lost": "ERROR",
            "agent_timeout": "ERROR", "recorder_lost": "ERROR", "world_lost": "ERROR",
@@ -91,6 +94,62 @@ def outlines(state: np.ndarray, p: FlockParams) -> tuple[np.ndarray, np.ndarray,
     hitch = b[..., 0, :] - p.L1 / 2 * u1
     bar = np.stack([hitch, hitch - p.d * u2], axis=-2)
     return rect(b[..., 0, :], u1, p.L1), rect(b[..., 1, :], u2, p.L2), bar
+
+
+_CORNERS = ((1.0, 1.0), (1.0, -1.0), (-1.0, -1.0), (-1.0, 1.0), (1.0, 1.0))
+
+
+def _geometry(s: np.ndarray, p: FlockParams) -> tuple[np.ndarray, ...]:
+    """What `outlines` and `ev.bodies` give for states (m, n, 7), in one pass and straight into
+    float32 where the recording wants float32: tractor and trailer outlines (m, n, 5, 2) and
+    drawbars (m, n, 2, 2) as float32, body centres (m, n, 2, 2) as float64.
+
+    The same arithmetic as `outlines` (the corner signs are +-1, so every product is exact):
+    the float32 values are the float64 ones of `outlines`, rounded.
+    """
+    x, y = s[..., 0], s[..., 1]
+    c1, s1, c2, s2 = np.cos(s[..., 2]), np.sin(s[..., 2]), np.cos(s[..., 3]), np.sin(s[..., 3])
+    b = np.empty(s.shape[:-1] + (2, 2))
+    b[..., 0, 0], b[..., 0, 1] = x, y
+    b[..., 1, 0] = x - p.L1 / 2 * c1 - p.h * c2
+    b[..., 1, 1] = y - p.L1 / 2 * s1 - p.h * s2
+    hw = p.w / 2
+    shapes = []
+    for centre, cos, sin, length in ((b[..., 0, :], c1, s1, p.L1), (b[..., 1, :], c2, s2, p.L2)):
+        out = np.empty(s.shape[:-1] + (5, 2), np.float32)
+        half = length / 2
+        for j, (a, c) in enumerate(_CORNERS):
+            out[..., j, 0] = centre[..., 0] + a * half * cos + c * hw * -sin
+            out[..., j, 1] = centre[..., 1] + a * half * sin + c * hw * cos
+        shapes.append(out)
+    bar = np.empty(s.shape[:-1] + (2, 2), np.float32)
+    hx, hy = x - p.L1 / 2 * c1, y - p.L1 / 2 * s1
+    bar[..., 0, 0], bar[..., 0, 1] = hx, hy
+    bar[..., 1, 0], bar[..., 1, 1] = hx - p.d * c2, hy - p.d * s2
+    return shapes[0], shapes[1], bar, b
+
+
+def _clearances(b: np.ndarray, p: FlockParams) -> tuple[np.ndarray, np.ndarray]:
+    """`ev.clearances` from body centres already computed (m, n, 2, 2): the same arithmetic."""
+    lead, n = b.shape[:-3], b.shape[-3]
+    x, y = b[..., 0].reshape(lead + (2 * n,)), b[..., 1].reshape(lead + (2 * n,))
+    r = np.tile(np.asarray(p.radii), n)
+    obst = np.asarray(p.obstacles, dtype=np.float64).reshape(-1, 3)
+    c_obst, c_robot = np.full(lead, np.inf), np.full(lead, np.inf)
+    if obst.shape[0] and n:
+        dx, dy = x[..., :, None] - obst[:, 0], y[..., :, None] - obst[:, 1]
+        c = np.sqrt(dx * dx + dy * dy)
+        c -= obst[:, 2]
+        c -= r[:, None]
+        c_obst = c.reshape(lead + (-1,)).min(axis=-1)
+    ia, ib = ev._pairs(n)
+    if ia.size:
+        dx, dy = x[..., ia] - x[..., ib], y[..., ia] - y[..., ib]
+        c = np.sqrt(dx * dx + dy * dy)
+        c -= r[ia]
+        c -= r[ib]
+        c_robot = c.min(axis=-1)
+    return c_obst, c_robot
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -188,6 +247,7 @@ def repair_rrd(path: Path) -> bool:
     Everything sent before the kill is kept (`rerun rrd optimize`). True if the file verifies.
     """
     path = Path(path)
+    path.with_suffix(".compact.rrd").unlink(missing_ok=True)  # a killed writer's compacted copy
     if verify_rrd(path)[0]:
         return True
     tmp = path.with_suffix(".repair.rrd")
@@ -317,8 +377,12 @@ class Recorder:
         self.n, self.batch, self.flush_s = scenario.n, int(batch), float(flush_s)
         self.compact = compact and self.path is not None
         self.application_id = application_id
-        # what went to the file, per entity path: (ticks, times, descriptor, array, rows) per batch
-        self._kept: dict[str, list[tuple]] = {}
+        # the compacted copy: its stream, and per entity path what it has not been sent yet,
+        # (ticks, times, descriptor, array, rows) per batch, and the rows per compacted chunk
+        self._crec: rr.RecordingStream | None = None
+        self._pending: dict[str, list[tuple]] = {}
+        self._steps: dict[str, int] = {}
+        self._blueprint = blueprint(scenario)
         self._events: list[tuple[int, float, str, str]] = []
         self.web_url: str | None = None
         self.grpc_url: str | None = None
@@ -334,8 +398,10 @@ class Recorder:
             self._closed = True
             return
         self._rec.set_sinks(*sinks)
-        self._rec.send_blueprint(blueprint(scenario))
+        self._rec.send_blueprint(self._blueprint)
         self._log_static(self._rec)
+        if self.compact:
+            self._open_compact()
         if serve_web:
             rr.serve_web_viewer(
                 web_port=self._web_port, open_browser=False, connect_to=self.grpc_url
@@ -484,26 +550,28 @@ class Recorder:
     def _send(self, m: int) -> None:
         p, n = self.params, self.n
         # Copies: rerun keeps zero-copy views of the arrays it is given and encodes them later,
-        # so the reused buffers must not reach it.
+        # so the reused buffers must not reach it (every array below is freshly computed).
         k, t, L = self._k[:m].copy(), self._t[:m].copy(), self._L[:m].copy()
-        s, sg = self._s[:m].copy(), self._sg[:m].copy()
+        s, sg = self._s[:m], self._sg[:m]
         idx = (k, t, [rr.TimeColumn("tick", sequence=k), rr.TimeColumn("sim_time", duration=t)])
-        send = self._put
-        strip_d = rr.LineStrips2D.descriptor_strips()
-        tractor, trailer, bar = outlines(s, p)
+        send, scalars = self._put, self._scalars
+        tractor, trailer, bar, b = _geometry(s, p)
         for name, pts in (("tractors", tractor), ("trailers", trailer), ("hitches", bar)):
-            send(f"workspace/{name}", idx, strip_d, _strips(pts.reshape(m * n, -1, 2)), m)
-        b = ev.bodies(s, p)
+            send(f"workspace/{name}", idx, _STRIPS_D, _strips(pts.reshape(m * n, -1, 2)), m)
         centres = _vec2(np.concatenate([b[:, :, 0], b[:, :, 1]], axis=1))
-        send("workspace/discs", idx, rr.Ellipses2D.descriptor_centers(), centres, m)
-        pos = rr.Points2D.descriptor_positions()
-        send("workspace/trails", idx, pos, _vec2(s[:, :, :2]), m)
+        send("workspace/discs", idx, _CENTERS_D, centres, m)
+        send("workspace/trails", idx, _POSITIONS_D, _vec2(s[:, :, :2]), m)
         below = s[:, :, :2] - (0.0, p.radii[0] + 0.1)  # a label hangs below its anchor
-        send("workspace/robots", idx, pos, _vec2(below), m)
+        send("workspace/robots", idx, _POSITIONS_D, _vec2(below), m)
         if n > 1:
-            g = _vec2(ev.ghost_targets(s, p)[:, 1:])
-            send("workspace/ghost_targets", idx, rr.Ellipses2D.descriptor_centers(), g, m)
-            self._scalars("plots/formation/error", idx, ev.formation_error(s, p))
+            g = ev.ghost_targets(s, p)[:, 1:]
+            send("workspace/ghost_targets", idx, _CENTERS_D, _vec2(g), m)
+            e = s[:, 1:, :2] - g  # each follower's error: formation error and distortion
+            scalars("plots/formation/error", idx, np.sqrt((e * e).sum(axis=-1)))
+            e = e - e.mean(axis=-2, keepdims=True)
+            dist = np.sqrt((e * e).sum(axis=-1)).max(axis=-1)
+        else:
+            dist = np.zeros(m)
 
         d1, d2, d3 = p.delta
         diss = (d1 * s[:, :, 4] ** 2 + d2 * s[:, :, 5] ** 2 + d3 * s[:, :, 6] ** 2).sum(axis=1)
@@ -515,19 +583,18 @@ class Recorder:
         self._prev = (float(t[-1]), float(L[-1]), float(diss[-1]))
         numeric = (L - L_prev) / (t - t_prev)
         theory = np.where(np.isnan(diss_prev), -diss, -0.5 * (diss + diss_prev))
-        self._scalars("plots/lyapunov/L", idx, L[:, None])
-        self._scalars("plots/lyapunov/dLdt", idx, np.stack([numeric, theory], axis=1))
+        scalars("plots/lyapunov/L", idx, L)
+        scalars("plots/lyapunov/dLdt", idx, np.stack([numeric, theory], axis=1))
         for j, name in enumerate(("v", "omega1", "omega2")):
-            self._scalars(f"plots/{name}", idx, s[:, :, 4 + j])
+            scalars(f"plots/{name}", idx, s[:, :, 4 + j])
         for j in range(3):
-            self._scalars(f"plots/sigma{j + 1}", idx, sg[:, :, j])
-        self._scalars("plots/theta1", idx, s[:, :, 2])
-        self._scalars("plots/theta2", idx, s[:, :, 3])
-        dist = ev.distortion(s, p)
-        self._scalars("plots/formation/distortion", idx, dist[:, None])
-        c_obst, c_robot = ev.clearances(s, p)
+            scalars(f"plots/sigma{j + 1}", idx, sg[:, :, j])
+        scalars("plots/theta1", idx, s[:, :, 2])
+        scalars("plots/theta2", idx, s[:, :, 3])
+        scalars("plots/formation/distortion", idx, dist)
+        c_obst, c_robot = _clearances(b, p)
         clear = np.stack([c_obst, c_robot], axis=1)
-        self._scalars("plots/clearance", idx, np.where(np.isfinite(clear), clear, np.nan))
+        scalars("plots/clearance", idx, np.where(np.isfinite(clear), clear, np.nan))
         for ek, kind, et in self._tracker.feed(k, t, dist, c_obst):
             text = {
                 ev.FORMED: "desired formation achieved",
@@ -538,48 +605,76 @@ class Recorder:
 
     def _scalars(self, path: str, idx: tuple, values: np.ndarray) -> None:
         flat = pa.array(np.array(values, dtype=np.float64).reshape(-1))  # always a copy
-        self._put(path, idx, _SCALARS, flat, values.shape[0])
+        self._put(path, idx, _SCALARS, flat, idx[0].shape[0])
 
     def _put(self, path: str, idx: tuple, descriptor, array: pa.Array, rows: int) -> None:
-        """Send one batch of one entity (and keep it for the compacted rewrite at close)."""
+        """Send one batch of one entity (and pass it on to the compacted copy)."""
         k, t, columns = idx
         self._rec.send_columns(path, columns, [_column(descriptor, array, rows)])
-        if self.compact:
-            self._kept.setdefault(path, []).append((k, t, descriptor, array, rows))
+        if self._crec is not None:
+            self._pending.setdefault(path, []).append((k, t, descriptor, array, rows))
+            self._compact_out(path, final=False)
 
-    def _rewrite(self) -> None:
-        """Write the whole run again, in few large chunks, and put it in place of the file.
+    # ------------------------------------------------------------------ the compacted copy
 
-        Everything comes from what was sent (no re-computation): the blueprint, the static
-        entities, every entity's batches concatenated and cut at about CHUNK_BYTES, the events.
-        """
+    def _open_compact(self) -> None:
+        """Start the compacted copy (written next to the file while the run goes on)."""
         assert self.path is not None
-        tmp = self.path.with_suffix(".compact.rrd")
-        rec = rr.RecordingStream(self.application_id, recording_id=self.recording_id)
-        rec.set_sinks(rr.FileSink(tmp))
-        rec.send_blueprint(blueprint(self.scenario))
-        self._log_static(rec)
-        for path, pieces in self._kept.items():
-            k = np.concatenate([piece[0] for piece in pieces])
-            t = np.concatenate([piece[1] for piece in pieces])
-            array = pa.concat_arrays([piece[3] for piece in pieces])
-            rows = len(k)
-            per = len(array) // rows
-            step = max(1, int(CHUNK_BYTES * rows / max(array.nbytes + 16 * rows, 1)))
-            for a in range(0, rows, step):
-                b = min(rows, a + step)
-                idx = [rr.TimeColumn("tick", sequence=k[a:b]),
-                       rr.TimeColumn("sim_time", duration=t[a:b])]  # fmt: skip
-                part = array.slice(a * per, (b - a) * per)
-                rec.send_columns(path, idx, [_column(pieces[0][2], part, b - a)])
+        self._ctmp = self.path.with_suffix(".compact.rrd")
+        self._crec = rr.RecordingStream(self.application_id, recording_id=self.recording_id)
+        self._crec.set_sinks(rr.FileSink(self._ctmp))
+        self._crec.send_blueprint(self._blueprint)
+        self._log_static(self._crec)
+
+    def _compact_out(self, path: str, *, final: bool) -> None:
+        """Send whole chunks of about CHUNK_BYTES of `path`'s pending rows to the compacted copy
+        (and, if `final`, the rest); keep the rest pending."""
+        pieces = self._pending.get(path)
+        if not pieces:
+            return
+        rows = sum(piece[4] for piece in pieces)
+        step = self._steps.get(path)
+        if step is None:  # every row of an entity has the same size: from its first batch
+            size, first = pieces[0][3].nbytes, pieces[0][4]
+            step = self._steps[path] = max(1, int(CHUNK_BYTES * first / max(size + 16 * first, 1)))
+        if rows < step and not final:
+            return
+        k = np.concatenate([piece[0] for piece in pieces])
+        t = np.concatenate([piece[1] for piece in pieces])
+        array = pa.concat_arrays([piece[3] for piece in pieces])
+        descriptor, per = pieces[0][2], len(array) // rows
+        a = 0
+        while rows - a >= step or (final and a < rows):
+            b = min(rows, a + step)
+            idx = [rr.TimeColumn("tick", sequence=k[a:b]),
+                   rr.TimeColumn("sim_time", duration=t[a:b])]  # fmt: skip
+            part = array.slice(a * per, (b - a) * per)
+            self._crec.send_columns(path, idx, [_column(descriptor, part, b - a)])
+            a = b
+        if a < rows:
+            rest = array.slice(a * per)
+            self._pending[path] = [(k[a:], t[a:], descriptor, rest, rows - a)]
+        else:
+            del self._pending[path]
+
+    def _finish_compact(self) -> None:
+        """Send what is pending and the events to the compacted copy, close it and put it in
+        place of the file (if any tick was recorded; else drop it)."""
+        if not self._steps:
+            self._crec.disconnect()
+            self._ctmp.unlink(missing_ok=True)
+            return
+        for path in list(self._pending):
+            self._compact_out(path, final=True)
+        rec = self._crec
         if self._events:
             ek, et, text, level = zip(*self._events, strict=True)
-            idx = [rr.TimeColumn("tick", sequence=list(ek)),
-                   rr.TimeColumn("sim_time", duration=list(et))]  # fmt: skip
+            idx = [rr.TimeColumn("tick", sequence=np.array(ek, np.int64)),
+                   rr.TimeColumn("sim_time", duration=np.array(et))]  # fmt: skip
             rec.send_columns("events", idx, rr.TextLog.columns(text=text, level=level))
         rec.flush(timeout_sec=60.0)
         rec.disconnect()
-        tmp.replace(self.path)
+        self._ctmp.replace(self.path)
 
     # ------------------------------------------------------------------ end
 
@@ -598,10 +693,10 @@ class Recorder:
             except RuntimeError as exc:  # a live viewer that went away; the file is complete
                 _say(f"recording: {exc}")
             self._rec.disconnect()
-        if self.compact and self._kept:
+        if self._crec is not None:
             with _sigint_deferred():  # the file is replaced whole or not at all
-                self._rewrite()
-            self._kept, self._events = {}, []
+                self._finish_compact()
+            self._crec, self._pending, self._events = None, {}, []
 
     def __enter__(self) -> Recorder:
         return self
