@@ -130,25 +130,30 @@ def _geometry(s: np.ndarray, p: FlockParams) -> tuple[np.ndarray, ...]:
 
 
 def _clearances(b: np.ndarray, p: FlockParams) -> tuple[np.ndarray, np.ndarray]:
-    """`ev.clearances` from body centres already computed (m, n, 2, 2): the same arithmetic."""
+    """`ev.clearances` from body centres already computed (m, n, 2, 2), with the same values.
+
+    Every pair of bodies of a kind (obstacle o or robot body u against robot body m) subtracts
+    the same radii, and sqrt and the subtractions are monotonic in floating point, so the least
+    clearance of a kind is that of its least squared distance: one sqrt per kind and tick.
+    """
     lead, n = b.shape[:-3], b.shape[-3]
-    x, y = b[..., 0].reshape(lead + (2 * n,)), b[..., 1].reshape(lead + (2 * n,))
-    r = np.tile(np.asarray(p.radii), n)
+    r = np.asarray(p.radii, dtype=np.float64)
     obst = np.asarray(p.obstacles, dtype=np.float64).reshape(-1, 3)
     c_obst, c_robot = np.full(lead, np.inf), np.full(lead, np.inf)
-    if obst.shape[0] and n:
-        dx, dy = x[..., :, None] - obst[:, 0], y[..., :, None] - obst[:, 1]
-        c = np.sqrt(dx * dx + dy * dy)
-        c -= obst[:, 2]
-        c -= r[:, None]
-        c_obst = c.reshape(lead + (-1,)).min(axis=-1)
-    ia, ib = ev._pairs(n)
-    if ia.size:
-        dx, dy = x[..., ia] - x[..., ib], y[..., ia] - y[..., ib]
-        c = np.sqrt(dx * dx + dy * dy)
-        c -= r[ia]
-        c -= r[ib]
-        c_robot = c.min(axis=-1)
+    x, y = b[..., 0], b[..., 1]  # (..., n, 2): body m of robot i
+    if n:
+        for ox, oy, orad in obst:
+            dx, dy = x - ox, y - oy
+            d2 = (dx * dx + dy * dy).min(axis=-2)  # (..., 2)
+            for m in range(2):
+                c_obst = np.minimum(c_obst, np.sqrt(d2[..., m]) - orad - r[m])
+    iu, ju = np.triu_indices(n, k=1)  # robots i < j: body m of i comes first in `ev.clearances`
+    if iu.size:
+        for m in range(2):
+            for u in range(2):
+                dx, dy = x[..., iu, m] - x[..., ju, u], y[..., iu, m] - y[..., ju, u]
+                d2 = (dx * dx + dy * dy).min(axis=-1)
+                c_robot = np.minimum(c_robot, np.sqrt(d2) - r[m] - r[u])
     return c_obst, c_robot
 
 
