@@ -96,34 +96,36 @@ def outlines(state: np.ndarray, p: FlockParams) -> tuple[np.ndarray, np.ndarray,
     return rect(b[..., 0, :], u1, p.L1), rect(b[..., 1, :], u2, p.L2), bar
 
 
-_CORNERS = ((1.0, 1.0), (1.0, -1.0), (-1.0, -1.0), (-1.0, 1.0), (1.0, 1.0))
-
-
 def _geometry(s: np.ndarray, p: FlockParams) -> tuple[np.ndarray, ...]:
     """What `outlines` and `ev.bodies` give for states (m, n, 7), in one pass and straight into
     float32 where the recording wants float32: tractor and trailer outlines (m, n, 5, 2) and
     drawbars (m, n, 2, 2) as float32, body centres (m, n, 2, 2) as float64.
 
-    The same arithmetic as `outlines` (the corner signs are +-1, so every product is exact):
-    the float32 values are the float64 ones of `outlines`, rounded.
+    The same arithmetic as `outlines`: its corner signs are +-1, so `centre + a * along + c *
+    across` is `(centre +- along) +- across` exactly; the float32 values are its float64 ones,
+    rounded.
     """
     x, y = s[..., 0], s[..., 1]
     c1, s1, c2, s2 = np.cos(s[..., 2]), np.sin(s[..., 2]), np.cos(s[..., 3]), np.sin(s[..., 3])
     b = np.empty(s.shape[:-1] + (2, 2))
     b[..., 0, 0], b[..., 0, 1] = x, y
-    b[..., 1, 0] = x - p.L1 / 2 * c1 - p.h * c2
-    b[..., 1, 1] = y - p.L1 / 2 * s1 - p.h * s2
+    hx, hy = x - p.L1 / 2 * c1, y - p.L1 / 2 * s1  # the hitch: the tractor's rear axle
+    b[..., 1, 0] = hx - p.h * c2
+    b[..., 1, 1] = hy - p.h * s2
     hw = p.w / 2
     shapes = []
-    for centre, cos, sin, length in ((b[..., 0, :], c1, s1, p.L1), (b[..., 1, :], c2, s2, p.L2)):
+    for m, cos, sin, length in ((0, c1, s1, p.L1), (1, c2, s2, p.L2)):
         out = np.empty(s.shape[:-1] + (5, 2), np.float32)
         half = length / 2
-        for j, (a, c) in enumerate(_CORNERS):
-            out[..., j, 0] = centre[..., 0] + a * half * cos + c * hw * -sin
-            out[..., j, 1] = centre[..., 1] + a * half * sin + c * hw * cos
+        for axis, along, across in ((0, half * cos, hw * -sin), (1, half * sin, hw * cos)):
+            front, back = b[..., m, axis] + along, b[..., m, axis] - along
+            out[..., 0, axis] = front + across  # corners (1, 1), (1, -1), (-1, -1), (-1, 1)
+            out[..., 1, axis] = front - across
+            out[..., 2, axis] = back - across
+            out[..., 3, axis] = back + across
+        out[..., 4, :] = out[..., 0, :]  # closed
         shapes.append(out)
     bar = np.empty(s.shape[:-1] + (2, 2), np.float32)
-    hx, hy = x - p.L1 / 2 * c1, y - p.L1 / 2 * s1
     bar[..., 0, 0], bar[..., 0, 1] = hx, hy
     bar[..., 1, 0], bar[..., 1, 1] = hx - p.d * c2, hy - p.d * s2
     return shapes[0], shapes[1], bar, b
