@@ -44,8 +44,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
-import rerun as rr
-import rerun.blueprint as rrb
 
 from ..world import events as ev
 from .palette import OBSTACLE_COLOR, TARGET_COLOR, robot_colors
@@ -53,6 +51,26 @@ from .palette import OBSTACLE_COLOR, TARGET_COLOR, robot_colors
 if TYPE_CHECKING:
     from ..agents.params import FlockParams
     from ..scenario import Scenario
+
+
+def _import_rerun():
+    """Import rerun with its file-sink notice about `write_footer=False` (the live file, which the
+    compacted copy replaces) silenced, unless RUST_LOG says otherwise; RUST_LOG is read when
+    rerun sets up its logging on import, and is not left behind for child processes."""
+    if "RUST_LOG" in os.environ:
+        import rerun
+    else:
+        os.environ["RUST_LOG"] = "warn,re_log_encoding::rrd::file_sink=error"
+        try:
+            import rerun
+        finally:
+            del os.environ["RUST_LOG"]
+    import rerun.blueprint
+
+    return rerun, rerun.blueprint
+
+
+rr, rrb = _import_rerun()
 
 _SCALARS = rr.Scalars.descriptor_scalars()
 _STRIPS_D = rr.LineStrips2D.descriptor_strips()
@@ -423,7 +441,8 @@ class Recorder:
         sinks: list = []
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            sinks.append(rr.FileSink(self.path))
+            # the compacted copy replaces this file at close: the live file needs no footer
+            sinks.append(rr.FileSink(self.path, write_footer=not self.compact))
         if connect and _reachable(connect):
             sinks.append(rr.GrpcSink(connect))
         elif connect:
