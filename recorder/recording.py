@@ -4,11 +4,14 @@
 arrays and sends them in batches with `send_columns` (one row per tick on every per-tick entity,
 on a `tick` sequence timeline and a `sim_time` duration timeline). Batches leave every `batch`
 ticks or `flush_s` seconds, so a recording cut short holds everything up to its last batch.
-`close()` (also run by `with`, and at exit after an unhandled KeyboardInterrupt) writes the
-footer that `rerun rrd verify` needs, then writes the file again from the batches it sent, in
-few large chunks instead of one per batch and entity. SIGINT is held back while a batch is being
-sent, so a batch is never half in the file. A writer killed hard (SIGKILL) leaves no footer:
-`repair_rrd` rewrites such a file so that it verifies.
+While the run goes on, a compacted copy (FILE.compact.rrd) receives the same rows in few large
+chunks (about CHUNK_BYTES each) as soon as an entity has enough of them. `close()` (also run by
+`with`, and at exit after an unhandled KeyboardInterrupt) sends the last rows and the events to
+the copy, which has the footer `rerun rrd verify` needs, and puts it in place of the file (with
+`compact=False` the file itself gets the footer and keeps one chunk per batch and entity). SIGINT
+is held back while a batch is being sent, so a batch is never half in the file. A writer killed
+hard (SIGKILL) leaves the live file without a footer: `repair_rrd` rewrites such a file so that
+it verifies (and removes the unfinished copy).
 
 Entity paths (all batched: one entity per kind of thing, one instance per robot):
 
@@ -378,9 +381,9 @@ class Recorder:
     the address is printed and kept in `web_url`; the server stops at `close`). `spawn`: open a
     native viewer if there is a display, else print one line and go on.
     Ticks are buffered and sent every `batch` ticks or `flush_s` seconds, whichever comes first.
-    `compact`: at `close`, write the file again from what was sent, in few large chunks instead
-    of one per batch and entity; a file cut short (SIGKILL) keeps its batches as they were sent
-    (`compact_rrd` merges them offline).
+    `compact`: also write a copy in few large chunks during the run and put it in place of the
+    file at `close`; a file cut short (SIGKILL) keeps its batches as they were sent
+    (`repair_rrd` adds the footer, `compact_rrd` merges them offline).
     """
 
     def __init__(

@@ -242,6 +242,33 @@ def test_close_compacts_the_file(run, tmp_path, compact):
     assert ok, text
 
 
+def test_batch_geometry_is_the_reference_geometry(run):
+    """The recorder's one-pass geometry and clearances give the values of `outlines` and
+    `events.clearances` (float32 outlines: the float64 ones rounded), NaN included."""
+    from trailerflock.recorder import recording
+    from trailerflock.world import events
+
+    sc = run["scenario"]
+    p, s = sc.flock_params(), run["state"].copy()
+    s[7, 2, 0] = np.nan
+    *shapes, bodies = recording._geometry(s, p)
+    for fast, ref in zip(shapes, recording.outlines(s, p), strict=True):
+        assert fast.dtype == np.float32
+        np.testing.assert_array_equal(fast, ref.astype(np.float32))
+    np.testing.assert_array_equal(bodies, events.bodies(s, p))
+    for fast, ref in zip(recording._clearances(bodies, p), events.clearances(s, p), strict=True):
+        np.testing.assert_array_equal(fast, ref)
+
+
+def test_no_compacted_copy_left_behind(run, tmp_path):
+    path = tmp_path / "recording.rrd"
+    with Recorder(run["scenario"], path, batch=64) as rec:
+        log_run(rec, run, 100)
+        assert path.with_suffix(".compact.rrd").exists()  # written during the run
+    assert not path.with_suffix(".compact.rrd").exists()
+    assert sorted(tick_rows(path)["workspace/tractors"]) == list(range(100))
+
+
 def test_timelines_and_values(run, tmp_path):
     from rerun.chunk import RrdReader
 
@@ -352,7 +379,9 @@ os.kill(os.getpid(), signal.SIGKILL)
         proc.wait(timeout=60)
     assert proc.returncode == -signal.SIGKILL
     # rerun 0.41's verify wants the footer that close() writes; repair_rrd rebuilds it
+    assert path.with_suffix(".compact.rrd").exists()  # the unfinished compacted copy
     assert repair_rrd(path)
+    assert not path.with_suffix(".compact.rrd").exists()
     assert verify_rrd(path)[0]
     assert sorted(tick_rows(path)["plots/v"]) == list(range(150))
 
