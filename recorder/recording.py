@@ -4,11 +4,14 @@
 arrays and sends them in batches with `send_columns` (one row per tick on every per-tick entity,
 on a `tick` sequence timeline and a `sim_time` duration timeline). Batches leave every `batch`
 ticks or `flush_s` seconds, so a recording cut short holds everything up to its last batch.
-`close()` (also run by `with`, and at exit after an unhandled KeyboardInterrupt) writes the
-footer that `rerun rrd verify` needs, then writes the file again from the batches it sent, in
-few large chunks instead of one per batch and entity. SIGINT is held back while a batch is being
-sent, so a batch is never half in the file. A writer killed hard (SIGKILL) leaves no footer:
-`repair_rrd` rewrites such a file so that it verifies.
+While the run goes on, a compacted copy (FILE.compact.rrd) receives the same rows in few large
+chunks (about CHUNK_BYTES each) as soon as an entity has enough of them. `close()` (also run by
+`with`, and at exit after an unhandled KeyboardInterrupt) sends the last rows and the events to
+the copy, which has the footer `rerun rrd verify` needs, and puts it in place of the file (with
+`compact=False` the file itself gets the footer and keeps one chunk per batch and entity). SIGINT
+is held back while a batch is being sent, so a batch is never half in the file. A writer killed
+hard (SIGKILL) leaves the live file without a footer: `repair_rrd` rewrites such a file so that
+it verifies (and removes the unfinished copy).
 
 Entity paths (all batched: one entity per kind of thing, one instance per robot):
 
@@ -44,8 +47,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
-import rerun as rr
-import rerun.blueprint as rrb
 
 from ..world import events as ev
 from .palette import OBSTACLE_COLOR, TARGET_COLOR, robot_colors
@@ -54,7 +55,30 @@ if TYPE_CHECKING:
     from ..agents.params import FlockParams
     from ..scenario import Scenario
 
+
+def _import_rerun():
+    """Import rerun with its file-sink notice about `write_footer=False` (the live file, which the
+    compacted copy replaces) silenced, unless RUST_LOG says otherwise; RUST_LOG is read when
+    rerun sets up its logging on import, and is not left behind for child processes."""
+    if "RUST_LOG" in os.environ:
+        import rerun
+    else:
+        os.environ["RUST_LOG"] = "warn,re_log_encoding::rrd::file_sink=error"
+        try:
+            import rerun
+        finally:
+            del os.environ["RUST_LOG"]
+    import rerun.blueprint
+
+    return rerun, rerun.blueprint
+
+
+rr, rrb = _import_rerun()
+
 _SCALARS = rr.Scalars.descriptor_scalars()
+_STRIPS_D = rr.LineStrips2D.descriptor_strips()
+_CENTERS_D = rr.Ellipses2D.descriptor_centers()
+_POSITIONS_D = rr.Points2D.descriptor_positions()
 _LEVELS = {"split": "WARN", "rejoin": "INFO", "contact": "CRITICAL", "constraint": "CRITICAL",
            "prediction": "ERROR", "not_finite": "CRITICAL", "agent_lost": "ERROR",
            "agent_timeout": "ERROR", "recorder_lost": "ERROR", "world_lost": "ERROR",
@@ -91,6 +115,69 @@ def outlines(state: np.ndarray, p: FlockParams) -> tuple[np.ndarray, np.ndarray,
     hitch = b[..., 0, :] - p.L1 / 2 * u1
     bar = np.stack([hitch, hitch - p.d * u2], axis=-2)
     return rect(b[..., 0, :], u1, p.L1), rect(b[..., 1, :], u2, p.L2), bar
+
+
+def _geometry(s: np.ndarray, p: FlockParams) -> tuple[np.ndarray, ...]:
+    """What `outlines` and `ev.bodies` give for states (m, n, 7), in one pass and straight into
+    float32 where the recording wants float32: tractor and trailer outlines (m, n, 5, 2) and
+    drawbars (m, n, 2, 2) as float32, body centres (m, n, 2, 2) as float64.
+
+    The same arithmetic as `outlines`: its corner signs are +-1, so `centre + a * along + c *
+    across` is `(centre +- along) +- across` exactly; the float32 values are its float64 ones,
+    rounded.
+    """
+    x, y = s[..., 0], s[..., 1]
+    c1, s1, c2, s2 = np.cos(s[..., 2]), np.sin(s[..., 2]), np.cos(s[..., 3]), np.sin(s[..., 3])
+    b = np.empty(s.shape[:-1] + (2, 2))
+    b[..., 0, 0], b[..., 0, 1] = x, y
+    hx, hy = x - p.L1 / 2 * c1, y - p.L1 / 2 * s1  # the hitch: the tractor's rear axle
+    b[..., 1, 0] = hx - p.h * c2
+    b[..., 1, 1] = hy - p.h * s2
+    hw = p.w / 2
+    shapes = []
+    for m, cos, sin, length in ((0, c1, s1, p.L1), (1, c2, s2, p.L2)):
+        out = np.empty(s.shape[:-1] + (5, 2), np.float32)
+        half = length / 2
+        for axis, along, across in ((0, half * cos, hw * -sin), (1, half * sin, hw * cos)):
+            front, back = b[..., m, axis] + along, b[..., m, axis] - along
+            out[..., 0, axis] = front + across  # corners (1, 1), (1, -1), (-1, -1), (-1, 1)
+            out[..., 1, axis] = front - across
+            out[..., 2, axis] = back - across
+            out[..., 3, axis] = back + across
+        out[..., 4, :] = out[..., 0, :]  # closed
+        shapes.append(out)
+    bar = np.empty(s.shape[:-1] + (2, 2), np.float32)
+    bar[..., 0, 0], bar[..., 0, 1] = hx, hy
+    bar[..., 1, 0], bar[..., 1, 1] = hx - p.d * c2, hy - p.d * s2
+    return shapes[0], shapes[1], bar, b
+
+
+def _clearances(b: np.ndarray, p: FlockParams) -> tuple[np.ndarray, np.ndarray]:
+    """`ev.clearances` from body centres already computed (m, n, 2, 2), with the same values.
+
+    Every pair of bodies of a kind (obstacle o or robot body u against robot body m) subtracts
+    the same radii, and sqrt and the subtractions are monotonic in floating point, so the least
+    clearance of a kind is that of its least squared distance: one sqrt per kind and tick.
+    """
+    lead, n = b.shape[:-3], b.shape[-3]
+    r = np.asarray(p.radii, dtype=np.float64)
+    obst = np.asarray(p.obstacles, dtype=np.float64).reshape(-1, 3)
+    c_obst, c_robot = np.full(lead, np.inf), np.full(lead, np.inf)
+    x, y = b[..., 0], b[..., 1]  # (..., n, 2): body m of robot i
+    if n:
+        for ox, oy, orad in obst:
+            dx, dy = x - ox, y - oy
+            d2 = (dx * dx + dy * dy).min(axis=-2)  # (..., 2)
+            for m in range(2):
+                c_obst = np.minimum(c_obst, np.sqrt(d2[..., m]) - orad - r[m])
+    iu, ju = np.triu_indices(n, k=1)  # robots i < j: body m of i comes first in `ev.clearances`
+    if iu.size:
+        for m in range(2):
+            for u in range(2):
+                dx, dy = x[..., iu, m] - x[..., ju, u], y[..., iu, m] - y[..., ju, u]
+                d2 = (dx * dx + dy * dy).min(axis=-1)
+                c_robot = np.minimum(c_robot, np.sqrt(d2) - r[m] - r[u])
+    return c_obst, c_robot
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -188,6 +275,7 @@ def repair_rrd(path: Path) -> bool:
     Everything sent before the kill is kept (`rerun rrd optimize`). True if the file verifies.
     """
     path = Path(path)
+    path.with_suffix(".compact.rrd").unlink(missing_ok=True)  # a killed writer's compacted copy
     if verify_rrd(path)[0]:
         return True
     tmp = path.with_suffix(".repair.rrd")
@@ -293,9 +381,9 @@ class Recorder:
     the address is printed and kept in `web_url`; the server stops at `close`). `spawn`: open a
     native viewer if there is a display, else print one line and go on.
     Ticks are buffered and sent every `batch` ticks or `flush_s` seconds, whichever comes first.
-    `compact`: at `close`, write the file again from what was sent, in few large chunks instead
-    of one per batch and entity; a file cut short (SIGKILL) keeps its batches as they were sent
-    (`compact_rrd` merges them offline).
+    `compact`: also write a copy in few large chunks during the run and put it in place of the
+    file at `close`; a file cut short (SIGKILL) keeps its batches as they were sent
+    (`repair_rrd` adds the footer, `compact_rrd` merges them offline).
     """
 
     def __init__(
@@ -317,8 +405,12 @@ class Recorder:
         self.n, self.batch, self.flush_s = scenario.n, int(batch), float(flush_s)
         self.compact = compact and self.path is not None
         self.application_id = application_id
-        # what went to the file, per entity path: (ticks, times, descriptor, array, rows) per batch
-        self._kept: dict[str, list[tuple]] = {}
+        # the compacted copy: its stream, and per entity path what it has not been sent yet,
+        # (ticks, times, descriptor, array, rows) per batch, and the rows per compacted chunk
+        self._crec: rr.RecordingStream | None = None
+        self._pending: dict[str, list[tuple]] = {}
+        self._steps: dict[str, int] = {}
+        self._blueprint = blueprint(scenario)
         self._events: list[tuple[int, float, str, str]] = []
         self.web_url: str | None = None
         self.grpc_url: str | None = None
@@ -334,8 +426,10 @@ class Recorder:
             self._closed = True
             return
         self._rec.set_sinks(*sinks)
-        self._rec.send_blueprint(blueprint(scenario))
+        self._rec.send_blueprint(self._blueprint)
         self._log_static(self._rec)
+        if self.compact:
+            self._open_compact()
         if serve_web:
             rr.serve_web_viewer(
                 web_port=self._web_port, open_browser=False, connect_to=self.grpc_url
@@ -350,7 +444,8 @@ class Recorder:
         sinks: list = []
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            sinks.append(rr.FileSink(self.path))
+            # the compacted copy replaces this file at close: the live file needs no footer
+            sinks.append(rr.FileSink(self.path, write_footer=not self.compact))
         if connect and _reachable(connect):
             sinks.append(rr.GrpcSink(connect))
         elif connect:
@@ -484,26 +579,28 @@ class Recorder:
     def _send(self, m: int) -> None:
         p, n = self.params, self.n
         # Copies: rerun keeps zero-copy views of the arrays it is given and encodes them later,
-        # so the reused buffers must not reach it.
+        # so the reused buffers must not reach it (every array below is freshly computed).
         k, t, L = self._k[:m].copy(), self._t[:m].copy(), self._L[:m].copy()
-        s, sg = self._s[:m].copy(), self._sg[:m].copy()
+        s, sg = self._s[:m], self._sg[:m]
         idx = (k, t, [rr.TimeColumn("tick", sequence=k), rr.TimeColumn("sim_time", duration=t)])
-        send = self._put
-        strip_d = rr.LineStrips2D.descriptor_strips()
-        tractor, trailer, bar = outlines(s, p)
+        send, scalars = self._put, self._scalars
+        tractor, trailer, bar, b = _geometry(s, p)
         for name, pts in (("tractors", tractor), ("trailers", trailer), ("hitches", bar)):
-            send(f"workspace/{name}", idx, strip_d, _strips(pts.reshape(m * n, -1, 2)), m)
-        b = ev.bodies(s, p)
+            send(f"workspace/{name}", idx, _STRIPS_D, _strips(pts.reshape(m * n, -1, 2)), m)
         centres = _vec2(np.concatenate([b[:, :, 0], b[:, :, 1]], axis=1))
-        send("workspace/discs", idx, rr.Ellipses2D.descriptor_centers(), centres, m)
-        pos = rr.Points2D.descriptor_positions()
-        send("workspace/trails", idx, pos, _vec2(s[:, :, :2]), m)
+        send("workspace/discs", idx, _CENTERS_D, centres, m)
+        send("workspace/trails", idx, _POSITIONS_D, _vec2(s[:, :, :2]), m)
         below = s[:, :, :2] - (0.0, p.radii[0] + 0.1)  # a label hangs below its anchor
-        send("workspace/robots", idx, pos, _vec2(below), m)
+        send("workspace/robots", idx, _POSITIONS_D, _vec2(below), m)
         if n > 1:
-            g = _vec2(ev.ghost_targets(s, p)[:, 1:])
-            send("workspace/ghost_targets", idx, rr.Ellipses2D.descriptor_centers(), g, m)
-            self._scalars("plots/formation/error", idx, ev.formation_error(s, p))
+            g = ev.ghost_targets(s, p)[:, 1:]
+            send("workspace/ghost_targets", idx, _CENTERS_D, _vec2(g), m)
+            e = s[:, 1:, :2] - g  # each follower's error: formation error and distortion
+            scalars("plots/formation/error", idx, np.sqrt((e * e).sum(axis=-1)))
+            e = e - e.mean(axis=-2, keepdims=True)
+            dist = np.sqrt((e * e).sum(axis=-1)).max(axis=-1)
+        else:
+            dist = np.zeros(m)
 
         d1, d2, d3 = p.delta
         diss = (d1 * s[:, :, 4] ** 2 + d2 * s[:, :, 5] ** 2 + d3 * s[:, :, 6] ** 2).sum(axis=1)
@@ -515,19 +612,18 @@ class Recorder:
         self._prev = (float(t[-1]), float(L[-1]), float(diss[-1]))
         numeric = (L - L_prev) / (t - t_prev)
         theory = np.where(np.isnan(diss_prev), -diss, -0.5 * (diss + diss_prev))
-        self._scalars("plots/lyapunov/L", idx, L[:, None])
-        self._scalars("plots/lyapunov/dLdt", idx, np.stack([numeric, theory], axis=1))
+        scalars("plots/lyapunov/L", idx, L)
+        scalars("plots/lyapunov/dLdt", idx, np.stack([numeric, theory], axis=1))
         for j, name in enumerate(("v", "omega1", "omega2")):
-            self._scalars(f"plots/{name}", idx, s[:, :, 4 + j])
+            scalars(f"plots/{name}", idx, s[:, :, 4 + j])
         for j in range(3):
-            self._scalars(f"plots/sigma{j + 1}", idx, sg[:, :, j])
-        self._scalars("plots/theta1", idx, s[:, :, 2])
-        self._scalars("plots/theta2", idx, s[:, :, 3])
-        dist = ev.distortion(s, p)
-        self._scalars("plots/formation/distortion", idx, dist[:, None])
-        c_obst, c_robot = ev.clearances(s, p)
+            scalars(f"plots/sigma{j + 1}", idx, sg[:, :, j])
+        scalars("plots/theta1", idx, s[:, :, 2])
+        scalars("plots/theta2", idx, s[:, :, 3])
+        scalars("plots/formation/distortion", idx, dist)
+        c_obst, c_robot = _clearances(b, p)
         clear = np.stack([c_obst, c_robot], axis=1)
-        self._scalars("plots/clearance", idx, np.where(np.isfinite(clear), clear, np.nan))
+        scalars("plots/clearance", idx, np.where(np.isfinite(clear), clear, np.nan))
         for ek, kind, et in self._tracker.feed(k, t, dist, c_obst):
             text = {
                 ev.FORMED: "desired formation achieved",
@@ -538,48 +634,76 @@ class Recorder:
 
     def _scalars(self, path: str, idx: tuple, values: np.ndarray) -> None:
         flat = pa.array(np.array(values, dtype=np.float64).reshape(-1))  # always a copy
-        self._put(path, idx, _SCALARS, flat, values.shape[0])
+        self._put(path, idx, _SCALARS, flat, idx[0].shape[0])
 
     def _put(self, path: str, idx: tuple, descriptor, array: pa.Array, rows: int) -> None:
-        """Send one batch of one entity (and keep it for the compacted rewrite at close)."""
+        """Send one batch of one entity (and pass it on to the compacted copy)."""
         k, t, columns = idx
         self._rec.send_columns(path, columns, [_column(descriptor, array, rows)])
-        if self.compact:
-            self._kept.setdefault(path, []).append((k, t, descriptor, array, rows))
+        if self._crec is not None:
+            self._pending.setdefault(path, []).append((k, t, descriptor, array, rows))
+            self._compact_out(path, final=False)
 
-    def _rewrite(self) -> None:
-        """Write the whole run again, in few large chunks, and put it in place of the file.
+    # ------------------------------------------------------------------ the compacted copy
 
-        Everything comes from what was sent (no re-computation): the blueprint, the static
-        entities, every entity's batches concatenated and cut at about CHUNK_BYTES, the events.
-        """
+    def _open_compact(self) -> None:
+        """Start the compacted copy (written next to the file while the run goes on)."""
         assert self.path is not None
-        tmp = self.path.with_suffix(".compact.rrd")
-        rec = rr.RecordingStream(self.application_id, recording_id=self.recording_id)
-        rec.set_sinks(rr.FileSink(tmp))
-        rec.send_blueprint(blueprint(self.scenario))
-        self._log_static(rec)
-        for path, pieces in self._kept.items():
-            k = np.concatenate([piece[0] for piece in pieces])
-            t = np.concatenate([piece[1] for piece in pieces])
-            array = pa.concat_arrays([piece[3] for piece in pieces])
-            rows = len(k)
-            per = len(array) // rows
-            step = max(1, int(CHUNK_BYTES * rows / max(array.nbytes + 16 * rows, 1)))
-            for a in range(0, rows, step):
-                b = min(rows, a + step)
-                idx = [rr.TimeColumn("tick", sequence=k[a:b]),
-                       rr.TimeColumn("sim_time", duration=t[a:b])]  # fmt: skip
-                part = array.slice(a * per, (b - a) * per)
-                rec.send_columns(path, idx, [_column(pieces[0][2], part, b - a)])
+        self._ctmp = self.path.with_suffix(".compact.rrd")
+        self._crec = rr.RecordingStream(self.application_id, recording_id=self.recording_id)
+        self._crec.set_sinks(rr.FileSink(self._ctmp))
+        self._crec.send_blueprint(self._blueprint)
+        self._log_static(self._crec)
+
+    def _compact_out(self, path: str, *, final: bool) -> None:
+        """Send whole chunks of about CHUNK_BYTES of `path`'s pending rows to the compacted copy
+        (and, if `final`, the rest); keep the rest pending."""
+        pieces = self._pending.get(path)
+        if not pieces:
+            return
+        rows = sum(piece[4] for piece in pieces)
+        step = self._steps.get(path)
+        if step is None:  # every row of an entity has the same size: from its first batch
+            size, first = pieces[0][3].nbytes, pieces[0][4]
+            step = self._steps[path] = max(1, int(CHUNK_BYTES * first / max(size + 16 * first, 1)))
+        if rows < step and not final:
+            return
+        k = np.concatenate([piece[0] for piece in pieces])
+        t = np.concatenate([piece[1] for piece in pieces])
+        array = pa.concat_arrays([piece[3] for piece in pieces])
+        descriptor, per = pieces[0][2], len(array) // rows
+        a = 0
+        while rows - a >= step or (final and a < rows):
+            b = min(rows, a + step)
+            idx = [rr.TimeColumn("tick", sequence=k[a:b]),
+                   rr.TimeColumn("sim_time", duration=t[a:b])]  # fmt: skip
+            part = array.slice(a * per, (b - a) * per)
+            self._crec.send_columns(path, idx, [_column(descriptor, part, b - a)])
+            a = b
+        if a < rows:
+            rest = array.slice(a * per)
+            self._pending[path] = [(k[a:], t[a:], descriptor, rest, rows - a)]
+        else:
+            del self._pending[path]
+
+    def _finish_compact(self) -> None:
+        """Send what is pending and the events to the compacted copy, close it and put it in
+        place of the file (if any tick was recorded; else drop it)."""
+        if not self._steps:
+            self._crec.disconnect()
+            self._ctmp.unlink(missing_ok=True)
+            return
+        for path in list(self._pending):
+            self._compact_out(path, final=True)
+        rec = self._crec
         if self._events:
             ek, et, text, level = zip(*self._events, strict=True)
-            idx = [rr.TimeColumn("tick", sequence=list(ek)),
-                   rr.TimeColumn("sim_time", duration=list(et))]  # fmt: skip
+            idx = [rr.TimeColumn("tick", sequence=np.array(ek, np.int64)),
+                   rr.TimeColumn("sim_time", duration=np.array(et))]  # fmt: skip
             rec.send_columns("events", idx, rr.TextLog.columns(text=text, level=level))
         rec.flush(timeout_sec=60.0)
         rec.disconnect()
-        tmp.replace(self.path)
+        self._ctmp.replace(self.path)
 
     # ------------------------------------------------------------------ end
 
@@ -598,10 +722,10 @@ class Recorder:
             except RuntimeError as exc:  # a live viewer that went away; the file is complete
                 _say(f"recording: {exc}")
             self._rec.disconnect()
-        if self.compact and self._kept:
+        if self._crec is not None:
             with _sigint_deferred():  # the file is replaced whole or not at all
-                self._rewrite()
-            self._kept, self._events = {}, []
+                self._finish_compact()
+            self._crec, self._pending, self._events = None, {}, []
 
     def __enter__(self) -> Recorder:
         return self
