@@ -489,22 +489,26 @@ sys.stdin.read()
 rec.close()
 """
     png = tmp_path / "web.png"
+    seen = []
     with child(
         [sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
     ) as server:
         url = Lines(server).wait_for("URL")
-        cmd = [node, "screenshot.mjs", url, str(png), "10000", "1400", "900"]
-        with child(
-            cmd,
-            cwd=VIEWER_DIR,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            env={**os.environ, "CHROMIUM": chromium},
-        ) as browser:
-            out, _ = browser.communicate(timeout=300)
+        # a shot every 5 s, up to 12: the page loads the viewer and then the data, as it can
+        cmd = [node, "screenshot.mjs", url, str(png), "5000", "1400", "900", "12"]
+        env = {**os.environ, "CHROMIUM": chromium}
+        out = {"stdout": subprocess.PIPE, "stderr": subprocess.STDOUT, "text": True}
+        with child(cmd, cwd=VIEWER_DIR, env=env, **out) as browser:
+            for line in browser.stdout:
+                seen.append(line)
+                if not line.startswith("saved "):
+                    continue
+                counts, white = colour_counts(Path(line.split(" ", 1)[1].strip()))
+                if min(counts) >= 40 and white > 0.5:
+                    break
+                seen.append(f"colours {counts}, white {white:.2f}\n")
+            else:
+                browser.wait(timeout=60)
+                pytest.fail("no shot showed every robot: " + "".join(seen)[-3000:])
         server.stdin.close()
         server.wait(timeout=30)
-    assert browser.returncode == 0 and png.exists(), out[-3000:]
-    counts, white = colour_counts(png)
-    assert min(counts) >= 40 and white > 0.5, (counts, white, out[-2000:])
