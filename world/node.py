@@ -107,6 +107,7 @@ class WorldNode:
         self.deadline = time.monotonic() + opts.startup_timeout
         self.t_start = time.perf_counter()
         self.lockstep_t0: float | None = None
+        self.lockstep_t1: float | None = None
         self.final_states: StateBlock = EMPTY_BLOCK  # the ending row, which no tick announces
         self.last_block: StateBlock = EMPTY_BLOCK  # the newest complete row's states
         self.latest: dict[int, AgentState] = {}  # newest state of each agent (free-running)
@@ -180,6 +181,7 @@ class WorldNode:
         if self.ending is None:
             self.ending = ending
             self.ended_at = time.time()
+            self.lockstep_t1 = time.perf_counter()  # the lockstep rate ends here, not at teardown
             self.wake.set()
 
     def _pump(self) -> None:
@@ -295,7 +297,8 @@ class WorldNode:
             self.bar.close(f"{sc.name}: {ending.outcome} at t = {ending.t:.1f} ({ending.reason})")
             book.start()  # ended before every start state came in: row 0 is the start
             t0 = self.lockstep_t0
-            rate = (len(book.log.t) - 1) / max(time.perf_counter() - t0, 1e-9) if t0 else None
+            t1 = self.lockstep_t1 or time.perf_counter()
+            rate = (len(book.log.t) - 1) / max(t1 - t0, 1e-9) if t0 else None
             extra = {
                 "run_id": self.run_id,
                 "dropped_messages": self.drops.counts(),
