@@ -188,20 +188,12 @@ def _obstacle_list(d: dict) -> tuple[tuple[float, float, float], ...]:
 # ---------------------------------------------------------------- per-type builders
 
 
-# Fast paths for the per-tick messages: one pass of plain checks that accepts only what the full
-# builders below accept, and builds the same message; anything else goes to the full builder,
-# which finds what is wrong and names it. A float64 block is finite iff its dot product with
-# zeros is 0.0 (an inf or nan term makes it nan): one numpy call for all of a message's floats.
+# Fast paths for the per-tick messages (behind the compiled one, `_wire.c`, and in its place
+# without n_agents): one pass of plain checks that accepts only what the full builders below
+# accept, and builds the same message; anything else goes to the full builder, which finds what
+# is wrong and names it. One finiteness check covers all of a message's floats.
 
-_ZEROS: dict[int, np.ndarray] = {}
 _ARANGE: dict[int, bytes] = {}
-
-
-def _zeros(size: int) -> np.ndarray:
-    z = _ZEROS.get(size)
-    if z is None:
-        z = _ZEROS[size] = np.zeros(size)
-    return z
 
 
 def _arange_bin(m: int) -> bytes:
@@ -235,7 +227,7 @@ def _fast_state(d: dict, n_agents: int | None) -> AgentState | None:
     elif agent >= n_agents or len(pt) != 4 * n_agents:
         return None
     floats = np.frombuffer(st + sg, F8)
-    if floats.dot(_zeros(STATE_DIM + SIGMA_DIM)) != 0.0:
+    if not np.isfinite(floats).all():
         return None
     peer_ticks = np.frombuffer(pt, I4)
     if pt and min(peer_ticks.tolist()) < -1:
@@ -270,7 +262,7 @@ def _fast_block(d: dict, tick: int, n_agents: int | None) -> StateBlock | None:
     if min(tl) < 0 or max(tl) > tick:
         return None
     floats = np.frombuffer(bt + bs + bg, F8)
-    if floats.dot(_zeros(floats.shape[0])) != 0.0:
+    if not np.isfinite(floats).all():
         return None
     cut = m + m * STATE_DIM
     return StateBlock(
