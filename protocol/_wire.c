@@ -203,6 +203,22 @@ static int read_head(Reader *r, int key, const char *kind, const char *run, Py_s
     return read_str(r, &s, &n) && same_str(s, n, run, run_len);
 }
 
+/* The arguments (payload, run_id: str, n_agents: int) of `name`; the payload's buffer is held in
+ * `view` (release it) when this returns 1. */
+static int parse_args(PyObject *const *args, Py_ssize_t nargs, const char *name, Py_buffer *view,
+                      const char **run, Py_ssize_t *run_len, Py_ssize_t *n_agents)
+{
+    if (nargs != 3 || !PyUnicode_Check(args[1])) {
+        PyErr_Format(PyExc_TypeError, "%s(payload, run_id: str, n_agents: int)", name);
+        return 0;
+    }
+    *run = PyUnicode_AsUTF8AndSize(args[1], run_len);
+    *n_agents = PyLong_AsSsize_t(args[2]);
+    if (!*run || (*n_agents == -1 && PyErr_Occurred()))
+        return 0;
+    return PyObject_GetBuffer(args[0], view, PyBUF_SIMPLE) == 0;
+}
+
 static const char *const STATE_KEYS[] = {
     "type", "schema", "run_id", "agent", "tick", "t", "state", "sigma", "peer_ticks", "report",
 };
@@ -214,15 +230,7 @@ static PyObject *py_state(PyObject *self, PyObject *const *args, Py_ssize_t narg
     Py_buffer view;
     const char *run;
     Py_ssize_t run_len, n_agents;
-    if (nargs != 3 || !PyUnicode_Check(args[1])) {
-        PyErr_SetString(PyExc_TypeError, "state(payload, run_id: str, n_agents: int)");
-        return NULL;
-    }
-    run = PyUnicode_AsUTF8AndSize(args[1], &run_len);
-    n_agents = PyLong_AsSsize_t(args[2]);
-    if (!run || (n_agents == -1 && PyErr_Occurred()))
-        return NULL;
-    if (PyObject_GetBuffer(args[0], &view, PyBUF_SIMPLE) < 0)
+    if (!parse_args(args, nargs, "state", &view, &run, &run_len, &n_agents))
         return NULL;
     Reader r = {view.buf, (const unsigned char *)view.buf + view.len};
     Py_ssize_t entries;
@@ -289,8 +297,9 @@ static PyObject *py_state(PyObject *self, PyObject *const *args, Py_ssize_t narg
 static const char *const TICK_KEYS[] = {"type", "schema", "run_id", "tick", "t", "states"};
 static const char *const BLOCK_KEYS[] = {"agent", "tick", "t", "state", "sigma"};
 
-/* The bundle of a Tick: agents 0..m-1 (1 <= m <= n_agents), ticks in [0, tick], finite. */
-static int read_block(Reader *r, int64_t tick, Py_ssize_t n_agents, Py_ssize_t *m_out,
+/* The bundle of a Tick: agents 0..m-1 (1 <= m <= n_agents), ticks >= 0 (the largest into
+ * *newest, for the caller to bound by the Tick's own tick), finite. */
+static int read_block(Reader *r, Py_ssize_t n_agents, Py_ssize_t *m_out, int32_t *newest,
                       const unsigned char **ticks, const unsigned char **floats)
 {
     Py_ssize_t entries, len[5] = {0};
@@ -309,10 +318,13 @@ static int read_block(Reader *r, int64_t tick, Py_ssize_t n_agents, Py_ssize_t *
     if (m < 1 || m > n_agents || len[0] != 4 * m || len[1] != 4 * m || len[2] != 8 * m
         || len[3] != 8 * m * STATE_DIM || len[4] != 8 * m * SIGMA_DIM)
         return 0;
+    *newest = 0;
     for (Py_ssize_t i = 0; i < m; i++) {
         int32_t k = i4(bin[1], i);
-        if (i4(bin[0], i) != i || k < 0 || k > tick)
+        if (i4(bin[0], i) != i || k < 0)
             return 0;
+        if (k > *newest)
+            *newest = k;
     }
     if (!all_finite(bin[2], m) || !all_finite(bin[3], m * STATE_DIM)
         || !all_finite(bin[4], m * SIGMA_DIM))
@@ -331,22 +343,15 @@ static PyObject *py_tick(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     Py_buffer view;
     const char *run;
     Py_ssize_t run_len, n_agents;
-    if (nargs != 3 || !PyUnicode_Check(args[1])) {
-        PyErr_SetString(PyExc_TypeError, "tick(payload, run_id: str, n_agents: int)");
-        return NULL;
-    }
-    run = PyUnicode_AsUTF8AndSize(args[1], &run_len);
-    n_agents = PyLong_AsSsize_t(args[2]);
-    if (!run || (n_agents == -1 && PyErr_Occurred()))
-        return NULL;
-    if (PyObject_GetBuffer(args[0], &view, PyBUF_SIMPLE) < 0)
+    if (!parse_args(args, nargs, "tick", &view, &run, &run_len, &n_agents))
         return NULL;
     Reader r = {view.buf, (const unsigned char *)view.buf + view.len};
     Py_ssize_t entries, len, m = 0;
     int seen = 0, ok = read_map(&r, &entries) && entries == 6;
     int64_t tick = -1;
     double t = 0.0;
-    const unsigned char *s, *ticks = NULL, *floats[3] = {NULL}, *block_at = NULL;
+    int32_t newest = 0;
+    const unsigned char *s, *ticks = NULL, *floats[3] = {NULL};
     for (Py_ssize_t e = 0; ok && e < entries; e++) {
         int key = read_str(&r, &s, &len) ? key_index(s, len, TICK_KEYS, 6) : -1;
         if (key < 0 || (seen >> key) & 1) {
@@ -364,26 +369,12 @@ static PyObject *py_tick(PyObject *self, PyObject *const *args, Py_ssize_t nargs
         case 4:
             ok = read_finite(&r, &t);
             break;
-        case 5: /* the bundle's ticks are bounded by the tick: read it after the map */
-            block_at = r.p;
-            {
-                Py_ssize_t skip;
-                Reader probe = r;
-                ok = read_map(&probe, &skip) && skip == 5;
-                for (Py_ssize_t i = 0; ok && i < 5; i++) {
-                    const unsigned char *b;
-                    ok = read_str(&probe, &b, &len) && read_bin(&probe, &b, &len);
-                }
-                r.p = probe.p;
-            }
+        case 5:
+            ok = read_block(&r, n_agents, &m, &newest, &ticks, floats);
             break;
         }
     }
-    ok = ok && r.p == r.end;
-    if (ok) {
-        Reader block = {block_at, r.end};
-        ok = read_block(&block, tick, n_agents, &m, &ticks, floats);
-    }
+    ok = ok && r.p == r.end && newest <= tick; /* the tick may come after the bundle */
     PyObject *out = NULL;
     if (ok) {
         PyObject *tk = PyBytes_FromStringAndSize((const char *)ticks, 4 * m);
