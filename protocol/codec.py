@@ -188,96 +188,7 @@ def _obstacle_list(d: dict) -> tuple[tuple[float, float, float], ...]:
 # ---------------------------------------------------------------- per-type builders
 
 
-# Fast paths for the per-tick messages (behind the compiled one, `_wire.c`, and in its place
-# without n_agents): one pass of plain checks that accepts only what the full builders below
-# accept, and builds the same message; anything else goes to the full builder, which finds what
-# is wrong and names it. One finiteness check covers all of a message's floats.
-
-_ARANGE: dict[int, bytes] = {}
-
-
-def _arange_bin(m: int) -> bytes:
-    b = _ARANGE.get(m)
-    if b is None:
-        b = _ARANGE[m] = np.arange(m, dtype=I4).tobytes()
-    return b
-
-
-def _fast_state(d: dict, n_agents: int | None) -> AgentState | None:
-    agent, tick, t = d["agent"], d["tick"], d["t"]
-    st, sg, pt = d["state"], d["sigma"], d["peer_ticks"]
-    if not (
-        type(agent) is int
-        and type(tick) is int
-        and type(t) is float
-        and type(st) is bytes
-        and type(sg) is bytes
-        and type(pt) is bytes
-        and d["report"] == ()
-        and agent >= 0
-        and tick >= 0
-        and len(st) == 8 * STATE_DIM
-        and len(sg) == 8 * SIGMA_DIM
-        and isfinite(t)
-    ):
-        return None
-    if n_agents is None:
-        if len(pt) % 4:
-            return None
-    elif agent >= n_agents or len(pt) != 4 * n_agents:
-        return None
-    floats = np.frombuffer(st + sg, F8)
-    if not np.isfinite(floats).all():
-        return None
-    peer_ticks = np.frombuffer(pt, I4)
-    if pt and min(peer_ticks.tolist()) < -1:
-        return None
-    state, sigma = floats[:STATE_DIM], floats[STATE_DIM:]
-    return AgentState(d["run_id"], agent, tick, t, state, sigma, peer_ticks, ())
-
-
-def _fast_block(d: dict, tick: int, n_agents: int | None) -> StateBlock | None:
-    """A bundle of agents 0..m-1 (a lockstep row), else None."""
-    b = d["states"]
-    if type(b) is not dict or b.keys() != _BLOCK_KEYS:
-        return None
-    ba, bk, bt, bs, bg = b["agent"], b["tick"], b["t"], b["state"], b["sigma"]
-    if type(ba) is not bytes or type(bk) is not bytes or type(bt) is not bytes:
-        return None
-    if type(bs) is not bytes or type(bg) is not bytes:
-        return None
-    m = len(ba) // 4
-    if (
-        m == 0
-        or (n_agents is not None and m > n_agents)
-        or ba != _arange_bin(m)
-        or len(bk) != 4 * m
-        or len(bt) != 8 * m
-        or len(bs) != 8 * m * STATE_DIM
-        or len(bg) != 8 * m * SIGMA_DIM
-    ):
-        return None
-    ticks = np.frombuffer(bk, I4)
-    tl = ticks.tolist()
-    if min(tl) < 0 or max(tl) > tick:
-        return None
-    floats = np.frombuffer(bt + bs + bg, F8)
-    if not np.isfinite(floats).all():
-        return None
-    cut = m + m * STATE_DIM
-    return StateBlock(
-        np.frombuffer(ba, I4),
-        ticks,
-        floats[:m],
-        floats[m:cut].reshape(m, STATE_DIM),
-        floats[cut:].reshape(m, SIGMA_DIM),
-    )
-
-
 def _build_state(d: dict, n_agents: int | None) -> AgentState:
-    fast = _fast_state(d, n_agents)
-    if fast is not None:
-        return fast
     agent = _int(d, "agent")
     if n_agents is not None and agent >= n_agents:
         raise DecodeError(UNKNOWN_AGENT, f"agent {agent} not in [0, {n_agents})")
@@ -297,9 +208,6 @@ _BLOCK_KEYS = frozenset(("agent", "tick", "t", "state", "sigma"))
 
 
 def _state_block(d: dict, tick: int, n_agents: int | None) -> StateBlock:
-    fast = _fast_block(d, tick, n_agents)
-    if fast is not None:
-        return fast
     b = d["states"]
     if type(b) is not dict or b.keys() != _BLOCK_KEYS:
         raise _bad(f"states must be a map with fields {sorted(_BLOCK_KEYS)}")
@@ -477,6 +385,17 @@ def decode(
     return _validate(d, expect, run_id, n_agents)
 
 
+_ARANGE: dict[int, np.ndarray] = {}
+
+
+def _arange(m: int) -> np.ndarray:
+    """The agents 0..m-1 of a lockstep bundle, as the codec reads them (read-only int32)."""
+    a = _ARANGE.get(m)
+    if a is None:
+        a = _ARANGE[m] = np.frombuffer(np.arange(m, dtype=I4).tobytes(), I4)
+    return a
+
+
 def _wire_state(payload: Any, run_id: str, n_agents: int) -> AgentState | None:
     """A well-formed AgentState read by the compiled checker (`_wire.c`), else None."""
     got = _wire.state(payload, run_id, n_agents)
@@ -498,7 +417,7 @@ def _wire_tick(payload: Any, run_id: str, n_agents: int) -> Tick | None:
     f = np.frombuffer(floats, F8)
     cut = m + m * STATE_DIM
     block = StateBlock(
-        np.frombuffer(_arange_bin(m), I4),
+        _arange(m),
         np.frombuffer(ticks, I4),
         f[:m],
         f[m:cut].reshape(m, STATE_DIM),

@@ -585,9 +585,9 @@ def _mutations(rng: np.random.Generator, wire: dict) -> list[dict]:
 
 
 def test_fast_paths_decide_like_the_full_checks(monkeypatch):
-    """The per-tick fast paths (compiled, `_wire.c`, and in Python) accept exactly what the full
-    checks accept, with the same message; what they pass on is named by the full checks (forced
-    here by switching the fast paths off)."""
+    """The compiled per-tick fast path (`_wire.c`) accepts exactly what the full checks accept,
+    with the same message; what it passes on is named by the full checks (forced here by
+    switching it off)."""
     from trailerflock.protocol import codec
 
     rng = np.random.default_rng(7)
@@ -615,17 +615,13 @@ def test_fast_paths_decide_like_the_full_checks(monkeypatch):
                 compiled = _outcome(payload, kind, n_agents)
                 with monkeypatch.context() as m:
                     m.setattr(codec, "_wire", None)
-                    fast = _outcome(payload, kind, n_agents)
-                    m.setattr(codec, "_fast_state", lambda d, n: None)
-                    m.setattr(codec, "_fast_block", lambda d, k, n: None)
                     full = _outcome(payload, kind, n_agents)
-                for got in (compiled, fast):
-                    assert type(got) is type(full) and got == full, (d, n_agents, got, full)
+                assert type(compiled) is type(full) and compiled == full, (
+                    d, n_agents, compiled, full)  # fmt: skip
                 cases += 1
                 accepted += not isinstance(full, str)
     assert cases > 3000 and 300 < accepted < cases - 1000, (cases, accepted)
     ok = _outcome(encode(messages[1][0]), Tick, 3)
     assert ok == Tick(RUN, 17, 1.7, _block(*row).carried())
-    assert codec._fast_block(msgpack.unpackb(encode(messages[1][0]), raw=False), 17, 3)
     assert codec._wire is not None and codec._wire_tick(encode(messages[1][0]), RUN, 3) == ok
     assert codec._wire_state(encode(messages[0][0]), RUN, 3) == messages[0][0]
