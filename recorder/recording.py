@@ -152,34 +152,6 @@ def _geometry(s: np.ndarray, p: FlockParams) -> tuple[np.ndarray, ...]:
     return shapes[0], shapes[1], bar, b
 
 
-def _clearances(b: np.ndarray, p: FlockParams) -> tuple[np.ndarray, np.ndarray]:
-    """`ev.clearances` from body centres already computed (m, n, 2, 2), with the same values.
-
-    Every pair of bodies of a kind (obstacle o or robot body u against robot body m) subtracts
-    the same radii, and sqrt and the subtractions are monotonic in floating point, so the least
-    clearance of a kind is that of its least squared distance: one sqrt per kind and tick.
-    """
-    lead, n = b.shape[:-3], b.shape[-3]
-    r = np.asarray(p.radii, dtype=np.float64)
-    obst = np.asarray(p.obstacles, dtype=np.float64).reshape(-1, 3)
-    c_obst, c_robot = np.full(lead, np.inf), np.full(lead, np.inf)
-    x, y = b[..., 0], b[..., 1]  # (..., n, 2): body m of robot i
-    if n:
-        for ox, oy, orad in obst:
-            dx, dy = x - ox, y - oy
-            d2 = (dx * dx + dy * dy).min(axis=-2)  # (..., 2)
-            for m in range(2):
-                c_obst = np.minimum(c_obst, np.sqrt(d2[..., m]) - orad - r[m])
-    iu, ju = np.triu_indices(n, k=1)  # robots i < j: body m of i comes first in `ev.clearances`
-    if iu.size:
-        for m in range(2):
-            for u in range(2):
-                dx, dy = x[..., iu, m] - x[..., ju, u], y[..., iu, m] - y[..., ju, u]
-                d2 = (dx * dx + dy * dy).min(axis=-1)
-                c_robot = np.minimum(c_robot, np.sqrt(d2) - r[m] - r[u])
-    return c_obst, c_robot
-
-
 def free_port(host: str = "127.0.0.1") -> int:
     """A TCP port that is free on `host` right now."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
@@ -621,7 +593,7 @@ class Recorder:
         scalars("plots/theta1", idx, s[:, :, 2])
         scalars("plots/theta2", idx, s[:, :, 3])
         scalars("plots/formation/distortion", idx, dist)
-        c_obst, c_robot = _clearances(b, p)
+        c_obst, c_robot = ev.clearances(s, p, b)
         clear = np.stack([c_obst, c_robot], axis=1)
         scalars("plots/clearance", idx, np.where(np.isfinite(clear), clear, np.nan))
         for ek, kind, et in self._tracker.feed(k, t, dist, c_obst):

@@ -243,8 +243,9 @@ def test_close_compacts_the_file(run, tmp_path, compact):
 
 
 def test_batch_geometry_is_the_reference_geometry(run):
-    """The recorder's one-pass geometry and clearances give the values of `outlines` and
-    `events.clearances` (float32 outlines: the float64 ones rounded), NaN included."""
+    """The recorder's one-pass geometry gives the values of `outlines` (float32: the float64
+    ones rounded), and `events.clearances` from its bodies the minimum over every pair of
+    bodies, NaN included."""
     from trailerflock.recorder import recording
     from trailerflock.world import events
 
@@ -256,8 +257,24 @@ def test_batch_geometry_is_the_reference_geometry(run):
         assert fast.dtype == np.float32
         np.testing.assert_array_equal(fast, ref.astype(np.float32))
     np.testing.assert_array_equal(bodies, events.bodies(s, p))
-    for fast, ref in zip(recording._clearances(bodies, p), events.clearances(s, p), strict=True):
+    for fast, ref in zip(events.clearances(s, p, bodies), _every_pair(bodies, p), strict=True):
         np.testing.assert_array_equal(fast, ref)
+
+
+def _every_pair(b: np.ndarray, p) -> tuple[np.ndarray, np.ndarray]:
+    """Clearances as the minimum over every body-obstacle and body-body pair, one sqrt each."""
+    lead, n = b.shape[:-3], b.shape[-3]
+    x, y = b[..., 0].reshape(lead + (2 * n,)), b[..., 1].reshape(lead + (2 * n,))
+    r = np.tile(np.asarray(p.radii), n)
+    obst = np.asarray(p.obstacles, dtype=np.float64).reshape(-1, 3)
+    dx, dy = x[..., :, None] - obst[:, 0], y[..., :, None] - obst[:, 1]
+    c_obst = (np.sqrt(dx * dx + dy * dy) - obst[:, 2] - r[:, None]).reshape(lead + (-1,)).min(-1)
+    robot = np.repeat(np.arange(n), 2)
+    ia, ib = np.triu_indices(2 * n, k=1)
+    keep = robot[ia] != robot[ib]
+    ia, ib = ia[keep], ib[keep]
+    dx, dy = x[..., ia] - x[..., ib], y[..., ia] - y[..., ib]
+    return c_obst, (np.sqrt(dx * dx + dy * dy) - r[ia] - r[ib]).min(axis=-1)
 
 
 def test_no_compacted_copy_left_behind(run, tmp_path):

@@ -64,35 +64,39 @@ def distortion(state: np.ndarray, p: FlockParams) -> np.ndarray:
     return np.sqrt((e * e).sum(axis=-1)).max(axis=-1)
 
 
-def clearances(state: np.ndarray, p: FlockParams) -> tuple[np.ndarray, np.ndarray]:
+def clearances(
+    state: np.ndarray, p: FlockParams, body: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """(min robot-obstacle clearance, min robot-robot clearance), each (...); +inf if none.
 
     Clearance is distance between centres minus both protective radii (obstacle: its radius),
-    the same quantity as `kernel.clearances`, for a whole batch of states at once.
+    the same quantity as `kernel.clearances`, for a whole batch of states at once. `body`: the
+    body centres (..., n, 2, 2) if the caller has them (`bodies(state, p)`).
+
+    Every pair of bodies of one kind (an obstacle, or a robot body u, against robot body m)
+    subtracts the same radii, and sqrt and subtraction are monotonic in floating point, so the
+    least clearance of a kind is that of its least squared distance: one sqrt per kind.
     """
-    b = bodies(state, p)
+    b = bodies(state, p) if body is None else body
     lead, n = b.shape[:-3], b.shape[-3]
-    x, y = b[..., 0].reshape(lead + (2 * n,)), b[..., 1].reshape(lead + (2 * n,))
-    r = np.tile(np.asarray(p.radii), n)
+    r = np.asarray(p.radii, dtype=np.float64)
     obst = np.asarray(p.obstacles, dtype=np.float64).reshape(-1, 3)
     c_obst, c_robot = np.full(lead, np.inf), np.full(lead, np.inf)
-    if obst.shape[0] and n:
-        dx, dy = x[..., :, None] - obst[:, 0], y[..., :, None] - obst[:, 1]
-        c = np.sqrt(dx * dx + dy * dy) - obst[:, 2] - r[:, None]
-        c_obst = c.reshape(lead + (-1,)).min(axis=-1)
-    ia, ib = _pairs(n)
-    if ia.size:
-        dx, dy = x[..., ia] - x[..., ib], y[..., ia] - y[..., ib]
-        c_robot = (np.sqrt(dx * dx + dy * dy) - r[ia] - r[ib]).min(axis=-1)
+    x, y = b[..., 0], b[..., 1]  # (..., n, 2): body m of robot i
+    if n:
+        for ox, oy, orad in obst:
+            dx, dy = x - ox, y - oy
+            d2 = (dx * dx + dy * dy).min(axis=-2)  # (..., 2)
+            for m in range(2):
+                c_obst = np.minimum(c_obst, np.sqrt(d2[..., m]) - orad - r[m])
+    iu, ju = np.triu_indices(n, k=1)  # robots i < j
+    if iu.size:
+        for m in range(2):
+            for u in range(2):
+                dx, dy = x[..., iu, m] - x[..., ju, u], y[..., iu, m] - y[..., ju, u]
+                d2 = (dx * dx + dy * dy).min(axis=-1)
+                c_robot = np.minimum(c_robot, np.sqrt(d2) - r[m] - r[u])
     return c_obst, c_robot
-
-
-def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Indices (into the 2n flattened bodies) of every body pair of two different robots."""
-    robot = np.repeat(np.arange(n), 2)
-    ia, ib = np.triu_indices(2 * n, k=1)
-    keep = robot[ia] != robot[ib]
-    return ia[keep], ib[keep]
 
 
 @dataclass
