@@ -160,7 +160,8 @@ def make_config(
     if mode not in _MODES:
         raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
     config = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
-    default_listen = _get(zenoh.Config(), "listen/endpoints")
+    defaults = zenoh.Config()
+    default_listen = _get(defaults, "listen/endpoints")
     file_listen = _get(config, "listen/endpoints")
     if listen:
         endpoints = list(listen)
@@ -178,7 +179,7 @@ def make_config(
     _set(config, "scouting/delay", 0)
     _set(config, "timestamping/enabled", False)
     _set(config, "transport/shared_memory/enabled", False)
-    if LOWLATENCY and all(_get(config, k) == _get(zenoh.Config(), k) for k in _LOWLATENCY):
+    if LOWLATENCY and all(_get(config, k) == _get(defaults, k) for k in _LOWLATENCY):
         for key, value in _LOWLATENCY.items():  # unless a config file chose its transport
             _set(config, key, value)
     timeout_ms = max(1, int(connect_timeout * 1000))
