@@ -329,3 +329,28 @@ def test_client_waits_for_a_router_that_starts_late():
     with pytest.raises(zenoh.ZError):
         zs.open_session("client", connect=[zs.tcp_endpoint(zs.free_port())],
                         connect_timeout=0.2)
+
+
+@pytest.mark.parametrize("router_low, client_low", [(True, False), (False, True)])
+def test_low_latency_transport_is_the_default_and_mixed_nodes_still_talk(router_low, client_low):
+    """trailerflock's sessions ask for the low-latency transport; a node that does not (its own
+    config) still connects and delivers, over the default transport."""
+    config = zs.make_config("client", [], ["tcp/127.0.0.1:7447"])
+    assert zs._get(config, "transport/unicast/lowlatency") is True
+    assert zs._get(config, "transport/unicast/qos/enabled") is False
+    off = {"transport/unicast/lowlatency": False, "transport/unicast/qos/enabled": True}
+    router, endpoint = zs.open_router(overrides=None if router_low else off)
+    try:
+        client = zs.open_session("client", [], [endpoint], overrides=None if client_low else off)
+        try:
+            got: list[bytes] = []
+            keep = lambda s: got.append(s.payload.to_bytes())  # noqa: E731
+            with zs.declare_subscriber(router, "mixed/x", keep):
+                assert wait_until(lambda: bool(list(client.info.routers_zid())), 5.0)
+                time.sleep(0.2)  # the subscription reaches the client
+                client.put("mixed/x", b"hello")
+                assert wait_until(lambda: got == [b"hello"], 5.0), got
+        finally:
+            client.close()
+    finally:
+        router.close()
