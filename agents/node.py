@@ -66,6 +66,7 @@ class AgentNode:
         self.sc = sc = load(opts.scenario)
         self.me = resolve_index(sc, opts.index)
         self.run_id = opts.run_id
+        self.agent_keys = keys.AgentKeys(opts.run_id)
         self.agent = Agent(sc, self.me, opts.run_id, realtime=opts.realtime)
         self.agent.stepper.advance(sc.start_state(), self.me, "hold")  # load the kernels now
         self.drops = codec.DropCounter()
@@ -96,7 +97,7 @@ class AgentNode:
         )
         if msg is None or msg.agent == self.me:
             return
-        if keys.agent_index_from_key(self.run_id, str(sample.key_expr)) != msg.agent:
+        if self.agent_keys.index(str(sample.key_expr)) != msg.agent:
             self.drops.add("key_mismatch", f"{sample.key_expr} carries agent {msg.agent}")
             return
         with self.lock:

@@ -141,6 +141,23 @@ def agent_index_from_key(run_id: str, key: str) -> int | None:
     return None
 
 
+class AgentKeys:
+    """`agent_index_from_key` for one run, each key that parses remembered (at most one per
+    agent key of the run), since a node reads it on every state message."""
+
+    def __init__(self, run_id: str) -> None:
+        self.run_id = run_id
+        self._known: dict[str, int] = {}
+
+    def index(self, key: str) -> int | None:
+        index = self._known.get(key)
+        if index is None:
+            index = agent_index_from_key(self.run_id, key)
+            if index is not None:
+                self._known[key] = index
+        return index
+
+
 def role_from_liveliness_key(run_id: str, key: str) -> tuple[str, int | None] | None:
     """("agent", i), ("world", None) or ("recorder", None) from a token key, else None."""
     prefix = run_prefix(run_id) + "/alive/"

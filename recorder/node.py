@@ -99,6 +99,7 @@ class RecorderNode:
         self.opts = opts
         self.sc = sc = load(opts.scenario)
         self.run_id = opts.run_id
+        self.agent_keys = keys.AgentKeys(opts.run_id)
         self.stepper = Stepper(sc.flock_params(), sc.dt, sc.substeps)
         self.stepper.lyapunov(sc.start_state())  # load the kernels now
         self.assembler = Assembler(sc.n, sc.H, first_tick=1)
@@ -125,7 +126,7 @@ class RecorderNode:
         msg = codec.decode_or_count(
             sample.payload, self.drops, expect=AgentState, run_id=self.run_id, n_agents=self.sc.n
         )
-        if msg is None or keys.agent_index_from_key(self.run_id, str(sample.key_expr)) != msg.agent:
+        if msg is None or self.agent_keys.index(str(sample.key_expr)) != msg.agent:
             return
         with self.lock:
             self.assembler.add(msg)

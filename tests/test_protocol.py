@@ -119,6 +119,7 @@ def test_keys_layout_and_parsing():
             "agent", i)
     assert keys.role_from_liveliness_key(RUN, keys.liveliness_key(RUN, "world")) == (
         "world", None)
+    cached = keys.AgentKeys(RUN)
     for bad in (
         keys.state_key("other", 1),
         f"trailerflock/{RUN}/agent/01/state",
@@ -130,6 +131,10 @@ def test_keys_layout_and_parsing():
         f"trailerflock/{RUN}x/agent/1/state",
     ):
         assert keys.agent_index_from_key(RUN, bad) is None, bad
+        assert cached.index(bad) is None and cached.index(bad) is None, bad
+    for i in (0, 5, 123):  # remembered once parsed: the same answers as agent_index_from_key
+        assert cached.index(keys.state_key(RUN, i)) == cached.index(keys.state_key(RUN, i)) == i
+    assert sorted(cached._known.values()) == [0, 5, 123]  # only keys that parse are kept
     with pytest.raises(ValueError):
         keys.state_key(RUN, -1)
     with pytest.raises(ValueError):

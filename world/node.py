@@ -111,7 +111,7 @@ class WorldNode:
         self.final_states: StateBlock = EMPTY_BLOCK  # the ending row, which no tick announces
         self.last_block: StateBlock = EMPTY_BLOCK  # the newest complete row's states
         self.latest: dict[int, AgentState] = {}  # newest state of each agent (free-running)
-        self.state_keys: dict[str, int] = {}  # state key -> agent index, as parsed once
+        self.agent_keys = keys.AgentKeys(self.run_id)
         self.tick_pub: zenoh.Publisher | None = None
         self.journal: Journal | None = None  # completed ticks on disk, for `recover`
         self.bar = Progress(sc.t_max, sc.substeps, f"{sc.name} distributed", opts.progress)
@@ -120,13 +120,10 @@ class WorldNode:
 
     def on_state(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
-        index = self.state_keys.get(key)
+        index = self.agent_keys.index(key)
         if index is None:
-            index = keys.agent_index_from_key(self.run_id, key)
-            if index is None:
-                self.drops.add("unknown_agent" if "/agent/" in key else "foreign_key", key)
-                return
-            self.state_keys[key] = index  # at most n keys parse
+            self.drops.add("unknown_agent" if "/agent/" in key else "foreign_key", key)
+            return
         msg = codec.decode_or_count(
             sample.payload, self.drops, expect=AgentState, run_id=self.run_id, n_agents=self.sc.n
         )
