@@ -262,15 +262,21 @@ class WorldNode:
             self.wake.clear()
 
     def show_progress(self) -> None:
-        """The progress line and progress.json (main thread, a few times a second)."""
+        """The progress line and progress.json (main thread, a few times a second). The journal is
+        flushed first and progress.json names the last tick on disk, so that a tick it reports
+        survives the world's SIGKILL."""
         log = self.book.log
+        on_disk = self.journal.flush() - 1 if self.journal is not None else None
         with self.lock:
             k = len(log.t) - 1
             if k < 0:
                 return
             t, L, clear = log.t[k], log.lyapunov[k], log.clearance[k]
+            durable = k if on_disk is None else min(k, on_disk)
+            t_durable = log.t[durable] if durable >= 0 else None
         self.bar.update(k, t, L, min(clear))
-        _write_json(self.opts.out / "progress.json", {"tick": k, "t": t})
+        if durable >= 0:
+            _write_json(self.opts.out / "progress.json", {"tick": durable, "t": t_durable})
 
     def wait_recorder_done(self) -> None:
         """After Stop, wait until the recorder has written everything (its token disappears)."""
