@@ -5,14 +5,13 @@ from __future__ import annotations
 import math
 import struct
 import threading
-import time
 from dataclasses import replace
 
 import msgpack
 import numpy as np
 import pytest
 
-from trailerflock.protocol import keys
+from trailerflock.protocol import codec, keys
 from trailerflock.protocol.codec import (
     BAD_FIELDS,
     BAD_SCHEMA,
@@ -541,22 +540,15 @@ def test_drop_counter_is_thread_safe():
     assert counter.counts() == {NOT_MSGPACK: 20000}
 
 
-def test_decode_is_fast():
+def test_per_tick_decode_takes_the_compiled_path():
+    """A 24-agent state and a 24-state Tick are read by `_wire.c`, not by msgpack and the full
+    checks (their cost is measured by `benchmarks/zenoh_baseline.py`, not asserted here)."""
     state = _state(peer_ticks=np.arange(24, dtype=np.int64))
-    payload = encode(state)
-    n = 5000
-    t0 = time.perf_counter()
-    for _ in range(n):
-        decode(payload, expect=AgentState, run_id=RUN, n_agents=24)
-    per_call = (time.perf_counter() - t0) / n
-    assert per_call < 100e-6, f"{per_call * 1e6:.1f} µs per AgentState decode"
-    block = _block(*(replace(state, agent=i) for i in range(24)))
-    bundle = encode(Tick(RUN, 17, 1.7, block))
-    t0 = time.perf_counter()
-    for _ in range(1000):
-        decode(bundle, expect=Tick, run_id=RUN, n_agents=24)
-    per_call = (time.perf_counter() - t0) / 1000
-    assert per_call < 24 * 100e-6, f"{per_call * 1e6:.1f} µs per 24-state Tick decode"
+    bundle = encode(Tick(RUN, 17, 1.7, _block(*(replace(state, agent=i) for i in range(24)))))
+    assert codec._wire is not None, "the compiled wire checker is not built"
+    assert codec._wire_state(encode(state), RUN, 24) == state
+    fast = codec._wire_tick(bundle, RUN, 24)
+    assert fast is not None and fast == decode(bundle, expect=Tick, run_id=RUN, n_agents=24)
 
 
 # ---------------------------------------------------------------- fast paths == full checks
@@ -593,7 +585,6 @@ def test_fast_paths_decide_like_the_full_checks(monkeypatch):
     """The compiled per-tick fast path (`_wire.c`) accepts exactly what the full checks accept,
     with the same message; what it passes on is named by the full checks (forced here by
     switching it off)."""
-    from trailerflock.protocol import codec
 
     rng = np.random.default_rng(7)
     row = tuple(_state(agent=i, peer_ticks=np.array([16, 16, 16])) for i in range(3))
