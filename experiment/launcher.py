@@ -137,11 +137,13 @@ def run_distributed(scenario: Scenario, options: RunOptions, out: Path | None = 
     try:
         lifecycle.interrupt_once()  # SIGINT too, even if inherited as ignored
         world = kids.start("world", world_cmd, None, stdout=subprocess.PIPE, stderr=None)
-        _await_ready(world, timeout=60)
+        # the others start at once (their imports overlap the world's; as clients they retry the
+        # endpoint until the world listens), and the world's READY is awaited afterwards
         for rid, cmd in zip(scenario.ids, agent_cmds, strict=True):
             kids.start(f"agent {rid}", cmd, logs / f"agent-{rid}.log")
         if recorder_cmd:
             kids.start("recorder", recorder_cmd, logs / "recorder.log")
+        _await_ready(world, timeout=60)
         info = {"run_id": run_id, "endpoint": endpoint, "launcher_pid": os.getpid(),
                 "pids": {name: proc.pid for name, proc in kids.procs}}  # fmt: skip
         (out / "run.json").write_text(json.dumps(info, indent=2))

@@ -94,6 +94,19 @@ def add_arguments(parser: Any) -> None:
     )
 
 
+def process_age() -> float:
+    """Seconds since this process started (Linux /proc: the interpreter's start and the imports
+    included), so that a startup figure counts them; 0.0 where /proc cannot tell."""
+    try:
+        with open("/proc/self/stat") as fh:
+            started = int(fh.read().rsplit(")", 1)[1].split()[19])  # field 22: starttime
+        with open("/proc/uptime") as fh:
+            uptime = float(fh.read().split()[0])
+        return max(0.0, uptime - started / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError):
+        return 0.0
+
+
 def pid_alive(pid: int) -> bool:
     """Whether process `pid` exists and is not a zombie."""
     try:

@@ -18,6 +18,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import zenoh
 
@@ -27,7 +28,10 @@ from ..protocol.messages import AgentState, Stop, Tick
 from ..protocol.session import SessionOptions
 from ..scenario import load
 from ..world.assembler import Assembler, Row, start_row
-from .recording import EVENT_KINDS, Recorder
+from .levels import event_kind
+
+if TYPE_CHECKING:
+    from .recording import Recorder
 
 WRITE_PERIOD_S = 0.2  # the main thread logs queued rows this often
 LAST_ROWS_WAIT_S = 5.0  # after the Stop, how long the last rows may take to arrive
@@ -180,6 +184,8 @@ class RecorderNode:
         opts.out.mkdir(parents=True, exist_ok=True)
         lifecycle.install_signal_handlers(lambda _name: self.done.set())
         p2p = opts.session.wire == "p2p"
+        from .recording import Recorder  # rerun, here only: `trailerflock --help` needs none
+
         with (
             Recorder(self.sc, opts.out / "recording.rrd", connect=opts.connect_viewer,
                      serve_web=opts.serve_web, spawn=opts.spawn, recording_id=rid) as recorder,
@@ -220,13 +226,8 @@ class RecorderNode:
         rows.finish(stop.tick if stop else None)
         if stop is not None and stop.outcome != "converged":
             text = f"{stop.outcome}: {stop.reason}"
-            recorder.log_event(stop.tick, stop.t, _event_kind(stop.outcome), text)
+            recorder.log_event(stop.tick, stop.t, event_kind(stop.outcome), text)
         recorder.close()
-
-
-def _event_kind(outcome: str) -> str:
-    """The recording's event kind (its log level) for a run's ending."""
-    return outcome if outcome in EVENT_KINDS else "info"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -246,7 +247,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def serve(args: argparse.Namespace) -> int:
     """`trailerflock record`: the parsed command line to a running recorder."""
+    hide_pandas()
     return RecorderNode(RecorderOptions.from_args(args)).serve()
+
+
+def hide_pandas() -> None:
+    """Keep pandas out of the recorder process: pyarrow imports it on the first `pa.array` of a
+    list (rerun's first string, in the blueprint) when it is installed, 0.5 to 0.8 s of the
+    recorder's startup, which the world waits for. Only for a process that is only a recorder."""
+    if not any(isinstance(f, _NoPandas) for f in sys.meta_path):
+        sys.meta_path.insert(0, _NoPandas())
+
+
+class _NoPandas:
+    """An import finder that reports pandas as not installed."""
+
+    def find_spec(self, name: str, path: object = None, target: object = None) -> None:
+        if name == "pandas" or name.startswith("pandas."):
+            raise ModuleNotFoundError(f"{name} is kept out of the recorder process", name=name)
+        return None
 
 
 class InProcessRecording:
@@ -259,7 +278,7 @@ class InProcessRecording:
         self.recorder.log_tick(k, t, state, sigma, L)
 
     def event(self, k: int, t: float, kind: str, text: str) -> None:
-        self.recorder.log_event(k, t, _event_kind(kind), f"{kind}: {text}")
+        self.recorder.log_event(k, t, event_kind(kind), f"{kind}: {text}")
 
     def close(self) -> None:
         self.recorder.close()

@@ -49,6 +49,7 @@ import numpy as np
 import pyarrow as pa
 
 from ..world import events as ev
+from .levels import EVENT_KINDS, LEVELS
 from .palette import OBSTACLE_COLOR, TARGET_COLOR, robot_colors
 
 if TYPE_CHECKING:
@@ -79,11 +80,6 @@ _SCALARS = rr.Scalars.descriptor_scalars()
 _STRIPS_D = rr.LineStrips2D.descriptor_strips()
 _CENTERS_D = rr.Ellipses2D.descriptor_centers()
 _POSITIONS_D = rr.Points2D.descriptor_positions()
-_LEVELS = {"split": "WARN", "rejoin": "INFO", "contact": "CRITICAL", "constraint": "CRITICAL",
-           "prediction": "ERROR", "not_finite": "CRITICAL", "agent_lost": "ERROR",
-           "agent_timeout": "ERROR", "recorder_lost": "ERROR", "world_lost": "ERROR",
-           "info": "INFO"}  # fmt: skip
-EVENT_KINDS = tuple(_LEVELS)
 
 TICK_ENTITIES = (
     "workspace/tractors", "workspace/trailers", "workspace/hitches", "workspace/discs",
@@ -535,10 +531,10 @@ class Recorder:
         if self._closed:
             return
         idx = [rr.TimeColumn("tick", sequence=[k]), rr.TimeColumn("sim_time", duration=[t])]
-        cols = rr.TextLog.columns(text=[f"{kind}: {text}"], level=[_LEVELS[kind]])
+        cols = rr.TextLog.columns(text=[f"{kind}: {text}"], level=[LEVELS[kind]])
         self._rec.send_columns("events", idx, cols)
         if self.compact:
-            self._events.append((k, t, f"{kind}: {text}", _LEVELS[kind]))
+            self._events.append((k, t, f"{kind}: {text}", LEVELS[kind]))
 
     def flush(self) -> None:
         """Send the buffered ticks and flush the sinks (without waiting for them)."""

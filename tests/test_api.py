@@ -50,6 +50,20 @@ def test_import_is_lazy():
     assert "trailerflock.experiment.api" in api and "pandas" not in api
 
 
+def test_the_command_line_and_the_recorder_process_stay_light(tmp_path):
+    """`trailerflock --help` (every subcommand's parser) imports no rerun; the recorder process
+    keeps pandas out (pyarrow would import it on rerun's first string) and still records."""
+    cli = _imported("from trailerflock.experiment import cli; cli.build_parser()")
+    assert "trailerflock.recorder.node" in cli and "rerun" not in cli
+    code = (
+        "from trailerflock.recorder.node import hide_pandas; hide_pandas();"
+        " from trailerflock.recorder.recording import Recorder; from trailerflock import load;"
+        f" rec = Recorder(load('line'), {str(tmp_path / 'r.rrd')!r}); rec.close()"
+    )
+    recorder = _imported(code)
+    assert "rerun" in recorder and "pandas" not in recorder
+
+
 def test_unknown_name_is_an_attribute_error():
     with pytest.raises(AttributeError, match="no attribute 'nonesuch'"):
         _ = tf.nonesuch

@@ -108,6 +108,17 @@ def test_parent_watch_of_a_dead_pid_fires_at_once_and_none_watches_nothing():
         lifecycle.ParentWatch(0, fired.set)
 
 
+def test_process_age_counts_from_the_process_start():
+    """A world's startup figure counts its interpreter start and imports: process_age() of a
+    process that slept 0.6 s before asking is at least that (clock ticks are 10 ms)."""
+    code = "import time; time.sleep(0.6); from trailerflock.protocol import lifecycle;" \
+        " print(lifecycle.process_age())"
+    age = float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                               check=True, timeout=60).stdout)  # fmt: skip
+    assert 0.58 <= age < 30.0, age
+    assert 0.0 < lifecycle.process_age() < time.monotonic()
+
+
 ROUTER = textwrap.dedent(
     """
     import threading

@@ -105,7 +105,7 @@ class WorldNode:
         self.ended_at: float | None = None
         self.alive: set[tuple[str, int | None]] = set()
         self.deadline = time.monotonic() + opts.startup_timeout
-        self.t_start = time.perf_counter()
+        self.t_start = time.perf_counter() - lifecycle.process_age()  # wall and startup from exec
         self.lockstep_t0: float | None = None
         self.lockstep_t1: float | None = None
         self.final_states: StateBlock = EMPTY_BLOCK  # the ending row, which no tick announces
