@@ -561,12 +561,10 @@ class Recorder:
         below = s[:, :, :2] - (0.0, p.radii[0] + 0.1)  # a label hangs below its anchor
         send("workspace/robots", idx, _POSITIONS_D, _vec2(below), m)
         if n > 1:
-            g = ev.ghost_targets(s, p)[:, 1:]
-            send("workspace/ghost_targets", idx, _CENTERS_D, _vec2(g), m)
-            e = s[:, 1:, :2] - g  # each follower's error: formation error and distortion
-            scalars("plots/formation/error", idx, np.sqrt((e * e).sum(axis=-1)))
-            e = e - e.mean(axis=-2, keepdims=True)
-            dist = np.sqrt((e * e).sum(axis=-1)).max(axis=-1)
+            g = ev.ghost_targets(s, p)
+            send("workspace/ghost_targets", idx, _CENTERS_D, _vec2(g[:, 1:]), m)
+            scalars("plots/formation/error", idx, ev.formation_error(s, p, g))
+            dist = ev.distortion(s, p, g)
         else:
             dist = np.zeros(m)
 

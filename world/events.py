@@ -48,18 +48,34 @@ def ghost_targets(state: np.ndarray, p: FlockParams) -> np.ndarray:
     return targets(np.asarray(state, dtype=np.float64)[..., X : Y + 1], p)
 
 
-def formation_error(state: np.ndarray, p: FlockParams) -> np.ndarray:
-    """(..., n - 1): distance of each follower's tractor from its ghost target."""
+def target_errors(
+    state: np.ndarray, p: FlockParams, ghosts: np.ndarray | None = None
+) -> np.ndarray:
+    """(..., n, 2): each tractor minus its target (the leader's fixed one, the followers' ghost
+    targets); `ghosts` are `ghost_targets(state, p)` when the caller has them already."""
     s = np.asarray(state, dtype=np.float64)
-    return np.linalg.norm(s[..., 1:, X : Y + 1] - ghost_targets(s, p)[..., 1:, :], axis=-1)
+    return s[..., X : Y + 1] - (ghost_targets(s, p) if ghosts is None else ghosts)
 
 
-def distortion(state: np.ndarray, p: FlockParams) -> np.ndarray:
+def robot_errors(state: np.ndarray, p: FlockParams, ghosts: np.ndarray | None = None) -> np.ndarray:
+    """(..., n): each tractor's distance from its target (row 0: the leader's)."""
+    e = target_errors(state, p, ghosts)
+    return np.sqrt((e * e).sum(axis=-1))
+
+
+def formation_error(
+    state: np.ndarray, p: FlockParams, ghosts: np.ndarray | None = None
+) -> np.ndarray:
+    """(..., n - 1): distance of each follower's tractor from its ghost target."""
+    return robot_errors(state, p, ghosts)[..., 1:]
+
+
+def distortion(state: np.ndarray, p: FlockParams, ghosts: np.ndarray | None = None) -> np.ndarray:
     """(...): max over followers of |e_i - mean error| (see the module docstring); 0 if n < 2."""
     s = np.asarray(state, dtype=np.float64)
     if s.shape[-2] < 2:
         return np.zeros(s.shape[:-2])
-    e = s[..., 1:, X : Y + 1] - ghost_targets(s, p)[..., 1:, :]
+    e = target_errors(s, p, ghosts)[..., 1:, :]
     e = e - e.mean(axis=-2, keepdims=True)
     return np.sqrt((e * e).sum(axis=-1)).max(axis=-1)
 

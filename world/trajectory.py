@@ -15,16 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..agents.lyapunov import targets
-from ..agents.params import FlockParams
 from ..scenario import Scenario, to_toml
+from .events import robot_errors
 from .rules import Ending
-
-
-def formation_errors(state: np.ndarray, p: FlockParams) -> np.ndarray:
-    """(n,) distance of each robot's tractor from its target (ghost target for followers)."""
-    tgt = targets(state[:, :2], p)
-    return np.hypot(state[:, 0] - tgt[:, 0], state[:, 1] - tgt[:, 1])
 
 
 @dataclass
@@ -87,7 +80,7 @@ def summarize(
     L = arrays["lyapunov"]
     rises = np.diff(L) / np.maximum(np.abs(L[:-1]), 1e-300) if K > 1 else np.zeros(0)
     clear = arrays["clearance"]
-    ferr = formation_errors(state[-1], p)
+    ferr = robot_errors(state[-1], p)
     age = arrays["peer_age"]
     out = {
         "scenario": scenario.name,
