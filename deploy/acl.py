@@ -25,6 +25,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from trailerflock.experiment import acl as acl_names
 from trailerflock.protocol import keys
 from trailerflock.scenario import ScenarioError, load
 
@@ -40,8 +41,8 @@ ALL_MESSAGES = (
     "declare_liveliness_subscriber",
     "liveliness_query",
 )
-RECORDER, WORLD = "recorder", "world"
-ROUTER_CONFIG, CREDENTIALS = "router-acl.json5", "credentials.txt"
+RECORDER, WORLD = acl_names.RECORDER_USER, "world"
+ROUTER_CONFIG, CREDENTIALS = acl_names.ROUTER_CONFIG, "credentials.txt"  # names `run --acl` reads
 _USER_RE = re.compile(r"[A-Za-z0-9_.-]{1,64}")
 _PASSWORD_RE = re.compile(r"[^\s:]{1,256}")
 
@@ -52,7 +53,7 @@ class AclError(ValueError):
 
 def agent_user(robot_id: str) -> str:
     """The username of robot ``robot_id``'s agent: ``agent-<ID>``."""
-    user = f"agent-{robot_id}"
+    user = acl_names.agent_user(robot_id)
     if _USER_RE.fullmatch(user) is None:
         raise AclError(
             f"robot id {robot_id!r} cannot be part of a username: use letters, digits, "
@@ -262,9 +263,9 @@ def write(
         header = (
             f"Credentials of `{user}` for a router with {ROUTER_CONFIG}; copy to its host only.\n"
             f"{made}\n\n  trailerflock ... --connect tcp/10.0.0.1:7447 --zenoh-config "
-            f"client-{user}.json5"
+            f"{acl_names.client_file(user)}"
         )
-        path = out / f"client-{user}.json5"
+        path = out / acl_names.client_file(user)
         _write_secret(path, _json5(header, client_config(user, secret[user])))
         written.append(path)
     return written

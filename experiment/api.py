@@ -32,6 +32,7 @@ from ..scenario import (
     to_toml,
 )
 from . import runfolder
+from .acl import acl_files
 from .options import DEFAULT_AGENT_TIMEOUT, RunOptions
 from .runfolder import RunFolderError
 
@@ -205,6 +206,8 @@ def options(**settings: Any) -> RunOptions:
 def run_with(sc: Scenario, opts: RunOptions, *, strict_delay: bool = False) -> Result:
     """Run `sc` as `opts` says, in a folder claimed for the run (see runfolder); the Result."""
     sc.comm_model(strict=strict_delay)
+    if opts.acl is not None:
+        acl_files(opts.acl, sc.ids)  # a missing file is refused before the folder is claimed
     from ..agents.stepping import warm_up
     from . import launcher
 

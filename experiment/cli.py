@@ -65,6 +65,7 @@ def run_options(args: argparse.Namespace) -> RunOptions:
         agent_timeout=args.agent_timeout,
         wire=args.wire,
         progress=not args.quiet,
+        acl=args.acl,
     )
 
 
@@ -140,6 +141,13 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"seconds an agent may take for one tick (default {DEFAULT_AGENT_TIMEOUT:g})",
     )
     session.add_wire_argument(p)
+    p.add_argument(
+        "--acl",
+        type=Path,
+        metavar="DIR",
+        help="authenticate every process and limit each agent to its own keys, with the configs"
+        " that deploy/acl.py wrote into DIR",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=cmd_run)
 

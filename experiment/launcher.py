@@ -25,6 +25,7 @@ from ..protocol import keys, lifecycle, session
 from ..scenario import Scenario, to_toml
 from ..world.trajectory import write_run
 from . import inprocess, recover
+from .acl import acl_files
 from .options import RunOptions
 
 NODE = [sys.executable, "-m"]  # each child runs its role's module: python -m trailerflock.ROLE.node
@@ -93,7 +94,13 @@ def _child_commands(
     """The command lines of the world, the agents and (if recording) the recorder."""
     common = ["--run-id", run_id, "--scenario", str(resolved), "--wire", options.wire]
     common += ["--parent-pid", str(os.getpid())]  # children end the run if the launcher dies
+    acl = acl_files(options.acl, scenario.ids) if options.acl is not None else None
+
+    def config(path: Path | None) -> list[str]:
+        return [] if path is None else ["--zenoh-config", str(path)]
+
     world = [*NODE, "trailerflock.world.node", *common, "--listen", endpoint, "--out", str(out)]
+    world += config(acl and acl.router)
     world += ["--agent-timeout", repr(options.agent_timeout)]
     if options.realtime:
         world += ["--realtime", repr(options.realtime)]
@@ -103,11 +110,11 @@ def _child_commands(
         world.append("--quiet")
     agent = [*NODE, "trailerflock.agents.node", *common, "--connect", endpoint]
     agents = [[*agent, "--id", str(i)] + (["--realtime"] if options.realtime else [])
-              for i in range(scenario.n)]  # fmt: skip
+              + config(acl and acl.agents[i]) for i in range(scenario.n)]  # fmt: skip
     recorder = None
     if options.record:
         recorder = [*NODE, "trailerflock.recorder.node", *common, "--connect", endpoint]
-        recorder += ["--out", str(out)]
+        recorder += ["--out", str(out), *config(acl and acl.recorder)]
         if options.connect_viewer:
             recorder += ["--connect-viewer", options.connect_viewer]
         recorder += ["--serve-web"] * options.serve_web + ["--spawn"] * options.spawn

@@ -19,7 +19,8 @@ class RunOptions:
     record: write recording.rrd; connect_viewer / serve_web / spawn: live Rerun viewing;
     realtime: free-running at this multiple of wall-clock time (None: lockstep);
     agent_timeout: seconds one tick may take; wire: "relay" or "p2p"; progress: show a
-    progress line; plots: write the PNG figures at the end."""
+    progress line; plots: write the PNG figures at the end; acl: an ACL folder (deploy/acl.py)
+    whose configs the world (as router), each agent and the recorder use (experiment/acl.py)."""
 
     out: Path | None = None
     overwrite: bool = False
@@ -33,6 +34,7 @@ class RunOptions:
     agent_timeout: float = DEFAULT_AGENT_TIMEOUT
     wire: str = "relay"
     progress: bool = True
+    acl: Path | None = None
 
     def __post_init__(self) -> None:
         if self.wire not in WIRES:
@@ -41,3 +43,5 @@ class RunOptions:
             raise ValueError(f"agent_timeout must be > 0 seconds, got {self.agent_timeout}")
         if self.realtime is not None and not self.realtime > 0:
             raise ValueError(f"realtime must be a rate > 0, got {self.realtime}")
+        if self.acl is not None and not self.distributed:
+            raise ValueError("acl applies to distributed runs only (it configures their Zenoh)")

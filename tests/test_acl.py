@@ -5,13 +5,15 @@ from __future__ import annotations
 
 import contextlib
 import importlib.util
+import re
+import subprocess
 import sys
 import threading
 from pathlib import Path
 
 import pytest
 import zenoh
-from helpers import CLI, load_run
+from helpers import CLI, Launch, load_run
 from test_deploy import DEPLOY, IDS, Procs, agent_cmd, assert_bitwise, resolved, world_cmd
 
 from trailerflock import scenario as S
@@ -292,3 +294,55 @@ def test_impostors_are_denied_and_the_run_is_unchanged(tmp_path):
     assert not leaked, leaked
     assert not observer.deleted, observer.deleted
     assert (out / "recording.rrd").stat().st_size > 0
+
+
+# ---------------------------------------------------------------- trailerflock run --acl
+
+
+def test_run_with_acl_authenticates_every_process_and_equals_in_process(tmp_path):
+    """`trailerflock run --acl DIR`: the world routes with DIR's router config and every agent
+    and the recorder connect with their own credentials; the run is the in-process run bit for
+    bit. Meanwhile the run's router refuses a client with a wrong password or none, and takes the
+    recorder's credentials (a router without the ACL would refuse those too)."""
+    t_max = 400.0  # 4000 ticks: the run still goes on while the clients are tried
+    conf = generate(tmp_path / "acl", "arrowhead")
+    good = conf / "client-recorder.json5"
+    bad = tmp_path / "wrong-password.json5"
+    text = good.read_text()
+    password = re.search(r'"password": "([^"]+)"', text).group(1)
+    bad.write_text(text.replace(password, password + "-wrong"))
+    out = tmp_path / "run"
+    run = Launch(["arrowhead", "--t-max", repr(t_max), "--acl", str(conf)], out)
+    try:
+        endpoint = run.info()["endpoint"]
+        run.wait_tick(20)
+        session.open_session("client", connect=[endpoint], config_file=good).close()
+        for config in (bad, None):  # a wrong password, and no credentials at all
+            with pytest.raises(zenoh.ZError):
+                session.open_session(
+                    "client", connect=[endpoint], config_file=config, connect_timeout=1
+                )
+        assert run.proc.poll() is None, "the run ended before the checks: make t_max longer"
+        rc, _, err = run.wait(timeout=120)
+    finally:
+        run.cleanup()
+    assert rc == 1 and "Traceback" not in err, err  # t_max is not `converged`
+    arrays, summary = load_run(out)
+    assert summary["outcome"] == "t_max" and summary["dropped_messages"] == {}, summary
+    assert_bitwise(arrays, t_max)
+    assert (out / "recording.rrd").stat().st_size > 0
+    assert not run.leftovers()
+
+
+def test_run_with_acl_refuses_a_folder_without_every_robots_config(tmp_path):
+    conf = generate(tmp_path / "acl", "arrowhead")
+    (conf / "client-agent-A4.json5").unlink()
+    out = tmp_path / "run"
+    done = subprocess.run([*CLI, "run", "arrowhead", "--acl", str(conf), "--out", str(out)],
+                          capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.strip().splitlines() == [
+        f"trailerflock: error: --acl {conf}: client-agent-A4.json5 is missing"
+        f" (deploy/acl.py SCENARIO --out {conf} writes one for every robot of the scenario)"
+    ]
+    assert not out.exists()
