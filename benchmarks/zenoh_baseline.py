@@ -4,10 +4,13 @@ One coordinator publishes tick k; N worker processes each answer on their own ke
 payload; once all N answers for k are in, the coordinator publishes k + 1. Prints ticks/s for
 each N. ``--all-to-all`` makes every worker also receive every other worker's answer and wait
 for all of them before answering the next tick (the traffic pattern of the real agents).
+``--kernel`` makes every worker integrate the arrowhead flock over one period before it answers,
+as an agent does under ``predict``: the floor of a real run's rate, with no Python per message.
 
     python benchmarks/zenoh_baseline.py                  # N = 6, 12, 24, fastest settings
     python benchmarks/zenoh_baseline.py --compare        # every setting against the default
     python benchmarks/zenoh_baseline.py --topology peer --recv channel --n 6
+    python benchmarks/zenoh_baseline.py --n 6 --lowlatency --bundle --kernel   # + the RK4 work
 
 Everything binds to 127.0.0.1 on free ports with multicast scouting off.
 """
@@ -49,6 +52,7 @@ class Settings:
     lowlatency: bool = False
     all_to_all: bool = False
     bundle: bool = False
+    kernel: bool = False  # each worker integrates the arrowhead flock over H per tick (predict)
 
     def argv(self) -> list[str]:
         """Command-line flags that reproduce these settings."""
@@ -58,6 +62,7 @@ class Settings:
         out += ["--lowlatency"] if self.lowlatency else []
         out += ["--all-to-all"] if self.all_to_all else []
         out += ["--bundle"] if self.bundle else []
+        out += ["--kernel"] if self.kernel else []
         return out
 
     def label(self) -> str:
@@ -65,7 +70,7 @@ class Settings:
         return (f"{self.topology:11s} recv={self.recv:8s} coord={self.coord:7s} "
                 f"express={int(self.express)} cc={self.congestion:5s} "
                 f"lowlat={int(self.lowlatency)} a2a={int(self.all_to_all)} "
-                f"bundle={int(self.bundle)}")
+                f"bundle={int(self.bundle)} kernel={int(self.kernel)}")
 
 
 def _overrides(s: Settings) -> dict:
@@ -102,6 +107,23 @@ def _subscribe(session: zenoh.Session, key: str, fn, recv: str):
 # ---------------------------------------------------------------- worker process
 
 
+def _flock_step():
+    """One period of the arrowhead flock's RK4 per call: an agent's numerical work per tick under
+    `predict` (trailerflock.agents.stepping), so that the barrier gives the floor of a real run."""
+    from trailerflock import scenario
+    from trailerflock.agents.stepping import Stepper
+
+    sc = scenario.load("arrowhead")
+    stepper = Stepper(sc.flock_params(), sc.dt, sc.substeps)
+    start = sc.start_state()
+
+    def work() -> None:
+        stepper.flock(start)
+
+    work()
+    return work
+
+
 def worker(index: int, n: int, run: str, endpoint: str, s: Settings) -> None:
     """Answer every tick on ``bench/<run>/w/<index>``; exit on tick -1."""
     mode = "client" if s.topology in ("router", "router-proc") else "peer"
@@ -114,7 +136,11 @@ def worker(index: int, n: int, run: str, endpoint: str, s: Settings) -> None:
     peers_seen: dict[int, int] = {}  # tick -> answers of peers received
     pending = [None]  # tick waiting for peers (all-to-all only)
 
+    work = _flock_step() if s.kernel else None
+
     def answer(tick: int) -> None:
+        if work is not None and tick > 0:
+            work()
         pub.put(_HDR.pack(index, tick) + pad)
 
     def on_tick(sample: zenoh.Sample) -> None:
@@ -421,6 +447,8 @@ def main(argv: list[str] | None = None) -> None:
                     help="workers also receive each other's answers and wait for them")
     ap.add_argument("--bundle", action="store_true",
                     help="each tick carries all N answers of the previous tick (N*200 bytes)")
+    ap.add_argument("--kernel", action="store_true",
+                    help="workers integrate the arrowhead flock over H before each answer")
     ap.add_argument("--compare", action="store_true", help="vary one setting at a time")
     ap.add_argument("--codec", action="store_true", help="only time the message codec")
     ap.add_argument("--repeat", type=int, default=1, help="interleaved rounds; prints medians")
@@ -430,7 +458,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--router", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     s = Settings(a.topology, a.recv, a.coord, a.express, a.congestion, a.lowlatency,
-                 a.all_to_all, a.bundle)
+                 a.all_to_all, a.bundle, a.kernel)
     if a.router:
         router_main(a.router)
         return
