@@ -168,6 +168,19 @@ static int key_index(const unsigned char *s, Py_ssize_t n, const char *const *na
     return -1;
 }
 
+/* The index of the next map key among `names`, marked in *seen; -1 for a key that is not a
+ * str, not among `names`, or seen before in this map. */
+static int next_key(Reader *r, const char *const *names, int count, int *seen)
+{
+    const unsigned char *s;
+    Py_ssize_t n;
+    int key = read_str(r, &s, &n) ? key_index(s, n, names, count) : -1;
+    if (key < 0 || (*seen >> key) & 1)
+        return -1;
+    *seen |= 1 << key;
+    return key;
+}
+
 static int all_finite(const unsigned char *b, Py_ssize_t count)
 {
     for (Py_ssize_t i = 0; i < count; i++) {
@@ -237,15 +250,14 @@ static PyObject *py_state(PyObject *self, PyObject *const *args, Py_ssize_t narg
     int seen = 0, ok = read_map(&r, &entries) && entries == 10;
     int64_t agent = -1, tick = -1;
     double t = 0.0;
-    const unsigned char *st = NULL, *sg = NULL, *pt = NULL, *s;
+    const unsigned char *st = NULL, *sg = NULL, *pt = NULL;
     Py_ssize_t len, pt_len = 0;
     for (Py_ssize_t e = 0; ok && e < entries; e++) {
-        int key = read_str(&r, &s, &len) ? key_index(s, len, STATE_KEYS, 10) : -1;
-        if (key < 0 || (seen >> key) & 1) {
+        int key = next_key(&r, STATE_KEYS, 10, &seen);
+        if (key < 0) {
             ok = 0;
             break;
         }
-        seen |= 1 << key;
         switch (key) {
         case 0: case 1: case 2:
             ok = read_head(&r, key, "agent_state", run, run_len);
@@ -303,16 +315,14 @@ static int read_block(Reader *r, Py_ssize_t n_agents, Py_ssize_t *m_out, int32_t
                       const unsigned char **ticks, const unsigned char **floats)
 {
     Py_ssize_t entries, len[5] = {0};
-    const unsigned char *bin[5] = {NULL}, *s;
-    Py_ssize_t slen;
+    const unsigned char *bin[5] = {NULL};
     int seen = 0;
     if (!read_map(r, &entries) || entries != 5)
         return 0;
     for (Py_ssize_t e = 0; e < 5; e++) {
-        int key = read_str(r, &s, &slen) ? key_index(s, slen, BLOCK_KEYS, 5) : -1;
-        if (key < 0 || (seen >> key) & 1 || !read_bin(r, &bin[key], &len[key]))
+        int key = next_key(r, BLOCK_KEYS, 5, &seen);
+        if (key < 0 || !read_bin(r, &bin[key], &len[key]))
             return 0;
-        seen |= 1 << key;
     }
     Py_ssize_t m = len[0] / 4;
     if (m < 1 || m > n_agents || len[0] != 4 * m || len[1] != 4 * m || len[2] != 8 * m
@@ -346,19 +356,18 @@ static PyObject *py_tick(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     if (!parse_args(args, nargs, "tick", &view, &run, &run_len, &n_agents))
         return NULL;
     Reader r = {view.buf, (const unsigned char *)view.buf + view.len};
-    Py_ssize_t entries, len, m = 0;
+    Py_ssize_t entries, m = 0;
     int seen = 0, ok = read_map(&r, &entries) && entries == 6;
     int64_t tick = -1;
     double t = 0.0;
     int32_t newest = 0;
-    const unsigned char *s, *ticks = NULL, *floats[3] = {NULL};
+    const unsigned char *ticks = NULL, *floats[3] = {NULL};
     for (Py_ssize_t e = 0; ok && e < entries; e++) {
-        int key = read_str(&r, &s, &len) ? key_index(s, len, TICK_KEYS, 6) : -1;
-        if (key < 0 || (seen >> key) & 1) {
+        int key = next_key(&r, TICK_KEYS, 6, &seen);
+        if (key < 0) {
             ok = 0;
             break;
         }
-        seen |= 1 << key;
         switch (key) {
         case 0: case 1: case 2:
             ok = read_head(&r, key, "tick", run, run_len);
