@@ -25,6 +25,8 @@ from ..protocol.session import SessionOptions
 from .agent import Agent
 
 WORLD_GRACE_S = 1.0  # how long a lost world token waits for the world's Stop
+START_REPEAT_S = 0.25  # the start state is published again this often until the first Tick
+IDLE_TIMEOUT_S = 90.0  # longer than the world's startup timeout (60 s), which names who is late
 
 
 @dataclass(frozen=True)
@@ -38,7 +40,7 @@ class AgentOptions:
     scenario: str
     session: SessionOptions = field(default_factory=SessionOptions)
     realtime: bool = False
-    idle_timeout: float = 60.0
+    idle_timeout: float = IDLE_TIMEOUT_S
     parent_pid: int | None = None
 
     @staticmethod
@@ -77,6 +79,9 @@ class AgentNode:
         self.why: list[str] = []
         self.heard = time.monotonic()
         self.pub: zenoh.Publisher | None = None
+        self.world_seen = False  # the world's token: its state subscriber is in place
+        self.declared = False  # all our subscribers are declared (they travel before the state)
+        self.started = False  # a Tick came: the world has our start state
 
     # ---------------------------------------------------------------- handlers
 
@@ -88,6 +93,7 @@ class AgentNode:
             with self.lock:
                 self.delivered["tick"] += 1
                 self.heard = time.monotonic()
+                self.started = True
                 self.agent.on_tick(msg)
                 self._pump()
 
@@ -113,15 +119,28 @@ class AgentNode:
             self.end(f"the world ended the run: {msg.outcome}")
 
     def on_world(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:  # declared after the world's subscribers
+            with self.lock:
+                self.world_seen = True
+                self.heard = time.monotonic()
+                self._publish_start()
+            return
         # the world drops its token right after its Stop, which may arrive a moment later
-        if sample.kind == zenoh.SampleKind.DELETE:
-            timer = threading.Timer(WORLD_GRACE_S, self.end, args=("the world disappeared",))
-            timer.daemon = True
-            timer.start()
+        timer = threading.Timer(WORLD_GRACE_S, self.end, args=("the world disappeared",))
+        timer.daemon = True
+        timer.start()
 
     def end(self, reason: str) -> None:
         self.why.append(reason)  # the first reason is the one reported
         self.done.set()
+
+    def _publish_start(self) -> None:
+        """(lock held) The start state (tick 0), until the first Tick shows the world has it.
+        Published only once the world's token is seen, and again every START_REPEAT_S: a state
+        put before the world's subscriber existed is lost, whatever the order of startup.
+        Repeats are harmless: every receiver keeps the first state of a (robot, tick)."""
+        if self.declared and self.world_seen and not self.started and not self.done.is_set():
+            self.pub.put(codec.encode(self.agent.first_message()))
 
     def _pump(self) -> None:
         """(lock held) Publish every state the agent can compute now; nothing once it ended."""
@@ -131,7 +150,9 @@ class AgentNode:
     # ---------------------------------------------------------------- main thread
 
     def wait_end(self) -> None:
-        while not self.done.wait(1.0):
+        while not self.done.wait(START_REPEAT_S):
+            with self.lock:
+                self._publish_start()
             if time.monotonic() - self.heard > self.opts.idle_timeout:
                 self.end(f"nothing heard for {self.opts.idle_timeout:g} s")
 
@@ -161,7 +182,8 @@ class AgentNode:
                 parent_grace=lifecycle.PARENT_GRACE_S,
             )
             with self.lock:
-                self.pub.put(codec.encode(self.agent.first_message()))
+                self.declared = True
+                self._publish_start()
             self.wait_end()
             watches.stop()
             with self.lock:  # no handler publishes after this
@@ -207,8 +229,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--idle-timeout",
         type=float,
-        default=60.0,
-        help="exit when nothing arrives for this many seconds",
+        default=IDLE_TIMEOUT_S,
+        help="exit when nothing arrives for this many seconds (default: %(default)g)",
     )
 
 

@@ -18,6 +18,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -118,17 +119,27 @@ def _child_commands(
         if options.connect_viewer:
             recorder += ["--connect-viewer", options.connect_viewer]
         recorder += ["--serve-web"] * options.serve_web + ["--spawn"] * options.spawn
+        recorder += ["--realtime"] * bool(options.realtime)
     return world, agents, recorder
 
 
-def run_distributed(scenario: Scenario, options: RunOptions, out: Path | None = None) -> dict:
+Wrap = Callable[[str, list[str]], list[str]]  # (child's name, command line) -> command line
+
+
+def run_distributed(
+    scenario: Scenario, options: RunOptions, out: Path | None = None, wrap: Wrap | None = None
+) -> dict:
     """Run `scenario` as world + one agent process per robot (+ the recorder) over Zenoh.
 
     The run folder is `out`, else `options.out`, else runs/NAME-TIMESTAMP; it receives
-    scenario.toml, run.json (run id, endpoint, PIDs), progress.json, logs/, trajectory.npz,
-    summary.json and (if `options.record`) recording.rrd. Returns the world's summary (the
-    dict of summary.json). Ctrl-C (or SIGTERM) ends the run as `interrupted`, files written.
+    scenario.toml, run.json (run id, endpoint, PIDs), progress.json, logs/ (one per process,
+    world.log included), trajectory.npz, summary.json and (if `options.record`) recording.rrd.
+    Returns the world's summary (the dict of summary.json). Ctrl-C (or SIGTERM) ends the run as
+    `interrupted`, files written. `wrap(name, cmd)` may rewrite a child's command line ("world",
+    "agent A3", "recorder"; e.g. to start it late or under a profiler); it must exec the command
+    in the same process, so that the PIDs in run.json stay those of the children.
     """
+    wrap = wrap or (lambda _name, cmd: cmd)
     out = Path(out or options.out or _default_out(scenario.name))
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
@@ -143,13 +154,14 @@ def run_distributed(scenario: Scenario, options: RunOptions, out: Path | None = 
     previous, interrupted = lifecycle.current_handlers(), None
     try:
         lifecycle.interrupt_once()  # SIGINT too, even if inherited as ignored
+        world_cmd = wrap("world", world_cmd)
         world = kids.start("world", world_cmd, None, stdout=subprocess.PIPE, stderr=None)
         # the others start at once (their imports overlap the world's; as clients they retry the
         # endpoint until the world listens), and the world's READY is awaited afterwards
         for rid, cmd in zip(scenario.ids, agent_cmds, strict=True):
-            kids.start(f"agent {rid}", cmd, logs / f"agent-{rid}.log")
+            kids.start(f"agent {rid}", wrap(f"agent {rid}", cmd), logs / f"agent-{rid}.log")
         if recorder_cmd:
-            kids.start("recorder", recorder_cmd, logs / "recorder.log")
+            kids.start("recorder", wrap("recorder", recorder_cmd), logs / "recorder.log")
         _await_ready(world, timeout=60)
         info = {"run_id": run_id, "endpoint": endpoint, "launcher_pid": os.getpid(),
                 "pids": {name: proc.pid for name, proc in kids.procs}}  # fmt: skip

@@ -41,7 +41,8 @@ LAST_ROWS_WAIT_S = 5.0  # after the Stop, how long the last rows may take to arr
 class RecorderOptions:
     """run_id: the run's id; scenario: the resolved scenario file; out: folder for
     recording.rrd; connect_viewer / serve_web / spawn: live viewing (a viewer URL, the web
-    viewer, a native viewer)."""
+    viewer, a native viewer); realtime: a free-running run, whose ticks bundle only each agent's
+    newest state, so the rows are assembled from the agents' states themselves."""
 
     run_id: str
     scenario: str
@@ -50,6 +51,7 @@ class RecorderOptions:
     connect_viewer: str | None = None
     serve_web: bool = False
     spawn: bool = False
+    realtime: bool = False
     parent_pid: int | None = None
 
     @staticmethod
@@ -62,6 +64,7 @@ class RecorderOptions:
             connect_viewer=args.connect_viewer,
             serve_web=args.serve_web,
             spawn=args.spawn,
+            realtime=args.realtime,
             parent_pid=args.parent_pid,
         )
 
@@ -118,6 +121,8 @@ class RecorderNode:
     # ---------------------------------------------------------------- handlers (any thread)
 
     def on_tick(self, sample: zenoh.Sample) -> None:
+        if self.opts.realtime:
+            return  # its bundle holds each agent's newest state, not a row: see on_state
         msg = codec.decode_or_count(
             sample.payload, self.drops, expect=Tick, run_id=self.run_id, n_agents=self.sc.n
         )
@@ -183,7 +188,7 @@ class RecorderNode:
         rid, opts = self.run_id, self.opts
         opts.out.mkdir(parents=True, exist_ok=True)
         lifecycle.install_signal_handlers(lambda _name: self.done.set())
-        p2p = opts.session.wire == "p2p"
+        own_rows = opts.session.wire == "p2p" or opts.realtime  # rows from the agents' states
         from .recording import Recorder  # rerun, here only: `trailerflock --help` needs none
 
         with (
@@ -194,7 +199,7 @@ class RecorderNode:
             session.declare_subscriber(zs, keys.stop_key(rid), self.on_stop),
             session.watch_liveliness(zs, keys.liveliness_key(rid, "world"), self.on_world),
             session.declare_subscriber(zs, keys.states_wildcard(rid), self.on_state)
-            if p2p  # ticks carry no states: listen to the agents themselves
+            if own_rows  # ticks carry no rows: listen to the agents themselves
             else contextlib.nullcontext(),
             session.declare_token(zs, keys.liveliness_key(rid, "recorder")),
         ):  # fmt: skip
@@ -243,6 +248,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--serve-web", action="store_true", help="serve the Rerun web viewer")
     p.add_argument("--spawn", action="store_true", help="open a native viewer (needs a display)")
+    p.add_argument(
+        "--realtime", action="store_true", help="a free-running run: rows from the agents' states"
+    )
 
 
 def serve(args: argparse.Namespace) -> int:

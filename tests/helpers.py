@@ -120,7 +120,9 @@ class Launch:
             with contextlib.suppress(OSError, json.JSONDecodeError, KeyError):
                 if json.loads(path.read_text())["tick"] >= tick:
                     return
-            assert self.proc.poll() is None, "the run ended early"
+            if self.proc.poll() is not None:
+                err = self.proc.stderr.read().decode(errors="replace")
+                raise AssertionError(f"the run ended early (exit {self.proc.returncode}): {err}")
             time.sleep(0.05)
         raise AssertionError(f"tick {tick} not reached")
 

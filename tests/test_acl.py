@@ -204,7 +204,12 @@ def attack(
     fence_key = keys.state_key(fence_run, 2)
     fence_token_key = keys.liveliness_key(fence_run, "agent", 2)
     before, after = f"before {tick}".encode(), f"after {tick}".encode()
-    imp.put(fence_key, before)
+    # the observer's subscription reaches the router over another link than imp's put: repeat
+    # the first fence until it is seen (a put that overtook the subscription is lost)
+    for _ in range(50):
+        imp.put(fence_key, before)
+        if observer.wait(lambda: observer.got(fence_key, before), timeout=0.2):
+            break
     fence_token = imp.liveliness().declare_token(fence_token_key)
     assert observer.wait(lambda: observer.got(fence_key, before))
     assert observer.wait(lambda: observer.token_seen(fence_token_key, True))

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import sys
 import threading
@@ -48,6 +49,17 @@ from .trajectory import summarize, write_run
 
 MAX_REALTIME_LAG = 50  # ticks the free-running clock may run ahead of the slowest agent
 PROGRESS_PERIOD_S = 0.5  # the progress line and progress.json, at most this often
+WAITING_LOG_PERIOD_S = 5.0  # while starting, world.log names whom the world waits for this often
+LOG_NAME = "world.log"  # in the run folder's logs/
+
+log = logging.getLogger("trailerflock.world")
+
+RATE_BASIS = {  # what each rate in summary.json counts
+    "ticks_per_s": "ticks / wall_s: from the world's exec to its files, startup and the wait for"
+    " the recorder included",
+    "lockstep_ticks_per_s": "ticks from tick 0's announcement to the ending",
+    "realtime_achieved_ticks_per_s": "free-running: the same as lockstep_ticks_per_s",
+}
 
 
 @dataclass(frozen=True)
@@ -115,6 +127,9 @@ class WorldNode:
         self.tick_pub: zenoh.Publisher | None = None
         self.journal: Journal | None = None  # completed ticks on disk, for `recover`
         self.bar = Progress(sc.t_max, sc.substeps, f"{sc.name} distributed", opts.progress)
+        self.pace0: float | None = None  # free-running: when tick 0 was announced
+        self.late_ticks = 0  # free-running: ticks announced more than one period after due
+        self.max_late_s = 0.0
 
     # ---------------------------------------------------------------- handlers (any thread)
 
@@ -180,10 +195,14 @@ class WorldNode:
             self.ended_at = time.time()
             self.lockstep_t1 = time.perf_counter()  # the lockstep rate ends here, not at teardown
             self.wake.set()
+            log.info("ended: %s at tick %d, t = %.1f (%s)", ending.outcome, ending.tick,
+                     ending.t, ending.reason)  # fmt: skip
 
     def _pump(self) -> None:
         """Log every complete row, then announce the next tick if the lockstep allows it."""
         while self.ending is None and (row := self.assembler.pop()) is not None:
+            if self.opts.realtime:
+                self.wake.set()  # the clock may have waited for this row (MAX_REALTIME_LAG)
             ending = self.book.take(row)
             if self.journal is not None:
                 self.journal.follow(self.book.log)
@@ -208,8 +227,11 @@ class WorldNode:
         """Publish Tick(tick); relaying, it carries the newest state of every agent (in
         lockstep exactly the states of `tick`), so that agents need no peer subscriptions."""
         if tick == 0:
-            self.lockstep_t0 = time.perf_counter()
+            self.lockstep_t0 = self.pace0 = time.perf_counter()
             self.deadline = time.monotonic() + self.opts.agent_timeout
+            self.bar.start()
+            self.wake.set()  # free-running: the main thread's clock starts now
+            log.info("tick 0 announced %.3f s after the world's start", self.pace0 - self.t_start)
         self.announced = tick
         states = EMPTY_BLOCK
         if self.relay and tick > 0:
@@ -237,8 +259,9 @@ class WorldNode:
 
     def run(self) -> Ending:
         """Until the run ends: check the timeout, pace free-running ticks, show progress."""
-        pace0, next_progress = None, 0.0
+        next_progress, next_waiting_log = 0.0, time.monotonic() + 1.0
         while True:
+            self.wake.clear()
             with self.lock:
                 if self.ending is not None:
                     return self.ending
@@ -247,43 +270,102 @@ class WorldNode:
                     self._timeout()
                     continue
                 if self.opts.realtime and self.announced >= 0:
-                    pace0 = pace0 or time.perf_counter()
-                    due = pace0 + (self.announced + 1) * self.sc.H / self.opts.realtime
-                    lag = self.announced - (self.assembler.next_tick - 1)
-                    if self.announced < self.book.last_tick and lag < MAX_REALTIME_LAG:
-                        if time.perf_counter() >= due:
-                            self._announce(self.announced + 1)
-                            continue
-                        wait = min(wait, due - time.perf_counter())
-            if time.monotonic() >= next_progress:
+                    until_due = self._pace()
+                    if until_due == 0.0:
+                        continue
+                    wait = min(wait, until_due)
+                waiting = self.waiting_for() if self.announced < 0 else None
+            if waiting:
+                self.bar.waiting(f"waiting for {waiting}")
+                if time.monotonic() >= next_waiting_log:
+                    next_waiting_log = time.monotonic() + WAITING_LOG_PERIOD_S
+                    log.info("waiting for %s", waiting)
+            elif time.monotonic() >= next_progress:
                 next_progress = time.monotonic() + PROGRESS_PERIOD_S
                 self.show_progress()
             self.wake.wait(max(wait, 0.0))
-            self.wake.clear()
+
+    def _next_due(self) -> float:
+        """(lock held) When the next free-running tick is due (perf_counter seconds)."""
+        return self.pace0 + (self.announced + 1) * self.sc.H / self.opts.realtime
+
+    def _pace(self) -> float:
+        """(lock held) Announce the next free-running tick if it is due (returns 0.0), else
+        return the seconds until it is due (inf: nothing to announce until a row completes).
+        A tick more than one period late counts as late; a clock that has fallen more than
+        MAX_REALTIME_LAG periods behind slips, instead of announcing a burst to catch up."""
+        lag = self.announced - (self.assembler.next_tick - 1)
+        # the last tick to announce is T - 1 (row T ends the run)
+        if self.announced >= self.book.last_tick - 1 or lag >= MAX_REALTIME_LAG:
+            return float("inf")
+        now, period = time.perf_counter(), self.sc.H / self.opts.realtime
+        late = now - self._next_due()
+        if late < 0:
+            return -late
+        if late > period:
+            self.late_ticks += 1
+            self.max_late_s = max(self.max_late_s, late)
+        if late > MAX_REALTIME_LAG * period:
+            self.pace0 += late - MAX_REALTIME_LAG * period
+        self._announce(self.announced + 1)
+        return 0.0
+
+    def waiting_for(self) -> str:
+        """(lock held) Whom the world waits for before tick 0, e.g. "start states from A2, A6
+        (3.1 s)" or "the recorder (1.2 s)"; empty once everyone is in."""
+        age = f"({time.perf_counter() - self.t_start:.1f} s)"
+        if self.assembler.next_tick == 0:
+            missing = [self.sc.ids[i] for i in self.assembler.missing()]
+            return f"start states from {', '.join(missing)} {age}"
+        if self.opts.expect_recorder and ("recorder", None) not in self.alive:
+            return f"the recorder {age}"
+        return ""
 
     def show_progress(self) -> None:
         """The progress line and progress.json (main thread, a few times a second). The journal is
         flushed first and progress.json names the last tick on disk, so that a tick it reports
         survives the world's SIGKILL."""
-        log = self.book.log
+        rows = self.book.log
         on_disk = self.journal.flush() - 1 if self.journal is not None else None
         with self.lock:
-            k = len(log.t) - 1
+            k = len(rows.t) - 1
             if k < 0:
                 return
-            t, L, clear = log.t[k], log.lyapunov[k], log.clearance[k]
+            t, L, clear = rows.t[k], rows.lyapunov[k], rows.clearance[k]
             durable = k if on_disk is None else min(k, on_disk)
-            t_durable = log.t[durable] if durable >= 0 else None
-        self.bar.update(k, t, L, min(clear))
+            t_durable = rows.t[durable] if durable >= 0 else None
+            note = ""
+            if self.opts.realtime:
+                asked = self.opts.realtime / self.sc.H
+                note = f" (real time: {asked:,.0f} asked, {self.late_ticks} late)"
+        self.bar.update(k, t, L, min(clear), note)
         if durable >= 0:
             _write_json(self.opts.out / "progress.json", {"tick": durable, "t": t_durable})
 
     def wait_recorder_done(self) -> None:
         """After Stop, wait until the recorder has written everything (its token disappears)."""
-        deadline = time.monotonic() + self.opts.recorder_timeout
+        t0 = time.monotonic()
+        deadline = t0 + self.opts.recorder_timeout
         while ("recorder", None) in self.alive and time.monotonic() < deadline:
             self.wake.wait(0.1)
             self.wake.clear()
+        if ("recorder", None) in self.alive:
+            log.warning("the recorder did not finish within %g s", self.opts.recorder_timeout)
+        else:
+            log.info("the recorder finished %.2f s after the Stop", time.monotonic() - t0)
+
+    def realtime_figures(self, achieved: float | None) -> dict:
+        """(lock held) summary.json's free-running figures: the requested and achieved tick
+        rates, whether the flock kept up (within 5 %) and how many ticks were announced late."""
+        requested = self.opts.realtime / self.sc.H
+        return {
+            "realtime_requested_ticks_per_s": round(requested, 1),
+            "realtime_achieved_ticks_per_s": None if achieved is None else round(achieved, 1),
+            "realtime_kept_up": achieved is not None and achieved >= 0.95 * requested,
+            "realtime_late_ticks": self.late_ticks,
+            "realtime_announced_ticks": self.announced + 1,
+            "realtime_max_late_s": round(self.max_late_s, 4),
+        }
 
     def stop_message(self) -> bytes:
         e = self.ending
@@ -309,7 +391,10 @@ class WorldNode:
                 "ended_at_unix": self.ended_at,
                 "startup_s": round((t0 or time.perf_counter()) - self.t_start, 3),
                 "lockstep_ticks_per_s": None if rate is None else round(rate, 1),
+                "rate_basis": RATE_BASIS,
             }
+            if self.opts.realtime:
+                extra.update(self.realtime_figures(rate))
             arrays = book.arrays()
             summary = summarize(arrays, ending, sc, wall_s=wall, mode="distributed", extra=extra)
             if self.journal is not None:
@@ -323,6 +408,10 @@ class WorldNode:
         """Run the world until the run ends; write its files whatever happens."""
         rid, opts = self.run_id, self.opts
         opts.out.mkdir(parents=True, exist_ok=True)
+        handler = open_log(opts.out / "logs" / LOG_NAME)
+        log.info("run %s: %s, %d agents, %s wire, %s", rid, self.sc.name, self.sc.n,
+                 opts.session.wire, f"real time x{opts.realtime:g}" if opts.realtime
+                 else "lockstep")  # fmt: skip
         lifecycle.install_signal_handlers(self.on_signal)
         header = JournalHeader(rid, self.sc.name, self.sc.n, self.sc.H, to_toml(self.sc))
         self.journal = Journal(opts.out / JOURNAL_NAME, header)
@@ -332,21 +421,31 @@ class WorldNode:
                 session.open_node(opts.session, "router") as zs,
                 session.declare_fast_publisher(zs, keys.tick_key(rid)) as self.tick_pub,
                 session.declare_fast_publisher(zs, keys.stop_key(rid)) as stop_pub,
-                session.declare_token(zs, keys.liveliness_key(rid, "world")),
                 session.declare_subscriber(
                     zs, keys.run_wildcard(rid), self.on_state, remote_only=True
                 ),
                 session.watch_liveliness(zs, keys.liveliness_wildcard(rid), self.on_alive),
+                # last: an agent that sees the token knows the world hears its start state
+                session.declare_token(zs, keys.liveliness_key(rid, "world")),
             ):
                 obstacles = tuple((o.x, o.y, o.radius) for o in self.sc.obstacles)
                 zs.put(keys.obstacles_key(rid), codec.encode(Obstacles(rid, obstacles)))
                 print(f"READY {' '.join(opts.session.listen)}", flush=True)
+                log.info("listening on %s", " ".join(opts.session.listen) or "(config file)")
                 self.run()
                 stop_pub.put(self.stop_message())
                 if opts.expect_recorder:
                     self.wait_recorder_done()
+        except BaseException:
+            log.exception("the world failed")
+            raise
         finally:
-            code = self.write_files()
+            try:
+                code = self.write_files()
+                log.info("wrote the run's files: %s", self.ending.outcome)
+            finally:
+                logging.getLogger("trailerflock").removeHandler(handler)
+                handler.close()
         return code
 
 
@@ -378,6 +477,18 @@ def serve(args: argparse.Namespace) -> int:
     """`trailerflock world`: the parsed command line to a running world."""
     warm_up()
     return WorldNode(WorldOptions.from_args(args)).serve()
+
+
+def open_log(path: Path) -> logging.Handler:
+    """Send the world's log (and any trailerflock logger's, e.g. a failed callback) to `path`,
+    so that a run started with its output discarded still says why it ended."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(path, encoding="utf-8")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger("trailerflock")
+    root.addHandler(handler)
+    root.setLevel(logging.INFO)
+    return handler
 
 
 def _write_json(path: Path, data: dict) -> None:

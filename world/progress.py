@@ -27,7 +27,15 @@ class Progress:
         self._shown = 0.0
         self._next = 0.0
 
-    def update(self, tick: int, t: float, L: float, clearance: float) -> None:
+    def start(self) -> None:
+        """Tick 0: rates count from now (not from the start of the processes)."""
+        self.t0 = time.perf_counter()
+
+    def waiting(self, text: str) -> None:
+        """Before tick 0: say whom the run waits for."""
+        self.bar.set_postfix_str(text, refresh=True)
+
+    def update(self, tick: int, t: float, L: float, clearance: float, note: str = "") -> None:
         now = time.perf_counter()
         if now < self._next:
             return
@@ -35,7 +43,7 @@ class Progress:
         rate = tick / max(now - self.t0, 1e-9)
         self.bar.set_postfix_str(
             f"L={L:.4g} clear={clearance:.3g} {rate:,.0f} ticks/s"
-            f" {rate * self.substeps:,.0f} steps/s",
+            f" {rate * self.substeps:,.0f} steps/s{note}",
             refresh=False,
         )
         self.bar.update(t - self._shown)
