@@ -1,10 +1,11 @@
 """The agent process: one robot over Zenoh, a shell around the pure `Agent` (agent.py).
 
-`python -m trailerflock.agents.node --run-id R --id I --scenario FILE --connect tcp/HOST:PORT`
-(or `trailerflock agent ...`) subscribes to the world's ticks (and, on the p2p wire, to its peers'
-states), turns their bytes into messages for its `Agent`, and publishes the state the agent
-computes. A liveliness token tells the world at once when the process dies. This module imports
-only the wire, the agents' core and the scenario format, so an agent process stays lean.
+`python -m trailerflock.agents.node --run-id R --id A3 --scenario FILE --connect tcp/HOST:PORT`
+(or `trailerflock agent ...`; `--index K` names the robot by its 0-based index instead, as the
+launcher does) subscribes to the world's ticks (and, on the p2p wire, to its peers' states),
+turns their bytes into messages for its `Agent`, and publishes the state the agent computes. A
+liveliness token tells the world at once when the process dies. This module imports only the
+wire, the agents' core and the scenario format, so an agent process stays lean.
 """
 
 from __future__ import annotations
@@ -29,12 +30,14 @@ WORLD_GRACE_S = 1.0  # how long a lost world token waits for the world's Stop
 
 @dataclass(frozen=True)
 class AgentOptions:
-    """run_id: the run's id; index: the robot, by id ("A3") or 0-based index; scenario: the
-    resolved scenario file; realtime: free-running, never wait for peers; idle_timeout: exit when
-    nothing arrives for this many seconds."""
+    """run_id: the run's id; robot: the robot's id ("A3", `--id`) or index: its 0-based index
+    (`--index`), exactly one of them; scenario: the resolved scenario file; realtime:
+    free-running, never wait for peers; idle_timeout: exit when nothing arrives for this many
+    seconds."""
 
     run_id: str
-    index: str
+    robot: str | None
+    index: int | None
     scenario: str
     session: SessionOptions = field(default_factory=SessionOptions)
     realtime: bool = False
@@ -45,6 +48,7 @@ class AgentOptions:
     def from_args(args: argparse.Namespace) -> AgentOptions:
         return AgentOptions(
             run_id=keys.validate_run_id(args.run_id),
+            robot=args.robot,
             index=args.index,
             scenario=args.scenario,
             session=SessionOptions.from_args(args),
@@ -64,7 +68,7 @@ class AgentNode:
 
         self.opts = opts
         self.sc = sc = load(opts.scenario)
-        self.me = resolve_index(sc, opts.index)
+        self.me = resolve_index(sc, opts.robot, opts.index)
         self.run_id = opts.run_id
         self.agent_keys = keys.AgentKeys(opts.run_id)
         self.agent = Agent(sc, self.me, opts.run_id, realtime=opts.realtime)
@@ -181,17 +185,23 @@ class AgentNode:
         return 0 if why.startswith("the world ended") else 3
 
 
-def resolve_index(sc, index: str) -> int:
-    """An agent is named by its 0-based index or by its robot id (e.g. "A3")."""
-    if index in sc.ids:
-        return sc.ids.index(index)
+def resolve_index(sc, robot: str | None, index: int | None) -> int:
+    """The 0-based index of the agent's robot: `index` (`--index K`) as it is, or the robot whose
+    id is `robot` (`--id A3`); an id that is no robot's but reads as an index 0..n-1 is that
+    index (so `--id 2` still works where no robot is called "2"; the launcher uses `--index`)."""
+    if index is not None:
+        if not 0 <= index < sc.n:
+            raise SystemExit(f"trailerflock agent: --index {index} is not in 0..{sc.n - 1}")
+        return index
+    if robot in sc.ids:
+        return sc.ids.index(robot)
     try:
-        k = int(index)
-    except ValueError:
+        k = int(robot)
+    except (TypeError, ValueError):
         k = -1
     if not 0 <= k < sc.n:
         raise SystemExit(
-            f"trailerflock agent: --id {index!r} is neither a robot id ({', '.join(sc.ids)})"
+            f"trailerflock agent: --id {robot!r} is neither a robot id ({', '.join(sc.ids)})"
             f" nor an index in 0..{sc.n - 1}"
         )
     return k
@@ -200,7 +210,9 @@ def resolve_index(sc, index: str) -> int:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     lifecycle.add_arguments(p)
     p.add_argument("--run-id", required=True, help="the run's id (shared by all its processes)")
-    p.add_argument("--id", dest="index", required=True, help="robot id (A3) or 0-based index")
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--id", dest="robot", help="the robot's id (A3); else an index 0..n-1")
+    who.add_argument("--index", type=int, help="the robot's 0-based index in the scenario")
     p.add_argument("--scenario", required=True, help="scenario file (the resolved scenario.toml)")
     session.add_session_arguments(p, connect_required=True)
     p.add_argument("--realtime", action="store_true", help="free-running: never wait for peers")

@@ -109,7 +109,7 @@ def _child_commands(
     if not options.progress:
         world.append("--quiet")
     agent = [*NODE, "trailerflock.agents.node", *common, "--connect", endpoint]
-    agents = [[*agent, "--id", str(i)] + (["--realtime"] if options.realtime else [])
+    agents = [[*agent, "--index", str(i)] + (["--realtime"] if options.realtime else [])
               + config(acl and acl.agents[i]) for i in range(scenario.n)]  # fmt: skip
     recorder = None
     if options.record:

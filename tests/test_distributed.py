@@ -9,7 +9,7 @@ import time
 import msgpack
 import numpy as np
 import pytest
-from helpers import Launch, load_run
+from helpers import Launch, builtin_dict, load_run
 
 from trailerflock import scenario as S
 from trailerflock.experiment import inprocess
@@ -205,6 +205,68 @@ def test_each_agent_receives_each_message_once(tmp_path, wire):
             assert c["state_per_tick"] == "5-5", (agent, c)  # n - 1 = 5, never more
             assert 5 * 49 <= int(c["state"]) <= 5 * 51, (agent, c)
 
+
+
+def _renamed(tmp_path, name: str, ids: list[str], t_max: float):
+    """The built-in `name` with its robots renamed `ids`, written as a file (and loaded)."""
+    import tomli_w
+
+    data = builtin_dict(name)
+    for robot, rid in zip(data["robots"], ids, strict=True):
+        robot["id"] = rid
+    data["run"]["t_max"] = t_max
+    path = tmp_path / f"{name}-renamed.toml"
+    path.write_text(tomli_w.dumps(data))
+    return path, S.load(path)
+
+
+def _agents_of_logs(out) -> dict[str, set[str]]:
+    """Which robot each logs/agent-<ID>.log speaks for (its `agent <id>: ...` lines)."""
+    return {
+        log.name: {x.split(":")[0].removeprefix("agent ") for x in log.read_text().splitlines()
+                   if x.startswith("agent ")}
+        for log in (out / "logs").glob("agent-*.log")
+    }  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "ids",
+    [["3", "5", "0", "2", "1", "4"], ["robot_3-b", "R" * 32, "-", "_x", "Z9", "a-1"]],
+    ids=["permuted-digits", "unusual-ids"],
+)
+def test_any_valid_ids_run_as_in_process_bit_for_bit(tmp_path, ids):
+    """Robots named by digits in another order than their indices (the launcher names each
+    agent by its index, never by a string that could also be an id), or by unusual but valid
+    ids: the run reaches t_max with the in-process trajectory, each log speaking for its robot."""
+    path, sc = _renamed(tmp_path, "line", ids, t_max=5.0)
+    out = tmp_path / "run"
+    run = Launch([str(path), "--no-record"], out)
+    rc, _, err = run.wait(timeout=300)
+    assert not run.leftovers(), "child processes left behind"
+    arrays, summary = load_run(out)
+    assert rc == 1 and summary["outcome"] == "t_max" and summary["ticks"] == 50, err
+    ref = inprocess.run(sc).arrays
+    for key in ("state", "sigma", "lyapunov", "t"):
+        assert np.array_equal(arrays[key], ref[key]), key
+    assert _agents_of_logs(out) == {f"agent-{rid}.log": {rid} for rid in ids}
+    assert sorted(summary["formation_errors"]) == sorted(ids)
+
+
+def test_an_agent_is_named_by_index_or_by_id():
+    """`--index K` is the K-th robot even when a robot's id is the digit K; `--id X` is the
+    robot called X, else (no robot called X) X read as an index."""
+    from trailerflock.agents.node import resolve_index
+
+    sc, data = S.load("line"), builtin_dict("line")
+    for robot, rid in zip(data["robots"], "150234", strict=True):
+        robot["id"] = rid
+    digits = S.from_dict(data)
+    assert [resolve_index(digits, None, k) for k in range(6)] == list(range(6))
+    assert [resolve_index(digits, str(k), None) for k in range(6)] == [2, 0, 3, 4, 5, 1]
+    assert resolve_index(sc, "A3", None) == 2 and resolve_index(sc, "4", None) == 4
+    for robot, index in (("A9", None), ("6", None), (None, 6), (None, -1)):
+        with pytest.raises(SystemExit, match="trailerflock agent: --"):
+            resolve_index(sc, robot, index)
 
 
 def test_an_agent_process_imports_only_the_wire_the_core_and_the_scenario():
