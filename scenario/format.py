@@ -11,6 +11,7 @@ from __future__ import annotations
 import ast
 import math
 import operator
+import re
 import tomllib
 from dataclasses import asdict, dataclass, field
 from importlib import resources
@@ -38,6 +39,10 @@ class ScenarioError(InputError):
 MAX_MAGNITUDE = 1e9  # largest |number| accepted: beyond it squares of lengths lose all precision
 MAX_SUBSTEPS = 100_000  # largest H / dt: more RK4 steps per period would never finish a tick
 RUN_KEYS = ("t_max", "dt", "H")
+MAX_ID_LEN = 32  # a robot id names files (logs/agent-<ID>.log, client-agent-<ID>.json5) and users
+ROBOT_ID = re.compile(rf"[A-Za-z0-9_-]{{1,{MAX_ID_LEN}}}")
+MAX_EXPR_LEN = 200  # characters of a number written as an expression, checked before parsing
+MAX_EXPR_DEPTH = 32  # operators nested in one another in such an expression
 
 
 @dataclass(frozen=True)
@@ -263,8 +268,33 @@ _OPS = {
 }
 
 
+class ExprLimitError(ValueError):
+    """An expression string over MAX_EXPR_LEN characters or MAX_EXPR_DEPTH nested operators."""
+
+
+def _depth(tree: ast.AST) -> int:
+    """How many operators are nested in one another in `tree` (iterative: no recursion)."""
+    deepest, todo = 0, [(tree, 0)]
+    while todo:
+        node, depth = todo.pop()
+        if isinstance(node, ast.BinOp | ast.UnaryOp):
+            depth += 1
+        deepest = max(deepest, depth)
+        todo.extend((child, depth) for child in ast.iter_child_nodes(node))
+    return deepest
+
+
 def _eval_expr(text: str) -> float:
-    """A number written as a short arithmetic expression with `pi`, e.g. "pi/360"."""
+    """A number written as a short arithmetic expression with `pi`, e.g. "pi/360".
+
+    The text is bounded before it is parsed (at most MAX_EXPR_LEN characters, MAX_EXPR_DEPTH
+    nested operators): a huge or deeply nested one would exhaust the parser's memory or stack."""
+    if len(text) > MAX_EXPR_LEN:
+        raise ExprLimitError(f"{len(text)} characters, at most {MAX_EXPR_LEN}")
+    tree = ast.parse(text, mode="eval")
+    depth = _depth(tree)
+    if depth > MAX_EXPR_DEPTH:
+        raise ExprLimitError(f"{depth} operators nested, at most {MAX_EXPR_DEPTH}")
 
     def ev(node: ast.AST) -> float:
         if isinstance(node, ast.Expression):
@@ -279,7 +309,7 @@ def _eval_expr(text: str) -> float:
             return _OPS[type(node.op)](ev(node.operand))
         raise ValueError(text)
 
-    return ev(ast.parse(text, mode="eval"))
+    return ev(tree)
 
 
 class _Reader:
@@ -320,6 +350,11 @@ class _Reader:
         if isinstance(val, str):
             try:
                 val = _eval_expr(val)
+            except ExprLimitError as exc:
+                raise self.fail(
+                    key,
+                    f"must be a number or a short expression, got the string {_short(val)} ({exc})",
+                ) from None
             except (ValueError, SyntaxError, ZeroDivisionError, OverflowError, RecursionError):
                 raise self.fail(key, f"must be a number, got the string {_short(val)}") from None
         if isinstance(val, bool) or not isinstance(val, int | float):
@@ -456,7 +491,7 @@ def from_dict(data: dict, source: str = "scenario") -> Scenario:
     offsets: list[tuple[float, ...]] = []
     for k, o in enumerate(offs_raw):
         if not isinstance(o, list) or len(o) != 2:
-            raise f.fail(f"offsets[{k}]", f"must be a pair [a, b], got {o!r}")
+            raise f.fail(f"offsets[{k}]", f"must be a pair [a, b], got {_short(o)}")
         offsets.append(tuple(f.check_number(f"offsets[{k}][{c}]", x) for c, x in enumerate(o)))
     f.done()
 
@@ -464,6 +499,12 @@ def from_dict(data: dict, source: str = "scenario") -> Scenario:
     seen: dict[str, int] = {}
     for k, rt in enumerate(robot_tables):
         rid = rt.string("id")
+        if ROBOT_ID.fullmatch(rid) is None:
+            raise rt.fail(
+                "id",
+                f"must be 1-{MAX_ID_LEN} letters, digits, '_' or '-' (it is part of file"
+                f" names and Zenoh names), got {_short(rid)}",
+            )
         if rid in seen:
             raise rt.fail("id", f"duplicates the id {rid!r} of robots[{seen[rid]}]")
         seen[rid] = k
@@ -551,7 +592,7 @@ def _read_range(t: _Reader, need_range: bool) -> tuple[float | None, float | Non
 def _read_comm(t: _Reader, ids: dict[str, int], source: str) -> Comm:
     model = t.string("peer_model", "predict")
     if model not in PEER_MODELS:
-        raise t.fail("peer_model", f"must be one of {list(PEER_MODELS)}, got {model!r}")
+        raise t.fail("peer_model", f"must be one of {list(PEER_MODELS)}, got {_short(model)}")
     drop = t.number("drop", 0.0, nonneg=True)
     if drop >= 1:
         raise t.fail("drop", f"must be in [0, 1), got {drop}")
@@ -561,7 +602,7 @@ def _read_comm(t: _Reader, ids: dict[str, int], source: str) -> Comm:
         src, dst = lt.string("from"), lt.string("to")
         for key, rid in (("from", src), ("to", dst)):
             if rid not in ids:
-                raise lt.fail(key, f"names robot {rid!r}, which is not in the scenario")
+                raise lt.fail(key, f"names robot {_short(rid)}, which is not in the scenario")
         if src == dst:
             raise lt.fail("to", f"must differ from 'from' ({src!r})")
         ldrop = lt.number("drop", None, nonneg=True) if lt.has("drop") else None

@@ -135,3 +135,62 @@ def test_time_overrides_are_validated(flag, tmp_path, capsys):
     rc, _, err = run(capsys, "line", flag, "0.07", "--out", str(tmp_path / "r"), *QUICK)
     assert rc == 2 and "must be a whole multiple of 'run.dt'" in err
     assert not (tmp_path / "r").exists()
+
+
+def _line_with(tmp_path: Path, name: str, edit) -> Path:
+    """The built-in `line` with `edit(data)` applied, written to tmp_path/NAME.toml."""
+    import tomli_w
+
+    data = tomllib.loads((ROOT / "scenario/builtins/line.toml").read_text())
+    data["run"]["t_max"] = 1.0
+    edit(data)
+    path = tmp_path / f"{name}.toml"
+    path.write_text(tomli_w.dumps(data))
+    return path
+
+
+def _set(path: tuple, value):
+    def edit(data):
+        node = data
+        for key in path[:-1]:
+            node = node[key]
+        node[path[-1]] = value
+
+    return edit
+
+
+@pytest.mark.parametrize(
+    "name,where,value,needle",
+    [
+        ("slash", ("robots", 2, "id"), "A 3/x*", "'robots[2].id' must be 1-32 letters"),
+        ("long", ("robots", 2, "id"), "x" * 300, "'robots[2].id' must be 1-32 letters"),
+        (
+            "minus",
+            ("robots", 1, "start", "v"),
+            "-" * 100_000 + "1",
+            "'robots[1].start.v' (robot A2) must be a number or a short expression",
+        ),
+    ],
+    ids=["slash-id", "300-character-id", "100000-signs"],
+)
+def test_what_broke_the_launcher_is_one_line_in_distributed_mode(
+    tmp_path, name, where, value, needle
+):
+    """`trailerflock run FILE` (distributed, the default) with an id that is no file name, or
+    an expression of 100,000 signs: one error line, exit 2, nothing started, no folder made."""
+    path = _line_with(tmp_path, name, _set(where, value))
+    for out in ([], ["--out", str(tmp_path / "out")]):
+        proc = subprocess.run(
+            [sys.executable, "-m", "trailerflock.experiment.cli", "run", str(path), *out],
+            capture_output=True,
+            text=True,
+            stdin=subprocess.DEVNULL,
+            timeout=120,
+            cwd=tmp_path,
+        )
+        assert proc.returncode == 2, proc.stderr[-2000:]
+        lines = proc.stderr.splitlines()
+        assert len(lines) == 1 and lines[0].startswith("trailerflock: error: "), proc.stderr[-2000:]
+        assert needle in lines[0] and str(path) in lines[0] and len(lines[0]) < 300, lines[0]
+        assert "Traceback" not in proc.stderr and proc.stdout == ""
+        assert sorted(p.name for p in tmp_path.iterdir()) == [path.name], "a folder was made"

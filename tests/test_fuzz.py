@@ -2,7 +2,8 @@
 
 A seeded generator mutates the built-in scenarios (values replaced by numbers out of range,
 non-finite or huge ones, strings, lists, tables, deep nesting; keys deleted or added; the TOML
-text truncated, bytes inserted, binary garbage). Each case either runs (in-process, t_max of a
+text truncated, bytes inserted, binary garbage; robot ids that are no file names; expression
+strings too long or nested too deeply). Each case either runs (in-process, t_max of a
 few ticks, no recording: exit 0 or 1 with the run's files) or fails with exactly one error line
 on stderr and exit status 2. A few cases also run as real subprocesses, to see that no
 traceback ever reaches the terminal.
@@ -20,10 +21,14 @@ from pathlib import Path
 
 import pytest
 import tomli_w
+import zenoh
 from helpers import CLI
 
-from trailerflock.experiment import cli
+from trailerflock import scenario as S
+from trailerflock.experiment import acl, cli
+from trailerflock.protocol import keys
 
+QUICK = ["--inprocess", "--no-record", "--quiet"]
 SEED = 20240611
 N_CASES = 240
 T_MAX = 0.3  # three ticks of H = 0.1
@@ -58,7 +63,23 @@ NASTY_VALUES = [
     {},
     {"x": 1.0},
     {"nested": {"deeper": {"deepest": [1, [2, [3]]]}}},
+    "A 3/x*",
+    "x" * 300,
+    "-" * 100_000 + "1",
+    "-" * 40 + "1",
 ]
+BAD_IDS = ["A 3/x*", "x" * 300, "y" * 33, "../up", "a.b", "A:1", "Ü", "a\nb", "*", "A1 ", "a/b"]
+GOOD_IDS = ["robot_3-b", "z" * 32, "0", "-", "_", "Q7"]
+LONG_EXPRESSIONS = [  # (text, whether it is over the length or the nesting limit)
+    ("-" * 100_000 + "1", True),  # exhausted the parser's memory before the length limit
+    ("-" * 33 + "1", True),  # one operator deeper than allowed
+    ("-" * 32 + "1", False),  # as deep as allowed: 1.0
+    ("(" * 150 + "1" + ")" * 150, True),
+    ("+1" * 150, True),
+    ("1." + "0" * 198, False),  # as long as allowed: 1.0
+    ("pi/" + "1" * 300, True),
+]
+N_TARGETED = 40
 
 
 def _builtin_text(name: str) -> str:
@@ -150,6 +171,25 @@ def _mutate_text(rng: random.Random, text: str) -> tuple[str, bytes]:
     return "an integer of 5000 digits", text.replace("dt = 0.02", "dt = 1" + "0" * 5000).encode()
 
 
+def _mutate_targeted(rng: random.Random, data: dict) -> tuple[str, bytes]:
+    """A robot id (bad, or unusual but valid), or a number as a long or deeply nested expression;
+    the description ends with `(refused)` where the case must be refused."""
+    if rng.random() < 0.5:
+        k = rng.randrange(len(data["robots"]))
+        rid = rng.choice(BAD_IDS + GOOD_IDS)
+        data["robots"][k]["id"] = rid
+        verdict = "refused" if rid in BAD_IDS else "valid"
+        return f"robots[{k}].id = {rid!r:.40} ({verdict})", tomli_w.dumps(data).encode()
+    numbers = [p for p in _paths(data) if isinstance(_parent(data, p)[p[-1]], float)]
+    path = rng.choice([p for p in numbers if p[-1] != "t_max"])
+    text, over = rng.choice(LONG_EXPRESSIONS)
+    _parent(data, path)[path[-1]] = text
+    verdict = "refused" if over else "within the limits"
+    where = "".join(f"[{k}]" if isinstance(k, int) else f".{k}" for k in path).lstrip(".")
+    what = f"{where} = an expression of {len(text)} characters ({verdict})"
+    return what, tomli_w.dumps(data).encode()
+
+
 def cases() -> list[tuple[str, bytes]]:
     rng = random.Random(SEED)
     out = []
@@ -160,6 +200,10 @@ def cases() -> list[tuple[str, bytes]]:
         else:
             text = tomli_w.dumps(_short_run(name))
             what, content = _mutate_text(rng, text)
+        out.append((f"{k:03d} {name}: {what}", content))
+    for k in range(N_CASES, N_CASES + N_TARGETED):
+        name = ("line", "arrowhead", "column")[k % 3]
+        what, content = _mutate_targeted(rng, _short_run(name))
         out.append((f"{k:03d} {name}: {what}", content))
     return out
 
@@ -200,9 +244,43 @@ def test_mutated_scenario_runs_or_fails_with_one_line(what, content, tmp_path):
         assert (out / "summary.json").is_file(), f"{what}: exit {rc} but no summary"
         assert (out / "trajectory.npz").is_file()
         assert "wrote" in stdout
+        _check_names_from_ids(out, tmp_path / "logs")
         return
     line = check_one_line(rc, err)
     assert str(path) in line or "scenario" in line, f"{what}: the file is not named: {line}"
+
+
+def _check_names_from_ids(out: Path, logs: Path) -> None:
+    """Every id of an accepted scenario makes the names a distributed run makes of it: the log
+    logs/agent-<ID>.log and the ACL file client-agent-<ID>.json5 (files right inside logs/),
+    and one segment of a Zenoh key."""
+    logs.mkdir()
+    for rid in S.load(out / "scenario.toml").ids:
+        for name in (f"agent-{rid}.log", acl.client_file(acl.agent_user(rid))):
+            path = logs / name
+            path.touch()
+            assert path.parent == logs and path.is_file(), rid
+        key = str(zenoh.KeyExpr(f"{keys.ROOT}/{rid}/state"))
+        assert key.split("/")[1] == rid and not set(rid) & set("*$?#"), rid
+
+
+def test_targeted_cases_refuse_bad_ids_and_long_expressions(tmp_path):
+    """The id and expression cases: a bad id, or an expression over a limit, is one line naming
+    the field; a valid unusual id runs."""
+    refused = ran = 0
+    for k, (what, content) in enumerate(CASES[N_CASES:]):
+        path = tmp_path / f"{k}.toml"
+        path.write_bytes(content)
+        rc, _, err = run_cli(["run", str(path), *QUICK, "--out", str(tmp_path / f"o{k}")])
+        if what.endswith("(refused)"):
+            line = check_one_line(rc, err)
+            field = what.split(": ", 1)[1].split(" = ")[0]
+            assert f"'{field}'" in line, (what, line)
+            refused += 1
+        elif what.endswith("(valid)"):
+            assert rc in (0, 1), (what, err)
+            ran += 1
+    assert refused >= 10 and ran >= 3, (refused, ran)
 
 
 def test_the_generator_finds_both_kinds(tmp_path):
@@ -239,6 +317,11 @@ def test_the_generator_finds_both_kinds(tmp_path):
         ("-3", "comm.seed"),
         ('"abc"', "robots[1].start.v"),
         ("{ a = 1 }", "gains.beta"),
+        ('"A 3/x*"', "robots[2].id"),
+        ('"' + "x" * 300 + '"', "robots[0].id"),
+        ('"' + "-" * 100_000 + '1"', "robots[1].start.v"),
+        ('"' + "-" * 33 + '1"', "target.theta1"),
+        ('"' + "(" * 150 + "1" + ")" * 150 + '"', "obstacles[1].x"),
     ],
 )
 def test_bad_value_names_the_field(value, field, tmp_path):

@@ -181,3 +181,73 @@ def test_strict_delay(arrowhead):
     assert sc.comm_model().link(0, 1).delay == 2  # rounds to ticks (0.25/0.1 -> 2)
     with pytest.raises(S.ScenarioError, match="not a whole multiple of H"):
         sc.comm_model(strict=True)
+
+
+@pytest.mark.parametrize(
+    "bad",
+    ["A 3/x*", "x" * 300, "x" * 33, "", "../up", "a.b", "A:1", "Ü1", "a\nb", "a*", 7, ["A1"]],
+)
+def test_a_robot_id_must_be_safe_as_a_file_name_and_a_key(arrowhead_dict, bad):
+    """An id names logs/agent-<ID>.log, client-agent-<ID>.json5 and a Zenoh user: 1-32 of
+    [A-Za-z0-9_-], refused otherwise with the field and the (shortened) value named."""
+    arrowhead_dict["robots"][2]["id"] = bad
+    msg = err(arrowhead_dict)
+    assert "'robots[2].id'" in msg, msg
+    assert len(msg) < 250 and "\n" not in msg, msg
+    if isinstance(bad, str) and bad:
+        assert "must be 1-32 letters, digits, '_' or '-'" in msg, msg
+        assert repr(bad)[:40] in msg, msg
+
+
+def test_every_id_of_the_builtins_and_unusual_safe_ids_are_accepted(arrowhead_dict):
+    for name in S.builtin_names():
+        assert all(S.format.ROBOT_ID.fullmatch(rid) for rid in S.load(name).ids), name
+    ids = ["robot_3-b", "x" * 32, "0", "-", "_", "Z9"]
+    for robot, rid in zip(arrowhead_dict["robots"], ids, strict=True):
+        robot["id"] = rid
+    assert S.from_dict(arrowhead_dict).ids == ids
+
+
+def test_a_link_naming_a_huge_id_is_one_short_line(arrowhead_dict):
+    arrowhead_dict["comm"]["links"] = [{"from": "A1", "to": "y" * 100_000}]
+    msg = err(arrowhead_dict)
+    assert "'comm.links[0].to' names robot 'yyy" in msg and len(msg) < 200, msg
+
+
+@pytest.mark.parametrize(
+    "text,reason",
+    [
+        ("-" * 100_000 + "1", "(100001 characters, at most 200)"),
+        ("1" + " " * 200, "(201 characters, at most 200)"),
+        ("-" * 33 + "1", "(33 operators nested, at most 32)"),
+        ("(" * 40 + "1" + "+1)" * 40, "(40 operators nested, at most 32)"),
+    ],
+)
+def test_an_expression_is_bounded_before_it_is_parsed(arrowhead_dict, text, reason):
+    arrowhead_dict["robots"][1]["start"]["v"] = text
+    msg = err(arrowhead_dict)
+    assert "'robots[1].start.v' (robot A2) must be a number or a short expression" in msg, msg
+    assert msg.endswith(reason) and len(msg) < 250, msg
+
+
+@pytest.mark.parametrize(
+    "text,value",
+    [
+        ("pi/360", math.pi / 360),
+        ("pi/2", math.pi / 2),
+        ("-" * 32 + "1", 1.0),  # as deep as allowed
+        ("1." + "0" * 198, 1.0),  # as long as allowed
+        ("2*pi/720 + 0", math.pi / 360),
+        ("(((1e-3)))", 1e-3),
+    ],
+)
+def test_expressions_within_the_limits_still_work(arrowhead_dict, text, value):
+    arrowhead_dict["robots"][0]["start"]["omega1"] = text
+    assert S.from_dict(arrowhead_dict).robots[0].start[5] == pytest.approx(value, rel=1e-15)
+
+
+@pytest.mark.parametrize("text", ["9**9**9**9", "pi/0", "1e999", "(-8)**0.5", "x", "__import__"])
+def test_hostile_expressions_short_enough_are_one_line(arrowhead_dict, text):
+    arrowhead_dict["robots"][1]["start"]["v"] = text
+    msg = err(arrowhead_dict)
+    assert "'robots[1].start.v' (robot A2) must be" in msg and len(msg) < 200, msg
