@@ -50,7 +50,7 @@ class _Procs:
 
 def _agent_cmd(run_id: str, scenario: Path, endpoint: str, index: int) -> list[str]:
     return [*NODE, "trailerflock.agents.node", "--run-id", run_id, "--scenario", str(scenario),
-            "--connect", endpoint, "--id", str(index), "--idle-timeout", "30"]  # fmt: skip
+            "--connect", endpoint, "--index", str(index), "--idle-timeout", "30"]  # fmt: skip
 
 
 def test_a_start_state_put_before_the_world_listens_is_published_again(tmp_path):
