@@ -1,4 +1,5 @@
-"""Helpers shared by the tests: built-in scenarios as dicts, random feasible states."""
+"""Helpers shared by the tests: built-in scenarios as dicts, random feasible states, child
+processes, and `need_tool` for tests that need a system tool."""
 
 from __future__ import annotations
 
@@ -12,8 +13,10 @@ import time
 import tomllib
 from importlib import resources
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
+import pytest
 
 from trailerflock.agents.lyapunov import domain_violations
 
@@ -39,6 +42,32 @@ def random_feasible_state(p, rng: np.random.Generator, spread: float = 1.0) -> n
         if not domain_violations(s, p):
             return s
     raise RuntimeError("no feasible random state found")
+
+
+# ---------------------------------------------------------------- system tools
+
+INSTALL_TOOLS = "bash tests/install-tools.sh"
+T = TypeVar("T")
+
+
+def apt(*packages: str) -> str:
+    """The Debian install line for `packages` (root; a fresh machine has no package lists)."""
+    return "apt-get update && apt-get install -y --no-install-recommends " + " ".join(packages)
+
+
+def need_tool(what: str, found: T | None, install: str) -> T:
+    """`found` (a path, or True) when the system tool `what` is there. When it is missing the
+    calling test skips, with the install line, so the tests pass on a machine without it; when
+    the environment variable CI is set (non-empty, as `.ci/run` sets it) the test fails instead,
+    so CI never passes on a skip. The one home of that rule."""
+    if found:
+        return found
+    msg = f"{what} is missing; install it with: {install} (or all the tests need: {INSTALL_TOOLS})"
+    if os.environ.get("CI"):
+        pytest.fail(f"{msg} [CI is set: a missing tool fails]", pytrace=False)
+    skip = pytest.skip.Exception(msg)
+    skip._use_item_location = True  # report the test, not this line (pytest does so for fixtures)
+    raise skip
 
 
 # ---------------------------------------------------------------- child processes

@@ -1,5 +1,9 @@
 """Deploy paths (deploy/): a separate router, the network-namespace testbed with real delay,
-loopback-only defaults, TLS between hosts and password authentication."""
+loopback-only defaults, TLS between hosts and password authentication.
+
+System tools: `ip` (iproute2) and openssl; a test whose tool is missing skips with its install
+line, or fails when CI is set (`need_tool` in tests/helpers.py). The network-namespace tests also
+need root and a kernel that allows namespaces, veth and bridges; without those they skip."""
 
 from __future__ import annotations
 
@@ -21,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from helpers import CLI, Launch, load_run
+from helpers import CLI, Launch, apt, load_run, need_tool
 
 from trailerflock import scenario as S
 from trailerflock.experiment import inprocess
@@ -141,10 +145,9 @@ def listening_sockets(pid: int) -> list[tuple[str, str, int]]:
 
 
 def host_addresses() -> list[str]:
-    """This machine's non-loopback IPv4 addresses (from `ip`, empty if it is missing)."""
-    if not shutil.which("ip"):
-        return []
-    out = subprocess.run(["ip", "-o", "-4", "addr", "show"], capture_output=True, text=True)
+    """This machine's non-loopback IPv4 addresses (from `ip`)."""
+    ip = need_tool("ip", shutil.which("ip"), apt("iproute2"))
+    out = subprocess.run([ip, "-o", "-4", "addr", "show"], capture_output=True, text=True)
     addrs = re.findall(r"\binet (\d+\.\d+\.\d+\.\d+)/", out.stdout)
     return [a for a in addrs if not ipaddress.ip_address(a).is_loopback]
 
@@ -172,7 +175,7 @@ def _netns_problem() -> str | None:
     if os.geteuid() != 0:
         return "network namespaces need root"
     if not shutil.which("ip"):
-        return "no `ip` command (apt-get install iproute2)"
+        return "no `ip` command"  # the `netns` fixture's need_tool reports it
     name = f"tfprobe{os.getpid()}"
     steps = [
         ["ip", "netns", "add", name],
@@ -191,8 +194,19 @@ def _netns_problem() -> str | None:
 
 
 NETNS_PROBLEM = _netns_problem()
-needs_netns = pytest.mark.skipif(NETNS_PROBLEM is not None, reason=str(NETNS_PROBLEM))
-if NETNS_PROBLEM:
+
+
+@pytest.fixture
+def netns() -> None:
+    """Network namespaces: `ip` is a tool (need_tool); root and the kernel are not installable,
+    so without them the test skips, under CI too."""
+    need_tool("ip", shutil.which("ip"), apt("iproute2"))
+    if NETNS_PROBLEM:
+        pytest.skip(NETNS_PROBLEM)
+
+
+needs_netns = pytest.mark.usefixtures("netns")
+if NETNS_PROBLEM and shutil.which("ip"):
     print(f"test_deploy: network-namespace tests skipped: {NETNS_PROBLEM}", file=sys.stderr)
 _tags = itertools.count()
 
@@ -471,8 +485,8 @@ def _configs(tmp_path: Path, replacements: dict[str, str], *names: str) -> list[
     return out
 
 
-@pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl CLI")
 def test_tls_router_and_agents_complete_a_run(tmp_path):
+    need_tool("openssl", shutil.which("openssl"), apt("openssl"))
     certs = tmp_path / "certs"
     subprocess.run(["bash", str(DEPLOY / "tls" / "make-certs.sh"), str(certs), "IP:127.0.0.1",
                     "DNS:localhost"], check=True, capture_output=True)  # fmt: skip

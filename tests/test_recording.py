@@ -1,9 +1,9 @@
 """The Rerun recording: entities, one row per tick, outputs, interruption, and what viewers show.
 
-The viewer tests need system tools the CI installs (see tests/viewer/README.md):
-    apt-get install -y mesa-vulkan-drivers chromium nodejs npm
-    (cd tests/viewer && npm ci)
-They fail with that message, not skip, when a tool is missing.
+The viewer tests need system tools (see tests/viewer/README.md): a Vulkan driver for the
+native viewer (mesa-vulkan-drivers), Chromium, node and playwright-core for the web viewer.
+`bash tests/install-tools.sh` (as root) installs them all. A test whose tool is missing skips
+with its install line, or fails when CI is set (`need_tool` in tests/helpers.py).
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import apt, need_tool
 from PIL import Image
 
 from trailerflock import scenario
@@ -40,10 +41,6 @@ from trailerflock.recorder.recording import (
 
 TICKS = 200
 VIEWER_DIR = Path(__file__).parent / "viewer"
-INSTALL = (
-    "the CI installs it with: apt-get install -y mesa-vulkan-drivers chromium nodejs npm"
-    " && (cd tests/viewer && npm ci)"
-)
 
 
 # ---------------------------------------------------------------- fixtures and helpers
@@ -444,8 +441,8 @@ def test_live_stream_to_a_headless_viewer(run, tmp_path):
 
 def _need_vulkan() -> None:
     icds = list(Path("/usr/share/vulkan/icd.d").glob("*.json"))
-    if not icds:
-        pytest.fail(f"no Vulkan driver for the headless Rerun viewer; {INSTALL}")
+    need_tool("a Vulkan driver (/usr/share/vulkan/icd.d/*.json) for the headless Rerun viewer",
+              bool(icds), apt("mesa-vulkan-drivers"))  # fmt: skip
 
 
 def test_native_viewer_screenshot_shows_the_robots(run, tmp_path):
@@ -484,14 +481,13 @@ def test_native_viewer_screenshot_shows_the_robots(run, tmp_path):
 
 
 def test_web_viewer_in_headless_chromium_shows_the_robots(run, tmp_path):
-    chromium = os.environ.get("CHROMIUM", "/usr/bin/chromium")
-    if not Path(chromium).exists() and not shutil.which("chromium"):
-        pytest.fail(f"no Chromium at {chromium}; {INSTALL}")
-    node = shutil.which("node")
-    if node is None:
-        pytest.fail(f"no node; {INSTALL}")
-    if not (VIEWER_DIR / "node_modules" / "playwright-core").exists():
-        pytest.fail(f"playwright-core is not installed in {VIEWER_DIR}; {INSTALL}")
+    given = os.environ.get("CHROMIUM")  # another browser binary, if set
+    found = (given if Path(given).is_file() else None) if given else shutil.which("chromium")
+    chromium = need_tool(f"Chromium ({given or 'chromium on PATH'})", found, apt("chromium"))
+    node = need_tool("node", shutil.which("node"), apt("nodejs", "npm"))
+    playwright = (VIEWER_DIR / "node_modules" / "playwright-core").is_dir()
+    need_tool("playwright-core in tests/viewer/node_modules", playwright,
+              "(cd tests/viewer && npm ci)")  # fmt: skip
     code = f"""
 import sys, numpy as np
 from trailerflock import scenario
