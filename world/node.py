@@ -129,6 +129,7 @@ class WorldNode:
         self.bar = Progress(sc.t_max, sc.substeps, f"{sc.name} distributed", opts.progress)
         self.pace0: float | None = None  # free-running: when tick 0 was announced
         self.late_ticks = 0  # free-running: ticks announced more than one period after due
+        self.clock_held = False  # free-running: the clock waits for the flock (MAX_REALTIME_LAG)
         self.max_late_s = 0.0
 
     # ---------------------------------------------------------------- handlers (any thread)
@@ -201,8 +202,6 @@ class WorldNode:
     def _pump(self) -> None:
         """Log every complete row, then announce the next tick if the lockstep allows it."""
         while self.ending is None and (row := self.assembler.pop()) is not None:
-            if self.opts.realtime:
-                self.wake.set()  # the clock may have waited for this row (MAX_REALTIME_LAG)
             ending = self.book.take(row)
             if self.journal is not None:
                 self.journal.follow(self.book.log)
@@ -219,8 +218,17 @@ class WorldNode:
         waiting = self.opts.expect_recorder and ("recorder", None) not in self.alive
         if self.announced < 0 and waiting:
             return
+        if self.opts.realtime and self.announced >= 0:
+            # a due tick is announced right here, with no hand-off to the main thread's clock;
+            # a clock that waited for this row (MAX_REALTIME_LAG) is woken to time the next one
+            while self._pace() == 0.0:
+                pass
+            if self.clock_held:
+                self.clock_held = False
+                self.wake.set()
+            return
         ready = self.assembler.next_tick - 1
-        if self.announced < ready and not (self.opts.realtime and self.announced >= 0):
+        if self.announced < ready:
             self._announce(ready)
 
     def _announce(self, tick: int) -> None:
@@ -273,6 +281,7 @@ class WorldNode:
                     until_due = self._pace()
                     if until_due == 0.0:
                         continue
+                    self.clock_held = until_due == float("inf")
                     wait = min(wait, until_due)
                 waiting = self.waiting_for() if self.announced < 0 else None
             if waiting:
