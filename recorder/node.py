@@ -40,14 +40,15 @@ LAST_ROWS_WAIT_S = 5.0  # after the Stop, how long the last rows may take to arr
 @dataclass(frozen=True)
 class RecorderOptions:
     """run_id: the run's id; scenario: the resolved scenario file; out: folder for
-    recording.rrd; connect_viewer / serve_web / spawn: live viewing (a viewer URL, the web
-    viewer, a native viewer)."""
+    recording.rrd; connect_viewer / serve_web / spawn: live viewing (viewer URLs, a web viewer
+    served from this process, a native viewer; `trailerflock run` serves its web viewer and
+    spawns its native viewer itself and passes their URLs in connect_viewer)."""
 
     run_id: str
     scenario: str
     out: Path
     session: SessionOptions = field(default_factory=SessionOptions)
-    connect_viewer: str | None = None
+    connect_viewer: tuple[str, ...] = ()
     serve_web: bool = False
     spawn: bool = False
     parent_pid: int | None = None
@@ -59,7 +60,7 @@ class RecorderOptions:
             scenario=args.scenario,
             out=Path(args.out),
             session=SessionOptions.from_args(args),
-            connect_viewer=args.connect_viewer,
+            connect_viewer=tuple(args.connect_viewer or ()),
             serve_web=args.serve_web,
             spawn=args.spawn,
             parent_pid=args.parent_pid,
@@ -239,7 +240,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--connect-viewer",
         metavar="URL",
-        help="also stream live to a Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy",
+        action="append",
+        help="also stream live to a Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy"
+        " (repeatable)",
     )
     p.add_argument("--serve-web", action="store_true", help="serve the Rerun web viewer")
     p.add_argument("--spawn", action="store_true", help="open a native viewer (needs a display)")

@@ -31,17 +31,14 @@ from __future__ import annotations
 
 import atexit
 import contextlib
-import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
-import urllib.parse
 import uuid
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -50,31 +47,18 @@ import pyarrow as pa
 
 from ..world import events as ev
 from .levels import EVENT_KINDS, LEVELS
+from .live import Viewers, free_port, has_display
+from .live import say as _say
 from .palette import OBSTACLE_COLOR, TARGET_COLOR, robot_colors
+from .sdk import rr, rrb
+
+__all__ = ["Recorder", "free_port", "has_display", "robot_colors"]
 
 if TYPE_CHECKING:
     from ..agents.params import FlockParams
     from ..scenario import Scenario
 
 
-def _import_rerun():
-    """Import rerun with its file-sink notice about `write_footer=False` (the live file, which the
-    compacted copy replaces) silenced, unless RUST_LOG says otherwise; RUST_LOG is read when
-    rerun sets up its logging on import, and is not left behind for child processes."""
-    if "RUST_LOG" in os.environ:
-        import rerun
-    else:
-        os.environ["RUST_LOG"] = "warn,re_log_encoding::rrd::file_sink=error"
-        try:
-            import rerun
-        finally:
-            del os.environ["RUST_LOG"]
-    import rerun.blueprint
-
-    return rerun, rerun.blueprint
-
-
-rr, rrb = _import_rerun()
 
 _SCALARS = rr.Scalars.descriptor_scalars()
 _STRIPS_D = rr.LineStrips2D.descriptor_strips()
@@ -146,34 +130,6 @@ def _geometry(s: np.ndarray, p: FlockParams) -> tuple[np.ndarray, ...]:
     bar[..., 0, 0], bar[..., 0, 1] = hx, hy
     bar[..., 1, 0], bar[..., 1, 1] = hx - p.d * c2, hy - p.d * s2
     return shapes[0], shapes[1], bar, b
-
-
-def free_port(host: str = "127.0.0.1") -> int:
-    """A TCP port that is free on `host` right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind((host, 0))
-        return int(sock.getsockname()[1])
-
-
-def _say(text: str) -> None:
-    print(f"trailerflock: {text}", file=sys.stderr, flush=True)
-
-
-def _reachable(url: str, timeout: float = 1.0) -> bool:
-    """Whether something accepts TCP connections at the host and port of a rerun+http URL."""
-    parts = urllib.parse.urlsplit(url)
-    if not parts.hostname or not parts.port:
-        return True  # let rerun resolve defaults and report
-    try:
-        socket.create_connection((parts.hostname, parts.port), timeout=timeout).close()
-    except OSError:
-        return False
-    return True
-
-
-def has_display() -> bool:
-    """Whether a native viewer could open a window ($DISPLAY or $WAYLAND_DISPLAY is set)."""
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
 _VEC2 = pa.list_(pa.field("item", pa.float32(), nullable=False), 2)
@@ -344,10 +300,11 @@ def blueprint(sc: Scenario) -> rrb.Blueprint:
 class Recorder:
     """Writes a run to Rerun: an .rrd file and/or a live viewer (see the module docstring).
 
-    `path`: the .rrd file (None: no file). `connect`: also stream to a running viewer at
-    ``rerun+http://HOST:PORT/proxy``. `serve_web`: serve the web viewer on 127.0.0.1 (free ports;
-    the address is printed and kept in `web_url`; the server stops at `close`). `spawn`: open a
-    native viewer if there is a display, else print one line and go on.
+    `path`: the .rrd file (None: no file). `connect`: also stream to running viewers at
+    ``rerun+http://HOST:PORT/proxy`` (one address or several). `serve_web`: serve the web viewer
+    from this process (live.WebViewer; its address is printed and kept in `web_url`; it stops at
+    `close`: a run that keeps it longer starts its own and passes its `grpc_url` in `connect`).
+    `spawn`: open a native viewer if there is a display, else print one line and go on.
     Ticks are buffered and sent every `batch` ticks or `flush_s` seconds, whichever comes first.
     `compact`: also write a copy in few large chunks during the run and put it in place of the
     file at `close`; a file cut short (SIGKILL) keeps its batches as they were sent
@@ -359,7 +316,7 @@ class Recorder:
         scenario: Scenario,
         path: Path | None,
         *,
-        connect: str | None = None,
+        connect: str | Sequence[str] | None = None,
         serve_web: bool = False,
         spawn: bool = False,
         application_id: str = "trailerflock",
@@ -385,7 +342,9 @@ class Recorder:
         self.recording_id = recording_id or uuid.uuid4().hex
         self._closed = False
         self._rec = rr.RecordingStream(application_id, recording_id=self.recording_id)
-        sinks = self._sinks(connect, serve_web, spawn)
+        urls = (connect,) if isinstance(connect, str) else tuple(connect or ())
+        self._viewers = Viewers(urls, serve_web, spawn)
+        sinks = self._sinks()
         self.enabled = bool(sinks)
         self._alloc()
         self._tracker = ev.SplitRejoinTracker(self.params, scenario.H)
@@ -398,47 +357,21 @@ class Recorder:
         self._log_static(self._rec)
         if self.compact:
             self._open_compact()
-        if serve_web:
-            rr.serve_web_viewer(
-                web_port=self._web_port, open_browser=False, connect_to=self.grpc_url
-            )
-            _say(f"web viewer at {self.web_url}")
         self._last_send = time.monotonic()
         atexit.register(self.close)
 
     # ------------------------------------------------------------------ outputs
 
-    def _sinks(self, connect: str | None, serve_web: bool, spawn: bool) -> list:
+    def _sinks(self) -> list:
         sinks: list = []
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             # the compacted copy replaces this file at close: the live file needs no footer
             sinks.append(rr.FileSink(self.path, write_footer=not self.compact))
-        if connect and _reachable(connect):
-            sinks.append(rr.GrpcSink(connect))
-        elif connect:
-            _say(
-                f"no Rerun viewer listening at {connect}: not streaming live (start one first,"
-                " e.g. `rerun --port PORT`)"
-            )
-        if serve_web:
-            port, self._web_port = free_port(), free_port()
-            sink = rr.GrpcServerSink("127.0.0.1", port)
-            self.grpc_url = sink.uri
-            url = urllib.parse.quote(self.grpc_url, safe="")
-            self.web_url = f"http://127.0.0.1:{self._web_port}/?url={url}"
-            sinks.append(sink)
-        if spawn:
-            if has_display():
-                port = free_port()
-                rr.spawn(port=port, connect=False, hide_welcome_screen=True)
-                sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{port}/proxy"))
-            else:
-                _say(
-                    "no display ($DISPLAY and $WAYLAND_DISPLAY unset): not opening a viewer;"
-                    " open the recording later with `rerun FILE.rrd`"
-                )
-        return sinks
+        urls = self._viewers.start(self.recording_id, self.path, self.application_id)
+        if self._viewers.web is not None:
+            self.web_url, self.grpc_url = self._viewers.web.url, self._viewers.web.grpc_url
+        return sinks + [rr.GrpcSink(url) for url in urls]
 
     def _log_static(self, rec: rr.RecordingStream) -> None:
         sc, p, n = self.scenario, self.params, self.n
@@ -688,6 +621,7 @@ class Recorder:
             except RuntimeError as exc:  # a live viewer that went away; the file is complete
                 _say(f"recording: {exc}")
             self._rec.disconnect()
+            self._viewers.close()  # a web viewer of its own (serve_web) stops with it
         if self._crec is not None:
             with _sigint_deferred():  # the file is replaced whole or not at all
                 self._finish_compact()
