@@ -4,6 +4,8 @@
     res = trailerflock.run(sc.with_time(t_max=200))     # in-process; distributed=True for Zenoh
     res.outcome, res.summary["min_clearance_robot"], res.state.shape
     res.to_dataframe(); res.plot(); res.show()
+    with trailerflock.run("line", serve_web=True) as res:  # the web viewer stays up until closed
+        print(res.viewer.url)
 
 Bad input raises an `InputError` (`ScenarioError`, `RunFolderError`, `OptionError`) whose message
 is the line the CLI prints after `trailerflock: error:`. The CLI is a thin layer over this module.
@@ -15,7 +17,7 @@ import json
 from collections.abc import Iterable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -35,6 +37,9 @@ from . import runfolder
 from .acl import acl_files
 from .options import DEFAULT_AGENT_TIMEOUT, RunOptions
 from .runfolder import RunFolderError
+
+if TYPE_CHECKING:
+    from ..recorder.live import WebViewer
 
 __all__ = [
     "as_scenario",
@@ -83,7 +88,9 @@ class Result:
 
     t (K,), state (K, n, 7) = x, y, theta1, theta2, v, omega1, omega2, sigma (K, n, 3),
     lyapunov (K,), clearance (K, 2) = (robot-obstacle, robot-robot), peer_age (K, n) in ticks;
-    row 0 is the start, then one row per tick H. `folder` holds the files."""
+    row 0 is the start, then one row per tick H. `folder` holds the files. A run with
+    `serve_web` keeps its web viewer (`viewer`: `.url`, `.keep()`, `.close()`) serving the
+    whole run until `close()` (also at the end of a `with` block, or of the process)."""
 
     outcome: str
     reason: str
@@ -97,6 +104,18 @@ class Result:
     clearance: np.ndarray
     peer_age: np.ndarray
     figures: list[Path] = field(default_factory=list)
+    viewer: WebViewer | None = field(default=None, repr=False, compare=False)
+
+    def close(self) -> None:
+        """Stop the web viewer's server (if the run served one); idempotent."""
+        if self.viewer is not None:
+            self.viewer.close()
+
+    def __enter__(self) -> Result:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     @property
     def converged(self) -> bool:
@@ -211,13 +230,25 @@ def run_with(sc: Scenario, opts: RunOptions, *, strict_delay: bool = False) -> R
     from ..agents.stepping import warm_up
     from . import launcher
 
-    with runfolder.claim(opts.out, sc.name, overwrite=opts.overwrite) as claim:
-        warm_up()
-        runner = launcher.run_distributed if opts.distributed else launcher.run_inprocess
-        runner(sc, opts, claim.path)
-        result = open_run(claim.path)
-        if opts.plots:
-            result.plot()
+    viewers = None
+    if opts.record and (opts.connect_viewer or opts.serve_web or opts.spawn):
+        from ..recorder.live import Viewers
+
+        connect = (opts.connect_viewer,) if opts.connect_viewer else ()
+        viewers = Viewers(connect, opts.serve_web, opts.spawn)
+    try:
+        with runfolder.claim(opts.out, sc.name, overwrite=opts.overwrite) as claim:
+            warm_up()
+            runner = launcher.run_distributed if opts.distributed else launcher.run_inprocess
+            runner(sc, opts, claim.path, viewers)
+            result = open_run(claim.path)
+            if opts.plots:
+                result.plot()
+    except BaseException:
+        if viewers is not None:
+            viewers.close()
+        raise
+    result.viewer = viewers.web if viewers is not None else None
     return result
 
 
@@ -243,7 +274,9 @@ def run(
     In this process by default (the bitwise reference), or with `distributed=True` as world,
     agent and recorder processes over Zenoh. The files go to `out` (default runs/NAME-TIMESTAMP),
     which must not hold another run unless `overwrite`. `strict_delay` refuses delays that are
-    not whole multiples of H; the other settings are those of `trailerflock run`."""
+    not whole multiples of H; the other settings are those of `trailerflock run`. With
+    `serve_web`, the web viewer's address is printed when it listens, before the run starts, and
+    the Result keeps it serving until `Result.close()` (or `with tf.run(...) as res:`)."""
     sc = as_scenario(scenario)
     opts = options(
         out=None if out is None else Path(out),

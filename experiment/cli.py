@@ -10,10 +10,14 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ..protocol import session
 from ..scenario import PEER_MODELS, InputError, Scenario
 from .options import DEFAULT_AGENT_TIMEOUT, RunOptions
+
+if TYPE_CHECKING:
+    from .api import Result
 
 
 def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
@@ -81,20 +85,42 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from . import api
 
+    if args.keep_viewer is not None and not args.keep_viewer >= 0:
+        raise api.OptionError(f"--keep-viewer must be >= 0 seconds, got {args.keep_viewer}")
     res = api.run_with(scenario_from_args(args), run_options(args))
-    s = res.summary
-    print(
-        f"{s['outcome']} at t = {s['t_end']:.1f} after {s['ticks']} ticks"
-        f" ({s['wall_s']:.1f} s); formation error {s['formation_error']:.3f};"
-        f" min clearance robot {s['min_clearance_robot']:.4f},"
-        f" obstacle {s['min_clearance_obstacle']:.4f}"
-    )
-    print(f"wrote {res.folder}/")
-    for path in res.figures:
-        print(f"wrote {path}")
-    if not res.converged:
-        print(f"{res.outcome}: {res.reason}", file=sys.stderr)
+    try:  # the files are complete and the status known: what follows cannot change them
+        s = res.summary
+        print(
+            f"{s['outcome']} at t = {s['t_end']:.1f} after {s['ticks']} ticks"
+            f" ({s['wall_s']:.1f} s); formation error {s['formation_error']:.3f};"
+            f" min clearance robot {s['min_clearance_robot']:.4f},"
+            f" obstacle {s['min_clearance_obstacle']:.4f}"
+        )
+        print(f"wrote {res.folder}/")
+        for path in res.figures:
+            print(f"wrote {path}")
+        if not res.converged:
+            print(f"{res.outcome}: {res.reason}", file=sys.stderr)
+        sys.stdout.flush()  # seen while the viewer waits, also through a pipe
+        keep_viewer(res, args.keep_viewer)
+    except KeyboardInterrupt:  # Ctrl-C between the run's end and the wait for it
+        pass
+    finally:
+        res.close()
     return 0 if res.converged else 1
+
+
+def keep_viewer(res: Result, seconds: float | None) -> None:
+    """After the run, its web viewer serves the whole run until Ctrl-C (SIGINT or SIGTERM) or
+    for `seconds`; not after a run that a signal interrupted (the user asked to stop)."""
+    viewer = res.viewer
+    if viewer is None or seconds == 0:
+        return
+    if res.outcome == "interrupted":
+        print(f"trailerflock: web viewer stopped; watch the run with `rerun {res.recording}`",
+              file=sys.stderr)  # fmt: skip
+        return
+    viewer.keep(seconds)
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
@@ -125,9 +151,31 @@ def build_parser() -> argparse.ArgumentParser:
     add_scenario_arguments(p)
     p.add_argument("--plots", action="store_true", help="write the PNG figures at the end")
     p.add_argument("--no-record", action="store_true", help="skip the Rerun recording")
-    p.add_argument("--connect-viewer", metavar="URL", help="stream live to a Rerun viewer")
-    p.add_argument("--serve-web", action="store_true", help="serve the Rerun web viewer")
-    p.add_argument("--spawn", action="store_true", help="open a native Rerun viewer")
+    p.add_argument(
+        "--connect-viewer",
+        metavar="URL",
+        help="stream live to a Rerun viewer you started (rerun+http://HOST:PORT/proxy)",
+    )
+    p.add_argument(
+        "--serve-web",
+        action="store_true",
+        help="serve the Rerun web viewer and print its address (http://127.0.0.1:PORT/...) at"
+        " once; after the run it keeps showing the whole run until Ctrl-C or SIGTERM, with or"
+        " without a terminal (bound it with --keep-viewer), unless Ctrl-C interrupted the run",
+    )
+    p.add_argument(
+        "--keep-viewer",
+        type=float,
+        metavar="SECONDS",
+        help="with --serve-web: keep the web viewer up for SECONDS after the run (0: stop at the"
+        " end; default: until Ctrl-C)",
+    )
+    p.add_argument(
+        "--spawn",
+        action="store_true",
+        help="open a native Rerun viewer (needs a display; without one: a line, and the run goes"
+        " on)",
+    )
     p.add_argument(
         "--realtime",
         type=float,

@@ -1,7 +1,10 @@
 """Running a scenario: in this process, or as world + agents + recorder child processes.
 
 `run_distributed(scenario, options)` and `run_inprocess(scenario, options)` take a Scenario and
-experiment/options.RunOptions, write the run folder and return the summary. The distributed
+experiment/options.RunOptions, write the run folder and return the summary. Live viewers
+(recorder/live.Viewers: the web viewer, a native viewer, a viewer to connect to) are opened by
+this process in both modes, before the run starts, so their addresses and problems are on the
+terminal at once and the web viewer can outlive the run (the caller closes it). The distributed
 launcher picks a fresh run id and a free loopback port, starts the world (a Zenoh
 router on that port), then one agent process per robot and the recorder (Zenoh clients), shows
 the world's progress line, and forwards Ctrl-C to the world so that it ends the run and writes
@@ -18,8 +21,11 @@ import subprocess
 import sys
 import threading
 import time
+import uuid
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ..protocol import keys, lifecycle, session
 from ..scenario import Scenario, to_toml
@@ -27,6 +33,9 @@ from ..world.trajectory import write_run
 from . import inprocess, recover
 from .acl import acl_files
 from .options import RunOptions
+
+if TYPE_CHECKING:
+    from ..recorder.live import Viewers
 
 NODE = [sys.executable, "-m"]  # each child runs its role's module: python -m trailerflock.ROLE.node
 
@@ -89,9 +98,16 @@ def _await_ready(proc: subprocess.Popen, timeout: float) -> None:
 
 
 def _child_commands(
-    scenario: Scenario, options: RunOptions, run_id: str, endpoint: str, resolved: Path, out: Path
+    scenario: Scenario,
+    options: RunOptions,
+    run_id: str,
+    endpoint: str,
+    resolved: Path,
+    out: Path,
+    viewer_urls: Sequence[str] = (),
 ) -> tuple[list[str], list[list[str]], list[str] | None]:
-    """The command lines of the world, the agents and (if recording) the recorder."""
+    """The command lines of the world, the agents and (if recording) the recorder, which
+    streams to `viewer_urls` (the live viewers this process opened)."""
     common = ["--run-id", run_id, "--scenario", str(resolved), "--wire", options.wire]
     common += ["--parent-pid", str(os.getpid())]  # children end the run if the launcher dies
     acl = acl_files(options.acl, scenario.ids) if options.acl is not None else None
@@ -115,19 +131,24 @@ def _child_commands(
     if options.record:
         recorder = [*NODE, "trailerflock.recorder.node", *common, "--connect", endpoint]
         recorder += ["--out", str(out), *config(acl and acl.recorder)]
-        if options.connect_viewer:
-            recorder += ["--connect-viewer", options.connect_viewer]
-        recorder += ["--serve-web"] * options.serve_web + ["--spawn"] * options.spawn
+        for url in viewer_urls:
+            recorder += ["--connect-viewer", url]
     return world, agents, recorder
 
 
-def run_distributed(scenario: Scenario, options: RunOptions, out: Path | None = None) -> dict:
+def run_distributed(
+    scenario: Scenario,
+    options: RunOptions,
+    out: Path | None = None,
+    viewers: Viewers | None = None,
+) -> dict:
     """Run `scenario` as world + one agent process per robot (+ the recorder) over Zenoh.
 
     The run folder is `out`, else `options.out`, else runs/NAME-TIMESTAMP; it receives
-    scenario.toml, run.json (run id, endpoint, PIDs), progress.json, logs/, trajectory.npz,
-    summary.json and (if `options.record`) recording.rrd. Returns the world's summary (the
-    dict of summary.json). Ctrl-C (or SIGTERM) ends the run as `interrupted`, files written.
+    scenario.toml, run.json (run id, endpoint, PIDs, the web viewer's address), progress.json,
+    logs/, trajectory.npz, summary.json and (if `options.record`) recording.rrd. `viewers` are
+    started here (the recorder streams to them) and left open. Returns the world's summary
+    (the dict of summary.json). Ctrl-C (or SIGTERM) ends the run as `interrupted`, files written.
     """
     out = Path(out or options.out or _default_out(scenario.name))
     logs = out / "logs"
@@ -136,13 +157,14 @@ def run_distributed(scenario: Scenario, options: RunOptions, out: Path | None = 
     resolved.write_text(to_toml(scenario))
     run_id = keys.new_run_id()
     endpoint = session.tcp_endpoint(session.free_port())
-    world_cmd, agent_cmds, recorder_cmd = _child_commands(
-        scenario, options, run_id, endpoint, resolved, out
-    )
     kids = Children()
     previous, interrupted = lifecycle.current_handlers(), None
     try:
         lifecycle.interrupt_once()  # SIGINT too, even if inherited as ignored
+        urls = viewers.start(run_id, out / "recording.rrd") if viewers and options.record else []
+        world_cmd, agent_cmds, recorder_cmd = _child_commands(
+            scenario, options, run_id, endpoint, resolved, out, urls
+        )
         world = kids.start("world", world_cmd, None, stdout=subprocess.PIPE, stderr=None)
         # the others start at once (their imports overlap the world's; as clients they retry the
         # endpoint until the world listens), and the world's READY is awaited afterwards
@@ -153,6 +175,8 @@ def run_distributed(scenario: Scenario, options: RunOptions, out: Path | None = 
         _await_ready(world, timeout=60)
         info = {"run_id": run_id, "endpoint": endpoint, "launcher_pid": os.getpid(),
                 "pids": {name: proc.pid for name, proc in kids.procs}}  # fmt: skip
+        if viewers is not None and viewers.web is not None:
+            info["web_viewer"] = viewers.web.url
         (out / "run.json").write_text(json.dumps(info, indent=2))
         try:
             world.wait()
@@ -184,10 +208,16 @@ def _default_out(name: str) -> Path:
     return Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
-def run_inprocess(scenario: Scenario, options: RunOptions, out: Path | None = None) -> dict:
-    """Run `scenario` in this process (`inprocess.run`), recording if `options.record`; writes
-    trajectory.npz, summary.json, scenario.toml (and recording.rrd) into the run folder (`out`,
-    else `options.out`, else runs/NAME-TIMESTAMP) and returns the summary."""
+def run_inprocess(
+    scenario: Scenario,
+    options: RunOptions,
+    out: Path | None = None,
+    viewers: Viewers | None = None,
+) -> dict:
+    """Run `scenario` in this process (`inprocess.run`), recording if `options.record` (and
+    streaming to `viewers`, started here and left open); writes trajectory.npz, summary.json,
+    scenario.toml (and recording.rrd) into the run folder (`out`, else `options.out`, else
+    runs/NAME-TIMESTAMP) and returns the summary."""
     out = Path(out or options.out or _default_out(scenario.name))
     observers = []
     if options.record:
@@ -195,13 +225,9 @@ def run_inprocess(scenario: Scenario, options: RunOptions, out: Path | None = No
         from ..recorder.recording import Recorder
 
         out.mkdir(parents=True, exist_ok=True)
-        recorder = Recorder(
-            scenario,
-            out / "recording.rrd",
-            connect=options.connect_viewer,
-            serve_web=options.serve_web,
-            spawn=options.spawn,
-        )
+        recording_id, rrd = uuid.uuid4().hex, out / "recording.rrd"
+        urls = viewers.start(recording_id, rrd) if viewers else []
+        recorder = Recorder(scenario, rrd, connect=urls, recording_id=recording_id)
         observers.append(InProcessRecording(recorder))
     result = inprocess.run(scenario, observers=observers, progress=options.progress)
     write_run(out, result.arrays, result.summary, scenario)

@@ -43,5 +43,10 @@ class RunOptions:
             raise ValueError(f"agent_timeout must be > 0 seconds, got {self.agent_timeout}")
         if self.realtime is not None and not self.realtime > 0:
             raise ValueError(f"realtime must be a rate > 0, got {self.realtime}")
+        if not self.record and (self.connect_viewer or self.serve_web or self.spawn):
+            raise ValueError(
+                "live viewing (connect_viewer, serve_web, spawn) shows the recording: it needs"
+                " record=True (no --no-record)"
+            )
         if self.acl is not None and not self.distributed:
             raise ValueError("acl applies to distributed runs only (it configures their Zenoh)")

@@ -483,7 +483,10 @@ def test_native_viewer_screenshot_shows_the_robots(run, tmp_path):
     pytest.fail("the workspace view did not show every robot's colour: " + "; ".join(tries))
 
 
-def test_web_viewer_in_headless_chromium_shows_the_robots(run, tmp_path):
+def web_viewer_shows_every_robot(url: str, png: Path) -> None:
+    """Open `url` in headless Chromium (tests/viewer/screenshot.mjs): a shot every 5 s, up to 12
+    (the page loads the viewer and then the data, as it can), until one shows every robot's
+    colour in the workspace view; fails with what the page said and the shots showed."""
     chromium = os.environ.get("CHROMIUM", "/usr/bin/chromium")
     if not Path(chromium).exists() and not shutil.which("chromium"):
         pytest.fail(f"no Chromium at {chromium}; {INSTALL}")
@@ -492,6 +495,24 @@ def test_web_viewer_in_headless_chromium_shows_the_robots(run, tmp_path):
         pytest.fail(f"no node; {INSTALL}")
     if not (VIEWER_DIR / "node_modules" / "playwright-core").exists():
         pytest.fail(f"playwright-core is not installed in {VIEWER_DIR}; {INSTALL}")
+    seen = []
+    cmd = [node, "screenshot.mjs", url, str(png), "5000", "1400", "900", "12"]
+    env = {**os.environ, "CHROMIUM": chromium}
+    out = {"stdout": subprocess.PIPE, "stderr": subprocess.STDOUT, "text": True}
+    with child(cmd, cwd=VIEWER_DIR, env=env, **out) as browser:
+        for line in browser.stdout:
+            seen.append(line)
+            if not line.startswith("saved "):
+                continue
+            counts, white = colour_counts(Path(line.split(" ", 1)[1].strip()))
+            if min(counts) >= 40 and white > 0.5:
+                return
+            seen.append(f"colours {counts}, white {white:.2f}\n")
+        browser.wait(timeout=60)
+    pytest.fail("no shot showed every robot: " + "".join(seen)[-3000:])
+
+
+def test_web_viewer_in_headless_chromium_shows_the_robots(run, tmp_path):
     code = f"""
 import sys, numpy as np
 from trailerflock import scenario
@@ -505,27 +526,10 @@ print("URL", rec.web_url, flush=True)
 sys.stdin.read()
 rec.close()
 """
-    png = tmp_path / "web.png"
-    seen = []
     with child(
         [sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
     ) as server:
         url = Lines(server).wait_for("URL")
-        # a shot every 5 s, up to 12: the page loads the viewer and then the data, as it can
-        cmd = [node, "screenshot.mjs", url, str(png), "5000", "1400", "900", "12"]
-        env = {**os.environ, "CHROMIUM": chromium}
-        out = {"stdout": subprocess.PIPE, "stderr": subprocess.STDOUT, "text": True}
-        with child(cmd, cwd=VIEWER_DIR, env=env, **out) as browser:
-            for line in browser.stdout:
-                seen.append(line)
-                if not line.startswith("saved "):
-                    continue
-                counts, white = colour_counts(Path(line.split(" ", 1)[1].strip()))
-                if min(counts) >= 40 and white > 0.5:
-                    break
-                seen.append(f"colours {counts}, white {white:.2f}\n")
-            else:
-                browser.wait(timeout=60)
-                pytest.fail("no shot showed every robot: " + "".join(seen)[-3000:])
+        web_viewer_shows_every_robot(url, tmp_path / "web.png")
         server.stdin.close()
         server.wait(timeout=30)
