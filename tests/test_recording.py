@@ -480,7 +480,12 @@ def test_native_viewer_screenshot_shows_the_robots(run, tmp_path):
     pytest.fail("the workspace view did not show every robot's colour: " + "; ".join(tries))
 
 
-def test_web_viewer_in_headless_chromium_shows_the_robots(run, tmp_path):
+def web_viewer_shows_every_robot(url: str, png: Path) -> None:
+    """Open `url` in headless Chromium (tests/viewer/screenshot.mjs): a shot every 5 s, up to 12
+    (the page loads the viewer and then the data, as it can), until one shows every robot's
+    colour in the workspace view; fails with what the page said and the shots showed. Skips (or
+    fails, with CI set) naming the install line where Chromium, node or playwright-core is
+    missing."""
     given = os.environ.get("CHROMIUM")  # another browser binary, if set
     found = (given if Path(given).is_file() else None) if given else shutil.which("chromium")
     chromium = need_tool(f"Chromium ({given or 'chromium on PATH'})", found, apt("chromium"))
@@ -488,6 +493,24 @@ def test_web_viewer_in_headless_chromium_shows_the_robots(run, tmp_path):
     playwright = (VIEWER_DIR / "node_modules" / "playwright-core").is_dir()
     need_tool("playwright-core in tests/viewer/node_modules", playwright,
               "(cd tests/viewer && npm ci)")  # fmt: skip
+    seen = []
+    cmd = [node, "screenshot.mjs", url, str(png), "5000", "1400", "900", "12"]
+    env = {**os.environ, "CHROMIUM": chromium}
+    out = {"stdout": subprocess.PIPE, "stderr": subprocess.STDOUT, "text": True}
+    with child(cmd, cwd=VIEWER_DIR, env=env, **out) as browser:
+        for line in browser.stdout:
+            seen.append(line)
+            if not line.startswith("saved "):
+                continue
+            counts, white = colour_counts(Path(line.split(" ", 1)[1].strip()))
+            if min(counts) >= 40 and white > 0.5:
+                return
+            seen.append(f"colours {counts}, white {white:.2f}\n")
+        browser.wait(timeout=60)
+    pytest.fail("no shot showed every robot: " + "".join(seen)[-3000:])
+
+
+def test_web_viewer_in_headless_chromium_shows_the_robots(run, tmp_path):
     code = f"""
 import sys, numpy as np
 from trailerflock import scenario
@@ -501,27 +524,10 @@ print("URL", rec.web_url, flush=True)
 sys.stdin.read()
 rec.close()
 """
-    png = tmp_path / "web.png"
-    seen = []
     with child(
         [sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
     ) as server:
         url = Lines(server).wait_for("URL")
-        # a shot every 5 s, up to 12: the page loads the viewer and then the data, as it can
-        cmd = [node, "screenshot.mjs", url, str(png), "5000", "1400", "900", "12"]
-        env = {**os.environ, "CHROMIUM": chromium}
-        out = {"stdout": subprocess.PIPE, "stderr": subprocess.STDOUT, "text": True}
-        with child(cmd, cwd=VIEWER_DIR, env=env, **out) as browser:
-            for line in browser.stdout:
-                seen.append(line)
-                if not line.startswith("saved "):
-                    continue
-                counts, white = colour_counts(Path(line.split(" ", 1)[1].strip()))
-                if min(counts) >= 40 and white > 0.5:
-                    break
-                seen.append(f"colours {counts}, white {white:.2f}\n")
-            else:
-                browser.wait(timeout=60)
-                pytest.fail("no shot showed every robot: " + "".join(seen)[-3000:])
+        web_viewer_shows_every_robot(url, tmp_path / "web.png")
         server.stdin.close()
         server.wait(timeout=30)
