@@ -121,13 +121,20 @@ def test_sigstop_of_an_agent_times_out(tmp_path):
 
 def test_garbage_on_the_wire_is_dropped_and_counted(tmp_path):
     out = tmp_path / "garbage"
-    run = Launch(["arrowhead", "--no-record", "--t-max", "40"], out)
+    run = Launch(["arrowhead", "--no-record", "--t-max", "150"], out)  # outlasts the puts
     try:
         info = run.info()
         rid = info["run_id"]
         zs = session.open_session("client", connect=[info["endpoint"]])
         try:
             run.wait_tick(5)
+            # a new session sends a put only once it knows a matching subscriber (writer-side
+            # filtering): wait until it has learned of the world's, or the first puts are lost
+            probe = zs.declare_publisher(keys.state_key(rid, 2))
+            deadline = time.monotonic() + 30
+            while not probe.matching_status.matching and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert probe.matching_status.matching, "the world's subscriber never became known"
             good = AgentState(rid, 1, 99999, 0.0, (0.0,) * 7, (0.0,) * 3, (0,) * 6)
             wrong_version = msgpack.packb({**msgpack.unpackb(codec.encode(good)), "schema": 99})
             unknown = codec.encode(AgentState(rid, 9, 10, 1.0, (0.0,) * 7, (0.0,) * 3, (0,) * 6))
@@ -146,7 +153,7 @@ def test_garbage_on_the_wire_is_dropped_and_counted(tmp_path):
     assert not run.leftovers()
     arrays, summary = load_run(out)
     assert summary["outcome"] == "t_max", err
-    assert np.array_equal(arrays["state"], inprocess_state("arrowhead", t_max=40.0))
+    assert np.array_equal(arrays["state"], inprocess_state("arrowhead", t_max=150.0))
     drops = summary["dropped_messages"]
     assert sum(drops.values()) >= 12, drops
     assert len(drops) >= 3, drops
