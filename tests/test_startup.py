@@ -13,53 +13,22 @@ from pathlib import Path
 import pytest
 import zenoh
 from helpers import alive, load_run
+from test_deploy import IDS, Procs, agent_cmd, resolved, world_cmd
 
 from trailerflock import scenario as S
 from trailerflock.protocol import codec, keys, session
 from trailerflock.protocol.messages import AgentState
 
 ROOT = Path(__file__).resolve().parents[1]
-NODE = [sys.executable, "-m"]
-
-
-def _resolved(tmp_path: Path) -> Path:
-    path = tmp_path / "scenario.toml"
-    path.write_text(S.to_toml(S.load("line").with_time(t_max=1.0)))
-    return path
-
-
-class _Procs:
-    """Child processes that are always killed, by PID, when the test ends."""
-
-    def __init__(self) -> None:
-        self.procs: list[subprocess.Popen] = []
-
-    def start(self, cmd: list[str], log: Path) -> subprocess.Popen:
-        with open(log, "wb") as out:
-            proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT,
-                                    stdin=subprocess.DEVNULL)  # fmt: skip
-        self.procs.append(proc)
-        return proc
-
-    def kill(self) -> None:
-        for proc in self.procs:
-            if proc.poll() is None:
-                proc.kill()
-            proc.wait(timeout=30)
-
-
-def _agent_cmd(run_id: str, scenario: Path, endpoint: str, index: int) -> list[str]:
-    return [*NODE, "trailerflock.agents.node", "--run-id", run_id, "--scenario", str(scenario),
-            "--connect", endpoint, "--index", str(index), "--idle-timeout", "30"]  # fmt: skip
 
 
 def test_a_start_state_put_before_the_world_listens_is_published_again(tmp_path):
     """The agent connects to a router that has no state subscriber yet, so a start state it puts
     now is lost. Once the world's subscriber is declared, and then its token, the agent's start
     state arrives: it publishes it after seeing the token, and again until the first Tick."""
-    run_id, scenario = keys.new_run_id(), _resolved(tmp_path)
+    run_id, scenario = keys.new_run_id(), resolved(tmp_path, 1.0)
     endpoint = session.tcp_endpoint(session.free_port())
-    procs = _Procs()
+    procs = Procs(tmp_path / "logs")
     got: list[AgentState] = []
     seen = threading.Event()
     agent_up = threading.Event()
@@ -77,8 +46,9 @@ def test_a_start_state_put_before_the_world_listens_is_published_again(tmp_path)
             session.open_session("router", [endpoint]) as zs,
             session.watch_liveliness(zs, keys.liveliness_key(run_id, "agent", 0), on_agent),
         ):
-            agent = procs.start(_agent_cmd(run_id, scenario, endpoint, 0), tmp_path / "a.log")
-            assert agent_up.wait(60), (tmp_path / "a.log").read_text()
+            cmd = agent_cmd(run_id, IDS[0], scenario, "--connect", endpoint, "--idle-timeout", "30")
+            agent = procs.start("agent", cmd)
+            assert agent_up.wait(60), procs.log("agent")
             time.sleep(1.0)  # the agent is fully declared and waiting; nobody has subscribed
             with session.declare_subscriber(zs, keys.state_key(run_id, 0), on_state):
                 time.sleep(1.0)
@@ -95,19 +65,19 @@ def test_a_start_state_put_before_the_world_listens_is_published_again(tmp_path)
 
 
 def test_a_start_that_does_not_come_ends_as_agent_timeout_naming_the_robots(tmp_path):
-    """Five of the line's six agents start; the world waits, says for whom (world.log), and its
+    """Five of the six agents start; the world waits, says for whom (world.log), and its
     startup timeout ends the run as agent_timeout naming A3, before any agent gives up."""
-    run_id, scenario = keys.new_run_id(), _resolved(tmp_path)
+    run_id, scenario = keys.new_run_id(), resolved(tmp_path, 1.0)
     endpoint = session.tcp_endpoint(session.free_port())
     out = tmp_path / "run"
-    procs = _Procs()
-    world = [*NODE, "trailerflock.world.node", "--run-id", run_id, "--scenario", str(scenario),
-             "--listen", endpoint, "--out", str(out), "--startup-timeout", "8",
-             "--quiet"]  # fmt: skip
+    procs = Procs(tmp_path / "logs")
+    others = [rid for rid in IDS if rid != "A3"]
     try:
-        w = procs.start(world, tmp_path / "world.out")
-        agents = [procs.start(_agent_cmd(run_id, scenario, endpoint, i), tmp_path / f"a{i}.log")
-                  for i in range(6) if i != 2]  # fmt: skip
+        w = procs.start("world", world_cmd(run_id, scenario, out, "--listen", endpoint,
+                                           "--startup-timeout", "8"))  # fmt: skip
+        agents = [procs.start(f"agent-{rid}", agent_cmd(run_id, rid, scenario, "--connect",
+                                                        endpoint, "--idle-timeout", "30"))
+                  for rid in others]  # fmt: skip
         assert w.wait(timeout=60) == 1
         for a in agents:
             a.wait(timeout=30)
@@ -119,10 +89,10 @@ def test_a_start_that_does_not_come_ends_as_agent_timeout_naming_the_robots(tmp_
     log = (out / "logs" / "world.log").read_text()
     assert "waiting for start states from A3 (" in log, log
     assert "ended: agent_timeout" in log, log
-    for i in (0, 1, 3, 4, 5):
-        text = (tmp_path / f"a{i}.log").read_text()
+    for rid in others:
+        text = procs.log(f"agent-{rid}")
         assert "the world ended the run: agent_timeout" in text, text
-    assert not any(alive(p.pid) for p in procs.procs)
+    assert not any(alive(p.pid) for p in procs.procs.values())
 
 
 def test_startup_stress_every_order_starts(tmp_path):
