@@ -85,7 +85,6 @@ class AgentNode:
         self.pub: zenoh.Publisher | None = None
         self.world_seen = False  # the world's token: its state subscriber is in place
         self.declared = False  # all our subscribers are declared (they travel before the state)
-        self.started = False  # a Tick came: the world has our start state
 
     # ---------------------------------------------------------------- handlers
 
@@ -97,7 +96,6 @@ class AgentNode:
             with self.lock:
                 self.delivered["tick"] += 1
                 self.heard = time.monotonic()
-                self.started = True
                 self.agent.on_tick(msg)
                 self._pump()
 
@@ -139,11 +137,12 @@ class AgentNode:
         self.done.set()
 
     def _publish_start(self) -> None:
-        """(lock held) The start state (tick 0), until the first Tick shows the world has it.
+        """(lock held) The start state (tick 0), until a first Tick shows the world has it.
         Published only once the world's token is seen, and again every START_REPEAT_S: a state
         put before the world's subscriber existed is lost, whatever the order of startup.
         Repeats are harmless: every receiver keeps the first state of a (robot, tick)."""
-        if self.declared and self.world_seen and not self.started and not self.done.is_set():
+        started = self.delivered["tick"] > 0
+        if self.declared and self.world_seen and not started and not self.done.is_set():
             self.pub.put(codec.encode(self.agent.first_message()))
 
     def _pump(self) -> None:

@@ -30,6 +30,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+from procs import alive, descendants  # benchmarks/procs.py, beside this script
 
 from trailerflock.recorder.recording import verify_rrd
 from trailerflock.scenario import load
@@ -77,33 +78,6 @@ class Trial:
         return not self.problems
 
 
-def _children(pid: int) -> list[int]:
-    out = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            with contextlib.suppress(OSError, IndexError, ValueError):
-                if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
-                    out.append(int(d.name))
-    return out
-
-
-def _descendants(pid: int) -> set[int]:
-    found, todo = set(), [pid]
-    while todo:
-        for c in _children(todo.pop()):
-            if c not in found:
-                found.add(c)
-                todo.append(c)
-    return found
-
-
-def _alive(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except (OSError, IndexError):
-        return False
-
-
 def _check_folder(out: Path, H: float, trial: Trial, killed_unix: float) -> None:
     try:
         summary = json.loads((out / "summary.json").read_text())
@@ -140,7 +114,7 @@ def run_trial(trial: Trial, args: argparse.Namespace, out: Path, rng: random.Ran
         info = None
         deadline = time.monotonic() + args.startup
         while info is None and time.monotonic() < deadline and launcher.poll() is None:
-            seen |= _descendants(launcher.pid)
+            seen |= descendants(launcher.pid)
             with contextlib.suppress(OSError, ValueError):
                 info = json.loads((out / "run.json").read_text())
             time.sleep(0.02)
@@ -167,7 +141,7 @@ def run_trial(trial: Trial, args: argparse.Namespace, out: Path, rng: random.Ran
                 trial.problems.append("the target tick was not reached")
                 return trial
             if time.monotonic() > scanned:
-                seen |= _descendants(launcher.pid)
+                seen |= descendants(launcher.pid)
                 scanned = time.monotonic() + 0.3
             time.sleep(0.002)
         if launcher.poll() is not None or reached < trial.target_tick + 1:
@@ -181,20 +155,20 @@ def run_trial(trial: Trial, args: argparse.Namespace, out: Path, rng: random.Ran
         limit = killed + args.patience
         while time.monotonic() < limit:
             if launcher.poll() is None and time.monotonic() > scanned:
-                seen |= _descendants(launcher.pid)
+                seen |= descendants(launcher.pid)
                 scanned = time.monotonic() + 0.3
             for pid, name in names.items():
-                if name not in trial.exits and not _alive(pid):
+                if name not in trial.exits and not alive(pid):
                     trial.exits[name] = round(time.monotonic() - killed, 3)
-            if launcher.poll() is not None and not any(_alive(p) for p in seen):
+            if launcher.poll() is not None and not any(alive(p) for p in seen):
                 break
             time.sleep(0.01)
         trial.end_s = round(time.monotonic() - killed, 3)
-        trial.leftovers = sorted(p for p in seen if _alive(p))
+        trial.leftovers = sorted(p for p in seen if alive(p))
     finally:
         for pid in seen:
             with contextlib.suppress(ProcessLookupError, PermissionError):
-                if _alive(pid):
+                if alive(pid):
                     os.kill(pid, signal.SIGKILL)
         with contextlib.suppress(Exception):
             launcher.wait(timeout=10)

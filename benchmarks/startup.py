@@ -14,7 +14,6 @@ one per core to load the machine. Prints one line per run and a tally; exits 1 i
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import random
@@ -25,6 +24,8 @@ import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+
+from procs import alive, descendants  # benchmarks/procs.py, beside this script
 
 from trailerflock.experiment.launcher import run_distributed
 from trailerflock.experiment.options import RunOptions
@@ -90,24 +91,6 @@ def recorded_to(path: Path) -> int | None:
     return max(ticks) if ticks else None
 
 
-def children_of(pid: int) -> list[int]:
-    """Live descendants of `pid` (from /proc)."""
-    parents: dict[int, int] = {}
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            with contextlib.suppress(OSError, IndexError, ValueError):
-                stat = (d / "stat").read_text().rsplit(")", 1)[1].split()
-                if stat[0] != "Z":
-                    parents[int(d.name)] = int(stat[1])
-    found, todo = [], [pid]
-    while todo:
-        p = todo.pop()
-        kids = [c for c, pp in parents.items() if pp == p]
-        found += kids
-        todo += kids
-    return found
-
-
 def one(trial: Trial, late_name: str | None, sc, out: Path, ignore: set[int]) -> Trial:
     """Run `trial` into `out` and check it."""
 
@@ -125,7 +108,7 @@ def one(trial: Trial, late_name: str | None, sc, out: Path, ignore: set[int]) ->
         return trial
     finally:
         trial.wall_s = round(time.perf_counter() - t0, 2)
-        trial.left = len([p for p in children_of(os.getpid()) if p not in ignore])
+        trial.left = len([p for p in descendants(os.getpid()) if alive(p) and p not in ignore])
     trial.outcome, trial.ticks = summary["outcome"], summary["ticks"]
     trial.startup_s = summary.get("startup_s")
     last = round(sc.t_max / sc.H)

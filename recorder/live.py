@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..protocol import lifecycle
+from ..protocol.session import free_port
 
 SERVER_MEMORY = "1GiB"  # what the web viewer's server keeps for late viewers (oldest dropped)
 LISTEN_TIMEOUT_S = 10.0
@@ -31,13 +32,6 @@ LISTEN_TIMEOUT_S = 10.0
 
 def say(text: str) -> None:
     print(f"trailerflock: {text}", file=sys.stderr, flush=True)
-
-
-def free_port(host: str = "127.0.0.1") -> int:
-    """A TCP port that is free on `host` right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind((host, 0))
-        return int(sock.getsockname()[1])
 
 
 def _listening(host: str, port: int, timeout: float = 1.0) -> bool:

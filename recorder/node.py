@@ -2,17 +2,16 @@
 
 `python -m trailerflock.recorder.node --run-id R --scenario FILE --connect tcp/HOST:PORT --out
 DIR` (or `trailerflock record ...`) takes the rows of the flock from the world's bundled ticks
-(on the p2p wire it assembles them from the agents' states with the world's `Assembler`) and logs
-every tick to `DIR/recording.rrd` (and live to a viewer with --connect-viewer/--serve-web/
---spawn). Handlers only queue rows; the main thread writes them. Its liveliness token tells the
-world that it is listening (the world announces tick 0 only then) and, when it disappears after
-the end, that every tick is in the file.
+(on the p2p wire and in free-running runs it assembles them from the agents' states with the
+world's `Assembler`) and logs every tick to `DIR/recording.rrd` (and live to a viewer with
+--connect-viewer/--serve-web/--spawn). Handlers only queue rows; the main thread writes them.
+Its liveliness token tells the world that it is listening (the world announces tick 0 only then)
+and, when it disappears after the end, that every tick is in the file.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import sys
 import threading
 import time
@@ -123,8 +122,6 @@ class RecorderNode:
     # ---------------------------------------------------------------- handlers (any thread)
 
     def on_tick(self, sample: zenoh.Sample) -> None:
-        if self.opts.realtime:
-            return  # its bundle holds each agent's newest state, not a row: see on_state
         msg = codec.decode_or_count(
             sample.payload, self.drops, expect=Tick, run_id=self.run_id, n_agents=self.sc.n
         )
@@ -197,12 +194,13 @@ class RecorderNode:
             Recorder(self.sc, opts.out / "recording.rrd", connect=opts.connect_viewer,
                      serve_web=opts.serve_web, spawn=opts.spawn, recording_id=rid) as recorder,
             session.open_node(opts.session, "client") as zs,
-            session.declare_subscriber(zs, keys.tick_key(rid), self.on_tick),
+            # the rows: from the agents' states where the ticks carry none (p2p: no states;
+            # free-running: each agent's newest only), else from the world's bundled ticks
+            session.declare_subscriber(zs, keys.states_wildcard(rid), self.on_state)
+            if own_rows
+            else session.declare_subscriber(zs, keys.tick_key(rid), self.on_tick),
             session.declare_subscriber(zs, keys.stop_key(rid), self.on_stop),
             session.watch_liveliness(zs, keys.liveliness_key(rid, "world"), self.on_world),
-            session.declare_subscriber(zs, keys.states_wildcard(rid), self.on_state)
-            if own_rows  # ticks carry no rows: listen to the agents themselves
-            else contextlib.nullcontext(),
             session.declare_token(zs, keys.liveliness_key(rid, "recorder")),
         ):  # fmt: skip
             rows = RowLogger(recorder, self.stepper)
