@@ -1,0 +1,274 @@
+"""The plant: how a robot really moves, when it differs from the model its controllers use.
+
+Every controller (its own robot's included) integrates the nominal model of model.md §1-5. The
+plant of robot i adds, on its own row only (model.md §9):
+
+- an acceleration disturbance w_i, held constant over each RK4 step (all four stages see the
+  same value): a constant bias plus Gaussian noise, white per step or Ornstein-Uhlenbeck;
+- actuator gain error and saturation: c_i = clip((1 + eps_i) * sigma_i, -limit_i, limit_i);
+- a first-order actuation lag: a_i' = (c_i - a_i) / tau_i, applied acceleration a_i (three more
+  states per robot, kept by the robot's agent and sent with its state);
+- true lengths L1, L2 that differ from the nominal ones (the kinematics and the world's contact
+  checks use the true geometry);
+- pose noise: what robot j receives of robot i carries Gaussian noise, drawn by the receiver
+  per (link, tick).
+
+Every draw comes from a numpy PCG64 generator seeded by `SeedSequence([seed, stream, ...])`, so
+the same seed gives the same bits in every process. This module is the functional core of all
+of that: parameters, streams, the true geometry and the power the imperfections feed into L.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import kernel
+from .params import FlockParams, protective_radii
+
+STREAM_DISTURBANCE = 11  # SeedSequence([seed, 11, robot]): robot's disturbance, step by step
+STREAM_POSE = 12  # SeedSequence([seed, 12, src, dst]): what dst receives of src, tick by tick
+NOISE_BLOCK = 256  # pose-noise rows drawn at a time (the stream's values do not depend on it)
+PLANT_DIM = 6  # on the wire and in the trajectory: actuator (3) and disturbance (3)
+INF3 = (math.inf, math.inf, math.inf)
+ZERO3 = (0.0, 0.0, 0.0)
+ZERO7 = (0.0,) * 7
+
+
+@dataclass(frozen=True)
+class RobotPlant:
+    """One robot's departures from the model (all zero / infinite: the plant is the model).
+
+    Triples are per component of (v', omega1', omega2'); `pose_noise` is the standard deviation
+    of what peers receive of this robot's (x, y, theta1, theta2, v, omega1, omega2)."""
+
+    disturbance_bias: tuple[float, float, float] = ZERO3
+    disturbance_std: tuple[float, float, float] = ZERO3
+    correlation_time: float = 0.0  # s; 0: white per RK4 step, > 0: Ornstein-Uhlenbeck
+    lag: float = 0.0  # tau, s; 0: none
+    gain_error: tuple[float, float, float] = ZERO3  # eps: applied = (1 + eps) sigma
+    saturation: tuple[float, float, float] = INF3  # |applied| limit per component
+    L1_error: float = 0.0  # relative: true L1 = (1 + L1_error) L1
+    L2_error: float = 0.0
+    pose_noise: tuple[float, ...] = ZERO7
+
+    @property
+    def disturbed(self) -> bool:
+        return any(self.disturbance_std) or any(self.disturbance_bias)
+
+    @property
+    def random(self) -> bool:
+        """Draws from the disturbance stream (some std > 0)."""
+        return any(s > 0 for s in self.disturbance_std)
+
+    @property
+    def actuated(self) -> bool:
+        """The actuator is not the identity (lag, gain error or a finite limit)."""
+        finite = any(math.isfinite(x) for x in self.saturation)
+        return self.lag > 0 or any(self.gain_error) or finite
+
+    @property
+    def mismatched(self) -> bool:
+        return self.L1_error != 0 or self.L2_error != 0
+
+    @property
+    def moves_as_model(self) -> bool:
+        """The robot's own motion is the model's (pose noise aside)."""
+        return not (self.disturbed or self.actuated or self.mismatched)
+
+    @property
+    def noisy(self) -> bool:
+        return any(s > 0 for s in self.pose_noise)
+
+    @property
+    def ideal(self) -> bool:
+        return self.moves_as_model and not self.noisy
+
+
+IDEAL = RobotPlant()
+
+
+@dataclass(frozen=True)
+class Plant:
+    """The flock's plant: one `RobotPlant` per robot (scenario order) and the seed of its
+    streams (disturbances and pose noise; the link draws of comm.seed are separate)."""
+
+    robots: tuple[RobotPlant, ...]
+    seed: int = 0
+
+    @staticmethod
+    def ideal_for(n: int) -> Plant:
+        return Plant(tuple(IDEAL for _ in range(n)))
+
+    @property
+    def ideal(self) -> bool:
+        return all(r.ideal for r in self.robots)
+
+    @property
+    def moves_as_model(self) -> bool:
+        return all(r.moves_as_model for r in self.robots)
+
+    @property
+    def noisy(self) -> bool:
+        return any(r.noisy for r in self.robots)
+
+    @property
+    def mismatched(self) -> bool:
+        return any(r.mismatched for r in self.robots)
+
+
+def true_geometry(p: FlockParams, plant: Plant) -> np.ndarray:
+    """(n, 4): each robot's true L1/2, h = L2/2 + d, r1, r2 (model.md §1 with its true lengths)."""
+    out = np.empty((p.n, 4))
+    for i, rp in enumerate(plant.robots):
+        L1 = p.L1 * (1.0 + rp.L1_error)
+        L2 = p.L2 * (1.0 + rp.L2_error)
+        r1, r2 = protective_radii(L1, L2, p.w, p.eps1, p.eps2, p.c)
+        out[i] = (L1 / 2, L2 / 2 + p.d, r1, r2)
+    return out
+
+
+def actuator_vector(p: FlockParams, rp: RobotPlant) -> np.ndarray:
+    """(8,) for the kernel: true L1/2, tau, the three gains 1 + eps, the three limits."""
+    v = np.empty(8)
+    v[0] = p.L1 * (1.0 + rp.L1_error) / 2
+    v[1] = rp.lag
+    v[2:5] = [1.0 + e for e in rp.gain_error]
+    v[5:8] = rp.saturation
+    return v
+
+
+class Disturbance:
+    """Robot `robot`'s disturbance, period by period: `period()` gives the (substeps, 3) values
+    of the RK4 steps of the next period, bias included.
+
+    The stochastic part draws `standard_normal((substeps, 3))` from its own stream once per
+    period, in tick order (row m is RK4 step m). White: w = std * xi. Ornstein-Uhlenbeck with
+    correlation time T: rho = exp(-dt / T); the first step of the run is stationary, w = std * xi,
+    then w <- rho w + std sqrt(1 - rho^2) xi (the exact discretisation of a process held over each
+    step), so every step's value has standard deviation std and lag-1 correlation rho."""
+
+    def __init__(self, rp: RobotPlant, seed: int, robot: int, dt: float, substeps: int):
+        self.bias = np.array(rp.disturbance_bias, dtype=np.float64)
+        self.std = np.array(rp.disturbance_std, dtype=np.float64)
+        self.substeps = int(substeps)
+        self.random = rp.random
+        ss = np.random.SeedSequence([int(seed) & (2**63 - 1), STREAM_DISTURBANCE, robot])
+        self.rng = np.random.Generator(np.random.PCG64(ss))
+        T = rp.correlation_time
+        self.rho = math.exp(-dt / T) if T > 0 else 0.0
+        self.innovation = self.std * math.sqrt(1.0 - self.rho**2) if T > 0 else self.std
+        self.last: np.ndarray | None = None  # the OU value of the previous step
+
+    def period(self) -> np.ndarray:
+        if not self.random:
+            return np.broadcast_to(self.bias, (self.substeps, 3)).copy()
+        xi = self.rng.standard_normal((self.substeps, 3))
+        if self.rho == 0.0:
+            return self.bias + self.std * xi
+        w = np.empty((self.substeps, 3))
+        last = self.last
+        for m in range(self.substeps):
+            last = self.std * xi[m] if last is None else self.rho * last + self.innovation * xi[m]
+            w[m] = last
+        self.last = last
+        return self.bias + w
+
+
+@dataclass
+class OwnPlant:
+    """What the agent of robot `me` keeps of its robot beyond the model's 7 states: the lag
+    state (the applied acceleration, 3) and its disturbance stream. `inputs()` is called once
+    per period, in tick order."""
+
+    me: int
+    vector: np.ndarray  # actuator_vector
+    disturbance: Disturbance
+    lag_state: np.ndarray = field(default_factory=lambda: np.zeros(3))  # a(0) = 0
+
+    @staticmethod
+    def of(p: FlockParams, plant: Plant, me: int, dt: float, substeps: int) -> OwnPlant:
+        rp = plant.robots[me]
+        return OwnPlant(
+            me, actuator_vector(p, rp), Disturbance(rp, plant.seed, me, dt, substeps)
+        )
+
+    def inputs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(actuator vector, lag state now, disturbance of each RK4 step of this period)."""
+        return self.vector, self.lag_state, self.disturbance.period()
+
+
+class PoseNoise:
+    """The noise receiver `me` adds to the peer rows it uses (model.md §9).
+
+    The noise of link src -> me at tick k is std_src * xi, where xi is row k of the stream
+    `SeedSequence([seed, STREAM_POSE, src, me])` read as standard normals in rows of 7 (drawn
+    `NOISE_BLOCK` rows at a time); components whose std is 0 are left untouched."""
+
+    def __init__(self, plant: Plant, me: int):
+        self.me = me
+        self.seed = plant.seed
+        self.std = [np.array(r.pose_noise, dtype=np.float64) for r in plant.robots]
+        self.mask = [s > 0 for s in self.std]
+        self.peers = [j for j, r in enumerate(plant.robots) if j != me and r.noisy]
+        self._streams: dict[int, tuple[np.random.Generator, int, np.ndarray]] = {}
+
+    def _generator(self, src: int) -> np.random.Generator:
+        ss = np.random.SeedSequence([int(self.seed) & (2**63 - 1), STREAM_POSE, src, self.me])
+        return np.random.Generator(np.random.PCG64(ss))
+
+    def xi(self, src: int, tick: int) -> np.ndarray:
+        """Row `tick` of the stream of link src -> me (7 standard normals)."""
+        block = tick // NOISE_BLOCK
+        got = self._streams.get(src)
+        if got is None or got[1] > block:
+            got = (self._generator(src), -1, np.empty((0, 7)))
+        rng, have, rows = got
+        while have < block:
+            rows = rng.standard_normal((NOISE_BLOCK, 7))
+            have += 1
+        self._streams[src] = (rng, have, rows)
+        return rows[tick - block * NOISE_BLOCK]
+
+    def apply(self, view: np.ndarray, used: np.ndarray) -> np.ndarray:
+        """`view` with the noise of each noisy peer row added in place (rows as used)."""
+        for j in self.peers:
+            m = self.mask[j]
+            view[j, m] += self.std[j][m] * self.xi(j, int(used[j]))[m]
+        return view
+
+
+def power(
+    state: np.ndarray,
+    accel: np.ndarray,
+    half_l1: np.ndarray | None,
+    packed: tuple[np.ndarray, ...],
+) -> float:
+    """P = grad L(s) . (s'_true - s'_model): the power the imperfections (and the information
+    the agents lacked) feed into L at the true state s (model.md §9).
+
+    s'_model is the closed loop of the true flock (sigma of the law at s); s'_true has the
+    accelerations `accel` (n, 3) the robots really had (actuator output plus disturbance) and
+    each robot's true L1/2 (`half_l1` (n,), None: nominal). Along the true motion
+    dL/dt = -sum(delta1 v^2 + delta2 w1^2 + delta3 w2^2) + P exactly."""
+    s = np.ascontiguousarray(state, dtype=np.float64)
+    f, g = kernel.gradient(s, *packed)
+    sig = kernel.sigma(s, *packed)
+    v, w1, w2 = s[:, 4], s[:, 5], s[:, 6]
+    da = np.asarray(accel, dtype=np.float64) - sig
+    total = g[:, 2] * v * da[:, 0] + g[:, 3] * w1 * da[:, 1] + g[:, 4] * w2 * da[:, 2]
+    if half_l1 is not None:
+        dhl = np.asarray(half_l1, dtype=np.float64) - packed[0][0]
+        dx = -dhl * w1 * np.sin(s[:, 2])
+        dy = dhl * w1 * np.cos(s[:, 2])
+        total = total + (f[:, 0] + f[:, 2]) * dx + (f[:, 1] + f[:, 3]) * dy
+    return float(np.sum(total))
+
+
+def dissipation(state: np.ndarray, delta: tuple[float, float, float]) -> float:
+    """-sum(delta1 v^2 + delta2 w1^2 + delta3 w2^2): the ideal closed loop's dL/dt (model.md §5)."""
+    s = np.asarray(state, dtype=np.float64)
+    d1, d2, d3 = delta
+    return -float(np.sum(d1 * s[:, 4] ** 2 + d2 * s[:, 5] ** 2 + d3 * s[:, 6] ** 2))
