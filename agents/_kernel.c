@@ -528,7 +528,7 @@ static double lyapunov(const double *s, const Law *L, Work *w)
 /* ------------------------------------------------------------------ Python bindings */
 
 typedef struct {
-    Py_buffer view[10];
+    Py_buffer view[18];
     int used;
 } Buffers;
 
@@ -727,6 +727,121 @@ fail:
     return NULL;
 }
 
+/* The plant of one robot (model.md §9): its true L1/2, the lag tau (0: none), the actuator
+ * gains 1 + eps and limits (3 each), its lag state a (3) and the disturbance of every RK4 step
+ * (steps, 3). Its row of an integration follows the plant; every other row the model. */
+typedef struct {
+    Py_ssize_t me;
+    double hl, tau, gain[3], lim[3];
+    const double *w; /* (steps, 3) */
+} Plant;
+
+/* Actuator output c = clip(gain * sigma, -lim, lim) of the plant's robot at this evaluation. */
+static void actuate(const Plant *pl, const Work *w, double *c)
+{
+    const double *sg = w->sg + 3 * pl->me;
+    for (int k = 0; k < 3; k++) {
+        double x = pl->gain[k] * sg[k];
+        c[k] = x > pl->lim[k] ? pl->lim[k] : (x < -pl->lim[k] ? -pl->lim[k] : x);
+    }
+}
+
+/* After `derivative(s)` of the same evaluation: the plant's row of ds/dt (true L1/2, applied
+ * acceleration plus the step's disturbance dw) and, with a lag, da/dt of its lag state `a`. */
+static void plant_row(const double *s, const Plant *pl, const Work *w, const double *a,
+                      const double *dw, double *out, double *da)
+{
+    Py_ssize_t i = pl->me;
+    double c1 = w->trig[4 * i], s1 = w->trig[4 * i + 1];
+    double v = S(s, i, 4), w1 = S(s, i, 5);
+    double c[3];
+    actuate(pl, w, c);
+    S(out, i, 0) = v * c1 - pl->hl * w1 * s1;
+    S(out, i, 1) = v * s1 + pl->hl * w1 * c1;
+    for (int k = 0; k < 3; k++) {
+        if (pl->tau > 0.0) {
+            da[k] = (c[k] - a[k]) / pl->tau;
+            S(out, i, 4 + k) = a[k] + dw[k];
+        } else
+            S(out, i, 4 + k) = c[k] + dw[k];
+    }
+}
+
+/* `steps` RK4 steps from s0 into s (see kernel.rk4); with a plant, its robot's row follows the
+ * plant, its lag state a (3, in and out) is integrated with it, and act0 gets the actuator
+ * output at s0. Returns the first step outside the domain of L, or -1. */
+static long run_rk4(const double *s0, const Law *L, Work *w, const unsigned char *moving,
+                    Py_ssize_t own, double dt, long steps, int check, const Plant *pl,
+                    double *a, double *act0, double *s, double *sg0, double *s_bad)
+{
+    Py_ssize_t n = L->n, len = 7 * n;
+    double *k = w->k;
+    double *k1 = k, *k2 = k + len, *k3 = k + 2 * len, *k4 = k + 3 * len, *tmp = k + 4 * len;
+    double ka[4][3] = {{0}}, at[3] = {0, 0, 0};
+    int lag = pl && pl->tau > 0.0;
+    long bad = -1;
+    memcpy(s, s0, sizeof(double) * (size_t)len);
+    memcpy(s_bad, s0, sizeof(double) * (size_t)len);
+    if (own >= 0) {
+        sigma_one(s0, L, w, own);
+        for (Py_ssize_t x = 0; x < 3 * n; x++)
+            sg0[x] = NAN;
+        memcpy(sg0 + 3 * own, w->sg + 3 * own, sizeof(double) * 3);
+    } else {
+        sigma_all(s0, L, w);
+        memcpy(sg0, w->sg, sizeof(double) * 3 * (size_t)n);
+    }
+    if (pl) {
+        if (lag)
+            memcpy(act0, a, sizeof(double) * 3);
+        else
+            actuate(pl, w, act0);
+    }
+    /* Under one mover the other rows stay frozen: their part of the domain check is s0's. */
+    int others_ok = own >= 0 && check ? feasible(s0, L, w, -1, own) : 1;
+    double half = 0.5 * dt, sixth = dt / 6.0;
+    for (long step = 0; step < steps; step++) {
+        const double *dw = pl ? pl->w + 3 * step : NULL;
+        derivative(s, L, w, moving, own, k1);
+        if (pl)
+            plant_row(s, pl, w, a, dw, k1, ka[0]);
+        for (Py_ssize_t x = 0; x < len; x++)
+            tmp[x] = s[x] + half * k1[x];
+        for (int c = 0; c < 3 && lag; c++)
+            at[c] = a[c] + half * ka[0][c];
+        derivative(tmp, L, w, moving, own, k2);
+        if (pl)
+            plant_row(tmp, pl, w, at, dw, k2, ka[1]);
+        for (Py_ssize_t x = 0; x < len; x++)
+            tmp[x] = s[x] + half * k2[x];
+        for (int c = 0; c < 3 && lag; c++)
+            at[c] = a[c] + half * ka[1][c];
+        derivative(tmp, L, w, moving, own, k3);
+        if (pl)
+            plant_row(tmp, pl, w, at, dw, k3, ka[2]);
+        for (Py_ssize_t x = 0; x < len; x++)
+            tmp[x] = s[x] + dt * k3[x];
+        for (int c = 0; c < 3 && lag; c++)
+            at[c] = a[c] + dt * ka[2][c];
+        derivative(tmp, L, w, moving, own, k4);
+        if (pl)
+            plant_row(tmp, pl, w, at, dw, k4, ka[3]);
+        for (Py_ssize_t x = 0; x < len; x++)
+            s[x] = s[x] + sixth * (k1[x] + 2.0 * k2[x] + 2.0 * k3[x] + k4[x]);
+        for (int c = 0; c < 3 && lag; c++)
+            a[c] = a[c] + sixth * (ka[0][c] + 2.0 * ka[1][c] + 2.0 * ka[2][c] + ka[3][c]);
+        if (check && bad < 0) {
+            int ok = own >= 0 ? others_ok && feasible(s, L, w, own, -1)
+                              : feasible(s, L, w, -1, -1);
+            if (!ok) {
+                bad = step;
+                memcpy(s_bad, s, sizeof(double) * (size_t)len);
+            }
+        }
+    }
+    return bad;
+}
+
 /* rk4(s0, sc, off, hd, obst, moving, dt, steps, check, own_row, s_out, sg_out, bad_out) -> bad */
 static PyObject *py_rk4(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
@@ -749,50 +864,68 @@ static PyObject *py_rk4(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     int own_row = PyObject_IsTrue(args[9]);
     if (PyErr_Occurred() || check < 0 || own_row < 0)
         goto fail;
-    Py_ssize_t n = L.n, len = 7 * n;
-    Py_ssize_t own = own_row ? single_mover(moving, n) : -1;
-    if (!work_init(&w, n, L.q, 1, local))
+    Py_ssize_t own = own_row ? single_mover(moving, L.n) : -1;
+    if (!work_init(&w, L.n, L.q, 1, local))
         NOMEM();
-    double *k = w.k;
-    double *k1 = k, *k2 = k + len, *k3 = k + 2 * len, *k4 = k + 3 * len, *tmp = k + 4 * len;
-    long bad = -1;
+    long bad;
     Py_BEGIN_ALLOW_THREADS
-    memcpy(s, s0, sizeof(double) * (size_t)len);
-    memcpy(s_bad, s0, sizeof(double) * (size_t)len);
-    if (own >= 0) {
-        sigma_one(s0, &L, &w, own);
-        for (Py_ssize_t x = 0; x < 3 * n; x++)
-            sg0[x] = NAN;
-        memcpy(sg0 + 3 * own, w.sg + 3 * own, sizeof(double) * 3);
-    } else {
-        sigma_all(s0, &L, &w);
-        memcpy(sg0, w.sg, sizeof(double) * 3 * (size_t)n);
+    bad = run_rk4(s0, &L, &w, moving, own, dt, steps, check, NULL, NULL, NULL, s, sg0, s_bad);
+    Py_END_ALLOW_THREADS
+    work_free(&w);
+    release(&bs);
+    return PyLong_FromLong(bad);
+fail:
+    release(&bs);
+    return NULL;
+}
+
+/* rk4_plant(s0, sc, off, hd, obst, moving, dt, steps, check, own_row, me, actuator (8), a (3,
+ * in/out), w (steps, 3), s_out, sg_out, bad_out, act0_out (3)) -> bad: rk4 with robot me's row
+ * following its plant (actuator: true L1/2, tau, 3 gains, 3 limits). */
+static PyObject *py_rk4_plant(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Buffers bs = {.used = 0};
+    Law L;
+    Work w;
+    Plant pl;
+    double local[LOCAL_DOUBLES];
+    double *s, *sg0, *s_bad, *a, *act0;
+    const double *s0, *vec;
+    const unsigned char *moving;
+    if (!check_nargs(nargs, 18, "rk4_plant") || !(s0 = law_of(&bs, args, &L)) ||
+        !(moving = bytes_of(&bs, args[5], L.n, "moving")))
+        goto fail;
+    double dt = PyFloat_AsDouble(args[6]);
+    long steps = PyLong_AsLong(args[7]);
+    int check = PyObject_IsTrue(args[8]);
+    int own_row = PyObject_IsTrue(args[9]);
+    pl.me = PyLong_AsSsize_t(args[10]);
+    if (PyErr_Occurred() || check < 0 || own_row < 0 || steps < 0)
+        goto fail;
+    if (pl.me < 0 || pl.me >= L.n || !moving[pl.me]) {
+        PyErr_SetString(PyExc_ValueError, "rk4_plant: me must be a moving robot");
+        goto fail;
     }
-    /* Under one mover the other rows stay frozen: their part of the domain check is s0's. */
-    int others_ok = own >= 0 && check ? feasible(s0, &L, &w, -1, own) : 1;
-    double half = 0.5 * dt, sixth = dt / 6.0;
-    for (long step = 0; step < steps; step++) {
-        derivative(s, &L, &w, moving, own, k1);
-        for (Py_ssize_t x = 0; x < len; x++)
-            tmp[x] = s[x] + half * k1[x];
-        derivative(tmp, &L, &w, moving, own, k2);
-        for (Py_ssize_t x = 0; x < len; x++)
-            tmp[x] = s[x] + half * k2[x];
-        derivative(tmp, &L, &w, moving, own, k3);
-        for (Py_ssize_t x = 0; x < len; x++)
-            tmp[x] = s[x] + dt * k3[x];
-        derivative(tmp, &L, &w, moving, own, k4);
-        for (Py_ssize_t x = 0; x < len; x++)
-            s[x] = s[x] + sixth * (k1[x] + 2.0 * k2[x] + 2.0 * k3[x] + k4[x]);
-        if (check && bad < 0) {
-            int ok = own >= 0 ? others_ok && feasible(s, &L, &w, own, -1)
-                              : feasible(s, &L, &w, -1, -1);
-            if (!ok) {
-                bad = step;
-                memcpy(s_bad, s, sizeof(double) * (size_t)len);
-            }
-        }
+    if (!(vec = doubles(&bs, args[11], 8, 0, "actuator", NULL)) ||
+        !(a = doubles(&bs, args[12], 3, 1, "lag_state", NULL)) ||
+        !(pl.w = doubles(&bs, args[13], 3 * steps, 0, "disturbance", NULL)) ||
+        !(s = doubles(&bs, args[14], 7 * L.n, 1, "s_out", NULL)) ||
+        !(sg0 = doubles(&bs, args[15], 3 * L.n, 1, "sg_out", NULL)) ||
+        !(s_bad = doubles(&bs, args[16], 7 * L.n, 1, "bad_out", NULL)) ||
+        !(act0 = doubles(&bs, args[17], 3, 1, "act0_out", NULL)))
+        goto fail;
+    pl.hl = vec[0];
+    pl.tau = vec[1];
+    for (int k = 0; k < 3; k++) {
+        pl.gain[k] = vec[2 + k];
+        pl.lim[k] = vec[5 + k];
     }
+    Py_ssize_t own = own_row ? single_mover(moving, L.n) : -1;
+    if (!work_init(&w, L.n, L.q, 1, local))
+        NOMEM();
+    long bad;
+    Py_BEGIN_ALLOW_THREADS
+    bad = run_rk4(s0, &L, &w, moving, own, dt, steps, check, &pl, a, act0, s, sg0, s_bad);
     Py_END_ALLOW_THREADS
     work_free(&w);
     release(&bs);
@@ -897,6 +1030,7 @@ static PyMethodDef methods[] = {
     {"sigma", (PyCFunction)(void (*)(void))py_sigma, METH_FASTCALL, "sigma into out."},
     {"derivative", (PyCFunction)(void (*)(void))py_derivative, METH_FASTCALL, "ds/dt."},
     {"rk4", (PyCFunction)(void (*)(void))py_rk4, METH_FASTCALL, "RK4 steps; the bad step."},
+    {"rk4_plant", (PyCFunction)(void (*)(void))py_rk4_plant, METH_FASTCALL, "RK4, one plant."},
     {"lyapunov", (PyCFunction)(void (*)(void))py_lyapunov, METH_FASTCALL, "L(s)."},
     {"clearances", (PyCFunction)(void (*)(void))py_clearances, METH_FASTCALL, "Clearances."},
     {"feasible", (PyCFunction)(void (*)(void))py_feasible, METH_FASTCALL, "In the domain."},

@@ -89,6 +89,31 @@ def rk4(
     return s, sg0, bad, s_bad
 
 
+def rk4_plant(
+    s0, sc, off, hd, obst, moving, dt: float, steps: int, check: bool, me: int,
+    actuator: np.ndarray, lag_state: np.ndarray, disturbance: np.ndarray, own_row: bool = True,
+) -> tuple[np.ndarray, np.ndarray, int, np.ndarray, np.ndarray, np.ndarray]:
+    """`rk4` with robot `me`'s row following its plant (model.md §9): its true L1/2, actuator
+    gains and limits and lag tau (`actuator` (8,): L1/2, tau, 3 gains, 3 limits; see
+    `plant.actuator_vector`), its lag state (3,) integrated alongside, and `disturbance`
+    (steps, 3) added to its accelerations, one row per RK4 step (all four stages see it).
+
+    Returns (state, sigma at s0, bad step or -1, state after it, lag state at the end, actuator
+    output at s0). `me` must be moving."""
+    n = len(s0)
+    s, sg0, s_bad = np.empty((n, 7)), np.empty((n, 3)), np.empty((n, 7))
+    a, act0 = np.array(lag_state, dtype=np.float64), np.empty(3)
+    w = _f64(disturbance)
+    vec = _f64(actuator)
+    rest = (float(dt), int(steps), bool(check), own_row, int(me), vec, a, w, s, sg0, s_bad, act0)
+    try:
+        bad = _kernel.rk4_plant(s0, sc, off, hd, obst, moving, *rest)
+    except _REFUSED:
+        flags = np.ascontiguousarray(moving, dtype=np.bool_)
+        bad = _kernel.rk4_plant(*_law(s0, sc, off, hd, obst), flags, *rest)
+    return s, sg0, bad, s_bad, a, act0
+
+
 def integrate(s0, sc, off, hd, obst, moving, dt: float, steps: int):
     """`steps` RK4 steps without domain checks; returns (final state, sigma at s0)."""
     s, sg0, _, _ = rk4(s0, sc, off, hd, obst, moving, dt, steps, False)

@@ -27,6 +27,7 @@ import numpy as np
 
 from . import kernel
 from .params import R1, R2, FlockParams
+from .plant import OwnPlant
 from .violations import Clearances
 
 PEER_MODELS = ("predict", "hold", "compensate", "inflate")
@@ -41,13 +42,18 @@ class Step:
     sigma: np.ndarray  # (n, 3) sigma at the start of the period
     bad_step: int  # index of the first RK4 step outside the domain of L, or -1
     bad_state: np.ndarray | None  # the state right after that step
+    plant: np.ndarray | None = None  # (6,) own robot's actuator output and disturbance at start
 
 
 class Stepper:
-    """Advances views of the flock over H with the run's dt; holds the packed parameters."""
+    """Advances views of the flock over H with the run's dt; holds the packed parameters.
 
-    def __init__(self, params: FlockParams, dt: float, substeps: int):
+    With `own` (an agent's `OwnPlant`), every step integrates that robot's row with its true
+    plant (model.md §9) and takes the plant's inputs of one period: call one step per period."""
+
+    def __init__(self, params: FlockParams, dt: float, substeps: int, own: OwnPlant | None = None):
         self.params = params
+        self.own = own
         self.packed = params.packed()
         self.dt = float(dt)
         self.substeps = int(substeps)
@@ -70,8 +76,16 @@ class Stepper:
     def _run(self, view: np.ndarray, moving: np.ndarray, packed=None) -> Step:
         s0 = np.ascontiguousarray(view, dtype=np.float64)
         law = packed or self.packed
-        s, sg, bad, s_bad = kernel.rk4(s0, *law, moving, self.dt, self.substeps, True)
-        return Step(state=s, sigma=sg, bad_step=int(bad), bad_state=s_bad if bad >= 0 else None)
+        if self.own is None:
+            s, sg, bad, s_bad = kernel.rk4(s0, *law, moving, self.dt, self.substeps, True)
+            return Step(s, sg, int(bad), s_bad if bad >= 0 else None)
+        own = self.own
+        vec, a, w = own.inputs()
+        s, sg, bad, s_bad, own.lag_state, act0 = kernel.rk4_plant(
+            s0, *law, moving, self.dt, self.substeps, True, own.me, vec, a, w
+        )
+        plant = np.concatenate((act0, w[0]))
+        return Step(s, sg, int(bad), s_bad if bad >= 0 else None, plant)
 
     def period(self, flock: np.ndarray) -> np.ndarray:
         """The whole flock's closed loop over one period H, without barrier checks."""
