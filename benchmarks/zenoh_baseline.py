@@ -406,11 +406,16 @@ def codec_timings(n_agents: int = 24, reps: int = 20000) -> None:
         AgentState(run, i, 1234, 123.4, st.state, st.sigma, st.peer_ticks)
         for i in range(n_agents)))
     tick = Tick(run, 5, 0.5)
+    planted = AgentState(run, 3, 1234, 123.4, st.state, st.sigma, st.peer_ticks,
+                         plant=(0.1, 0.2, 0.3, 0.01, -0.02, 0.0))  # a robot unlike the model
     p_st, p_tick, p_bundle = encode(st), encode(tick), encode(bundle)
+    p_planted = encode(planted)
     cases = [
         ("AgentState encode", lambda: encode(st), reps),
         ("AgentState decode",
          lambda: decode(p_st, expect=AgentState, run_id=run, n_agents=n_agents), reps),
+        ("AgentState+plant decode",
+         lambda: decode(p_planted, expect=AgentState, run_id=run, n_agents=n_agents), reps),
         ("Tick encode", lambda: encode(tick), reps),
         ("Tick decode", lambda: decode(p_tick, expect=Tick, run_id=run), reps),
         (f"Tick+{n_agents} states encode", lambda: encode(bundle), reps // 20),

@@ -16,6 +16,7 @@
 #define SCHEMA 2
 #define STATE_DIM 7
 #define SIGMA_DIM 3
+#define PLANT_DIM 6 /* the optional "plant" of an AgentState */
 
 typedef struct {
     const unsigned char *p, *end;
@@ -234,10 +235,11 @@ static int parse_args(PyObject *const *args, Py_ssize_t nargs, const char *name,
 
 static const char *const STATE_KEYS[] = {
     "type", "schema", "run_id", "agent", "tick", "t", "state", "sigma", "peer_ticks", "report",
+    "plant",
 };
 
-/* state(payload, run_id, n_agents) -> (agent, tick, t, state+sigma bytes, peer_ticks bytes)
- * or None. */
+/* state(payload, run_id, n_agents) -> (agent, tick, t, state+sigma bytes, peer_ticks bytes,
+ * plant bytes or None when the optional key is absent) or None. */
 static PyObject *py_state(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     Py_buffer view;
@@ -247,13 +249,13 @@ static PyObject *py_state(PyObject *self, PyObject *const *args, Py_ssize_t narg
         return NULL;
     Reader r = {view.buf, (const unsigned char *)view.buf + view.len};
     Py_ssize_t entries;
-    int seen = 0, ok = read_map(&r, &entries) && entries == 10;
+    int seen = 0, ok = read_map(&r, &entries) && (entries == 10 || entries == 11);
     int64_t agent = -1, tick = -1;
     double t = 0.0;
-    const unsigned char *st = NULL, *sg = NULL, *pt = NULL;
+    const unsigned char *st = NULL, *sg = NULL, *pt = NULL, *pl = NULL;
     Py_ssize_t len, pt_len = 0;
     for (Py_ssize_t e = 0; ok && e < entries; e++) {
-        int key = next_key(&r, STATE_KEYS, 10, &seen);
+        int key = next_key(&r, STATE_KEYS, 11, &seen);
         if (key < 0) {
             ok = 0;
             break;
@@ -287,17 +289,25 @@ static PyObject *py_state(PyObject *self, PyObject *const *args, Py_ssize_t narg
             ok = take(&r, 1, &b) && b[0] == 0x90; /* an empty report */
             break;
         }
+        case 10:
+            ok = read_bin(&r, &pl, &len) && len == 8 * PLANT_DIM && all_finite(pl, PLANT_DIM);
+            break;
         }
     }
-    ok = ok && r.p == r.end;
+    ok = ok && r.p == r.end && (seen & 0x3ff) == 0x3ff; /* the 10 required keys, plant or not */
     PyObject *out = NULL;
     if (ok) {
         PyObject *floats = PyBytes_FromStringAndSize(NULL, 8 * (STATE_DIM + SIGMA_DIM));
-        if (floats) {
+        PyObject *plant = pl ? PyBytes_FromStringAndSize((const char *)pl, 8 * PLANT_DIM)
+                             : Py_NewRef(Py_None);
+        if (floats && plant) {
             memcpy(PyBytes_AS_STRING(floats), st, 8 * STATE_DIM);
             memcpy(PyBytes_AS_STRING(floats) + 8 * STATE_DIM, sg, 8 * SIGMA_DIM);
-            out = Py_BuildValue("(LLdNy#)", (long long)agent, (long long)tick, t, floats,
-                                (const char *)pt, pt_len);
+            out = Py_BuildValue("(LLdNy#N)", (long long)agent, (long long)tick, t, floats,
+                                (const char *)pt, pt_len, plant);
+        } else {
+            Py_XDECREF(floats);
+            Py_XDECREF(plant);
         }
     } else {
         out = Py_NewRef(Py_None);

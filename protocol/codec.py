@@ -1,11 +1,13 @@
 """msgpack codec for :mod:`.messages`, with strict validation on decode.
 
 Wire form: a msgpack map ``{"type": KIND, "schema": 2, "run_id": ..., <field>: <value>, ...}``
-with exactly the dataclass fields. Per-tick numbers travel as little-endian ``bin`` blocks
-(float64 and int64, bit-exact) read with one ``numpy.frombuffer`` each; a Tick's or Stop's
-``states`` is one block map for all agents (:class:`~.messages.StateBlock`). Validation stays
-cheap and complete: lengths, schema, run id, agent range and order, tick bounds, finite values,
-and the shape of agents' reports (a short list of small maps with str keys).
+with exactly the dataclass fields (an AgentState's ``plant`` only when it has one: the key is
+optional, absent for a robot that moves as the model). Per-tick numbers travel as little-endian
+``bin`` blocks (float64 and int64, bit-exact) read with one ``numpy.frombuffer`` each; a
+Tick's or Stop's ``states`` is one block map for all agents (:class:`~.messages.StateBlock`).
+Validation stays cheap and complete: lengths, schema, run id, agent range and order, tick
+bounds, finite values, and the shape of agents' reports (a short list of small maps with str
+keys).
 
 ``decode`` raises :class:`DecodeError` (its ``reason`` is one of :data:`REASONS`) for anything
 wrong. Inside Zenoh callbacks use :func:`decode_or_count`, which never raises: it counts the
@@ -35,6 +37,7 @@ except ImportError:  # pragma: no cover - a source tree without the built extens
 from .messages import (
     EMPTY_BLOCK,
     MESSAGE_TYPES,
+    PLANT_DIM,
     SCHEMA_VERSION,
     SIGMA_DIM,
     STATE_DIM,
@@ -201,6 +204,7 @@ def _build_state(d: dict, n_agents: int | None) -> AgentState:
         _all_finite(_block(d, "sigma", F8, SIGMA_DIM), "sigma"),
         _ticks_ok(_block(d, "peer_ticks", I4, n_agents), "peer_ticks"),
         _report(d["report"]),
+        _all_finite(_block(d, "plant", F8, PLANT_DIM), "plant") if "plant" in d else None,
     )
 
 
@@ -272,6 +276,8 @@ _KEYS: dict[type, frozenset[str]] = {
     Obstacles: frozenset(("type", "schema", "run_id", "obstacles")),
     Stop: frozenset(("type", "schema", "run_id", "tick", "t", "outcome", "reason", "states")),
 }
+_NONE: frozenset[str] = frozenset()
+_OPTIONAL: dict[type, frozenset[str]] = {AgentState: frozenset(("plant",))}  # keys it may have
 
 
 # ---------------------------------------------------------------- encode
@@ -296,7 +302,7 @@ def _to_wire(msg: Message) -> dict[str, Any]:
         raise TypeError(f"not a trailerflock message: {type(msg).__name__}")
     head = {"type": msg.KIND, "schema": msg.schema, "run_id": msg.run_id}
     if isinstance(msg, AgentState):
-        return {
+        wire = {
             **head,
             "agent": operator.index(msg.agent),
             "tick": operator.index(msg.tick),
@@ -306,6 +312,9 @@ def _to_wire(msg: Message) -> dict[str, Any]:
             "peer_ticks": _bin(msg.peer_ticks, I4),
             "report": list(msg.report),
         }
+        if msg.plant is not None:  # absent otherwise: the bytes of a model-like robot's state
+            wire["plant"] = _bin(msg.plant, F8)
+        return wire
     if isinstance(msg, Obstacles):
         return {**head, "obstacles": [tuple(map(float, o)) for o in msg.obstacles]}
     states = msg.states
@@ -350,10 +359,10 @@ def _validate(d: Any, expect: type, run_id: str, n_agents: int | None) -> Any:
         raise DecodeError(BAD_FIELDS, "missing ['run_id']")
     if d["run_id"] != run_id:
         raise DecodeError(WRONG_RUN, f"run id {d.get('run_id')!r}, expected {run_id!r}")
-    keys = _KEYS[expect]
-    if d.keys() != keys:
-        missing = sorted(keys - d.keys())
-        extra = sorted(map(repr, d.keys() - keys))
+    keys, optional, got = _KEYS[expect], _OPTIONAL.get(expect, _NONE), d.keys()
+    if got != keys and not (keys < got and got - keys <= optional):
+        missing = sorted(keys - got)
+        extra = sorted(map(repr, got - keys - optional))
         raise DecodeError(BAD_FIELDS, f"missing {missing}, extra {extra}")
     return _BUILDERS[expect](d, n_agents)
 
@@ -401,11 +410,12 @@ def _wire_state(payload: Any, run_id: str, n_agents: int) -> AgentState | None:
     got = _wire.state(payload, run_id, n_agents)
     if got is None:
         return None
-    agent, tick, t, floats, peer_ticks = got
+    agent, tick, t, floats, peer_ticks, plant = got
     f = np.frombuffer(floats, F8)
     return AgentState(
-        run_id, agent, tick, t, f[:STATE_DIM], f[STATE_DIM:], np.frombuffer(peer_ticks, I4), ()
-    )
+        run_id, agent, tick, t, f[:STATE_DIM], f[STATE_DIM:], np.frombuffer(peer_ticks, I4), (),
+        None if plant is None else np.frombuffer(plant, F8),
+    )  # fmt: skip
 
 
 def _wire_tick(payload: Any, run_id: str, n_agents: int) -> Tick | None:

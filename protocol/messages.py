@@ -27,6 +27,7 @@ WIRES = ("relay", "p2p")  # relay: Ticks bundle every agent's state; p2p: agents
 DEFAULT_AGENT_TIMEOUT = 10.0  # seconds an agent may take for one tick before the world ends the run
 STATE_DIM = 7  # x, y, theta1, theta2, v, omega1, omega2
 SIGMA_DIM = 3  # sigma1, sigma2, sigma3
+PLANT_DIM = 6  # actuator (3), disturbance (3): agents.plant.PLANT_DIM, which the protocol is below
 
 Report = tuple[Mapping[str, Any], ...]
 
@@ -66,7 +67,10 @@ class AgentState(_Equal):
     ``state`` (7,) is (x, y, theta1, theta2, v, omega1, omega2); ``sigma`` (3,) the control used
     to reach it. ``peer_ticks[j]`` (n,) is the tick of robot j's state the agent used (its own
     entry is its own previous tick; -1 means "none"). ``report``: the violations met inside the
-    integration interval (empty if none), as maps.
+    integration interval (empty if none), as maps. ``plant`` (6,), sent only when the robot does
+    not move as the model (docs/model.md §9): its actuator output at the start of the period
+    this message ends (3) and the disturbance of that period's first RK4 step (3); None: absent
+    from the wire.
     """
 
     KIND: ClassVar[str] = "agent_state"
@@ -79,6 +83,7 @@ class AgentState(_Equal):
     sigma: np.ndarray
     peer_ticks: np.ndarray
     report: Report = ()
+    plant: np.ndarray | None = None
     schema: int = field(default=SCHEMA_VERSION, kw_only=True)
 
 
@@ -87,7 +92,9 @@ class StateBlock(_Equal):
     """Several agents' states as one set of arrays: row r is agent ``agent[r]``, agents in
     increasing order. ``peer_ticks`` and ``reports`` ((agent, report) for the agents whose report
     is not empty) are the world's: a Tick or Stop carries only agent, tick, t, state and sigma,
-    all that its receivers use (`carried()`), so they decode as None and ()."""
+    all that its receivers use (`carried()`), so they decode as None and (). The states' ``plant``
+    is not in a block (`of()` leaves it out): peers do not know each other's plant, so no Tick
+    carries it; the world's rows keep it (`world.assembler.Row.plant`)."""
 
     agent: np.ndarray  # (m,) int
     tick: np.ndarray  # (m,) int

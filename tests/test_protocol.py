@@ -52,6 +52,9 @@ REPORT = (
 )  # fmt: skip
 
 
+PLANT = np.array([0.25, -1e-3, 2e-310, 0.0125, -0.0, 7.5])  # actuator (3), disturbance (3)
+
+
 def _state(**kw) -> AgentState:
     base = dict(
         run_id=RUN,
@@ -77,6 +80,8 @@ MESSAGES = [
     Tick(RUN, 123456, 12345.600000000001),
     _state(),
     _state(report=REPORT),
+    _state(plant=PLANT),
+    _state(report=REPORT, plant=PLANT),
     Obstacles(RUN, ((40.0, 20.0, 2.5), (40.0, 8.0, 2.5))),
     Obstacles(RUN, ()),
     Stop(RUN, 36000, 3600.0, "converged", "leader in target disc, flock at rest"),
@@ -569,6 +574,7 @@ def _mutations(rng: np.random.Generator, wire: dict) -> list[dict]:
     for key in wire:
         for v in nasty:
             out.append({**wire, key: v})
+        out.append({k: v for k, v in wire.items() if k != key})  # the key left out
         if isinstance(wire[key], bytes) and wire[key]:
             raw = bytearray(wire[key])
             for _ in range(4):  # a float64 or int32 word overwritten with nan, inf or junk
@@ -590,6 +596,7 @@ def test_fast_paths_decide_like_the_full_checks(monkeypatch):
     row = tuple(_state(agent=i, peer_ticks=np.array([16, 16, 16])) for i in range(3))
     messages = [
         (_state(peer_ticks=np.array([16, -1, 16])), AgentState),
+        (_state(peer_ticks=np.array([16, -1, 16]), plant=PLANT), AgentState),
         (Tick(RUN, 17, 1.7, _block(*row)), Tick),
         (Tick(RUN, 17, 1.7, _block(row[0], row[2])), Tick),  # not a whole row: full path
     ]
@@ -617,7 +624,96 @@ def test_fast_paths_decide_like_the_full_checks(monkeypatch):
                 cases += 1
                 accepted += not isinstance(full, str)
     assert cases > 3000 and 300 < accepted < cases - 1000, (cases, accepted)
-    ok = _outcome(encode(messages[1][0]), Tick, 3)
+    ok = _outcome(encode(messages[2][0]), Tick, 3)
     assert ok == Tick(RUN, 17, 1.7, _block(*row).carried())
-    assert codec._wire is not None and codec._wire_tick(encode(messages[1][0]), RUN, 3) == ok
+    assert codec._wire is not None and codec._wire_tick(encode(messages[2][0]), RUN, 3) == ok
     assert codec._wire_state(encode(messages[0][0]), RUN, 3) == messages[0][0]
+    assert codec._wire_state(encode(messages[1][0]), RUN, 3) == messages[1][0]  # with a plant
+
+
+# ---------------------------------------------------------------- the optional plant
+
+
+def test_plant_round_trips_on_both_paths(monkeypatch):
+    """An AgentState with a plant decodes to the same message, bit for bit, on the compiled
+    path and on the full checks; without one its plant decodes as None."""
+    with_plant, without = _state(plant=PLANT), _state()
+    for msg in (with_plant, without):
+        fast = decode(encode(msg), expect=AgentState, run_id=RUN, n_agents=N)
+        with monkeypatch.context() as m:
+            m.setattr(codec, "_wire", None)
+            full = decode(encode(msg), expect=AgentState, run_id=RUN, n_agents=N)
+        assert fast == full == msg
+        assert (fast.plant is None) is (msg.plant is None)
+    assert codec._wire_state(encode(with_plant), RUN, N) == with_plant  # not passed on
+    got = decode(encode(with_plant), expect=AgentState, run_id=RUN, n_agents=N).plant
+    assert got.dtype == np.float64 and got.tobytes() == PLANT.tobytes()
+    assert with_plant != without and with_plant != _state(plant=PLANT + 1e-15)
+
+
+def test_bytes_without_plant_are_unchanged():
+    """A state without a plant encodes to today's map, key for key (no 'plant', not even nil),
+    so runs whose robots move as the model send the bytes they always sent."""
+    msg = _state(report=REPORT)
+    legacy = {
+        "type": "agent_state", "schema": SCHEMA_VERSION, "run_id": RUN, "agent": 2, "tick": 17,
+        "t": msg.t, "state": msg.state.astype("<f8").tobytes(),
+        "sigma": msg.sigma.astype("<f8").tobytes(),
+        "peer_ticks": msg.peer_ticks.astype("<i4").tobytes(), "report": list(REPORT),
+    }  # fmt: skip
+    assert encode(msg) == msgpack.packb(legacy, use_bin_type=True)
+    assert encode(replace(msg, plant=None)) == encode(msg)
+    plant = encode(replace(msg, plant=PLANT))
+    assert plant == msgpack.packb({**legacy, "plant": PLANT.tobytes()}, use_bin_type=True)
+
+
+@pytest.mark.parametrize(
+    "value, words",
+    [
+        (struct.pack("<5d", *PLANT[:5]), "must hold 6"),
+        (struct.pack("<7d", *PLANT, 1.0), "must hold 6"),
+        (b"", "must hold 6"),
+        (struct.pack("<6d", 0.0, 0.0, math.nan, 0.0, 0.0, 0.0), "must be finite"),
+        (struct.pack("<6d", 0.0, 0.0, 0.0, 0.0, 0.0, -math.inf), "must be finite"),
+        ([0.0] * 6, "must be a bin"),
+        (None, "must be a bin"),
+        (1.5, "must be a bin"),
+        ("plant", "must be a bin"),
+    ],
+    ids=["short", "long", "empty", "nan", "inf", "list", "nil", "float", "str"],
+)
+def test_bad_plant_is_rejected_naming_the_field(value, words, monkeypatch):
+    payload = msgpack.packb({**_raw(_state()), "plant": value}, use_bin_type=True)
+    for compiled in (True, False):
+        with monkeypatch.context() as m:
+            if not compiled:
+                m.setattr(codec, "_wire", None)
+            err = _expect_error(payload, BAD_VALUE)
+        assert "plant" in err.detail and words in err.detail, err.detail
+    with pytest.raises(ValueError, match="plant"):
+        encode(_state(plant=np.array([0.0, math.nan, 0.0, 0.0, 0.0, 0.0])))
+    with pytest.raises(ValueError, match="plant"):
+        encode(_state(plant=np.zeros(5)))
+
+
+def test_plant_only_where_optional():
+    """'plant' is an AgentState key only: on a Tick it is an extra field, and it does not stand
+    in for a required key."""
+    tick = msgpack.packb({**_raw(MESSAGES[1]), "plant": PLANT.tobytes()}, use_bin_type=True)
+    assert "'plant'" in _expect_error(tick, BAD_FIELDS, expect=Tick).detail
+    wire = {**_raw(_state()), "plant": PLANT.tobytes()}
+    del wire["report"]
+    err = _expect_error(msgpack.packb(wire, use_bin_type=True), BAD_FIELDS)
+    assert "report" in err.detail
+
+
+def test_state_blocks_leave_the_plant_to_the_world():
+    """StateBlock.of ignores the states' plants (Ticks do not carry them): a Tick or Stop built
+    from states with plants encodes to the bytes of one built from the same states without."""
+    states = [_state(agent=i, tick=5, plant=PLANT + i) for i in range(N)]
+    bare = [replace(s, plant=None) for s in states]
+    assert StateBlock.of(states) == StateBlock.of(bare)
+    assert all(s.plant is None for s in StateBlock.of(states).states(RUN))
+    for msg in (Tick(RUN, 5, 0.5, StateBlock.of(states)), Stop(RUN, 5, 0.5, "contact", "", states)):
+        assert encode(msg) == encode(replace(msg, states=StateBlock.of(bare)))
+        assert b"plant" not in encode(msg)
