@@ -1,8 +1,9 @@
 """Turning the agents' state messages into rows of the flock, tick by tick (world and recorder).
 
 A row for tick k is complete when every agent's state for tick k is in. The message for tick k + 1
-carries the sigma applied over [t_k, t_k + H) and the ticks of the peer states used for it.
-Row 0 is the scenario's start state (`start_row`), which every agent knows.
+carries the sigma applied over [t_k, t_k + H) and the ticks of the peer states used for it, and,
+when the robot does not move as the model, its plant (actuator output and disturbance, model.md
+§9). Row 0 is the scenario's start state (`start_row`), which every agent knows.
 """
 
 from __future__ import annotations
@@ -25,6 +26,15 @@ class Row:
     peer_age: np.ndarray  # (n,) largest age, in ticks, of the peer states each agent used
     reports: list[Violation]  # the violations agents met inside their integration
     states: StateBlock | None = None  # the agents' states, in agent order (None for row 0)
+    plant: np.ndarray | None = None  # (n, 6) when every state carried its plant (AgentState.plant)
+
+    @property
+    def accel(self) -> np.ndarray:
+        """(n, 3): the accelerations the robots really had over the period that ended at this
+        tick: actuator output + disturbance from the plant, else sigma (the plant is the model)."""
+        if self.plant is None:
+            return self.sigma
+        return self.plant[:, :3] + self.plant[:, 3:]
 
 
 def start_row(scenario: Scenario) -> Row:
@@ -33,14 +43,24 @@ def start_row(scenario: Scenario) -> Row:
     return Row(0, 0.0, scenario.start_state(), np.zeros((n, 3)), np.zeros(n, np.int64), [])
 
 
-def row_of_block(block: StateBlock, k: int, H: float) -> Row:
-    """The row of tick `k` from a block holding every agent's state for `k`, in agent order."""
+def row_of_block(
+    block: StateBlock, k: int, H: float, plant: np.ndarray | None = None
+) -> Row:
+    """The row of tick `k` from a block holding every agent's state for `k`, in agent order
+    (`plant`: the states' plants, which a block does not carry)."""
     if k > 0 and block.peer_ticks is not None and block.peer_ticks.size:
         age = np.maximum(0, (k - 1) - block.peer_ticks.min(axis=1))
     else:  # row 0, or a bundle relayed without them (the recorder)
         age = np.zeros(len(block))
     reports = [Violation.from_dict(v) for _, rep in block.reports for v in rep]
-    return Row(k, k * H, block.state, block.sigma, age.astype(np.int64), reports, block)
+    return Row(k, k * H, block.state, block.sigma, age.astype(np.int64), reports, block, plant)
+
+
+def plant_of(states: list[AgentState]) -> np.ndarray | None:
+    """(m, 6): the states' plants, when every one carried its plant; else None."""
+    if not states or any(s.plant is None for s in states):
+        return None
+    return np.concatenate([s.plant for s in states], dtype=np.float64).reshape(len(states), -1)
 
 
 class Assembler:
@@ -78,12 +98,13 @@ class Assembler:
     def pop(self) -> Row | None:
         """The next complete row, or None if some agent's state for it is still missing."""
         k = self.next_tick
-        block = self._blocks.pop(k, None)
-        if block is None:
+        block, plant = self._blocks.pop(k, None), None
+        if block is None:  # from the agents' own states
             got = self._rows.get(k)
             if got is None or len(got) < self.n:
                 return None
-            block = StateBlock.of([got[i] for i in range(self.n)])
+            states = [got[i] for i in range(self.n)]
+            block, plant = StateBlock.of(states), plant_of(states)
         self._rows.pop(k, None)
         self.next_tick += 1
-        return row_of_block(block, k, self.H)
+        return row_of_block(block, k, self.H, plant)
