@@ -2,8 +2,9 @@
 
 `python -m trailerflock.recorder.node --run-id R --scenario FILE --connect tcp/HOST:PORT --out
 DIR` (or `trailerflock record ...`) takes the rows of the flock from the world's bundled ticks
-(on the p2p wire and in free-running runs it assembles them from the agents' states with the
-world's `Assembler`) and logs every tick to `DIR/recording.rrd` (and live to a viewer with
+(on the p2p wire, in free-running runs and when the robots do not move as the model it assembles
+them from the agents' states with the world's `Assembler`: only those carry each robot's plant,
+which the power P needs) and logs every tick to `DIR/recording.rrd` (and live to a viewer with
 --connect-viewer/--serve-web/--spawn). Handlers only queue rows; the main thread writes them.
 Its liveliness token tells the world that it is listening (the world announces tick 0 only then)
 and, when it disappears after the end, that every tick is in the file.
@@ -12,6 +13,7 @@ and, when it disappears after the end, that every tick is in the file.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import threading
 import time
@@ -19,8 +21,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
 import zenoh
 
+from ..agents.plant import Plant, power, true_geometry
 from ..agents.stepping import Stepper
 from ..protocol import codec, keys, lifecycle, session
 from ..protocol.messages import AgentState, Stop, Tick
@@ -30,6 +34,7 @@ from ..world.assembler import Assembler, Row, start_row
 from .levels import event_kind
 
 if TYPE_CHECKING:
+    from ..scenario import Scenario
     from .recording import Recorder
 
 WRITE_PERIOD_S = 0.2  # the main thread logs queued rows this often
@@ -70,19 +75,44 @@ class RecorderOptions:
         )
 
 
+def plant_of(scenario: Scenario) -> Plant:
+    """The scenario's plant (`Scenario.robot_plant()`), or the ideal plant of a scenario that
+    cannot say (one without the method)."""
+    robot_plant = getattr(scenario, "robot_plant", None)
+    return robot_plant() if robot_plant is not None else Plant.ideal_for(scenario.n)
+
+
+class PowerMeter:
+    """P over a period: `agents.plant.power` at the true state the period starts from, with
+    the accelerations the robots really had over it (`Row.accel`: actuator + disturbance, or
+    sigma for a plant that is the model, where P is not zero either once states are delayed)
+    and each robot's true L1/2 when the lengths are mismatched."""
+
+    def __init__(self, scenario: Scenario, packed: tuple[np.ndarray, ...]):
+        plant = plant_of(scenario)
+        self.packed = packed
+        geometry = true_geometry(scenario.flock_params(), plant)
+        self.half_l1: np.ndarray | None = geometry[:, 0].copy() if plant.mismatched else None
+
+    def __call__(self, state: np.ndarray, accel: np.ndarray) -> float:
+        return power(state, accel, self.half_l1, self.packed)
+
+
 class RowLogger:
     """Logs rows to a Recorder. Row k is logged once row k + 1 brings the sigma applied over
-    [t_k, t_k + H); the last row gets sigma evaluated on the final state, as in-process."""
+    [t_k, t_k + H) (and what the robots really did over it, for P); the last row gets sigma
+    evaluated on the final state, as in-process, and no P (NaN: no period starts there)."""
 
-    def __init__(self, recorder: Recorder, stepper: Stepper):
+    def __init__(self, recorder: Recorder, stepper: Stepper, meter: PowerMeter | None = None):
         self.recorder = recorder
         self.stepper = stepper
+        self.meter = meter or PowerMeter(recorder.scenario, stepper.packed)
         self.pending: Row | None = None
         self.logged = -1
 
     def add(self, row: Row) -> None:
         if self.pending is not None:
-            self._log(self.pending, row.sigma)
+            self._log(self.pending, row.sigma, self.meter(self.pending.state, row.accel))
         self.pending = row
 
     def finish(self, last_tick: int | None = None) -> None:
@@ -90,12 +120,12 @@ class RowLogger:
         if self.pending is not None and last_tick is not None and self.pending.tick > last_tick:
             self.pending = None
         if self.pending is not None:
-            self._log(self.pending, self.stepper.sigma(self.pending.state))
+            self._log(self.pending, self.stepper.sigma(self.pending.state), math.nan)
             self.pending = None
 
-    def _log(self, row: Row, sigma) -> None:
+    def _log(self, row: Row, sigma: np.ndarray, P: float) -> None:
         L = self.stepper.lyapunov(row.state)
-        self.recorder.log_tick(row.tick, row.t, row.state, sigma, L)
+        self.recorder.log_tick(row.tick, row.t, row.state, sigma, L, P)
         self.logged = row.tick
 
 
@@ -110,6 +140,8 @@ class RecorderNode:
         self.agent_keys = keys.AgentKeys(opts.run_id)
         self.stepper = Stepper(sc.flock_params(), sc.dt, sc.substeps)
         self.stepper.lyapunov(sc.start_state())  # load the kernels now
+        # robots unlike the model send their plant with their state (a Tick carries none)
+        self.plants = not plant_of(sc).moves_as_model
         self.assembler = Assembler(sc.n, sc.H, first_tick=1)
         self.queue: list[Row] = [start_row(sc)]  # agents published tick 0 before we listened
         self.assembled = 0  # the newest row queued
@@ -147,9 +179,18 @@ class RecorderNode:
         if msg is not None:
             with self.lock:
                 self.stop = msg
-                if len(msg.states):
+                if len(msg.states) and not self.plants:
                     self.assembler.add_block(msg.states, self.run_id)
                 self._take()
+            if len(msg.states) and self.plants:  # the agents' own last states bring the
+                # plants, which the Stop's bundle does not carry: it is only the fallback
+                lifecycle.start_timer(LAST_ROWS_WAIT_S / 2, self._last_row_of, msg)
+
+    def _last_row_of(self, stop: Stop) -> None:
+        """The Stop's bundled states, for the rows the agents' own states did not complete."""
+        with self.lock:
+            self.assembler.add_block(stop.states, self.run_id)
+            self._take()
 
     def on_world(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.DELETE:
@@ -187,7 +228,8 @@ class RecorderNode:
         rid, opts = self.run_id, self.opts
         opts.out.mkdir(parents=True, exist_ok=True)
         lifecycle.install_signal_handlers(lambda _name: self.done.set())
-        own_rows = opts.session.wire == "p2p" or opts.realtime  # rows from the agents' states
+        # rows from the agents' states (the plants are only there)
+        own_rows = opts.session.wire == "p2p" or opts.realtime or self.plants
         from .recording import Recorder  # rerun, here only: `trailerflock --help` needs none
 
         with (
@@ -195,7 +237,8 @@ class RecorderNode:
                      serve_web=opts.serve_web, spawn=opts.spawn, recording_id=rid) as recorder,
             session.open_node(opts.session, "client") as zs,
             # the rows: from the agents' states where the ticks carry none (p2p: no states;
-            # free-running: each agent's newest only), else from the world's bundled ticks
+            # free-running: each agent's newest only) or not all (plants), else from the
+            # world's bundled ticks
             session.declare_subscriber(zs, keys.states_wildcard(rid), self.on_state)
             if own_rows
             else session.declare_subscriber(zs, keys.tick_key(rid), self.on_tick),
@@ -279,13 +322,19 @@ class _NoPandas:
 
 
 class InProcessRecording:
-    """An in-process run's observer that logs to a Recorder, exactly as the recorder process."""
+    """An in-process run's observer that logs to a Recorder, exactly as the recorder process.
+
+    `tick` gets sigma applied over the period starting at tick k, and P over that period when
+    the run knows it; without P it is computed with accel = sigma, which is right only for a
+    plant that moves as the model (a run with another plant must pass P)."""
 
     def __init__(self, recorder: Recorder):
         self.recorder = recorder
+        self.meter = PowerMeter(recorder.scenario, recorder.params.packed())
 
-    def tick(self, k: int, t: float, state, sigma, L: float) -> None:
-        self.recorder.log_tick(k, t, state, sigma, L)
+    def tick(self, k: int, t: float, state, sigma, L: float, power: float | None = None) -> None:
+        P = self.meter(state, sigma) if power is None else power
+        self.recorder.log_tick(k, t, state, sigma, L, P)
 
     def event(self, k: int, t: float, kind: str, text: str) -> None:
         self.recorder.log_event(k, t, event_kind(kind), f"{kind}: {text}")

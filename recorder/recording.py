@@ -21,7 +21,8 @@ Entity paths (all batched: one entity per kind of thing, one instance per robot)
     workspace/ghost_targets                          ghost targets of the followers
     workspace/robots                                 labels A1..An, just below each tractor
     workspace/trails                                 tractor centres, shown with all history
-    plots/lyapunov/L, plots/lyapunov/dLdt            L; dL/dt numeric vs theoretical
+    plots/lyapunov/L, plots/lyapunov/dLdt            L; dL/dt numeric vs theoretical (and + P)
+    plots/lyapunov/power                             P, the power the imperfections feed into L
     plots/v, omega1, omega2, sigma1..3, theta1..2    one series per robot
     plots/formation/error, plots/formation/distortion, plots/clearance
     events                                           TextLog
@@ -31,6 +32,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import math
 import shutil
 import signal
 import subprocess
@@ -67,7 +69,8 @@ _POSITIONS_D = rr.Points2D.descriptor_positions()
 
 TICK_ENTITIES = (
     "workspace/tractors", "workspace/trailers", "workspace/hitches", "workspace/discs",
-    "workspace/robots", "workspace/trails", "plots/lyapunov/L", "plots/lyapunov/dLdt", "plots/v",
+    "workspace/robots", "workspace/trails", "plots/lyapunov/L", "plots/lyapunov/dLdt",
+    "plots/lyapunov/power", "plots/v",
     "plots/omega1", "plots/omega2", "plots/sigma1", "plots/sigma2", "plots/sigma3",
     "plots/theta1", "plots/theta2", "plots/formation/distortion", "plots/clearance",
 )  # fmt: skip
@@ -272,6 +275,7 @@ def blueprint(sc: Scenario) -> rrb.Blueprint:
     key = rrb.Horizontal(
         series("lyapunov/L", "Lyapunov function L"),
         series("lyapunov/dLdt", "dL/dt", True),
+        series("lyapunov/power", "power P of the imperfections"),
         series("formation", "formation error (m)", True),
         series("clearance", "min clearance (m)", True),
     )
@@ -348,7 +352,7 @@ class Recorder:
         self.enabled = bool(sinks)
         self._alloc()
         self._tracker = ev.SplitRejoinTracker(self.params, scenario.H)
-        self._prev: tuple[float, float, float] | None = None  # t, L, dissipation of the last tick
+        self._prev: tuple[float, ...] | None = None  # t, L, dissipation, P of the last tick
         if not self.enabled:
             self._closed = True
             return
@@ -422,8 +426,11 @@ class Recorder:
                 colors=(150, 150, 150), names="distortion (shape)", widths=2.5)),
             ("plots/lyapunov/L", rr.SeriesLines(colors=(31, 119, 180), names="L", widths=2.0)),
             ("plots/lyapunov/dLdt", rr.SeriesLines(
-                colors=[(31, 119, 180), (214, 39, 40)], widths=[3.0, 1.5],
-                names=["dL/dt numeric (ΔL/Δt)", "−Σ(δ1v²+δ2ω1²+δ3ω2²), tick mean"])),
+                colors=[(31, 119, 180), (214, 39, 40), (44, 160, 44)], widths=[3.0, 1.5, 1.5],
+                names=["dL/dt numeric (ΔL/Δt)", "−Σ(δ1v²+δ2ω1²+δ3ω2²), tick mean",
+                       "−Σδ + P"])),
+            ("plots/lyapunov/power", rr.SeriesLines(
+                colors=(148, 103, 189), names="P", widths=2.0)),
             ("plots/clearance", rr.SeriesLines(
                 colors=[OBSTACLE_COLOR, (214, 39, 40)], names=["robot–obstacle", "robot–robot"])),
         ]
@@ -441,16 +448,24 @@ class Recorder:
         self._s = np.empty((b, n, 7))
         self._sg = np.empty((b, n, 3))
         self._L = np.empty(b)
+        self._P = np.empty(b)
         self._fill = 0
 
     def log_tick(
-        self, k: int, t: float, state: np.ndarray, sigma: np.ndarray, lyapunov: float
+        self,
+        k: int,
+        t: float,
+        state: np.ndarray,
+        sigma: np.ndarray,
+        lyapunov: float,
+        power: float = math.nan,
     ) -> None:
-        """Record tick k at time t: state (n, 7), sigma (n, 3), L. Cheap: sent in batches."""
+        """Record tick k at time t: state (n, 7), sigma (n, 3), L, and P over the period
+        starting at tick k (agents.plant.power; NaN: not known). Cheap: sent in batches."""
         if self._closed:
             return
         i = self._fill
-        self._k[i], self._t[i], self._L[i] = k, t, lyapunov
+        self._k[i], self._t[i], self._L[i], self._P[i] = k, t, lyapunov, power
         self._s[i] = state
         self._sg[i] = sigma
         self._fill = i + 1
@@ -481,7 +496,7 @@ class Recorder:
         p, n = self.params, self.n
         # Copies: rerun keeps zero-copy views of the arrays it is given and encodes them later,
         # so the reused buffers must not reach it (every array below is freshly computed).
-        k, t, L = self._k[:m].copy(), self._t[:m].copy(), self._L[:m].copy()
+        k, t, L, P = self._k[:m].copy(), self._t[:m].copy(), self._L[:m].copy(), self._P[:m].copy()
         s, sg = self._s[:m], self._sg[:m]
         idx = (k, t, [rr.TimeColumn("tick", sequence=k), rr.TimeColumn("sim_time", duration=t)])
         send, scalars = self._put, self._scalars
@@ -506,13 +521,17 @@ class Recorder:
         t_prev = np.concatenate([[np.nan], t[:-1]])
         L_prev = np.concatenate([[np.nan], L[:-1]])
         diss_prev = np.concatenate([[np.nan], diss[:-1]])
+        P_prev = np.concatenate([[np.nan], P[:-1]])
         if self._prev is not None:
-            t_prev[0], L_prev[0], diss_prev[0] = self._prev
-        self._prev = (float(t[-1]), float(L[-1]), float(diss[-1]))
+            t_prev[0], L_prev[0], diss_prev[0], P_prev[0] = self._prev
+        self._prev = (float(t[-1]), float(L[-1]), float(diss[-1]), float(P[-1]))
         numeric = (L - L_prev) / (t - t_prev)
         theory = np.where(np.isnan(diss_prev), -diss, -0.5 * (diss + diss_prev))
+        # along the true motion dL/dt = -sum(delta ...) + P (model.md §9): over the tick that
+        # ends here, the tick mean of the first plus P of the tick's period (at its start)
         scalars("plots/lyapunov/L", idx, L)
-        scalars("plots/lyapunov/dLdt", idx, np.stack([numeric, theory], axis=1))
+        scalars("plots/lyapunov/dLdt", idx, np.stack([numeric, theory, theory + P_prev], axis=1))
+        scalars("plots/lyapunov/power", idx, P)
         for j, name in enumerate(("v", "omega1", "omega2")):
             scalars(f"plots/{name}", idx, s[:, :, 4 + j])
         for j in range(3):

@@ -303,6 +303,99 @@ def test_timelines_and_values(run, tmp_path):
             np.testing.assert_allclose(v, run["state"][ticks, :, 4])
 
 
+def series(path: Path, entity: str) -> tuple[np.ndarray, np.ndarray]:
+    """(ticks, values (ticks, columns)) of a scalar series, in tick order."""
+    from rerun.chunk import RrdReader
+
+    ticks, values = [], []
+    for chunk in RrdReader(path).stream():
+        if chunk.entity_path == f"/{entity}" and not chunk.is_static:
+            batch = chunk.to_record_batch()
+            ticks += batch.column("tick").to_pylist()
+            values += batch.column("Scalars:scalars").to_pylist()
+    order = np.argsort(ticks)
+    return np.array(ticks)[order], np.array(values, dtype=np.float64)[order]
+
+
+def _plant_rows(run: dict, mismatched: bool):
+    """The fixture run as rows whose robots carry plants (actuator and disturbance made up,
+    seeded), and the Plant of a scenario with those robots (true L1 5% long if `mismatched`)."""
+    from trailerflock.agents.plant import Plant, RobotPlant
+    from trailerflock.world.assembler import Row
+
+    sc = run["scenario"]
+    rng = np.random.default_rng(16)
+    plants = rng.normal(scale=0.05, size=(TICKS, sc.n, 6))
+    rp = RobotPlant(disturbance_bias=(0.01, 0.0, 0.0), L1_error=0.05 if mismatched else 0.0)
+    rows = [
+        Row(k, run["t"][k], run["state"][k],
+            run["sigma"][k - 1] if k else np.zeros((sc.n, 3)), np.zeros(sc.n, np.int64), [],
+            plant=plants[k] if k else None)
+        for k in range(TICKS)
+    ]  # fmt: skip
+    return rows, plants, Plant(tuple(rp for _ in range(sc.n)))
+
+
+@pytest.mark.parametrize("mismatched", [False, True], ids=["nominal", "true_L1"])
+def test_power_series_is_the_power_of_each_period(run, tmp_path, monkeypatch, mismatched):
+    """The recorder process's row logger logs P at row k for the period [t_k, t_k+1): the power
+    at the true state s_k with the accelerations of row k + 1's plant (actuator + disturbance)
+    and the true L1/2 when mismatched; the last row NaN. dL/dt's third line is its tick mean of
+    -sum(delta ...) plus P of the period the tick ends (the NaN of tick 0 aside)."""
+    from trailerflock.agents import plant as plant_mod
+    from trailerflock.agents.stepping import Stepper
+    from trailerflock.recorder.node import RowLogger
+    from trailerflock.scenario import Scenario
+
+    sc = run["scenario"]
+    rows, plants, plant = _plant_rows(run, mismatched)
+    monkeypatch.setattr(Scenario, "robot_plant", lambda self: plant, raising=False)
+    p, pk = sc.flock_params(), sc.flock_params().packed()
+    path = tmp_path / "power.rrd"
+    with Recorder(sc, path, batch=64) as rec:
+        logger = RowLogger(rec, Stepper(p, sc.dt, sc.substeps))
+        for row in rows:
+            logger.add(row)
+        logger.finish()
+    half = p.L1 * 1.05 / 2 * np.ones(sc.n) if mismatched else None
+    want = [plant_mod.power(run["state"][k], plants[k + 1, :, :3] + plants[k + 1, :, 3:], half, pk)
+            for k in range(TICKS - 1)] + [np.nan]  # fmt: skip
+    ticks, got = series(path, "plots/lyapunov/power")
+    assert list(ticks) == list(range(TICKS)) and got.shape == (TICKS, 1)
+    np.testing.assert_array_equal(got[:, 0], want)
+    assert np.all(np.abs(want[:-1]) > 0)
+    ticks, dldt = series(path, "plots/lyapunov/dLdt")
+    assert dldt.shape == (TICKS, 3)
+    np.testing.assert_array_equal(dldt[1:, 2], dldt[1:, 1] + np.array(want[:-1]))
+    assert np.isnan(dldt[0, 2])
+
+
+def test_power_with_the_model_as_plant(run, tmp_path):
+    """Without plants P is computed with accel = sigma: zero where sigma is the law at the
+    state the period starts from, not zero where it is another state's (a delayed one)."""
+    from trailerflock.agents import plant as plant_mod
+    from trailerflock.agents.stepping import Stepper
+    from trailerflock.recorder.node import RowLogger
+    from trailerflock.world.assembler import Row
+
+    sc = run["scenario"]
+    pk = sc.flock_params().packed()
+    late = 3  # from period `late` on, sigma of the state 3 ticks back: what a delay gives
+    used = [k - late if k >= late else k for k in range(TICKS)]  # the period's sigma, at row k+1
+    sig = [np.zeros((sc.n, 3))] + [run["sigma"][used[k]] for k in range(TICKS - 1)]
+    path = tmp_path / "delayed.rrd"
+    with Recorder(sc, path, batch=64) as rec:
+        logger = RowLogger(rec, Stepper(sc.flock_params(), sc.dt, sc.substeps))
+        for k in range(TICKS):
+            logger.add(Row(k, run["t"][k], run["state"][k], sig[k], np.zeros(sc.n, np.int64), []))
+        logger.finish()
+    _, got = series(path, "plots/lyapunov/power")
+    want = [plant_mod.power(run["state"][k], sig[k + 1], None, pk) for k in range(TICKS - 1)]
+    np.testing.assert_array_equal(got[:-1, 0], want)
+    np.testing.assert_allclose(got[:late, 0], 0.0, atol=1e-12)  # no delay yet
+    assert np.abs(got[late:-1, 0]).min() > 1e-9
+
+
 def test_events_are_text_log_entries(run, tmp_path):
     path = tmp_path / "recording.rrd"
     with Recorder(run["scenario"], path) as rec:

@@ -56,7 +56,7 @@ def row_of_block(
     return Row(k, k * H, block.state, block.sigma, age.astype(np.int64), reports, block, plant)
 
 
-def plant_of(states: list[AgentState]) -> np.ndarray | None:
+def _plants(states: list[AgentState]) -> np.ndarray | None:
     """(m, 6): the states' plants, when every one carried its plant; else None."""
     if not states or any(s.plant is None for s in states):
         return None
@@ -104,7 +104,7 @@ class Assembler:
             if got is None or len(got) < self.n:
                 return None
             states = [got[i] for i in range(self.n)]
-            block, plant = StateBlock.of(states), plant_of(states)
+            block, plant = StateBlock.of(states), _plants(states)
         self._rows.pop(k, None)
         self.next_tick += 1
         return row_of_block(block, k, self.H, plant)
