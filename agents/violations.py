@@ -126,8 +126,26 @@ def violations(
     if out or not np.isfinite(s).all():
         return out
     pot = potentials(s, p)
-    b = body_positions(s, p)
-    q = pot.FO.shape[2]
+    return barrier_violations(pot.FO, pot.MO, pot.DC, body_positions(s, p), ids, robot)
+
+
+def barrier_violations(
+    FO: np.ndarray,
+    MO: np.ndarray,
+    DC: np.ndarray,
+    b: np.ndarray,
+    ids,
+    robot: int | None = None,
+) -> list[Violation]:
+    """The records of every barrier value <= 0: FO (n, 2, q), MO (n, 2, n, 2), DC (n, 4) as in
+    `lyapunov.Potentials`, body centres b (n, 2, 2); with `robot`, those involving it. The one
+    home of the records, whatever geometry gave the barriers (the world's true-geometry check
+    passes its own FO and MO)."""
+    n, q = FO.shape[0], FO.shape[2]
+    out: list[Violation] = []
+
+    def mine(*idx: int) -> bool:
+        return robot is None or robot in idx
 
     def mid(*pairs: tuple[int, int]) -> tuple[float, float]:
         x, y = np.mean([b[i, m] for i, m in pairs], axis=0)
@@ -136,28 +154,28 @@ def violations(
     for i in range(n):
         for m in range(2):
             for lo in range(q):
-                if mine(i) and pot.FO[i, m, lo] <= 0:
+                if mine(i) and FO[i, m, lo] <= 0:
                     out.append(
                         Violation(
                             "contact", (ids[i],), (BODY_NAMES[m],), lo + 1, "",
-                            float(pot.FO[i, m, lo]), *(math.nan, "world"), *mid((i, m)),
+                            float(FO[i, m, lo]), *(math.nan, "world"), *mid((i, m)),
                         )
                     )  # fmt: skip
         for j in range(i + 1, n):
             for m in range(2):
                 for u in range(2):
-                    if mine(i, j) and pot.MO[i, m, j, u] <= 0:
+                    if mine(i, j) and MO[i, m, j, u] <= 0:
                         out.append(
                             Violation(
                                 "contact", (ids[i], ids[j]), (BODY_NAMES[m], BODY_NAMES[u]),
-                                None, "", float(pot.MO[i, m, j, u]), *(math.nan, "world"),
+                                None, "", float(MO[i, m, j, u]), *(math.nan, "world"),
                                 *mid((i, m), (j, u)),
                             )
                         )  # fmt: skip
         for k in range(4):
-            if mine(i) and pot.DC[i, k] <= 0:
+            if mine(i) and DC[i, k] <= 0:
                 out.append(
-                    Violation("constraint", (ids[i],), (), None, DC_NAMES[k], float(pot.DC[i, k]),
+                    Violation("constraint", (ids[i],), (), None, DC_NAMES[k], float(DC[i, k]),
                               math.nan, "world", *mid((i, 0)))
                 )  # fmt: skip
     return out

@@ -88,7 +88,7 @@ def test_predict_with_ideal_links_equals_per_agent_stepping(arrowhead):
     fast = inprocess.run(sc)
     slow = inprocess.run(sc, shortcut=False)
     for key in fast.arrays:
-        assert np.array_equal(fast.arrays[key], slow.arrays[key]), key
+        assert np.array_equal(fast.arrays[key], slow.arrays[key], equal_nan=True), key
     assert fast.ending == slow.ending
     # a 1e-300 drop probability never drops, but the links are not ideal: no shortcut either
     lossy = sc.with_overrides(drop=1e-300)

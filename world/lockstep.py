@@ -1,25 +1,41 @@
 """The bookkeeping of a run, free of I/O: each row of the flock is checked against the stop rules
-and logged. The world process and the in-process run share it, so both end and log alike."""
+and logged. The world process and the in-process run share it, so both end and log alike.
+
+With a plant whose lengths differ from the model's (`Plant.mismatched`), the clearances and
+contacts are measured in each robot's true geometry (world/truth.py); otherwise the kernel's
+nominal check runs, as it always did. For every period the power P the imperfections fed into L
+is logged beside sigma (model.md §9)."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from ..agents.plant import Plant, power, true_geometry
 from ..agents.stepping import Stepper
 from ..scenario import Scenario
+from . import truth
 from .assembler import Row, start_row
 from .rules import Ending, check_tick, views_exact
 from .trajectory import TrajectoryLog
 
 
 class Lockstep:
-    """Rows of the flock in, the trajectory log and the ending out (world and in-process run)."""
+    """Rows of the flock in, the trajectory log and the ending out (world and in-process run).
 
-    def __init__(self, scenario: Scenario):
+    `plant`: the flock's true plant (default: the scenario's)."""
+
+    def __init__(self, scenario: Scenario, plant: Plant | None = None):
         self.sc = scenario
         self.p = scenario.flock_params()
         self.stepper = Stepper(self.p, scenario.dt, scenario.substeps)
-        self.log = TrajectoryLog(scenario.n)
+        self.plant = plant if plant is not None else truth.plant_of(scenario)
+        # each robot's true hl, h, r1, r2 where they differ from the model's, else None
+        self.geometry = true_geometry(self.p, self.plant) if self.plant.mismatched else None
+        self.half_l1 = None if self.geometry is None else self.geometry[:, 0].copy()
+        self.carries_plant = not self.plant.moves_as_model  # agents send their plant rows
+        self.log = TrajectoryLog(scenario.n, self.p.delta, self.carries_plant)
         self.last_tick = int(round(scenario.t_max / scenario.H))
 
     def start(self) -> None:
@@ -27,20 +43,36 @@ class Lockstep:
         if not self.log.t:
             self.take(start_row(self.sc))
 
+    def clearances(self, state: np.ndarray) -> np.ndarray:
+        """`kernel.clearances` at `state`, in the true geometry when it differs."""
+        if self.geometry is None:
+            return self.stepper.clearances(state)
+        sc, _, _, obst = self.stepper.packed
+        return truth.clearances(state, self.geometry, sc, obst)
+
+    def power(self, before: np.ndarray, row: Row) -> float:
+        """P over the period that ended at `row`, at the true state `before` it started from:
+        the accelerations are the robots' actuator output plus disturbance where the row carries
+        them, else the sigma they applied (the plant is the model)."""
+        plant = getattr(row, "plant", None)
+        accel = row.sigma if plant is None else plant[:, :3] + plant[:, 3:]
+        with np.errstate(all="ignore"):
+            return power(before, accel, self.half_l1, self.stepper.packed)
+
     def take(self, row: Row) -> Ending | None:
         """Log one complete row; return the ending if the run ends at it."""
         if row.tick == 0:
             start = row.state
-            self.log.append(
-                0.0, start, self.stepper.lyapunov(start), self.stepper.clearances(start)
-            )
+            self.log.append(0.0, start, self.stepper.lyapunov(start), self.clearances(start))
             return None
-        clear = self.stepper.clearances(row.state)
-        self.log.applied(row.sigma)
+        clear = self.clearances(row.state)
+        P = self.power(self.log.state[-1], row) if self.log.state else math.nan
+        self.log.applied(row.sigma, P, getattr(row, "plant", None))
         ending = check_tick(
             row.tick, row.t, row.state, clear, self.p, self.sc.ids, self.last_tick,
             row.reports,
             exact=views_exact(self.sc.comm.peer_model, row.peer_age),
+            geometry=self.geometry,
         )  # fmt: skip
         if ending is not None and not np.isfinite(row.state).all():
             return ending

@@ -28,6 +28,7 @@ import numpy as np
 
 from ..agents.params import FlockParams
 from ..agents.violations import BODY_NAMES, DC_NAMES, Clearances, Violation, violations
+from .truth import true_violations
 
 REST_SPEED = 1e-3
 OUTCOMES = (
@@ -112,6 +113,12 @@ def _from_clearances(clear: Clearances, ids: Sequence[str], t: float) -> Violati
                      value=clear.dynamic, t=t)  # fmt: skip
 
 
+def _violations(state, p: FlockParams, ids, geometry) -> list[Violation]:
+    if geometry is None:
+        return violations(state, p, ids)
+    return true_violations(state, p, geometry, ids)
+
+
 def check_tick(
     tick: int,
     t: float,
@@ -123,18 +130,21 @@ def check_tick(
     reports: Sequence[Violation] = (),
     *,
     exact: bool = False,
+    geometry: np.ndarray | None = None,
 ) -> Ending | None:
     """The ending at this tick, if any.
 
     `reports`: the violations agents met inside their own integration over the period that
     ended at this tick (timed, `detected_by` the agent); `exact`: every agent integrated the
-    true flock over that period (`views_exact`)."""
+    true flock over that period (`views_exact`); `geometry`: each robot's true hl, h, r1, r2
+    (`agents.plant.true_geometry`) when they differ from the nominal ones, for the contacts
+    (`clear` then measured with it too, see world/truth.py)."""
     if not np.isfinite(state).all():
-        found = [v.at(t, "world") for v in violations(state, p, ids)]
+        found = [v.at(t, "world") for v in _violations(state, p, ids, geometry)]
         return _ending(found or [Violation("not_finite", (ids[0],), t=t)], tick, exact, "")
     c = Clearances.from_array(clear)
     if not c.inside:
-        found = [v.at(t, "world") for v in violations(state, p, ids)]
+        found = [v.at(t, "world") for v in _violations(state, p, ids, geometry)]
         return _ending(found or [_from_clearances(c, ids, t)], tick, exact, "")
     if reports:
         where = "" if exact else ", from a stale view; the true flock did not touch at the tick"

@@ -1,0 +1,130 @@
+"""The world's contact checks in the true geometry of each robot (model.md §9).
+
+When a robot's true lengths differ from the nominal ones (`Plant.mismatched`), its bodies sit
+where its true L1/2 and h put them and its protective discs have its true radii: the world's
+clearances and contact violations are measured with those, robot by robot. The dynamic
+constraints stay the nominal ones (they bound speeds, not lengths). `geometry` is the (n, 4)
+array of `agents.plant.true_geometry`: per robot hl = L1/2, h = L2/2 + d, r1, r2.
+
+`clearances` is the numpy twin of `kernel.clearances` with per-robot geometry: the same 12
+numbers, the same loop order and tie-breaking (the first strict minimum; a NaN margin wins the
+dynamic minimum, the last one met), so with the nominal geometry in every row it gives the
+kernel's numbers (to rounding of cos and sin).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..agents.lyapunov import potentials
+from ..agents.params import HALF_L1, R1, R2, THMAX, VMAX, W1MAX, W2MAX, FlockParams, H
+from ..agents.plant import Plant
+from ..agents.violations import Violation, barrier_violations, violations
+from ..scenario import Scenario
+
+
+def plant_of(scenario: Scenario) -> Plant:
+    """The scenario's plant (`Scenario.robot_plant()`; the ideal plant where there is none)."""
+    robot_plant = getattr(scenario, "robot_plant", None)
+    return robot_plant() if robot_plant is not None else Plant.ideal_for(scenario.n)
+
+
+def nominal_geometry(sc: np.ndarray, n: int) -> np.ndarray:
+    """(n, 4): every robot with the nominal hl, h, r1, r2 of the packed scalars `sc`."""
+    return np.tile([sc[HALF_L1], sc[H], sc[R1], sc[R2]], (n, 1)).astype(np.float64)
+
+
+def bodies(state: np.ndarray, geometry: np.ndarray) -> np.ndarray:
+    """(n, 2, 2): tractor and trailer centre of every robot with its own hl and h."""
+    s = np.asarray(state, dtype=np.float64)
+    hl, h = geometry[:, 0], geometry[:, 1]
+    b = np.empty((s.shape[0], 2, 2))
+    b[:, 0, 0], b[:, 0, 1] = s[:, 0], s[:, 1]
+    b[:, 1, 0] = s[:, 0] - hl * np.cos(s[:, 2]) - h * np.cos(s[:, 3])
+    b[:, 1, 1] = s[:, 1] - hl * np.sin(s[:, 2]) - h * np.sin(s[:, 3])
+    return b
+
+
+def _first_min(c: np.ndarray) -> int | None:
+    """Index of the first strict minimum below +inf (NaN never counts), as `c < best` does."""
+    ok = c < math.inf
+    if not ok.any():
+        return None
+    return int(np.argmin(np.where(ok, c, math.inf)))
+
+
+def clearances(
+    state: np.ndarray, geometry: np.ndarray, sc: np.ndarray, obstacles: np.ndarray
+) -> np.ndarray:
+    """The 12 numbers of `kernel.clearances` (see there) with each robot's own geometry."""
+    s = np.asarray(state, dtype=np.float64)
+    g = np.asarray(geometry, dtype=np.float64)
+    n = s.shape[0]
+    out = np.full(12, -1.0)
+    out[0] = out[4] = out[9] = math.inf
+    b = bodies(s, g)
+    r = g[:, 2:4]  # (n, 2): r1, r2 of each robot
+    obst = np.asarray(obstacles, dtype=np.float64).reshape(-1, 3)
+    q = obst.shape[0]
+    with np.errstate(invalid="ignore"):
+        if q:  # order (i, m, lo)
+            dx = b[:, :, None, 0] - obst[None, None, :, 0]
+            dy = b[:, :, None, 1] - obst[None, None, :, 1]
+            c = (np.sqrt(dx * dx + dy * dy) - obst[None, None, :, 2] - r[:, :, None]).ravel()
+            k = _first_min(c)
+            if k is not None:
+                i, m, lo = np.unravel_index(k, (n, 2, q))
+                out[0:4] = c[k], i, m, lo
+        if n > 1:  # order (i, j > i, m, u)
+            ii, jj = np.triu_indices(n, 1)
+            dx = b[ii][:, :, None, 0] - b[jj][:, None, :, 0]
+            dy = b[ii][:, :, None, 1] - b[jj][:, None, :, 1]
+            c = (np.sqrt(dx * dx + dy * dy) - r[ii][:, :, None] - r[jj][:, None, :]).ravel()
+            k = _first_min(c)
+            if k is not None:
+                pair, m, u = np.unravel_index(k, (len(ii), 2, 2))
+                out[4:9] = c[k], ii[pair], m, jj[pair], u
+        bounds = np.array([sc[VMAX], sc[W1MAX], sc[W2MAX], sc[THMAX]])
+        cols = np.flatnonzero(bounds < math.inf)
+        if cols.size:  # order (i, k) over the finite bounds
+            vals = np.stack([s[:, 4], s[:, 5], s[:, 6], s[:, 3] - s[:, 2]], axis=1)[:, cols]
+            marg = (1.0 - (vals * vals) / (bounds[cols] * bounds[cols])).ravel()
+            nan = np.flatnonzero(np.isnan(marg))
+            k = int(nan[-1]) if nan.size else _first_min(marg)
+            if k is not None:
+                i, kk = divmod(k, cols.size)
+                out[9:12] = marg[k], i, cols[kk]
+    return out
+
+
+def contact_barriers(
+    state: np.ndarray, geometry: np.ndarray, obstacles: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """FO (n, 2, q), MO (n, 2, n, 2) (diagonal +inf) as in `lyapunov.potentials`, with each
+    robot's own bodies and radii; and the bodies (n, 2, 2)."""
+    g = np.asarray(geometry, dtype=np.float64)
+    b = bodies(state, g)
+    r = g[:, 2:4]
+    obst = np.asarray(obstacles, dtype=np.float64).reshape(-1, 3)
+    diff = b[:, :, None, :] - obst[None, None, :, :2]
+    FO = 0.5 * (np.sum(diff**2, axis=-1) - (obst[None, None, :, 2] + r[:, :, None]) ** 2)
+    dij = b[:, :, None, None, :] - b[None, None, :, :, :]
+    MO = 0.5 * (np.sum(dij**2, axis=-1) - (r[:, :, None, None] + r[None, None, :, :]) ** 2)
+    idx = np.arange(b.shape[0])
+    MO[idx, :, idx, :] = np.inf
+    return FO, MO, b
+
+
+def true_violations(
+    state: np.ndarray, p: FlockParams, geometry: np.ndarray, ids=None
+) -> list[Violation]:
+    """`violations.violations` with the contacts in each robot's true geometry (the dynamic
+    constraints nominal); non-finite rows are reported alone, as there."""
+    s = np.asarray(state, dtype=np.float64)
+    ids = list(ids) if ids is not None else [f"A{i + 1}" for i in range(s.shape[0])]
+    if not np.isfinite(s).all():
+        return violations(s, p, ids)
+    FO, MO, b = contact_barriers(s, geometry, p.obstacles)
+    return barrier_violations(FO, MO, potentials(s, p).DC, b, ids)
