@@ -19,11 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..agents.stepping import Stepper
 from ..scenario import Scenario, ScenarioError, load, loads
 from ..world.journal import JOURNAL_NAME, JournalError, read_journal
+from ..world.lockstep import Lockstep
 from ..world.rules import Ending
-from ..world.trajectory import TrajectoryLog, summarize, write_run
+from ..world.trajectory import summarize, write_run
 
 SUMMARY = "summary.json"
 RECORDING = "recording.rrd"
@@ -146,15 +146,15 @@ def recover(
 
 
 def _arrays(sc: Scenario, contents) -> dict[str, np.ndarray]:
-    stepper = Stepper(sc.flock_params(), sc.dt, sc.substeps)
+    """The journal's ticks in trajectory.npz form, or the start row alone (as the world logs it:
+    Lockstep, so in the true geometry where it differs)."""
+    book = Lockstep(sc)
     if contents is not None and contents.ticks:
         final = contents.records["state"][-1]
-        sigma = stepper.sigma(final) if np.isfinite(final).all() else None
-        return contents.arrays(final_sigma=sigma)
-    start = sc.start_state()
-    log = TrajectoryLog(sc.n)
-    log.append(0.0, start, stepper.lyapunov(start), stepper.clearances(start))
-    return log.arrays(final_sigma=stepper.sigma(start))
+        sigma = book.stepper.sigma(final) if np.isfinite(final).all() else None
+        return contents.arrays(final_sigma=sigma, delta=book.p.delta)
+    book.start()
+    return book.arrays()
 
 
 def _run_id(out: Path) -> str | None:

@@ -32,8 +32,10 @@ def reference():
 
 
 def write_journal(path: Path, sc, arrays: dict, rows: int) -> None:
-    """Journal the first `rows` rows of `arrays` as the world does."""
-    header = JournalHeader("run-x", sc.name, sc.n, sc.H, to_toml(sc))
+    """Journal the first `rows` rows of `arrays` as the world does (with the plant rows when
+    the arrays have them)."""
+    plant = "actuator" in arrays
+    header = JournalHeader("run-x", sc.name, sc.n, sc.H, to_toml(sc), plant=plant)
     with Journal(path, header) as j:
         for k in range(rows):
             j.append(
@@ -44,6 +46,10 @@ def write_journal(path: Path, sc, arrays: dict, rows: int) -> None:
                 arrays["peer_age"][k],
                 arrays["lyapunov"][k],
                 arrays["clearance"][k],
+                arrays["power"][k - 1] if k else np.nan,
+                np.concatenate([arrays["actuator"][k - 1], arrays["disturbance"][k - 1]], axis=1)
+                if plant and k
+                else None,
             )
 
 
@@ -66,6 +72,24 @@ def test_recover_gives_back_the_reference_trajectory(tmp_path, reference):
     assert summary["run_id"] == "run-x"
     assert load(tmp_path / "scenario.toml") == sc
     assert not (tmp_path / JOURNAL_NAME).exists()
+
+
+def test_recover_keeps_the_power_and_the_plant_rows(tmp_path, reference):
+    """A run whose plant is not the model: P and each robot's actuator and disturbance rows come
+    back from the journal as the world logged them (the last row's NaN)."""
+    sc, ref = reference
+    rng = np.random.default_rng(2)
+    K, n = ref["t"].shape[0], sc.n
+    fake = dict(ref, power=np.append(rng.normal(size=K - 1), np.nan))
+    for key in ("actuator", "disturbance"):
+        fake[key] = np.concatenate([rng.normal(size=(K - 1, n, 3)), np.full((1, n, 3), np.nan)])
+    write_journal(tmp_path / JOURNAL_NAME, sc, fake, K)
+    recover(tmp_path)
+    arrays, summary = load_run(tmp_path)
+    assert set(arrays) == set(fake)
+    for key, value in fake.items():
+        np.testing.assert_array_equal(arrays[key], value, err_msg=key)
+    assert summary["power_max"] == np.nanmax(fake["power"])
 
 
 def test_recover_drops_a_torn_last_record(tmp_path, reference):

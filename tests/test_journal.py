@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
+import struct
 import subprocess
 import sys
 import textwrap
 import time
+import zlib
 
 import numpy as np
 import pytest
@@ -33,11 +36,13 @@ def header(**kw) -> JournalHeader:
 
 
 def grow(log: TrajectoryLog, rng: np.random.Generator, ticks: int) -> None:
-    """Append rows to `log` as Lockstep does: sigma of the period first, then the row."""
+    """Append rows to `log` as Lockstep does: sigma, power (and plant rows) of the period first,
+    then the row."""
     for _ in range(ticks):
         k = len(log.t)
         if k:
-            log.applied(rng.normal(size=(N, 3)))
+            plant = rng.normal(size=(N, 6)) if log.carries_plant else None
+            log.applied(rng.normal(size=(N, 3)), rng.normal(), plant)
         clear = rng.uniform(0, 5, 5)
         log.append(k * 0.1, rng.normal(size=(N, 7)), rng.uniform(), clear, rng.integers(0, 4, N))
 
@@ -59,6 +64,52 @@ def test_follow_reads_back_what_the_log_holds(tmp_path):
     for key, value in want.items():
         np.testing.assert_array_equal(arrays[key], value, err_msg=key)
     assert np.all(np.isnan(got.arrays()["sigma"][-1]))
+    assert set(arrays) == set(want) and "actuator" not in arrays
+    assert np.isnan(arrays["power"][-1]) and np.isfinite(arrays["power"][:-1]).all()
+
+
+def test_the_plant_rows_and_dissipation_read_back(tmp_path):
+    rng = np.random.default_rng(5)
+    delta = (0.5, 0.25, 0.125)
+    log = TrajectoryLog(N, delta, carries_plant=True)
+    path = tmp_path / "j.bin"
+    head = JournalHeader("r2", "test", N, 0.1, "", plant=True)
+    with Journal(path, head) as j:
+        for _ in range(6):
+            grow(log, rng, 5)
+            j.follow(log)
+    got = read_journal(path)
+    assert got.header.plant and got.ticks == 30
+    final = rng.normal(size=(N, 3))
+    want = log.arrays(final_sigma=final)
+    arrays = got.arrays(final_sigma=final, delta=delta)
+    assert {"power", "dissipation", "actuator", "disturbance"} <= set(want) == set(arrays)
+    for key, value in want.items():
+        np.testing.assert_array_equal(arrays[key], value, err_msg=key)
+    assert np.isnan(arrays["actuator"][-1]).all() and np.isfinite(arrays["actuator"][:-1]).all()
+    assert record_dtype(N, plant=True).itemsize == record_dtype(N).itemsize + N * 6 * 8
+
+
+def test_a_version_1_journal_still_reads(tmp_path):
+    """Journals written before the power field: every tick, with P unknown."""
+    dtype = record_dtype(N, version=1)
+    assert "power_before" not in dtype.names
+    meta = {"version": 1, "run_id": "old", "scenario": "s", "n": N, "H": 0.1,
+            "created_unix": 1.0, "record_size": dtype.itemsize, "scenario_toml": ""}  # fmt: skip
+    body = json.dumps(meta).encode()
+    rec = np.zeros(4, dtype)
+    rec["tick"] = np.arange(4)
+    rec["state"] = np.arange(4)[:, None, None]
+    raw = bytearray(rec.tobytes())
+    at = dtype.fields["crc"][1]
+    for k in range(4):
+        base = k * dtype.itemsize
+        struct.pack_into("<I", raw, base + at, zlib.crc32(raw[base : base + at]))
+    (tmp_path / "old.bin").write_bytes(MAGIC + struct.pack("<I", len(body)) + body + raw)
+    got = read_journal(tmp_path / "old.bin")
+    assert got.ticks == 4 == count_records(tmp_path / "old.bin")
+    arrays = got.arrays()
+    assert np.isnan(arrays["power"]).all() and arrays["state"][3, 0, 0] == 3.0
 
 
 def test_a_file_cut_anywhere_reads_as_its_complete_ticks(tmp_path):

@@ -7,11 +7,15 @@ File layout (little-endian):
     record 0, record 1, ...   one fixed-size record per tick, see `record_dtype(n)`
 
 The header holds the run's metadata and the resolved scenario (TOML), so a journal is readable
-on its own. A record is (tick, t, wall, state, sigma_before, peer_age, lyapunov, clearance, crc):
-`sigma_before` is the sigma applied over the period that *ends* at this tick (NaN at tick 0),
-which is when the world learns it; `wall` is seconds since the journal was opened; `crc` is the
-CRC-32 of the record's preceding bytes. A reader keeps the records up to the first torn or
-corrupt one, so a file cut anywhere reads as its complete ticks.
+on its own. A record is (tick, t, wall, state, sigma_before, peer_age, lyapunov, clearance,
+power_before, [plant_before], crc): `sigma_before` is the sigma applied over the period that *ends*
+at this tick (NaN at tick 0), which is when the world learns it, `power_before` the power P over
+that period and `plant_before` (n, 6) the robots' actuator and disturbance rows over it (only in
+journals whose header says `"plant": true`, the runs whose plant moves differently from the
+model); `wall` is seconds since the journal was opened; `crc` is the CRC-32 of the record's
+preceding bytes. Version 1 journals (no power, no plant) are still read, with P unknown (NaN).
+A reader keeps the records up to the first torn or corrupt one, so a file cut anywhere reads
+as its complete ticks.
 
 Cost on the world's hot path: `follow(log)` only notes how many rows the trajectory log holds;
 a background thread packs the new rows and writes them every `flush_interval` seconds (at least
@@ -22,6 +26,7 @@ process's death (it is in the kernel); no fsync, so not a power loss.
 from __future__ import annotations
 
 import json
+import math
 import os
 import struct
 import threading
@@ -33,8 +38,11 @@ from typing import Any
 
 import numpy as np
 
+from ..agents.plant import PLANT_DIM
+from .trajectory import dissipations, plant_arrays
+
 MAGIC = b"TFJOURNAL\x00\x01\n"
-VERSION = 1
+VERSION = 2  # 2: power_before, and plant_before when the header says "plant"
 JOURNAL_NAME = "journal.bin"
 FLUSH_INTERVAL_S = 0.25
 _LEN = struct.Struct("<I")
@@ -44,22 +52,23 @@ class JournalError(ValueError):
     """A file that is not a trailerflock journal, or one whose header is unreadable."""
 
 
-def record_dtype(n: int) -> np.dtype:
-    """The fixed-size record of one tick of an n-robot run."""
-    return np.dtype(
-        [
-            ("tick", "<i8"),
-            ("t", "<f8"),
-            ("wall", "<f8"),
-            ("state", "<f8", (n, 7)),
-            ("sigma_before", "<f8", (n, 3)),
-            ("peer_age", "<i8", (n,)),
-            ("lyapunov", "<f8"),
-            ("clearance", "<f8", (2,)),
-            ("crc", "<u4"),
-            ("pad", "<u4"),
-        ]
-    )
+def record_dtype(n: int, plant: bool = False, version: int = VERSION) -> np.dtype:
+    """The fixed-size record of one tick of an n-robot run (with the plant rows: `plant`)."""
+    fields = [
+        ("tick", "<i8"),
+        ("t", "<f8"),
+        ("wall", "<f8"),
+        ("state", "<f8", (n, 7)),
+        ("sigma_before", "<f8", (n, 3)),
+        ("peer_age", "<i8", (n,)),
+        ("lyapunov", "<f8"),
+        ("clearance", "<f8", (2,)),
+    ]
+    if version >= 2:
+        fields.append(("power_before", "<f8"))
+        if plant:
+            fields.append(("plant_before", "<f8", (n, PLANT_DIM)))
+    return np.dtype([*fields, ("crc", "<u4"), ("pad", "<u4")])
 
 
 def _crc_span(dtype: np.dtype) -> int:
@@ -69,7 +78,8 @@ def _crc_span(dtype: np.dtype) -> int:
 @dataclass(frozen=True)
 class JournalHeader:
     """What a journal says about its run: run_id, scenario name, n robots, H, the resolved
-    scenario as TOML, when it was opened (unix time), and extra metadata."""
+    scenario as TOML, when it was opened (unix time), extra metadata, and whether its records
+    carry the plant rows (`plant`; `Lockstep.carries_plant`)."""
 
     run_id: str
     scenario: str
@@ -78,6 +88,7 @@ class JournalHeader:
     scenario_toml: str
     created_unix: float = field(default_factory=time.time)
     extra: dict[str, Any] = field(default_factory=dict)
+    plant: bool = False
 
     def to_bytes(self) -> bytes:
         data = {
@@ -87,9 +98,10 @@ class JournalHeader:
             "n": self.n,
             "H": self.H,
             "created_unix": self.created_unix,
-            "record_size": record_dtype(self.n).itemsize,
+            "record_size": record_dtype(self.n, self.plant).itemsize,
             "scenario_toml": self.scenario_toml,
             "extra": self.extra,
+            "plant": self.plant,
         }
         body = json.dumps(data).encode()
         return MAGIC + _LEN.pack(len(body)) + body
@@ -103,7 +115,7 @@ class Journal:
             raise ValueError(f"flush_interval must be in (0, 1] s, got {flush_interval}")
         self.path = Path(path)
         self.header = header
-        self.dtype = record_dtype(header.n)
+        self.dtype = record_dtype(header.n, header.plant)
         self._crc_at = _crc_span(self.dtype)
         self._t0 = time.monotonic()
         self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o644)
@@ -131,13 +143,16 @@ class Journal:
         peer_age: np.ndarray | None,
         lyapunov: float,
         clearance: tuple[float, float],
+        power_before: float = math.nan,
+        plant_before: np.ndarray | None = None,
     ) -> None:
         """Queue one tick's record (written by the next flush). Ticks must come in order 0, 1,..."""
         wall = time.monotonic() - self._t0
         with self._lock:
             self._pending.append(
-                (tick, t, wall, state, sigma_before, peer_age, lyapunov, clearance)
-            )
+                (tick, t, wall, state, sigma_before, peer_age, lyapunov, clearance, power_before,
+                 plant_before)
+            )  # fmt: skip
 
     def follow(self, log: Any) -> None:
         """Note that `log` (a world.trajectory.TrajectoryLog, always the same one) has grown: its
@@ -153,16 +168,19 @@ class Journal:
         wall = time.monotonic() - self._t0
         for j in range(self._logged, upto):
             sigma = log.sigma[j - 1] if j >= 1 else None
+            P = log.power[j - 1] if j >= 1 else math.nan
+            plant = log.plant[j - 1] if j >= 1 else None
             clear = log.clearance[j]
             self._pending.append(
-                (j, log.t[j], wall, log.state[j], sigma, log.peer_age[j], log.lyapunov[j], clear)
-            )
+                (j, log.t[j], wall, log.state[j], sigma, log.peer_age[j], log.lyapunov[j], clear,
+                 P, plant)
+            )  # fmt: skip
         self._logged = max(self._logged, upto)
 
     def _pack(self, rows: list[tuple]) -> bytes:
         """Records for `rows`, column by column (a few us a row), each with its CRC."""
         n, m = self.header.n, len(rows)
-        tick, t, wall, state, sigma, age, L, clear = zip(*rows, strict=True)
+        tick, t, wall, state, sigma, age, L, clear, P, plant = zip(*rows, strict=True)
         nan = np.full((n, 3), np.nan)
         rec = np.zeros(m, self.dtype)
         rec["tick"], rec["t"], rec["wall"], rec["lyapunov"] = tick, t, wall, L
@@ -174,6 +192,12 @@ class Journal:
             [np.zeros(n, np.int64) if a is None else a for a in age], dtype=np.int64
         ).reshape(m, n)
         rec["clearance"] = np.asarray(clear, dtype=np.float64).reshape(m, 2)
+        rec["power_before"] = P
+        if self.header.plant:
+            none = np.full((n, PLANT_DIM), np.nan)
+            rec["plant_before"] = np.asarray(
+                [none if r is None else r for r in plant], dtype=np.float64
+            ).reshape(m, n, PLANT_DIM)
         raw = bytearray(rec.tobytes())
         size, at = self.dtype.itemsize, self._crc_at
         view = memoryview(raw)
@@ -242,24 +266,42 @@ class JournalContents:
         """Number of complete records (tick 0 included)."""
         return int(self.records.shape[0])
 
-    def arrays(self, final_sigma: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        """t, state, sigma, lyapunov, clearance, peer_age as in trajectory.npz; the last row's
-        sigma (applied after the last tick, unknown to the journal) is `final_sigma` or NaN."""
+    def arrays(
+        self,
+        final_sigma: np.ndarray | None = None,
+        delta: tuple[float, float, float] | None = None,
+    ) -> dict[str, np.ndarray]:
+        """The arrays of trajectory.npz: the last row's sigma (applied after the last tick,
+        unknown to the journal) is `final_sigma` or NaN, its power (and plant rows) NaN;
+        `dissipation` when the gains `delta` are given; `actuator` and `disturbance` when the
+        records carry the plant rows."""
         r = self.records
-        n = self.header.n
-        sigma = np.full((r.shape[0], n, 3), np.nan)
-        if r.shape[0] > 1:
+        K, n = r.shape[0], self.header.n
+        sigma = np.full((K, n, 3), np.nan)
+        power = np.full(K, np.nan)
+        if K > 1:
             sigma[:-1] = r["sigma_before"][1:]
-        if final_sigma is not None and r.shape[0]:
+            if "power_before" in r.dtype.names:
+                power[:-1] = r["power_before"][1:]
+        if final_sigma is not None and K:
             sigma[-1] = final_sigma
-        return {
+        out = {
             "t": r["t"].copy(),
             "state": r["state"].copy(),
             "sigma": sigma,
             "lyapunov": r["lyapunov"].copy(),
             "clearance": r["clearance"].copy(),
             "peer_age": r["peer_age"].copy(),
+            "power": power,
         }
+        if delta is not None:
+            out["dissipation"] = dissipations(out["state"], delta)
+        if "plant_before" in r.dtype.names:
+            plant = np.full((K, n, PLANT_DIM), np.nan)
+            if K > 1:
+                plant[:-1] = r["plant_before"][1:]
+            out.update(plant_arrays(plant))
+        return out
 
 
 def read_journal(path: Path) -> JournalContents:
@@ -282,16 +324,17 @@ def read_journal(path: Path) -> JournalContents:
             scenario_toml=str(meta["scenario_toml"]),
             created_unix=float(meta["created_unix"]),
             extra=dict(meta.get("extra", {})),
+            plant=bool(meta.get("plant", False)),
         )
         version = int(meta["version"])
     except (UnicodeDecodeError, ValueError, KeyError, TypeError) as exc:
         raise JournalError(f"{path}: unreadable header ({exc})") from exc
-    if version != VERSION:
-        raise JournalError(f"{path}: journal version {version}, this reader knows {VERSION}")
+    if version not in (1, VERSION):
+        raise JournalError(f"{path}: journal version {version}, this reader knows 1 and {VERSION}")
     if header.n < 1:
         raise JournalError(f"{path}: header says n = {header.n}")
     at += size
-    dtype = record_dtype(header.n)
+    dtype = record_dtype(header.n, header.plant, version)
     body = memoryview(data)[at:]
     whole = len(body) // dtype.itemsize
     records = np.frombuffer(body[: whole * dtype.itemsize], dtype=dtype)

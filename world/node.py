@@ -422,7 +422,10 @@ class WorldNode:
                  opts.session.wire, f"real time x{opts.realtime:g}" if opts.realtime
                  else "lockstep")  # fmt: skip
         lifecycle.install_signal_handlers(self.on_signal)
-        header = JournalHeader(rid, self.sc.name, self.sc.n, self.sc.H, to_toml(self.sc))
+        header = JournalHeader(
+            rid, self.sc.name, self.sc.n, self.sc.H, to_toml(self.sc),
+            plant=self.book.carries_plant,
+        )  # fmt: skip
         self.journal = Journal(opts.out / JOURNAL_NAME, header)
         lifecycle.watch(parent_pid=opts.parent_pid, on_parent_gone=self._parent_gone)
         try:
