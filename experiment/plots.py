@@ -2,7 +2,9 @@
 
     workspace.png     Fig. 4-7: obstacles, target, trails, formation snapshots at the start,
                       when the formation is achieved, at each split and rejoin, and at the end
-    lyapunov.png      Fig. 8: L(t), and dL/dt (numeric) against -Σ(δ1 v² + δ2 ω1² + δ3 ω2²)
+    lyapunov.png      Fig. 8: L(t), and dL/dt (numeric) against -Σ(δ1 v² + δ2 ω1² + δ3 ω2²);
+                      with the power P the imperfections fed into L (trajectory.npz `power`,
+                      model.md §9) also P and -Σδ + P, the true motion's dL/dt
     speeds.png        Fig. 9: v of A1, A2 and A6
     sigma_leader.png  Fig. 10: σ1, σ2, σ3 of the leader A1
     headings.png      Fig. 11: θ1 of every robot
@@ -72,6 +74,7 @@ def plot_run(directory: Path, scenario: Scenario | None = None) -> list[Path]:
     sc = scenario if scenario is not None else load(directory / "scenario.toml")
     t, state = np.asarray(data["t"], float), np.asarray(data["state"], float)
     sigma, L = np.asarray(data["sigma"], float), np.asarray(data["lyapunov"], float)
+    P = np.asarray(data["power"], float) if "power" in data.files else None
     p = sc.flock_params()
     events = ev.detect_split_rejoin(t, state, p)
     outcome = ""
@@ -89,7 +92,7 @@ def plot_run(directory: Path, scenario: Scenario | None = None) -> list[Path]:
     ):
         fig = plt.figure(figsize=SIZE_IN, dpi=DPI)
         if name == "lyapunov":
-            _lyapunov(fig, p, t, state, L, events)
+            _lyapunov(fig, p, t, state, L, events, P)
         elif name == "sigma_leader":
             _sigma_leader(fig, sc, t, sigma, events)
         else:
@@ -130,7 +133,9 @@ def _time_axis(ax: Axes, t: np.ndarray, events: list[tuple[int, str]]) -> slice:
     return rows
 
 
-def _lyapunov(fig, p: FlockParams, t, state, L, events) -> None:
+def _lyapunov(fig, p: FlockParams, t, state, L, events, P=None) -> None:
+    """L(t) on top; below, dL/dt: numeric, the ideal closed loop's -Σδ (mean over each tick)
+    and, given P (power[k] over the tick from t_k), P and -Σδ + P at each tick's start."""
     top, bottom = fig.subplots(2, 1, sharex=True)
     rows = _time_axis(top, t, events)
     _time_axis(bottom, t, events)
@@ -141,8 +146,8 @@ def _lyapunov(fig, p: FlockParams, t, state, L, events) -> None:
     top.set_ylim(bottom=0)
     top.legend(loc="upper right")
     d1, d2, d3 = p.delta
-    power = d1 * state[:, :, 4] ** 2 + d2 * state[:, :, 5] ** 2 + d3 * state[:, :, 6] ** 2
-    theory = -0.5 * (power.sum(axis=1)[1:] + power.sum(axis=1)[:-1])  # mean over each tick
+    loss = (d1 * state[:, :, 4] ** 2 + d2 * state[:, :, 5] ** 2 + d3 * state[:, :, 6] ** 2).sum(1)
+    theory = -0.5 * (loss[1:] + loss[:-1])  # mean over each tick
     numeric = np.diff(L) / np.diff(t)
     tm = t[1:]
     bottom.plot(tm, numeric, color=color(0), lw=3.5, alpha=0.7, label="dL/dt, numeric (ΔL/Δt)")
@@ -154,6 +159,12 @@ def _lyapunov(fig, p: FlockParams, t, state, L, events) -> None:
         ls="--",
         label="−Σ(δ1 v² + δ2 ω1² + δ3 ω2²), mean over the tick",
     )
+    if P is not None and P.shape[0] > 1:
+        start = slice(1 if t[-1] > LOG_TIME_AFTER else 0, -1)  # t_k of each tick (not 0 on log)
+        ts, Ps = t[start], P[start]
+        bottom.plot(ts, Ps, color=color(1), lw=1.5, label="P, power fed in (at the tick's start)")
+        bottom.plot(ts, Ps - loss[start], color=color(2), lw=1.5, ls="-.",
+                    label="−Σ(δ1 v² + δ2 ω1² + δ3 ω2²) + P, at the tick's start")  # fmt: skip
     bottom.set_yscale("symlog", linthresh=max(1e-3, float(np.abs(numeric[-1])) * 10 or 1e-3))
     bottom.set_ylabel("dL/dt (symlog)")
     bottom.legend(loc="lower right")

@@ -152,3 +152,21 @@ def test_margin_figure(tmp_path):
     green = np.all(np.abs(px.astype(int) - (44, 160, 44)) < 8, axis=1).sum()
     orange = np.all(np.abs(px.astype(int) - (255, 127, 14)) < 8, axis=1).sum()
     assert green > 20 * max(orange, 1)  # capped compensate bars tower over hold's stubs
+
+
+def test_lyapunov_figure_draws_the_power_and_the_true_derivative(arrowhead, tmp_path):
+    """With trajectory.npz's `power`, P and -Σδ + P are drawn (robot colours 1 and 2, unused by
+    the figure's other curves); without it (older runs) the figure is today's."""
+    data = integrate(arrowhead, 300)
+    counts = {}
+    for case in ("without", "with"):
+        out = tmp_path / case
+        out.mkdir()
+        arrays = dict(data)
+        if case == "with":
+            arrays["power"] = np.append(0.5 * np.sin(data["t"][:-1]), np.nan)
+        np.savez(out / "trajectory.npz", **arrays)
+        plot_run(out, arrowhead)
+        counts[case] = robot_pixels(check_png(out / "lyapunov.png"), 6)
+    for i in (1, 2):
+        assert counts["without"][i] < 50 < 1000 < counts["with"][i], (i, counts)
