@@ -28,6 +28,11 @@ Columns of `sweep.csv` (times in s, lengths in m; clearance = distance minus pro
 
 - settings: scenario, peer_model, delay, jitter, drop, burst (TO_BAD:TO_GOOD, empty for none),
   range (m, empty for unlimited), seed; outcome and t_end as in summary.json.
+- plant settings (scenario-format.md [plant]): plant_seed, disturbance_std, disturbance_bias,
+  correlation_time, lag, gain_error, saturation (empty: no limit), L1_error, L2_error,
+  pose_noise: one number when every robot and component has it, the components joined by ':'
+  when they differ (x:y:theta1:theta2:v:omega1:omega2 for pose_noise), and `ID=value` per robot,
+  space-separated, when the robots differ.
 - outcome: as in summary.json: converged, t_max, or a failure: contact (bodies overlap in the
   true flock), constraint (a dynamic bound reached), prediction (two robots overlap only in an
   agent's integration from a stale view), not_finite.
@@ -48,7 +53,9 @@ Columns of `sweep.csv` (times in s, lengths in m; clearance = distance minus pro
   the rejoin to the end (it includes the followers' common lag behind a moving leader);
   max_distortion_after_rejoin: the same for the shape error with that lag removed.
 - formation_error_end: summary.json's formation_error; lyapunov_max_rel_rise: the largest rise
-  of L between two ticks relative to L (negative: L fell at every tick).
+  of L between two ticks relative to L (negative: L fell at every tick); lyapunov_max_rise: the
+  same, absolute; power_max: the largest power P the imperfections (and stale views) fed into L
+  (summary.json's, model.md §9).
 """
 
 from __future__ import annotations
@@ -72,20 +79,29 @@ from pathlib import Path
 import numpy as np
 
 from ..agents.delay import Burst
+from ..agents.plant import Plant
 from ..agents.violations import Violation
 from ..scenario import PEER_MODELS, Scenario, ScenarioError, from_dict, to_dict, to_toml
 from ..world import events
 from ..world.rules import FAILURES
+from ..world.truth import plant_of
 
+COMM_COLUMNS = ("scenario", "peer_model", "delay", "jitter", "drop", "burst", "range", "seed")
+PLANT_COLUMNS = (  # RobotPlant fields (plant_seed: Plant.seed), see `plant_columns`
+    "plant_seed",
+    "disturbance_std",
+    "disturbance_bias",
+    "correlation_time",
+    "lag",
+    "gain_error",
+    "saturation",
+    "L1_error",
+    "L2_error",
+    "pose_noise",
+)
 COLUMNS = (
-    "scenario",
-    "peer_model",
-    "delay",
-    "jitter",
-    "drop",
-    "burst",
-    "range",
-    "seed",
+    *COMM_COLUMNS,
+    *PLANT_COLUMNS,
     "outcome",
     "t_end",
     "t_contact",
@@ -109,8 +125,10 @@ COLUMNS = (
     "max_distortion_after_rejoin",
     "formation_error_end",
     "lyapunov_max_rel_rise",
+    "lyapunov_max_rise",
+    "power_max",
 )
-SETTING_COLUMNS = COLUMNS[:8]
+SETTING_COLUMNS = (*COMM_COLUMNS, *PLANT_COLUMNS)
 TIMING_COLUMNS = (*SETTING_COLUMNS, "ticks", "wall_s")
 
 
@@ -277,6 +295,29 @@ def validate(base: Scenario, settings: Sequence[Setting], *, strict: bool) -> No
 # ---------------------------------------------------------------- one run -> one row
 
 
+def plant_cell(values: Sequence[object], ids: Sequence[str]) -> float | str | None:
+    """One plant setting over the robots as a CSV cell (see the module docstring)."""
+
+    def one(v) -> float | str | None:
+        comps = [float(x) for x in (v if isinstance(v, tuple) else (v,))]
+        if all(c == comps[0] for c in comps):
+            return None if math.isinf(comps[0]) else comps[0]
+        return ":".join(repr(c) for c in comps)
+
+    cells = [one(v) for v in values]
+    if all(c == cells[0] for c in cells):
+        return cells[0]
+    return " ".join(f"{rid}={cell(c) or 'inf'}" for rid, c in zip(ids, cells, strict=True))
+
+
+def plant_columns(plant: Plant, ids: Sequence[str]) -> dict:
+    """The plant setting columns of the CSV."""
+    out: dict = {"plant_seed": plant.seed}
+    for name in PLANT_COLUMNS[1:]:
+        out[name] = plant_cell([getattr(rp, name) for rp in plant.robots], ids)
+    return out
+
+
 def first_violation(summary: dict) -> Violation | None:
     """The violation that ended a run (summary.json's `violation`), or None."""
     d = summary.get("violation")
@@ -345,6 +386,7 @@ def make_row(scenario: Scenario, setting: Setting, arrays: dict, summary: dict) 
     return {
         "scenario": scenario.name,
         **setting.columns(),
+        **plant_columns(plant_of(scenario), scenario.ids),
         "outcome": summary["outcome"],
         "t_end": float(summary["t_end"]),
         "t_contact": (v.t if math.isfinite(v.t) else float(summary["t_end"])) if v else None,
@@ -365,6 +407,8 @@ def make_row(scenario: Scenario, setting: Setting, arrays: dict, summary: dict) 
         **rejoin_metrics(arrays, p),
         "formation_error_end": float(summary["formation_error"]),
         "lyapunov_max_rel_rise": float(summary["lyapunov_max_rel_rise"]),
+        "lyapunov_max_rise": summary.get("lyapunov_max_rise"),
+        "power_max": summary.get("power_max"),
     }
 
 

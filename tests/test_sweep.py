@@ -9,11 +9,13 @@ import math
 import struct
 import subprocess
 import sys
+from math import inf
 from pathlib import Path
 
 import pytest
 
 from trailerflock.agents.delay import Burst
+from trailerflock.agents.plant import Plant, RobotPlant
 from trailerflock.agents.violations import Violation
 from trailerflock.experiment import cli, sweep
 
@@ -56,6 +58,12 @@ def test_small_sweep_writes_one_row_per_combination(small):
         assert r["t_contact"] == "" and r["t_converge"] == "" and r["contact_robots"] == ""
         assert 0 < float(r["min_clearance_robot"]) < 1
         assert float(r["min_clearance_obstacle"]) > 0
+        ideal = {"plant_seed": "0", "saturation": "", "pose_noise": "0.0", "lag": "0.0"}
+        assert {k: r[k] for k in ideal} == ideal
+        assert all(r[k] == "0.0" for k in sweep.PLANT_COLUMNS if k not in ideal)
+        assert float(r["lyapunov_max_rise"]) < 0  # L fell at every tick
+        # P at each tick's start: none from current views, some from stale ones
+        assert (float(r["power_max"]) > 0) == (r["delay"] != "0.0")
     _, timing = read_rows(small / "sweep_timing.csv")
     assert [(r["peer_model"], r["delay"]) for r in timing] == got
     assert all(float(r["wall_s"]) >= 0 and r["ticks"] == "300" for r in timing)
@@ -94,7 +102,9 @@ def test_row_agrees_with_trailerflock_run_inprocess(small, tmp_path):
     _, rows = read_rows(small / "sweep.csv")
     (row,) = [r for r in rows if r["peer_model"] == "predict" and r["delay"] == "0.0"]
     assert row["outcome"] == s["outcome"]
-    for key in ("t_end", "min_clearance_robot", "min_clearance_obstacle", "lyapunov_max_rel_rise"):
+    keys = ("t_end", "min_clearance_robot", "min_clearance_obstacle", "lyapunov_max_rel_rise",
+            "lyapunov_max_rise", "power_max")  # fmt: skip
+    for key in keys:
         assert float(row[key]) == s[key], key
     assert float(row["formation_error_end"]) == s["formation_error"]
 
@@ -105,6 +115,19 @@ def test_distributed_sweep_equals_the_inprocess_sweep(tmp_path):
     assert run_sweep(tmp_path / "dist", *args, "--distributed") == 0
     dist = (tmp_path / "dist" / "sweep.csv").read_bytes()
     assert dist == (tmp_path / "inproc" / "sweep.csv").read_bytes()
+
+
+def test_plant_columns_write_the_settings_as_data():
+    ids = ["A1", "A2", "A3"]
+    same = RobotPlant(disturbance_std=(0.1, 0.1, 0.1), gain_error=(0.02, 0.0, 0.0))
+    other = RobotPlant(disturbance_std=(0.1, 0.1, 0.1), L1_error=-0.03, saturation=(2.0, inf, inf))
+    got = sweep.plant_columns(Plant((same, same, other), seed=7), ids)
+    assert list(got) == list(sweep.PLANT_COLUMNS)
+    assert got["plant_seed"] == 7 and got["disturbance_std"] == 0.1 and got["lag"] == 0.0
+    assert got["gain_error"] == "A1=0.02:0.0:0.0 A2=0.02:0.0:0.0 A3=0.0"
+    assert got["L1_error"] == "A1=0.0 A2=0.0 A3=-0.03"
+    assert got["saturation"] == "A1=inf A2=inf A3=2.0:inf:inf"
+    assert sweep.plant_columns(Plant.ideal_for(3), ids)["saturation"] is None  # no limit
 
 
 # ---------------------------------------------------------------- invalid arguments
