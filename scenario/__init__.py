@@ -1,12 +1,14 @@
 """trailerflock.scenario: the scenario format every process reads (docs/scenario-format.md).
 
 A scenario fixes the robots, their start states, the formation, the target, the obstacles, the
-time stepping and the communication settings. It sits just above the numerical core, so agents,
-world, recorder and the experiment layer all import it without reaching upward.
+time stepping, the communication settings and the plant. It sits just above the numerical core,
+so agents, world, recorder and the experiment layer all import it without reaching upward.
 """
 
 from .format import (
+    ALTERNATING,
     PEER_MODELS,
+    PLANT_KEYS,
     Comm,
     Gains,
     Geometry,
@@ -14,6 +16,8 @@ from .format import (
     Limits,
     Link,
     Obstacle,
+    PlantOverride,
+    PlantSpec,
     Robot,
     Scenario,
     ScenarioError,
@@ -22,12 +26,17 @@ from .format import (
     from_dict,
     load,
     loads,
+    plant_profiles,
+    read_plant_file,
     to_dict,
     to_toml,
+    true_contacts,
 )
 
 __all__ = [
+    "ALTERNATING",
     "PEER_MODELS",
+    "PLANT_KEYS",
     "Comm",
     "Gains",
     "Geometry",
@@ -35,6 +44,8 @@ __all__ = [
     "Limits",
     "Link",
     "Obstacle",
+    "PlantOverride",
+    "PlantSpec",
     "Robot",
     "Scenario",
     "ScenarioError",
@@ -43,6 +54,9 @@ __all__ = [
     "from_dict",
     "load",
     "loads",
+    "plant_profiles",
+    "read_plant_file",
     "to_dict",
     "to_toml",
+    "true_contacts",
 ]

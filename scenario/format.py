@@ -1,8 +1,9 @@
 """Scenario files: a documented TOML format, strict validation, and the built-in scenarios.
 
 A scenario fixes the robots (shared geometry, limits, gains), their start states, the formation
-(ghost-target offsets), the leader's target, the obstacles, the time stepping and the communication
-settings. Every error names the field (and the robot, where there is one). See
+(ghost-target offsets), the leader's target, the obstacles, the time stepping, the communication
+settings and the plant (how the robots really move, when that differs from the model). Every
+error names the field (and the robot, where there is one). See
 `docs/scenario-format.md` for the format.
 """
 
@@ -23,7 +24,9 @@ import numpy as np
 from ..agents.delay import Burst, CommModel, LinkModel, seconds_to_ticks
 from ..agents.lyapunov import domain_violations
 from ..agents.params import STATE_FIELDS, FlockParams
+from ..agents.plant import INF3, ZERO3, ZERO7, Plant, RobotPlant, true_geometry
 from ..agents.stepping import PEER_MODELS
+from ..agents.violations import BODY_NAMES, Violation
 
 
 class InputError(ValueError):
@@ -43,6 +46,20 @@ MAX_ID_LEN = 32  # a robot id names files (logs/agent-<ID>.log, client-agent-<ID
 ROBOT_ID = re.compile(rf"[A-Za-z0-9_-]{{1,{MAX_ID_LEN}}}")
 MAX_EXPR_LEN = 200  # characters of a number written as an expression, checked before parsing
 MAX_EXPR_DEPTH = 32  # operators nested in one another in such an expression
+PLANT_KEYS = (  # the [plant] keys a robot can override, in the order of docs/scenario-format.md
+    "disturbance_std",
+    "disturbance_bias",
+    "correlation_time",
+    "lag",
+    "gain_error",
+    "saturation",
+    "L1_error",
+    "L2_error",
+    "pose_noise",
+)
+PLANT_TRIPLES = ("disturbance_std", "disturbance_bias", "gain_error", "saturation")
+ALTERNATING = ("disturbance_bias", "gain_error", "L1_error", "L2_error")  # signed: `alternate`
+POSE_FIELDS = 4  # pose_noise as one number or 4: (x, y, theta1, theta2), the rates' noise 0
 
 
 @dataclass(frozen=True)
@@ -122,6 +139,75 @@ class Comm:
     range_exponent: float = 0.0  # > 0: inside the range, lost with probability (d/range)^this
 
 
+Triple = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class PlantOverride:
+    """[[plant.robots]]: robot `id`'s own values of [plant] keys (None: the section's)."""
+
+    id: str
+    disturbance_std: Triple | None = None
+    disturbance_bias: Triple | None = None
+    correlation_time: float | None = None
+    lag: float | None = None
+    gain_error: Triple | None = None
+    saturation: Triple | None = None
+    L1_error: float | None = None
+    L2_error: float | None = None
+    pose_noise: tuple[float, ...] | None = None  # 7 numbers
+
+
+@dataclass(frozen=True)
+class PlantSpec:
+    """The [plant] section as read: the values every robot gets, the keys whose sign alternates
+    from robot to robot (robot k in scenario order, from 0: +value for even k, -value for odd
+    k), and the per-robot overrides (which win, sign as written). Triples are expanded to three
+    numbers, `pose_noise` to seven. The default is the ideal plant (the plant is the model)."""
+
+    seed: int = 0
+    disturbance_std: Triple = ZERO3
+    disturbance_bias: Triple = ZERO3
+    correlation_time: float = 0.0
+    lag: float = 0.0
+    gain_error: Triple = ZERO3
+    saturation: Triple = INF3
+    L1_error: float = 0.0
+    L2_error: float = 0.0
+    pose_noise: tuple[float, ...] = ZERO7
+    alternate: tuple[str, ...] = ()
+    robots: tuple[PlantOverride, ...] = ()
+
+    @property
+    def is_default(self) -> bool:
+        """Nothing set (the section is not written to scenario.toml)."""
+        return self == PlantSpec()
+
+    def robot(self, k: int, rid: str) -> RobotPlant:
+        """Robot `rid`'s plant, the k-th robot of the scenario."""
+        values = {key: getattr(self, key) for key in PLANT_KEYS}
+        if k % 2:
+            for key in self.alternate:
+                values[key] = _negated(values[key])
+        for o in self.robots:
+            if o.id == rid:
+                values.update(
+                    {key: getattr(o, key) for key in PLANT_KEYS if getattr(o, key) is not None}
+                )
+        return RobotPlant(**values)
+
+    def resolve(self, ids: list[str]) -> Plant:
+        """The Plant of robots `ids` (scenario order)."""
+        return Plant(tuple(self.robot(k, rid) for k, rid in enumerate(ids)), self.seed)
+
+
+def _negated(value: float | tuple[float, ...]) -> float | tuple[float, ...]:
+    """-value (0.0 - x: a zero stays +0.0, so an alternated zero is bit for bit no error)."""
+    if isinstance(value, tuple):
+        return tuple(0.0 - x for x in value)
+    return 0.0 - value
+
+
 @dataclass(frozen=True)
 class Scenario:
     name: str
@@ -136,6 +222,7 @@ class Scenario:
     H: float = 0.1
     t_max: float = 6000.0
     comm: Comm = field(default_factory=Comm)
+    plant: PlantSpec = field(default_factory=PlantSpec)
 
     @property
     def n(self) -> int:
@@ -212,6 +299,11 @@ class Scenario:
             )
         return CommModel(tuple(tuple(row) for row in links), c.seed)
 
+    def robot_plant(self) -> Plant:
+        """The plant of every robot (scenario order): the [plant] section resolved, triples
+        expanded, pose noise as 7 numbers; `Plant.ideal` when the section is absent."""
+        return self.plant.resolve(self.ids)
+
     def with_time(
         self, *, t_max: float | None = None, dt: float | None = None, H: float | None = None
     ) -> Scenario:
@@ -223,16 +315,40 @@ class Scenario:
         None keeps one), validated like TOML: an unknown key or a bad value raises ScenarioError."""
         return self._with({"comm": settings})
 
+    def with_plant(self, **settings: Any) -> Scenario:
+        """A copy with [plant] keys replaced (seed, disturbance_std, ..., pose_noise, alternate;
+        None keeps one; `robots=[{"id": "A2", "gain_error": 0.02}, ...]` replaces the per-robot
+        overrides), validated like TOML: an unknown key or a bad value raises ScenarioError."""
+        if settings.get("robots") is not None:
+            settings["robots"] = [_override_dict(o) for o in settings["robots"]]
+        return self._with({"plant": settings})
+
+    def with_plant_file(self, name_or_path: str | Path) -> Scenario:
+        """A copy whose [plant] section is that of a plant file: a built-in profile name (see
+        `plant_profiles()`) or the path of a TOML file holding only a [plant] table."""
+        section, source = read_plant_file(name_or_path)
+        data = to_dict(self)
+        data["plant"] = section
+        return from_dict(data, source=f"{source} applied to scenario {self.name}")
+
     def with_overrides(self, **settings: Any) -> Scenario:
-        """A copy with run settings (t_max, dt, H) and comm settings replaced (None keeps one)."""
+        """A copy with run settings (t_max, dt, H), plant settings (the keys of PLANT_KEYS,
+        `alternate`, and `plant_seed` for the plant's seed) and comm settings (any other key)
+        replaced (None keeps one)."""
         run = {k: v for k, v in settings.items() if k in RUN_KEYS}
-        comm = {k: v for k, v in settings.items() if k not in RUN_KEYS}
-        return self._with({"run": run, "comm": comm})
+        plant = {k: v for k, v in settings.items() if k in PLANT_KEYS or k == "alternate"}
+        if "plant_seed" in settings:
+            plant["seed"] = settings["plant_seed"]
+        not_comm = {*RUN_KEYS, *PLANT_KEYS, "alternate", "plant_seed"}
+        comm = {k: v for k, v in settings.items() if k not in not_comm}
+        return self._with({"run": run, "comm": comm, "plant": plant})
 
     def _with(self, sections: dict[str, dict[str, Any]]) -> Scenario:
         data = to_dict(self)
         for section, values in sections.items():
-            data[section].update({k: _plain(v) for k, v in values.items() if v is not None})
+            data.setdefault(section, {}).update(
+                {k: _plain(v) for k, v in values.items() if v is not None}
+            )
         return from_dict(data, source=f"{self.name} (with overrides)")
 
     def to_dict(self) -> dict:
@@ -431,8 +547,9 @@ def from_dict(data: dict, source: str = "scenario") -> Scenario:
         c=t.number("c", nonneg=True),
     )
     t.done()
-    if 2 * geometry.c >= geometry.L2:
-        raise t.fail("c", f"must be smaller than L2/2 = {geometry.L2 / 2}, got {geometry.c}")
+    problem = _geometry_problem(geometry.L1, geometry.L2, geometry.c)
+    if problem:
+        raise t.fail("c", problem)
 
     t = top.table("limits")
     phi = t.number("phi_max", positive=True)
@@ -539,6 +656,7 @@ def from_dict(data: dict, source: str = "scenario") -> Scenario:
         raise ScenarioError(f"{source}: 'run.H' = {H} must be a whole multiple of 'run.dt' = {dt}")
 
     comm = _read_comm(top.table("comm", {}), seen, source)
+    plant = _read_plant(top.table("plant", {}), [r.id for r in robots], geometry)
     top.done()
 
     sc = Scenario(
@@ -554,13 +672,29 @@ def from_dict(data: dict, source: str = "scenario") -> Scenario:
         H=H,
         t_max=t_max,
         comm=comm,
+        plant=plant,
     )
     problems = domain_violations(sc.start_state(), sc.flock_params(), sc.ids)
     if problems:
         raise ScenarioError(
             f"{source}: the start state is outside the domain of L: " + "; ".join(problems)
         )
+    problems = true_contacts(sc)
+    if problems:
+        raise ScenarioError(
+            f"{source}: the start state has contacts in the true geometry of 'plant.L1_error' /"
+            " 'plant.L2_error': " + "; ".join(problems)
+        )
     return sc
+
+
+def _geometry_problem(L1: float, L2: float, c: float) -> str | None:
+    """What makes lengths L1, L2 and hitch offset c no robot (None: they are one)."""
+    if not (L1 > 0 and L2 > 0):
+        return f"needs positive lengths, got L1 = {L1}, L2 = {L2}"
+    if 2 * c >= L2:
+        return f"must be smaller than L2/2 = {L2 / 2}, got {c}"
+    return None
 
 
 def _read_burst(t: _Reader) -> Burst | None:
@@ -637,6 +771,173 @@ def _read_comm(t: _Reader, ids: dict[str, int], source: str) -> Comm:
     return comm
 
 
+def _plant_number(t: _Reader, key: str, val: Any) -> float:
+    """One component of a [plant] key, checked against that key's bound."""
+    if key == "saturation" and isinstance(val, float) and val == math.inf:
+        return val  # TOML `inf`: no limit
+    x = t.check_number(key, val)
+    if key in ("disturbance_std", "correlation_time", "lag", "pose_noise") and x < 0:
+        raise t.fail(key, f"must not be negative, got {x}")
+    if key in ("gain_error", "L1_error", "L2_error") and x <= -1:
+        raise t.fail(key, f"must be greater than -1, got {x}")
+    if key == "saturation" and x <= 0:
+        raise t.fail(key, f"must be positive (or inf: no limit), got {x}")
+    return x
+
+
+def _plant_values(t: _Reader) -> dict[str, Any]:
+    """The [plant] keys present in table `t`, triples as 3 numbers and pose noise as 7."""
+    out: dict[str, Any] = {}
+    for key in PLANT_KEYS:
+        if not t.has(key):
+            continue
+        val = t.raw(key)
+        lengths = (3,) if key in PLANT_TRIPLES else (POSE_FIELDS, 7) if key == "pose_noise" else ()
+        if not isinstance(val, list):
+            x = _plant_number(t, key, val)
+            out[key] = (
+                (x,) * 3
+                if key in PLANT_TRIPLES
+                else (x,) * POSE_FIELDS + (0.0,) * 3
+                if key == "pose_noise"
+                else x
+            )
+            continue
+        if len(val) not in lengths:
+            want = " or ".join(str(n) for n in lengths) if lengths else "no list: one"
+            raise t.fail(key, f"must be a number or a list of {want} numbers, got {_short(val)}")
+        xs = tuple(_plant_number(t, f"{key}[{k}]", x) for k, x in enumerate(val))
+        out[key] = xs + (0.0,) * (7 - len(xs)) if key == "pose_noise" else xs
+    return out
+
+
+def _read_plant(t: _Reader, ids: list[str], geometry: Geometry) -> PlantSpec:
+    """[plant] and its [[plant.robots]]; each robot's resolved plant must give a valid robot."""
+    seed = t.integer("seed", 0)
+    values = _plant_values(t)
+    alt = t.raw("alternate", [])
+    if not isinstance(alt, list) or any(a not in ALTERNATING for a in alt):
+        raise t.fail(
+            "alternate", f"must be a list of keys from {list(ALTERNATING)}, got {_short(alt)}"
+        )
+    if len(set(alt)) != len(alt):
+        raise t.fail("alternate", f"names a key twice: {_short(alt)}")
+    overrides, seen = [], {}
+    for k, rt in enumerate(t.tables("robots", [])):
+        rid = rt.string("id")
+        if rid not in ids:
+            raise rt.fail("id", f"names robot {_short(rid)}, which is not in the scenario")
+        if rid in seen:
+            raise rt.fail("id", f"duplicates the id {rid!r} of plant.robots[{seen[rid]}]")
+        seen[rid] = k
+        rt.robot = rid
+        overrides.append(PlantOverride(id=rid, **_plant_values(rt)))
+        rt.done()
+    t.done()
+    spec = PlantSpec(seed=seed, **values, alternate=tuple(alt), robots=tuple(overrides))
+    for k, rid in enumerate(ids):
+        rp = spec.robot(k, rid)
+        fail = _PlantBlame(t.source, spec, seen, k, rid)
+        for key in ("gain_error", "L1_error", "L2_error"):
+            value = getattr(rp, key)
+            if min(value if isinstance(value, tuple) else (value,)) <= -1:
+                raise fail(key, f"must be greater than -1, got {_short(value)}")
+        L1, L2 = geometry.L1 * (1.0 + rp.L1_error), geometry.L2 * (1.0 + rp.L2_error)
+        problem = _geometry_problem(L1, L2, geometry.c)
+        if problem:
+            raise fail(
+                "L2_error",
+                f"= {rp.L2_error} makes the true trailer no robot: L1 = {L1:.6g}, L2 = {L2:.6g},"
+                f" and 'robot.c' {problem}",
+            )
+    return spec
+
+
+@dataclass(frozen=True)
+class _PlantBlame:
+    """The error about robot k's resolved plant value of a key: its override's field if it
+    has one, else the section's (saying when the sign was alternated)."""
+
+    source: str
+    spec: PlantSpec
+    seen: dict[str, int]  # robot id -> index of its [[plant.robots]] entry
+    k: int
+    rid: str
+
+    def __call__(self, key: str, msg: str) -> ScenarioError:
+        entry = self.seen.get(self.rid)
+        mine = entry is not None and getattr(self.spec.robots[entry], key) is not None
+        path = f"plant.robots[{entry}].{key}" if mine else f"plant.{key}"
+        alternated = not mine and self.k % 2 and key in self.spec.alternate
+        sign = ", its sign alternated" if alternated else ""
+        return ScenarioError(f"{self.source}: '{path}' (robot {self.rid}{sign}) {msg}")
+
+
+def true_contacts(sc: Scenario) -> list[str]:
+    """The contacts of `sc`'s start state in each robot's true geometry (agents.plant), in
+    words; [] without L1_error / L2_error (the nominal check covers that)."""
+    plant = sc.robot_plant()
+    if not plant.mismatched:
+        return []
+    p = sc.flock_params()
+    geo = true_geometry(p, plant)  # (n, 4): L1/2, h, r1, r2
+    s = sc.start_state()
+    bodies = np.empty((sc.n, 2, 2))
+    bodies[:, 0] = s[:, :2]
+    bodies[:, 1, 0] = s[:, 0] - geo[:, 0] * np.cos(s[:, 2]) - geo[:, 1] * np.cos(s[:, 3])
+    bodies[:, 1, 1] = s[:, 1] - geo[:, 0] * np.sin(s[:, 2]) - geo[:, 1] * np.sin(s[:, 3])
+    radii = geo[:, 2:]
+    ids = sc.ids
+    out = []
+    for i in range(sc.n):
+        for m in range(2):
+            for q, o in enumerate(sc.obstacles):
+                gap = math.hypot(*(bodies[i, m] - (o.x, o.y))) - (o.radius + radii[i, m])
+                if gap <= 0:
+                    out.append(Violation("contact", (ids[i],), (BODY_NAMES[m],), q + 1))
+            for j in range(i + 1, sc.n):
+                for u in range(2):
+                    gap = math.hypot(*(bodies[i, m] - bodies[j, u])) - radii[i, m] - radii[j, u]
+                    if gap <= 0:
+                        out.append(
+                            Violation("contact", (ids[i], ids[j]), (BODY_NAMES[m], BODY_NAMES[u]))
+                        )
+    return [v.describe() for v in out]
+
+
+def _compact(key: str, value: tuple[float, ...]) -> Any:
+    """A [plant] value as written: one number when every component is the same, pose noise as
+    4 numbers when the rates' noise is 0."""
+    if key == "pose_noise" and not any(value[POSE_FIELDS:]):
+        value = value[:POSE_FIELDS]
+    if key == "pose_noise" and len(value) == 7:
+        return list(value)
+    return value[0] if len(set(value)) == 1 else list(value)
+
+
+def _plant_dict(spec: PlantSpec) -> dict:
+    out: dict[str, Any] = {"seed": spec.seed}
+    for key in PLANT_KEYS:
+        value = getattr(spec, key)
+        out[key] = _compact(key, value) if isinstance(value, tuple) else value
+    if spec.alternate:
+        out["alternate"] = list(spec.alternate)
+    out["robots"] = [_override_dict(o) for o in spec.robots]
+    return out
+
+
+def _override_dict(o: PlantOverride | dict) -> dict:
+    """A [[plant.robots]] table (a dict passes through, to be validated)."""
+    if isinstance(o, dict):
+        return o
+    out: dict[str, Any] = {"id": o.id}
+    for key in PLANT_KEYS:
+        value = getattr(o, key)
+        if value is not None:
+            out[key] = _compact(key, value) if isinstance(value, tuple) else value
+    return out
+
+
 def to_dict(sc: Scenario) -> dict:
     """The fully resolved scenario as a TOML-ready dict (inverse of `from_dict`)."""
     out: dict[str, Any] = {"name": sc.name, "description": sc.description}
@@ -678,6 +979,8 @@ def to_dict(sc: Scenario) -> dict:
         for lk in sc.comm.links
     ]
     out["comm"] = comm
+    if not sc.plant.is_default:  # absent: today's scenario.toml files, byte for byte
+        out["plant"] = _plant_dict(sc.plant)
     return out
 
 
@@ -704,6 +1007,49 @@ def loads(text: str, source: str = "scenario") -> Scenario:
         return from_dict(data, source)
     except RecursionError:
         raise ScenarioError(f"{source}: a value is nested too deeply") from None
+
+
+def plant_profiles() -> list[str]:
+    """The built-in plant profiles (scenario/plants/*.toml), for `--plant NAME`."""
+    files = resources.files("trailerflock.scenario.plants")
+    return sorted(p.name[:-5] for p in files.iterdir() if p.name.endswith(".toml"))
+
+
+def read_plant_file(name_or_path: str | Path) -> tuple[Any, str]:
+    """The [plant] table of a plant file, a built-in profile or a TOML path (only a [plant]
+    table in it), with the name errors give it; validated when applied to a scenario."""
+    text = str(name_or_path)
+    if text in plant_profiles():
+        source = f"built-in plant profile '{text}'"
+        content = (resources.files("trailerflock.scenario.plants") / f"{text}.toml").read_text()
+    else:
+        source = f"plant file {text}"
+        path = Path(text)
+        try:
+            content = path.read_bytes().decode("utf-8")
+        except FileNotFoundError:
+            raise ScenarioError(
+                f"no plant profile named {_short(text)}: not a built-in"
+                f" ({', '.join(plant_profiles())}) and no such file"
+            ) from None
+        except IsADirectoryError:
+            raise ScenarioError(f"{source}: is a folder, not a TOML file") from None
+        except OSError as exc:
+            raise ScenarioError(f"{source}: cannot be read: {exc.strerror}") from None
+        except UnicodeDecodeError as exc:
+            raise ScenarioError(
+                f"{source}: not a TOML text file: not UTF-8 at offset {exc.start}"
+            ) from None
+    try:
+        data = tomllib.loads(content)
+    except ValueError as exc:
+        raise ScenarioError(f"{source}: not valid TOML: {_short(str(exc), 200)}") from None
+    except RecursionError:
+        raise ScenarioError(f"{source}: not valid TOML: nested too deeply") from None
+    extra = sorted(set(data) - {"plant"})
+    if extra or "plant" not in data:
+        raise ScenarioError(f"{source}: must hold only a [plant] table, got the keys {extra}")
+    return data["plant"], source
 
 
 def load(name_or_path: str | Path) -> Scenario:

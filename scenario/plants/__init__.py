@@ -1,0 +1,1 @@
+"""Built-in plant profiles (package data) for `trailerflock run --plant NAME`."""
