@@ -3,8 +3,9 @@
     python deploy/resolve_scenario.py arrowhead --t-max 60 --delay 0.2 > scenario.toml
 
 Takes a built-in name or a TOML path and the same overrides as ``trailerflock run`` (--t-max,
---dt, --H, --peer-model, --delay, --jitter, --drop, --seed); prints the TOML and, on stderr,
-its sha256 so hosts can check they hold the same file.
+--dt, --H, --peer-model, --delay, --jitter, --drop, --seed, and the plant flags --plant,
+--lag, --gain-error, ...); prints the TOML and, on stderr, its sha256 so hosts can check they
+hold the same file.
 """
 
 from __future__ import annotations

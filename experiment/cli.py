@@ -15,13 +15,15 @@ from typing import TYPE_CHECKING
 from ..protocol import session
 from ..scenario import PEER_MODELS, InputError, Scenario
 from .options import DEFAULT_AGENT_TIMEOUT, RunOptions
+from .plantflags import add_plant_arguments, plant_from_args
 
 if TYPE_CHECKING:
     from .api import Result
 
 
 def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
-    """The scenario overrides of `trailerflock run` (also used by deploy/resolve_scenario.py)."""
+    """The scenario overrides of `trailerflock run` (also used by deploy/resolve_scenario.py):
+    run and comm settings, and the plant flags (experiment/plantflags.py)."""
     p.add_argument("--t-max", type=float, help="end time (default: the scenario's)")
     p.add_argument("--dt", type=float, help="RK4 step (default: the scenario's, 0.02)")
     p.add_argument("--H", type=float, help="communication period (default: the scenario's, 0.1)")
@@ -33,6 +35,7 @@ def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--strict-delay", action="store_true", help="refuse a delay that is not a multiple of H"
     )
+    add_plant_arguments(p)
 
 
 def scenario_from_args(args: argparse.Namespace) -> Scenario:
@@ -48,6 +51,7 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
         drop=args.drop,
         seed=args.seed,
     )
+    sc = plant_from_args(sc, args)
     sc.comm_model(strict=args.strict_delay)
     return sc
 

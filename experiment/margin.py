@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 
 from ..scenario import PEER_MODELS, Scenario, ScenarioError
 from . import sweep
+from .plantflags import add_plant_arguments, plant_from_args
 from .sweep import Done, Setting
 
 
@@ -220,6 +221,7 @@ def cmd_margin(args: argparse.Namespace) -> int:
             if args.t_max <= 0:
                 raise MarginError(f"--t-max must be positive, got {args.t_max!r}")
             base = base.with_overrides(t_max=args.t_max)
+        base = plant_from_args(base, args)
         (burst,) = args.burst
         (range_m,) = args.range
         result = margin(
@@ -291,4 +293,5 @@ def register(sub) -> None:
         help="count reaching t_max without a failure as success (for a shortened --t-max)",
     )
     p.add_argument("--jobs", type=int, metavar="N", help="worker processes (default: all cores)")
+    add_plant_arguments(p)
     p.set_defaults(func=cmd_margin)

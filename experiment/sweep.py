@@ -76,6 +76,7 @@ from ..agents.violations import Violation
 from ..scenario import PEER_MODELS, Scenario, ScenarioError, from_dict, to_dict, to_toml
 from ..world import events
 from ..world.rules import FAILURES
+from .plantflags import add_plant_arguments, plant_from_args
 
 COLUMNS = (
     "scenario",
@@ -645,6 +646,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             if args.t_max <= 0:
                 raise SweepError(f"--t-max must be positive, got {args.t_max!r}")
             base = base.with_overrides(t_max=args.t_max)
+        base = plant_from_args(base, args)
         settings = plan(
             args.peer_model, args.delay, args.jitter, args.drop, args.seeds, args.burst, args.range
         )
@@ -743,4 +745,5 @@ def register(sub) -> None:
         "--out", type=Path, metavar="DIR", help="output folder (default: runs/sweep-NAME-TIMESTAMP)"
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_plant_arguments(p)
     p.set_defaults(func=cmd_sweep)

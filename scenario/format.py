@@ -771,17 +771,18 @@ def _read_comm(t: _Reader, ids: dict[str, int], source: str) -> Comm:
     return comm
 
 
-def _plant_number(t: _Reader, key: str, val: Any) -> float:
-    """One component of a [plant] key, checked against that key's bound."""
+def _plant_number(t: _Reader, key: str, val: Any, where: str | None = None) -> float:
+    """One component (at `where`, default `key`) of [plant] key `key`, checked against its bound."""
+    where = where or key
     if key == "saturation" and isinstance(val, float) and val == math.inf:
         return val  # TOML `inf`: no limit
-    x = t.check_number(key, val)
+    x = t.check_number(where, val)
     if key in ("disturbance_std", "correlation_time", "lag", "pose_noise") and x < 0:
-        raise t.fail(key, f"must not be negative, got {x}")
+        raise t.fail(where, f"must not be negative, got {x}")
     if key in ("gain_error", "L1_error", "L2_error") and x <= -1:
-        raise t.fail(key, f"must be greater than -1, got {x}")
+        raise t.fail(where, f"must be greater than -1, got {x}")
     if key == "saturation" and x <= 0:
-        raise t.fail(key, f"must be positive (or inf: no limit), got {x}")
+        raise t.fail(where, f"must be positive (or inf: no limit), got {x}")
     return x
 
 
@@ -793,7 +794,7 @@ def _plant_values(t: _Reader) -> dict[str, Any]:
             continue
         val = t.raw(key)
         lengths = (3,) if key in PLANT_TRIPLES else (POSE_FIELDS, 7) if key == "pose_noise" else ()
-        if not isinstance(val, list):
+        if not isinstance(val, list) or not lengths:
             x = _plant_number(t, key, val)
             out[key] = (
                 (x,) * 3
@@ -804,9 +805,9 @@ def _plant_values(t: _Reader) -> dict[str, Any]:
             )
             continue
         if len(val) not in lengths:
-            want = " or ".join(str(n) for n in lengths) if lengths else "no list: one"
+            want = " or ".join(str(n) for n in lengths)
             raise t.fail(key, f"must be a number or a list of {want} numbers, got {_short(val)}")
-        xs = tuple(_plant_number(t, f"{key}[{k}]", x) for k, x in enumerate(val))
+        xs = tuple(_plant_number(t, key, x, f"{key}[{k}]") for k, x in enumerate(val))
         out[key] = xs + (0.0,) * (7 - len(xs)) if key == "pose_noise" else xs
     return out
 
@@ -847,8 +848,8 @@ def _read_plant(t: _Reader, ids: list[str], geometry: Geometry) -> PlantSpec:
         if problem:
             raise fail(
                 "L2_error",
-                f"= {rp.L2_error} makes the true trailer no robot: L1 = {L1:.6g}, L2 = {L2:.6g},"
-                f" and 'robot.c' {problem}",
+                f"= {rp.L2_error} gives the true L2 = {L2:.6g}, too short for the hitch:"
+                f" 'robot.c' {problem}",
             )
     return spec
 
