@@ -521,7 +521,8 @@ class _Reader:
         extra = sorted(set(self.data) - self.used)
         if extra:
             where = f"'{self.path}'" if self.path else "the top level"
-            raise ScenarioError(f"{self.source}: unknown key(s) {extra} in {where}")
+            who = f" (robot {self.robot})" if self.robot else ""
+            raise ScenarioError(f"{self.source}: unknown key(s) {extra} in {where}{who}")
 
 
 def _short(value: Any, limit: int = 60) -> str:
@@ -681,9 +682,10 @@ def from_dict(data: dict, source: str = "scenario") -> Scenario:
         )
     problems = true_contacts(sc)
     if problems:
+        more = f"; and {len(problems) - 3} more" if len(problems) > 3 else ""
         raise ScenarioError(
             f"{source}: the start state has contacts in the true geometry of 'plant.L1_error' /"
-            " 'plant.L2_error': " + "; ".join(problems)
+            " 'plant.L2_error': " + "; ".join(problems[:3]) + more
         )
     return sc
 
@@ -890,13 +892,14 @@ def true_contacts(sc: Scenario) -> list[str]:
     radii = geo[:, 2:]
     ids = sc.ids
     out = []
-    for i in range(sc.n):
+    for i in range(sc.n):  # in the order of agents.violations.violations
         for m in range(2):
             for q, o in enumerate(sc.obstacles):
                 gap = math.hypot(*(bodies[i, m] - (o.x, o.y))) - (o.radius + radii[i, m])
                 if gap <= 0:
                     out.append(Violation("contact", (ids[i],), (BODY_NAMES[m],), q + 1))
-            for j in range(i + 1, sc.n):
+        for j in range(i + 1, sc.n):
+            for m in range(2):
                 for u in range(2):
                     gap = math.hypot(*(bodies[i, m] - bodies[j, u])) - radii[i, m] - radii[j, u]
                     if gap <= 0:
