@@ -1,12 +1,13 @@
 """Fuzzed input: every bad scenario file or --out is one `trailerflock: error:` line, exit 2.
 
-A seeded generator mutates the built-in scenarios (values replaced by numbers out of range,
-non-finite or huge ones, strings, lists, tables, deep nesting; keys deleted or added; the TOML
-text truncated, bytes inserted, binary garbage; robot ids that are no file names; expression
-strings too long or nested too deeply). Each case either runs (in-process, t_max of a
-few ticks, no recording: exit 0 or 1 with the run's files) or fails with exactly one error line
-on stderr and exit status 2. A few cases also run as real subprocesses, to see that no
-traceback ever reaches the terminal.
+A seeded generator mutates the built-in scenarios, also with a [plant] section (values replaced
+by numbers out of range, non-finite or huge ones, strings, lists, tables, deep nesting; keys
+deleted or added; per-robot plant entries for unknown or repeated ids; the TOML text truncated,
+bytes inserted, binary garbage; robot ids that are no file names; expression strings too long
+or nested too deeply). Each case either runs (in-process, t_max of a few ticks, no recording:
+exit 0 or 1 with the run's files) or fails with exactly one error line on stderr and exit
+status 2. A few cases also run as real subprocesses, to see that no traceback ever reaches the
+terminal.
 """
 
 from __future__ import annotations
@@ -119,9 +120,10 @@ def _deep(depth: int):
     return value
 
 
-def _mutate_data(rng: random.Random, data: dict) -> tuple[str, bytes]:
-    """One structural mutation of a parsed scenario; (description, TOML bytes)."""
-    paths = [p for p in _paths(data) if p[-1] != "t_max"]
+def _mutate_data(rng: random.Random, data: dict, under: str | None = None) -> tuple[str, bytes]:
+    """One structural mutation of a parsed scenario (with `under`, inside that top-level
+    table); (description, TOML bytes)."""
+    paths = [p for p in _paths(data) if p[-1] != "t_max" and under in (None, p[0])]
     path = rng.choice(paths)
     parent = _parent(data, path)
     kind = rng.choice(("value", "value", "value", "delete", "add", "deep"))
@@ -210,6 +212,56 @@ def cases() -> list[tuple[str, bytes]]:
 
 CASES = cases()
 
+N_PLANT = 60
+PLANT_IDS = ["B9", "", 3, "A 3/x*", None]  # a robot not in the scenario, bad ids, no id
+
+
+def _with_plant(data: dict) -> dict:
+    """The scenario with a [plant] section that sets every key, an override and alternation."""
+    second = data["robots"][1]["id"]
+    data["plant"] = {
+        "seed": 3,
+        "disturbance_std": [0.02, 0.01, 0.01],
+        "disturbance_bias": 0.001,
+        "correlation_time": 0.5,
+        "lag": 0.1,
+        "gain_error": 0.02,
+        "saturation": [2.0, 1.0, 1.0],
+        "L1_error": 0.01,
+        "L2_error": -0.01,
+        "pose_noise": [0.01, 0.01, 0.002, 0.002],
+        "alternate": ["gain_error", "L1_error"],
+        "robots": [{"id": second, "L2_error": 0.02, "lag": 0.2, "gain_error": [0.1, 0.0, -0.1]}],
+    }
+    return data
+
+
+def plant_cases() -> list[tuple[str, bytes]]:
+    """Mutations inside the [plant] section: values, deleted and added keys, deep nesting, and
+    per-robot entries for robots that are not in the scenario or twice."""
+    rng = random.Random(SEED + 16)
+    out = []
+    for k in range(N_PLANT):
+        name = ("line", "arrowhead", "column")[k % 3]
+        data = _with_plant(_short_run(name))
+        if k % 5 == 4:
+            rid = rng.choice(PLANT_IDS + ["dup"])
+            entries = data["plant"]["robots"]
+            if rid == "dup":
+                entries.append(dict(entries[0]))
+            elif rid is None:
+                del entries[0]["id"]
+            else:
+                entries[0]["id"] = rid
+            what, content = f"plant.robots[0].id = {rid!r} (refused)", tomli_w.dumps(data).encode()
+        else:
+            what, content = _mutate_data(rng, data, under="plant")
+        out.append((f"{k:03d} {name} with a plant: {what}", content))
+    return out
+
+
+PLANT_CASES = plant_cases()
+
 
 def run_cli(argv: list[str]) -> tuple[int, str, str]:
     out, err = io.StringIO(), io.StringIO()
@@ -230,6 +282,56 @@ def check_one_line(rc: int, err: str) -> str:
 def test_enough_distinct_cases():
     assert len(CASES) >= 200
     assert len({content for _, content in CASES}) >= 200
+    assert len({content for _, content in PLANT_CASES}) >= N_PLANT - 5
+
+
+@pytest.mark.parametrize("what,content", PLANT_CASES, ids=[c[0][:60] for c in PLANT_CASES])
+def test_mutated_plant_section_runs_or_fails_with_one_line(what, content, tmp_path):
+    """The [plant] cases as the others: a run, or one line naming the file; a bad per-robot
+    id is refused naming 'plant.robots[k].id'."""
+    path = tmp_path / "scenario.toml"
+    path.write_bytes(content)
+    out = tmp_path / "out"
+    rc, stdout, err = run_cli(["run", str(path), *QUICK, "--out", str(out)])
+    if rc in (0, 1):
+        assert not what.endswith("(refused)"), what
+        assert (out / "summary.json").is_file() and "wrote" in stdout, what
+        assert S.load(out / "scenario.toml").plant == S.load(path).plant, what
+        return
+    line = check_one_line(rc, err)
+    assert str(path) in line, f"{what}: the file is not named: {line}"
+    if what.endswith("(refused)"):
+        assert "'plant.robots[" in line and ".id'" in line, (what, line)
+
+
+def test_the_plant_generator_finds_both_kinds():
+    ran = refused = 0
+    for _, content in PLANT_CASES:
+        try:
+            S.loads(content.decode())
+            ran += 1
+        except S.ScenarioError:
+            refused += 1
+    assert ran >= 5 and refused >= 20, (ran, refused)
+
+
+def test_a_wrong_type_at_every_plant_key_names_that_key(tmp_path):
+    base = _with_plant(tomllib.loads(_builtin_text("line")))
+    leaves = [leaf[0] for leaf in _leaves(base) if leaf[0].startswith("plant.")]
+    leaves = sorted({w.split("[")[0] if w.startswith("plant.alternate") else w for w in leaves})
+    assert len(leaves) >= 20, leaves
+    for k, where in enumerate(leaves):
+        mutated = _with_plant(tomllib.loads(_builtin_text("line")))
+        node, parts = mutated, where.replace("]", "").replace("[", ".").split(".")
+        for part in parts[:-1]:
+            node = node[int(part)] if part.isdigit() else node[part]
+        last = int(parts[-1]) if parts[-1].isdigit() else parts[-1]
+        node[last] = {"wrong": 1}
+        path = tmp_path / f"{k}.toml"
+        path.write_text(tomli_w.dumps(mutated))
+        rc, _, err = run_cli(["run", str(path), *QUICK])
+        line = check_one_line(rc, err)
+        assert f"'{where}'" in line, (where, line)
 
 
 @pytest.mark.parametrize("what,content", CASES, ids=[c[0][:60] for c in CASES])
