@@ -85,6 +85,7 @@ from ..scenario import PEER_MODELS, Scenario, ScenarioError, from_dict, to_dict,
 from ..world import events
 from ..world.rules import FAILURES
 from ..world.truth import plant_of
+from .plantflags import add_plant_arguments, plant_from_args
 
 COMM_COLUMNS = ("scenario", "peer_model", "delay", "jitter", "drop", "burst", "range", "seed")
 PLANT_COLUMNS = (  # RobotPlant fields (plant_seed: Plant.seed), see `plant_columns`
@@ -689,6 +690,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             if args.t_max <= 0:
                 raise SweepError(f"--t-max must be positive, got {args.t_max!r}")
             base = base.with_overrides(t_max=args.t_max)
+        base = plant_from_args(base, args)
         settings = plan(
             args.peer_model, args.delay, args.jitter, args.drop, args.seeds, args.burst, args.range
         )
@@ -787,4 +789,5 @@ def register(sub) -> None:
         "--out", type=Path, metavar="DIR", help="output folder (default: runs/sweep-NAME-TIMESTAMP)"
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_plant_arguments(p)
     p.set_defaults(func=cmd_sweep)
