@@ -13,6 +13,7 @@ import numpy as np
 
 from ..protocol.messages import AgentState, StateBlock, Tick
 from .delay import PeerBuffer
+from .plant import OwnPlant, PoseNoise
 from .stepping import PeerModel, Step, Stepper, make_peer_model
 from .violations import agent_violations
 
@@ -35,7 +36,12 @@ class Agent:
         self.me = me
         self.run_id = run_id
         self.realtime = realtime
-        self.stepper = Stepper(scenario.flock_params(), scenario.dt, scenario.substeps)
+        params, dt, substeps = scenario.flock_params(), scenario.dt, scenario.substeps
+        plant = scenario.robot_plant()
+        # the robot is its plant (model.md §9): its own row follows it, every other the model
+        own = None if plant.moves_as_model else OwnPlant.of(params, plant, me, dt, substeps)
+        self.stepper = Stepper(params, dt, substeps, own)
+        self.noise = PoseNoise(plant, me) if plant.noisy else None
         start = scenario.start_state()
         self.buffer = PeerBuffer(me, scenario.comm_model(), start)
         self.own = start[me].copy()
@@ -86,6 +92,8 @@ class Agent:
         if k != self.tick:
             raise RuntimeError(f"agent {self.me}: tick {k} announced while at tick {self.tick}")
         view, used = self.buffer.view(k, self.own)
+        if self.noise is not None:
+            self.noise.apply(view, used)
         step = self.peer_model.advance(view, used, k)
         self.own = step.state[self.me].copy()
         self.tick = k + 1
@@ -99,6 +107,7 @@ class Agent:
             step.sigma[self.me].copy(),
             used,
             report(self.sc, self.stepper, self.me, k, step),
+            plant=step.plant,
         )
 
 

@@ -74,7 +74,7 @@ class AgentNode:
         self.run_id = opts.run_id
         self.agent_keys = keys.AgentKeys(opts.run_id)
         self.agent = Agent(sc, self.me, opts.run_id, realtime=opts.realtime)
-        self.agent.stepper.advance(sc.start_state(), self.me, "hold")  # load the kernels now
+        self.agent.stepper.period(sc.start_state())  # load the kernels now (the model: no draws)
         self.drops = codec.DropCounter()
         self.delivered: collections.Counter[str] = collections.Counter()  # samples by kind
         self.per_tick: collections.Counter[int] = collections.Counter()  # peer states by tick

@@ -13,6 +13,7 @@ the same, tested; it just is not computed n times).
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -37,7 +38,10 @@ RUN_ID = "inprocess"
 class Observer:
     """Receives the run as it happens (the recorder is one)."""
 
-    def tick(self, k: int, t: float, state: np.ndarray, sigma: np.ndarray, L: float) -> None: ...
+    def tick(
+        self, k: int, t: float, state: np.ndarray, sigma: np.ndarray, L: float,
+        power: float | None = None,
+    ) -> None: ...
 
     def event(self, k: int, t: float, kind: str, text: str) -> None: ...
 
@@ -104,8 +108,11 @@ class CentralFlock:
 
 
 def shortcut_applies(scenario: Scenario) -> bool:
-    """True when one centralized step equals every agent's own (ideal links, 'predict')."""
-    return scenario.comm.peer_model == "predict" and scenario.comm_model().ideal
+    """True when one centralized step equals every agent's own (ideal links, 'predict', and
+    robots that move as the model)."""
+    if scenario.comm.peer_model != "predict" or not scenario.comm_model().ideal:
+        return False
+    return scenario.robot_plant().ideal
 
 
 def run(
@@ -136,10 +143,12 @@ def run(
         lifecycle.interrupt_once()  # SIGINT/SIGTERM end the run, even in a background job
         while ending is None:
             nxt = flock.step(row)
-            for ob in observers:
-                ob.tick(k, k * H, row.state, nxt.sigma, log.lyapunov[-1])
+            before, L = row, log.lyapunov[-1]
             row, k = nxt, k + 1
-            ending = book.take(row)
+            ending = book.take(row)  # logs the power P over the period from `before`
+            P = log.power[k - 1] if len(log.power) >= k else None
+            for ob in observers:
+                ob.tick(k - 1, (k - 1) * H, before.state, nxt.sigma, L, power=P)
             bar.update(k, row.t, log.lyapunov[-1], min(log.clearance[-1]))
             if ending is None and should_stop is not None and should_stop():
                 ending = Ending("interrupted", k, row.t, "stopped by the user")
@@ -152,7 +161,8 @@ def run(
     arrays = book.arrays()
     if len(log.sigma) < len(log.t):
         for ob in observers:
-            ob.tick(len(log.t) - 1, log.t[-1], final, arrays["sigma"][-1], log.lyapunov[-1])
+            last, L = len(log.t) - 1, log.lyapunov[-1]
+            ob.tick(last, log.t[-1], final, arrays["sigma"][-1], L, power=math.nan)
     for ob in observers:
         if ending.outcome != "converged":
             ob.event(ending.tick, ending.t, ending.outcome, ending.reason)
