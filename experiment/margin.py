@@ -1,28 +1,39 @@
-"""`trailerflock margin`: the delay margin, the largest delay a formation tolerates.
+"""`trailerflock margin`: the margin of a setting, the harshest value a formation tolerates.
 
-    trailerflock margin arrowhead --peer-model compensate [--drop 0.1] [--jitter 0]
-        [--burst TO_BAD:TO_GOOD] [--range R] [--seed 0] [--max-delay 20] [--t-max T]
-        [--accept-t-max] [--jobs N]
+    trailerflock margin arrowhead --peer-model compensate [--over delay] [--delay S] [--drop P]
+        [--jitter S] [--burst TO_BAD:TO_GOOD] [--range R] [--seed 0] [--max-delay 20]
+        [--low X --high Y --tol T --scale linear|geometric --harsher larger|smaller]
+        [--t-max T] [--accept-t-max] [--jobs N] [--json FILE]
 
-The margin is the largest delay D, in whole ticks of H on every link, for which the run ends
-`converged` (with `--accept-t-max`, also `t_max`: no failure up to t_max), found by a k-ary
-bisection over full in-process runs: each round runs `jobs` delays of the open interval at once,
-on all cores. It assumes failure is monotone in the delay (a delay that fails above one that
-succeeds is reported as `non_monotone`). Prints the margin and the first failing delay's ending:
-which robots and bodies, which bound, when and where.
+The margin over a knob (`KNOBS`: a [comm] or [plant] setting, every other setting fixed) is the
+harshest value for which the run ends `converged` (with `--accept-t-max`, also `t_max`: no
+failure up to t_max), found by a k-ary bisection over full in-process runs: each round runs `jobs`
+values of the open interval at once, on all cores.
+
+- Whole-tick knobs (delay, jitter): values 0..--max-delay ticks of H, as `search`.
+- Continuous knobs: a bracket [--low, --high] bisected to --tol (absolute, in the knob's unit;
+  default 1e-3 of the bracket) by `bisect`, linearly or geometrically (midpoints sqrt(a b); for
+  scale knobs such as a std, low > 0). Both ends are run first: a failing mildest end is "no
+  margin", a succeeding harshest end a capped margin. For most knobs larger is harsher; for
+  `saturation` smaller is (a tighter limit), and the search runs from --high down.
+
+It assumes failure is monotone in the knob (a value that succeeds beyond a failure is reported
+as `non_monotone`). Prints the margin and the first failing value's ending: which robots and
+bodies, which bound, when and where; `--json FILE` appends the same as one JSON line.
 """
 
 from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
+import json
 import math
 import multiprocessing
 import os
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from ..scenario import PEER_MODELS, Scenario, ScenarioError
 from . import sweep
@@ -34,68 +45,201 @@ class MarginError(ScenarioError):
     """Invalid margin arguments."""
 
 
+LARGER, SMALLER = "larger", "smaller"  # which way a knob is harsher
+LINEAR, GEOMETRIC = "linear", "geometric"  # how a continuous bracket is bisected
+
+
+@dataclass(frozen=True)
+class Knob:
+    """A setting `margin` can bisect over.
+
+    section: "comm" (a field of sweep.Setting) or "plant" (applied as Scenario.with_plant(name=
+    value): a scalar for every component and every robot without its own value); integer: whole
+    ticks of H (bracket 0..--max-delay); harsher: LARGER or SMALLER; low, high, scale: the
+    default bracket and how it is bisected (continuous knobs)."""
+
+    name: str
+    section: str
+    unit: str  # of the value ("ticks" for integer knobs; "1": dimensionless)
+    harsher: str = LARGER
+    integer: bool = False
+    low: float = 0.0
+    high: float = 1.0
+    scale: str = LINEAR
+
+
+_ACC = "m/s^2, rad/s^2"  # (v', omega1', omega2')
+KNOBS: dict[str, Knob] = {
+    k.name: k
+    for k in (
+        Knob("delay", "comm", "ticks", integer=True),
+        Knob("jitter", "comm", "ticks", integer=True),
+        Knob("drop", "comm", "1", high=0.95),
+        Knob("disturbance_std", "plant", _ACC, low=1e-3, high=1.0, scale=GEOMETRIC),
+        Knob("disturbance_bias", "plant", _ACC, high=0.5),
+        Knob("correlation_time", "plant", "s", low=0.02, high=100.0, scale=GEOMETRIC),
+        Knob("lag", "plant", "s", low=1e-3, high=5.0, scale=GEOMETRIC),
+        Knob("gain_error", "plant", "1", high=1.0),
+        Knob("saturation", "plant", _ACC, SMALLER, low=1e-2, high=10.0, scale=GEOMETRIC),
+        Knob("L1_error", "plant", "1", high=0.5),
+        Knob("L2_error", "plant", "1", high=0.5),
+        Knob("pose_noise", "plant", "m, rad", low=1e-4, high=1.0, scale=GEOMETRIC),
+    )
+}
+DEFAULT_MAX_DELAY = 20
+DEFAULT_REL_TOL = 1e-3  # default --tol: this fraction of the bracket
+
+
+def knob(name: str) -> Knob:
+    """The knob of `--over NAME` (MarginError naming the known ones for any other)."""
+    if name not in KNOBS:
+        raise MarginError(f"unknown knob {name!r} for --over; choose from {', '.join(KNOBS)}")
+    return KNOBS[name]
+
+
+def unit_text(unit: str) -> str:
+    """' m/s^2' to follow a number; '' for a dimensionless one."""
+    return "" if unit in ("", "1") else f" {unit}"
+
+
 @dataclass(frozen=True)
 class Margin:
     """The result of a margin search.
 
-    margin: the largest delay in ticks that succeeded (-1: even delay 0 fails); capped: every
-    delay up to max_delay succeeded, so the margin is at least max_delay. first_fail: the
-    smallest failing delay found (None when capped) and `failure` its CSV row (sweep.COLUMNS).
-    runs: (delay in ticks, outcome) of every run made, by delay.
+    margin: the harshest value that succeeded -- for integer knobs in ticks, -1 when even 0
+    fails; for continuous knobs None when even the mildest end of the bracket fails. capped:
+    every value up to the harshest end succeeded, so the margin is at least that. first_fail:
+    the mildest failing value found (None when capped) and `failure` its CSV row
+    (sweep.COLUMNS). runs: (value, outcome) of every run made, by value. low, high: the
+    bracket (0 and --max-delay for integer knobs); tol, scale, harsher: how it was bisected.
     """
 
     scenario: str
     peer_model: str
     H: float
-    margin: int
+    margin: float | None
     capped: bool
-    first_fail: int | None
+    first_fail: float | None
     failure: dict | None
-    runs: tuple[tuple[int, str], ...]
-    non_monotone: tuple[int, ...] = ()
+    runs: tuple[tuple[float, str], ...]
+    non_monotone: tuple[float, ...] = ()
     wall_s: float = 0.0
     settings: dict = field(default_factory=dict)
+    knob: str = "delay"
+    low: float = 0.0
+    high: float = float(DEFAULT_MAX_DELAY)
+    tol: float = 1.0
+    scale: str = "ticks"
+    harsher: str = LARGER
+
+    @property
+    def unit(self) -> str:
+        return KNOBS[self.knob].unit
+
+    @property
+    def integer(self) -> bool:
+        return KNOBS[self.knob].integer
 
     @property
     def margin_s(self) -> float:
-        return max(self.margin, 0) * self.H
+        """The margin of an integer knob in seconds (0 when there is none)."""
+        return max(self.margin or 0, 0) * self.H
 
     def describe(self) -> str:
         """The result in a few lines (what the command prints)."""
         link = ", ".join(f"{k} {v}" for k, v in self.settings.items() if v not in ("", None))
         head = f"{self.scenario}, {self.peer_model}" + (f" ({link})" if link else "")
-        if self.capped:
-            lines = [f"{head}: margin >= {self.margin} ticks ({self.margin_s:g} s), every delay"
-                     f" tried succeeded"]  # fmt: skip
-        elif self.margin < 0:
-            lines = [f"{head}: no margin: fails at delay 0"]
-        else:
-            lines = [f"{head}: margin {self.margin} ticks ({self.margin_s:g} s)"]
+        lines = self._ticks_head(head) if self.integer else self._continuous_head(head)
         if self.failure is not None:
-            f = self.failure
-            who = f["contact_robots"] or "?"
-            if f["contact_bodies"]:
-                who += f" ({f['contact_bodies']})"
-            what = f["contact_constraint"] or (
-                f"obstacle {f['contact_obstacle']}" if f["contact_obstacle"] not in (None, "")
-                else "")  # fmt: skip
-            where = ""
-            if f["contact_x"] is not None:
-                where = f" at ({f['contact_x']:.2f}, {f['contact_y']:.2f})"
-                if f["contact_near_obstacles"]:
-                    where += f" near obstacle(s) {f['contact_near_obstacles']}"
-            lines.append(
-                f"first failure at {self.first_fail} ticks ({self.first_fail * self.H:g} s):"
-                f" {f['outcome']} of {who}{' ' + what if what else ''}, t = {f['t_contact']:.2f}"
-                f"{where}, seen by {f['contact_detected_by']}"
-            )
-            lines.append(f"  {f['contact_reason']}")
+            lines.append(f"first failure at {self._value(self.first_fail)}: {ending(self.failure)}")
+            if self.failure["contact_reason"]:
+                lines.append(f"  {self.failure['contact_reason']}")
         if self.non_monotone:
             odd = list(self.non_monotone)
-            lines.append(f"not monotone: delays {odd} succeeded above a failure")
-        tried = " ".join(f"{d}:{o}" for d, o in self.runs)
-        lines.append(f"runs (ticks:outcome): {tried}; wall {self.wall_s:.1f} s")
+            what = "delays" if self.knob == "delay" else f"{self.knob} values"
+            beyond = "above" if self.harsher == LARGER else "below"
+            lines.append(f"not monotone: {what} {odd} succeeded {beyond} a failure")
+        if self.integer:
+            key = "ticks" if self.knob == "delay" else f"{self.knob} ticks"
+            tried = " ".join(f"{d:d}:{o}" for d, o in self.runs)
+        else:
+            key, tried = self.knob, " ".join(f"{v:.6g}:{o}" for v, o in self.runs)
+        lines.append(f"runs ({key}:outcome): {tried}; wall {self.wall_s:.1f} s")
         return "\n".join(lines)
+
+    def _value(self, v: float) -> str:
+        """'3 ticks (0.3 s)' (as today for delay), 'jitter 3 ticks (0.3 s)', 'drop 0.125'."""
+        if self.integer:
+            name = "" if self.knob == "delay" else f"{self.knob} "
+            return f"{name}{v:d} ticks ({v * self.H:g} s)"
+        return f"{self.knob} {v:.6g}{unit_text(self.unit)}"
+
+    def _ticks_head(self, head: str) -> list[str]:
+        name = "" if self.knob == "delay" else f"{self.knob} "
+        if self.capped:
+            return [f"{head}: {name}margin >= {self.margin} ticks ({self.margin_s:g} s), every"
+                    f" {self.knob} tried succeeded"]  # fmt: skip
+        if self.margin < 0:
+            return [f"{head}: no {name}margin: fails at {self.knob} 0"]
+        return [f"{head}: {name}margin {self.margin} ticks ({self.margin_s:g} s)"]
+
+    def _continuous_head(self, head: str) -> list[str]:
+        u = unit_text(self.unit)
+        bracket = (f"bracket [{self.low:.6g}, {self.high:.6g}]{u}, {self.scale}, tol"
+                   f" {self.tol:.3g}, harsher: {self.harsher}")  # fmt: skip
+        if self.margin is None:
+            mild = self.low if self.harsher == LARGER else self.high
+            return [f"{head}: no {self.knob} margin: fails at the mildest end, {self.knob}"
+                    f" {mild:.6g}{u} ({bracket})"]  # fmt: skip
+        if self.capped:
+            sign = ">=" if self.harsher == LARGER else "<="
+            return [f"{head}: {self.knob} margin {sign} {self.margin:.6g}{u}, every value tried"
+                    f" succeeded ({bracket})"]  # fmt: skip
+        return [f"{head}: {self.knob} margin {self.margin:.6g}{u} ({bracket})"]
+
+    def to_json(self) -> dict:
+        """The result as one JSON-ready dict (what `--json` appends as a line)."""
+        return {
+            "scenario": self.scenario,
+            "peer_model": self.peer_model,
+            "knob": self.knob,
+            "unit": self.unit,
+            "H": self.H,
+            "bracket": [self.low, self.high],
+            "scale": self.scale,
+            "tol": self.tol,
+            "harsher": self.harsher,
+            "settings": self.settings,
+            "margin": self.margin,
+            **({"margin_s": self.margin_s} if self.integer else {}),
+            "capped": self.capped,
+            "first_fail": self.first_fail,
+            "runs": [list(r) for r in self.runs],
+            "non_monotone": list(self.non_monotone),
+            "failure": self.failure,
+            "wall": self.wall_s,
+            "text": self.describe(),
+        }
+
+
+def ending(f: dict) -> str:
+    """A failed run's ending from its CSV row: who, how, when, where, and who saw it (for a run
+    that reached t_max unconverged, without --accept-t-max: when)."""
+    if f["t_contact"] is None:
+        return f"{f['outcome']} at t = {f['t_end']:.2f} without converging"
+    who = f["contact_robots"] or "?"
+    if f["contact_bodies"]:
+        who += f" ({f['contact_bodies']})"
+    what = f["contact_constraint"] or (
+        f"obstacle {f['contact_obstacle']}" if f["contact_obstacle"] not in (None, "") else ""
+    )
+    where = ""
+    if f["contact_x"] is not None:
+        where = f" at ({f['contact_x']:.2f}, {f['contact_y']:.2f})"
+        if f["contact_near_obstacles"]:
+            where += f" near obstacle(s) {f['contact_near_obstacles']}"
+    return (f"{f['outcome']} of {who}{' ' + what if what else ''}, t = {f['t_contact']:.2f}"
+            f"{where}, seen by {f['contact_detected_by']}")  # fmt: skip
 
 
 def ok(outcome: str, accept_t_max: bool) -> bool:
@@ -134,61 +278,217 @@ def search(
     return lo, (hi if hi <= max_delay else None), done, odd
 
 
+def bisect(
+    run: Callable[[Sequence[float]], dict[float, Done]],
+    low: float,
+    high: float,
+    *,
+    tol: float,
+    k: int,
+    accept_t_max: bool,
+    harsher: str = LARGER,
+    scale: str = LINEAR,
+) -> tuple[float | None, float | None, dict[float, Done], list[float]]:
+    """k-ary bisection of [low, high] for the harshest succeeding value, to within `tol`.
+
+    The search runs in s in [0, 1], harsher as s grows: s = 0 is the mildest end (low, or high
+    when SMALLER is harsher); the value is linear in s, or geometric (low > 0). The first round
+    runs both ends (and k - 2 values between), every later one k values evenly spread in s
+    strictly inside (last success, first failure), until the two differ by at most tol.
+    `run(values)` returns each value's Done. Returns (margin or None when the mildest end fails,
+    first failing value or None when every value succeeded, every Done by value, values that
+    succeeded beyond a failure)."""
+    mild, harsh = (low, high) if harsher == LARGER else (high, low)
+
+    def at(s: float) -> float:
+        if s <= 0 or s >= 1:
+            return mild if s <= 0 else harsh
+        if scale == GEOMETRIC:
+            return mild * (harsh / mild) ** s
+        return mild + (harsh - mild) * s
+
+    def good(s: float) -> bool:
+        return ok(done[at(s)].row["outcome"], accept_t_max)
+
+    done: dict[float, Done] = {}
+    tried: list[float] = []
+    lo: float | None = None  # largest s known to succeed
+    hi: float | None = None  # smallest s known to fail
+    todo = [0.0, 1.0] + [(i + 1) / (k - 1) for i in range(k - 2)]
+    while todo:
+        done.update(run([at(s) for s in todo]))
+        tried += todo
+        fails = [s for s in tried if not good(s)]
+        hi = min(fails) if fails else None
+        wins = [s for s in tried if good(s) and (hi is None or s < hi)]
+        lo = max(wins) if wins else None
+        if lo is None or hi is None or abs(at(hi) - at(lo)) <= tol:
+            break
+        todo = sorted({lo + (hi - lo) * (i + 1) / (k + 1) for i in range(k)} - set(tried))
+        todo = [s for s in todo if at(s) not in done]  # none left: floats exhausted
+    odd = sorted(at(s) for s in tried if hi is not None and s > hi and good(s))
+    return (None if lo is None else at(lo)), (None if hi is None else at(hi)), done, odd
+
+
+Configure = Callable[[float], tuple[Scenario, Setting]]
+Run = Callable[[Sequence[float], Configure], dict[float, Done]]
+
+
 def margin(
     base: Scenario,
     peer_model: str,
     *,
+    over: str = "delay",
+    low: float | None = None,
+    high: float | None = None,
+    tol: float | None = None,
+    scale: str | None = None,
+    harsher: str | None = None,
+    delay: float = 0.0,
     drop: float = 0.0,
     jitter: float = 0.0,
     burst: tuple[float, ...] = (),
     range_m: float = math.inf,
     seed: int = 0,
-    max_delay: int = 20,
+    max_delay: int | None = None,
     accept_t_max: bool = False,
     jobs: int | None = None,
+    run: Run | None = None,
 ) -> Margin:
-    """The delay margin of `base` under `peer_model` and these link settings (module doc)."""
-    if max_delay < 0:
-        raise MarginError(f"--max-delay must not be negative, got {max_delay}")
+    """The margin of `base` under `peer_model` over the knob `over` (module doc), with the other
+    settings fixed: delay and jitter in s, drop, burst, range, seed, and the scenario's [plant].
+    `run(values, configure)` runs each value's (scenario, setting) and returns its Done (default:
+    in-process runs on `jobs` worker processes)."""
+    kn = knob(over)
     if peer_model not in PEER_MODELS:
         known = ", ".join(PEER_MODELS)
         raise MarginError(f"unknown peer model {peer_model!r}; choose from {known}")
-    sweep.check_ranges([0.0], [jitter], [drop])
+    fixed_comm = {"delay": delay, "jitter": jitter, "drop": drop}
+    if fixed_comm.get(kn.name):
+        raise MarginError(f"--{kn.name} is fixed at {fixed_comm[kn.name]!r} but it is the knob of"
+                          f" --over {kn.name}; leave it out")  # fmt: skip
+    sweep.check_ranges([delay], [jitter], [drop])
+    if kn.section == "plant" and not hasattr(base, "with_plant"):
+        raise MarginError(f"--over {kn.name} needs the scenario's [plant] section"
+                          f" (Scenario.with_plant), which this build does not have")  # fmt: skip
+    fixed = Setting(peer_model, delay, jitter, drop, tuple(burst), range_m, seed)
     jobs = jobs or os.cpu_count() or 1
 
-    def setting(d: int) -> Setting:
-        return Setting(peer_model, d * base.H, jitter, drop, tuple(burst), range_m, seed)
+    def configure(v: float) -> tuple[Scenario, Setting]:
+        if kn.section == "comm":
+            return base, replace(fixed, **{kn.name: v * base.H if kn.integer else float(v)})
+        return base.with_plant(**{kn.name: float(v)}), fixed
 
-    sweep.validate(base, [setting(0), setting(max_delay)], strict=False)
+    if kn.integer:
+        given = {"--low": low, "--high": high, "--tol": tol, "--scale": scale, "--harsher": harsher}
+        extra = [flag for flag, v in given.items() if v is not None]
+        if extra:
+            raise MarginError(f"{extra[0]} is for continuous knobs; --over {kn.name} is bisected"
+                              f" in whole ticks from 0 to --max-delay")  # fmt: skip
+        max_delay = DEFAULT_MAX_DELAY if max_delay is None else max_delay
+        if max_delay < 0:
+            raise MarginError(f"--max-delay must not be negative, got {max_delay}")
+        lo_v, hi_v, sc_, tol_, harsher_ = 0.0, float(max_delay), "ticks", 1.0, LARGER
+    else:
+        if max_delay is not None:
+            raise MarginError(f"--max-delay is for --over delay and jitter; give --over {kn.name}"
+                              f" its bracket with --low and --high")  # fmt: skip
+        lo_v, hi_v, sc_, tol_, harsher_ = bracket(kn, low, high, tol, scale, harsher)
+    ends = (0, max_delay) if kn.integer else (lo_v, hi_v)
+    for flag, v in zip(("--low", "--high"), ends, strict=True):
+        try:
+            sc, st = configure(v)
+            sweep.validate(sc, [st], strict=False)
+        except ScenarioError as exc:
+            if kn.integer:
+                raise
+            raise MarginError(f"{flag} {v!r} of --over {kn.name}: {exc}") from None
     t0 = time.perf_counter()
-    with _Runner(base, jobs) as runner:
-        lo, hi, done, odd = search(lambda ds: runner(ds, setting), max_delay, jobs, accept_t_max)
-    st = setting(0)
+    with _Runner(jobs) if run is None else _nothing(run) as runner:
+        if kn.integer:
+            found = search(lambda ds: runner(ds, configure), max_delay, jobs, accept_t_max)
+        else:
+            found = bisect(lambda vs: runner(vs, configure), lo_v, hi_v, tol=tol_, k=jobs,
+                           accept_t_max=accept_t_max, harsher=harsher_, scale=sc_)  # fmt: skip
+    got, first, done, odd = found
+    settings = {
+        "delay": delay or "",
+        "drop": drop or "",
+        "jitter": jitter or "",
+        "burst": sweep.burst_text(fixed.burst),
+        "range": "" if math.isinf(range_m) else range_m,
+    }
     return Margin(
         scenario=base.name,
         peer_model=peer_model,
         H=base.H,
-        margin=lo,
-        capped=hi is None,
-        first_fail=hi,
-        failure=done[hi].row if hi is not None else None,
-        runs=tuple((d, done[d].row["outcome"]) for d in sorted(done)),
+        margin=got,
+        capped=first is None,
+        first_fail=first,
+        failure=done[first].row if first is not None else None,
+        runs=tuple((v, done[v].row["outcome"]) for v in sorted(done)),
         non_monotone=tuple(odd),
         wall_s=time.perf_counter() - t0,
-        settings={
-            "drop": st.drop or "",
-            "jitter": st.jitter or "",
-            "burst": sweep.burst_text(st.burst),
-            "range": "" if math.isinf(st.range) else st.range,
-        },
+        settings={k: v for k, v in settings.items() if k != kn.name},
+        knob=kn.name,
+        low=lo_v,
+        high=hi_v,
+        tol=tol_,
+        scale=sc_,
+        harsher=harsher_,
     )
 
 
-class _Runner:
-    """Runs settings in-process: in a pool of `jobs` spawned workers, or here for one job."""
+def bracket(
+    kn: Knob,
+    low: float | None,
+    high: float | None,
+    tol: float | None,
+    scale: str | None,
+    harsher: str | None,
+) -> tuple[float, float, str, float, str]:
+    """(low, high, scale, tol, harsher) of a continuous knob: the given ones, else its defaults;
+    MarginError naming the flag for a bracket that cannot be bisected."""
+    low = kn.low if low is None else float(low)
+    high = kn.high if high is None else float(high)
+    scale = scale or kn.scale
+    harsher = harsher or kn.harsher
+    for flag, v in (("--low", low), ("--high", high)):
+        if not math.isfinite(v):
+            raise MarginError(f"{flag} must be finite, got {v!r}")
+    if not low < high:
+        raise MarginError(f"--low must be below --high, got --low {low!r} --high {high!r}")
+    if scale not in (LINEAR, GEOMETRIC):
+        raise MarginError(f"--scale must be {LINEAR} or {GEOMETRIC}, got {scale!r}")
+    if harsher not in (LARGER, SMALLER):
+        raise MarginError(f"--harsher must be {LARGER} or {SMALLER}, got {harsher!r}")
+    if scale == GEOMETRIC and not low > 0:
+        raise MarginError(f"--scale {GEOMETRIC} needs --low > 0, got {low!r} (or --scale"
+                          f" {LINEAR})")  # fmt: skip
+    tol = DEFAULT_REL_TOL * (high - low) if tol is None else float(tol)
+    if not (math.isfinite(tol) and tol > 0):
+        raise MarginError(f"--tol must be positive (absolute, in the knob's unit), got {tol!r}")
+    return low, high, scale, tol, harsher
 
-    def __init__(self, base: Scenario, jobs: int):
-        self.base, self.jobs = base, jobs
+
+class _nothing:
+    """A given run function as a context manager (no pool to open or close)."""
+
+    def __init__(self, run: Run):
+        self.run = run
+
+    def __enter__(self) -> Run:
+        return self.run
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+
+class _Runner:
+    """Runs values in-process: in a pool of `jobs` spawned workers, or here for one job."""
+
+    def __init__(self, jobs: int):
+        self.jobs = jobs
         self.pool: cf.ProcessPoolExecutor | None = None
 
     def __enter__(self) -> _Runner:
@@ -203,43 +503,63 @@ class _Runner:
         if self.pool is not None:
             self.pool.shutdown(wait=exc[0] is None, cancel_futures=True)
 
-    def __call__(self, delays: Sequence[int], setting: Callable[[int], Setting]) -> dict[int, Done]:
-        if self.pool is None or len(delays) == 1:
-            return {d: sweep.run_inprocess(self.base, setting(d)) for d in delays}
-        futures = {d: self.pool.submit(sweep.run_inprocess, self.base, setting(d)) for d in delays}
-        return {d: f.result() for d, f in futures.items()}
+    def __call__(self, values: Sequence[float], configure: Configure) -> dict[float, Done]:
+        runs = {v: configure(v) for v in values}
+        if self.pool is None or len(values) == 1:
+            return {v: sweep.run_inprocess(sc, st) for v, (sc, st) in runs.items()}
+        futures = {v: self.pool.submit(sweep.run_inprocess, sc, st) for v, (sc, st) in runs.items()}
+        return {v: f.result() for v, f in futures.items()}
 
 
 def cmd_margin(args: argparse.Namespace) -> int:
+    """`trailerflock margin`; bad input raises MarginError / ScenarioError, which the CLI prints
+    as one `trailerflock: error:` line (exit 2) before any run starts."""
     from ..scenario import load
 
-    try:
-        if args.jobs is not None and args.jobs < 1:
-            raise MarginError(f"--jobs must be at least 1, got {args.jobs}")
-        base = load(args.scenario)
-        if args.t_max is not None:
-            if args.t_max <= 0:
-                raise MarginError(f"--t-max must be positive, got {args.t_max!r}")
-            base = base.with_overrides(t_max=args.t_max)
-        base = plant_from_args(base, args)
-        (burst,) = args.burst
-        (range_m,) = args.range
-        result = margin(
-            base,
-            args.peer_model,
-            drop=args.drop,
-            jitter=args.jitter,
-            burst=burst,
-            range_m=range_m,
-            seed=args.seed,
-            max_delay=args.max_delay,
-            accept_t_max=args.accept_t_max,
-            jobs=args.jobs,
+    kn = knob(args.over)
+    if args.jobs is not None and args.jobs < 1:
+        raise MarginError(f"--jobs must be at least 1, got {args.jobs}")
+    if args.t_max is not None and not args.t_max > 0:
+        raise MarginError(f"--t-max must be positive, got {args.t_max!r}")
+    given = {"delay": args.delay, "jitter": args.jitter, "drop": args.drop}
+    if given.get(kn.name) is not None:
+        raise MarginError(
+            f"--{kn.name} fixes the knob of --over {kn.name}; leave it out"
+            + ("" if kn.integer else " and give its bracket with --low/--high")
         )
-    except ScenarioError as exc:
-        print(f"trailerflock margin: error: {exc}", file=sys.stderr)
-        return 2
+    base = load(args.scenario)
+    if args.t_max is not None:
+        base = base.with_overrides(t_max=args.t_max)
+    base = plant_from_args(base, args)
+    (burst,) = args.burst
+    (range_m,) = args.range
+    result = margin(
+        base,
+        args.peer_model,
+        over=kn.name,
+        low=args.low,
+        high=args.high,
+        tol=args.tol,
+        scale=args.scale,
+        harsher=args.harsher,
+        delay=args.delay or 0.0,
+        drop=args.drop or 0.0,
+        jitter=args.jitter or 0.0,
+        burst=burst,
+        range_m=range_m,
+        seed=args.seed,
+        max_delay=args.max_delay,
+        accept_t_max=args.accept_t_max,
+        jobs=args.jobs,
+    )
     print(result.describe())
+    if args.json is not None:
+        line = json.dumps(result.to_json()) + "\n"
+        if args.json == "-":
+            sys.stdout.write(line)
+        else:
+            with open(args.json, "a") as fh:
+                fh.write(line)
     return 0
 
 
@@ -253,21 +573,66 @@ def _one(parse: Callable[[str], tuple]) -> Callable[[str], tuple]:
     return one
 
 
+def knob_table() -> str:
+    """The knobs, one line each (the --help epilog)."""
+    lines = ["knobs (--over): name, unit, harsher, default bracket"]
+    for k in KNOBS.values():
+        rng = "0..--max-delay ticks of H" if k.integer else f"[{k.low:g}, {k.high:g}] {k.scale}"
+        lines.append(f"  {k.name:17s} {k.section:5s} {k.unit:15s} {k.harsher:8s} {rng}")
+    return "\n".join(lines)
+
+
 def register(sub) -> None:
     """Add the `margin` subcommand to the CLI's subparsers."""
     p = sub.add_parser(
         "margin",
-        help="delay margin: the largest delay (whole ticks) a run tolerates, by bisection",
-        description="Find the largest delay on every link, in whole ticks of H, for which the"
-        " run converges with no contact, by bisection over full in-process runs on all cores;"
-        " print it with the first failing delay's ending.",
+        help="margin: the harshest delay (whole ticks), loss or plant setting a run tolerates,"
+        " by bisection",
+        description="Find the harshest value of one setting (--over: the delay on every link in"
+        " whole ticks of H by default; a loss or plant setting) for which the run converges with"
+        " no contact, the others fixed, by bisection over full in-process runs on all cores;"
+        " print it with the first failing value's ending.",
+        epilog=knob_table() + "\nA plant knob sets the [plant] key for every component and every"
+        " robot without its own [[plant.robots]] value.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("scenario", help="a built-in name (see `trailerflock scenarios`) or a TOML path")
     p.add_argument(
         "--peer-model", required=True, choices=PEER_MODELS, help="the agents' peer model"
     )
-    p.add_argument("--drop", type=float, default=0.0, help="loss probability on every link")
-    p.add_argument("--jitter", type=float, default=0.0, help="extra random delay, seconds")
+    p.add_argument(
+        "--over",
+        default="delay",
+        metavar="KNOB",
+        help="the setting to bisect over (default delay; the knobs are listed below)",
+    )
+    p.add_argument(
+        "--low", type=float, help="continuous knobs: the bracket's low end (default per knob)"
+    )
+    p.add_argument(
+        "--high", type=float, help="continuous knobs: the bracket's high end (default per knob)"
+    )
+    p.add_argument(
+        "--tol",
+        type=float,
+        help="continuous knobs: stop when the last success and the first failure are this close"
+        " (absolute, in the knob's unit; default 1e-3 of the bracket)",
+    )
+    p.add_argument(
+        "--scale",
+        choices=(LINEAR, GEOMETRIC),
+        help="continuous knobs: bisect at arithmetic or geometric midpoints (geometric needs"
+        " --low > 0; default per knob)",
+    )
+    p.add_argument(
+        "--harsher",
+        choices=(LARGER, SMALLER),
+        help="continuous knobs: which way the knob is harsher (default per knob: smaller for"
+        " saturation, larger for the others; e.g. smaller for a negative gain_error bracket)",
+    )
+    p.add_argument("--delay", type=float, help="fixed delay on every link, seconds (default 0)")
+    p.add_argument("--drop", type=float, help="fixed loss probability on every link (default 0)")
+    p.add_argument("--jitter", type=float, help="fixed extra random delay, seconds (default 0)")
     p.add_argument(
         "--burst",
         type=_one(sweep.burst_list),
@@ -284,7 +649,10 @@ def register(sub) -> None:
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the loss and jitter draws")
     p.add_argument(
-        "--max-delay", type=int, default=20, metavar="TICKS", help="largest delay tried (20)"
+        "--max-delay",
+        type=int,
+        metavar="TICKS",
+        help=f"--over delay/jitter: largest value tried ({DEFAULT_MAX_DELAY})",
     )
     p.add_argument("--t-max", type=float, help="end time of every run (default: the scenario's)")
     p.add_argument(
@@ -293,5 +661,10 @@ def register(sub) -> None:
         help="count reaching t_max without a failure as success (for a shortened --t-max)",
     )
     p.add_argument("--jobs", type=int, metavar="N", help="worker processes (default: all cores)")
+    p.add_argument(
+        "--json",
+        metavar="FILE",
+        help="also append the result as one JSON line to FILE ('-': print it after the text)",
+    )
     add_plant_arguments(p)
     p.set_defaults(func=cmd_margin)
