@@ -398,6 +398,7 @@ def margin(
     for flag, v in zip(("--low", "--high"), ends, strict=True):
         try:
             sc, st = configure(v)
+            sweep.check_ranges([st.delay], [st.jitter], [st.drop])
             sweep.validate(sc, [st], strict=False)
         except ScenarioError as exc:
             if kn.integer:
