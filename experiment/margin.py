@@ -523,9 +523,10 @@ def cmd_margin(args: argparse.Namespace) -> int:
     if args.t_max is not None and not args.t_max > 0:
         raise MarginError(f"--t-max must be positive, got {args.t_max!r}")
     given = {"delay": args.delay, "jitter": args.jitter, "drop": args.drop}
-    if given.get(kn.name) is not None:
+    # the plant flags (experiment/plantflags.py) keep a key's value in args.plant_KEY
+    if given.get(kn.name, getattr(args, f"plant_{kn.name}", None)) is not None:
         raise MarginError(
-            f"--{kn.name} fixes the knob of --over {kn.name}; leave it out"
+            f"--{kn.name.replace('_', '-')} fixes the knob of --over {kn.name}; leave it out"
             + ("" if kn.integer else " and give its bracket with --low/--high")
         )
     base = load(args.scenario)

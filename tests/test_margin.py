@@ -325,3 +325,17 @@ def test_margin_over_drop_on_the_line(tmp_path, capsys):
         "drop", "1", [0.0, 0.5], "linear", 0.0005)  # fmt: skip
     assert (js["margin"], js["capped"], js["first_fail"], js["failure"]) == (0.5, True, None, None)
     assert js["runs"] == [[0.0, "t_max"], [0.5, "t_max"]] and js["text"] == text.rstrip("\n")
+
+
+def test_a_plant_flag_that_fixes_the_knob_is_refused(monkeypatch, capsys):
+    """`--lag 0.2 --over lag` is one error line (the plant flags keep their value in plant_KEY)."""
+    import argparse
+
+    ns = argparse.Namespace(over="lag", jobs=1, t_max=None, delay=None, jitter=None, drop=None,
+                            plant_lag="0.2")  # fmt: skip
+    with pytest.raises(M.MarginError, match="--lag fixes the knob of --over lag"):
+        M.cmd_margin(ns)
+    ns = argparse.Namespace(over="L1_error", jobs=1, t_max=None, delay=None, jitter=None,
+                            drop=None, plant_L1_error="0.1")  # fmt: skip
+    with pytest.raises(M.MarginError, match="--L1-error fixes the knob of --over L1_error"):
+        M.cmd_margin(ns)
