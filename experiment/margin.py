@@ -577,7 +577,7 @@ def _one(parse: Callable[[str], tuple]) -> Callable[[str], tuple]:
 
 def knob_table() -> str:
     """The knobs, one line each (the --help epilog)."""
-    lines = ["knobs (--over): name, unit, harsher, default bracket"]
+    lines = ["knobs (--over): name, section, unit, harsher, default bracket"]
     for k in KNOBS.values():
         rng = "0..--max-delay ticks of H" if k.integer else f"[{k.low:g}, {k.high:g}] {k.scale}"
         lines.append(f"  {k.name:17s} {k.section:5s} {k.unit:15s} {k.harsher:8s} {rng}")
@@ -594,8 +594,8 @@ def register(sub) -> None:
         " whole ticks of H by default; a loss or plant setting) for which the run converges with"
         " no contact, the others fixed, by bisection over full in-process runs on all cores;"
         " print it with the first failing value's ending.",
-        epilog=knob_table() + "\nA plant knob sets the [plant] key for every component and every"
-        " robot without its own [[plant.robots]] value.",
+        epilog=knob_table() + "\nA plant knob sets the [plant] key for every component and"
+        "\nevery robot without its own [[plant.robots]] value.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("scenario", help="a built-in name (see `trailerflock scenarios`) or a TOML path")
