@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from trailerflock import scenario as S
 from trailerflock.experiment import cli
 from trailerflock.experiment import margin as M
 from trailerflock.experiment.sweep import Done, Setting
@@ -339,3 +340,22 @@ def test_a_plant_flag_that_fixes_the_knob_is_refused(monkeypatch, capsys):
                             drop=None, plant_L1_error="0.1")  # fmt: skip
     with pytest.raises(M.MarginError, match="--L1-error fixes the knob of --over L1_error"):
         M.cmd_margin(ns)
+
+
+@pytest.mark.skipif(not hasattr(S.Scenario, "with_plant"), reason="no [plant] section yet")
+def test_a_plant_knob_reaches_every_robot_through_the_real_with_plant():
+    line = S.load("line").with_overrides(t_max=5.0)
+    seen: list[float] = []
+
+    def run(values, configure):
+        out = {}
+        for v in values:
+            sc, st = configure(v)
+            assert {p.saturation for p in sc.robot_plant().robots} == {(v, v, v)}
+            seen.append(v)
+            out[v] = Done(st, dict(ROW, outcome="contact" if v < 0.2 else "t_max"), 0, 0.0)
+        return out
+
+    got = M.margin(line, "predict", over="saturation", tol=0.01, accept_t_max=True, jobs=2,
+                   run=run)  # fmt: skip
+    assert got.first_fail < 0.2 <= got.margin and len(seen) > 2
