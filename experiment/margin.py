@@ -418,6 +418,7 @@ def margin(
         "jitter": jitter or "",
         "burst": sweep.burst_text(fixed.burst),
         "range": "" if math.isinf(range_m) else range_m,
+        **plant_settings(base),
     }
     return Margin(
         scenario=base.name,
@@ -470,6 +471,18 @@ def bracket(
     if not (math.isfinite(tol) and tol > 0):
         raise MarginError(f"--tol must be positive (absolute, in the knob's unit), got {tol!r}")
     return low, high, scale, tol, harsher
+
+
+def plant_settings(base: Scenario) -> dict:
+    """The scenario's [plant] keys as fixed settings ({} for the ideal plant, which writes no
+    section): 'plant_seed' for its seed, 'own plant' naming the robots with overrides."""
+    out = {}
+    for key, value in (base.to_dict().get("plant") or {}).items():
+        if key == "robots":
+            out["own plant"] = " ".join(str(r.get("id")) for r in value)
+        else:
+            out["plant_seed" if key == "seed" else key] = value
+    return out
 
 
 class _nothing:

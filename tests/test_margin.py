@@ -359,3 +359,16 @@ def test_a_plant_knob_reaches_every_robot_through_the_real_with_plant():
     got = M.margin(line, "predict", over="saturation", tol=0.01, accept_t_max=True, jobs=2,
                    run=run)  # fmt: skip
     assert got.first_fail < 0.2 <= got.margin and len(seen) > 2
+
+
+@pytest.mark.skipif(not hasattr(S.Scenario, "with_plant"), reason="no [plant] section yet")
+def test_the_fixed_plant_is_named_beside_the_knob():
+    line = S.load("line").with_plant(disturbance_std=0.1, robots=[{"id": "A2", "lag": 0.3}])
+
+    def run(values, configure):
+        return {v: Done(configure(v)[1], dict(ROW, outcome="converged"), 0, 0.0) for v in values}
+
+    got = M.margin(line, "predict", over="lag", delay=0.1, jobs=1, run=run)
+    head = got.describe().splitlines()[0]
+    assert head.startswith("line, predict (delay 0.1, ") and "disturbance_std 0.1" in head
+    assert "own plant A2" in head and got.to_json()["settings"]["own plant"] == "A2"
