@@ -33,8 +33,9 @@ import os
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
+from ..agents.plant import RobotPlant
 from ..scenario import PEER_MODELS, Scenario, ScenarioError
 from . import sweep
 from .plantflags import add_plant_arguments, plant_from_args
@@ -474,14 +475,22 @@ def bracket(
 
 
 def plant_settings(base: Scenario) -> dict:
-    """The scenario's [plant] keys as fixed settings ({} for the ideal plant, which writes no
-    section): 'plant_seed' for its seed, 'own plant' naming the robots with overrides."""
+    """The scenario's [plant] keys that differ from the model's, as fixed settings ({} for the
+    ideal plant): 'plant_seed' for a non-zero seed, 'own plant' naming the robots with
+    overrides."""
+    ideal = {f.name: f.default for f in fields(RobotPlant)}
     out = {}
     for key, value in (base.to_dict().get("plant") or {}).items():
         if key == "robots":
             out["own plant"] = " ".join(str(r.get("id")) for r in value)
-        else:
-            out["plant_seed" if key == "seed" else key] = value
+        elif key == "seed":
+            out["plant_seed"] = value or ""
+        elif key in ideal:
+            model = set(ideal[key]) if isinstance(ideal[key], tuple) else {ideal[key]}
+            if not set(value if isinstance(value, list | tuple) else [value]) <= model:
+                out[key] = value
+        elif value not in ([], (), None, ""):
+            out[key] = value
     return out
 
 

@@ -372,3 +372,4 @@ def test_the_fixed_plant_is_named_beside_the_knob():
     head = got.describe().splitlines()[0]
     assert head.startswith("line, predict (delay 0.1, ") and "disturbance_std 0.1" in head
     assert "own plant A2" in head and got.to_json()["settings"]["own plant"] == "A2"
+    assert "saturation" not in head and "plant_seed" not in head  # model values are left out
