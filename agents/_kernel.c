@@ -438,12 +438,19 @@ static void derivative(const double *s, const Law *L, Work *w, const unsigned ch
 /* Closest approaches (see kernel.clearances) over every term (only = skip = -1), over the terms
  * of robot `only`, or over the terms that do not involve robot `skip`. */
 static void clearances(const double *s, const Law *L, Work *w, Py_ssize_t only, Py_ssize_t skip,
-                       double *out)
+                       const double *geom, double *out)
 {
     Py_ssize_t n = L->n;
     const double *sc = L->sc;
     double r[2] = {sc[R1], sc[R2]};
     bodies(s, L, w);
+    if (geom) /* each robot's true trailer centre (model.md §9): its own L1/2 and h */
+        for (Py_ssize_t i = 0; i < n; i++) {
+            const double *t = w->trig + 4 * i, *gi = geom + 4 * i;
+            B(w, i, 1, 0) = S(s, i, 0) - gi[0] * t[0] - gi[1] * t[2];
+            B(w, i, 1, 1) = S(s, i, 1) - gi[0] * t[1] - gi[1] * t[3];
+        }
+#define RAD(i, m) (geom ? geom[4 * (i) + 2 + (m)] : r[m])
     for (int k = 0; k < 12; k++)
         out[k] = -1.0;
     out[0] = out[4] = out[9] = INFINITY;
@@ -456,7 +463,7 @@ static void clearances(const double *s, const Law *L, Work *w, Py_ssize_t only, 
                 for (Py_ssize_t lo = 0; lo < L->q; lo++) {
                     double dx = B(w, i, m, 0) - L->obst[3 * lo];
                     double dy = B(w, i, m, 1) - L->obst[3 * lo + 1];
-                    double c = sqrt(dx * dx + dy * dy) - L->obst[3 * lo + 2] - r[m];
+                    double c = sqrt(dx * dx + dy * dy) - L->obst[3 * lo + 2] - RAD(i, m);
                     if (c < out[0]) {
                         out[0] = c;
                         out[1] = (double)i;
@@ -471,7 +478,7 @@ static void clearances(const double *s, const Law *L, Work *w, Py_ssize_t only, 
                 for (int u = 0; u < 2; u++) {
                     double dx = B(w, i, m, 0) - B(w, j, u, 0);
                     double dy = B(w, i, m, 1) - B(w, j, u, 1);
-                    double c = sqrt(dx * dx + dy * dy) - r[m] - r[u];
+                    double c = sqrt(dx * dx + dy * dy) - RAD(i, m) - RAD(j, u);
                     if (c < out[4]) {
                         out[4] = c;
                         out[5] = (double)i;
@@ -497,6 +504,8 @@ static void clearances(const double *s, const Law *L, Work *w, Py_ssize_t only, 
     }
 }
 
+#undef RAD
+
 /* Inside the domain of L: the rows (all, only `only`, or all but `skip`) finite and every barrier
  * among those terms positive. */
 static int feasible(const double *s, const Law *L, Work *w, Py_ssize_t only, Py_ssize_t skip)
@@ -509,7 +518,7 @@ static int feasible(const double *s, const Law *L, Work *w, Py_ssize_t only, Py_
                 return 0;
     }
     double out[12];
-    clearances(s, L, w, only, skip, out);
+    clearances(s, L, w, only, skip, NULL, out);
     return out[0] > 0.0 && out[4] > 0.0 && out[9] > 0.0;
 }
 
@@ -728,21 +737,50 @@ fail:
 }
 
 /* The plant of one robot (model.md §9): its true L1/2, the lag tau (0: none), the actuator
- * gains 1 + eps and limits (3 each), its lag state a (3) and the disturbance of every RK4 step
- * (steps, 3). Its row of an integration follows the plant; every other row the model. */
+ * gains 1 + eps and limits (3 each), its lag state a (3) and its disturbance: bias + noise, the
+ * noise white (std xi) or Ornstein-Uhlenbeck (first std xi, then rho n + innov xi) from the
+ * standard normals xi (steps, 3) of this period, held over each RK4 step. Its row of an
+ * integration follows the plant; every other row the model. */
+enum { P_HL, P_TAU, P_GAIN, P_LIM = 5, P_BIAS = 8, P_STD = 11, P_INNOV = 14, P_RHO = 17,
+       P_MODE, N_PLANT };
+enum { S_LAG, S_OU = 3, S_STARTED = 6, S_ACT0 = 7, S_W0 = 10, N_PSTATE = 13 };
+enum { NOISE_NONE, NOISE_WHITE, NOISE_OU };
+
 typedef struct {
     Py_ssize_t me;
-    double hl, tau, gain[3], lim[3];
-    const double *w; /* (steps, 3) */
+    const double *par; /* N_PLANT numbers */
+    double *st;        /* N_PSTATE: lag state, OU state, started, act0, w0 (in/out) */
+    const double *xi;  /* (steps, 3) standard normals */
 } Plant;
+
+/* The disturbance of RK4 step `step` into dw; advances the OU state. */
+static void disturbance(const Plant *pl, long step, double *dw)
+{
+    const double *par = pl->par, *xi = pl->xi + 3 * step;
+    int mode = (int)par[P_MODE];
+    for (int k = 0; k < 3; k++) {
+        double n = 0.0;
+        if (mode == NOISE_WHITE)
+            n = par[P_STD + k] * xi[k];
+        else if (mode == NOISE_OU) {
+            double *ou = pl->st + S_OU;
+            n = pl->st[S_STARTED] != 0.0 ? par[P_RHO] * ou[k] + par[P_INNOV + k] * xi[k]
+                                         : par[P_STD + k] * xi[k];
+            ou[k] = n;
+        }
+        dw[k] = mode == NOISE_NONE ? par[P_BIAS + k] : par[P_BIAS + k] + n;
+    }
+    if (mode == NOISE_OU)
+        pl->st[S_STARTED] = 1.0;
+}
 
 /* Actuator output c = clip(gain * sigma, -lim, lim) of the plant's robot at this evaluation. */
 static void actuate(const Plant *pl, const Work *w, double *c)
 {
-    const double *sg = w->sg + 3 * pl->me;
+    const double *sg = w->sg + 3 * pl->me, *gain = pl->par + P_GAIN, *lim = pl->par + P_LIM;
     for (int k = 0; k < 3; k++) {
-        double x = pl->gain[k] * sg[k];
-        c[k] = x > pl->lim[k] ? pl->lim[k] : (x < -pl->lim[k] ? -pl->lim[k] : x);
+        double x = gain[k] * sg[k];
+        c[k] = x > lim[k] ? lim[k] : (x < -lim[k] ? -lim[k] : x);
     }
 }
 
@@ -754,13 +792,13 @@ static void plant_row(const double *s, const Plant *pl, const Work *w, const dou
     Py_ssize_t i = pl->me;
     double c1 = w->trig[4 * i], s1 = w->trig[4 * i + 1];
     double v = S(s, i, 4), w1 = S(s, i, 5);
-    double c[3];
+    double c[3], hl = pl->par[P_HL], tau = pl->par[P_TAU];
     actuate(pl, w, c);
-    S(out, i, 0) = v * c1 - pl->hl * w1 * s1;
-    S(out, i, 1) = v * s1 + pl->hl * w1 * c1;
+    S(out, i, 0) = v * c1 - hl * w1 * s1;
+    S(out, i, 1) = v * s1 + hl * w1 * c1;
     for (int k = 0; k < 3; k++) {
-        if (pl->tau > 0.0) {
-            da[k] = (c[k] - a[k]) / pl->tau;
+        if (tau > 0.0) {
+            da[k] = (c[k] - a[k]) / tau;
             S(out, i, 4 + k) = a[k] + dw[k];
         } else
             S(out, i, 4 + k) = c[k] + dw[k];
@@ -768,17 +806,18 @@ static void plant_row(const double *s, const Plant *pl, const Work *w, const dou
 }
 
 /* `steps` RK4 steps from s0 into s (see kernel.rk4); with a plant, its robot's row follows the
- * plant, its lag state a (3, in and out) is integrated with it, and act0 gets the actuator
- * output at s0. Returns the first step outside the domain of L, or -1. */
+ * plant, its lag state (pl->st) is integrated with it, and pl->st gets the actuator output at s0
+ * and the first step's disturbance. Returns the first step outside the domain of L, or -1. */
 static long run_rk4(const double *s0, const Law *L, Work *w, const unsigned char *moving,
                     Py_ssize_t own, double dt, long steps, int check, const Plant *pl,
-                    double *a, double *act0, double *s, double *sg0, double *s_bad)
+                    double *s, double *sg0, double *s_bad)
 {
     Py_ssize_t n = L->n, len = 7 * n;
     double *k = w->k;
     double *k1 = k, *k2 = k + len, *k3 = k + 2 * len, *k4 = k + 3 * len, *tmp = k + 4 * len;
-    double ka[4][3] = {{0}}, at[3] = {0, 0, 0};
-    int lag = pl && pl->tau > 0.0;
+    double ka[4][3] = {{0}}, at[3] = {0, 0, 0}, dw[3] = {0, 0, 0};
+    double *a = pl ? pl->st + S_LAG : NULL;
+    int lag = pl && pl->par[P_TAU] > 0.0;
     long bad = -1;
     memcpy(s, s0, sizeof(double) * (size_t)len);
     memcpy(s_bad, s0, sizeof(double) * (size_t)len);
@@ -793,15 +832,19 @@ static long run_rk4(const double *s0, const Law *L, Work *w, const unsigned char
     }
     if (pl) {
         if (lag)
-            memcpy(act0, a, sizeof(double) * 3);
+            memcpy(pl->st + S_ACT0, a, sizeof(double) * 3);
         else
-            actuate(pl, w, act0);
+            actuate(pl, w, pl->st + S_ACT0);
     }
     /* Under one mover the other rows stay frozen: their part of the domain check is s0's. */
     int others_ok = own >= 0 && check ? feasible(s0, L, w, -1, own) : 1;
     double half = 0.5 * dt, sixth = dt / 6.0;
     for (long step = 0; step < steps; step++) {
-        const double *dw = pl ? pl->w + 3 * step : NULL;
+        if (pl) {
+            disturbance(pl, step, dw);
+            if (step == 0)
+                memcpy(pl->st + S_W0, dw, sizeof(double) * 3);
+        }
         derivative(s, L, w, moving, own, k1);
         if (pl)
             plant_row(s, pl, w, a, dw, k1, ka[0]);
@@ -869,7 +912,7 @@ static PyObject *py_rk4(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
         NOMEM();
     long bad;
     Py_BEGIN_ALLOW_THREADS
-    bad = run_rk4(s0, &L, &w, moving, own, dt, steps, check, NULL, NULL, NULL, s, sg0, s_bad);
+    bad = run_rk4(s0, &L, &w, moving, own, dt, steps, check, NULL, s, sg0, s_bad);
     Py_END_ALLOW_THREADS
     work_free(&w);
     release(&bs);
@@ -879,9 +922,9 @@ fail:
     return NULL;
 }
 
-/* rk4_plant(s0, sc, off, hd, obst, moving, dt, steps, check, own_row, me, actuator (8), a (3,
- * in/out), w (steps, 3), s_out, sg_out, bad_out, act0_out (3)) -> bad: rk4 with robot me's row
- * following its plant (actuator: true L1/2, tau, 3 gains, 3 limits). */
+/* rk4_plant(s0, sc, off, hd, obst, moving, dt, steps, check, own_row, me, params (N_PLANT),
+ * state (N_PSTATE, in/out), xi (steps, 3), s_out, sg_out, bad_out) -> bad: rk4 with robot me's
+ * row following its plant (see Plant and agents/plant.py, which packs both vectors). */
 static PyObject *py_rk4_plant(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     Buffers bs = {.used = 0};
@@ -889,10 +932,10 @@ static PyObject *py_rk4_plant(PyObject *self, PyObject *const *args, Py_ssize_t 
     Work w;
     Plant pl;
     double local[LOCAL_DOUBLES];
-    double *s, *sg0, *s_bad, *a, *act0;
-    const double *s0, *vec;
+    double *s, *sg0, *s_bad;
+    const double *s0;
     const unsigned char *moving;
-    if (!check_nargs(nargs, 18, "rk4_plant") || !(s0 = law_of(&bs, args, &L)) ||
+    if (!check_nargs(nargs, 17, "rk4_plant") || !(s0 = law_of(&bs, args, &L)) ||
         !(moving = bytes_of(&bs, args[5], L.n, "moving")))
         goto fail;
     double dt = PyFloat_AsDouble(args[6]);
@@ -906,26 +949,19 @@ static PyObject *py_rk4_plant(PyObject *self, PyObject *const *args, Py_ssize_t 
         PyErr_SetString(PyExc_ValueError, "rk4_plant: me must be a moving robot");
         goto fail;
     }
-    if (!(vec = doubles(&bs, args[11], 8, 0, "actuator", NULL)) ||
-        !(a = doubles(&bs, args[12], 3, 1, "lag_state", NULL)) ||
-        !(pl.w = doubles(&bs, args[13], 3 * steps, 0, "disturbance", NULL)) ||
+    if (!(pl.par = doubles(&bs, args[11], N_PLANT, 0, "params", NULL)) ||
+        !(pl.st = doubles(&bs, args[12], N_PSTATE, 1, "plant_state", NULL)) ||
+        !(pl.xi = doubles(&bs, args[13], 3 * steps, 0, "xi", NULL)) ||
         !(s = doubles(&bs, args[14], 7 * L.n, 1, "s_out", NULL)) ||
         !(sg0 = doubles(&bs, args[15], 3 * L.n, 1, "sg_out", NULL)) ||
-        !(s_bad = doubles(&bs, args[16], 7 * L.n, 1, "bad_out", NULL)) ||
-        !(act0 = doubles(&bs, args[17], 3, 1, "act0_out", NULL)))
+        !(s_bad = doubles(&bs, args[16], 7 * L.n, 1, "bad_out", NULL)))
         goto fail;
-    pl.hl = vec[0];
-    pl.tau = vec[1];
-    for (int k = 0; k < 3; k++) {
-        pl.gain[k] = vec[2 + k];
-        pl.lim[k] = vec[5 + k];
-    }
     Py_ssize_t own = own_row ? single_mover(moving, L.n) : -1;
     if (!work_init(&w, L.n, L.q, 1, local))
         NOMEM();
     long bad;
     Py_BEGIN_ALLOW_THREADS
-    bad = run_rk4(s0, &L, &w, moving, own, dt, steps, check, &pl, a, act0, s, sg0, s_bad);
+    bad = run_rk4(s0, &L, &w, moving, own, dt, steps, check, &pl, s, sg0, s_bad);
     Py_END_ALLOW_THREADS
     work_free(&w);
     release(&bs);
@@ -981,7 +1017,7 @@ static const double *geometry_of(Buffers *bs, PyObject *const *args, Law *L)
     return s;
 }
 
-/* clearances(s, sc, obst, out) */
+/* clearances(s, sc, obst, out[, geometry (n, 4): each robot's L1/2, h, r1, r2]) */
 static PyObject *py_clearances(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     Buffers bs = {.used = 0};
@@ -989,13 +1025,16 @@ static PyObject *py_clearances(PyObject *self, PyObject *const *args, Py_ssize_t
     Work w;
     double local[LOCAL_DOUBLES];
     double *out;
-    const double *s;
-    if (!check_nargs(nargs, 4, "clearances") || !(s = geometry_of(&bs, args, &L)) ||
-        !(out = doubles(&bs, args[3], 12, 1, "out", NULL)))
+    const double *s, *geom = NULL;
+    if (nargs != 4 && !check_nargs(nargs, 5, "clearances"))
+        goto fail;
+    if (!(s = geometry_of(&bs, args, &L)) || !(out = doubles(&bs, args[3], 12, 1, "out", NULL)))
+        goto fail;
+    if (nargs == 5 && !(geom = doubles(&bs, args[4], 4 * L.n, 0, "geometry", NULL)))
         goto fail;
     if (!work_init(&w, L.n, L.q, 0, local))
         NOMEM();
-    clearances(s, &L, &w, -1, -1, out);
+    clearances(s, &L, &w, -1, -1, geom, out);
     work_free(&w);
     release(&bs);
     Py_RETURN_NONE;

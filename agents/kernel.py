@@ -91,27 +91,24 @@ def rk4(
 
 def rk4_plant(
     s0, sc, off, hd, obst, moving, dt: float, steps: int, check: bool, me: int,
-    actuator: np.ndarray, lag_state: np.ndarray, disturbance: np.ndarray, own_row: bool = True,
-) -> tuple[np.ndarray, np.ndarray, int, np.ndarray, np.ndarray, np.ndarray]:
-    """`rk4` with robot `me`'s row following its plant (model.md §9): its true L1/2, actuator
-    gains and limits and lag tau (`actuator` (8,): L1/2, tau, 3 gains, 3 limits; see
-    `plant.actuator_vector`), its lag state (3,) integrated alongside, and `disturbance`
-    (steps, 3) added to its accelerations, one row per RK4 step (all four stages see it).
+    params: np.ndarray, state: np.ndarray, xi: np.ndarray, own_row: bool = True,
+) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
+    """`rk4` with robot `me`'s row following its plant (model.md §9).
 
-    Returns (state, sigma at s0, bad step or -1, state after it, lag state at the end, actuator
-    output at s0). `me` must be moving."""
+    `params` (19,) and `state` (13,) are packed by `plant.OwnPlant`: true L1/2, tau, gains,
+    limits, bias, std, OU innovation and rho, noise mode; lag state, OU state, started flag, and
+    (written here) the actuator output at s0 and the first step's disturbance. `state` is
+    updated in place; `xi` (steps, 3) are this period's standard normals. `me` must move."""
     n = len(s0)
     s, sg0, s_bad = np.empty((n, 7)), np.empty((n, 3)), np.empty((n, 7))
-    a, act0 = np.array(lag_state, dtype=np.float64), np.empty(3)
-    w = _f64(disturbance)
-    vec = _f64(actuator)
-    rest = (float(dt), int(steps), bool(check), own_row, int(me), vec, a, w, s, sg0, s_bad, act0)
+    rest = (float(dt), int(steps), bool(check), own_row, int(me), params, state, xi, s, sg0, s_bad)
     try:
         bad = _kernel.rk4_plant(s0, sc, off, hd, obst, moving, *rest)
     except _REFUSED:
         flags = np.ascontiguousarray(moving, dtype=np.bool_)
+        rest = (*rest[:5], _f64(params), state, _f64(xi), s, sg0, s_bad)
         bad = _kernel.rk4_plant(*_law(s0, sc, off, hd, obst), flags, *rest)
-    return s, sg0, bad, s_bad, a, act0
+    return s, sg0, bad, s_bad
 
 
 def integrate(s0, sc, off, hd, obst, moving, dt: float, steps: int):
@@ -128,8 +125,9 @@ def lyapunov(s, sc, off, hd, obst) -> float:
         return _kernel.lyapunov(*_law(s, sc, off, hd, obst))
 
 
-def clearances(s, sc, obst) -> np.ndarray:
-    """Closest approaches at state s.
+def clearances(s, sc, obst, geometry: np.ndarray | None = None) -> np.ndarray:
+    """Closest approaches at state s (with `geometry` (n, 4), in each robot's own L1/2, h, r1,
+    r2: the true geometry of model.md §9).
 
     Returns a float array:
       [0] min robot-obstacle clearance (distance minus radii), [1] robot, [2] body, [3] obstacle;
@@ -138,10 +136,12 @@ def clearances(s, sc, obst) -> np.ndarray:
     Indices are -1 where there is nothing to measure.
     """
     out = np.empty(12)
+    extra = () if geometry is None else (geometry,)
     try:
-        _kernel.clearances(s, sc, obst, out)
+        _kernel.clearances(s, sc, obst, out, *extra)
     except _REFUSED:
-        _kernel.clearances(_f64(s), _f64(sc), _f64(obst), out)
+        extra = () if geometry is None else (_f64(geometry),)
+        _kernel.clearances(_f64(s), _f64(sc), _f64(obst), out, *extra)
     return out
 
 

@@ -21,7 +21,7 @@ of that: parameters, streams, the true geometry and the power the imperfections 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -130,14 +130,33 @@ def true_geometry(p: FlockParams, plant: Plant) -> np.ndarray:
     return out
 
 
-def actuator_vector(p: FlockParams, rp: RobotPlant) -> np.ndarray:
-    """(8,) for the kernel: true L1/2, tau, the three gains 1 + eps, the three limits."""
-    v = np.empty(8)
+NOISE_NONE, NOISE_WHITE, NOISE_OU = 0, 1, 2
+XI_BLOCK = 512  # periods of standard normals drawn at a time (the values do not depend on it)
+
+
+def plant_vector(p: FlockParams, rp: RobotPlant, dt: float) -> np.ndarray:
+    """(19,) for `kernel.rk4_plant`: true L1/2, tau, the gains 1 + eps (3), the limits (3), the
+    disturbance's bias (3), std (3), OU innovation std sqrt(1 - rho^2) (3), rho, noise mode."""
+    v = np.zeros(19)
     v[0] = p.L1 * (1.0 + rp.L1_error) / 2
     v[1] = rp.lag
     v[2:5] = [1.0 + e for e in rp.gain_error]
     v[5:8] = rp.saturation
+    v[8:11] = rp.disturbance_bias
+    v[11:14] = rp.disturbance_std
+    T = rp.correlation_time
+    if rp.random and T > 0:
+        rho = math.exp(-dt / T)
+        v[14:17] = np.array(rp.disturbance_std) * math.sqrt(1.0 - rho**2)
+        v[17], v[18] = rho, NOISE_OU
+    elif rp.random:
+        v[18] = NOISE_WHITE
     return v
+
+
+def _stream(seed: int, *key: int) -> np.random.Generator:
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(seed) & (2**63 - 1),
+                                                                       *key])))  # fmt: skip
 
 
 class Disturbance:
@@ -155,8 +174,7 @@ class Disturbance:
         self.std = np.array(rp.disturbance_std, dtype=np.float64)
         self.substeps = int(substeps)
         self.random = rp.random
-        ss = np.random.SeedSequence([int(seed) & (2**63 - 1), STREAM_DISTURBANCE, robot])
-        self.rng = np.random.Generator(np.random.PCG64(ss))
+        self.rng = _stream(seed, STREAM_DISTURBANCE, robot)
         T = rp.correlation_time
         self.rho = math.exp(-dt / T) if T > 0 else 0.0
         self.innovation = self.std * math.sqrt(1.0 - self.rho**2) if T > 0 else self.std
@@ -177,31 +195,47 @@ class Disturbance:
         return self.bias + w
 
 
-@dataclass
 class OwnPlant:
-    """What the agent of robot `me` keeps of its robot beyond the model's 7 states: the lag
-    state (the applied acceleration, 3) and its disturbance stream. `inputs()` is called once
-    per period, in tick order."""
+    """What the agent of robot `me` keeps of its robot beyond the model's 7 states, as the packed
+    vectors of `kernel.rk4_plant`: `params` (plant_vector) and `state` (13,: lag state a(0) = 0,
+    OU state, started flag, then the actuator output and disturbance of the period's start,
+    written by the kernel). The kernel computes the disturbance from this period's standard
+    normals, `xi()`, exactly as `Disturbance` does; call `xi()` once per period, in tick order."""
 
-    me: int
-    vector: np.ndarray  # actuator_vector
-    disturbance: Disturbance
-    lag_state: np.ndarray = field(default_factory=lambda: np.zeros(3))  # a(0) = 0
+    def __init__(self, me: int, params: np.ndarray, seed: int, substeps: int):
+        self.me = me
+        self.params = params
+        self.state = np.zeros(13)
+        self.substeps = int(substeps)
+        self.random = params[18] != NOISE_NONE
+        self.rng = _stream(seed, STREAM_DISTURBANCE, me)
+        self._block = np.zeros((self.substeps, 3))
+        self._next = XI_BLOCK if self.random else 0  # periods used of the block
 
     @staticmethod
     def of(p: FlockParams, plant: Plant, me: int, dt: float, substeps: int) -> OwnPlant:
-        rp = plant.robots[me]
-        return OwnPlant(
-            me, actuator_vector(p, rp), Disturbance(rp, plant.seed, me, dt, substeps)
-        )
+        return OwnPlant(me, plant_vector(p, plant.robots[me], dt), plant.seed, substeps)
 
-    def inputs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(actuator vector, lag state now, disturbance of each RK4 step of this period)."""
-        return self.vector, self.lag_state, self.disturbance.period()
+    def xi(self) -> np.ndarray:
+        """This period's (substeps, 3) standard normals (zeros when nothing is random)."""
+        if not self.random:
+            return self._block
+        m = self.substeps
+        if self._next == XI_BLOCK:
+            self._block = self.rng.standard_normal((XI_BLOCK * m, 3))
+            self._next = 0
+        k = self._next
+        self._next += 1
+        return self._block[k * m : (k + 1) * m]
+
+    @property
+    def started(self) -> np.ndarray:
+        """(6,): the actuator output and the disturbance at the start of the last period."""
+        return self.state[7:13]
 
 
 class PoseNoise:
-    """The noise receiver `me` adds to the peer rows it uses (model.md §9).
+    """The noise receiver `me` adds to the peer rows it uses (model.md §9.3).
 
     The noise of link src -> me at tick k is std_src * xi, where xi is row k of the stream
     `SeedSequence([seed, STREAM_POSE, src, me])` read as standard normals in rows of 7 (drawn
@@ -210,33 +244,52 @@ class PoseNoise:
     def __init__(self, plant: Plant, me: int):
         self.me = me
         self.seed = plant.seed
-        self.std = [np.array(r.pose_noise, dtype=np.float64) for r in plant.robots]
-        self.mask = [s > 0 for s in self.std]
-        self.peers = [j for j, r in enumerate(plant.robots) if j != me and r.noisy]
-        self._streams: dict[int, tuple[np.random.Generator, int, np.ndarray]] = {}
+        n = len(plant.robots)
+        self.std = np.array([r.pose_noise for r in plant.robots], dtype=np.float64).reshape(n, 7)
+        self.peers = np.array([j for j, r in enumerate(plant.robots) if j != me and r.noisy],
+                              dtype=np.intp)  # fmt: skip
+        masks = {tuple(self.std[j] > 0) for j in self.peers}
+        # one slice of columns for every noisy peer (x..theta2, or all 7) unless masks differ
+        mask = masks.pop() if len(masks) == 1 else None
+        cols = None if mask is None else sum(mask)
+        self.cols = cols if cols is not None and mask == tuple(c < cols for c in range(7)) else None
+        self.rows = np.zeros((n, NOISE_BLOCK, 7))  # the current block of each link's stream
+        self.block = np.full(n, -1, dtype=np.int64)  # which block that is
+        self._rng: dict[int, np.random.Generator] = {}
 
-    def _generator(self, src: int) -> np.random.Generator:
-        ss = np.random.SeedSequence([int(self.seed) & (2**63 - 1), STREAM_POSE, src, self.me])
-        return np.random.Generator(np.random.PCG64(ss))
+    def _load(self, src: int, block: int) -> None:
+        rng = self._rng.get(src)
+        if rng is None or self.block[src] > block:  # a new stream, or back to an earlier block
+            rng = self._rng[src] = _stream(self.seed, STREAM_POSE, src, self.me)
+            self.block[src] = -1
+        while self.block[src] < block:
+            self.rows[src] = rng.standard_normal((NOISE_BLOCK, 7))
+            self.block[src] += 1
 
     def xi(self, src: int, tick: int) -> np.ndarray:
         """Row `tick` of the stream of link src -> me (7 standard normals)."""
         block = tick // NOISE_BLOCK
-        got = self._streams.get(src)
-        if got is None or got[1] > block:
-            got = (self._generator(src), -1, np.empty((0, 7)))
-        rng, have, rows = got
-        while have < block:
-            rows = rng.standard_normal((NOISE_BLOCK, 7))
-            have += 1
-        self._streams[src] = (rng, have, rows)
-        return rows[tick - block * NOISE_BLOCK]
+        if self.block[src] != block:
+            self._load(src, block)
+        return self.rows[src, tick - block * NOISE_BLOCK].copy()
 
     def apply(self, view: np.ndarray, used: np.ndarray) -> np.ndarray:
         """`view` with the noise of each noisy peer row added in place (rows as used)."""
-        for j in self.peers:
-            m = self.mask[j]
-            view[j, m] += self.std[j][m] * self.xi(j, int(used[j]))[m]
+        peers = self.peers
+        ticks = np.asarray(used)[peers]
+        blocks = ticks // NOISE_BLOCK
+        if not np.array_equal(blocks, self.block[peers]):
+            for j, b in zip(peers.tolist(), blocks.tolist(), strict=True):
+                if self.block[j] != b:
+                    self._load(j, b)
+        xi = self.rows[peers, ticks - blocks * NOISE_BLOCK]
+        c = self.cols
+        if c is not None:
+            view[peers, :c] += self.std[peers, :c] * xi[:, :c]
+            return view
+        for r, j in enumerate(peers.tolist()):
+            m = self.std[j] > 0
+            view[j, m] += self.std[j, m] * xi[r, m]
         return view
 
 

@@ -80,12 +80,10 @@ class Stepper:
             s, sg, bad, s_bad = kernel.rk4(s0, *law, moving, self.dt, self.substeps, True)
             return Step(s, sg, int(bad), s_bad if bad >= 0 else None)
         own = self.own
-        vec, a, w = own.inputs()
-        s, sg, bad, s_bad, own.lag_state, act0 = kernel.rk4_plant(
-            s0, *law, moving, self.dt, self.substeps, True, own.me, vec, a, w
+        s, sg, bad, s_bad = kernel.rk4_plant(
+            s0, *law, moving, self.dt, self.substeps, True, own.me, own.params, own.state, own.xi()
         )
-        plant = np.concatenate((act0, w[0]))
-        return Step(s, sg, int(bad), s_bad if bad >= 0 else None, plant)
+        return Step(s, sg, int(bad), s_bad if bad >= 0 else None, own.started.copy())
 
     def period(self, flock: np.ndarray) -> np.ndarray:
         """The whole flock's closed loop over one period H, without barrier checks."""

@@ -53,16 +53,18 @@ def plant_costs(sc, ticks: int) -> None:
     used = np.zeros(sc.n, np.int64)
     tick = iter(range(10**9))
 
-    def imperfect():
+    def noisy():
         used[:] = next(tick)
-        v = noise.apply(view.copy(), used)
-        return real.flock(v)
+        return noise.apply(view.copy(), used)
 
-    base = best_of(lambda: model.flock(view.copy()), 3000)
-    cost = best_of(imperfect, 3000)
-    print(f"agent period, model:          {base * 1e6:8.1f} us")
-    print(f"agent period, every imperfection: {cost * 1e6:4.1f} us  ratio {cost / base:.3f}"
-          f" (target <= 1.15)")  # fmt: skip
+    base = best_of(lambda: model.flock(view), 3000)
+    cost = best_of(lambda: real.flock(view), 3000)
+    heard = best_of(noisy, 3000)
+    print(f"agent period, model:                  {base * 1e6:6.1f} us")
+    print(f"agent period, its plant imperfect:    {cost * 1e6:6.1f} us  ratio {cost / base:.3f}"
+          f" (target <= 1.15: OU draws, lag states, gain, clipping, true L1)")  # fmt: skip
+    print(f"pose noise on the {sc.n - 1} peer rows it uses: {heard * 1e6:6.1f} us"
+          f" ({heard / base:.0%} of the model's period)")  # fmt: skip
     nominal, true = Lockstep(sc), Lockstep(sc.with_plant(robots=[
         {"id": rid, "L1_error": 0.03, "L2_error": -0.03} for rid in sc.ids]))  # fmt: skip
     s = sc.start_state()

@@ -675,6 +675,13 @@ def from_dict(data: dict, source: str = "scenario") -> Scenario:
         comm=comm,
         plant=plant,
     )
+    for rid, rp in zip(sc.ids, sc.robot_plant().robots, strict=True):
+        if 0 < rp.lag < dt / 2:  # RK4 on a(t)' = (c - a) / tau is stable for dt / tau < 2.78
+            raise ScenarioError(
+                f"{source}: 'plant.lag' (robot {rid}) = {rp.lag} s is shorter than half the RK4"
+                f" step, 'run.dt' / 2 = {dt / 2:g} s: RK4 would not resolve it (use 0 for no"
+                " lag, or a smaller dt)"
+            )
     problems = domain_violations(sc.start_state(), sc.flock_params(), sc.ids)
     if problems:
         raise ScenarioError(

@@ -65,8 +65,13 @@ def _rk4_period(s, a, packed, dt, steps, hl, me, act, w):
 
 @pytest.mark.parametrize(
     "extra",
-    [{}, {"lag": 0.15, "saturation": [0.5, 0.02, 1.0], "L1_error": 0.03}],
-    ids=["bias+gain", "bias+gain+lag+saturation+L1"],
+    [
+        {},
+        {"lag": 0.15, "saturation": [0.5, 0.02, 1.0], "L1_error": 0.03},
+        {"disturbance_std": [0.01, 0.002, 0.003], "correlation_time": 0.3},
+        {"disturbance_std": [0.01, 0.002, 0.003]},
+    ],
+    ids=["bias+gain", "bias+gain+lag+saturation+L1", "bias+gain+OU", "bias+gain+white"],
 )
 def test_bias_and_gain_against_an_independent_integration(extra):
     """One robot with a constant bias and a gain error: the in-process run (agents over the bus,
@@ -82,20 +87,24 @@ def test_bias_and_gain_against_an_independent_integration(extra):
     hl = p.L1 * (1 + extra.get("L1_error", 0.0)) / 2
     lim = np.array(extra.get("saturation", [math.inf] * 3), dtype=float)
     act = (1 + np.array(eps), lim, extra.get("lag", 0.0))
-    w = np.tile(bias, (sc.substeps, 1))
+    # the disturbance of every RK4 step, from the stream as model.md §9.2 defines it
+    stream = Disturbance(sc.robot_plant().robots[ME], 0, ME, sc.dt, sc.substeps)
     s, a = sc.start_state(), np.zeros(3)
     state, act_log = res.arrays["state"], res.arrays["actuator"]
     for k in range(state.shape[0] - 1):
         if extra.get("lag"):  # the logged actuator output is the lag state at the tick
             assert np.max(np.abs(act_log[k, ME] - a)) < 1e-9, k
         model, _ = _rk4_period(s, a, packed, sc.dt, sc.substeps, hl, None, act, None)
+        w = stream.period()
+        assert np.array_equal(res.arrays["disturbance"][k, ME], w[0]), k
         plant, a = _rk4_period(s, a, packed, sc.dt, sc.substeps, hl, ME, act, w)
         s = model.copy()
         s[ME] = plant[ME]
         assert np.max(np.abs(state[k + 1] - s)) < 1e-9, k
     ideal = inprocess.run(S.load("arrowhead").with_time(t_max=3.0)).arrays["state"]
     assert np.max(np.abs(state - ideal)) > 1e-6
-    assert np.allclose(res.arrays["disturbance"][:-1, ME], bias)
+    if "disturbance_std" not in extra:
+        assert np.allclose(res.arrays["disturbance"][:-1, ME], bias)
     assert np.all(res.arrays["disturbance"][:-1, [0, 1, 3, 4, 5]] == 0)
 
 

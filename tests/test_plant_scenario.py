@@ -219,6 +219,8 @@ BAD = [  # (the [plant] section, field, robot or None, words)
     ({"disturbance_std": -0.1}, "plant.disturbance_std", None, "must not be negative"),
     ({"disturbance_std": [0.1, -0.1, 0.0]}, "plant.disturbance_std[1]", None, "not be negative"),
     ({"lag": -0.01}, "plant.lag", None, "must not be negative"),
+    ({"lag": 0.005}, "plant.lag", "A1", "shorter than half the RK4 step"),
+    ({"robots": [{"id": "A3", "lag": 0.001}]}, "plant.lag", "A3", "shorter than half"),
     ({"correlation_time": -1.0}, "plant.correlation_time", None, "must not be negative"),
     ({"pose_noise": -0.01}, "plant.pose_noise", None, "must not be negative"),
     ({"pose_noise": [0.1, 0.1, 0.0, 0.0, 0.0, -1.0, 0.0]}, "plant.pose_noise[5]", None, "negative"),

@@ -132,7 +132,8 @@ def rows(sc, count: int, plant_rows: bool, seed: int = 0):
         s = s + rng.normal(scale=1e-3, size=s.shape)
         sigma = rng.normal(scale=0.1, size=(n, 3))
         plant = rng.normal(size=(n, 6)) if plant_rows else None
-        out.append(PlantRow(k, k * sc.H, s.copy(), sigma, np.zeros(n, np.int64), [], plant=plant))
+        age = np.ones(n, np.int64)  # stale views: their sigma is not the law's at the true flock
+        out.append(PlantRow(k, k * sc.H, s.copy(), sigma, age, [], plant=plant))
     return out
 
 
@@ -225,3 +226,30 @@ def test_check_tick_with_geometry_on_a_non_finite_state(arrowhead):
     clear = truth.clearances(s, g, *[p.packed()[k] for k in (0, 3)])
     ending = rules.check_tick(1, 0.1, s, clear, p, arrowhead.ids, 10, geometry=g)
     assert ending.outcome == "not_finite" and ending.violation.robots == ("A4",)
+
+
+@pytest.mark.parametrize("name", ["arrowhead", "column"])
+def test_kernel_clearances_in_a_mismatched_geometry_are_the_numpy_reference(name):
+    """The world's check (kernel.clearances with a geometry) against truth.clearances, the numpy
+    reference, with every robot's lengths off by up to 5 %."""
+    from trailerflock.scenario import load
+
+    sc = load(name)
+    p = sc.flock_params()
+    packed, obst = p.packed()[0], p.packed()[3]
+    rng = np.random.default_rng(11)
+    errors = [
+        {"L1_error": float(a), "L2_error": float(b)} for a, b in rng.uniform(-0.05, 0.05, (sc.n, 2))
+    ]
+    plant = Plant(tuple(RobotPlant(**e) for e in errors))
+    g = true_geometry(p, plant)
+    assert not np.array_equal(g, truth.nominal_geometry(packed, sc.n))
+    differ = 0
+    for s in [*states(sc, rng, 150, 0.05), *states(sc, rng, 150, 3.0)]:
+        want = truth.clearances(s, g, packed, obst)
+        got = kernel.clearances(s, packed, obst, g)
+        idx = [1, 2, 3, 5, 6, 7, 8, 10, 11]
+        np.testing.assert_array_equal(got[idx], want[idx])
+        np.testing.assert_allclose(got[[0, 4, 9]], want[[0, 4, 9]], rtol=0, atol=1e-12)
+        differ += not np.allclose(got, kernel.clearances(s, packed, obst))
+    assert differ > 100

@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 
+from ..agents import kernel
 from ..agents.plant import Plant, power, true_geometry
 from ..agents.stepping import Stepper
 from ..scenario import Scenario
@@ -48,16 +49,23 @@ class Lockstep:
         if self.geometry is None:
             return self.stepper.clearances(state)
         sc, _, _, obst = self.stepper.packed
-        return truth.clearances(state, self.geometry, sc, obst)
+        return kernel.clearances(np.ascontiguousarray(state, np.float64), sc, obst, self.geometry)
 
     def power(self, before: np.ndarray, row: Row) -> float:
         """P over the period that ended at `row`, at the true state `before` it started from:
         the accelerations are the robots' actuator output plus disturbance where the row carries
         them, else the sigma they applied (the plant is the model)."""
         plant = getattr(row, "plant", None)
+        if plant is None and self.exact(row):
+            return 0.0  # every agent's sigma was the law's at the true flock, applied as is
         accel = row.sigma if plant is None else plant[:, :3] + plant[:, 3:]
         with np.errstate(all="ignore"):
             return power(before, accel, self.half_l1, self.stepper.packed)
+
+    def exact(self, row: Row) -> bool:
+        """Every agent integrated the true flock over the period that ended at `row`: current,
+        noise-free views under a model that moves the peers, and robots that move as the model."""
+        return self.plant.ideal and views_exact(self.sc.comm.peer_model, row.peer_age)
 
     def take(self, row: Row) -> Ending | None:
         """Log one complete row; return the ending if the run ends at it."""
@@ -71,7 +79,7 @@ class Lockstep:
         ending = check_tick(
             row.tick, row.t, row.state, clear, self.p, self.sc.ids, self.last_tick,
             row.reports,
-            exact=views_exact(self.sc.comm.peer_model, row.peer_age),
+            exact=self.exact(row),
             geometry=self.geometry,
         )  # fmt: skip
         if ending is not None and not np.isfinite(row.state).all():
