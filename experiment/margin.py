@@ -79,7 +79,7 @@ KNOBS: dict[str, Knob] = {
         Knob("disturbance_std", "plant", _ACC, low=1e-3, high=1.0, scale=GEOMETRIC),
         Knob("disturbance_bias", "plant", _ACC, high=0.5),
         Knob("correlation_time", "plant", "s", low=0.02, high=100.0, scale=GEOMETRIC),
-        Knob("lag", "plant", "s", low=1e-3, high=5.0, scale=GEOMETRIC),
+        Knob("lag", "plant", "s", low=0.01, high=5.0, scale=GEOMETRIC),  # >= dt / 2
         Knob("gain_error", "plant", "1", high=1.0),
         Knob("saturation", "plant", _ACC, SMALLER, low=1e-2, high=10.0, scale=GEOMETRIC),
         Knob("L1_error", "plant", "1", high=0.5),

@@ -55,7 +55,9 @@ Columns of `sweep.csv` (times in s, lengths in m; clearance = distance minus pro
 - formation_error_end: summary.json's formation_error; lyapunov_max_rel_rise: the largest rise
   of L between two ticks relative to L (negative: L fell at every tick); lyapunov_max_rise: the
   same, absolute; power_max: the largest power P the imperfections (and stale views) fed into L
-  (summary.json's, model.md §9).
+  (summary.json's, model.md §9). disturbance_mean, disturbance_std_realised: the realised
+  disturbance per component (v', omega1', omega2'; "a:b:c"), pooled over the logged ticks (each
+  period's first RK4 step) of every disturbed robot; empty when no robot is disturbed.
 """
 
 from __future__ import annotations
@@ -128,6 +130,8 @@ COLUMNS = (
     "lyapunov_max_rel_rise",
     "lyapunov_max_rise",
     "power_max",
+    "disturbance_mean",
+    "disturbance_std_realised",
 )
 SETTING_COLUMNS = (*COMM_COLUMNS, *PLANT_COLUMNS)
 TIMING_COLUMNS = (*SETTING_COLUMNS, "ticks", "wall_s")
@@ -410,7 +414,26 @@ def make_row(scenario: Scenario, setting: Setting, arrays: dict, summary: dict) 
         "lyapunov_max_rel_rise": float(summary["lyapunov_max_rel_rise"]),
         "lyapunov_max_rise": summary.get("lyapunov_max_rise"),
         "power_max": summary.get("power_max"),
+        **realised_disturbance(arrays),
     }
+
+
+def realised_disturbance(arrays: dict) -> dict:
+    """The pooled realised disturbance of the disturbed robots ("a:b:c" per component)."""
+    w = arrays.get("disturbance")
+    if w is None or w.shape[0] < 2:
+        return {"disturbance_mean": "", "disturbance_std_realised": ""}
+    w = w[:-1]  # the last row has no period
+    hit = np.any(w != 0, axis=(0, 2))
+    if not hit.any():
+        return {"disturbance_mean": "", "disturbance_std_realised": ""}
+    pooled = w[:, hit].reshape(-1, 3)
+
+    def text(v: np.ndarray) -> str:
+        return ":".join(f"{x:.4g}" for x in v)
+
+    return {"disturbance_mean": text(pooled.mean(axis=0)),
+            "disturbance_std_realised": text(pooled.std(axis=0))}  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -230,3 +230,23 @@ def test_burst_and_range_settings_plan_and_configure(arrowhead):
     cols = got[2].columns()
     assert (cols["burst"], cols["range"]) == ("0.05:0.5", 30.0)
     assert got[1].columns()["range"] is None and got[1].columns()["burst"] == ""
+
+
+def test_sweep_rows_carry_the_realised_disturbance():
+    """The CSV's realised disturbance: pooled over the disturbed robots' logged ticks."""
+    from trailerflock import scenario as S
+    from trailerflock.experiment import inprocess
+    from trailerflock.experiment.sweep import realised_disturbance
+
+    sc = S.load("line").with_time(t_max=30.0).with_plant(
+        seed=3, robots=[{"id": "A2", "disturbance_std": [0.01, 0.002, 0.0]},
+                        {"id": "A4", "disturbance_bias": [0.001, 0.0, 0.0]}])  # fmt: skip
+    a = inprocess.run(sc).arrays
+    got = realised_disturbance(a)
+    w = a["disturbance"][:-1][:, [1, 3]].reshape(-1, 3)
+    assert got["disturbance_mean"] == ":".join(f"{x:.4g}" for x in w.mean(axis=0))
+    assert got["disturbance_std_realised"] == ":".join(f"{x:.4g}" for x in w.std(axis=0))
+    std = [float(x) for x in got["disturbance_std_realised"].split(":")]
+    assert 0.004 < std[0] < 0.009 and std[2] == 0.0  # A2's 0.01 and A4's none, pooled
+    ideal = inprocess.run(S.load("line").with_time(t_max=5.0)).arrays
+    assert realised_disturbance(ideal) == {"disturbance_mean": "", "disturbance_std_realised": ""}
