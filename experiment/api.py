@@ -65,6 +65,7 @@ __all__ = [
 ]
 
 ARRAYS = ("t", "state", "sigma", "lyapunov", "clearance", "peer_age")
+OPTIONAL_ARRAYS = ("power", "dissipation", "actuator", "disturbance")  # absent from older runs
 SIGMA_FIELDS = ("sigma1", "sigma2", "sigma3")
 
 
@@ -87,7 +88,9 @@ class Result:
     """A finished run: its outcome, summary.json, and trajectory.npz as numpy arrays.
 
     t (K,), state (K, n, 7) = x, y, theta1, theta2, v, omega1, omega2, sigma (K, n, 3),
-    lyapunov (K,), clearance (K, 2) = (robot-obstacle, robot-robot), peer_age (K, n) in ticks;
+    lyapunov (K,), clearance (K, 2) = (robot-obstacle, robot-robot), peer_age (K, n) in ticks,
+    power and dissipation (K,) (dL/dt = dissipation + power, model.md §9.5), and for robots
+    that move differently from the model actuator and disturbance (K, n, 3) (None otherwise);
     row 0 is the start, then one row per tick H. `folder` holds the files. A run with
     `serve_web` keeps its web viewer (`viewer`: `.url`, `.keep()`, `.close()`) serving the
     whole run until `close()` (also at the end of a `with` block, or of the process)."""
@@ -103,6 +106,10 @@ class Result:
     lyapunov: np.ndarray
     clearance: np.ndarray
     peer_age: np.ndarray
+    power: np.ndarray | None = None
+    dissipation: np.ndarray | None = None
+    actuator: np.ndarray | None = None
+    disturbance: np.ndarray | None = None
     figures: list[Path] = field(default_factory=list)
     viewer: WebViewer | None = field(default=None, repr=False, compare=False)
 
@@ -309,6 +316,7 @@ def open_run(folder: Path | str) -> Result:
         summary = json.loads((folder / "summary.json").read_text())
         with np.load(folder / "trajectory.npz") as z:
             arrays = {k: z[k] for k in ARRAYS}
+            arrays.update({k: z[k] for k in OPTIONAL_ARRAYS if k in z.files})
     except (OSError, ValueError, KeyError) as exc:
         raise RunFolderError(f"{folder}: the run's files cannot be read ({exc})") from None
     sc = load(folder / "scenario.toml")

@@ -274,3 +274,14 @@ def test_each_imperfection_distributed_equals_in_process(tmp_path, wire):
                 assert np.array_equal(arrays[key], ref[key], equal_nan=True), (name, key)
         moved = inprocess.run(S.load("line").with_time(t_max=4.0).with_comm(delay=0.1)).arrays
         assert not np.array_equal(arrays["state"], moved["state"]), name
+
+
+def test_api_result_has_the_plant_arrays(tmp_path):
+    import trailerflock as tf
+
+    sc = tf.load("line").with_time(t_max=3.0).with_plant(lag=0.1, disturbance_std=0.01)
+    res = tf.run(sc, out=tmp_path / "run", record=False)
+    assert res.actuator.shape == res.disturbance.shape == (31, 6, 3)
+    assert res.power.shape == res.dissipation.shape == (31,) and np.isnan(res.power[-1])
+    ideal = tf.run(sc.with_plant(lag=0.0, disturbance_std=0.0), out=tmp_path / "i", record=False)
+    assert ideal.actuator is None and ideal.power[0] == 0.0
