@@ -254,40 +254,43 @@ class PoseNoise:
         cols = None if mask is None else sum(mask)
         self.cols = cols if cols is not None and mask == tuple(c < cols for c in range(7)) else None
         self.rows = np.zeros((n, NOISE_BLOCK, 7))  # the current block of each link's stream
-        self.block = np.full(n, -1, dtype=np.int64)  # which block that is
+        self._blocks = [-1] * n  # which block that is
         self._rng: dict[int, np.random.Generator] = {}
+        self._peer_list = self.peers.tolist()
+        self._std_peers = self.std[self.peers]
 
     def _load(self, src: int, block: int) -> None:
         rng = self._rng.get(src)
-        if rng is None or self.block[src] > block:  # a new stream, or back to an earlier block
+        if rng is None or self._blocks[src] > block:  # a new stream, or back to an earlier block
             rng = self._rng[src] = _stream(self.seed, STREAM_POSE, src, self.me)
-            self.block[src] = -1
-        while self.block[src] < block:
+            self._blocks[src] = -1
+        while self._blocks[src] < block:
             self.rows[src] = rng.standard_normal((NOISE_BLOCK, 7))
-            self.block[src] += 1
+            self._blocks[src] += 1
 
     def xi(self, src: int, tick: int) -> np.ndarray:
         """Row `tick` of the stream of link src -> me (7 standard normals)."""
         block = tick // NOISE_BLOCK
-        if self.block[src] != block:
+        if self._blocks[src] != block:
             self._load(src, block)
         return self.rows[src, tick - block * NOISE_BLOCK].copy()
 
     def apply(self, view: np.ndarray, used: np.ndarray) -> np.ndarray:
         """`view` with the noise of each noisy peer row added in place (rows as used)."""
-        peers = self.peers
-        ticks = np.asarray(used)[peers]
-        blocks = ticks // NOISE_BLOCK
-        if not np.array_equal(blocks, self.block[peers]):
-            for j, b in zip(peers.tolist(), blocks.tolist(), strict=True):
-                if self.block[j] != b:
-                    self._load(j, b)
-        xi = self.rows[peers, ticks - blocks * NOISE_BLOCK]
+        ticks = used.tolist()
+        block, at = self._blocks, []
+        for j in self._peer_list:
+            k = ticks[j]
+            b = k // NOISE_BLOCK
+            if block[j] != b:
+                self._load(j, b)
+            at.append(k - b * NOISE_BLOCK)
+        xi = self.rows[self.peers, at]
         c = self.cols
         if c is not None:
-            view[peers, :c] += self.std[peers, :c] * xi[:, :c]
+            view[self.peers, :c] += self._std_peers[:, :c] * xi[:, :c]
             return view
-        for r, j in enumerate(peers.tolist()):
+        for r, j in enumerate(self._peer_list):
             m = self.std[j] > 0
             view[j, m] += self.std[j, m] * xi[r, m]
         return view
