@@ -1,14 +1,18 @@
 """The delay findings redone on imperfect robots (docs/findings.md, "Imperfect robots").
 
     python studies/plant_findings.py [--out docs/findings/plant] [--jobs 2] [--t-max 800]
-        [--parts ablation,delay,disturbance] [--formations ...] [--models ...]
+        [--parts ablation,delay,delay_mild,disturbance] [--formations ...] [--models ...]
 
 Three studies, every run in-process (bitwise the distributed run), each result one JSON line:
 
 - ablation: each part of the `realistic` profile alone (and all of it) at delay 0, per formation
   and peer model: which imperfection breaks what (ablation.jsonl);
 - delay: `margin --over delay` (0..3 ticks) with the whole `realistic` profile, with no loss and
-  with 10 % loss (delay.jsonl);
+  with 10 % loss (delay.jsonl); delay_mild: the same with only the parts every formation
+  tolerates at delay 0 (disturbance, gain error, saturation; delay_mild.jsonl);
+- robust: the whole profile against variants of the law's own knobs (beta 1e-4, 1e-3; the
+  clearance eps2 + 0.05, + 0.1 m, i.e. wider protective discs), predict/compensate/inflate at
+  delay 0 and 1 tick (robust.jsonl);
 - disturbance: `margin --over disturbance_std` (every component, every robot; Ornstein-Uhlenbeck
   with the profile's correlation time), the rest of the plant ideal, at delay 0 and 1 tick
   (disturbance.jsonl).
@@ -35,6 +39,10 @@ from trailerflock.experiment.sweep import Setting, run_inprocess
 FORMATIONS = ("arrowhead", "double_platoon", "line", "column")
 MODELS = ("hold", "predict", "compensate", "inflate")
 PROFILE = "realistic"
+MILD = {  # the parts of the profile every formation tolerates at delay 0 (see ablation.jsonl)
+    "disturbance_std": 0.02, "correlation_time": 1.0, "gain_error": 0.02, "saturation": 1.0,
+    "alternate": ["gain_error"],
+}
 PARTS = {  # the parts of the realistic profile, each alone (scenario/plants/realistic.toml)
     "disturbance": {"disturbance_std": 0.02, "correlation_time": 1.0},
     "lag": {"lag": 0.1},
@@ -83,15 +91,55 @@ def ablation(out: Path, formations, models, t_max: float, jobs: int) -> None:
             print(json.dumps(rec), flush=True)
 
 
-def delay_margins(out: Path, formations, models, t_max: float, jobs: int) -> None:
-    path = out / "delay.jsonl"
+VARIANTS = {  # the law's own knobs that might buy robustness: a wider-reaching barrier, wider discs
+    "paper": {},
+    "beta=1e-4": {"gains": {"beta": 1e-4}},
+    "beta=1e-3": {"gains": {"beta": 1e-3}},
+    "eps2+0.05": {"robot": {"eps2": 0.25}},
+    "eps2+0.10": {"robot": {"eps2": 0.30}},
+}
+
+
+def robust(out: Path, formations, models, t_max: float, jobs: int) -> None:
+    """The realistic profile against variants of the law's parameters, at delay 0 and 1 tick."""
+    path = out / "robust.jsonl"
+    tasks = []
+    for name in formations:
+        for variant, change in VARIANTS.items():
+            d = base(name, t_max).to_dict()
+            for section, values in change.items():
+                d[section].update(values)
+            sc = S.from_dict(d).with_plant_file(PROFILE)
+            for model in [m for m in models if m != "hold"]:
+                for delay in (0.0, 0.1):
+                    key = (name, variant, model, delay)
+                    tasks.append((key, sc, Setting(model, delay, 0.0, 0.0)))
+    ctx = multiprocessing.get_context("spawn")
+    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+        futures = {pool.submit(run_inprocess, sc, st): key for key, sc, st in tasks}
+        for fut in cf.as_completed(futures):
+            (name, variant, model, delay), row = futures[fut], fut.result().row
+            rec = {"formation": name, "variant": variant, "peer_model": model, "delay_s": delay,
+                   "outcome": row["outcome"], "t_end": row["t_end"],
+                   "robots": row["contact_robots"], "bodies": row["contact_bodies"],
+                   "constraint": row["contact_constraint"], "x": row["contact_x"],
+                   "y": row["contact_y"],
+                   "min_clearance_robot": row["min_clearance_robot"]}  # fmt: skip
+            emit(path, rec)
+            print(json.dumps(rec), flush=True)
+
+
+def delay_margins(out: Path, formations, models, t_max: float, jobs: int, mild: bool) -> None:
+    path = out / ("delay_mild.jsonl" if mild else "delay.jsonl")
     for name in formations:
         for model in models:
             for drop in (0.0, 0.1):
-                sc = base(name, t_max).with_plant_file(PROFILE)
+                sc = base(name, t_max)
+                sc = sc.with_plant(**MILD) if mild else sc.with_plant_file(PROFILE)
                 m = margin(sc, model, over="delay", drop=drop, max_delay=3, accept_t_max=True,
                            jobs=jobs)  # fmt: skip
-                rec = {"formation": name, "profile": PROFILE, "drop": drop, **m.to_json()}
+                profile = "mild" if mild else PROFILE
+                rec = {"formation": name, "profile": profile, "drop": drop, **m.to_json()}
                 emit(path, rec)
                 print(m.describe(), flush=True)
 
@@ -114,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("docs/findings/plant"))
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--t-max", type=float, default=800.0)
-    ap.add_argument("--parts", default="ablation,delay,disturbance")
+    ap.add_argument("--parts", default="ablation,delay,delay_mild,disturbance")
     ap.add_argument("--formations", default=",".join(FORMATIONS))
     ap.add_argument("--models", default=",".join(MODELS))
     a = ap.parse_args(argv)
@@ -125,8 +173,10 @@ def main(argv: list[str] | None = None) -> int:
     for part in a.parts.split(","):
         if part == "ablation":
             ablation(a.out, forms, models, a.t_max, a.jobs)
-        elif part == "delay":
-            delay_margins(a.out, forms, models, a.t_max, a.jobs)
+        elif part in ("delay", "delay_mild"):
+            delay_margins(a.out, forms, models, a.t_max, a.jobs, part == "delay_mild")
+        elif part == "robust":
+            robust(a.out, forms, models, a.t_max, a.jobs)
         elif part == "disturbance":
             disturbance_margins(a.out, forms, models, a.t_max, a.jobs)
         else:
