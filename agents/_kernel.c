@@ -885,47 +885,11 @@ static long run_rk4(const double *s0, const Law *L, Work *w, const unsigned char
     return bad;
 }
 
-/* rk4(s0, sc, off, hd, obst, moving, dt, steps, check, own_row, s_out, sg_out, bad_out) -> bad */
-static PyObject *py_rk4(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
-{
-    Buffers bs = {.used = 0};
-    Law L;
-    Work w;
-    double local[LOCAL_DOUBLES];
-    double *s, *sg0, *s_bad;
-    const double *s0;
-    const unsigned char *moving;
-    if (!check_nargs(nargs, 13, "rk4") || !(s0 = law_of(&bs, args, &L)) ||
-        !(moving = bytes_of(&bs, args[5], L.n, "moving")) ||
-        !(s = doubles(&bs, args[10], 7 * L.n, 1, "s_out", NULL)) ||
-        !(sg0 = doubles(&bs, args[11], 3 * L.n, 1, "sg_out", NULL)) ||
-        !(s_bad = doubles(&bs, args[12], 7 * L.n, 1, "bad_out", NULL)))
-        goto fail;
-    double dt = PyFloat_AsDouble(args[6]);
-    long steps = PyLong_AsLong(args[7]);
-    int check = PyObject_IsTrue(args[8]);
-    int own_row = PyObject_IsTrue(args[9]);
-    if (PyErr_Occurred() || check < 0 || own_row < 0)
-        goto fail;
-    Py_ssize_t own = own_row ? single_mover(moving, L.n) : -1;
-    if (!work_init(&w, L.n, L.q, 1, local))
-        NOMEM();
-    long bad;
-    Py_BEGIN_ALLOW_THREADS
-    bad = run_rk4(s0, &L, &w, moving, own, dt, steps, check, NULL, s, sg0, s_bad);
-    Py_END_ALLOW_THREADS
-    work_free(&w);
-    release(&bs);
-    return PyLong_FromLong(bad);
-fail:
-    release(&bs);
-    return NULL;
-}
-
-/* rk4_plant(s0, sc, off, hd, obst, moving, dt, steps, check, own_row, me, params (N_PLANT),
+/* rk4(s0, sc, off, hd, obst, moving, dt, steps, check, own_row, s_out, sg_out, bad_out) -> bad;
+ * rk4_plant(s0, sc, off, hd, obst, moving, dt, steps, check, own_row, me, params (N_PLANT),
  * state (N_PSTATE, in/out), xi (steps, 3), s_out, sg_out, bad_out) -> bad: rk4 with robot me's
  * row following its plant (see Plant and agents/plant.py, which packs both vectors). */
-static PyObject *py_rk4_plant(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+static PyObject *rk4_call(PyObject *const *args, Py_ssize_t nargs, int planted)
 {
     Buffers bs = {.used = 0};
     Law L;
@@ -935,33 +899,36 @@ static PyObject *py_rk4_plant(PyObject *self, PyObject *const *args, Py_ssize_t 
     double *s, *sg0, *s_bad;
     const double *s0;
     const unsigned char *moving;
-    if (!check_nargs(nargs, 17, "rk4_plant") || !(s0 = law_of(&bs, args, &L)) ||
-        !(moving = bytes_of(&bs, args[5], L.n, "moving")))
+    Py_ssize_t out = planted ? 14 : 10; /* the first output argument */
+    if (!check_nargs(nargs, out + 3, planted ? "rk4_plant" : "rk4") ||
+        !(s0 = law_of(&bs, args, &L)) || !(moving = bytes_of(&bs, args[5], L.n, "moving")))
         goto fail;
     double dt = PyFloat_AsDouble(args[6]);
     long steps = PyLong_AsLong(args[7]);
     int check = PyObject_IsTrue(args[8]);
     int own_row = PyObject_IsTrue(args[9]);
-    pl.me = PyLong_AsSsize_t(args[10]);
+    pl.me = planted ? PyLong_AsSsize_t(args[10]) : -1;
     if (PyErr_Occurred() || check < 0 || own_row < 0 || steps < 0)
         goto fail;
-    if (pl.me < 0 || pl.me >= L.n || !moving[pl.me]) {
+    if (planted && (pl.me < 0 || pl.me >= L.n || !moving[pl.me])) {
         PyErr_SetString(PyExc_ValueError, "rk4_plant: me must be a moving robot");
         goto fail;
     }
-    if (!(pl.par = doubles(&bs, args[11], N_PLANT, 0, "params", NULL)) ||
-        !(pl.st = doubles(&bs, args[12], N_PSTATE, 1, "plant_state", NULL)) ||
-        !(pl.xi = doubles(&bs, args[13], 3 * steps, 0, "xi", NULL)) ||
-        !(s = doubles(&bs, args[14], 7 * L.n, 1, "s_out", NULL)) ||
-        !(sg0 = doubles(&bs, args[15], 3 * L.n, 1, "sg_out", NULL)) ||
-        !(s_bad = doubles(&bs, args[16], 7 * L.n, 1, "bad_out", NULL)))
+    if (planted && (!(pl.par = doubles(&bs, args[11], N_PLANT, 0, "params", NULL)) ||
+                    !(pl.st = doubles(&bs, args[12], N_PSTATE, 1, "plant_state", NULL)) ||
+                    !(pl.xi = doubles(&bs, args[13], 3 * steps, 0, "xi", NULL))))
+        goto fail;
+    if (!(s = doubles(&bs, args[out], 7 * L.n, 1, "s_out", NULL)) ||
+        !(sg0 = doubles(&bs, args[out + 1], 3 * L.n, 1, "sg_out", NULL)) ||
+        !(s_bad = doubles(&bs, args[out + 2], 7 * L.n, 1, "bad_out", NULL)))
         goto fail;
     Py_ssize_t own = own_row ? single_mover(moving, L.n) : -1;
     if (!work_init(&w, L.n, L.q, 1, local))
         NOMEM();
     long bad;
+    const Plant *plant = planted ? &pl : NULL;
     Py_BEGIN_ALLOW_THREADS
-    bad = run_rk4(s0, &L, &w, moving, own, dt, steps, check, &pl, s, sg0, s_bad);
+    bad = run_rk4(s0, &L, &w, moving, own, dt, steps, check, plant, s, sg0, s_bad);
     Py_END_ALLOW_THREADS
     work_free(&w);
     release(&bs);
@@ -969,6 +936,16 @@ static PyObject *py_rk4_plant(PyObject *self, PyObject *const *args, Py_ssize_t 
 fail:
     release(&bs);
     return NULL;
+}
+
+static PyObject *py_rk4(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    return rk4_call(args, nargs, 0);
+}
+
+static PyObject *py_rk4_plant(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    return rk4_call(args, nargs, 1);
 }
 
 /* lyapunov(s, sc, off, hd, obst) -> float */

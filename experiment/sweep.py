@@ -83,25 +83,22 @@ import numpy as np
 from ..agents.delay import Burst
 from ..agents.plant import Plant
 from ..agents.violations import Violation
-from ..scenario import PEER_MODELS, Scenario, ScenarioError, from_dict, to_dict, to_toml
+from ..scenario import (
+    PEER_MODELS,
+    PLANT_KEYS,
+    Scenario,
+    ScenarioError,
+    from_dict,
+    to_dict,
+    to_toml,
+)
 from ..world import events
 from ..world.rules import FAILURES
 from ..world.truth import plant_of
 from .plantflags import add_plant_arguments, plant_from_args
 
 COMM_COLUMNS = ("scenario", "peer_model", "delay", "jitter", "drop", "burst", "range", "seed")
-PLANT_COLUMNS = (  # RobotPlant fields (plant_seed: Plant.seed), see `plant_columns`
-    "plant_seed",
-    "disturbance_std",
-    "disturbance_bias",
-    "correlation_time",
-    "lag",
-    "gain_error",
-    "saturation",
-    "L1_error",
-    "L2_error",
-    "pose_noise",
-)
+PLANT_COLUMNS = ("plant_seed", *PLANT_KEYS)  # RobotPlant fields (plant_seed: Plant.seed)
 COLUMNS = (
     *COMM_COLUMNS,
     *PLANT_COLUMNS,
