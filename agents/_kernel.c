@@ -970,6 +970,81 @@ fail:
     return NULL;
 }
 
+/* power(s, sc, off, hd, obst, accel (n, 3), half_l1 (n)) -> P: grad L(s) . (s'_true - s'_model)
+ * of model.md §9.5, with the robots' true accelerations and true L1/2 (agents/plant.power). */
+static PyObject *py_power(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Buffers bs = {.used = 0};
+    Law L;
+    Work w;
+    double local[LOCAL_DOUBLES];
+    const double *s, *acc, *hl;
+    if (!check_nargs(nargs, 7, "power") || !(s = law_of(&bs, args, &L)) ||
+        !(acc = doubles(&bs, args[5], 3 * L.n, 0, "accel", NULL)) ||
+        !(hl = doubles(&bs, args[6], L.n, 0, "half_l1", NULL)))
+        goto fail;
+    if (!work_init(&w, L.n, L.q, 0, local))
+        NOMEM();
+    double total = 0.0;
+    Py_BEGIN_ALLOW_THREADS
+    sigma_all(s, &L, &w);
+    for (Py_ssize_t i = 0; i < L.n; i++) {
+        const double *g = w.g + 5 * i, *sg = w.sg + 3 * i, *a = acc + 3 * i;
+        double v = S(s, i, 4), w1 = S(s, i, 5), w2 = S(s, i, 6);
+        double p = g[2] * v * (a[0] - sg[0]) + g[3] * w1 * (a[1] - sg[1]) +
+                   g[4] * w2 * (a[2] - sg[2]);
+        double dhl = hl[i] - L.sc[HALF_L1];
+        if (dhl != 0.0) {
+            double c1 = w.trig[4 * i], s1 = w.trig[4 * i + 1];
+            p += (FB(&w, i, 0, 0) + FB(&w, i, 1, 0)) * (-dhl * w1 * s1) +
+                 (FB(&w, i, 0, 1) + FB(&w, i, 1, 1)) * (dhl * w1 * c1);
+        }
+        total += p;
+    }
+    Py_END_ALLOW_THREADS
+    work_free(&w);
+    release(&bs);
+    return PyFloat_FromDouble(total);
+fail:
+    release(&bs);
+    return NULL;
+}
+
+/* add_noise(view (n, 7), peers (k), at (k), rows (n, B, 7), std (n, 7)): row peers[r] of view
+ * += std * rows[peers[r], at[r]] where std > 0 (model.md §9.3; indices as exact doubles). */
+static PyObject *py_add_noise(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Buffers bs = {.used = 0};
+    double *view;
+    const double *peers, *at, *rows, *std;
+    Py_ssize_t nv, k, k2, nr;
+    if (!check_nargs(nargs, 5, "add_noise") ||
+        !(view = doubles(&bs, args[0], -1, 1, "view", &nv)) ||
+        !(peers = doubles(&bs, args[1], -1, 0, "peers", &k)) ||
+        !(at = doubles(&bs, args[2], k, 0, "at", &k2)) ||
+        !(rows = doubles(&bs, args[3], -1, 0, "rows", &nr)) ||
+        !(std = doubles(&bs, args[4], nv, 0, "std", NULL)))
+        goto fail;
+    Py_ssize_t n = nv / 7, block = n ? nr / (7 * n) : 0;
+    for (Py_ssize_t r = 0; r < k; r++) {
+        Py_ssize_t j = (Py_ssize_t)peers[r], m = (Py_ssize_t)at[r];
+        if (j < 0 || j >= n || m < 0 || m >= block) {
+            PyErr_SetString(PyExc_IndexError, "add_noise: peer or row out of range");
+            goto fail;
+        }
+        const double *xi = rows + (j * block + m) * 7, *sd = std + 7 * j;
+        double *out = view + 7 * j;
+        for (int c = 0; c < 7; c++)
+            if (sd[c] > 0.0)
+                out[c] += sd[c] * xi[c];
+    }
+    release(&bs);
+    Py_RETURN_NONE;
+fail:
+    release(&bs);
+    return NULL;
+}
+
 /* Parse (s, sc, obst) for the geometric kernels. */
 static const double *geometry_of(Buffers *bs, PyObject *const *args, Law *L)
 {
@@ -1048,6 +1123,8 @@ static PyMethodDef methods[] = {
     {"rk4", (PyCFunction)(void (*)(void))py_rk4, METH_FASTCALL, "RK4 steps; the bad step."},
     {"rk4_plant", (PyCFunction)(void (*)(void))py_rk4_plant, METH_FASTCALL, "RK4, one plant."},
     {"lyapunov", (PyCFunction)(void (*)(void))py_lyapunov, METH_FASTCALL, "L(s)."},
+    {"power", (PyCFunction)(void (*)(void))py_power, METH_FASTCALL, "P of model.md 9.5."},
+    {"add_noise", (PyCFunction)(void (*)(void))py_add_noise, METH_FASTCALL, "Pose noise."},
     {"clearances", (PyCFunction)(void (*)(void))py_clearances, METH_FASTCALL, "Clearances."},
     {"feasible", (PyCFunction)(void (*)(void))py_feasible, METH_FASTCALL, "In the domain."},
     {NULL, NULL, 0, NULL},

@@ -125,6 +125,20 @@ def lyapunov(s, sc, off, hd, obst) -> float:
         return _kernel.lyapunov(*_law(s, sc, off, hd, obst))
 
 
+def power(s, sc, off, hd, obst, accel, half_l1) -> float:
+    """P = grad L(s) . (s'_true - s'_model) of model.md §9.5 (see `plant.power`)."""
+    try:
+        return _kernel.power(s, sc, off, hd, obst, accel, half_l1)
+    except _REFUSED:
+        return _kernel.power(*_law(s, sc, off, hd, obst), _f64(accel), _f64(half_l1))
+
+
+def add_noise(view, peers, at, rows, std) -> None:
+    """view[peers[r]] += std * rows[peers[r], at[r]] where std > 0, in place (plant.PoseNoise);
+    `peers` and `at` as float64 arrays of exact integers."""
+    _kernel.add_noise(view, peers, at, rows, std)
+
+
 def clearances(s, sc, obst, geometry: np.ndarray | None = None) -> np.ndarray:
     """Closest approaches at state s (with `geometry` (n, 4), in each robot's own L1/2, h, r1,
     r2: the true geometry of model.md §9).

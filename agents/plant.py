@@ -257,7 +257,8 @@ class PoseNoise:
         self._blocks = [-1] * n  # which block that is
         self._rng: dict[int, np.random.Generator] = {}
         self._peer_list = self.peers.tolist()
-        self._std_peers = self.std[self.peers]
+        self._peers_f = self.peers.astype(np.float64)
+        self._at = np.zeros(len(self._peer_list))
 
     def _load(self, src: int, block: int) -> None:
         rng = self._rng.get(src)
@@ -278,21 +279,14 @@ class PoseNoise:
     def apply(self, view: np.ndarray, used: np.ndarray) -> np.ndarray:
         """`view` with the noise of each noisy peer row added in place (rows as used)."""
         ticks = used.tolist()
-        block, at = self._blocks, []
-        for j in self._peer_list:
+        block, at = self._blocks, self._at
+        for r, j in enumerate(self._peer_list):
             k = ticks[j]
             b = k // NOISE_BLOCK
             if block[j] != b:
                 self._load(j, b)
-            at.append(k - b * NOISE_BLOCK)
-        xi = self.rows[self.peers, at]
-        c = self.cols
-        if c is not None:
-            view[self.peers, :c] += self._std_peers[:, :c] * xi[:, :c]
-            return view
-        for r, j in enumerate(self._peer_list):
-            m = self.std[j] > 0
-            view[j, m] += self.std[j, m] * xi[r, m]
+            at[r] = k - b * NOISE_BLOCK
+        kernel.add_noise(view, self._peers_f, at, self.rows, self.std)
         return view
 
 
@@ -303,12 +297,23 @@ def power(
     packed: tuple[np.ndarray, ...],
 ) -> float:
     """P = grad L(s) . (s'_true - s'_model): the power the imperfections (and the information
-    the agents lacked) feed into L at the true state s (model.md §9).
+    the agents lacked) feed into L at the true state s (model.md §9.5).
 
     s'_model is the closed loop of the true flock (sigma of the law at s); s'_true has the
     accelerations `accel` (n, 3) the robots really had (actuator output plus disturbance) and
     each robot's true L1/2 (`half_l1` (n,), None: nominal). Along the true motion
-    dL/dt = -sum(delta1 v^2 + delta2 w1^2 + delta3 w2^2) + P exactly."""
+    dL/dt = -sum(delta1 v^2 + delta2 w1^2 + delta3 w2^2) + P exactly. Computed in the kernel;
+    `power_reference` is the same in numpy."""
+    s = np.ascontiguousarray(state, dtype=np.float64)
+    if half_l1 is None:
+        hl = np.full(len(s), packed[0][0])
+    else:
+        hl = np.ascontiguousarray(half_l1, np.float64)
+    return float(kernel.power(s, *packed, np.ascontiguousarray(accel, np.float64), hl))
+
+
+def power_reference(state, accel, half_l1, packed) -> float:
+    """`power` in numpy, term by term as model.md §9.5 writes it (for tests)."""
     s = np.ascontiguousarray(state, dtype=np.float64)
     f, g = kernel.gradient(s, *packed)
     sig = kernel.sigma(s, *packed)

@@ -285,3 +285,21 @@ def test_api_result_has_the_plant_arrays(tmp_path):
     assert res.power.shape == res.dissipation.shape == (31,) and np.isnan(res.power[-1])
     ideal = tf.run(sc.with_plant(lag=0.0, disturbance_std=0.0), out=tmp_path / "i", record=False)
     assert ideal.actuator is None and ideal.power[0] == 0.0
+
+
+def test_power_in_the_kernel_is_the_numpy_reference():
+    from trailerflock.agents.plant import power, power_reference
+
+    sc = S.load("column")
+    p = sc.flock_params()
+    packed = p.packed()
+    rng = np.random.default_rng(5)
+    s = sc.start_state()
+    errors = rng.uniform(-0.05, 0.05, sc.n)
+    hl = true_geometry(p, Plant(tuple(RobotPlant(L1_error=e) for e in errors)))
+    for _ in range(20):
+        s = s + rng.normal(scale=0.01, size=s.shape) * [1, 1, 1, 1, 0.1, 0.1, 0.1]
+        acc = kernel.sigma(s, *packed) + rng.normal(scale=0.01, size=(sc.n, 3))
+        for half in (None, hl[:, 0]):
+            want = power_reference(s, acc, half, packed)
+            assert power(s, acc, half, packed) == pytest.approx(want, rel=1e-12, abs=1e-12)
