@@ -31,7 +31,7 @@ PLANT_FLAGS = (
         "correlation_time",
         "s, >= 0: 0 white per RK4 step, > 0 Ornstein-Uhlenbeck with this correlation time",
     ),
-    ("--lag", "lag", "first-order actuation lag tau, s, >= 0 (0: none)"),
+    ("--lag", "lag", "first-order actuation lag tau, s: 0 (none) or >= dt/2"),
     (
         "--gain-error",
         "gain_error",

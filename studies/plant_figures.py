@@ -115,36 +115,40 @@ def margins_tables(delay: list[dict], dist: list[dict]) -> str:
 
 
 def margins_figure(delay: list[dict], dist: list[dict], path: Path) -> None:
-    fig, axes = plt.subplots(1, 2, figsize=(13, 4.2))
-    models = [m for m in MODELS if any(r["peer_model"] == m for r in delay + dist)]
-    width = 0.8 / max(1, len(models))
-    for ax, rows, key, vals, title in (
-        (axes[0], delay, "drop", (0.0, 0.1), "delay margin [ticks of 0.1 s], mild profile"),
-        (axes[1], dist, "delay_s", (0.0, 0.1), "largest disturbance std [m/s², rad/s²]"),
-    ):
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.4))
+    for ax, rows, key, title, stub in (
+        (axes[0], delay, "drop", "delay margin [ticks of 0.1 s], mild profile; hatched: 10 % loss",
+         0.06),
+        (axes[1], dist, "delay_s", "largest disturbance std [m/s², rad/s²]; hatched: 1 tick delay",
+         0.002),
+    ):  # fmt: skip
+        models = [m for m in MODELS if any(r["peer_model"] == m for r in rows)]
+        width = 0.8 / max(1, len(models))
         cell = {(r["formation"], r["peer_model"], r[key]): r for r in rows}
+        top = max([r["margin"] or 0 for r in rows] + [stub])
         for k, m in enumerate(models):
-            for j, v in enumerate(vals):
-                xs, ys = [], []
+            for j, v in enumerate((0.0, 0.1)):
                 for i, f in enumerate(FORMATIONS):
                     r = cell.get((f, m, v))
                     if r is None:
                         continue
                     got = r["margin"]
-                    xs.append(i + (k - len(models) / 2 + 0.5) * width)
-                    ys.append(-0.3 if got is None or got < 0 else got)
-                hatch = "//" if j else ""
-                ax.bar(np.array(xs) + (j - 0.5) * width / 2, ys, width / 2,
-                       label=f"{m}, {key} {v:g}", hatch=hatch,
-                       color=plt.cm.tab10(k), alpha=0.9 if j == 0 else 0.55)  # fmt: skip
+                    x = i + (k - len(models) / 2 + 0.5) * width + (j - 0.5) * width / 2
+                    none = got is None or got < 0
+                    h = stub if none or got == 0 else got
+                    ax.bar(x, h, width / 2, color="white" if none else plt.cm.tab10(k),
+                           edgecolor=plt.cm.tab10(k), hatch="//" if j else "",
+                           alpha=1.0 if j == 0 else 0.6,
+                           label=f"{m}" if (i == 0 and j == 0) else None)  # fmt: skip
+                    text = "none" if none else margin_text(r)
+                    ax.text(x, h + top * 0.02, text, ha="center", va="bottom", fontsize=6,
+                            rotation=90)  # fmt: skip
         ax.set_xticks(range(len(FORMATIONS)), FORMATIONS)
-        ax.axhline(0, color="black", lw=0.6)
-        ax.set_title(title, fontsize=10)
-        if key == "delay_s":
-            ax.set_yscale("symlog", linthresh=0.01)
-    axes[0].legend(fontsize=7, ncol=2)
-    axes[1].legend(fontsize=7, ncol=2)
-    fig.suptitle("Imperfect robots (bars below 0: no margin; t <= 800 s)", fontsize=11)
+        ax.set_ylim(0, top * 1.35)
+        ax.set_title(title, fontsize=9)
+        ax.legend(fontsize=7, ncol=len(models), loc="upper left")
+    fig.suptitle("Imperfect robots: margins with no failure up to t = 800 s (white bars: none)",
+                 fontsize=11)  # fmt: skip
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -10,9 +10,10 @@ Three studies, every run in-process (bitwise the distributed run), each result o
 - delay: `margin --over delay` (0..3 ticks) with the whole `realistic` profile, with no loss and
   with 10 % loss (delay.jsonl); delay_mild: the same with only the parts every formation
   tolerates at delay 0 (disturbance, gain error, saturation; delay_mild.jsonl);
-- robust: the whole profile against variants of the law's own knobs (beta 1e-4, 1e-3; the
-  clearance eps2 + 0.05, + 0.1 m, i.e. wider protective discs), predict/compensate/inflate at
-  delay 0 and 1 tick (robust.jsonl);
+- robust: the whole profile against variants of the law's own knobs (beta 1e-3, a robot-robot
+  barrier 100 times stronger; the clearance eps2 + 0.05 m, i.e. wider protective discs; and
+  beta 1e-3 with the dynamic-bound gains gamma at 0.1 or 1), at delay 0 and 1 tick
+  (robust.jsonl);
 - disturbance: `margin --over disturbance_std` (every component, every robot; Ornstein-Uhlenbeck
   with the profile's correlation time), the rest of the plant ideal, at delay 0 and 1 tick
   (disturbance.jsonl).
@@ -93,19 +94,21 @@ def ablation(out: Path, formations, models, t_max: float, jobs: int) -> None:
 
 VARIANTS = {  # the law's own knobs that might buy robustness: a wider-reaching barrier, wider discs
     "paper": {},
-    "beta=1e-4": {"gains": {"beta": 1e-4}},
     "beta=1e-3": {"gains": {"beta": 1e-3}},
     "eps2+0.05": {"robot": {"eps2": 0.25}},
-    "eps2+0.10": {"robot": {"eps2": 0.30}},
+    "beta=1e-3,gamma=0.1": {"gains": {"beta": 1e-3, "gamma": [0.1] * 4}},
+    "beta=1e-3,gamma=1": {"gains": {"beta": 1e-3, "gamma": [1.0] * 4}},
 }
 
 
-def robust(out: Path, formations, models, t_max: float, jobs: int) -> None:
+def robust(out: Path, formations, models, t_max: float, jobs: int, variants=None) -> None:
     """The realistic profile against variants of the law's parameters, at delay 0 and 1 tick."""
     path = out / "robust.jsonl"
     tasks = []
     for name in formations:
         for variant, change in VARIANTS.items():
+            if variants and variant not in variants:
+                continue
             d = base(name, t_max).to_dict()
             for section, values in change.items():
                 d[section].update(values)
@@ -165,6 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--parts", default="ablation,delay,delay_mild,disturbance")
     ap.add_argument("--formations", default=",".join(FORMATIONS))
     ap.add_argument("--models", default=",".join(MODELS))
+    ap.add_argument("--variants", default="", help="robust: only these, ';'-separated")
     a = ap.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     forms, models = a.formations.split(","), a.models.split(",")
@@ -176,7 +180,8 @@ def main(argv: list[str] | None = None) -> int:
         elif part in ("delay", "delay_mild"):
             delay_margins(a.out, forms, models, a.t_max, a.jobs, part == "delay_mild")
         elif part == "robust":
-            robust(a.out, forms, models, a.t_max, a.jobs)
+            chosen = a.variants.split(";") if a.variants else None
+            robust(a.out, forms, models, a.t_max, a.jobs, chosen)
         elif part == "disturbance":
             disturbance_margins(a.out, forms, models, a.t_max, a.jobs)
         else:
