@@ -94,7 +94,6 @@ from ..scenario import (
 )
 from ..world import events
 from ..world.rules import FAILURES
-from ..world.truth import plant_of
 from .plantflags import add_plant_arguments, plant_from_args
 
 COMM_COLUMNS = ("scenario", "peer_model", "delay", "jitter", "drop", "burst", "range", "seed")
@@ -388,7 +387,7 @@ def make_row(scenario: Scenario, setting: Setting, arrays: dict, summary: dict) 
     return {
         "scenario": scenario.name,
         **setting.columns(),
-        **plant_columns(plant_of(scenario), scenario.ids),
+        **plant_columns(scenario.robot_plant(), scenario.ids),
         "outcome": summary["outcome"],
         "t_end": float(summary["t_end"]),
         "t_contact": (v.t if math.isfinite(v.t) else float(summary["t_end"])) if v else None,

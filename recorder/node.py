@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import zenoh
 
-from ..agents.plant import Plant, power, true_geometry
+from ..agents.plant import power, true_geometry
 from ..agents.stepping import Stepper
 from ..protocol import codec, keys, lifecycle, session
 from ..protocol.messages import AgentState, Stop, Tick
@@ -75,13 +75,6 @@ class RecorderOptions:
         )
 
 
-def plant_of(scenario: Scenario) -> Plant:
-    """The scenario's plant (`Scenario.robot_plant()`), or the ideal plant of a scenario that
-    cannot say (one without the method)."""
-    robot_plant = getattr(scenario, "robot_plant", None)
-    return robot_plant() if robot_plant is not None else Plant.ideal_for(scenario.n)
-
-
 class PowerMeter:
     """P over a period: `agents.plant.power` at the true state the period starts from, with
     the accelerations the robots really had over it (`Row.accel`: actuator + disturbance, or
@@ -89,7 +82,7 @@ class PowerMeter:
     and each robot's true L1/2 when the lengths are mismatched."""
 
     def __init__(self, scenario: Scenario, packed: tuple[np.ndarray, ...]):
-        plant = plant_of(scenario)
+        plant = scenario.robot_plant()
         self.packed = packed
         geometry = true_geometry(scenario.flock_params(), plant)
         self.half_l1: np.ndarray | None = geometry[:, 0].copy() if plant.mismatched else None
@@ -141,7 +134,7 @@ class RecorderNode:
         self.stepper = Stepper(sc.flock_params(), sc.dt, sc.substeps)
         self.stepper.lyapunov(sc.start_state())  # load the kernels now
         # robots unlike the model send their plant with their state (a Tick carries none)
-        self.plants = not plant_of(sc).moves_as_model
+        self.plants = not sc.robot_plant().moves_as_model
         self.assembler = Assembler(sc.n, sc.H, first_tick=1)
         self.queue: list[Row] = [start_row(sc)]  # agents published tick 0 before we listened
         self.assembled = 0  # the newest row queued

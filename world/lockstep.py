@@ -16,7 +16,6 @@ from ..agents import kernel
 from ..agents.plant import Plant, power, true_geometry
 from ..agents.stepping import Stepper
 from ..scenario import Scenario
-from . import truth
 from .assembler import Row, start_row
 from .rules import Ending, check_tick, views_exact
 from .trajectory import TrajectoryLog
@@ -31,7 +30,7 @@ class Lockstep:
         self.sc = scenario
         self.p = scenario.flock_params()
         self.stepper = Stepper(self.p, scenario.dt, scenario.substeps)
-        self.plant = plant if plant is not None else truth.plant_of(scenario)
+        self.plant = plant if plant is not None else scenario.robot_plant()
         # each robot's true hl, h, r1, r2 where they differ from the model's, else None
         self.geometry = true_geometry(self.p, self.plant) if self.plant.mismatched else None
         self.half_l1 = None if self.geometry is None else self.geometry[:, 0].copy()

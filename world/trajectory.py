@@ -27,7 +27,6 @@ from ..agents.plant import PLANT_DIM, Plant, RobotPlant, dissipation
 from ..scenario import Scenario, to_toml
 from .events import robot_errors
 from .rules import Ending
-from .truth import plant_of
 
 
 @dataclass
@@ -164,7 +163,7 @@ def summarize(
         },
         "dropped_messages": {},
     }
-    out.update(plant_summary(arrays, plant_of(scenario), scenario.ids))
+    out.update(plant_summary(arrays, scenario.robot_plant(), scenario.ids))
     stats = scenario.comm_model().loss_stats(int(ticks))
     if stats is not None:
         out["burst_loss"] = asdict(stats)

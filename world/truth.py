@@ -20,15 +20,7 @@ import numpy as np
 
 from ..agents.lyapunov import potentials
 from ..agents.params import HALF_L1, R1, R2, THMAX, VMAX, W1MAX, W2MAX, FlockParams, H
-from ..agents.plant import Plant
 from ..agents.violations import Violation, barrier_violations, violations
-from ..scenario import Scenario
-
-
-def plant_of(scenario: Scenario) -> Plant:
-    """The scenario's plant (`Scenario.robot_plant()`; the ideal plant where there is none)."""
-    robot_plant = getattr(scenario, "robot_plant", None)
-    return robot_plant() if robot_plant is not None else Plant.ideal_for(scenario.n)
 
 
 def nominal_geometry(sc: np.ndarray, n: int) -> np.ndarray:
