@@ -35,6 +35,7 @@ class Lockstep:
         self.geometry = true_geometry(self.p, self.plant) if self.plant.mismatched else None
         self.half_l1 = None if self.geometry is None else self.geometry[:, 0].copy()
         self.carries_plant = not self.plant.moves_as_model  # agents send their plant rows
+        self.ideal = self.plant.ideal  # read on every row
         self.log = TrajectoryLog(scenario.n, self.p.delta, self.carries_plant)
         self.last_tick = int(round(scenario.t_max / scenario.H))
 
@@ -50,12 +51,12 @@ class Lockstep:
         sc, _, _, obst = self.stepper.packed
         return kernel.clearances(np.ascontiguousarray(state, np.float64), sc, obst, self.geometry)
 
-    def power(self, before: np.ndarray, row: Row) -> float:
+    def power(self, before: np.ndarray, row: Row, exact: bool | None = None) -> float:
         """P over the period that ended at `row`, at the true state `before` it started from:
         the accelerations are the robots' actuator output plus disturbance where the row carries
-        them, else the sigma they applied (the plant is the model)."""
+        them, else the sigma they applied (the plant is the model). `exact`: `exact(row)`."""
         plant = getattr(row, "plant", None)
-        if plant is None and self.exact(row):
+        if plant is None and (self.exact(row) if exact is None else exact):
             return 0.0  # every agent's sigma was the law's at the true flock, applied as is
         accel = row.sigma if plant is None else plant[:, :3] + plant[:, 3:]
         with np.errstate(all="ignore"):
@@ -64,7 +65,7 @@ class Lockstep:
     def exact(self, row: Row) -> bool:
         """Every agent integrated the true flock over the period that ended at `row`: current,
         noise-free views under a model that moves the peers, and robots that move as the model."""
-        return self.plant.ideal and views_exact(self.sc.comm.peer_model, row.peer_age)
+        return self.ideal and views_exact(self.sc.comm.peer_model, row.peer_age)
 
     def take(self, row: Row) -> Ending | None:
         """Log one complete row; return the ending if the run ends at it."""
@@ -73,12 +74,13 @@ class Lockstep:
             self.log.append(0.0, start, self.stepper.lyapunov(start), self.clearances(start))
             return None
         clear = self.clearances(row.state)
-        P = self.power(self.log.state[-1], row) if self.log.state else math.nan
+        exact = self.exact(row)
+        P = self.power(self.log.state[-1], row, exact) if self.log.state else math.nan
         self.log.applied(row.sigma, P, getattr(row, "plant", None))
         ending = check_tick(
             row.tick, row.t, row.state, clear, self.p, self.sc.ids, self.last_tick,
             row.reports,
-            exact=self.exact(row),
+            exact=exact,
             geometry=self.geometry,
         )  # fmt: skip
         if ending is not None and not np.isfinite(row.state).all():

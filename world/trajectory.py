@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..agents.plant import PLANT_DIM, Plant, RobotPlant, dissipation
+from ..agents.plant import PLANT_DIM, Plant, RobotPlant
 from ..scenario import Scenario, to_toml
 from .events import robot_errors
 from .rules import Ending
@@ -100,8 +100,10 @@ class TrajectoryLog:
 
 
 def dissipations(state: np.ndarray, delta: tuple[float, float, float]) -> np.ndarray:
-    """(K,): `agents.plant.dissipation` of each row of `state` (K, n, 7)."""
-    return np.array([dissipation(s, delta) for s in state], dtype=np.float64).reshape(-1)
+    """(K,): `agents.plant.dissipation` of each row of `state` (K, n, 7), at once."""
+    s = np.asarray(state, dtype=np.float64).reshape(-1, state.shape[-2], 7)
+    d1, d2, d3 = delta
+    return -np.sum(d1 * s[:, :, 4] ** 2 + d2 * s[:, :, 5] ** 2 + d3 * s[:, :, 6] ** 2, axis=1)
 
 
 def plant_arrays(plant: np.ndarray) -> dict[str, np.ndarray]:
