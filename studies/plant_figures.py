@@ -93,24 +93,22 @@ def margin_text(r: dict) -> str:
     return f"{sign}{r['margin']:.3g}" if r["knob"] != "delay" else f"{sign}{int(r['margin'])}"
 
 
+def pair_table(rows: list[dict], key: str, head: tuple[str, str]) -> list[str]:
+    """One line per (formation, model): the margin at key = 0 and at key = 0.1."""
+    out = [f"| formation | model | {head[0]} | {head[1]} |", "|---|---|---|---|"]
+    cell = {(r["formation"], r["peer_model"], r[key]): r for r in rows}
+    for f in FORMATIONS:
+        for m in MODELS:
+            a, b = cell.get((f, m, 0.0)), cell.get((f, m, 0.1))
+            if a or b:
+                out.append(f"| {f} | {m} | {margin_text(a) if a else ''} |"
+                           f" {margin_text(b) if b else ''} |")  # fmt: skip
+    return out
+
+
 def margins_tables(delay: list[dict], dist: list[dict]) -> str:
-    out = ["| formation | model | delay margin, no loss | 10 % loss |",
-           "|---|---|---|---|"]  # fmt: skip
-    cell = {(r["formation"], r["peer_model"], r["drop"]): r for r in delay}
-    for f in FORMATIONS:
-        for m in MODELS:
-            a, b = cell.get((f, m, 0.0)), cell.get((f, m, 0.1))
-            if a or b:
-                out.append(f"| {f} | {m} | {margin_text(a) if a else ''} |"
-                           f" {margin_text(b) if b else ''} |")  # fmt: skip
-    out += ["", "| formation | model | largest std, delay 0 | delay 1 tick |", "|---|---|---|---|"]
-    cell = {(r["formation"], r["peer_model"], r["delay_s"]): r for r in dist}
-    for f in FORMATIONS:
-        for m in MODELS:
-            a, b = cell.get((f, m, 0.0)), cell.get((f, m, 0.1))
-            if a or b:
-                out.append(f"| {f} | {m} | {margin_text(a) if a else ''} |"
-                           f" {margin_text(b) if b else ''} |")  # fmt: skip
+    out = pair_table(delay, "drop", ("delay margin, no loss", "10 % loss"))
+    out += ["", *pair_table(dist, "delay_s", ("largest std, delay 0", "delay 1 tick"))]
     return "\n".join(out)
 
 
