@@ -20,13 +20,35 @@ class DomainError(ValueError):
 def body_positions(state: np.ndarray, p: FlockParams) -> np.ndarray:
     """(..., n, 2, 2): centre of body m (0 tractor, 1 trailer) of every robot, [..., i, m, (x, y)];
     any leading axes (e.g. time) are kept."""
+    return bodies_at(state, p.L1 / 2, p.h)
+
+
+def bodies_at(state: np.ndarray, half_l1, h) -> np.ndarray:
+    """`body_positions` with the lengths given: L1/2 and h as numbers, or one per robot (n,)
+    (each robot's true geometry, model.md §9)."""
     s = np.asarray(state, dtype=np.float64)
     out = np.empty(s.shape[:-1] + (2, 2))
     out[..., 0, 0] = s[..., X]
     out[..., 0, 1] = s[..., Y]
-    out[..., 1, 0] = s[..., X] - p.L1 / 2 * np.cos(s[..., TH1]) - p.h * np.cos(s[..., TH2])
-    out[..., 1, 1] = s[..., Y] - p.L1 / 2 * np.sin(s[..., TH1]) - p.h * np.sin(s[..., TH2])
+    out[..., 1, 0] = s[..., X] - half_l1 * np.cos(s[..., TH1]) - h * np.cos(s[..., TH2])
+    out[..., 1, 1] = s[..., Y] - half_l1 * np.sin(s[..., TH1]) - h * np.sin(s[..., TH2])
     return out
+
+
+def contact_barriers(
+    bodies: np.ndarray, radii: np.ndarray, obstacles: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """FO (n, 2, q) and MO (n, 2, n, 2) of model.md §3 (MO's diagonal i == j +inf) for body
+    centres (n, 2, 2) and the radii (n, 2) of each robot's two discs."""
+    r = np.asarray(radii, dtype=np.float64)
+    obst = np.asarray(obstacles, dtype=np.float64).reshape(-1, 3)
+    diff = bodies[:, :, None, :] - obst[None, None, :, :2]
+    FO = 0.5 * (np.sum(diff**2, axis=-1) - (obst[None, None, :, 2] + r[:, :, None]) ** 2)
+    dij = bodies[:, :, None, None, :] - bodies[None, None, :, :, :]
+    MO = 0.5 * (np.sum(dij**2, axis=-1) - (r[:, :, None, None] + r[None, None, :, :]) ** 2)
+    idx = np.arange(bodies.shape[0])
+    MO[idx, :, idx, :] = np.inf
+    return FO, MO
 
 
 def targets(tractor_xy: np.ndarray, p: FlockParams) -> np.ndarray:
@@ -67,19 +89,10 @@ def potentials_coords(
 ) -> Potentials:
     """All potentials, with body centres (n,2,2), headings (n,2), (v, w1, w2) (n,3) independent."""
     n = bodies.shape[0]
-    r = np.array(p.radii)
     e = bodies[:, 0, :] - targets(bodies[:, 0, :], p)
     V = 0.5 * (np.sum(e**2, axis=1) + np.sum(vel**2, axis=1))
     G = 0.5 * (np.sum(e**2, axis=1) + np.sum((theta - p.headings) ** 2, axis=1))
-
-    obst = np.asarray(p.obstacles, dtype=np.float64).reshape(-1, 3)
-    diff = bodies[:, :, None, :] - obst[None, None, :, :2]
-    FO = 0.5 * (np.sum(diff**2, axis=-1) - (obst[None, None, :, 2] + r[None, :, None]) ** 2)
-
-    dij = bodies[:, :, None, None, :] - bodies[None, None, :, :, :]
-    MO = 0.5 * (np.sum(dij**2, axis=-1) - (r[:, None] + r[None, :])[None, :, None, :] ** 2)
-    idx = np.arange(n)
-    MO[idx, :, idx, :] = np.inf
+    FO, MO = contact_barriers(bodies, np.broadcast_to(p.radii, (n, 2)), p.obstacles)
 
     DC = _dc(vel, theta[:, 1] - theta[:, 0], p)
     gamma = np.asarray(p.gamma)

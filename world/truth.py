@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from ..agents.lyapunov import potentials
+from ..agents.lyapunov import bodies_at, contact_barriers, potentials
 from ..agents.params import HALF_L1, R1, R2, THMAX, VMAX, W1MAX, W2MAX, FlockParams, H
 from ..agents.violations import Violation, barrier_violations, violations
 
@@ -30,13 +30,7 @@ def nominal_geometry(sc: np.ndarray, n: int) -> np.ndarray:
 
 def bodies(state: np.ndarray, geometry: np.ndarray) -> np.ndarray:
     """(n, 2, 2): tractor and trailer centre of every robot with its own hl and h."""
-    s = np.asarray(state, dtype=np.float64)
-    hl, h = geometry[:, 0], geometry[:, 1]
-    b = np.empty((s.shape[0], 2, 2))
-    b[:, 0, 0], b[:, 0, 1] = s[:, 0], s[:, 1]
-    b[:, 1, 0] = s[:, 0] - hl * np.cos(s[:, 2]) - h * np.cos(s[:, 3])
-    b[:, 1, 1] = s[:, 1] - hl * np.sin(s[:, 2]) - h * np.sin(s[:, 3])
-    return b
+    return bodies_at(state, geometry[:, 0], geometry[:, 1])
 
 
 def _first_min(c: np.ndarray) -> int | None:
@@ -91,24 +85,6 @@ def clearances(
     return out
 
 
-def contact_barriers(
-    state: np.ndarray, geometry: np.ndarray, obstacles: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """FO (n, 2, q), MO (n, 2, n, 2) (diagonal +inf) as in `lyapunov.potentials`, with each
-    robot's own bodies and radii; and the bodies (n, 2, 2)."""
-    g = np.asarray(geometry, dtype=np.float64)
-    b = bodies(state, g)
-    r = g[:, 2:4]
-    obst = np.asarray(obstacles, dtype=np.float64).reshape(-1, 3)
-    diff = b[:, :, None, :] - obst[None, None, :, :2]
-    FO = 0.5 * (np.sum(diff**2, axis=-1) - (obst[None, None, :, 2] + r[:, :, None]) ** 2)
-    dij = b[:, :, None, None, :] - b[None, None, :, :, :]
-    MO = 0.5 * (np.sum(dij**2, axis=-1) - (r[:, :, None, None] + r[None, None, :, :]) ** 2)
-    idx = np.arange(b.shape[0])
-    MO[idx, :, idx, :] = np.inf
-    return FO, MO, b
-
-
 def true_violations(
     state: np.ndarray, p: FlockParams, geometry: np.ndarray, ids=None
 ) -> list[Violation]:
@@ -118,5 +94,7 @@ def true_violations(
     ids = list(ids) if ids is not None else [f"A{i + 1}" for i in range(s.shape[0])]
     if not np.isfinite(s).all():
         return violations(s, p, ids)
-    FO, MO, b = contact_barriers(s, geometry, p.obstacles)
+    g = np.asarray(geometry, dtype=np.float64)
+    b = bodies(s, g)
+    FO, MO = contact_barriers(b, g[:, 2:4], p.obstacles)
     return barrier_violations(FO, MO, potentials(s, p).DC, b, ids)
