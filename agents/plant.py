@@ -248,11 +248,6 @@ class PoseNoise:
         self.std = np.array([r.pose_noise for r in plant.robots], dtype=np.float64).reshape(n, 7)
         self.peers = np.array([j for j, r in enumerate(plant.robots) if j != me and r.noisy],
                               dtype=np.intp)  # fmt: skip
-        masks = {tuple(self.std[j] > 0) for j in self.peers}
-        # one slice of columns for every noisy peer (x..theta2, or all 7) unless masks differ
-        mask = masks.pop() if len(masks) == 1 else None
-        cols = None if mask is None else sum(mask)
-        self.cols = cols if cols is not None and mask == tuple(c < cols for c in range(7)) else None
         self.rows = np.zeros((n, NOISE_BLOCK, 7))  # the current block of each link's stream
         self._blocks = [-1] * n  # which block that is
         self._rng: dict[int, np.random.Generator] = {}
@@ -328,8 +323,10 @@ def power_reference(state, accel, half_l1, packed) -> float:
     return float(np.sum(total))
 
 
-def dissipation(state: np.ndarray, delta: tuple[float, float, float]) -> float:
-    """-sum(delta1 v^2 + delta2 w1^2 + delta3 w2^2): the ideal closed loop's dL/dt (model.md §5)."""
+def dissipation(state: np.ndarray, delta: tuple[float, float, float]) -> float | np.ndarray:
+    """-sum(delta1 v^2 + delta2 w1^2 + delta3 w2^2): the ideal closed loop's dL/dt (model.md §5)
+    at a flock state (n, 7), a float; or at each of the states (..., n, 7), an array."""
     s = np.asarray(state, dtype=np.float64)
     d1, d2, d3 = delta
-    return -float(np.sum(d1 * s[:, 4] ** 2 + d2 * s[:, 5] ** 2 + d3 * s[:, 6] ** 2))
+    out = -np.sum(d1 * s[..., 4] ** 2 + d2 * s[..., 5] ** 2 + d3 * s[..., 6] ** 2, axis=-1)
+    return float(out) if out.ndim == 0 else out

@@ -146,7 +146,7 @@ def run(
             before, L = row, log.lyapunov[-1]
             row, k = nxt, k + 1
             ending = book.take(row)  # logs the power P over the period from `before`
-            P = log.power[k - 1] if len(log.power) >= k else None
+            P = log.power[-1]
             for ob in observers:
                 ob.tick(k - 1, (k - 1) * H, before.state, nxt.sigma, L, power=P)
             bar.update(k, row.t, log.lyapunov[-1], min(log.clearance[-1]))

@@ -38,8 +38,8 @@ from typing import Any
 
 import numpy as np
 
-from ..agents.plant import PLANT_DIM
-from .trajectory import dissipations, plant_arrays
+from ..agents.plant import PLANT_DIM, dissipation
+from .trajectory import plant_arrays
 
 MAGIC = b"TFJOURNAL\x00\x01\n"
 VERSION = 2  # 2: power_before, and plant_before when the header says "plant"
@@ -295,7 +295,7 @@ class JournalContents:
             "power": power,
         }
         if delta is not None:
-            out["dissipation"] = dissipations(out["state"], delta)
+            out["dissipation"] = dissipation(out["state"], delta)
         if "plant_before" in r.dtype.names:
             plant = np.full((K, n, PLANT_DIM), np.nan)
             if K > 1:

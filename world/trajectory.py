@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..agents.plant import PLANT_DIM, Plant, RobotPlant
+from ..agents.plant import PLANT_DIM, Plant, RobotPlant, dissipation
 from ..scenario import Scenario, to_toml
 from .events import robot_errors
 from .rules import Ending
@@ -88,7 +88,7 @@ class TrajectoryLog:
             "power": power,
         }
         if self.delta is not None:
-            out["dissipation"] = dissipations(state, self.delta)
+            out["dissipation"] = dissipation(state, self.delta)
         rows = self.plant[:K]
         if self.carries_plant or any(r is not None for r in rows):
             plant = np.full((K, self.n, PLANT_DIM), np.nan)
@@ -97,13 +97,6 @@ class TrajectoryLog:
                     plant[k] = r
             out.update(plant_arrays(plant))
         return out
-
-
-def dissipations(state: np.ndarray, delta: tuple[float, float, float]) -> np.ndarray:
-    """(K,): `agents.plant.dissipation` of each row of `state` (K, n, 7), at once."""
-    s = np.asarray(state, dtype=np.float64).reshape(-1, state.shape[-2], 7)
-    d1, d2, d3 = delta
-    return -np.sum(d1 * s[:, :, 4] ** 2 + d2 * s[:, :, 5] ** 2 + d3 * s[:, :, 6] ** 2, axis=1)
 
 
 def plant_arrays(plant: np.ndarray) -> dict[str, np.ndarray]:
