@@ -24,17 +24,16 @@ from typing import TYPE_CHECKING
 import numpy as np
 import zenoh
 
-from ..agents.plant import power, true_geometry
 from ..agents.stepping import Stepper
 from ..protocol import codec, keys, lifecycle, session
 from ..protocol.messages import AgentState, Stop, Tick
 from ..protocol.session import SessionOptions
 from ..scenario import load
 from ..world.assembler import Assembler, Row, start_row
+from ..world.lockstep import PowerMeter
 from .levels import event_kind
 
 if TYPE_CHECKING:
-    from ..scenario import Scenario
     from .recording import Recorder
 
 WRITE_PERIOD_S = 0.2  # the main thread logs queued rows this often
@@ -75,22 +74,6 @@ class RecorderOptions:
         )
 
 
-class PowerMeter:
-    """P over a period: `agents.plant.power` at the true state the period starts from, with
-    the accelerations the robots really had over it (`Row.accel`: actuator + disturbance, or
-    sigma for a plant that is the model, where P is not zero either once states are delayed)
-    and each robot's true L1/2 when the lengths are mismatched."""
-
-    def __init__(self, scenario: Scenario, packed: tuple[np.ndarray, ...]):
-        plant = scenario.robot_plant()
-        self.packed = packed
-        geometry = true_geometry(scenario.flock_params(), plant)
-        self.half_l1: np.ndarray | None = geometry[:, 0].copy() if plant.mismatched else None
-
-    def __call__(self, state: np.ndarray, accel: np.ndarray) -> float:
-        return power(state, accel, self.half_l1, self.packed)
-
-
 class RowLogger:
     """Logs rows to a Recorder. Row k is logged once row k + 1 brings the sigma applied over
     [t_k, t_k + H) (and what the robots really did over it, for P); the last row gets sigma
@@ -99,7 +82,7 @@ class RowLogger:
     def __init__(self, recorder: Recorder, stepper: Stepper, meter: PowerMeter | None = None):
         self.recorder = recorder
         self.stepper = stepper
-        self.meter = meter or PowerMeter(recorder.scenario, stepper.packed)
+        self.meter = meter or PowerMeter.of(recorder.scenario, stepper.packed)
         self.pending: Row | None = None
         self.logged = -1
 
@@ -323,7 +306,7 @@ class InProcessRecording:
 
     def __init__(self, recorder: Recorder):
         self.recorder = recorder
-        self.meter = PowerMeter(recorder.scenario, recorder.params.packed())
+        self.meter = PowerMeter.of(recorder.scenario, recorder.params.packed())
 
     def tick(self, k: int, t: float, state, sigma, L: float, power: float | None = None) -> None:
         P = self.meter(state, sigma) if power is None else power

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -19,13 +18,6 @@ from trailerflock.world.lockstep import Lockstep
 from trailerflock.world.trajectory import TrajectoryLog, plant_summary
 
 SCALE = np.array([3.0, 3.0, 1.0, 1.0, 0.5, 0.5, 0.5])
-
-
-@dataclass(frozen=True)
-class PlantRow(Row):
-    """A Row with the plant rows (n, 6) the agents send when the plant is not the model."""
-
-    plant: np.ndarray | None = None
 
 
 def states(sc, rng, count: int, spread: float):
@@ -133,7 +125,7 @@ def rows(sc, count: int, plant_rows: bool, seed: int = 0):
         sigma = rng.normal(scale=0.1, size=(n, 3))
         plant = rng.normal(size=(n, 6)) if plant_rows else None
         age = np.ones(n, np.int64)  # stale views: their sigma is not the law's at the true flock
-        out.append(PlantRow(k, k * sc.H, s.copy(), sigma, age, [], plant=plant))
+        out.append(Row(k, k * sc.H, s.copy(), sigma, age, [], plant=plant))
     return out
 
 

@@ -21,6 +21,28 @@ from .rules import Ending, check_tick, views_exact
 from .trajectory import TrajectoryLog
 
 
+class PowerMeter:
+    """P over a period (model.md §9.5): `agents.plant.power` at the true state the period starts
+    from, with the accelerations the robots really had over it (`Row.accel`) and each robot's
+    true L1/2 where the lengths are mismatched (`half_l1`, None: nominal). The world's log and
+    the recorder both measure with it."""
+
+    def __init__(self, packed: tuple[np.ndarray, ...], half_l1: np.ndarray | None = None):
+        self.packed = packed
+        self.half_l1 = half_l1
+
+    @staticmethod
+    def of(scenario: Scenario, packed: tuple[np.ndarray, ...]) -> PowerMeter:
+        plant = scenario.robot_plant()
+        if not plant.mismatched:
+            return PowerMeter(packed)
+        return PowerMeter(packed, true_geometry(scenario.flock_params(), plant)[:, 0].copy())
+
+    def __call__(self, state: np.ndarray, accel: np.ndarray) -> float:
+        with np.errstate(all="ignore"):
+            return power(state, accel, self.half_l1, self.packed)
+
+
 class Lockstep:
     """Rows of the flock in, the trajectory log and the ending out (world and in-process run).
 
@@ -34,6 +56,7 @@ class Lockstep:
         # each robot's true hl, h, r1, r2 where they differ from the model's, else None
         self.geometry = true_geometry(self.p, self.plant) if self.plant.mismatched else None
         self.half_l1 = None if self.geometry is None else self.geometry[:, 0].copy()
+        self.meter = PowerMeter(self.stepper.packed, self.half_l1)
         self.carries_plant = not self.plant.moves_as_model  # agents send their plant rows
         self.ideal = self.plant.ideal  # read on every row
         self.log = TrajectoryLog(scenario.n, self.p.delta, self.carries_plant)
@@ -51,16 +74,12 @@ class Lockstep:
         sc, _, _, obst = self.stepper.packed
         return kernel.clearances(np.ascontiguousarray(state, np.float64), sc, obst, self.geometry)
 
-    def power(self, before: np.ndarray, row: Row, exact: bool | None = None) -> float:
-        """P over the period that ended at `row`, at the true state `before` it started from:
-        the accelerations are the robots' actuator output plus disturbance where the row carries
-        them, else the sigma they applied (the plant is the model). `exact`: `exact(row)`."""
-        plant = getattr(row, "plant", None)
-        if plant is None and (self.exact(row) if exact is None else exact):
+    def power(self, before: np.ndarray, row: Row, exact: bool) -> float:
+        """P over the period that ended at `row`, at the true state `before` it started from;
+        `exact`: `exact(row)`, where P is 0 without evaluation."""
+        if row.plant is None and exact:
             return 0.0  # every agent's sigma was the law's at the true flock, applied as is
-        accel = row.sigma if plant is None else plant[:, :3] + plant[:, 3:]
-        with np.errstate(all="ignore"):
-            return power(before, accel, self.half_l1, self.stepper.packed)
+        return self.meter(before, row.accel)
 
     def exact(self, row: Row) -> bool:
         """Every agent integrated the true flock over the period that ended at `row`: current,
@@ -76,7 +95,7 @@ class Lockstep:
         clear = self.clearances(row.state)
         exact = self.exact(row)
         P = self.power(self.log.state[-1], row, exact) if self.log.state else math.nan
-        self.log.applied(row.sigma, P, getattr(row, "plant", None))
+        self.log.applied(row.sigma, P, row.plant)
         ending = check_tick(
             row.tick, row.t, row.state, clear, self.p, self.sc.ids, self.last_tick,
             row.reports,
