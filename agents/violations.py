@@ -181,6 +181,24 @@ def barrier_violations(
     return out
 
 
+def true_violations(
+    state: np.ndarray, p: FlockParams, geometry: np.ndarray, ids=None
+) -> list[Violation]:
+    """`violations` with the contacts in each robot's true geometry (`plant.true_geometry`:
+    per robot L1/2, h, r1, r2; model.md §9), the dynamic constraints nominal; non-finite rows
+    are reported alone, as there. The world's check and the scenario's start-state check."""
+    from .lyapunov import bodies_at, contact_barriers, potentials
+
+    s = np.asarray(state, dtype=np.float64)
+    ids = list(ids) if ids is not None else [f"A{i + 1}" for i in range(s.shape[0])]
+    if not np.isfinite(s).all():
+        return violations(s, p, ids)
+    g = np.asarray(geometry, dtype=np.float64)
+    b = bodies_at(s, g[:, 0], g[:, 1])
+    FO, MO = contact_barriers(b, g[:, 2:4], p.obstacles)
+    return barrier_violations(FO, MO, potentials(s, p).DC, b, ids)
+
+
 @dataclass(frozen=True)
 class Clearances:
     """Closest approaches at one state (the fields of `kernel.clearances`' 12 numbers).

@@ -26,7 +26,7 @@ from ..agents.lyapunov import domain_violations
 from ..agents.params import STATE_FIELDS, FlockParams
 from ..agents.plant import INF3, ZERO3, ZERO7, Plant, RobotPlant, true_geometry
 from ..agents.stepping import PEER_MODELS
-from ..agents.violations import BODY_NAMES, Violation
+from ..agents.violations import true_violations
 
 
 class InputError(ValueError):
@@ -890,30 +890,8 @@ def true_contacts(sc: Scenario) -> list[str]:
     if not plant.mismatched:
         return []
     p = sc.flock_params()
-    geo = true_geometry(p, plant)  # (n, 4): L1/2, h, r1, r2
-    s = sc.start_state()
-    bodies = np.empty((sc.n, 2, 2))
-    bodies[:, 0] = s[:, :2]
-    bodies[:, 1, 0] = s[:, 0] - geo[:, 0] * np.cos(s[:, 2]) - geo[:, 1] * np.cos(s[:, 3])
-    bodies[:, 1, 1] = s[:, 1] - geo[:, 0] * np.sin(s[:, 2]) - geo[:, 1] * np.sin(s[:, 3])
-    radii = geo[:, 2:]
-    ids = sc.ids
-    out = []
-    for i in range(sc.n):  # in the order of agents.violations.violations
-        for m in range(2):
-            for q, o in enumerate(sc.obstacles):
-                gap = math.hypot(*(bodies[i, m] - (o.x, o.y))) - (o.radius + radii[i, m])
-                if gap <= 0:
-                    out.append(Violation("contact", (ids[i],), (BODY_NAMES[m],), q + 1))
-        for j in range(i + 1, sc.n):
-            for m in range(2):
-                for u in range(2):
-                    gap = math.hypot(*(bodies[i, m] - bodies[j, u])) - radii[i, m] - radii[j, u]
-                    if gap <= 0:
-                        out.append(
-                            Violation("contact", (ids[i], ids[j]), (BODY_NAMES[m], BODY_NAMES[u]))
-                        )
-    return [v.describe() for v in out]
+    found = true_violations(sc.start_state(), p, true_geometry(p, plant), sc.ids)
+    return [v.describe() for v in found if v.kind == "contact"]
 
 
 def _compact(key: str, value: tuple[float, ...]) -> Any:

@@ -11,7 +11,7 @@ import pytest
 
 from trailerflock.agents import kernel
 from trailerflock.agents.plant import Plant, RobotPlant, dissipation, power, true_geometry
-from trailerflock.agents.violations import Clearances, violations
+from trailerflock.agents.violations import Clearances, true_violations, violations
 from trailerflock.world import rules, truth
 from trailerflock.world.assembler import Row
 from trailerflock.world.lockstep import Lockstep
@@ -60,7 +60,7 @@ def test_true_violations_with_nominal_geometry_are_the_nominal_ones(arrowhead):
     found = 0
     for s in states(arrowhead, rng, 100, 3.0):
         want = violations(s, p, arrowhead.ids)
-        got = truth.true_violations(s, p, g, arrowhead.ids)
+        got = true_violations(s, p, g, arrowhead.ids)
         assert got == want
         found += len(want)
     assert found > 50
@@ -92,7 +92,7 @@ def test_a_longer_tractor_touches_where_the_nominal_check_sees_a_gap(arrowhead):
     assert true.robot == pytest.approx(0.05 - (g[1, 2] - p.radii[0]))
     # the records: the nominal check finds nothing, the true one names A2's and A3's tractors
     assert violations(s, p, sc.ids) == []
-    (v,) = [v for v in truth.true_violations(s, p, g, sc.ids) if v.kind == "contact"]
+    (v,) = [v for v in true_violations(s, p, g, sc.ids) if v.kind == "contact"]
     assert (v.robots, v.bodies, v.value < 0) == (("A2", "A3"), ("tractor", "tractor"), True)
     # and the lockstep ends the run there only with the true geometry
     for book, outcome in ((Lockstep(sc), None), (Lockstep(sc, plant), "contact")):

@@ -2,9 +2,10 @@
 and logged. The world process and the in-process run share it, so both end and log alike.
 
 With a plant whose lengths differ from the model's (`Plant.mismatched`), the clearances and
-contacts are measured in each robot's true geometry (world/truth.py); otherwise the kernel's
-nominal check runs, as it always did. For every period the power P the imperfections fed into L
-is logged beside sigma (model.md §9)."""
+contacts are measured in each robot's true geometry (`kernel.clearances` with a geometry,
+`agents.violations.true_violations`); otherwise the kernel's nominal check runs, as it always
+did. For every period the power P the imperfections fed into L is logged beside sigma
+(model.md §9)."""
 
 from __future__ import annotations
 

@@ -27,8 +27,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..agents.params import FlockParams
-from ..agents.violations import BODY_NAMES, DC_NAMES, Clearances, Violation, violations
-from .truth import true_violations
+from ..agents.violations import (
+    BODY_NAMES,
+    DC_NAMES,
+    Clearances,
+    Violation,
+    true_violations,
+    violations,
+)
 
 REST_SPEED = 1e-3
 OUTCOMES = (
@@ -138,7 +144,7 @@ def check_tick(
     ended at this tick (timed, `detected_by` the agent); `exact`: every agent integrated the
     true flock over that period (`views_exact`); `geometry`: each robot's true hl, h, r1, r2
     (`agents.plant.true_geometry`) when they differ from the nominal ones, for the contacts
-    (`clear` then measured with it too, see world/truth.py)."""
+    (`clear` then measured with it too, `kernel.clearances` with a geometry)."""
     if not np.isfinite(state).all():
         found = [v.at(t, "world") for v in _violations(state, p, ids, geometry)]
         return _ending(found or [Violation("not_finite", (ids[0],), t=t)], tick, exact, "")

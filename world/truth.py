@@ -1,10 +1,11 @@
-"""The world's contact checks in the true geometry of each robot (model.md §9).
+"""The readable reference of the world's clearances in the true geometry (model.md §9).
 
 When a robot's true lengths differ from the nominal ones (`Plant.mismatched`), its bodies sit
-where its true L1/2 and h put them and its protective discs have its true radii: the world's
-clearances and contact violations are measured with those, robot by robot. The dynamic
-constraints stay the nominal ones (they bound speeds, not lengths). `geometry` is the (n, 4)
-array of `agents.plant.true_geometry`: per robot hl = L1/2, h = L2/2 + d, r1, r2.
+where its true L1/2 and h put them and its protective discs have its true radii. The world
+measures with `kernel.clearances(..., geometry)` and names the contacts with
+`agents.violations.true_violations`; the dynamic constraints stay the nominal ones (they bound
+speeds, not lengths). `geometry` is the (n, 4) array of `agents.plant.true_geometry`: per robot
+hl = L1/2, h = L2/2 + d, r1, r2.
 
 `clearances` is the numpy twin of `kernel.clearances` with per-robot geometry: the same 12
 numbers, the same loop order and tie-breaking (the first strict minimum; a NaN margin wins the
@@ -18,9 +19,8 @@ import math
 
 import numpy as np
 
-from ..agents.lyapunov import bodies_at, contact_barriers, potentials
-from ..agents.params import HALF_L1, R1, R2, THMAX, VMAX, W1MAX, W2MAX, FlockParams, H
-from ..agents.violations import Violation, barrier_violations, violations
+from ..agents.lyapunov import bodies_at
+from ..agents.params import HALF_L1, R1, R2, THMAX, VMAX, W1MAX, W2MAX, H
 
 
 def nominal_geometry(sc: np.ndarray, n: int) -> np.ndarray:
@@ -83,18 +83,3 @@ def clearances(
                 i, kk = divmod(k, cols.size)
                 out[9:12] = marg[k], i, cols[kk]
     return out
-
-
-def true_violations(
-    state: np.ndarray, p: FlockParams, geometry: np.ndarray, ids=None
-) -> list[Violation]:
-    """`violations.violations` with the contacts in each robot's true geometry (the dynamic
-    constraints nominal); non-finite rows are reported alone, as there."""
-    s = np.asarray(state, dtype=np.float64)
-    ids = list(ids) if ids is not None else [f"A{i + 1}" for i in range(s.shape[0])]
-    if not np.isfinite(s).all():
-        return violations(s, p, ids)
-    g = np.asarray(geometry, dtype=np.float64)
-    b = bodies(s, g)
-    FO, MO = contact_barriers(b, g[:, 2:4], p.obstacles)
-    return barrier_violations(FO, MO, potentials(s, p).DC, b, ids)
