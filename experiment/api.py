@@ -50,6 +50,7 @@ __all__ = [
     "RunOptions",
     "Scenario",
     "ScenarioError",
+    "StudyResult",
     "SweepResult",
     "builtin_names",
     "from_dict",
@@ -59,6 +60,7 @@ __all__ = [
     "options",
     "run",
     "run_with",
+    "study",
     "sweep",
     "to_dict",
     "to_toml",
@@ -196,6 +198,38 @@ class SweepResult:
         from .sweep import COLUMNS
 
         return _pandas().DataFrame(self.rows, columns=list(COLUMNS))
+
+
+@dataclass
+class StudyResult:
+    """A study's table (one row per run, plan order) and per-cell statistics, and its folder
+    (study.parquet, study.csv, cells.csv, study.png)."""
+
+    rows: list[dict]
+    cells: list[dict]
+    folder: Path
+    complete: bool
+
+    @property
+    def figure(self) -> Path:
+        return self.folder / "study.png"
+
+    def column(self, name: str) -> np.ndarray:
+        """One column of the table as a numpy array (None as NaN in a numeric column)."""
+        values = [r.get(name) for r in self.rows]
+        if all(v is None or isinstance(v, int | float) for v in values):
+            return np.array([np.nan if v is None else v for v in values], dtype=np.float64)
+        return np.array(["" if v is None else str(v) for v in values])
+
+    def table(self):
+        """The table as a pyarrow Table (as in study.parquet)."""
+        import pyarrow.parquet as pq
+
+        return pq.read_table(self.folder / "study.parquet")
+
+    def to_dataframe(self):
+        """The table as a pandas DataFrame."""
+        return _pandas().DataFrame(self.rows)
 
 
 # ---------------------------------------------------------------- scenarios and options
@@ -383,3 +417,29 @@ def sweep(
             progress=progress,
         )
     return SweepResult(rows=rows, folder=claim.path)
+
+
+def study(
+    spec: str | Path | dict,
+    out: str | Path | None = None,
+    *,
+    jobs: int | None = None,
+    cluster: str | None = None,
+    progress: bool = False,
+) -> StudyResult:
+    """Run a study (docs/studies.md): `spec` is a TOML path or the same table as a dict; `out`
+    its folder (default runs/study-NAME). Resumes a folder that holds this spec's table;
+    `cluster` is a Dask scheduler address or scheduler file (the `cluster` extra)."""
+    import tomli_w
+
+    from . import study as st
+
+    if isinstance(spec, dict):
+        parsed = st.parse_spec(spec)
+        text = tomli_w.dumps(spec)
+        folder = Path(out) if out is not None else Path("runs") / f"study-{parsed.name}"
+    else:
+        parsed, text = st.read_spec(spec)
+        folder = Path(out) if out is not None else st.default_folder(Path(spec))
+    res = st.study(parsed, text, folder, jobs=jobs, cluster=cluster, progress=progress)
+    return StudyResult(res.rows, res.cells, res.folder, res.complete)

@@ -210,11 +210,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", help="a run's output folder (holding trajectory.npz)")
     p.set_defaults(func=cmd_plot)
 
-    from . import margin, recover, sweep
+    from . import margin, recover, study, sweep
 
     sweep.register(sub)
     margin.register(sub)
     recover.register(sub)
+    study.register(sub)
 
     from ..agents import node as agent_process
     from ..recorder import node as record

@@ -25,10 +25,8 @@ bodies, which bound, when and where; `--json FILE` appends the same as one JSON 
 from __future__ import annotations
 
 import argparse
-import concurrent.futures as cf
 import json
 import math
-import multiprocessing
 import os
 import sys
 import time
@@ -38,6 +36,7 @@ from dataclasses import dataclass, field, fields, replace
 from ..agents.plant import RobotPlant
 from ..scenario import PEER_MODELS, Scenario, ScenarioError
 from . import sweep
+from .executors import Executor, executor
 from .plantflags import add_plant_arguments, plant_from_args
 from .sweep import Done, Setting
 
@@ -355,11 +354,13 @@ def margin(
     accept_t_max: bool = False,
     jobs: int | None = None,
     run: Run | None = None,
+    cluster: str | None = None,
 ) -> Margin:
     """The margin of `base` under `peer_model` over the knob `over` (module doc), with the other
     settings fixed: delay and jitter in s, drop, burst, range, seed, and the scenario's [plant].
     `run(values, configure)` runs each value's (scenario, setting) and returns its Done (default:
-    in-process runs on `jobs` worker processes)."""
+    in-process runs on `jobs` worker processes, or on the Dask cluster `cluster`, with as many
+    probes per round as it has worker threads)."""
     kn = knob(over)
     if peer_model not in PEER_MODELS:
         known = ", ".join(PEER_MODELS)
@@ -406,7 +407,11 @@ def margin(
                 raise
             raise MarginError(f"{flag} {v!r} of --over {kn.name}: {exc}") from None
     t0 = time.perf_counter()
-    with _Runner(jobs) if run is None else _nothing(run) as runner:
+    ex = None
+    if run is None:
+        ex = executor(cluster=cluster, jobs=jobs, tasks=jobs)
+        jobs = ex.workers if cluster else jobs
+    with _Runner(ex) if run is None else _nothing(run) as runner:
         if kn.integer:
             found = search(lambda ds: runner(ds, configure), max_delay, jobs, accept_t_max)
         else:
@@ -508,30 +513,21 @@ class _nothing:
 
 
 class _Runner:
-    """Runs values in-process: in a pool of `jobs` spawned workers, or here for one job."""
+    """Runs the values of a round in-process on an executor (experiment/executors.py)."""
 
-    def __init__(self, jobs: int):
-        self.jobs = jobs
-        self.pool: cf.ProcessPoolExecutor | None = None
+    def __init__(self, ex: Executor):
+        self.ex = ex
 
     def __enter__(self) -> _Runner:
-        if self.jobs > 1:
-            ctx = multiprocessing.get_context("spawn")
-            self.pool = cf.ProcessPoolExecutor(
-                self.jobs, mp_context=ctx, initializer=sweep._warm_up
-            )
         return self
 
     def __exit__(self, *exc) -> None:
-        if self.pool is not None:
-            self.pool.shutdown(wait=exc[0] is None, cancel_futures=True)
+        self.ex.close()
 
     def __call__(self, values: Sequence[float], configure: Configure) -> dict[float, Done]:
-        runs = {v: configure(v) for v in values}
-        if self.pool is None or len(values) == 1:
-            return {v: sweep.run_inprocess(sc, st) for v, (sc, st) in runs.items()}
-        futures = {v: self.pool.submit(sweep.run_inprocess, sc, st) for v, (sc, st) in runs.items()}
-        return {v: f.result() for v, f in futures.items()}
+        values = list(values)
+        pairs = [configure(v) for v in values]
+        return {values[i]: d for i, d in self.ex.map(sweep.run_pair, pairs)}
 
 
 def cmd_margin(args: argparse.Namespace) -> int:
@@ -575,6 +571,7 @@ def cmd_margin(args: argparse.Namespace) -> int:
         max_delay=args.max_delay,
         accept_t_max=args.accept_t_max,
         jobs=args.jobs,
+        cluster=args.cluster,
     )
     print(result.describe())
     if args.json is not None:
@@ -685,6 +682,12 @@ def register(sub) -> None:
         help="count reaching t_max without a failure as success (for a shortened --t-max)",
     )
     p.add_argument("--jobs", type=int, metavar="N", help="worker processes (default: all cores)")
+    p.add_argument(
+        "--cluster",
+        metavar="ADDR",
+        help="run on a Dask cluster (tcp://HOST:8786 or a scheduler file): one probe per worker"
+        " thread and round",
+    )
     p.add_argument(
         "--json",
         metavar="FILE",

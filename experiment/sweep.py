@@ -63,11 +63,9 @@ Columns of `sweep.csv` (times in s, lengths in m; clearance = distance minus pro
 from __future__ import annotations
 
 import argparse
-import concurrent.futures as cf
 import csv
 import json
 import math
-import multiprocessing
 import os
 import subprocess
 import sys
@@ -487,10 +485,9 @@ def run_distributed(base: Scenario, setting: Setting, workdir: Path) -> Done:
     return Done(setting, make_row(sc, setting, arrays, summary), int(summary["ticks"]), wall)
 
 
-def _warm_up() -> None:
-    from ..agents.stepping import warm_up
-
-    warm_up()
+def run_pair(pair: tuple[Scenario, Setting]) -> Done:
+    """`run_inprocess` of one (base scenario, setting): the unit of work of the executors."""
+    return run_inprocess(*pair)
 
 
 def run_all(
@@ -500,9 +497,13 @@ def run_all(
     jobs: int,
     distributed: bool,
     progress: bool,
+    cluster: str | None = None,
 ) -> list[Done]:
-    """Run every setting (in parallel in-process, or one distributed run at a time)."""
+    """Run every setting: in-process on local workers or a Dask cluster (experiment/executors),
+    or one distributed run at a time."""
     from tqdm import tqdm
+
+    from .executors import executor
 
     bar = tqdm(
         total=len(settings),
@@ -527,20 +528,10 @@ def run_all(
             with tempfile.TemporaryDirectory(prefix="trailerflock-sweep-") as tmp:
                 for st in settings:
                     finished(run_distributed(base, st, Path(tmp)))
-        elif jobs <= 1 or len(settings) <= 1:
-            _warm_up()
-            for st in settings:
-                finished(run_inprocess(base, st))
         else:
-            ctx = multiprocessing.get_context("spawn")
-            with cf.ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_warm_up) as pool:
-                futures = [pool.submit(run_inprocess, base, st) for st in settings]
-                try:
-                    for fut in cf.as_completed(futures):
-                        finished(fut.result())
-                except BaseException:
-                    pool.shutdown(wait=False, cancel_futures=True)
-                    raise
+            with executor(cluster=cluster, jobs=jobs, tasks=len(settings)) as ex:
+                for _, d in ex.map(run_pair, [(base, st) for st in settings]):
+                    finished(d)
     finally:
         bar.close()
     return sorted(done, key=lambda d: d.setting)
@@ -677,9 +668,11 @@ def sweep(
     jobs: int,
     distributed: bool = False,
     progress: bool = True,
+    cluster: str | None = None,
 ) -> list[dict]:
     """Run the sweep and write sweep.csv, sweep_timing.csv and sweep.png into `out`."""
-    done = run_all(base, settings, jobs=jobs, distributed=distributed, progress=progress)
+    done = run_all(base, settings, jobs=jobs, distributed=distributed, progress=progress,
+                   cluster=cluster)  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     rows = [d.row for d in done]
     write_table(out / "sweep.csv", COLUMNS, rows)
@@ -714,13 +707,16 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             args.peer_model, args.delay, args.jitter, args.drop, args.seeds, args.burst, args.range
         )
         validate(base, settings, strict=args.strict_delay)
+        if args.cluster and args.distributed:
+            raise SweepError("--cluster runs in-process runs on Dask workers; drop --distributed")
     except (SweepError, ScenarioError) as exc:
         print(f"trailerflock sweep: error: {exc}", file=sys.stderr)
         return 2
     out = args.out or Path("runs") / f"sweep-{base.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     jobs = args.jobs or os.cpu_count() or 1
     rows = sweep(
-        base, settings, out, jobs=jobs, distributed=args.distributed, progress=not args.quiet
+        base, settings, out, jobs=jobs, distributed=args.distributed, progress=not args.quiet,
+        cluster=args.cluster,
     )
     counts = {k: sum(r["outcome"] == k for r in rows) for k in FAILURES}
     ended = ", ".join(f"{v} {k}" for k, v in counts.items() if v) or "none at a broken barrier"
@@ -803,6 +799,11 @@ def register(sub) -> None:
         "--distributed",
         action="store_true",
         help="each run as `trailerflock run --no-record` processes, one at a time",
+    )
+    p.add_argument(
+        "--cluster",
+        metavar="ADDR",
+        help="run on a Dask cluster: tcp://HOST:8786 or a scheduler file (the cluster extra)",
     )
     p.add_argument(
         "--out", type=Path, metavar="DIR", help="output folder (default: runs/sweep-NAME-TIMESTAMP)"

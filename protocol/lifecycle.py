@@ -78,7 +78,10 @@ def current_handlers(signals: Iterable[int] = SIGNALS) -> Handlers:
 
 
 def restore_handlers(previous: Handlers) -> None:
-    """Put back the handlers `install_signal_handlers` or `interrupt_once` replaced."""
+    """Put back the handlers `install_signal_handlers` or `interrupt_once` replaced (outside
+    the main thread there is nothing to put back: `interrupt_once` did nothing there)."""
+    if threading.current_thread() is not threading.main_thread():
+        return
     for sig, handler in previous.items():
         signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
 
@@ -298,3 +301,17 @@ def wait_gone(pids: Iterable[int], timeout: float) -> list[int]:
         time.sleep(0.02)
         left = [p for p in left if pid_alive(p)]
     return left
+
+
+def die_with_parent(sig: int = signal.SIGKILL) -> bool:
+    """Ask the kernel to send `sig` to this process when its parent dies (Linux prctl
+    PR_SET_PDEATHSIG), so a worker of a SIGKILLed pool does not outlive it; False elsewhere."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(1, int(sig), 0, 0, 0) != 0:  # 1 = PR_SET_PDEATHSIG
+            return False
+    except (OSError, AttributeError):
+        return False
+    return os.getppid() != 1  # the parent may have died before the call
