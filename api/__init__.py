@@ -14,6 +14,7 @@ __version__ = "0.1.0"
 _API = {  # name -> module that defines it (the experiment layer's API)
     name: "trailerflock.experiment.api"
     for name in (
+        "GeneratorError",
         "InputError",
         "OptionError",
         "Result",
@@ -25,6 +26,8 @@ _API = {  # name -> module that defines it (the experiment layer's API)
         "as_scenario",
         "builtin_names",
         "from_dict",
+        "generate",
+        "generate_one",
         "load",
         "loads",
         "open_run",

@@ -33,6 +33,7 @@ from ..scenario import (
     to_dict,
     to_toml,
 )
+from ..scenario.generate import GeneratorError, generate, generate_one
 from . import runfolder
 from .acl import acl_files
 from .options import DEFAULT_AGENT_TIMEOUT, RunOptions
@@ -43,6 +44,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "as_scenario",
+    "GeneratorError",
     "InputError",
     "OptionError",
     "Result",
@@ -53,6 +55,8 @@ __all__ = [
     "SweepResult",
     "builtin_names",
     "from_dict",
+    "generate",
+    "generate_one",
     "load",
     "loads",
     "open_run",

@@ -215,6 +215,8 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.register(sub)
     margin.register(sub)
     recover.register(sub)
+    from . import generate_cmd
+    generate_cmd.register(sub)
 
     from ..agents import node as agent_process
     from ..recorder import node as record

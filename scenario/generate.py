@@ -25,8 +25,8 @@ from .format import Scenario, ScenarioError, from_dict, load, to_dict
 
 START_MARGIN = 0.2  # m: least body clearance at the start (robot-robot and robot-disc)
 FINAL_MARGIN = 0.5  # m: least clearance between final bodies, and from a disc to one
-EDGE = 2.0  # m: free space between the start footprint, the disc field and the final footprint
-SIDE = 5.0  # m: how far the disc field reaches sideways beyond the formation's bodies
+EDGE = 1.0  # m: free space between the start footprint, the disc field and the final footprint
+SIDE = 3.0  # m: how far the disc field reaches sideways beyond the formation's bodies
 DIGITS = 4  # decimals of every generated number (readable TOML; margins dwarf the rounding)
 
 
@@ -67,7 +67,7 @@ class Knob:
         if value is None or (isinstance(value, str) and value == "auto" and self.auto):
             if self.auto:
                 return None
-            raise GeneratorError(f"{where} must be {self.range_text}, got None")
+            raise GeneratorError(f"{where} must be in {self.range_text}, got None")
         if self.choices:
             if value not in self.choices:
                 raise GeneratorError(f"{where} must be one of {self.range_text}, got {value!r}")
@@ -85,7 +85,8 @@ class Knob:
         if self.integer and value != int(value):
             raise GeneratorError(f"{where} must be an integer, got {value!r}")
         if not (math.isfinite(value) and self.low <= value <= self.high):
-            raise GeneratorError(f"{where} must be in {self.range_text}, got {value!r}")
+            within = "be" if self.low == self.high else "be in"
+            raise GeneratorError(f"{where} must {within} {self.range_text}, got {value!r}")
         return int(value) if self.integer else float(value)
 
 
@@ -337,7 +338,7 @@ def _build_discs(family: Family, rng: np.random.Generator, k: dict[str, Any]) ->
     if distance is None:
         distance = round(front + k["field"] + rear + EDGE, 1)
     x1 = distance - rear - EDGE  # the field ends here, before the final footprint
-    shortest = front + rear + EDGE + 2 * k["radius_max"] + k["gap"]
+    shortest = front + rear + EDGE + (2 * k["radius_max"] + k["gap"] if k["density"] else 0.0)
     if distance < shortest:
         raise GeneratorError(
             f"discs: knob 'distance' = {distance:g} m leaves no disc field for {k['robots']}"
@@ -351,8 +352,9 @@ def _build_discs(family: Family, rng: np.random.Generator, k: dict[str, Any]) ->
             f" {most:.2f} per 1000 m2 with radius_max {k['radius_max']:g} and gap {k['gap']:g}"
         )
     grid = _disc_grid(front, x1, k["lane"], side + SIDE, k["radius_max"], k["gap"])
-    area = grid[1] * 2 * grid[2] * cell**2
-    count = min(int(round(k["density"] * area / 1000.0)), 2 * grid[1] * grid[2])
+    cells = 2 * grid[1] * grid[2]
+    area = cells * cell**2
+    count = int(rng.binomial(cells, k["density"] / most)) if cells else 0
     discs = _disc_field(
         rng, "discs", count, front, grid, k["lane"], k["radius_min"], k["radius_max"], k["gap"]
     )
@@ -368,7 +370,7 @@ def _build_discs(family: Family, rng: np.random.Generator, k: dict[str, Any]) ->
         start_heading=heading,
         discs=discs,
         t_max=k["t_max"],
-        notes=f"distance {distance:g} m, {count} discs in {area:.0f} m2",
+        notes=f"distance {distance:g} m, {count} disc(s) in {cells} cells, {area:.0f} m2",
     )
 
 
@@ -552,21 +554,25 @@ _family(
     "rows of robots travel +x through a random field of discs off the leader's lane",
     (
         _ROBOTS,
-        Knob("density", 6.0, 0.0, 12.0, "discs per 1000 m2 of the field between start and target"),
-        Knob("radius_min", 1.0, 0.3, 4.0, "smallest disc radius, m"),
-        Knob("radius_max", 2.0, 0.3, 4.0, "largest disc radius, m"),
-        Knob("gap", 3.72, 2.72, 10.0, "least gap between two discs, m (2 r1 = 2.72 lets one pass)"),
-        Knob("lane", 2.0, 1.5, 10.0, "clear half-width around the leader's straight track, m"),
         Knob(
-            "distance", None, 15.0, 1000.0, "leader start to target, m",
+            "density", 10.0, 0.0, 60.0,
+            "mean discs per 1000 m2 of the field between start and target (at most"
+            " 1000 / (2 radius_max + gap)^2: one per cell)",
+        ),
+        Knob("radius_min", 0.8, 0.3, 4.0, "smallest disc radius, m"),
+        Knob("radius_max", 1.8, 0.3, 4.0, "largest disc radius, m"),
+        Knob("gap", 3.72, 2.72, 10.0, "least gap between two discs, m (2 r1 = 2.72 lets one pass)"),
+        Knob("lane", 3.0, 1.5, 10.0, "clear half-width around the leader's straight track, m"),
+        Knob(
+            "distance", None, 10.0, 1000.0, "leader start to target, m",
             auto="the field length plus the formation's start and final footprints",
         ),
-        Knob("field", 20.0, 5.0, 500.0, "length of the disc field when distance is auto, m"),
+        Knob("field", 12.0, 5.0, 500.0, "length of the disc field when distance is auto, m"),
         Knob("row_width", 3, 1, 6, "robots per row behind the leader", integer=True),
         Knob("spacing", 5.0, 3.3, 20.0, "sideways spacing in a row, m"),
-        Knob("row_spacing", 7.0, 5.5, 30.0, "spacing of the rows along the track, m"),
+        Knob("row_spacing", 6.5, 5.5, 30.0, "spacing of the rows along the track, m"),
         Knob("start_jitter", 0.3, 0.0, 2.0, "start position noise per axis, m"),
-        Knob("t_max", 2500.0, 1.0, 100000.0, _T_MAX),
+        Knob("t_max", 3000.0, 1.0, 100000.0, _T_MAX),
     ),
     _build_discs,
 )
