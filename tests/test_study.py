@@ -159,6 +159,9 @@ ONE_LINE = "trailerflock: error: "
 @pytest.mark.parametrize(
     "edit, says",
     [
+        (("names = [\"arrowhead\", \"line\"]", "family = \"nosuch\"\ncount = 2"), "unknown family"),
+        (("names = [\"arrowhead\", \"line\"]", "family = \"discs\"\nknobs = { nosuch = 1 }"),
+         "nosuch"),
         (("drop = [0.0, 0.1]", "dorp = [0.0]"), "unknown setting 'dorp'"),
         (("drop = [0.0, 0.1]", "drop = []"), "grid.drop is empty"),
         (("[grid]\npeer_model = [\"hold\", \"compensate\"]\ndelay = [0.0, 0.2]\n"
