@@ -67,7 +67,7 @@ def add_plant_arguments(p: argparse.ArgumentParser) -> None:
         "--plant",
         metavar="FILE|PROFILE",
         help="replace the scenario's [plant] section by that of a TOML file holding a [plant]"
-        " table, or of a built-in profile (realistic); the flags below then set single keys",
+        " table, or of a built-in profile (realistic, mild); the flags below then set single keys",
     )
     for flag, key, text in PLANT_FLAGS:
         metavar = "X[,X...]" if key in PLANT_TRIPLES or key == "pose_noise" else "X"

@@ -473,12 +473,15 @@ def plot(spec: Spec, cells: Sequence[dict], path: Path) -> None:
             xs = [float(c[x_key]) for c in line] if x_key else [float(m)] * len(line)
             order = sorted(range(len(xs)), key=xs.__getitem__)
             xs = [xs[i] for i in order]
+            span = (max(xs) - min(xs)) or 1.0
+            xs = [x + (m - (len(models) - 1) / 2) * 0.015 * span for x in xs]  # dodge
             p = [line[i]["failure_rate"] for i in order]
             lo = [line[i]["wilson_low"] for i in order]
             hi = [line[i]["wilson_high"] for i in order]
             color = sweep.COLORS.get(model, f"C{m}")
-            ax.plot(xs, p, "o-", color=color, label=f"{model}")
-            ax.fill_between(xs, lo, hi, color=color, alpha=0.2, lw=0)
+            ax.plot(xs, p, "-", marker="osD^v"[m % 5], color=color, label=f"{model}")
+            ax.fill_between(xs, lo, hi, color=color, alpha=0.15, lw=0)
+            ax.plot(xs, hi, ":", color=color, lw=0.8)
             if not x_key:
                 ax.errorbar(xs, p, yerr=[[a - b for a, b in zip(p, lo, strict=True)],
                             [b - a for a, b in zip(p, hi, strict=True)]], color=color,
