@@ -319,7 +319,7 @@ def full_row(task: Task, spec: Spec, result: dict) -> dict:
     cell = spec.cells()[task.cell]
     extra = {k: _plain(v) for k, v in cell.items() if k not in result}
     return {"key": task.key, "run": task.run, "cell": cell_text(cell), **task.origin,
-            **extra, **result}  # fmt: skip
+            **extra, **result, "failed": result["outcome"] in FAILURES}  # fmt: skip
 
 
 def _plain(v: Any) -> Any:

@@ -231,10 +231,12 @@ class Cluster:
         self.tmp = tmp
         self.port = free_port()
         self.address = f"tcp://127.0.0.1:{self.port}"
+        self.file = tmp / "scheduler.json"  # the other way to name the cluster
         self.procs: list[subprocess.Popen] = []
         self.scheduler = self._start(
             [_dask(), "scheduler", "--host", "127.0.0.1", "--port", str(self.port),
-             "--no-dashboard", "--no-show"], "scheduler")  # fmt: skip
+             "--no-dashboard", "--no-show", "--scheduler-file", str(self.file)],
+            "scheduler")  # fmt: skip
         self.workers = [self._worker(i) for i in range(2)]
         self.wait_workers(2)
 
@@ -314,6 +316,8 @@ def test_dask_worker_sigkilled_mid_study(cluster, spec_file, reference, tmp_path
     finally:
         with contextlib.suppress(ProcessLookupError):
             proc.kill()
+        cluster.workers[0] = cluster._worker(0)  # the next test gets two workers again
+        cluster.wait_workers(2)
     assert proc.returncode == 0, err.decode()
     rows = _rows(out)
     assert len(rows) == RUNS and len({r["key"] for r in rows}) == RUNS  # each run exactly once
@@ -325,7 +329,7 @@ def test_sweep_and_margin_on_the_cluster_equal_local(cluster, tmp_path):
     args = ["sweep", "line", "--t-max", "20", "--delay", "0,0.2", "--peer-model",
             "hold,predict", "--drop", "0,0.1", "--seeds", "2", "--quiet"]  # fmt: skip
     local = _run_cli([*args, "--jobs", "2", "--out", str(tmp_path / "local")])
-    remote = _run_cli([*args, "--cluster", cluster.address, "--out", str(tmp_path / "dask")])
+    remote = _run_cli([*args, "--cluster", str(cluster.file), "--out", str(tmp_path / "dask")])
     assert local.returncode == 0 and remote.returncode == 0, remote.stderr
     assert (tmp_path / "dask" / "sweep.csv").read_bytes() == \
         (tmp_path / "local" / "sweep.csv").read_bytes()  # fmt: skip
