@@ -8,6 +8,7 @@ arguments -> scenario copies and RunOptions -> API call -> printed lines. Bad in
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -248,6 +249,9 @@ def main(argv: list[str] | None = None) -> int:
     except InputError as exc:
         print(f"trailerflock: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # `trailerflock generate --list | head`: the reader left, not an error
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":
