@@ -970,6 +970,28 @@ fail:
     return NULL;
 }
 
+/* P at state s with the accelerations acc (n, 3) and true L1/2 hl (n) (see py_power). */
+static double power_at(const double *s, const Law *L, Work *w, const double *acc,
+                       const double *hl)
+{
+    double total = 0.0;
+    sigma_all(s, L, w);
+    for (Py_ssize_t i = 0; i < L->n; i++) {
+        const double *g = w->g + 5 * i, *sg = w->sg + 3 * i, *a = acc + 3 * i;
+        double v = S(s, i, 4), w1 = S(s, i, 5), w2 = S(s, i, 6);
+        double p = g[2] * v * (a[0] - sg[0]) + g[3] * w1 * (a[1] - sg[1]) +
+                   g[4] * w2 * (a[2] - sg[2]);
+        double dhl = hl[i] - L->sc[HALF_L1];
+        if (dhl != 0.0) {
+            double c1 = w->trig[4 * i], s1 = w->trig[4 * i + 1];
+            p += (FB(w, i, 0, 0) + FB(w, i, 1, 0)) * (-dhl * w1 * s1) +
+                 (FB(w, i, 0, 1) + FB(w, i, 1, 1)) * (dhl * w1 * c1);
+        }
+        total += p;
+    }
+    return total;
+}
+
 /* power(s, sc, off, hd, obst, accel (n, 3), half_l1 (n)) -> P: grad L(s) . (s'_true - s'_model)
  * of model.md §9.5, with the robots' true accelerations and true L1/2 (agents/plant.power). */
 static PyObject *py_power(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
@@ -985,22 +1007,9 @@ static PyObject *py_power(PyObject *self, PyObject *const *args, Py_ssize_t narg
         goto fail;
     if (!work_init(&w, L.n, L.q, 0, local))
         NOMEM();
-    double total = 0.0;
+    double total;
     Py_BEGIN_ALLOW_THREADS
-    sigma_all(s, &L, &w);
-    for (Py_ssize_t i = 0; i < L.n; i++) {
-        const double *g = w.g + 5 * i, *sg = w.sg + 3 * i, *a = acc + 3 * i;
-        double v = S(s, i, 4), w1 = S(s, i, 5), w2 = S(s, i, 6);
-        double p = g[2] * v * (a[0] - sg[0]) + g[3] * w1 * (a[1] - sg[1]) +
-                   g[4] * w2 * (a[2] - sg[2]);
-        double dhl = hl[i] - L.sc[HALF_L1];
-        if (dhl != 0.0) {
-            double c1 = w.trig[4 * i], s1 = w.trig[4 * i + 1];
-            p += (FB(&w, i, 0, 0) + FB(&w, i, 1, 0)) * (-dhl * w1 * s1) +
-                 (FB(&w, i, 0, 1) + FB(&w, i, 1, 1)) * (dhl * w1 * c1);
-        }
-        total += p;
-    }
+    total = power_at(s, &L, &w, acc, hl);
     Py_END_ALLOW_THREADS
     work_free(&w);
     release(&bs);
@@ -1116,6 +1125,214 @@ fail:
     return NULL;
 }
 
+/* ------------------------------------------------------------------ the fused lockstep */
+
+/* The in-process run over deterministic links, compiled (experiment/fastpath.py): the twin of
+ * Agent + PeerBuffer + the peer models of agents/stepping.py when every link delays every
+ * message by the same D whole ticks and loses none, and the robots move as the model. Agent i's
+ * view at tick k is the logged row max(k - D, 0) with its own row of tick k; 'predict' and
+ * 'hold' integrate it (every robot, or robot i alone); 'compensate' first brings it forward
+ * from that row, tick by tick to k, setting its own true row at every tick (Compensate.forward
+ * under a constant delay), then integrates like 'predict'. Every integration is `run_rk4`, the
+ * routine behind kernel.rk4 (rk4_call), with the very arguments the agents' Python path gives
+ * it; the world's clearances, L and P are the bindings' own routines. Pinned bitwise to the
+ * agents' path by tests/test_fastpath.py. */
+enum { M_PREDICT, M_HOLD, M_COMPENSATE };
+
+typedef struct {
+    const Law *L;
+    double *hist, *sig, *lyap, *clr, *pw, *bad_step, *bad_state;
+    int model;
+    long D, steps;
+    double dt;
+    const double *conv; /* target x, y, radius (with slack), rest speed */
+    double *view, *s, *sg0, *s_bad, *x, *hl;
+    unsigned char *all, *one;
+} Fused;
+
+/* run_rk4 as rk4_call runs it (own_row: a single mover integrates its own row only). */
+static long fused_rk4(const Fused *f, const double *s0, const unsigned char *moving, int check,
+                      double *s, double *sg0, double *s_bad)
+{
+    Work w;
+    double local[LOCAL_DOUBLES];
+    if (!work_init(&w, f->L->n, f->L->q, 1, local))
+        return -2;
+    long bad = run_rk4(s0, f->L, &w, moving, single_mover(moving, f->L->n), f->dt, f->steps,
+                       check, NULL, s, sg0, s_bad);
+    work_free(&w);
+    return bad;
+}
+
+/* Row k + 1 from the rows up to k; 0, or -1 out of memory. */
+static int fused_tick(const Fused *f, long k, int *stop)
+{
+    const Law *L = f->L;
+    Py_ssize_t n = L->n, len = 7 * n;
+    const double *Sk = f->hist + k * len;
+    double *Sn = f->hist + (k + 1) * len, *sig = f->sig + k * 3 * n;
+    long base = k - f->D < 0 ? 0 : k - f->D;
+    const double *Sb = f->hist + base * len;
+    int any_bad = 0;
+    if (base == k && f->model != M_HOLD) {
+        /* every view is row k: one integration is every agent's (the CentralFlock shortcut) */
+        long bad = fused_rk4(f, Sk, f->all, 1, Sn, sig, f->s_bad);
+        if (bad < -1)
+            return -1;
+        for (Py_ssize_t i = 0; i < n; i++) {
+            f->bad_step[i] = (double)bad;
+            if (bad >= 0)
+                memcpy(f->bad_state + i * len, f->s_bad, sizeof(double) * (size_t)len);
+        }
+        any_bad = bad >= 0;
+    } else
+        for (Py_ssize_t i = 0; i < n; i++) {
+            memcpy(f->view, Sb, sizeof(double) * (size_t)len);
+            memcpy(f->view + 7 * i, Sk + 7 * i, sizeof(double) * 7);
+            const unsigned char *moving = f->all;
+            if (f->model == M_HOLD) {
+                memset(f->one, 0, (size_t)n);
+                f->one[i] = 1;
+                moving = f->one;
+            } else if (f->model == M_COMPENSATE) {
+                /* the flock known at row `base` is that row, whole; forward it period by period
+                 * (Stepper.period) to k, its own true row set at every tick (ending at row k's) */
+                memcpy(f->view, Sb, sizeof(double) * (size_t)len);
+                for (long m = base + 1; m <= k; m++) {
+                    if (fused_rk4(f, f->view, f->all, 0, f->x, f->sg0, f->s_bad) < -1)
+                        return -1;
+                    memcpy(f->view, f->x, sizeof(double) * (size_t)len);
+                    memcpy(f->view + 7 * i, f->hist + m * len + 7 * i, sizeof(double) * 7);
+                }
+            }
+            long bad = fused_rk4(f, f->view, moving, 1, f->s, f->sg0, f->s_bad);
+            if (bad < -1)
+                return -1;
+            memcpy(Sn + 7 * i, f->s + 7 * i, sizeof(double) * 7);
+            memcpy(sig + 3 * i, f->sg0 + 3 * i, sizeof(double) * 3);
+            f->bad_step[i] = (double)bad;
+            if (bad >= 0) {
+                memcpy(f->bad_state + i * len, f->s_bad, sizeof(double) * (size_t)len);
+                any_bad = 1;
+            }
+        }
+    /* the world's take(): clearances and L of row k + 1, P over the period from row k */
+    Work w;
+    double local[LOCAL_DOUBLES];
+    double *clr = f->clr + (k + 1) * 12;
+    if (!work_init(&w, n, L->q, 0, local))
+        return -1;
+    clearances(Sn, L, &w, -1, -1, NULL, clr);
+    work_free(&w);
+    if (!work_init(&w, n, L->q, 0, local))
+        return -1;
+    f->lyap[k + 1] = lyapunov(Sn, L, &w);
+    work_free(&w);
+    int exact = f->model != M_HOLD && base == k; /* rules.views_exact */
+    if (exact)
+        f->pw[k] = 0.0;
+    else {
+        if (!work_init(&w, n, L->q, 0, local))
+            return -1;
+        f->pw[k] = power_at(Sk, L, &w, sig, f->hl);
+        work_free(&w);
+    }
+    /* what needs Python (rules.check_tick): a report, a state outside the domain of L or not
+     * finite, or perhaps converged (leader near its target disc, every speed below rest) */
+    int finite = 1, rest = 1;
+    for (Py_ssize_t x = 0; x < len; x++)
+        finite &= isfinite(Sn[x]) != 0;
+    for (Py_ssize_t i = 0; i < n; i++)
+        for (int c = 4; c < 7; c++)
+            rest &= fabs(S(Sn, i, c)) < f->conv[3];
+    int inside = clr[0] > 0.0 && clr[4] > 0.0 && clr[9] > 0.0;
+    int near = rest && hypot(Sn[0] - f->conv[0], Sn[1] - f->conv[1]) <= f->conv[2];
+    *stop = any_bad || !finite || !inside || near;
+    return 0;
+}
+
+/* lockstep(hist (T+1, n, 7) in/out, sig (T+1, n, 3), lyap (T+1), clr (T+1, 12), pw (T+1),
+ * bad_step (n), bad_state (n, n, 7), sc, off, hd, obst, model, D, dt, steps, k0, k_end,
+ * conv (4)) -> k: rows k0 + 1 .. k of hist (and sig, pw of their periods, lyap, clr of the
+ * rows) computed from rows 0 .. k0; k is k_end or the first row that needs rules.check_tick
+ * (bad_step / bad_state: each agent's last step, as kernel.rk4 returns them). */
+static PyObject *py_lockstep(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Buffers bs = {.used = 0};
+    Law L;
+    Fused f = {.L = &L};
+    Py_ssize_t T1, n, nq;
+    if (!check_nargs(nargs, 18, "lockstep") ||
+        !(f.lyap = doubles(&bs, args[2], -1, 1, "lyap", &T1)) ||
+        !(f.bad_step = doubles(&bs, args[5], -1, 1, "bad_step", &n)) || n == 0 ||
+        !(f.hist = doubles(&bs, args[0], T1 * 7 * n, 1, "hist", NULL)) ||
+        !(f.sig = doubles(&bs, args[1], T1 * 3 * n, 1, "sig", NULL)) ||
+        !(f.clr = doubles(&bs, args[3], T1 * 12, 1, "clr", NULL)) ||
+        !(f.pw = doubles(&bs, args[4], T1, 1, "pw", NULL)) ||
+        !(f.bad_state = doubles(&bs, args[6], n * n * 7, 1, "bad_state", NULL)) ||
+        !(L.sc = doubles(&bs, args[7], N_SCALARS, 0, "scalars", NULL)) ||
+        !(L.off = doubles(&bs, args[8], 2 * n, 0, "offsets", NULL)) ||
+        !(L.hd = doubles(&bs, args[9], 2 * n, 0, "headings", NULL)) ||
+        !(L.obst = doubles(&bs, args[10], -1, 0, "obstacles", &nq)) ||
+        !(f.conv = doubles(&bs, args[17], 4, 0, "conv", NULL))) {
+        if (!PyErr_Occurred())
+            PyErr_SetString(PyExc_ValueError, "lockstep: no robots");
+        goto fail;
+    }
+    if (nq % 3) {
+        PyErr_SetString(PyExc_ValueError, "obstacles: expected (q, 3) doubles");
+        goto fail;
+    }
+    L.n = n;
+    L.q = nq / 3;
+    f.model = (int)PyLong_AsLong(args[11]);
+    f.D = PyLong_AsLong(args[12]);
+    f.dt = PyFloat_AsDouble(args[13]);
+    f.steps = PyLong_AsLong(args[14]);
+    long k0 = PyLong_AsLong(args[15]), k_end = PyLong_AsLong(args[16]);
+    if (PyErr_Occurred())
+        goto fail;
+    if (f.model < M_PREDICT || f.model > M_COMPENSATE || f.D < 0 || f.steps < 0 || k0 < 0 ||
+        k_end <= k0 || k_end >= T1) {
+        PyErr_SetString(PyExc_ValueError, "lockstep: bad model, delay, steps or tick range");
+        goto fail;
+    }
+    Py_ssize_t len = 7 * n;
+    double *mem = malloc(sizeof(double) * (size_t)(4 * len + 3 * n + n) + 2 * (size_t)n);
+    if (!mem)
+        NOMEM();
+    f.view = mem;
+    f.s = f.view + len;
+    f.s_bad = f.s + len;
+    f.x = f.s_bad + len;
+    f.sg0 = f.x + len;
+    f.hl = f.sg0 + 3 * n;
+    f.all = (unsigned char *)(f.hl + n);
+    f.one = f.all + n;
+    memset(f.all, 1, (size_t)n);
+    for (Py_ssize_t i = 0; i < n; i++)
+        f.hl[i] = L.sc[HALF_L1]; /* plant.power's nominal half_l1 */
+    long k = k0;
+    int err = 0, stop = 0;
+    Py_BEGIN_ALLOW_THREADS
+    while (k < k_end && !stop) {
+        if (fused_tick(&f, k, &stop) < 0) {
+            err = 1;
+            break;
+        }
+        k++;
+    }
+    Py_END_ALLOW_THREADS
+    free(mem);
+    if (err)
+        NOMEM();
+    release(&bs);
+    return PyLong_FromLong(k);
+fail:
+    release(&bs);
+    return NULL;
+}
+
 static PyMethodDef methods[] = {
     {"gradient", (PyCFunction)(void (*)(void))py_gradient, METH_FASTCALL, "f, g into outputs."},
     {"sigma", (PyCFunction)(void (*)(void))py_sigma, METH_FASTCALL, "sigma into out."},
@@ -1127,6 +1344,7 @@ static PyMethodDef methods[] = {
     {"add_noise", (PyCFunction)(void (*)(void))py_add_noise, METH_FASTCALL, "Pose noise."},
     {"clearances", (PyCFunction)(void (*)(void))py_clearances, METH_FASTCALL, "Clearances."},
     {"feasible", (PyCFunction)(void (*)(void))py_feasible, METH_FASTCALL, "In the domain."},
+    {"lockstep", (PyCFunction)(void (*)(void))py_lockstep, METH_FASTCALL, "Fused lockstep."},
     {NULL, NULL, 0, NULL},
 };
 

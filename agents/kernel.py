@@ -161,3 +161,25 @@ def clearances(s, sc, obst, geometry: np.ndarray | None = None) -> np.ndarray:
 
 def warm_up() -> None:
     """Nothing to compile any more: the kernels are a C extension, loaded on import."""
+
+
+LOCKSTEP_MODELS = {"predict": 0, "hold": 1, "compensate": 2}
+
+
+def lockstep(
+    hist, sig, lyap, clear, power, bad_step, bad_state, sc, off, hd, obst,
+    model: str, delay: int, dt: float, steps: int, k0: int, k_end: int, conv,
+) -> int:
+    """The fused in-process lockstep over deterministic links (every message `delay` ticks late,
+    none lost; robots that move as the model): rows k0 + 1 .. k of `hist` (T+1, n, 7) from rows
+    0 .. k0, with sig[k] (the sigma applied from row k), power[k] (P over that period), lyap and
+    clear (the 12 numbers of `clearances`) of each new row. Stops at `k_end` or at the first
+    row that needs the stop rules (a step outside the domain of L: each agent's bad_step (n,)
+    and bad_state (n, n, 7) of that period, as `rk4` returns them; a row outside the domain or
+    not finite; perhaps converged: leader within conv[2] of (conv[0], conv[1]), every speed
+    below conv[3]); returns k. All buffers contiguous float64, written in place. The compiled
+    twin of experiment/fastpath.py's description; every integration is `rk4`'s own routine."""
+    return _kernel.lockstep(
+        hist, sig, lyap, clear, power, bad_step, bad_state, sc, off, hd, obst,
+        LOCKSTEP_MODELS[model], int(delay), float(dt), int(steps), int(k0), int(k_end), conv,
+    )  # fmt: skip

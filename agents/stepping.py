@@ -31,6 +31,7 @@ from .plant import OwnPlant
 from .violations import Clearances
 
 PEER_MODELS = ("predict", "hold", "compensate", "inflate")
+HORIZON = 300  # ticks: Compensate does not revisit older rows
 
 
 @dataclass(frozen=True)
@@ -139,7 +140,9 @@ class Compensate:
     ticks it integrates D + 1 periods. Rows more than `horizon` ticks old are not revisited:
     the estimate forwarded so far stands for them (e.g. a peer out of range)."""
 
-    def __init__(self, stepper: Stepper, me: int, inflate: bool = False, horizon: int = 300):
+    def __init__(
+        self, stepper: Stepper, me: int, inflate: bool = False, horizon: int = HORIZON
+    ):
         self.stepper = stepper
         self.me = me
         self.inflate = inflate

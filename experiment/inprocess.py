@@ -30,6 +30,7 @@ from ..world.lockstep import Lockstep
 from ..world.progress import Progress
 from ..world.rules import Ending
 from ..world.trajectory import summarize
+from . import fastpath
 from .bus import Bus
 
 RUN_ID = "inprocess"
@@ -122,18 +123,24 @@ def run(
     progress: bool = False,
     should_stop: Callable[[], bool] | None = None,
     shortcut: bool = True,
+    fast: bool = True,
 ) -> RunResult:
     """Run `scenario` to its end in this process; returns the trajectory arrays, the ending and
     the summary (the dict of summary.json). `observers` see every tick (the recorder is one);
-    `should_stop()` true ends the run as `interrupted`, as does Ctrl-C. `shortcut=False` drives
-    the agents even where one centralized step would do (see the module docstring)."""
+    `should_stop()` true ends the run as `interrupted` (checked every `fastpath.CHUNK` ticks on
+    the fast path), as does Ctrl-C. `fast=False` never takes the compiled fast path
+    (experiment/fastpath.py); `shortcut=False` drives the agents even where one centralized step
+    would do (see the module docstring), and so never takes the fast path either."""
     H = scenario.H
     book = Lockstep(scenario)
     row = start_row(scenario)
     book.take(row)
     log = book.log
-    flock = CentralFlock(scenario, book) if shortcut and shortcut_applies(scenario) else None
-    flock = flock or AgentFlock(scenario)
+    delay = fastpath.delay_ticks(scenario) if fast and shortcut and not observers else None
+    flock = None
+    if delay is None:
+        flock = CentralFlock(scenario, book) if shortcut and shortcut_applies(scenario) else None
+        flock = flock or AgentFlock(scenario)
     bar = Progress(scenario.t_max, scenario.substeps, f"{scenario.name} in-process", progress)
     ending: Ending | None = None
     t0 = time.perf_counter()
@@ -141,6 +148,8 @@ def run(
     previous = lifecycle.current_handlers()
     try:
         lifecycle.interrupt_once()  # SIGINT/SIGTERM end the run, even in a background job
+        if delay is not None:
+            ending = fastpath.run(scenario, book, delay, bar, should_stop)
         while ending is None:
             nxt = flock.step(row)
             before, L = row, log.lyapunov[-1]
@@ -153,6 +162,9 @@ def run(
             if ending is None and should_stop is not None and should_stop():
                 ending = Ending("interrupted", k, row.t, "stopped by the user")
     except KeyboardInterrupt as exc:
+        if delay is not None:
+            fastpath.trim(log)
+            k = len(log.t) - 1
         ending = Ending("interrupted", k, k * H, f"interrupted ({str(exc) or 'Ctrl-C'})")
     finally:
         lifecycle.restore_handlers(previous)

@@ -67,6 +67,21 @@ class TrajectoryLog:
             None if plant is None else np.array(plant, dtype=np.float64).reshape(self.n, PLANT_DIM)
         )
 
+    def extend(self, t, state, sigma, power, lyapunov, clear, peer_age) -> None:
+        """A block of rows at once (the in-process fast path): for each row r, `applied(sigma[r],
+        power[r])` of the period that ends at it, then `append(t[r], state[r], lyapunov[r],
+        clear[r], peer_age[r])`; `clear` (m, 12) as `kernel.clearances` gives them."""
+        m = len(t)
+        self.sigma.extend(np.array(sigma, dtype=np.float64).reshape(m, self.n, 3))
+        self.power.extend(np.asarray(power, dtype=np.float64).tolist())
+        self.plant.extend([None] * m)
+        clear = np.asarray(clear, dtype=np.float64)
+        self.t.extend(float(x) for x in t)
+        self.state.extend(np.array(state, dtype=np.float64).reshape(m, self.n, 7))
+        self.lyapunov.extend(np.asarray(lyapunov, dtype=np.float64).tolist())
+        self.clearance.extend(zip(clear[:, 0].tolist(), clear[:, 4].tolist(), strict=True))
+        self.peer_age.extend(np.asarray(peer_age, np.int64).reshape(m, self.n))
+
     def __len__(self) -> int:
         return len(self.t)
 
