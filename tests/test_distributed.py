@@ -12,7 +12,7 @@ import pytest
 from helpers import Launch, builtin_dict, load_run
 
 from trailerflock import scenario as S
-from trailerflock.experiment import inprocess
+from trailerflock.experiment import fastpath, inprocess
 from trailerflock.protocol import codec, keys, session
 from trailerflock.protocol.messages import AgentState, Tick
 
@@ -181,6 +181,20 @@ def test_p2p_wire_with_delay_equals_inprocess(tmp_path):
     assert summary["outcome"] == "t_max", err
     twin = inprocess_state("arrowhead", t_max=15.0, delay=0.2, drop=0.05, seed=2)
     assert np.array_equal(arrays["state"], twin)
+
+
+@pytest.mark.parametrize("model", ["hold", "compensate"])
+def test_constant_delay_equals_the_inprocess_fast_path(tmp_path, model):
+    """A constant delay on every link: the in-process run takes its compiled fast path
+    (experiment/fastpath.py), and the agent processes give the same bits."""
+    args = ("--t-max", "10", "--delay", "0.2", "--peer-model", model)
+    rc, arrays, summary, err = distributed(tmp_path, "arrowhead", *args)
+    assert summary["outcome"] == "t_max", err
+    sc = S.load("arrowhead").with_overrides(t_max=10.0, delay=0.2, peer_model=model)
+    assert fastpath.delay_ticks(sc) == 2
+    ref = inprocess.run(sc).arrays
+    for key in ("state", "sigma", "lyapunov", "clearance", "peer_age", "power"):
+        assert arrays[key].tobytes() == ref[key].tobytes(), key
 
 
 def _deliveries(out) -> dict[str, dict[str, str]]:
