@@ -2,16 +2,25 @@
 imperfect robots cost (model.md §9).
 
 Usage: python benchmarks/inprocess.py [SCENARIO] [--plant-ticks 3000]
+       python benchmarks/inprocess.py [SCENARIO] --fast-path [--ticks 3000] [--four]
 Prints kernel timings, wall time and RK4 steps/s of the whole run to its end; then one agent's
 period with the model and with every imperfection on (disturbance draws, lag states, clipping,
 the true geometry, pose noise), their ratio (target: at most 1.15), the world's per-tick check
 with and without the true geometry, and the in-process run's cost under `predict` with an
 imperfect flock (one integration per agent) against the ideal one (one shared integration).
+
+`--fast-path`: for predict, hold and compensate with delay 0 and 0.2 s, the whole in-process run
+(`inprocess.run`, which takes the compiled fast path, experiment/fastpath.py) beside a loop that
+only replays the kernel calls of the same run (every `_kernel` call the agents' path makes, with
+the inputs recorded from it), their ratio (target: at most 1.5), and the agents' path
+(`fast=False`) with the fast path's speed-up over it. `--four`: also a 4-robot arrowhead.
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
+import math
 import time
 
 import numpy as np
@@ -20,7 +29,7 @@ from trailerflock import scenario as S
 from trailerflock.agents import kernel
 from trailerflock.agents.plant import OwnPlant, Plant, PoseNoise, RobotPlant
 from trailerflock.agents.stepping import Stepper, warm_up
-from trailerflock.experiment import inprocess
+from trailerflock.experiment import fastpath, inprocess
 from trailerflock.world.lockstep import Lockstep
 
 EVERYTHING = RobotPlant(
@@ -85,17 +94,108 @@ def plant_costs(sc, ticks: int) -> None:
           f" (n = {sc.n} agents)")  # fmt: skip
 
 
+class Recorder:
+    """Stands in for the `_kernel` module: records every call (name, copied arguments)."""
+
+    def __init__(self, real):
+        self.real = real
+        self.calls: list[tuple[str, tuple]] = []
+        self._seen: dict[tuple, np.ndarray] = {}  # equal small arrays stored once
+
+    def _keep(self, a):
+        if not isinstance(a, np.ndarray):
+            return a
+        key = (a.dtype.str, a.shape, a.tobytes())
+        return self._seen.setdefault(key, a.copy())
+
+    def __getattr__(self, name):
+        fn = getattr(self.real, name)
+
+        def call(*args):
+            self.calls.append((name, tuple(self._keep(a) for a in args)))
+            return fn(*args)
+
+        return call
+
+
+def recorded_calls(sc) -> list[tuple[str, tuple]]:
+    """Every kernel call of the agents' in-process run of `sc`, with its inputs."""
+    rec = Recorder(kernel._kernel)
+    kernel._kernel = rec
+    try:
+        inprocess.run(sc, fast=False)
+    finally:
+        kernel._kernel = rec.real
+    return rec.calls
+
+
+def replay(calls, real) -> float:
+    """Seconds to make just those calls, in order (outputs into the recorded buffers)."""
+    fns = [(getattr(real, name), args) for name, args in calls]
+    t0 = time.perf_counter()
+    for fn, args in fns:
+        fn(*args)
+    return time.perf_counter() - t0
+
+
+def wall(fn, rounds: int) -> float:
+    best = math.inf
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def four_robots(sc):
+    """The scenario's first four robots (the leader and three followers)."""
+    d = S.to_dict(sc)
+    d["robots"] = d["robots"][:4]
+    d["formation"]["offsets"] = d["formation"]["offsets"][:3]
+    d["name"] = f"{sc.name}-4"
+    return S.from_dict(d)
+
+
+def fast_path(sc, ticks: int, rounds: int = 3) -> None:
+    """The fast path's ratio to its kernel calls alone, and its speed-up over the agents' path."""
+    print(f"\n{sc.name} (n = {sc.n}), {ticks} ticks; wall: whole inprocess.run (best of {rounds});"
+          f" kernel: replay of the same run's _kernel calls (best of {rounds})")  # fmt: skip
+    print(f"{'model':10s} {'delay':>5s} {'ticks':>5s} {'wall':>8s} {'kernel':>8s} {'ratio':>6s}"
+          f" {'old':>8s} {'speed-up':>8s}  calls in the baseline")  # fmt: skip
+    for model in ("predict", "hold", "compensate"):
+        for delay in (0.0, 0.2):
+            run_sc = sc.with_overrides(peer_model=model, delay=delay, t_max=ticks * sc.H)
+            assert fastpath.delay_ticks(run_sc) is not None
+            r = inprocess.run(run_sc)
+            calls = recorded_calls(run_sc)
+            counts = collections.Counter(name for name, _ in calls)
+            new = wall(lambda run_sc=run_sc: inprocess.run(run_sc), rounds)
+            base = min(replay(calls, kernel._kernel) for _ in range(rounds))
+            old = wall(lambda run_sc=run_sc: inprocess.run(run_sc, fast=False), 1)
+            what = ", ".join(f"{name} {c}" for name, c in sorted(counts.items()))
+            print(f"{model:10s} {delay:5.1f} {r.summary['ticks']:5d} {new:8.3f} {base:8.3f}"
+                  f" {new / base:6.2f} {old:8.3f} {old / new:7.1f}x  {what}")  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scenario", nargs="?", default="arrowhead")
     ap.add_argument("--plant-ticks", type=int, default=3000)
     ap.add_argument("--no-full", action="store_true", help="skip the full runs")
+    ap.add_argument("--fast-path", action="store_true", help="only the fast path's ratios")
+    ap.add_argument("--ticks", type=int, default=3000, help="ticks of the --fast-path runs")
+    ap.add_argument("--four", action="store_true", help="--fast-path also on 4 robots")
     args = ap.parse_args()
     name = args.scenario
     t0 = time.perf_counter()
     warm_up()
     print(f"compile/load kernels: {time.perf_counter() - t0:.2f} s")
     sc = S.load(name)
+    if args.fast_path:
+        fast_path(sc, args.ticks)
+        if args.four:
+            fast_path(four_robots(sc), args.ticks)
+        return
     s = sc.start_state()
     pk = sc.flock_params().packed()
     moving = np.ones(sc.n, dtype=np.bool_)
