@@ -9,6 +9,10 @@ this run is therefore the bitwise reference for distributed runs.
 Shortcut: with ideal links and the 'predict' model every agent's view is the true flock and every
 agent integrates the same flock, so one centralized step gives every agent's row (bit for bit
 the same, tested; it just is not computed n times).
+
+Fast path: with deterministic links (one constant delay on every link, nothing lost), the peer
+model 'predict', 'hold' or 'compensate', ideal robots and no observers, the run is the compiled
+twin of these agents (experiment/fastpath.py), bit for bit; `fast=False` drives the agents.
 """
 
 from __future__ import annotations
