@@ -1137,7 +1137,7 @@ fail:
  * routine behind kernel.rk4 (rk4_call), with the very arguments the agents' Python path gives
  * it; the world's clearances, L and P are the bindings' own routines. Pinned bitwise to the
  * agents' path by tests/test_fastpath.py. */
-enum { M_PREDICT, M_HOLD, M_COMPENSATE };
+enum { M_PREDICT, M_HOLD, M_COMPENSATE, M_INFLATE };
 
 typedef struct {
     const Law *L;
@@ -1146,20 +1146,22 @@ typedef struct {
     long D, steps;
     double dt;
     const double *conv; /* target x, y, radius (with slack), rest speed */
-    double *view, *s, *sg0, *s_bad, *x, *hl;
+    double *view, *s, *sg0, *s_bad, *x, *hl, *wide_obst;
     unsigned char *all, *one;
 } Fused;
 
-/* run_rk4 as rk4_call runs it (own_row: a single mover integrates its own row only). */
-static long fused_rk4(const Fused *f, const double *s0, const unsigned char *moving, int check,
-                      double *s, double *sg0, double *s_bad)
+/* run_rk4 as rk4_call runs it (own_row: a single mover integrates its own row only), under
+ * the law `L` (f->L, or the inflated one). */
+static long fused_rk4(const Fused *f, const Law *L, const double *s0,
+                      const unsigned char *moving, int check, double *s, double *sg0,
+                      double *s_bad)
 {
     Work w;
     double local[LOCAL_DOUBLES];
-    if (!work_init(&w, f->L->n, f->L->q, 1, local))
+    if (!work_init(&w, L->n, L->q, 1, local))
         return -2;
-    long bad = run_rk4(s0, f->L, &w, moving, single_mover(moving, f->L->n), f->dt, f->steps,
-                       check, NULL, s, sg0, s_bad);
+    long bad = run_rk4(s0, L, &w, moving, single_mover(moving, L->n), f->dt, f->steps, check,
+                       NULL, s, sg0, s_bad);
     work_free(&w);
     return bad;
 }
@@ -1176,7 +1178,7 @@ static int fused_tick(const Fused *f, long k, int *stop)
     int any_bad = 0;
     if (base == k && f->model != M_HOLD) {
         /* every view is row k: one integration is every agent's (the CentralFlock shortcut) */
-        long bad = fused_rk4(f, Sk, f->all, 1, Sn, sig, f->s_bad);
+        long bad = fused_rk4(f, L, Sk, f->all, 1, Sn, sig, f->s_bad);
         if (bad < -1)
             return -1;
         for (Py_ssize_t i = 0; i < n; i++) {
@@ -1194,18 +1196,43 @@ static int fused_tick(const Fused *f, long k, int *stop)
                 memset(f->one, 0, (size_t)n);
                 f->one[i] = 1;
                 moving = f->one;
-            } else if (f->model == M_COMPENSATE) {
+            } else if (f->model >= M_COMPENSATE) {
                 /* the flock known at row `base` is that row, whole; forward it period by period
                  * (Stepper.period) to k, its own true row set at every tick (ending at row k's) */
                 memcpy(f->view, Sb, sizeof(double) * (size_t)len);
                 for (long m = base + 1; m <= k; m++) {
-                    if (fused_rk4(f, f->view, f->all, 0, f->x, f->sg0, f->s_bad) < -1)
+                    if (fused_rk4(f, L, f->view, f->all, 0, f->x, f->sg0, f->s_bad) < -1)
                         return -1;
                     memcpy(f->view, f->x, sizeof(double) * (size_t)len);
                     memcpy(f->view + 7 * i, f->hist + m * len + 7 * i, sizeof(double) * 7);
                 }
             }
-            long bad = fused_rk4(f, f->view, moving, 1, f->s, f->sg0, f->s_bad);
+            Law wide = *L;
+            const Law *law = L;
+            double wide_sc[N_SCALARS];
+            if (f->model == M_INFLATE) { /* Compensate.advance with inflate: age k - base > 0 */
+                Work w;
+                double local[LOCAL_DOUBLES], c[12];
+                if (!work_init(&w, n, L->q, 0, local))
+                    return -1;
+                clearances(f->view, L, &w, -1, -1, NULL, c);
+                work_free(&w);
+                double grow = L->sc[VMAX] * (double)(k - base) * f->dt * (double)f->steps;
+                double quarter = c[4] / 4;
+                double margin = quarter < grow ? quarter : grow; /* Python's min(grow, quarter) */
+                if (margin > 0) { /* Stepper.inflated(margin) */
+                    memcpy(wide_sc, L->sc, sizeof wide_sc);
+                    wide_sc[R1] += margin;
+                    wide_sc[R2] += margin;
+                    memcpy(f->wide_obst, L->obst, sizeof(double) * 3 * (size_t)L->q);
+                    for (Py_ssize_t o = 0; o < L->q; o++)
+                        f->wide_obst[3 * o + 2] -= margin;
+                    wide.sc = wide_sc;
+                    wide.obst = f->wide_obst;
+                    law = &wide;
+                }
+            }
+            long bad = fused_rk4(f, law, f->view, moving, 1, f->s, f->sg0, f->s_bad);
             if (bad < -1)
                 return -1;
             memcpy(Sn + 7 * i, f->s + 7 * i, sizeof(double) * 7);
@@ -1292,13 +1319,14 @@ static PyObject *py_lockstep(PyObject *self, PyObject *const *args, Py_ssize_t n
     long k0 = PyLong_AsLong(args[15]), k_end = PyLong_AsLong(args[16]);
     if (PyErr_Occurred())
         goto fail;
-    if (f.model < M_PREDICT || f.model > M_COMPENSATE || f.D < 0 || f.steps < 0 || k0 < 0 ||
+    if (f.model < M_PREDICT || f.model > M_INFLATE || f.D < 0 || f.steps < 0 || k0 < 0 ||
         k_end <= k0 || k_end >= T1) {
         PyErr_SetString(PyExc_ValueError, "lockstep: bad model, delay, steps or tick range");
         goto fail;
     }
     Py_ssize_t len = 7 * n;
-    double *mem = malloc(sizeof(double) * (size_t)(4 * len + 3 * n + n) + 2 * (size_t)n);
+    double *mem = malloc(sizeof(double) * (size_t)(4 * len + 3 * n + n + 3 * L.q + 1) +
+                         2 * (size_t)n);
     if (!mem)
         NOMEM();
     f.view = mem;
@@ -1307,7 +1335,8 @@ static PyObject *py_lockstep(PyObject *self, PyObject *const *args, Py_ssize_t n
     f.x = f.s_bad + len;
     f.sg0 = f.x + len;
     f.hl = f.sg0 + 3 * n;
-    f.all = (unsigned char *)(f.hl + n);
+    f.wide_obst = f.hl + n;
+    f.all = (unsigned char *)(f.wide_obst + 3 * L.q + 1);
     f.one = f.all + n;
     memset(f.all, 1, (size_t)n);
     for (Py_ssize_t i = 0; i < n; i++)

@@ -163,7 +163,7 @@ def warm_up() -> None:
     """Nothing to compile any more: the kernels are a C extension, loaded on import."""
 
 
-LOCKSTEP_MODELS = {"predict": 0, "hold": 1, "compensate": 2}
+LOCKSTEP_MODELS = {"predict": 0, "hold": 1, "compensate": 2, "inflate": 3}
 
 
 def lockstep(

@@ -9,7 +9,7 @@ the true geometry, pose noise), their ratio (target: at most 1.15), the world's 
 with and without the true geometry, and the in-process run's cost under `predict` with an
 imperfect flock (one integration per agent) against the ideal one (one shared integration).
 
-`--fast-path`: for predict, hold and compensate with delay 0 and 0.2 s, the whole in-process run
+`--fast-path`: for predict, hold, compensate and inflate with delay 0 and 0.2 s, the whole in-process run
 (`inprocess.run`, which takes the compiled fast path, experiment/fastpath.py) beside a loop that
 only replays the kernel calls of the same run (every `_kernel` call the agents' path makes, with
 the inputs recorded from it), their ratio (target: at most 1.5), and the agents' path
@@ -162,7 +162,7 @@ def fast_path(sc, ticks: int, rounds: int = 3) -> None:
           f" kernel: replay of the same run's _kernel calls (best of {rounds})")  # fmt: skip
     print(f"{'model':10s} {'delay':>5s} {'ticks':>5s} {'wall':>8s} {'kernel':>8s} {'ratio':>6s}"
           f" {'old':>8s} {'speed-up':>8s}  calls in the baseline")  # fmt: skip
-    for model in ("predict", "hold", "compensate"):
+    for model in fastpath.MODELS:
         for delay in (0.0, 0.2):
             run_sc = sc.with_overrides(peer_model=model, delay=delay, t_max=ticks * sc.H)
             assert fastpath.delay_ticks(run_sc) is not None

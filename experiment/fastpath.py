@@ -1,17 +1,18 @@
 """The in-process run's fast path: the lockstep of the agents, compiled, many ticks per call.
 
 In the common study case (every link delays every message by the same D >= 0 whole ticks and
-loses none; peer model `predict`, `hold` or `compensate`; robots that move as the model, without
-pose noise; no observers) what each agent computes is a function of the logged rows alone:
-agent i's view at tick k is row max(k - D, 0) with its own row of tick k (`PeerBuffer.view`),
-and under `compensate` the flock it knew at each past tick is that row brought forward period
-by period with its own true row set (`Compensate.forward` under a constant delay). So
-`kernel.lockstep` (agents/_kernel.c) advances every agent and the world's check for up to
-`CHUNK` ticks per call, through the same compiled RK4 routine the agents' `kernel.rk4` calls,
-and stops early at a row that needs the stop rules. It is the compiled twin of Agent,
-PeerBuffer and the peer models of agents/stepping.py (where their semantics are documented) for
-these links, pinned to them bit for bit by tests/test_fastpath.py; every other case runs the
-agents themselves (experiment/inprocess.py).
+loses none; peer model `predict`, `hold`, `compensate` or `inflate`; robots that move as the
+model, without pose noise; no observers) what each agent computes is a function of the logged
+rows alone: agent i's view at tick k is row max(k - D, 0) with its own row of tick k
+(`PeerBuffer.view`), and under `compensate` (and `inflate`, which then grows the discs) the
+flock it knew at each past tick is that row brought forward period by period with its own true
+row set (`Compensate.forward` under a constant delay). So `kernel.lockstep` (agents/_kernel.c)
+advances every agent and the world's check for up to `CHUNK` ticks per call, through the same
+compiled RK4 routine the agents' `kernel.rk4` calls, and stops early at a row that needs the
+stop rules. It is the compiled twin of Agent, PeerBuffer and the peer models of
+agents/stepping.py (where their semantics are documented) for these links, pinned to them bit
+for bit by tests/test_fastpath.py; every other case runs the agents themselves
+(experiment/inprocess.py).
 
 Rows the kernel passes (no step outside the domain of L, inside every barrier, finite, not near
 convergence, before t_max) cannot end the run, so they are logged in bulk; the row it stops at,
@@ -37,7 +38,7 @@ from ..world.rules import REST_SPEED, Ending
 from ..world.trajectory import TrajectoryLog
 
 CHUNK = 200  # ticks per kernel call: the granularity of progress and of should_stop
-MODELS = ("predict", "hold", "compensate")
+MODELS = ("predict", "hold", "compensate", "inflate")
 _NEAR = 1e-9  # relative slack of the kernel's convergence pre-test (check_tick decides)
 
 

@@ -79,6 +79,8 @@ def crowded(arrowhead) -> list[S.Scenario]:
         (35, "hold", 0.5, "prediction"),
         (38, "predict", 0.2, "prediction"),
         (8, "compensate", 0.5, "prediction"),
+        (8, "inflate", 0.5, "contact"),
+        (38, "inflate", 0.2, "contact"),
     ],
 )
 def test_failures_bitwise(crowded, trial, model, delay, outcome):
@@ -138,6 +140,7 @@ def late(arrowhead) -> S.Scenario:
         ("hold", 0.0, "converged"),
         ("compensate", 0.0, "converged"),
         ("compensate", 0.2, "converged"),
+        ("inflate", 0.2, "contact"),
         ("predict", 0.2, "contact"),  # close to rest, a stale view still steers into a peer
         ("hold", 0.2, "contact"),
     ],
@@ -154,7 +157,7 @@ def test_near_the_target_bitwise(late, model, delay, outcome):
         {"drop": 0.05},
         {"drop": 1e-300},  # never drops, but the links are not ideal
         {"jitter": 0.1},
-        {"peer_model": "inflate"},
+        {"range": 50.0},
         {"pose_noise": 0.001},
         {"disturbance_std": 0.01},
     ],
