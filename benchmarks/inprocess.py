@@ -9,10 +9,10 @@ the true geometry, pose noise), their ratio (target: at most 1.15), the world's 
 with and without the true geometry, and the in-process run's cost under `predict` with an
 imperfect flock (one integration per agent) against the ideal one (one shared integration).
 
-`--fast-path`: for predict, hold, compensate and inflate with delay 0 and 0.2 s, the whole in-process run
-(`inprocess.run`, which takes the compiled fast path, experiment/fastpath.py) beside a loop that
-only replays the kernel calls of the same run (every `_kernel` call the agents' path makes, with
-the inputs recorded from it), their ratio (target: at most 1.5), and the agents' path
+`--fast-path`: for predict, hold, compensate and inflate with delay 0 and 0.2 s, the whole in-
+process run (`inprocess.run`, which takes the compiled fast path, experiment/fastpath.py) beside a
+loop that only replays the kernel calls of the same run (every `_kernel` call the agents' path
+makes, with the inputs recorded from it), their ratio (target: at most 1.5), and the agents' path
 (`fast=False`) with the fast path's speed-up over it. `--four`: also a 4-robot arrowhead.
 """
 
@@ -156,10 +156,10 @@ def four_robots(sc):
     return S.from_dict(d)
 
 
-def fast_path(sc, ticks: int, rounds: int = 3) -> None:
+def fast_path(sc, ticks: int, rounds: int = 5) -> None:
     """The fast path's ratio to its kernel calls alone, and its speed-up over the agents' path."""
-    print(f"\n{sc.name} (n = {sc.n}), {ticks} ticks; wall: whole inprocess.run (best of {rounds});"
-          f" kernel: replay of the same run's _kernel calls (best of {rounds})")  # fmt: skip
+    print(f"\n{sc.name} (n = {sc.n}), {ticks} ticks; wall: the whole inprocess.run; kernel:"
+          f" replay of the same run's _kernel calls; best of {rounds} each, alternated")
     print(f"{'model':10s} {'delay':>5s} {'ticks':>5s} {'wall':>8s} {'kernel':>8s} {'ratio':>6s}"
           f" {'old':>8s} {'speed-up':>8s}  calls in the baseline")  # fmt: skip
     for model in fastpath.MODELS:
@@ -169,8 +169,10 @@ def fast_path(sc, ticks: int, rounds: int = 3) -> None:
             r = inprocess.run(run_sc)
             calls = recorded_calls(run_sc)
             counts = collections.Counter(name for name, _ in calls)
-            new = wall(lambda run_sc=run_sc: inprocess.run(run_sc), rounds)
-            base = min(replay(calls, kernel._kernel) for _ in range(rounds))
+            new = base = math.inf
+            for _ in range(rounds):  # alternated, so that a busy spell hits both alike
+                new = min(new, wall(lambda run_sc=run_sc: inprocess.run(run_sc), 1))
+                base = min(base, replay(calls, kernel._kernel))
             old = wall(lambda run_sc=run_sc: inprocess.run(run_sc, fast=False), 1)
             what = ", ".join(f"{name} {c}" for name, c in sorted(counts.items()))
             print(f"{model:10s} {delay:5.1f} {r.summary['ticks']:5d} {new:8.3f} {base:8.3f}"
