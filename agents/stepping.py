@@ -16,6 +16,13 @@
 
 All re-evaluate sigma at every RK4 stage (model.md §8) and check every barrier after every
 RK4 step, so a contact between two ticks is caught, not skipped over.
+
+Under a constant delay of D ticks on every link (nothing lost) agent i's view at tick k is the
+flock's row b = max(k - D, 0) with its own row of tick k, and `compensate` (and `inflate`)
+integrates k - b periods from that whole row b (its own true row set at every tick), then the
+period itself. The in-process fast path (`kernel.lockstep`, experiment/fastpath.py) is the
+compiled twin of these models for such links, pinned to them bit for bit by
+tests/test_fastpath.py: a change here must be made there.
 """
 
 from __future__ import annotations
@@ -31,6 +38,7 @@ from .plant import OwnPlant
 from .violations import Clearances
 
 PEER_MODELS = ("predict", "hold", "compensate", "inflate")
+HORIZON = 300  # ticks: Compensate does not revisit older rows
 
 
 @dataclass(frozen=True)
@@ -139,7 +147,9 @@ class Compensate:
     ticks it integrates D + 1 periods. Rows more than `horizon` ticks old are not revisited:
     the estimate forwarded so far stands for them (e.g. a peer out of range)."""
 
-    def __init__(self, stepper: Stepper, me: int, inflate: bool = False, horizon: int = 300):
+    def __init__(
+        self, stepper: Stepper, me: int, inflate: bool = False, horizon: int = HORIZON
+    ):
         self.stepper = stepper
         self.me = me
         self.inflate = inflate
