@@ -238,9 +238,7 @@ def configure(sc: Scenario, cell: dict, t_max: float | None, seed: int) -> Scena
         if key == "range" and isinstance(value, str) and value == "inf":
             continue
         over[key] = value
-    if over:
-        sc = sc.with_overrides(**over)
-    return sc.with_overrides(seed=seed, plant_seed=seed)
+    return sc.with_overrides(**over, seed=seed, plant_seed=seed)
 
 
 def _burst(value: Any) -> dict:
