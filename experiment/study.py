@@ -519,13 +519,17 @@ def open_folder(folder: Path, spec: Spec, text: str, planned: int) -> list[dict]
                 f"{folder} holds the table of another spec ({meta.get('name')!r}, digest"
                 f" {meta.get('spec_digest')}; this spec's is {spec.digest}): use another --out"
             )
+        for stale in folder.glob(".*.tmp-*"):  # a write cut short by a kill
+            stale.unlink(missing_ok=True)
+        if not (folder / "spec.toml").exists():
+            _atomic(folder / "spec.toml", lambda p: p.write_text(text))
         return read_rows(folder)
     if folder.exists() and any(folder.iterdir()):
         raise StudyError(f"{folder} is not empty and holds no study: use another --out")
     folder.mkdir(parents=True, exist_ok=True)
-    (folder / "spec.toml").write_text(text)
     meta = {"name": spec.name, "spec_digest": spec.digest, "runs": planned}
     _atomic(meta_path, lambda p: p.write_text(json.dumps(meta, indent=1) + "\n"))
+    _atomic(folder / "spec.toml", lambda p: p.write_text(text))
     return []
 
 

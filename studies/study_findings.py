@@ -75,9 +75,11 @@ def main() -> None:
                 for b in MODELS:
                     if a >= b:
                         continue
-                    only_a = [s for s in scenarios if by[(plant, a, d, s)]["failed"]
+                    both = [s for s in scenarios if (plant, a, d, s) in by
+                            and (plant, b, d, s) in by]  # fmt: skip
+                    only_a = [s for s in both if by[(plant, a, d, s)]["failed"]
                               and not by[(plant, b, d, s)]["failed"]]  # fmt: skip
-                    only_b = [s for s in scenarios if by[(plant, b, d, s)]["failed"]
+                    only_b = [s for s in both if by[(plant, b, d, s)]["failed"]
                               and not by[(plant, a, d, s)]["failed"]]  # fmt: skip
                     if only_a or only_b:
                         print(f"- {plant}, {round(d / H)} ticks: {a} alone fails on"
