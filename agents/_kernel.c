@@ -537,7 +537,7 @@ static double lyapunov(const double *s, const Law *L, Work *w)
 /* ------------------------------------------------------------------ Python bindings */
 
 typedef struct {
-    Py_buffer view[18];
+    Py_buffer view[24];
     int used;
 } Buffers;
 
@@ -1136,7 +1136,15 @@ fail:
  * under a constant delay), then integrates like 'predict'. Every integration is `run_rk4`, the
  * routine behind kernel.rk4 (rk4_call), with the very arguments the agents' Python path gives
  * it; the world's clearances, L and P are the bindings' own routines. Pinned bitwise to the
- * agents' path by tests/test_fastpath.py. */
+ * agents' path by tests/test_fastpath.py.
+ *
+ * With a plant (robots that do not move as the model, no pose noise): agent i's final
+ * integration of each period is rk4_plant's, its own row following its plant (params and state
+ * of plant.OwnPlant, this period's standard normals from the chunk's xi), so no two agents share
+ * a step even at delay 0; the forwarding of compensate stays the model's (Stepper.period). Each
+ * agent's actuator output and disturbance at the period's start go to plant_out, P is measured
+ * with them (Row.accel) and each robot's true L1/2, and the clearances in the true geometry
+ * when the lengths differ (world.lockstep.Lockstep). */
 enum { M_PREDICT, M_HOLD, M_COMPENSATE, M_INFLATE };
 
 typedef struct {
@@ -1146,22 +1154,29 @@ typedef struct {
     long D, steps;
     double dt;
     const double *conv; /* target x, y, radius (with slack), rest speed */
-    double *view, *s, *sg0, *s_bad, *x, *hl, *wide_obst;
+    double *view, *s, *sg0, *s_bad, *x, *wide_obst, *acc;
+    const double *hl;   /* (n) each robot's true L1/2 (nominal without length errors) */
     unsigned char *all, *one;
+    /* the plant (ppar NULL: none): params (n, N_PLANT), state (n, N_PSTATE, in/out), this
+     * chunk's standard normals xi (n, k_end - k0, steps, 3) from row k0, plant_out (T+1, n, 6),
+     * geom (n, 4) the true geometry of the world's clearances (NULL: nominal) */
+    const double *ppar, *xi, *geom;
+    double *pst, *pout;
+    long k0, span;
 } Fused;
 
 /* run_rk4 as rk4_call runs it (own_row: a single mover integrates its own row only), under
  * the law `L` (f->L, or the inflated one). */
 static long fused_rk4(const Fused *f, const Law *L, const double *s0,
-                      const unsigned char *moving, int check, double *s, double *sg0,
-                      double *s_bad)
+                      const unsigned char *moving, int check, const Plant *pl, double *s,
+                      double *sg0, double *s_bad)
 {
     Work w;
     double local[LOCAL_DOUBLES];
     if (!work_init(&w, L->n, L->q, 1, local))
         return -2;
     long bad = run_rk4(s0, L, &w, moving, single_mover(moving, L->n), f->dt, f->steps, check,
-                       NULL, s, sg0, s_bad);
+                       pl, s, sg0, s_bad);
     work_free(&w);
     return bad;
 }
@@ -1176,9 +1191,9 @@ static int fused_tick(const Fused *f, long k, int *stop)
     long base = k - f->D < 0 ? 0 : k - f->D;
     const double *Sb = f->hist + base * len;
     int any_bad = 0;
-    if (base == k && f->model != M_HOLD) {
+    if (base == k && f->model != M_HOLD && !f->ppar) {
         /* every view is row k: one integration is every agent's (the CentralFlock shortcut) */
-        long bad = fused_rk4(f, L, Sk, f->all, 1, Sn, sig, f->s_bad);
+        long bad = fused_rk4(f, L, Sk, f->all, 1, NULL, Sn, sig, f->s_bad);
         if (bad < -1)
             return -1;
         for (Py_ssize_t i = 0; i < n; i++) {
@@ -1201,7 +1216,7 @@ static int fused_tick(const Fused *f, long k, int *stop)
                  * (Stepper.period) to k, its own true row set at every tick (ending at row k's) */
                 memcpy(f->view, Sb, sizeof(double) * (size_t)len);
                 for (long m = base + 1; m <= k; m++) {
-                    if (fused_rk4(f, L, f->view, f->all, 0, f->x, f->sg0, f->s_bad) < -1)
+                    if (fused_rk4(f, L, f->view, f->all, 0, NULL, f->x, f->sg0, f->s_bad) < -1)
                         return -1;
                     memcpy(f->view, f->x, sizeof(double) * (size_t)len);
                     memcpy(f->view + 7 * i, f->hist + m * len + 7 * i, sizeof(double) * 7);
@@ -1232,9 +1247,19 @@ static int fused_tick(const Fused *f, long k, int *stop)
                     law = &wide;
                 }
             }
-            long bad = fused_rk4(f, law, f->view, moving, 1, f->s, f->sg0, f->s_bad);
+            Plant pl, *plant = NULL;
+            if (f->ppar) { /* agent i's OwnPlant: one period of its normals (Stepper._run) */
+                pl.me = i;
+                pl.par = f->ppar + N_PLANT * i;
+                pl.st = f->pst + N_PSTATE * i;
+                pl.xi = f->xi + ((i * f->span + (k - f->k0)) * f->steps) * 3;
+                plant = &pl;
+            }
+            long bad = fused_rk4(f, law, f->view, moving, 1, plant, f->s, f->sg0, f->s_bad);
             if (bad < -1)
                 return -1;
+            if (plant) /* AgentState.plant: OwnPlant.started */
+                memcpy(f->pout + (k * n + i) * 6, pl.st + S_ACT0, sizeof(double) * 6);
             memcpy(Sn + 7 * i, f->s + 7 * i, sizeof(double) * 7);
             memcpy(sig + 3 * i, f->sg0 + 3 * i, sizeof(double) * 3);
             f->bad_step[i] = (double)bad;
@@ -1249,19 +1274,27 @@ static int fused_tick(const Fused *f, long k, int *stop)
     double *clr = f->clr + (k + 1) * 12;
     if (!work_init(&w, n, L->q, 0, local))
         return -1;
-    clearances(Sn, L, &w, -1, -1, NULL, clr);
+    clearances(Sn, L, &w, -1, -1, f->geom, clr);
     work_free(&w);
     if (!work_init(&w, n, L->q, 0, local))
         return -1;
     f->lyap[k + 1] = lyapunov(Sn, L, &w);
     work_free(&w);
-    int exact = f->model != M_HOLD && base == k; /* rules.views_exact */
+    int exact = !f->ppar && f->model != M_HOLD && base == k; /* Lockstep.exact */
     if (exact)
         f->pw[k] = 0.0;
     else {
+        const double *acc = sig; /* Row.accel: actuator output + disturbance, else sigma */
+        if (f->ppar) {
+            const double *po = f->pout + k * n * 6;
+            for (Py_ssize_t i = 0; i < n; i++)
+                for (int c = 0; c < 3; c++)
+                    f->acc[3 * i + c] = po[6 * i + c] + po[6 * i + 3 + c];
+            acc = f->acc;
+        }
         if (!work_init(&w, n, L->q, 0, local))
             return -1;
-        f->pw[k] = power_at(Sk, L, &w, sig, f->hl);
+        f->pw[k] = power_at(Sk, L, &w, acc, f->hl);
         work_free(&w);
     }
     /* what needs Python (rules.check_tick): a report, a state outside the domain of L or not
@@ -1280,16 +1313,20 @@ static int fused_tick(const Fused *f, long k, int *stop)
 
 /* lockstep(hist (T+1, n, 7) in/out, sig (T+1, n, 3), lyap (T+1), clr (T+1, 12), pw (T+1),
  * bad_step (n), bad_state (n, n, 7), sc, off, hd, obst, model, D, dt, steps, k0, k_end,
- * conv (4)) -> k: rows k0 + 1 .. k of hist (and sig, pw of their periods, lyap, clr of the
- * rows) computed from rows 0 .. k0; k is k_end or the first row that needs rules.check_tick
- * (bad_step / bad_state: each agent's last step, as kernel.rk4 returns them). */
+ * conv (4), params (n, N_PLANT) or (0,), pstate (n, N_PSTATE), xi (n, k_end - k0, steps, 3),
+ * plant_out (T+1, n, 6), geom (n, 4) or (0,), hl (n)) -> k: rows k0 + 1 .. k of hist (and
+ * sig, pw, plant_out of their periods, lyap, clr of the rows) computed from rows 0 .. k0; k is
+ * k_end or the first row that needs rules.check_tick (bad_step / bad_state: each agent's last
+ * step, as kernel.rk4 returns them). Without a plant (params empty) pstate, xi and plant_out
+ * are not read. */
 static PyObject *py_lockstep(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     Buffers bs = {.used = 0};
     Law L;
     Fused f = {.L = &L};
     Py_ssize_t T1, n, nq;
-    if (!check_nargs(nargs, 18, "lockstep") ||
+    Py_ssize_t npar, ngeom;
+    if (!check_nargs(nargs, 24, "lockstep") ||
         !(f.lyap = doubles(&bs, args[2], -1, 1, "lyap", &T1)) ||
         !(f.bad_step = doubles(&bs, args[5], -1, 1, "bad_step", &n)) || n == 0 ||
         !(f.hist = doubles(&bs, args[0], T1 * 7 * n, 1, "hist", NULL)) ||
@@ -1301,7 +1338,10 @@ static PyObject *py_lockstep(PyObject *self, PyObject *const *args, Py_ssize_t n
         !(L.off = doubles(&bs, args[8], 2 * n, 0, "offsets", NULL)) ||
         !(L.hd = doubles(&bs, args[9], 2 * n, 0, "headings", NULL)) ||
         !(L.obst = doubles(&bs, args[10], -1, 0, "obstacles", &nq)) ||
-        !(f.conv = doubles(&bs, args[17], 4, 0, "conv", NULL))) {
+        !(f.conv = doubles(&bs, args[17], 4, 0, "conv", NULL)) ||
+        !(f.ppar = doubles(&bs, args[18], -1, 0, "params", &npar)) ||
+        !(f.geom = doubles(&bs, args[22], -1, 0, "geometry", &ngeom)) ||
+        !(f.hl = doubles(&bs, args[23], n, 0, "half_l1", NULL))) {
         if (!PyErr_Occurred())
             PyErr_SetString(PyExc_ValueError, "lockstep: no robots");
         goto fail;
@@ -1324,8 +1364,23 @@ static PyObject *py_lockstep(PyObject *self, PyObject *const *args, Py_ssize_t n
         PyErr_SetString(PyExc_ValueError, "lockstep: bad model, delay, steps or tick range");
         goto fail;
     }
+    if ((npar != 0 && npar != N_PLANT * n) || (ngeom != 0 && ngeom != 4 * n)) {
+        PyErr_SetString(PyExc_ValueError, "lockstep: params (n, 19) or (0,), geometry (n, 4) "
+                                          "or (0,)");
+        goto fail;
+    }
+    f.k0 = k0;
+    f.span = k_end - k0;
+    if (ngeom == 0)
+        f.geom = NULL;
+    if (npar == 0)
+        f.ppar = NULL;
+    else if (!(f.pst = doubles(&bs, args[19], N_PSTATE * n, 1, "plant_state", NULL)) ||
+             !(f.xi = doubles(&bs, args[20], n * f.span * f.steps * 3, 0, "xi", NULL)) ||
+             !(f.pout = doubles(&bs, args[21], T1 * n * 6, 1, "plant_out", NULL)))
+        goto fail;
     Py_ssize_t len = 7 * n;
-    double *mem = malloc(sizeof(double) * (size_t)(4 * len + 3 * n + n + 3 * L.q + 1) +
+    double *mem = malloc(sizeof(double) * (size_t)(4 * len + 6 * n + 3 * L.q + 1) +
                          2 * (size_t)n);
     if (!mem)
         NOMEM();
@@ -1334,13 +1389,11 @@ static PyObject *py_lockstep(PyObject *self, PyObject *const *args, Py_ssize_t n
     f.s_bad = f.s + len;
     f.x = f.s_bad + len;
     f.sg0 = f.x + len;
-    f.hl = f.sg0 + 3 * n;
-    f.wide_obst = f.hl + n;
+    f.acc = f.sg0 + 3 * n;
+    f.wide_obst = f.acc + 3 * n;
     f.all = (unsigned char *)(f.wide_obst + 3 * L.q + 1);
     f.one = f.all + n;
     memset(f.all, 1, (size_t)n);
-    for (Py_ssize_t i = 0; i < n; i++)
-        f.hl[i] = L.sc[HALF_L1]; /* plant.power's nominal half_l1 */
     long k = k0;
     int err = 0, stop = 0;
     Py_BEGIN_ALLOW_THREADS

@@ -166,20 +166,36 @@ def warm_up() -> None:
 LOCKSTEP_MODELS = {"predict": 0, "hold": 1, "compensate": 2, "inflate": 3}
 
 
+_NONE = np.empty(0)
+
+
 def lockstep(
     hist, sig, lyap, clear, power, bad_step, bad_state, sc, off, hd, obst,
     model: str, delay: int, dt: float, steps: int, k0: int, k_end: int, conv,
+    plant=None, geometry=None, half_l1=None,
 ) -> int:
     """The fused in-process lockstep over deterministic links (every message `delay` ticks late,
-    none lost; robots that move as the model): rows k0 + 1 .. k of `hist` (T+1, n, 7) from rows
-    0 .. k0, with sig[k] (the sigma applied from row k), power[k] (P over that period), lyap and
-    clear (the 12 numbers of `clearances`) of each new row. Stops at `k_end` or at the first
-    row that needs the stop rules (a step outside the domain of L: each agent's bad_step (n,)
-    and bad_state (n, n, 7) of that period, as `rk4` returns them; a row outside the domain or
-    not finite; perhaps converged: leader within conv[2] of (conv[0], conv[1]), every speed
-    below conv[3]); returns k. All buffers contiguous float64, written in place. The compiled
-    twin of experiment/fastpath.py's description; every integration is `rk4`'s own routine."""
+    none lost): rows k0 + 1 .. k of `hist` (T+1, n, 7) from rows 0 .. k0, with sig[k] (the
+    sigma applied from row k), power[k] (P over that period), lyap and clear (the 12 numbers of
+    `clearances`) of each new row. Stops at `k_end` or at the first row that needs the stop
+    rules (a step outside the domain of L: each agent's bad_step (n,) and bad_state (n, n, 7) of
+    that period, as `rk4` returns them; a row outside the domain or not finite; perhaps
+    converged: leader within conv[2] of (conv[0], conv[1]), every speed below conv[3]); returns
+    k. All buffers contiguous float64, written in place. The compiled twin of
+    experiment/fastpath.py's description; every integration is `rk4`'s (or `rk4_plant`'s) own
+    routine.
+
+    `plant`: robots that do not move as the model, as (params (n, 19), state (n, 13) in/out,
+    xi (n, k_end - k0, steps, 3), plant_out (T+1, n, 6)): each robot's `OwnPlant` params and
+    state, the standard normals of its periods k0 .. k_end - 1 (`OwnPlant.xi_chunk`), and
+    plant_out[k] written with its actuator output and disturbance at row k (`Step.plant`).
+    `geometry` (n, 4): the world's clearances in the true geometry; `half_l1` (n,): P's true
+    L1/2 (default nominal)."""
+    if half_l1 is None:
+        half_l1 = np.full(len(bad_step), float(sc[0]))
+    params, state, xi, out = (_NONE, _NONE, _NONE, _NONE) if plant is None else plant
     return _kernel.lockstep(
         hist, sig, lyap, clear, power, bad_step, bad_state, sc, off, hd, obst,
         LOCKSTEP_MODELS[model], int(delay), float(dt), int(steps), int(k0), int(k_end), conv,
+        params, state, xi, out, _NONE if geometry is None else geometry, half_l1,
     )  # fmt: skip

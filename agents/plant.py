@@ -228,6 +228,24 @@ class OwnPlant:
         self._next += 1
         return self._block[k * m : (k + 1) * m]
 
+    def xi_chunk(self, k: int) -> np.ndarray:
+        """The next `k` periods' normals as one (k, substeps, 3) array: k calls of `xi()` (the
+        in-process fast path hands a chunk of periods to the kernel at once)."""
+        m = self.substeps
+        out = np.zeros((k * m, 3))
+        if not self.random:
+            return out.reshape(k, m, 3)
+        at = 0
+        while at < k:
+            if self._next == XI_BLOCK:
+                self._block = self.rng.standard_normal((XI_BLOCK * m, 3))
+                self._next = 0
+            take = min(k - at, XI_BLOCK - self._next)
+            out[at * m : (at + take) * m] = self._block[self._next * m : (self._next + take) * m]
+            self._next += take
+            at += take
+        return out.reshape(k, m, 3)
+
     @property
     def started(self) -> np.ndarray:
         """(6,): the actuator output and the disturbance at the start of the last period."""

@@ -1,23 +1,31 @@
 """The in-process run's fast path: the lockstep of the agents, compiled, many ticks per call.
 
 In the common study case (every link delays every message by the same D >= 0 whole ticks and
-loses none; peer model `predict`, `hold`, `compensate` or `inflate`; robots that move as the
-model, without pose noise; no observers) what each agent computes is a function of the logged
-rows alone: agent i's view at tick k is row max(k - D, 0) with its own row of tick k
-(`PeerBuffer.view`), and under `compensate` (and `inflate`, which then grows the discs) the
-flock it knew at each past tick is that row brought forward period by period with its own true
-row set (`Compensate.forward` under a constant delay). So `kernel.lockstep` (agents/_kernel.c)
-advances every agent and the world's check for up to `CHUNK` ticks per call, through the same
-compiled RK4 routine the agents' `kernel.rk4` calls, and stops early at a row that needs the
-stop rules. It is the compiled twin of Agent, PeerBuffer and the peer models of
-agents/stepping.py (where their semantics are documented) for these links, pinned to them bit
-for bit by tests/test_fastpath.py; every other case runs the agents themselves
-(experiment/inprocess.py).
+loses none; peer model `predict`, `hold`, `compensate` or `inflate`; no pose noise; no
+observers) what each agent computes is a function of the logged rows alone (and of its robot's
+plant, when that is not the model): agent i's view at tick k is row max(k - D, 0) with its own
+row of tick k (`PeerBuffer.view`), and under `compensate` (and `inflate`, which then grows the
+discs) the flock it knew at each past tick is that row brought forward period by period with
+its own true row set (`Compensate.forward` under a constant delay). So `kernel.lockstep`
+(agents/_kernel.c) advances every agent and the world's check for up to `CHUNK` ticks per call,
+through the same compiled RK4 routine the agents' `kernel.rk4` (and `kernel.rk4_plant`) calls,
+and stops early at a row that needs the stop rules. It is the compiled twin of Agent,
+PeerBuffer and the peer models of agents/stepping.py (where their semantics are documented) for
+these links, pinned to them bit for bit by tests/test_fastpath.py; every other case runs the
+agents themselves (experiment/inprocess.py).
 
 Rows the kernel passes (no step outside the domain of L, inside every barrier, finite, not near
 convergence, before t_max) cannot end the run, so they are logged in bulk; the row it stops at,
 and the last row of every chunk, go through the world's own `Lockstep.take` with the agents'
 reports, so every ending is `rules.check_tick`'s.
+
+Robots that do not move as the model (disturbance, lag, gain error, saturation, length errors;
+model.md §9) take it too: each agent's period ends in `rk4_plant`'s routine with its robot's
+`OwnPlant` (params and the 13-number state, kept here across chunks; the standard normals of
+the chunk's periods from `OwnPlant.xi_chunk`, exactly what `xi()` gives period by period), so
+no step is shared between agents even at delay 0; the logged actuator output and disturbance,
+P (with `Row.accel` and the true L1/2) and the clearances (in the true geometry when the
+lengths differ) are the world's. Pose noise (drawn per link and tick) falls back to the agents.
 """
 
 from __future__ import annotations
@@ -28,6 +36,7 @@ import numpy as np
 
 from ..agents import kernel
 from ..agents.agent import report
+from ..agents.plant import OwnPlant
 from ..agents.stepping import HORIZON, Step
 from ..agents.violations import Violation
 from ..scenario import Scenario
@@ -44,11 +53,11 @@ _NEAR = 1e-9  # relative slack of the kernel's convergence pre-test (check_tick 
 
 def delay_ticks(scenario: Scenario) -> int | None:
     """D when the fast path reproduces this scenario's in-process run, else None: n >= 2, a
-    peer model of MODELS, the ideal plant, and every link a constant delay of D ticks with no
+    peer model of MODELS, no pose noise, and every link a constant delay of D ticks with no
     jitter, drop, burst or range (D < the compensate horizon)."""
     if scenario.n < 2 or scenario.comm.peer_model not in MODELS:
         return None
-    if not scenario.robot_plant().ideal:
+    if scenario.robot_plant().noisy:
         return None
     comm = scenario.comm_model()
     delays = set()
@@ -87,17 +96,25 @@ def run(
     radius = p.target_radius
     conv = np.array([p.target[0], p.target[1], radius * (1 + _NEAR) + _NEAR, REST_SPEED])
     model = sc.comm.peer_model
+    plants = _Plants(sc, T) if book.carries_plant else None
     k = 0
     while True:
+        k_end = min(k + CHUNK, T)
         k1 = kernel.lockstep(
             hist, sig, lyap, clear, power, bad_step, bad_state, *packed,
-            model, delay, sc.dt, sc.substeps, k, min(k + CHUNK, T), conv,
+            model, delay, sc.dt, sc.substeps, k, k_end, conv,
+            None if plants is None else plants.chunk(k_end - k), book.geometry, book.half_l1,
         )  # fmt: skip
+        out = None
+        if plants is not None:
+            plants.used(k1 - k)
+            out = plants.out
         if k1 > k + 1:  # rows k+1 .. k1-1 cannot end the run (see the module docstring)
             rows = range(k + 1, k1)
             log.extend(
                 [r * H for r in rows], hist[k + 1 : k1], sig[k : k1 - 1], power[k : k1 - 1],
                 lyap[k + 1 : k1], clear[k + 1 : k1], _ages(rows, delay, n),
+                None if out is None else out[k : k1 - 1],
             )  # fmt: skip
         age = _ages([k1], delay, n)[0]
         reports: list[Violation] = []
@@ -105,7 +122,8 @@ def run(
             if bad_step[i] >= 0:
                 step = Step(hist[k1], sig[k1 - 1], int(bad_step[i]), bad_state[i].copy())
                 reports += map(Violation.from_dict, report(sc, book.stepper, i, k1 - 1, step))
-        row = Row(k1, k1 * H, hist[k1].copy(), sig[k1 - 1].copy(), age, reports)
+        plant = None if out is None else out[k1 - 1].copy()
+        row = Row(k1, k1 * H, hist[k1].copy(), sig[k1 - 1].copy(), age, reports, plant=plant)
         ending = book.take(row)
         k = k1
         if ending is not None:
@@ -113,6 +131,38 @@ def run(
         bar.update(k, row.t, log.lyapunov[-1], min(log.clearance[-1]))
         if should_stop is not None and should_stop():
             return Ending("interrupted", k, row.t, "stopped by the user")
+
+
+class _Plants:
+    """Every robot's `OwnPlant` as the kernel takes them: params (n, 19), the state (n, 13) each
+    `OwnPlant.state` is a row of, and the standard normals of a chunk's periods, those the
+    kernel did not use (it stopped early) kept for the next chunk."""
+
+    def __init__(self, sc: Scenario, T: int):
+        p, plant, n = sc.flock_params(), sc.robot_plant(), sc.n
+        self.owns = [OwnPlant.of(p, plant, i, sc.dt, sc.substeps) for i in range(n)]
+        self.params = np.ascontiguousarray(np.stack([o.params for o in self.owns]))
+        self.state = np.zeros((n, len(self.owns[0].state)))
+        for i, own in enumerate(self.owns):
+            self.state[i] = own.state
+            own.state = self.state[i]  # a view: the kernel advances it in place
+        self.out = np.full((T + 1, n, 6), np.nan)
+        self.substeps = sc.substeps
+        self.left = [np.empty((0, sc.substeps, 3)) for _ in range(n)]
+        self.xi = self.left[0]
+
+    def chunk(self, span: int) -> tuple[np.ndarray, ...]:
+        """The kernel's plant arguments for the next `span` periods."""
+        self.xi = np.empty((len(self.owns), span, self.substeps, 3))
+        for i, own in enumerate(self.owns):
+            r = len(self.left[i])
+            self.xi[i, :r] = self.left[i]
+            self.xi[i, r:] = own.xi_chunk(span - r)
+        return self.params, self.state, self.xi, self.out
+
+    def used(self, periods: int) -> None:
+        """The kernel advanced `periods` periods of the chunk: keep the rest for the next."""
+        self.left = [self.xi[i, periods:].copy() for i in range(len(self.owns))]
 
 
 def _ages(rows, delay: int, n: int) -> np.ndarray:

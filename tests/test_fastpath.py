@@ -1,7 +1,9 @@
 """The in-process fast path (experiment/fastpath.py, `kernel.lockstep`) is the agents' run bit for
 bit: every array of the result, the ending and the summary (but the wall time) equal those of the
 agents on the bus (`inprocess.run(sc, fast=False, shortcut=False)`), for every peer model and
-delay it takes, up to each kind of ending; every other case falls back to the agents."""
+delay it takes, up to each kind of ending, with the ideal plant and with robots that do not move
+as the model (disturbance, lag, gain error, saturation, length errors); every other case (pose
+noise among them) falls back to the agents."""
 
 from __future__ import annotations
 
@@ -12,6 +14,7 @@ from helpers import random_feasible_state
 from trailerflock import scenario as S
 from trailerflock.agents.params import STATE_FIELDS
 from trailerflock.experiment import fastpath, inprocess
+from trailerflock.world import rules
 
 TIMING = ("wall_s", "ticks_per_s")
 
@@ -151,6 +154,102 @@ def test_near_the_target_bitwise(late, model, delay, outcome):
     assert r.ending.outcome == outcome
 
 
+@pytest.mark.parametrize("model", fastpath.MODELS)
+@pytest.mark.parametrize("delay", [0.0, 0.1, 0.2])
+def test_mild_plant_bitwise(arrowhead, model, delay):
+    """The `mild` profile (OU disturbance, +-2 % gain, saturation): each agent's own row follows
+    its plant (no step shared between agents, even at delay 0), the logged actuator output and
+    disturbance and the P measured with them are the agents' bits."""
+    sc = arrowhead.with_plant_file("mild").with_overrides(
+        peer_model=model, delay=delay, t_max=25.0
+    )
+    r = both(sc, round(delay / sc.H))
+    assert r.ending.outcome == "t_max" and r.summary["ticks"] == 250
+    dist, P = r.arrays["disturbance"][:-1], r.arrays["power"][:-1]
+    assert np.isfinite(dist).all() and (np.diff(dist, axis=0) != 0).all(axis=0).all()
+    assert np.isfinite(P).all() and (P != 0).all()  # never "exact": the plant is not the model
+
+
+PLANTS = {
+    "lag": {"lag": 0.1, "disturbance_std": 0.02, "correlation_time": 1.0},
+    "white": {"disturbance_std": 0.05, "correlation_time": 0.0},
+    "bias": {"disturbance_bias": [0.01, -0.02, 0.005]},
+    "saturation": {"saturation": 0.4, "gain_error": 0.05, "alternate": ["gain_error"]},
+    "lengths": {"L1_error": 0.03, "L2_error": -0.03, "alternate": ["L1_error", "L2_error"]},
+}
+
+
+@pytest.mark.parametrize("plant", PLANTS)
+@pytest.mark.parametrize("model, delay", [("predict", 0.0), ("hold", 0.1), ("compensate", 0.2),
+                                          ("inflate", 0.1)])  # fmt: skip
+def test_each_imperfection_bitwise(arrowhead, plant, model, delay):
+    """Lag, white noise, a bias, saturation, and L1/L2 errors (the world's clearances in the true
+    geometry, P with the true L1/2)."""
+    sc = arrowhead.with_overrides(peer_model=model, delay=delay, t_max=25.0, **PLANTS[plant])
+    assert not sc.robot_plant().moves_as_model
+    r = both(sc, round(delay / sc.H))
+    assert r.ending.outcome == "t_max" and "actuator" in r.arrays
+
+
+@pytest.mark.parametrize("model, delay", [("predict", 0.0), ("hold", 0.0), ("compensate", 0.1),
+                                          ("inflate", 0.2)])  # fmt: skip
+def test_per_robot_plants_bitwise(arrowhead, model, delay):
+    """[[plant.robots]] overrides: two robots with their own plants, the others ideal."""
+    sc = arrowhead.with_plant(robots=[{"id": "A2", "gain_error": 0.05, "lag": 0.1},
+                                      {"id": "A4", "disturbance_std": 0.03}])  # fmt: skip
+    robots = sc.robot_plant().robots
+    assert [r.ideal for r in robots] == [True, False, True, False, True, True][: sc.n]
+    r = both(sc.with_overrides(peer_model=model, delay=delay, t_max=25.0), round(delay / sc.H))
+    assert np.isfinite(r.arrays["disturbance"][:-1]).all()
+
+
+@pytest.mark.parametrize(
+    "model, delay, outcome",
+    [("predict", 0.0, "constraint"), ("compensate", 0.1, "constraint"), ("hold", 0.2, "contact")],
+)
+def test_failure_under_a_plant_bitwise(arrowhead, model, delay, outcome):
+    """A disturbance the flock does not tolerate: a dynamic bound broken after the first chunk
+    (a contact early under 'hold')."""
+    sc = arrowhead.with_overrides(
+        peer_model=model, delay=delay, disturbance_std=0.2, correlation_time=1.0
+    )
+    r = both(sc, round(delay / sc.H))
+    assert r.ending.outcome == outcome
+    assert r.ending.tick > fastpath.CHUNK or model == "hold"
+
+
+def test_realistic_without_pose_noise_bitwise(arrowhead):
+    """Every imperfection of `realistic` but its pose noise, to its failure ending."""
+    sc = arrowhead.with_plant_file("realistic").with_plant(pose_noise=[0.0] * 4)
+    r = both(sc.with_overrides(peer_model="compensate", delay=0.1), 1)
+    assert r.ending.outcome in rules.FAILURES
+
+
+def test_stops_inside_a_chunk_keep_the_normals(crowded, monkeypatch):
+    """The kernel stops at rows that need the stop rules and the run goes on (bad steps without
+    a report): the normals of the periods it did not reach are the next chunk's, so the
+    disturbance stays OwnPlant.xi()'s period by period. Prediction and contact endings."""
+    from trailerflock.agents import kernel
+
+    calls: list[tuple[int, int, int]] = []
+    real = kernel.lockstep
+
+    def spy(*args, **kw):
+        k = real(*args, **kw)
+        calls.append((args[15], args[16], k))
+        return k
+
+    monkeypatch.setattr(kernel, "lockstep", spy)
+    for trial, outcome in ((15, "contact"), (30, "prediction")):
+        calls.clear()
+        sc = crowded[trial].with_plant_file("mild").with_overrides(
+            peer_model="predict", delay=0.5, t_max=40.0
+        )
+        r = both(sc, 5)
+        assert r.ending.outcome == outcome
+        assert [c for c in calls[:-1] if c[2] < c[1]]  # stopped early, and went on
+
+
 @pytest.mark.parametrize(
     "change",
     [
@@ -159,12 +258,18 @@ def test_near_the_target_bitwise(late, model, delay, outcome):
         {"jitter": 0.1},
         {"range": 50.0},
         {"pose_noise": 0.001},
-        {"disturbance_std": 0.01},
+        {"pose_noise": 0.001, "disturbance_std": 0.01},
     ],
 )
 def test_other_cases_fall_back_to_the_agents(arrowhead, change):
     sc = arrowhead.with_overrides(delay=0.1, t_max=5.0, **change)
     assert fastpath.delay_ticks(sc) is None
+    assert_same(inprocess.run(sc), inprocess.run(sc, fast=False, shortcut=False))
+
+
+def test_realistic_falls_back_for_its_pose_noise(arrowhead):
+    sc = arrowhead.with_plant_file("realistic").with_overrides(delay=0.1, t_max=3.0)
+    assert sc.robot_plant().noisy and fastpath.delay_ticks(sc) is None
     assert_same(inprocess.run(sc), inprocess.run(sc, fast=False, shortcut=False))
 
 

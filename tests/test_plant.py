@@ -15,11 +15,14 @@ from helpers import Launch, load_run
 from trailerflock import scenario as S
 from trailerflock.agents import kernel
 from trailerflock.agents.plant import (
+    XI_BLOCK,
     Disturbance,
+    OwnPlant,
     Plant,
     PoseNoise,
     RobotPlant,
     dissipation,
+    plant_vector,
     true_geometry,
 )
 from trailerflock.experiment import inprocess
@@ -147,6 +150,22 @@ def test_disturbance_streams_white_and_ornstein_uhlenbeck():
     v = np.concatenate([r1.period() for _ in range(4000)]).ravel()
     assert abs(np.corrcoef(u, v)[0, 1]) < 4 / math.sqrt(len(u))
     assert np.array_equal(u[:15], x0.ravel())
+
+
+def test_xi_chunk_is_xi_period_by_period():
+    """OwnPlant.xi_chunk(k) (the fast path's chunks) gives what k calls of xi() give, across
+    the XI_BLOCK boundaries and mixed with xi(); zeros for a robot without randomness."""
+    rp = RobotPlant(disturbance_std=(0.1, 0.2, 0.3), correlation_time=1.0)
+    vec = plant_vector(S.load("arrowhead").flock_params(), rp, 0.02)
+    ref, got = OwnPlant(1, vec, 7, 5), OwnPlant(1, vec, 7, 5)
+    parts = [got.xi()[None].copy(), got.xi_chunk(XI_BLOCK - 3), got.xi_chunk(0),
+             got.xi_chunk(2 * XI_BLOCK + 7), got.xi()[None].copy(), got.xi_chunk(3)]  # fmt: skip
+    chunked = np.concatenate(parts)
+    assert len(chunked) == 3 * XI_BLOCK + 9
+    want = np.stack([ref.xi().copy() for _ in range(len(chunked))])
+    assert chunked.tobytes() == want.tobytes()
+    quiet = OwnPlant(0, np.zeros(19), 7, 5)
+    assert quiet.xi_chunk(4).shape == (4, 5, 3) and not quiet.xi_chunk(4).any()
 
 
 def test_pose_noise_streams_per_link_and_tick():

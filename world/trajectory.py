@@ -67,14 +67,18 @@ class TrajectoryLog:
             None if plant is None else np.array(plant, dtype=np.float64).reshape(self.n, PLANT_DIM)
         )
 
-    def extend(self, t, state, sigma, power, lyapunov, clear, peer_age) -> None:
+    def extend(self, t, state, sigma, power, lyapunov, clear, peer_age, plant=None) -> None:
         """A block of rows at once (the in-process fast path): for each row r, `applied(sigma[r],
-        power[r])` of the period that ends at it, then `append(t[r], state[r], lyapunov[r],
-        clear[r], peer_age[r])`; `clear` (m, 12) as `kernel.clearances` gives them."""
+        power[r], plant[r])` of the period that ends at it, then `append(t[r], state[r],
+        lyapunov[r], clear[r], peer_age[r])`; `clear` (m, 12) as `kernel.clearances` gives them,
+        `plant` (m, n, 6) or None (not carried)."""
         m = len(t)
         self.sigma.extend(np.array(sigma, dtype=np.float64).reshape(m, self.n, 3))
         self.power.extend(np.asarray(power, dtype=np.float64).tolist())
-        self.plant.extend([None] * m)
+        if plant is None:
+            self.plant.extend([None] * m)
+        else:
+            self.plant.extend(np.array(plant, dtype=np.float64).reshape(m, self.n, PLANT_DIM))
         clear = np.asarray(clear, dtype=np.float64)
         self.t.extend(float(x) for x in t)
         self.state.extend(np.array(state, dtype=np.float64).reshape(m, self.n, 7))
