@@ -13,7 +13,9 @@ imperfect flock (one integration per agent) against the ideal one (one shared in
 process run (`inprocess.run`, which takes the compiled fast path, experiment/fastpath.py) beside a
 loop that only replays the kernel calls of the same run (every `_kernel` call the agents' path
 makes, with the inputs recorded from it), their ratio (target: at most 1.5), and the agents' path
-(`fast=False`) with the fast path's speed-up over it. `--four`: also a 4-robot arrowhead.
+(`fast=False`) with the fast path's speed-up over it; then the same for the plant profile `mild`
+(robots that do not move as the model, which the fast path takes when there is no pose noise)
+under predict at delay 0 and compensate at 0.2 s. `--four`: also a 4-robot arrowhead.
 """
 
 from __future__ import annotations
@@ -156,27 +158,31 @@ def four_robots(sc):
     return S.from_dict(d)
 
 
-def fast_path(sc, ticks: int, rounds: int = 5) -> None:
+ALL_CASES = tuple((m, d) for m in fastpath.MODELS for d in (0.0, 0.2))
+PLANT_CASES = (("predict", 0.0), ("compensate", 0.2))
+
+
+def fast_path(sc, ticks: int, rounds: int = 5, cases=ALL_CASES, plant: str = "ideal") -> None:
     """The fast path's ratio to its kernel calls alone, and its speed-up over the agents' path."""
-    print(f"\n{sc.name} (n = {sc.n}), {ticks} ticks; wall: the whole inprocess.run; kernel:"
-          f" replay of the same run's _kernel calls; best of {rounds} each, alternated")
+    print(f"\n{sc.name} (n = {sc.n}), plant {plant}, {ticks} ticks; wall: the whole"
+          f" inprocess.run; kernel: replay of the same run's _kernel calls; best of {rounds}"
+          " each, alternated")
     print(f"{'model':10s} {'delay':>5s} {'ticks':>5s} {'wall':>8s} {'kernel':>8s} {'ratio':>6s}"
           f" {'old':>8s} {'speed-up':>8s}  calls in the baseline")  # fmt: skip
-    for model in fastpath.MODELS:
-        for delay in (0.0, 0.2):
-            run_sc = sc.with_overrides(peer_model=model, delay=delay, t_max=ticks * sc.H)
-            assert fastpath.delay_ticks(run_sc) is not None
-            r = inprocess.run(run_sc)
-            calls = recorded_calls(run_sc)
-            counts = collections.Counter(name for name, _ in calls)
-            new = base = math.inf
-            for _ in range(rounds):  # alternated, so that a busy spell hits both alike
-                new = min(new, wall(lambda run_sc=run_sc: inprocess.run(run_sc), 1))
-                base = min(base, replay(calls, kernel._kernel))
-            old = wall(lambda run_sc=run_sc: inprocess.run(run_sc, fast=False), 1)
-            what = ", ".join(f"{name} {c}" for name, c in sorted(counts.items()))
-            print(f"{model:10s} {delay:5.1f} {r.summary['ticks']:5d} {new:8.3f} {base:8.3f}"
-                  f" {new / base:6.2f} {old:8.3f} {old / new:7.1f}x  {what}")  # fmt: skip
+    for model, delay in cases:
+        run_sc = sc.with_overrides(peer_model=model, delay=delay, t_max=ticks * sc.H)
+        assert fastpath.delay_ticks(run_sc) is not None
+        r = inprocess.run(run_sc)
+        calls = recorded_calls(run_sc)
+        counts = collections.Counter(name for name, _ in calls)
+        new = base = math.inf
+        for _ in range(rounds):  # alternated, so that a busy spell hits both alike
+            new = min(new, wall(lambda run_sc=run_sc: inprocess.run(run_sc), 1))
+            base = min(base, replay(calls, kernel._kernel))
+        old = wall(lambda run_sc=run_sc: inprocess.run(run_sc, fast=False), 1)
+        what = ", ".join(f"{name} {c}" for name, c in sorted(counts.items()))
+        print(f"{model:10s} {delay:5.1f} {r.summary['ticks']:5d} {new:8.3f} {base:8.3f}"
+              f" {new / base:6.2f} {old:8.3f} {old / new:7.1f}x  {what}")  # fmt: skip
 
 
 def main() -> None:
@@ -195,8 +201,11 @@ def main() -> None:
     sc = S.load(name)
     if args.fast_path:
         fast_path(sc, args.ticks)
+        fast_path(sc.with_plant_file("mild"), args.ticks, cases=PLANT_CASES, plant="mild")
         if args.four:
             fast_path(four_robots(sc), args.ticks)
+            mild = four_robots(sc).with_plant_file("mild")
+            fast_path(mild, args.ticks, cases=PLANT_CASES, plant="mild")
         return
     s = sc.start_state()
     pk = sc.flock_params().packed()
