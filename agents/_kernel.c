@@ -1129,7 +1129,7 @@ fail:
 
 /* The in-process run over deterministic links, compiled (experiment/fastpath.py): the twin of
  * Agent + PeerBuffer + the peer models of agents/stepping.py when every link delays every
- * message by the same D whole ticks and loses none, and the robots move as the model. Agent i's
+ * message by the same D whole ticks and loses none (robot plants: see below). Agent i's
  * view at tick k is the logged row max(k - D, 0) with its own row of tick k; 'predict' and
  * 'hold' integrate it (every robot, or robot i alone); 'compensate' first brings it forward
  * from that row, tick by tick to k, setting its own true row at every tick (Compensate.forward

@@ -20,9 +20,9 @@ RK4 step, so a contact between two ticks is caught, not skipped over.
 Under a constant delay of D ticks on every link (nothing lost) agent i's view at tick k is the
 flock's row b = max(k - D, 0) with its own row of tick k, and `compensate` (and `inflate`)
 integrates k - b periods from that whole row b (its own true row set at every tick), then the
-period itself. The in-process fast path (`kernel.lockstep`, experiment/fastpath.py) is the
-compiled twin of these models for such links, pinned to them bit for bit by
-tests/test_fastpath.py: a change here must be made there.
+period itself (with `own`, that last period follows the robot's plant). The in-process fast path
+(`kernel.lockstep`, experiment/fastpath.py) is the compiled twin of these models for such links,
+pinned to them bit for bit by tests/test_fastpath.py: a change here must be made there.
 """
 
 from __future__ import annotations

@@ -11,9 +11,9 @@ agent integrates the same flock, so one centralized step gives every agent's row
 the same, tested; it just is not computed n times).
 
 Fast path: with deterministic links (one constant delay on every link, nothing lost), the peer
-model 'predict', 'hold', 'compensate' or 'inflate', ideal robots and no observers, the run is the
-compiled twin of these agents (experiment/fastpath.py), bit for bit; `fast=False` drives the
-agents.
+model 'predict', 'hold', 'compensate' or 'inflate', no pose noise and no observers (robots that
+do not move as the model included), the run is the compiled twin of these agents
+(experiment/fastpath.py), bit for bit; `fast=False` drives the agents.
 """
 
 from __future__ import annotations
