@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import math
 import statistics
 from pathlib import Path
 
@@ -21,6 +22,15 @@ from trailerflock.experiment.study import wilson
 from trailerflock.world.rules import FAILURES
 
 MODELS = ("hold", "predict", "compensate")
+
+
+def mcnemar(b: int, c: int) -> float:
+    """The exact (binomial) McNemar p-value, two-sided, of b against c discordant pairs."""
+    n = b + c
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, k) for k in range(min(b, c) + 1)) / 2**n
+    return min(1.0, 2 * tail)
 
 
 def main() -> None:
@@ -82,9 +92,10 @@ def main() -> None:
                     only_b = [s for s in both if by[(plant, b, d, s)]["failed"]
                               and not by[(plant, a, d, s)]["failed"]]  # fmt: skip
                     if only_a or only_b:
+                        p = mcnemar(len(only_a), len(only_b))
                         print(f"- {plant}, {round(d / H)} ticks: {a} alone fails on"
                               f" {len(only_a)}, {b} alone on {len(only_b)}"
-                              f" (e.g. {(only_a or only_b)[0]})")
+                              f" (exact McNemar p = {p:.2g}; e.g. {(only_a or only_b)[0]})")
     print()
 
     print("Examples (first failing scenario of each cell):\n")
@@ -101,6 +112,21 @@ def main() -> None:
                           f" {r['outcome']} {r['contact_robots']} {r['contact_bodies']} at"
                           f" t = {r['t_contact']:.1f} {where}, near disc(s)"
                           f" {r['contact_near_obstacles'] or '-'}")
+    print()
+
+    print("How close the runs that did not fail came (min over the run of the robot-robot"
+          " clearance):\n")
+    for plant in plants:
+        ok = [r["min_clearance_robot"] for r in rows if r.get("plant", "ideal") == plant
+              and not r["failed"]]  # fmt: skip
+        below = {c: sum(v < c for v in ok) for c in (1e-3, 1e-2, 0.1)}
+        print(f"- {plant}: {len(ok)} runs; below 1 mm {below[1e-3]}, below 1 cm {below[1e-2]},"
+              f" below 10 cm {below[0.1]}; median {statistics.median(ok):.4f} m")
+    ever = {r["scenario"] for r in rows if r["failed"]}
+    print(f"\nScenarios with at least one failing run: {len(ever)} of {len(scenarios)}")
+    for plant in plants:
+        ev = {r["scenario"] for r in rows if r["failed"] and r.get("plant", "ideal") == plant}
+        print(f"- {plant}: {len(ev)}")
     print()
 
     wall = sum(r["wall_s"] for r in rows)
