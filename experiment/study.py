@@ -484,7 +484,8 @@ def plot(spec: Spec, cells: Sequence[dict], path: Path) -> None:
                 ax.errorbar(xs, p, yerr=[[a - b for a, b in zip(p, lo, strict=True)],
                             [b - a for a, b in zip(p, hi, strict=True)]], color=color,
                             capsize=4, ls="none")  # fmt: skip
-        ax.set_ylim(-0.02, 1.02)
+        top = max([c["wilson_high"] for c in cells if c["runs"]], default=1.0)  # one scale
+        ax.set_ylim(-0.01, min(1.02, max(0.1, 1.15 * top)))  # the rates, not empty space
         ax.set_xlabel(f"{x_key} [s]" if x_key == "delay" else (x_key or "peer model"))
         ax.set_ylabel("failure probability (Wilson 95 % band)")
         ax.set_title(", ".join(f"{k}={v}" for k, v in zip(others, panel, strict=True)) or
