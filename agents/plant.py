@@ -222,11 +222,15 @@ class OwnPlant:
             return self._block
         m = self.substeps
         if self._next == XI_BLOCK:
-            self._block = self.rng.standard_normal((XI_BLOCK * m, 3))
-            self._next = 0
+            self._refill()
         k = self._next
         self._next += 1
         return self._block[k * m : (k + 1) * m]
+
+    def _refill(self) -> None:
+        """The stream's next block of XI_BLOCK periods (the one definition of its draws)."""
+        self._block = self.rng.standard_normal((XI_BLOCK * self.substeps, 3))
+        self._next = 0
 
     def xi_chunk(self, k: int) -> np.ndarray:
         """The next `k` periods' normals as one (k, substeps, 3) array: k calls of `xi()` (the
@@ -238,8 +242,7 @@ class OwnPlant:
         at = 0
         while at < k:
             if self._next == XI_BLOCK:
-                self._block = self.rng.standard_normal((XI_BLOCK * m, 3))
-                self._next = 0
+                self._refill()
             take = min(k - at, XI_BLOCK - self._next)
             out[at * m : (at + take) * m] = self._block[self._next * m : (self._next + take) * m]
             self._next += take

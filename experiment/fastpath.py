@@ -149,7 +149,7 @@ class _Plants:
         self.out = np.full((T + 1, n, 6), np.nan)
         self.substeps = sc.substeps
         self.left = [np.empty((0, sc.substeps, 3)) for _ in range(n)]
-        self.xi = self.left[0]
+        self.xi = np.empty((n, 0, sc.substeps, 3))  # the last chunk's normals (chunk, used)
 
     def chunk(self, span: int) -> tuple[np.ndarray, ...]:
         """The kernel's plant arguments for the next `span` periods."""

@@ -255,14 +255,13 @@ def cell_text(cell: dict) -> str:
     return " ".join(f"{k}={v}" for k, v in cell.items())
 
 
-def plan(spec: Spec, on_scenario: Callable[[int, int], None] | None = None) -> list[Task]:
+def plan(spec: Spec) -> list[Task]:
     """Every run of the study, in order: scenario, then cell, then seed. Runs without random
     draws run once, with seed 0; two runs with the same resolved scenario run once."""
     tasks: list[Task] = []
     seen: set[str] = set()
     cells = spec.cells()
-    scenarios = spec.source.scenarios()
-    for si, (origin, base) in enumerate(scenarios):
+    for origin, base in spec.source.scenarios():
         for ci, cell in enumerate(cells):
             for seed in range(spec.seeds):
                 try:
@@ -277,8 +276,6 @@ def plan(spec: Spec, on_scenario: Callable[[int, int], None] | None = None) -> l
                     continue
                 seen.add(key)
                 tasks.append(Task(key, len(tasks), text, origin, ci))
-        if on_scenario is not None:
-            on_scenario(si + 1, len(scenarios))
     if not tasks:
         raise StudyError("the study plans no run")
     return tasks
@@ -312,9 +309,9 @@ def _run_one(task: Task) -> dict:
 # ---------------------------------------------------------------- the table
 
 
-def full_row(task: Task, spec: Spec, result: dict) -> dict:
-    """A table row: the run's origin and cell, then the result columns."""
-    cell = spec.cells()[task.cell]
+def full_row(task: Task, cell: dict, result: dict) -> dict:
+    """A table row: the run's origin and cell (`spec.cells()[task.cell]`), then the result
+    columns."""
     extra = {k: _plain(v) for k, v in cell.items() if k not in result}
     return {"key": task.key, "run": task.run, "cell": cell_text(cell), **task.origin,
             **extra, **result, "failed": result["outcome"] in FAILURES}  # fmt: skip
@@ -593,12 +590,13 @@ def _execute(spec, folder, tasks, todo, done, jobs, cluster, progress, ex) -> tu
     ex = ex or executor(cluster=cluster, jobs=jobs, tasks=len(todo))
     bar = tqdm(total=len(tasks), initial=len(done), unit="run", desc=f"study {spec.name}",
                disable=not progress, file=sys.stderr, dynamic_ncols=True)  # fmt: skip
+    cells = spec.cells()
     ran, last = 0, time.monotonic()
     failures = sum(r["outcome"] in FAILURES for r in done.values())
     try:
         for i, result in ex.map(_run_one, todo):
             task = todo[i]
-            done[task.key] = full_row(task, spec, result)
+            done[task.key] = full_row(task, cells[task.cell], result)
             ran += 1
             failures += result["outcome"] in FAILURES
             bar.set_postfix_str(f"{failures} failed; last {result['outcome']}", refresh=False)

@@ -24,6 +24,12 @@ from trailerflock.world.rules import FAILURES
 MODELS = ("hold", "predict", "compensate")
 
 
+def cell_rows(rows: list[dict], plant: str, model: str, delay: float | None = None) -> list[dict]:
+    """The rows of one plant and peer model (and delay, unless None)."""
+    return [r for r in rows if r.get("plant", "ideal") == plant and r["peer_model"] == model
+            and (delay is None or r["delay"] == delay)]  # fmt: skip
+
+
 def mcnemar(b: int, c: int) -> float:
     """The exact (binomial) McNemar p-value, two-sided, of b against c discordant pairs."""
     n = b + c
@@ -49,8 +55,7 @@ def main() -> None:
         for m in MODELS:
             cells = []
             for d in delays:
-                at = [r for r in rows if r.get("plant", "ideal") == plant and r["peer_model"] == m
-                      and r["delay"] == d]  # fmt: skip
+                at = cell_rows(rows, plant, m, d)
                 k, n = sum(r["failed"] for r in at), len(at)
                 lo, hi = wilson(k, n)
                 conv = [r["t_converge"] for r in at if r["outcome"] == "converged"]
@@ -63,8 +68,7 @@ def main() -> None:
     for plant in plants:
         for m in MODELS:
             for d in delays:
-                at = [r for r in rows if r.get("plant", "ideal") == plant and r["peer_model"] == m
-                      and r["delay"] == d and r["failed"]]  # fmt: skip
+                at = [r for r in cell_rows(rows, plant, m, d) if r["failed"]]
                 if not at:
                     continue
                 kinds = collections.Counter(r["outcome"] for r in at)
@@ -102,8 +106,7 @@ def main() -> None:
     for plant in plants:
         for m in MODELS:
             for d in delays:
-                at = [r for r in rows if r.get("plant", "ideal") == plant and r["peer_model"] == m
-                      and r["delay"] == d and r["failed"]]  # fmt: skip
+                at = [r for r in cell_rows(rows, plant, m, d) if r["failed"]]
                 if at:
                     r = at[0]
                     x, y = r["contact_x"], r["contact_y"]
@@ -134,7 +137,7 @@ def main() -> None:
           f" runs/s per worker ({sum(r['ticks'] for r in rows) / wall:,.0f} ticks/s)")
     for plant in plants:
         for m in MODELS:
-            at = [r for r in rows if r.get("plant", "ideal") == plant and r["peer_model"] == m]
+            at = cell_rows(rows, plant, m)
             w = sum(r["wall_s"] for r in at)
             print(f"- {plant}, {m}: {len(at) / w:.3f} runs/s per worker, median wall"
                   f" {statistics.median(r['wall_s'] for r in at):.2f} s")
