@@ -47,6 +47,8 @@ typedef struct {
     uint64_t *key;
     unsigned char *known;
     void *heap;
+    const double *held; /* (n,3) or NULL: rows not NaN are sigma held over the call (a robot
+                           under another control law, agents/controllers.py), not the law's */
 } Work;
 
 #define S(s, i, c) ((s)[(i) * 7 + (c)])
@@ -64,6 +66,7 @@ static int work_init(Work *w, Py_ssize_t n, Py_ssize_t q, int stages, double *lo
     size_t need = 32 * un + 6 * un * (un - 1) + 6 * un * uq + (stages ? 35 * un : 0);
     double *mem = local;
     w->heap = NULL;
+    w->held = NULL;
     if (need > LOCAL_DOUBLES) {
         if (!(mem = malloc(sizeof(double) * need)))
             return 0;
@@ -419,6 +422,16 @@ static void kinematics(const double *s, const Law *L, const Work *w, double *out
     S(out, i, 6) = sg[3 * i + 2];
 }
 
+/* The held rows of sigma (w->held, rows that are not NaN) over the law's, into w->sg. */
+static void apply_held(Work *w, Py_ssize_t n)
+{
+    if (!w->held)
+        return;
+    for (Py_ssize_t i = 0; i < n; i++)
+        if (!isnan(w->held[3 * i]))
+            memcpy(w->sg + 3 * i, w->held + 3 * i, sizeof(double) * 3);
+}
+
 /* ds/dt into out (n,7); frozen rows zero. own >= 0: robot `own` is the only one moving. */
 static void derivative(const double *s, const Law *L, Work *w, const unsigned char *moving,
                        Py_ssize_t own, double *out)
@@ -426,10 +439,12 @@ static void derivative(const double *s, const Law *L, Work *w, const unsigned ch
     memset(out, 0, sizeof(double) * 7 * (size_t)L->n);
     if (own >= 0) {
         sigma_one(s, L, w, own);
+        apply_held(w, L->n);
         kinematics(s, L, w, out, own);
         return;
     }
     sigma_all(s, L, w);
+    apply_held(w, L->n);
     for (Py_ssize_t i = 0; i < L->n; i++)
         if (moving[i])
             kinematics(s, L, w, out, i);
@@ -823,11 +838,13 @@ static long run_rk4(const double *s0, const Law *L, Work *w, const unsigned char
     memcpy(s_bad, s0, sizeof(double) * (size_t)len);
     if (own >= 0) {
         sigma_one(s0, L, w, own);
+        apply_held(w, n);
         for (Py_ssize_t x = 0; x < 3 * n; x++)
             sg0[x] = NAN;
         memcpy(sg0 + 3 * own, w->sg + 3 * own, sizeof(double) * 3);
     } else {
         sigma_all(s0, L, w);
+        apply_held(w, n);
         memcpy(sg0, w->sg, sizeof(double) * 3 * (size_t)n);
     }
     if (pl) {
@@ -885,10 +902,12 @@ static long run_rk4(const double *s0, const Law *L, Work *w, const unsigned char
     return bad;
 }
 
-/* rk4(s0, sc, off, hd, obst, moving, dt, steps, check, own_row, s_out, sg_out, bad_out) -> bad;
+/* rk4(s0, sc, off, hd, obst, moving, dt, steps, check, own_row, s_out, sg_out, bad_out
+ * [, held]) -> bad;
  * rk4_plant(s0, sc, off, hd, obst, moving, dt, steps, check, own_row, me, params (N_PLANT),
  * state (N_PSTATE, in/out), xi (steps, 3), s_out, sg_out, bad_out) -> bad: rk4 with robot me's
- * row following its plant (see Plant and agents/plant.py, which packs both vectors). */
+ * row following its plant (see Plant and agents/plant.py, which packs both vectors). `held`
+ * (n,3) or None: rows that are not NaN are sigma held constant over the call (Work.held). */
 static PyObject *rk4_call(PyObject *const *args, Py_ssize_t nargs, int planted)
 {
     Buffers bs = {.used = 0};
@@ -900,6 +919,8 @@ static PyObject *rk4_call(PyObject *const *args, Py_ssize_t nargs, int planted)
     const double *s0;
     const unsigned char *moving;
     Py_ssize_t out = planted ? 14 : 10; /* the first output argument */
+    const double *held = NULL;
+    PyObject *held_obj = nargs == out + 4 ? args[--nargs] : Py_None;
     if (!check_nargs(nargs, out + 3, planted ? "rk4_plant" : "rk4") ||
         !(s0 = law_of(&bs, args, &L)) || !(moving = bytes_of(&bs, args[5], L.n, "moving")))
         goto fail;
@@ -923,8 +944,11 @@ static PyObject *rk4_call(PyObject *const *args, Py_ssize_t nargs, int planted)
         !(s_bad = doubles(&bs, args[out + 2], 7 * L.n, 1, "bad_out", NULL)))
         goto fail;
     Py_ssize_t own = own_row ? single_mover(moving, L.n) : -1;
+    if (held_obj != Py_None && !(held = doubles(&bs, held_obj, 3 * L.n, 0, "held", NULL)))
+        goto fail;
     if (!work_init(&w, L.n, L.q, 1, local))
         NOMEM();
+    w.held = held;
     long bad;
     const Plant *plant = planted ? &pl : NULL;
     Py_BEGIN_ALLOW_THREADS

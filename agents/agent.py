@@ -8,21 +8,25 @@ The agent process (`node.py`) and the in-process run drive the same objects, so 
 from __future__ import annotations
 
 import collections
+from collections.abc import Mapping
 
 import numpy as np
 
 from ..protocol.messages import AgentState, StateBlock, Tick
+from .controllers import Controller, ControllerFault, build, fresh
 from .delay import PeerBuffer
 from .plant import OwnPlant, PoseNoise
 from .stepping import PeerModel, Step, Stepper, make_peer_model
-from .violations import agent_violations
+from .violations import MAX_DETAIL, Violation, agent_violations
 
 
 class Agent:
     """Robot `me`'s side of the lockstep protocol, free of I/O: messages in, messages out.
 
     `peer_model` replaces the scenario's (the in-process run shares one 'predict' step between
-    agents whose views are the same)."""
+    agents whose views are the same). `controllers` (robot index -> law object) replace the
+    scenario's laws of those robots (the API's objects, in this process); the agent's models of
+    its peers' laws are copies."""
 
     def __init__(
         self,
@@ -31,6 +35,7 @@ class Agent:
         run_id: str,
         realtime: bool = False,
         peer_model: PeerModel | None = None,
+        controllers: Mapping[int, Controller] | None = None,
     ):
         self.sc = scenario
         self.me = me
@@ -40,7 +45,9 @@ class Agent:
         plant = scenario.robot_plant()
         # the robot is its plant (model.md §9): its own row follows it, every other the model
         own = None if plant.moves_as_model else OwnPlant.of(params, plant, me, dt, substeps)
-        self.stepper = Stepper(params, dt, substeps, own)
+        self.fault: ControllerFault | None = None  # a law that could not be built
+        laws = self._laws(scenario, me, controllers or {})
+        self.stepper = Stepper(params, dt, substeps, own, laws, tuple(scenario.ids))
         self.noise = PoseNoise(plant, me) if plant.noisy else None
         start = scenario.start_state()
         self.buffer = PeerBuffer(me, scenario.comm_model(), start)
@@ -49,6 +56,32 @@ class Agent:
         self.ticks: collections.deque[int] = collections.deque()
         self._robots = list(range(scenario.n))
         self.peer_model = peer_model or make_peer_model(scenario.comm.peer_model, self.stepper, me)
+
+    def _laws(self, sc, me: int, given: Mapping[int, Controller]) -> list | None:
+        """Each robot's sampled-data law as this agent runs it (its own) or models it (a peer,
+        only under a model that moves the peers); None for LbCS (compiled)."""
+        specs = sc.controllers()
+        if all(spec.is_lbcs for spec in specs) and not given:
+            return None
+        moves_peers = sc.comm.peer_model != "hold"
+        laws: list = []
+        for j, spec in enumerate(specs):
+            if j != me and not moves_peers:
+                laws.append(None)
+                continue
+            if j in given:
+                law = given[j] if j == me else fresh(given[j])
+                laws.append((law, type(law).__name__))
+                continue
+            if spec.is_lbcs:
+                laws.append(None)
+                continue
+            try:
+                laws.append((build(spec, j, sc.ids[j]), spec.describe()))
+            except ControllerFault as exc:
+                self.fault = self.fault or exc
+                laws.append(None)
+        return laws
 
     def first_message(self) -> AgentState:
         """The start state (tick 0), published once before the first Tick."""
@@ -94,7 +127,12 @@ class Agent:
         view, used = self.buffer.view(k, self.own)
         if self.noise is not None:
             self.noise.apply(view, used)
-        step = self.peer_model.advance(view, used, k)
+        try:
+            if self.fault is not None:
+                raise self.fault
+            step = self.peer_model.advance(view, used, k)
+        except ControllerFault as exc:
+            return self._faulted(k, used, exc)
         self.own = step.state[self.me].copy()
         self.tick = k + 1
         used[self.me] = k
@@ -109,6 +147,27 @@ class Agent:
             report(self.sc, self.stepper, self.me, k, step),
             plant=step.plant,
         )
+
+
+    def _faulted(self, k: int, used: np.ndarray, exc: ControllerFault) -> AgentState:
+        """The answer to tick k when a law failed: the state of tick k (no period was computed)
+        with the fault as its report; the world ends the run at tick k (rules.fault_ending)."""
+        self.fault = exc
+        self.tick = k + 1
+        used[self.me] = k
+        return AgentState(
+            self.run_id, self.me, self.tick, self.tick * self.sc.H, self.own, np.zeros(3), used,
+            (fault_report(self.sc, self.me, k, exc),),
+        )
+
+
+def fault_report(scenario, me: int, k: int, exc: ControllerFault) -> dict:
+    """A controller's fault as a report (a `Violation` map whose kind is the outcome)."""
+    ids = scenario.ids
+    return Violation(
+        exc.outcome, (ids[exc.robot],), t=k * scenario.H, detected_by=ids[me],
+        detail=str(exc)[:MAX_DETAIL],
+    ).as_dict()  # fmt: skip
 
 
 def report(scenario, stepper: Stepper, me: int, k: int, step: Step) -> tuple[dict, ...]:

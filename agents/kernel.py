@@ -69,22 +69,25 @@ def feasible(s, sc, obst) -> bool:
 
 
 def rk4(
-    s0, sc, off, hd, obst, moving, dt: float, steps: int, check: bool, own_row: bool = True
+    s0, sc, off, hd, obst, moving, dt: float, steps: int, check: bool, own_row: bool = True,
+    held: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
     """`steps` classical RK4 steps of size dt, sigma re-evaluated at every stage.
 
     Rows with moving[i] == False stay frozen ("hold"). With `check`, notes the first step whose
     state leaves the domain of L. Returns (state, sigma at s0, that step or -1, state after it).
     With one moving robot only its row of sigma at s0 is evaluated; the other rows are NaN
-    (`own_row=False` evaluates them all).
+    (`own_row=False` evaluates them all). `held` (n, 3): rows that are not NaN are sigma held
+    constant over the call instead of the law's (robots under another law, agents/controllers.py).
     """
     n = len(s0)
     s, sg0, s_bad = np.empty((n, 7)), np.empty((n, 3)), np.empty((n, 7))
-    rest = (float(dt), int(steps), bool(check), own_row, s, sg0, s_bad)
+    rest = (float(dt), int(steps), bool(check), own_row, s, sg0, s_bad, held)
     try:
         bad = _kernel.rk4(s0, sc, off, hd, obst, moving, *rest)
     except _REFUSED:
         flags = np.ascontiguousarray(moving, dtype=np.bool_)
+        rest = (*rest[:-1], None if held is None else _f64(held))
         bad = _kernel.rk4(*_law(s0, sc, off, hd, obst), flags, *rest)
     return s, sg0, bad, s_bad
 
@@ -92,28 +95,32 @@ def rk4(
 def rk4_plant(
     s0, sc, off, hd, obst, moving, dt: float, steps: int, check: bool, me: int,
     params: np.ndarray, state: np.ndarray, xi: np.ndarray, own_row: bool = True,
+    held: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
     """`rk4` with robot `me`'s row following its plant (model.md §9).
 
     `params` (19,) and `state` (13,) are packed by `plant.OwnPlant`: true L1/2, tau, gains,
     limits, bias, std, OU innovation and rho, noise mode; lag state, OU state, started flag, and
     (written here) the actuator output at s0 and the first step's disturbance. `state` is
-    updated in place; `xi` (steps, 3) are this period's standard normals. `me` must move."""
+    updated in place; `xi` (steps, 3) are this period's standard normals. `me` must move.
+    `held` as in `rk4` (the plant then actuates the held sigma)."""
     n = len(s0)
     s, sg0, s_bad = np.empty((n, 7)), np.empty((n, 3)), np.empty((n, 7))
-    rest = (float(dt), int(steps), bool(check), own_row, int(me), params, state, xi, s, sg0, s_bad)
+    rest = (float(dt), int(steps), bool(check), own_row, int(me), params, state, xi, s, sg0, s_bad,
+            held)  # fmt: skip
     try:
         bad = _kernel.rk4_plant(s0, sc, off, hd, obst, moving, *rest)
     except _REFUSED:
         flags = np.ascontiguousarray(moving, dtype=np.bool_)
-        rest = (*rest[:5], _f64(params), state, _f64(xi), s, sg0, s_bad)
+        held = None if held is None else _f64(held)
+        rest = (*rest[:5], _f64(params), state, _f64(xi), s, sg0, s_bad, held)
         bad = _kernel.rk4_plant(*_law(s0, sc, off, hd, obst), flags, *rest)
     return s, sg0, bad, s_bad
 
 
-def integrate(s0, sc, off, hd, obst, moving, dt: float, steps: int):
+def integrate(s0, sc, off, hd, obst, moving, dt: float, steps: int, held=None):
     """`steps` RK4 steps without domain checks; returns (final state, sigma at s0)."""
-    s, sg0, _, _ = rk4(s0, sc, off, hd, obst, moving, dt, steps, False)
+    s, sg0, _, _ = rk4(s0, sc, off, hd, obst, moving, dt, steps, False, held=held)
     return s, sg0
 
 

@@ -17,6 +17,12 @@
 All re-evaluate sigma at every RK4 stage (model.md §8) and check every barrier after every
 RK4 step, so a contact between two ticks is caught, not skipped over.
 
+Robots under another law than LbCS (agents/controllers.py; `Stepper.laws`) take their sigma
+once per period and hold it: the agent's own law on its knowledge, and (under the models that
+move the peers) each peer's declared law evaluated by the agent on its own view, as if the peer
+knew what the agent knows. LbCS robots are integrated by the compiled law as before; a flock
+without other laws is bitwise what it was (docs/controllers.md, "Peer models").
+
 Under a constant delay of D ticks on every link (nothing lost) agent i's view at tick k is the
 flock's row b = max(k - D, 0) with its own row of tick k, and `compensate` (and `inflate`)
 integrates k - b periods from that whole row b (its own true row set at every tick), then the
@@ -33,6 +39,7 @@ from typing import Protocol
 import numpy as np
 
 from . import kernel
+from .controllers import Controller, Knowledge, sigma_of
 from .params import R1, R2, FlockParams
 from .plant import OwnPlant
 from .violations import Clearances
@@ -57,9 +64,19 @@ class Stepper:
     """Advances views of the flock over H with the run's dt; holds the packed parameters.
 
     With `own` (an agent's `OwnPlant`), every step integrates that robot's row with its true
-    plant (model.md §9) and takes the plant's inputs of one period: call one step per period."""
+    plant (model.md §9) and takes the plant's inputs of one period: call one step per period.
+    `laws[j]`: None for a robot under the compiled LbCS law, else (law object, its name) of a
+    sampled-data law (module docstring); `ids` name the robots in a law's faults."""
 
-    def __init__(self, params: FlockParams, dt: float, substeps: int, own: OwnPlant | None = None):
+    def __init__(
+        self,
+        params: FlockParams,
+        dt: float,
+        substeps: int,
+        own: OwnPlant | None = None,
+        laws: list[tuple[Controller, str] | None] | None = None,
+        ids: tuple[str, ...] = (),
+    ):
         self.params = params
         self.own = own
         self.packed = params.packed()
@@ -68,22 +85,64 @@ class Stepper:
         n = params.n
         self._all = np.ones(n, dtype=np.bool_)
         self._only = [np.eye(n, dtype=np.bool_)[i] for i in range(n)]
+        self.ids = tuple(ids) or tuple(f"A{i + 1}" for i in range(n))
+        self.laws = laws if laws is not None and any(x is not None for x in laws) else None
 
-    def flock(self, view: np.ndarray) -> Step:
+    def held(
+        self, flock: np.ndarray, moving: np.ndarray, tick: int, ages: np.ndarray | None,
+        skip: int = -1, t: float | None = None,
+    ) -> np.ndarray | None:
+        """(n, 3) sigma of the moving robots under a sampled-data law (NaN rows: LbCS), each
+        law evaluated on `flock` at `tick` (time t, default the tick's; robot `skip` left to
+        LbCS); None if there are none. Raises `ControllerFault` for a law that fails."""
+        if self.laws is None:
+            return None
+        rows = [j for j, x in enumerate(self.laws) if x is not None and moving[j] and j != skip]
+        if not rows:
+            return None
+        n = len(flock)
+        seen = np.array(flock, dtype=np.float64)
+        seen.flags.writeable = False
+        age = np.zeros(n, np.int64) if ages is None else np.array(ages, dtype=np.int64)
+        age.flags.writeable = False
+        out = np.full((n, 3), np.nan)
+        H = self.dt * self.substeps
+        t = tick * H if t is None else t
+        for j in rows:
+            law, name = self.laws[j]
+            know = Knowledge(j, int(tick), t, H, self.dt, seen, age, self.params, self.ids)
+            out[j] = sigma_of(law, know, name)
+        return out
+
+    def sampled(self, moving: np.ndarray, skip: int = -1) -> bool:
+        """True if a moving robot (not `skip`) runs a sampled-data law."""
+        if self.laws is None:
+            return False
+        return any(x is not None and moving[j] and j != skip for j, x in enumerate(self.laws))
+
+    def flock(self, view: np.ndarray, tick: int = 0, ages: np.ndarray | None = None) -> Step:
         """The centralized step: every robot integrated from `view` (the 'predict' model)."""
-        return self._run(view, self._all)
+        return self._run(view, self._all, tick=tick, ages=ages)
 
-    def advance(self, view: np.ndarray, me: int, peer_model: str) -> Step:
+    def advance(
+        self, view: np.ndarray, me: int, peer_model: str, tick: int = 0,
+        ages: np.ndarray | None = None,
+    ) -> Step:
         """Robot `me`'s step from its view under `peer_model` ('predict' or 'hold')."""
         if peer_model == "predict":
-            return self._run(view, self._all)
+            return self._run(view, self._all, tick=tick, ages=ages)
         if peer_model == "hold":
-            return self._run(view, self._only[me])
+            return self._run(view, self._only[me], tick=tick, ages=ages)
         raise ValueError(f"unknown peer model {peer_model!r}; expected one of {PEER_MODELS}")
 
-    def _run(self, view: np.ndarray, moving: np.ndarray, packed=None) -> Step:
+    def _run(
+        self, view: np.ndarray, moving: np.ndarray, packed=None, tick: int = 0,
+        ages: np.ndarray | None = None,
+    ) -> Step:
         s0 = np.ascontiguousarray(view, dtype=np.float64)
         law = packed or self.packed
+        if self.sampled(moving):
+            return self._sampled(s0, moving, law, tick, ages)
         if self.own is None:
             s, sg, bad, s_bad = kernel.rk4(s0, *law, moving, self.dt, self.substeps, True)
             return Step(s, sg, int(bad), s_bad if bad >= 0 else None)
@@ -93,9 +152,42 @@ class Stepper:
         )
         return Step(s, sg, int(bad), s_bad if bad >= 0 else None, own.started.copy())
 
-    def period(self, flock: np.ndarray) -> np.ndarray:
-        """The whole flock's closed loop over one period H, without barrier checks."""
+    def _sampled(self, s0, moving, law, tick: int, ages, skip: int = -1, check: bool = True):
+        """The period in RK4 steps of dt, each sampled-data law evaluated at the start of each
+        step (the control rate is 1/dt, the communication rate 1/H) and held over it."""
+        own, dt = self.own, self.dt
+        xi = own.xi() if own is not None else None
+        s, sg0, bad, s_bad, started = s0, None, -1, None, None
+        t0 = tick * dt * self.substeps
+        for step in range(self.substeps):
+            held = self.held(s, moving, tick, ages, skip, t0 + step * dt)
+            if own is None:
+                s1, sg, b, sb = kernel.rk4(s, *law, moving, dt, 1, check, held=held)
+            else:
+                s1, sg, b, sb = kernel.rk4_plant(
+                    s, *law, moving, dt, 1, check, own.me, own.params, own.state,
+                    xi[step : step + 1], held=held,
+                )  # fmt: skip
+            if step == 0:
+                sg0 = sg
+                started = None if own is None else own.started.copy()
+            if b >= 0 and bad < 0:
+                bad, s_bad = step, sb
+            s = s1
+        return Step(s, sg0, bad, s_bad, started)
+
+    def period(
+        self, flock: np.ndarray, tick: int = 0, ages: np.ndarray | None = None, skip: int = -1
+    ) -> np.ndarray:
+        """The whole flock's closed loop over one period H from `tick`, without barrier checks
+        (robot `skip`'s own law is not asked: its row is replaced by the truth)."""
         s0 = np.ascontiguousarray(flock, dtype=np.float64)
+        if self.sampled(self._all, skip):
+            own, self.own = self.own, None  # the model only: the plant is its robot's alone
+            try:
+                return self._sampled(s0, self._all, self.packed, tick, ages, skip, False).state
+            finally:
+                self.own = own
         return kernel.integrate(s0, *self.packed, self._all, self.dt, self.substeps)[0]
 
     def inflated(self, margin: float) -> tuple[np.ndarray, ...]:
@@ -135,7 +227,8 @@ class _Stateless:
     name: str
 
     def advance(self, view: np.ndarray, used: np.ndarray, tick: int) -> Step:
-        return self.stepper.advance(view, self.me, self.name)
+        ages = None if self.stepper.laws is None else tick - np.asarray(used, dtype=np.int64)
+        return self.stepper.advance(view, self.me, self.name, tick, ages)
 
 
 class Compensate:
@@ -176,9 +269,11 @@ class Compensate:
             begin = max((m for m in self.known if m < begin), default=begin)
         base = self.known.get(begin)
         flock = np.array(view if base is None else base, dtype=np.float64)
+        laws = self.stepper.laws is not None
         for m in range(begin, tick + 1):
             if m > begin:
-                flock = self.stepper.period(flock)
+                ages = np.maximum(m - 1 - used, 0) if laws else None
+                flock = self.stepper.period(flock, m - 1, ages, self.me)
             for j, row in self.true.get(m, {}).items():
                 flock[j] = row
             self.known[m] = flock.copy()
@@ -193,14 +288,16 @@ class Compensate:
     def advance(self, view: np.ndarray, used: np.ndarray, tick: int) -> Step:
         flock = self.forward(view, used, tick)
         age = tick - int(np.delete(used, self.me).min()) if used.size > 1 else 0
+        st = self.stepper
+        ages = None if st.laws is None else tick - np.asarray(used, dtype=np.int64)
         if not self.inflate or age <= 0:
-            return self.stepper.flock(flock)
-        p = self.stepper.params
-        clear = Clearances.from_array(self.stepper.clearances(flock))
-        margin = min(p.v_max * age * self.stepper.dt * self.stepper.substeps, clear.robot / 4)
+            return st.flock(flock, tick, ages)
+        p = st.params
+        clear = Clearances.from_array(st.clearances(flock))
+        margin = min(p.v_max * age * st.dt * st.substeps, clear.robot / 4)
         if margin <= 0:
-            return self.stepper.flock(flock)
-        return self.stepper._run(flock, self.stepper._all, self.stepper.inflated(margin))
+            return st.flock(flock, tick, ages)
+        return st._run(flock, st._all, st.inflated(margin), tick, ages)
 
 
 def make_peer_model(name: str, stepper: Stepper, me: int) -> PeerModel:

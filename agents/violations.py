@@ -23,6 +23,10 @@ DC_NAMES = (
     "|theta2 - theta1| < theta_max",
 )
 KINDS = ("contact", "constraint", "not_finite")
+CONTROLLER_KINDS = (  # a control law that failed (agents/controllers.OUTCOMES), not a barrier
+    "controller_import", "controller_shape", "controller_nonfinite", "controller_error",
+)  # fmt: skip
+MAX_DETAIL = 200  # characters of a fault's text (the wire's limit for a report's strings)
 
 
 @dataclass(frozen=True)
@@ -35,6 +39,8 @@ class Violation:
     obstacle number of a robot-obstacle contact. `value` is the barrier's value (FO, MO or DC,
     <= 0 here). `t` is when, `detected_by` "world" or the id of the agent whose integration met it.
     `x`, `y`: where, the midpoint of the touching bodies (a robot's tractor for a constraint).
+    A failed control law travels the same way: kind one of CONTROLLER_KINDS, `robots` the robot
+    whose law failed, `detail` what happened.
     """
 
     kind: str
@@ -47,6 +53,7 @@ class Violation:
     detected_by: str = "world"
     x: float = math.nan
     y: float = math.nan
+    detail: str = ""
 
     @property
     def between_robots(self) -> bool:
@@ -55,6 +62,8 @@ class Violation:
 
     def describe(self) -> str:
         """The violation in words (for logs and the summary's `reason`)."""
+        if self.kind in CONTROLLER_KINDS:
+            return self.detail or f"robot {self.robots[0]}: {self.kind}"
         if self.kind == "not_finite":
             return f"robot {self.robots[0]}: state is not finite"
         if self.kind == "constraint":
@@ -82,6 +91,8 @@ class Violation:
         for key in ("value", "t", "x", "y"):
             if math.isnan(d[key]):
                 d[key] = None
+        if not d["detail"]:
+            del d["detail"]  # absent unless a fault has one: barrier reports as before
         return d
 
     @staticmethod
@@ -101,6 +112,7 @@ class Violation:
             detected_by=str(d.get("detected_by", "world")),
             x=num("x"),
             y=num("y"),
+            detail=str(d.get("detail", "")),
         )
 
 

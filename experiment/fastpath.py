@@ -55,7 +55,7 @@ def delay_ticks(scenario: Scenario) -> int | None:
     """D when the fast path reproduces this scenario's in-process run, else None: n >= 2, a
     peer model of MODELS, no pose noise, and every link a constant delay of D ticks with no
     jitter, drop, burst or range (D < the compensate horizon)."""
-    if scenario.n < 2 or scenario.comm.peer_model not in MODELS:
+    if scenario.n < 2 or scenario.comm.peer_model not in MODELS or not scenario.all_lbcs:
         return None
     if scenario.robot_plant().noisy:
         return None

@@ -118,6 +118,8 @@ def shortcut_applies(scenario: Scenario) -> bool:
     robots that move as the model)."""
     if scenario.comm.peer_model != "predict" or not scenario.comm_model().ideal:
         return False
+    if not scenario.all_lbcs:
+        return False
     return scenario.robot_plant().ideal
 
 
@@ -160,6 +162,9 @@ def run(
             before, L = row, log.lyapunov[-1]
             row, k = nxt, k + 1
             ending = book.take(row)  # logs the power P over the period from `before`
+            if ending is not None and ending.tick < row.tick:  # a law failed: row not logged
+                row, k = before, k - 1
+                break
             P = log.power[-1]
             for ob in observers:
                 ob.tick(k - 1, (k - 1) * H, before.state, nxt.sigma, L, power=P)

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from ..agents.controllers import ControllerSpec, spec_problem
 from ..agents.delay import Burst, CommModel, LinkModel, seconds_to_ticks
 from ..agents.lyapunov import domain_violations
 from ..agents.params import STATE_FIELDS, FlockParams
@@ -110,6 +111,7 @@ class Robot:
     start: tuple[float, ...]  # x, y, theta1, theta2, v, omega1, omega2
     offset: tuple[float, float] | None  # (a_i, b_i); None for the leader
     headings: tuple[float, float]  # final headings (p_i3, p_i4)
+    controller: ControllerSpec | None = None  # its own law; None: the scenario's [controller]
 
 
 @dataclass(frozen=True)
@@ -223,6 +225,7 @@ class Scenario:
     t_max: float = 6000.0
     comm: Comm = field(default_factory=Comm)
     plant: PlantSpec = field(default_factory=PlantSpec)
+    controller: ControllerSpec = field(default_factory=ControllerSpec)  # every robot's default
 
     @property
     def n(self) -> int:
@@ -298,6 +301,33 @@ class Scenario:
                 old.range_exponent if lk.range_exponent is None else lk.range_exponent,
             )
         return CommModel(tuple(tuple(row) for row in links), c.seed)
+
+    def controllers(self) -> list[ControllerSpec]:
+        """Each robot's law (scenario order): its own `controller`, else the [controller]."""
+        return [r.controller or self.controller for r in self.robots]
+
+    @property
+    def all_lbcs(self) -> bool:
+        """True when every robot runs the paper's law (the compiled path, nothing sampled)."""
+        return all(spec.is_lbcs for spec in self.controllers())
+
+    def with_controllers(self, laws: dict[str, ControllerSpec]) -> Scenario:
+        """A copy with these robots' laws replaced (robot id -> spec; "*": the default)."""
+        bad = sorted(set(laws) - {*self.ids, "*"})
+        if bad:
+            raise ScenarioError(
+                f"scenario {self.name}: controllers for unknown robot(s) {bad}; robots are"
+                f" {', '.join(self.ids)}"
+            )
+        data = to_dict(self)
+        if "*" in laws:
+            data["controller"] = laws["*"].as_dict()
+            for r in data["robots"]:
+                r.pop("controller", None)
+        for r in data["robots"]:
+            if r["id"] in laws:
+                r["controller"] = laws[r["id"]].as_dict()
+        return from_dict(data, source=f"{self.name} (with controllers)")
 
     def robot_plant(self) -> Plant:
         """The plant of every robot (scenario order): the [plant] section resolved, triples
@@ -631,9 +661,11 @@ def from_dict(data: dict, source: str = "scenario") -> Scenario:
         start = tuple(st.number(name) for name in STATE_FIELDS)
         st.done()
         headings = rt.vector("headings", 2, [target.theta1, target.theta2])
+        law = _read_controller(rt.table("controller")) if rt.has("controller") else None
         rt.done()
         robots.append(
-            Robot(id=rid, start=start, offset=offsets[k - 1] if k else None, headings=headings)
+            Robot(id=rid, start=start, offset=offsets[k - 1] if k else None, headings=headings,
+                  controller=law)  # fmt: skip
         )
 
     obstacles = []
@@ -658,6 +690,7 @@ def from_dict(data: dict, source: str = "scenario") -> Scenario:
 
     comm = _read_comm(top.table("comm", {}), seen, source)
     plant = _read_plant(top.table("plant", {}), [r.id for r in robots], geometry)
+    default_law = _read_controller(top.table("controller")) if top.has("controller") else None
     top.done()
 
     sc = Scenario(
@@ -674,6 +707,7 @@ def from_dict(data: dict, source: str = "scenario") -> Scenario:
         t_max=t_max,
         comm=comm,
         plant=plant,
+        controller=default_law or ControllerSpec(),
     )
     for rid, rp in zip(sc.ids, sc.robot_plant().robots, strict=True):
         if 0 < rp.lag < dt / 2:  # RK4 on a(t)' = (c - a) / tau is stable for dt / tau < 2.78
@@ -695,6 +729,20 @@ def from_dict(data: dict, source: str = "scenario") -> Scenario:
             " 'plant.L2_error': " + "; ".join(problems[:3]) + more
         )
     return sc
+
+
+def _read_controller(t: _Reader) -> ControllerSpec:
+    """A [controller] table: `law` (a built-in name or 'package.module:Class') and its
+    parameters (every other key, passed to the law's constructor as they are)."""
+    law = t.string("law")
+    params = {k: v for k, v in t.data.items() if k != "law"}
+    t.used.update(params)
+    spec = ControllerSpec(law, params)
+    problem = spec_problem(spec)
+    if problem:
+        raise t.fail("law", problem)
+    t.done()
+    return spec
 
 
 def _geometry_problem(L1: float, L2: float, c: float) -> str | None:
@@ -945,6 +993,7 @@ def to_dict(sc: Scenario) -> dict:
             "id": r.id,
             "headings": list(r.headings),
             "start": dict(zip(STATE_FIELDS, r.start, strict=True)),
+            **({"controller": r.controller.as_dict()} if r.controller else {}),
         }
         for r in sc.robots
     ]
@@ -970,6 +1019,8 @@ def to_dict(sc: Scenario) -> dict:
     out["comm"] = comm
     if not sc.plant.is_default:  # absent: today's scenario.toml files, byte for byte
         out["plant"] = _plant_dict(sc.plant)
+    if not sc.controller.is_lbcs:  # likewise
+        out["controller"] = sc.controller.as_dict()
     return out
 
 

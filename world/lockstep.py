@@ -18,7 +18,7 @@ from ..agents.plant import Plant, power, true_geometry
 from ..agents.stepping import Stepper
 from ..scenario import Scenario
 from .assembler import Row, start_row
-from .rules import Ending, check_tick, views_exact
+from .rules import Ending, check_tick, fault_ending, views_exact
 from .trajectory import TrajectoryLog
 
 
@@ -60,6 +60,7 @@ class Lockstep:
         self.meter = PowerMeter(self.stepper.packed, self.half_l1)
         self.carries_plant = not self.plant.moves_as_model  # agents send their plant rows
         self.ideal = self.plant.ideal  # read on every row
+        self.lbcs = scenario.all_lbcs  # P is 0 by construction only under the model's own law
         self.log = TrajectoryLog(scenario.n, self.p.delta, self.carries_plant)
         self.last_tick = int(round(scenario.t_max / scenario.H))
 
@@ -89,13 +90,16 @@ class Lockstep:
 
     def take(self, row: Row) -> Ending | None:
         """Log one complete row; return the ending if the run ends at it."""
+        if row.reports and (fault := fault_ending(row.tick - 1, row.t - self.sc.H, row.reports)):
+            return fault  # a law failed at the previous tick: this row was never computed
         if row.tick == 0:
             start = row.state
             self.log.append(0.0, start, self.stepper.lyapunov(start), self.clearances(start))
             return None
         clear = self.clearances(row.state)
         exact = self.exact(row)
-        P = self.power(self.log.state[-1], row, exact) if self.log.state else math.nan
+        before = self.log.state[-1] if self.log.state else None
+        P = math.nan if before is None else self.power(before, row, exact and self.lbcs)
         self.log.applied(row.sigma, P, row.plant)
         ending = check_tick(
             row.tick, row.t, row.state, clear, self.p, self.sc.ids, self.last_tick,

@@ -210,7 +210,8 @@ class WorldNode:
             if row.states is not None:
                 self.last_block = row.states
             if ending is not None:
-                if row.states is not None and np.isfinite(row.state).all():
+                complete = ending.tick == row.tick  # (a failed law ends at the tick before)
+                if complete and row.states is not None and np.isfinite(row.state).all():
                     self.final_states = row.states
                 self._finish(ending)
         if self.ending is not None:

@@ -12,7 +12,11 @@ A run ends as
   and the true flock at the tick did not touch. It ends the run: from that step on the agent's
   control law is evaluated outside the domain of L (the barrier terms change sign), so the
   commands it applies are no longer the law of the paper;
-- `t_max`, or (distributed only) `agent_lost` / `agent_timeout` / `interrupted`.
+- `t_max`, or (distributed only) `agent_lost` / `agent_timeout` / `interrupted`;
+- `controller_import` / `controller_shape` / `controller_nonfinite` / `controller_error`: a
+  robot's control law could not be imported or built, returned something that is not 3
+  accelerations or not finite, or raised (agents/controllers.py). The run ends at the last
+  complete tick: no period was computed from it.
 
 A robot-robot overlap an agent meets while every agent's view was current under a model that
 integrates its peers is a `contact`: every agent then integrates the true flock.
@@ -29,6 +33,7 @@ import numpy as np
 from ..agents.params import FlockParams
 from ..agents.violations import (
     BODY_NAMES,
+    CONTROLLER_KINDS,
     DC_NAMES,
     Clearances,
     Violation,
@@ -49,6 +54,7 @@ OUTCOMES = (
     "recorder_lost",
     "world_lost",
     "interrupted",
+    *CONTROLLER_KINDS,
 )
 FAILURES = ("contact", "constraint", "not_finite", "prediction")  # endings at a broken barrier
 
@@ -67,6 +73,18 @@ class Ending:
     @property
     def violation(self) -> Violation | None:
         return self.violations[0] if self.violations else None
+
+
+def fault_ending(tick: int, t: float, reports: Sequence[Violation]) -> Ending | None:
+    """The ending at tick `tick` (time t) when an agent's answer to it reports a failed control
+    law (the lowest robot's first), else None."""
+    faults = [v for v in reports if v.kind in CONTROLLER_KINDS]
+    if not faults:
+        return None
+    faults.sort(key=lambda v: v.detected_by != v.robots[0])  # the robot's own agent first
+    first = faults[0]
+    reason = f"{first.describe()} (in {first.detected_by}'s process)"
+    return Ending(first.kind, tick, t, reason, tuple(faults))
 
 
 def converged(state: np.ndarray, p: FlockParams) -> bool:
