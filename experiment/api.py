@@ -14,13 +14,14 @@ is the line the CLI prints after `trailerflock: error:`. The CLI is a thin layer
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..agents.controllers import ControllerSpec, spec_of
 from ..agents.params import STATE_FIELDS
 from ..scenario import (
     InputError,
@@ -267,9 +268,22 @@ def options(**settings: Any) -> RunOptions:
 # ---------------------------------------------------------------- runs
 
 
-def run_with(sc: Scenario, opts: RunOptions, *, strict_delay: bool = False) -> Result:
-    """Run `sc` as `opts` says, in a folder claimed for the run (see runfolder); the Result."""
+def run_with(
+    sc: Scenario,
+    opts: RunOptions,
+    *,
+    strict_delay: bool = False,
+    controllers: Mapping[str, Any] | None = None,
+) -> Result:
+    """Run `sc` as `opts` says, in a folder claimed for the run (see runfolder); the Result.
+    `controllers`: robot id -> law (see `run`)."""
     sc.comm_model(strict=strict_delay)
+    sc, objects = with_laws(sc, controllers or {}, opts.distributed)
+    bad = [rid for rid in opts.external if rid not in sc.ids]
+    if bad:
+        raise OptionError(
+            f"external: no robot {bad[0]!r} in scenario {sc.name} (robots: {', '.join(sc.ids)})"
+        )
     if opts.acl is not None:
         acl_files(opts.acl, sc.ids)  # a missing file is refused before the folder is claimed
     from ..agents.stepping import warm_up
@@ -284,8 +298,10 @@ def run_with(sc: Scenario, opts: RunOptions, *, strict_delay: bool = False) -> R
     try:
         with runfolder.claim(opts.out, sc.name, overwrite=opts.overwrite) as claim:
             warm_up()
-            runner = launcher.run_distributed if opts.distributed else launcher.run_inprocess
-            runner(sc, opts, claim.path, viewers)
+            if opts.distributed:
+                launcher.run_distributed(sc, opts, claim.path, viewers)
+            else:
+                launcher.run_inprocess(sc, opts, claim.path, viewers, objects)
             result = open_run(claim.path)
             if opts.plots:
                 result.plot()
@@ -295,6 +311,57 @@ def run_with(sc: Scenario, opts: RunOptions, *, strict_delay: bool = False) -> R
         raise
     result.viewer = viewers.web if viewers is not None else None
     return result
+
+
+def with_laws(
+    sc: Scenario, controllers: Mapping[str, Any], distributed: bool
+) -> tuple[Scenario, dict[int, Any]]:
+    """`sc` with the laws of `controllers` (robot id or "*" -> a built-in name, a dotted path,
+    a ControllerSpec or a law object) written into it, and the objects that only this process
+    can run (robot index -> object: neither a dataclass nor a spec; their class is named in the
+    scenario). Distributed runs rebuild every law in the agent processes from the scenario."""
+    specs: dict[str, ControllerSpec] = {}
+    objects: dict[int, Any] = {}
+    for rid, law in controllers.items():
+        if rid != "*" and rid not in sc.ids:
+            raise OptionError(
+                f"controllers: no robot {rid!r} in scenario {sc.name} (robots: {', '.join(sc.ids)})"
+            )
+        if not isinstance(law, str | ControllerSpec) and not callable(getattr(law, "sigma", None)):
+            raise OptionError(
+                f"controllers[{rid!r}]: {type(law).__name__} has no method sigma(knowledge)"
+            )
+        spec = spec_of(law)
+        if spec is None:
+            if distributed:
+                raise OptionError(
+                    f"controllers[{rid!r}]: a {type(law).__name__} object cannot be rebuilt in an"
+                    " agent process; give a dataclass instance, a ControllerSpec or"
+                    " 'package.module:Class' for a distributed run"
+                )
+            cls = type(law)
+            spec = ControllerSpec(f"{cls.__module__}:{cls.__qualname__}".replace("<", "_"))
+            for i, r in enumerate(sc.ids):
+                if rid in ("*", r):
+                    objects[i] = law
+        elif distributed and spec.path.startswith("__main__:"):
+            raise OptionError(
+                f"controllers[{rid!r}]: {spec.path[9:]} is defined in __main__ (a notebook or a"
+                " script), which an agent process cannot import: put it in a module on the"
+                " path, or run in-process"
+            )
+        elif rid == "*":
+            for i in range(sc.n):
+                objects.pop(i, None)
+        else:
+            objects.pop(sc.ids.index(rid), None)
+        specs[rid] = spec
+    if not specs:
+        return sc, objects
+    try:
+        return sc.with_controllers(specs), objects
+    except ScenarioError as exc:
+        raise OptionError(str(exc)) from None
 
 
 def run(
@@ -313,6 +380,8 @@ def run(
     connect_viewer: str | None = None,
     serve_web: bool = False,
     spawn: bool = False,
+    controllers: Mapping[str, Any] | None = None,
+    external: Iterable[str] = (),
 ) -> Result:
     """Run a scenario (a Scenario, built-in name or TOML path) to its end; return the Result.
 
@@ -321,7 +390,14 @@ def run(
     which must not hold another run unless `overwrite`. `strict_delay` refuses delays that are
     not whole multiples of H; the other settings are those of `trailerflock run`. With
     `serve_web`, the web viewer's address is printed when it listens, before the run starts, and
-    the Result keeps it serving until `Result.close()` (or `with tf.run(...) as res:`)."""
+    the Result keeps it serving until `Result.close()` (or `with tf.run(...) as res:`).
+
+    `controllers` (robot id, or "*" for every robot -> a law: a built-in name such as "apf", a
+    dotted path "package.module:Class", a ControllerSpec, or a law object, e.g.
+    `{"A3": MyLaw(gain=2.0)}`) replace the scenario's laws (docs/controllers.md); a law object
+    that is not a dataclass runs in-process only. `external` (robot ids; distributed only)
+    starts every process but those robots' agents and waits `agent_timeout` s for programs that
+    take their place (docs/wire.md); run.json's `external` says how to join."""
     sc = as_scenario(scenario)
     opts = options(
         out=None if out is None else Path(out),
@@ -336,8 +412,9 @@ def run(
         agent_timeout=agent_timeout,
         wire=wire,
         progress=progress,
+        external=tuple(external),
     )
-    return run_with(sc, opts, strict_delay=strict_delay)
+    return run_with(sc, opts, strict_delay=strict_delay, controllers=controllers)
 
 
 def open_run(folder: Path | str) -> Result:

@@ -15,11 +15,14 @@ from typing import TYPE_CHECKING
 
 from ..protocol import session
 from ..scenario import PEER_MODELS, InputError, Scenario
+from .lawflags import add_controller_arguments, controllers_from_args
 from .options import DEFAULT_AGENT_TIMEOUT, RunOptions
 from .plantflags import add_plant_arguments, plant_from_args
 
 if TYPE_CHECKING:
     from .api import Result
+
+EXTERNAL_TIMEOUT = 60.0  # s: the default --agent-timeout with --external (a program by hand)
 
 
 def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
@@ -37,6 +40,7 @@ def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
         "--strict-delay", action="store_true", help="refuse a delay that is not a multiple of H"
     )
     add_plant_arguments(p)
+    add_controller_arguments(p)
 
 
 def scenario_from_args(args: argparse.Namespace) -> Scenario:
@@ -53,6 +57,7 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
         seed=args.seed,
     )
     sc = plant_from_args(sc, args)
+    sc = controllers_from_args(sc, args)
     sc.comm_model(strict=args.strict_delay)
     return sc
 
@@ -71,10 +76,13 @@ def run_options(args: argparse.Namespace) -> RunOptions:
         serve_web=args.serve_web,
         spawn=args.spawn,
         realtime=args.realtime,
-        agent_timeout=args.agent_timeout,
+        agent_timeout=(EXTERNAL_TIMEOUT if args.external else DEFAULT_AGENT_TIMEOUT)
+        if args.agent_timeout is None
+        else args.agent_timeout,
         wire=args.wire,
         progress=not args.quiet,
         acl=args.acl,
+        external=tuple(args.external),
     )
 
 
@@ -190,9 +198,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--agent-timeout",
         type=float,
-        default=DEFAULT_AGENT_TIMEOUT,
-        help=f"seconds an agent may take for one tick (default {DEFAULT_AGENT_TIMEOUT:g})",
+        help=f"seconds an agent may take for one tick (default {DEFAULT_AGENT_TIMEOUT:g}; with"
+        f" --external {EXTERNAL_TIMEOUT:g}, also the time an outside program has to join)",
     )
+    p.add_argument(
+        "--external", action="append", metavar="ROBOT", default=[],
+        help="start every process but ROBOT's agent and wait for a program that takes its place"
+        " (docs/wire.md; how to join: printed, and in run.json under 'external'); repeatable",
+    )  # fmt: skip
     session.add_wire_argument(p)
     p.add_argument(
         "--acl",

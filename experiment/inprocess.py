@@ -20,12 +20,13 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..agents.agent import Agent, report
+from ..agents.controllers import Controller
 from ..agents.violations import Violation
 from ..protocol import lifecycle
 from ..protocol.messages import EMPTY_BLOCK, Tick
@@ -62,12 +63,14 @@ class RunResult:
 
 
 class AgentFlock:
-    """The n agents on a bus: `step(row)` announces the row's tick, returns the next row."""
+    """The n agents on a bus: `step(row)` announces the row's tick, returns the next row.
+    `controllers` (robot index -> law object) are given to the agents (Agent's argument)."""
 
-    def __init__(self, scenario: Scenario):
+    def __init__(self, scenario: Scenario, controllers: Mapping[int, Controller] | None = None):
         self.H = scenario.H
         self.bus = Bus()
-        self.agents = [Agent(scenario, i, RUN_ID) for i in range(scenario.n)]
+        self.agents = [Agent(scenario, i, RUN_ID, controllers=controllers)
+                       for i in range(scenario.n)]  # fmt: skip
         self.assembler = Assembler(scenario.n, scenario.H)
         self.bus.subscribe("state", self.assembler.add)
         for agent in self.agents:
@@ -131,23 +134,27 @@ def run(
     should_stop: Callable[[], bool] | None = None,
     shortcut: bool = True,
     fast: bool = True,
+    controllers: Mapping[int, Controller] | None = None,
 ) -> RunResult:
     """Run `scenario` to its end in this process; returns the trajectory arrays, the ending and
     the summary (the dict of summary.json). `observers` see every tick (the recorder is one);
     `should_stop()` true ends the run as `interrupted` (checked every `fastpath.CHUNK` ticks on
     the fast path), as does Ctrl-C. `fast=False` never takes the compiled fast path
     (experiment/fastpath.py); `shortcut=False` drives the agents even where one centralized step
-    would do (see the module docstring), and so never takes the fast path either."""
+    would do (see the module docstring), and so never takes the fast path either.
+    `controllers` (robot index -> law object) run those robots' laws as these objects (the
+    API's objects that cannot be rebuilt from the scenario; the scenario names their class)."""
     H = scenario.H
     book = Lockstep(scenario)
     row = start_row(scenario)
     book.take(row)
     log = book.log
-    delay = fastpath.delay_ticks(scenario) if fast and shortcut and not observers else None
+    plain = fast and shortcut and not observers and not controllers
+    delay = fastpath.delay_ticks(scenario) if plain else None
     flock = None
     if delay is None:
         flock = CentralFlock(scenario, book) if shortcut and shortcut_applies(scenario) else None
-        flock = flock or AgentFlock(scenario)
+        flock = flock or AgentFlock(scenario, controllers)
     bar = Progress(scenario.t_max, scenario.substeps, f"{scenario.name} in-process", progress)
     ending: Ending | None = None
     t0 = time.perf_counter()

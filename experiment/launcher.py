@@ -22,19 +22,21 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from ..protocol import keys, lifecycle, session
+from ..protocol.messages import SCHEMA_VERSION
 from ..scenario import Scenario, to_toml
 from ..world.trajectory import write_run
-from . import inprocess, recover
+from . import inprocess, recover, runfolder
 from .acl import acl_files
 from .options import RunOptions
 
 if TYPE_CHECKING:
+    from ..agents.controllers import Controller
     from ..recorder.live import Viewers
 
 NODE = [sys.executable, "-m"]  # each child runs its role's module: python -m trailerflock.ROLE.node
@@ -124,6 +126,8 @@ def _child_commands(
         world.append("--expect-recorder")
     if not options.progress:
         world.append("--quiet")
+    if options.external:  # the outside programs join within the agent timeout
+        world += ["--startup-timeout", repr(options.agent_timeout)]
     agent = [*NODE, "trailerflock.agents.node", *common, "--connect", endpoint]
     agents = [[*agent, "--index", str(i)] + (["--realtime"] if options.realtime else [])
               + config(acl and acl.agents[i]) for i in range(scenario.n)]  # fmt: skip
@@ -180,7 +184,8 @@ def run_distributed(
         # the others start at once (their imports overlap the world's; as clients they retry the
         # endpoint until the world listens), and the world's READY is awaited afterwards
         for rid, cmd in zip(scenario.ids, agent_cmds, strict=True):
-            kids.start(f"agent {rid}", wrap(f"agent {rid}", cmd), logs / f"agent-{rid}.log")
+            if rid not in options.external:
+                kids.start(f"agent {rid}", wrap(f"agent {rid}", cmd), logs / f"agent-{rid}.log")
         if recorder_cmd:
             kids.start("recorder", wrap("recorder", recorder_cmd), logs / "recorder.log")
         _await_ready(world, timeout=60)
@@ -188,7 +193,11 @@ def run_distributed(
                 "pids": {name: proc.pid for name, proc in kids.procs}}  # fmt: skip
         if viewers is not None and viewers.web is not None:
             info["web_viewer"] = viewers.web.url
-        (out / "run.json").write_text(json.dumps(info, indent=2))
+        if options.external:
+            info["external"] = external_info(scenario, options, run_id, endpoint, resolved)
+        runfolder.write_atomic(out / "run.json", json.dumps(info, indent=2))
+        for rid, join in info.get("external", {}).items():
+            print(join_line(rid, join, out / "run.json"), file=sys.stderr, flush=True)
         try:
             world.wait()
         except KeyboardInterrupt:
@@ -215,6 +224,51 @@ def run_distributed(
         raise RuntimeError(f"the run left no files: {exc} (see {logs})") from exc
 
 
+def external_info(
+    scenario: Scenario, options: RunOptions, run_id: str, endpoint: str, resolved: Path
+) -> dict[str, dict]:
+    """What a program that is not trailerflock needs to take each external robot's place
+    (docs/wire.md "Joining a run"), by robot id: run.json's `external`."""
+    acl = acl_files(options.acl, scenario.ids) if options.acl is not None else None
+    start = scenario.start_state()
+    out = {}
+    for rid in options.external:
+        i = scenario.ids.index(rid)
+        out[rid] = {
+            "robot": rid,
+            "index": i,
+            "n": scenario.n,
+            "run_id": run_id,
+            "endpoint": endpoint,
+            "wire": options.wire,
+            "schema": SCHEMA_VERSION,
+            "H": scenario.H,
+            "dt": scenario.dt,
+            "agent_timeout": options.agent_timeout,
+            "start": start[i].tolist(),
+            "scenario": str(resolved.resolve()),
+            "zenoh_config": str(acl.agents[i]) if acl is not None else None,
+            "keys": {
+                "tick": keys.tick_key(run_id),
+                "stop": keys.stop_key(run_id),
+                "state": keys.state_key(run_id, i),
+                "states": keys.states_wildcard(run_id),
+                "token": keys.liveliness_key(run_id, "agent", i),
+                "world_token": keys.liveliness_key(run_id, "world"),
+            },
+        }
+    return out
+
+
+def join_line(rid: str, join: dict, run_json: Path) -> str:
+    """The line that tells the user where an external robot joins."""
+    return (
+        f"external robot {rid} (index {join['index']}): join run {join['run_id']} at"
+        f" {join['endpoint']} ({join['wire']} wire), publish on {join['keys']['state']};"
+        f" waiting {join['agent_timeout']:g} s; details in {run_json} under external.{rid}"
+    )
+
+
 def _default_out(name: str) -> Path:
     return Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
 
@@ -224,6 +278,7 @@ def run_inprocess(
     options: RunOptions,
     out: Path | None = None,
     viewers: Viewers | None = None,
+    controllers: Mapping[int, Controller] | None = None,
 ) -> dict:
     """Run `scenario` in this process (`inprocess.run`), recording if `options.record` (and
     streaming to `viewers`, started here and left open); writes trajectory.npz, summary.json,
@@ -240,6 +295,8 @@ def run_inprocess(
         urls = viewers.start(recording_id, rrd) if viewers else []
         recorder = Recorder(scenario, rrd, connect=urls, recording_id=recording_id)
         observers.append(InProcessRecording(recorder))
-    result = inprocess.run(scenario, observers=observers, progress=options.progress)
+    result = inprocess.run(
+        scenario, observers=observers, progress=options.progress, controllers=controllers
+    )
     write_run(out, result.arrays, result.summary, scenario)
     return result.summary

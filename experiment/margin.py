@@ -37,6 +37,7 @@ from ..agents.plant import RobotPlant
 from ..scenario import PEER_MODELS, Scenario, ScenarioError
 from . import sweep
 from .executors import Executor, executor
+from .lawflags import add_controller_arguments, controllers_from_args
 from .plantflags import add_plant_arguments, plant_from_args
 from .sweep import Done, Setting
 
@@ -551,6 +552,7 @@ def cmd_margin(args: argparse.Namespace) -> int:
     if args.t_max is not None:
         base = base.with_overrides(t_max=args.t_max)
     base = plant_from_args(base, args)
+    base = controllers_from_args(base, args)
     (burst,) = args.burst
     (range_m,) = args.range
     result = margin(
@@ -694,4 +696,5 @@ def register(sub) -> None:
         help="also append the result as one JSON line to FILE ('-': print it after the text)",
     )
     add_plant_arguments(p)
+    add_controller_arguments(p)
     p.set_defaults(func=cmd_margin)

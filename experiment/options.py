@@ -20,7 +20,9 @@ class RunOptions:
     realtime: free-running at this multiple of wall-clock time (None: lockstep);
     agent_timeout: seconds one tick may take; wire: "relay" or "p2p"; progress: show a
     progress line; plots: write the PNG figures at the end; acl: an ACL folder (deploy/acl.py)
-    whose configs the world (as router), each agent and the recorder use (experiment/acl.py)."""
+    whose configs the world (as router), each agent and the recorder use (experiment/acl.py);
+    external: robot ids whose agent process is not started: a program that is not trailerflock
+    takes each one's place (docs/wire.md), and the run waits agent_timeout seconds for it."""
 
     out: Path | None = None
     overwrite: bool = False
@@ -35,8 +37,15 @@ class RunOptions:
     wire: str = "relay"
     progress: bool = True
     acl: Path | None = None
+    external: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
+        if self.external and not self.distributed:
+            raise ValueError(
+                "external robots join a distributed run over Zenoh: not with the in-process run"
+            )
+        if len(set(self.external)) != len(self.external):
+            raise ValueError(f"external names a robot twice: {list(self.external)}")
         if self.wire not in WIRES:
             raise ValueError(f"wire must be one of {WIRES}, got {self.wire!r}")
         if self.agent_timeout <= 0:

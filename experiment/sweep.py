@@ -92,6 +92,7 @@ from ..scenario import (
 )
 from ..world import events
 from ..world.rules import FAILURES
+from .lawflags import add_controller_arguments, controllers_from_args
 from .plantflags import add_plant_arguments, plant_from_args
 
 COMM_COLUMNS = ("scenario", "peer_model", "delay", "jitter", "drop", "burst", "range", "seed")
@@ -703,6 +704,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                 raise SweepError(f"--t-max must be positive, got {args.t_max!r}")
             base = base.with_overrides(t_max=args.t_max)
         base = plant_from_args(base, args)
+        base = controllers_from_args(base, args)
         settings = plan(
             args.peer_model, args.delay, args.jitter, args.drop, args.seeds, args.burst, args.range
         )
@@ -810,4 +812,5 @@ def register(sub) -> None:
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_plant_arguments(p)
+    add_controller_arguments(p)
     p.set_defaults(func=cmd_sweep)

@@ -178,6 +178,9 @@ def summarize(
         "dropped_messages": {},
     }
     out.update(plant_summary(arrays, scenario.robot_plant(), scenario.ids))
+    if not scenario.all_lbcs:  # absent when every robot runs the paper's law
+        laws = scenario.controllers()
+        out["controllers"] = {r: law.describe() for r, law in zip(scenario.ids, laws, strict=True)}
     stats = scenario.comm_model().loss_stats(int(ticks))
     if stats is not None:
         out["burst_loss"] = asdict(stats)
