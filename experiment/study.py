@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ..agents.controllers import ControllerSpec
 from ..agents.delay import Burst
 from ..scenario import PLANT_KEYS, InputError, Scenario, ScenarioError, load, loads, to_toml
 from ..world.rules import FAILURES
@@ -42,7 +43,7 @@ FLUSH_S = 2.0
 Z95 = 1.959963984540054  # the 97.5 % quantile of the standard normal
 COMM_GRID = ("peer_model", "delay", "jitter", "drop", "burst", "range", "range_exponent")
 RUN_GRID = ("t_max", "dt", "H")
-GRID_KEYS = (*COMM_GRID, "plant", *PLANT_KEYS, "alternate", *RUN_GRID)
+GRID_KEYS = (*COMM_GRID, "plant", "controller", *PLANT_KEYS, "alternate", *RUN_GRID)
 ORIGIN_COLUMNS = ("key", "run", "cell", "family", "knobs", "generator_seed", "scenario_index")
 TAIL_COLUMNS = ("ticks", "wall_s")
 SPEC_KEYS = ("name", "description", "seeds", "scenarios", "grid", "run")
@@ -225,11 +226,13 @@ def configure(sc: Scenario, cell: dict, t_max: float | None, seed: int) -> Scena
     """The scenario with a cell's settings and the seed of every draw (comm and plant)."""
     if "plant" in cell and cell["plant"] not in ("", "ideal", "none"):
         sc = sc.with_plant_file(str(cell["plant"]))
+    if "controller" in cell:  # every robot's law: a built-in name or package.module:Class
+        sc = sc.with_controllers({"*": ControllerSpec(str(cell["controller"]))})
     if t_max is not None:
         sc = sc.with_time(t_max=t_max)
     over: dict[str, Any] = {}
     for key, value in cell.items():
-        if key == "plant":
+        if key in ("plant", "controller"):
             continue
         if key == "burst":
             if value in ("none", "", None):
