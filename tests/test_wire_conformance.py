@@ -1,0 +1,266 @@
+"""The wire as a contract (docs/wire.md): programs written from that page alone
+(tests/wire_programs/, zenoh + msgpack + numpy, no trailerflock import) join real distributed
+runs. A listener decodes every row bit for bit; an external agent drives robot A3 with a law of
+its own and the run takes its states as A3's rows."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from helpers import alive, descendants, load_run
+
+from trailerflock import scenario as S
+from trailerflock.protocol import codec, keys, session
+from trailerflock.protocol.messages import SCHEMA_VERSION
+
+ROOT = Path(__file__).resolve().parents[1]
+PROGRAMS = ROOT / "tests" / "wire_programs"
+WIRE_DOC = ROOT / "docs" / "wire.md"
+
+# Runs a wire program with `import trailerflock` made impossible, and fails it (exit 97) if any
+# module of this repository outside tests/wire_programs was loaded all the same.
+GUARD = r"""
+import runpy, sys
+from pathlib import Path
+
+class NoTrailerflock:
+    def find_spec(self, name, path=None, target=None):
+        if name.partition(".")[0] == "trailerflock":
+            raise ModuleNotFoundError(f"a wire program may not import {name}", name=name)
+        return None
+
+sys.meta_path.insert(0, NoTrailerflock())
+root, programs = Path(sys.argv[1]), Path(sys.argv[2]).parent
+sys.argv = sys.argv[2:]
+code = 0
+try:
+    runpy.run_path(sys.argv[0], run_name="__main__")
+except SystemExit as exc:
+    code = exc.code
+ours = []
+for name, mod in list(sys.modules.items()):
+    file = getattr(mod, "__file__", None)
+    if file and Path(file).resolve().is_relative_to(root):
+        if not Path(file).resolve().is_relative_to(programs):
+            ours.append(name)
+if ours or any(m.partition(".")[0] == "trailerflock" for m in sys.modules):
+    print(f"wire program loaded trailerflock code: {sorted(ours)}", file=sys.stderr)
+    code = 97
+sys.exit(code)
+"""
+
+
+def program(path: Path, *args: str) -> list[str]:
+    """The command line that runs the wire program `path` under GUARD (isolated mode)."""
+    return [sys.executable, "-I", "-c", GUARD, str(ROOT), str(path), *map(str, args)]
+
+
+class Processes:
+    """Child processes of one test, each in its own session; `kill()` ends every one of them
+    and everything they started (seen while they ran), even when the test failed."""
+
+    def __init__(self) -> None:
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.seen: set[int] = set()
+
+    def start(self, name: str, cmd: list[str], log: Path) -> subprocess.Popen:
+        with open(log, "wb") as fh:
+            proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT,
+                                    stdin=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
+        self.procs[name] = proc
+        self.seen.add(proc.pid)
+        return proc
+
+    def snapshot(self) -> None:
+        for proc in self.procs.values():
+            self.seen.update(descendants(proc.pid))
+
+    def wait(self, name: str, timeout: float) -> int:
+        deadline = time.monotonic() + timeout
+        proc = self.procs[name]
+        while proc.poll() is None and time.monotonic() < deadline:
+            self.snapshot()
+            time.sleep(0.05)
+        return proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+
+    def leftovers(self) -> list[int]:
+        self.snapshot()
+        return sorted(pid for pid in self.seen if alive(pid))
+
+    def kill(self) -> None:
+        self.snapshot()
+        for pid in self.seen:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                if alive(pid):
+                    os.kill(pid, signal.SIGKILL)
+        for proc in self.procs.values():
+            with contextlib.suppress(Exception):
+                proc.wait(timeout=10)
+
+
+def wait_for(path: Path, procs: Processes, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not path.exists():
+        procs.snapshot()
+        failed = [n for n, p in procs.procs.items() if p.poll() not in (None, 0)]
+        assert not failed and time.monotonic() < deadline, f"no {path.name}; failed: {failed}"
+        time.sleep(0.02)
+
+
+def test_the_guard_keeps_trailerflock_out(tmp_path):
+    """A program that imports trailerflock fails under the guard; one that imports only zenoh,
+    msgpack and numpy runs (so the conformance tests below prove what they claim)."""
+    bad, good = tmp_path / "bad.py", tmp_path / "good.py"
+    bad.write_text("import trailerflock.protocol\n")
+    good.write_text("import sys, msgpack, numpy, zenoh\nsys.exit(int(sys.argv[1]))\n")
+    out = subprocess.run(program(bad), capture_output=True, text=True, timeout=60)
+    assert out.returncode != 0 and "may not import trailerflock" in out.stderr, out.stderr
+    out = subprocess.run(program(good, "5"), capture_output=True, text=True, timeout=60)
+    assert out.returncode == 5, out.stderr
+
+
+def test_docs_name_every_key_reason_and_the_schema():
+    """docs/wire.md keeps up with protocol/: every key expression, drop reason, the schema."""
+    text = WIRE_DOC.read_text()
+    prefix = keys.run_prefix("R")
+    every = (
+        keys.tick_key("R"), keys.state_key("R", 0), keys.stop_key("R"), keys.obstacles_key("R"),
+        keys.liveliness_key("R", "world"), keys.liveliness_key("R", "agent", 0),
+        keys.liveliness_key("R", "recorder"),
+    )  # fmt: skip
+    for key in every:
+        suffix = key.removeprefix(prefix).replace("/0", "/<i>")
+        assert f"`P{suffix}`" in text, suffix
+    for reason in codec.REASONS:
+        assert f"| `{reason}` |" in text, reason
+    assert f"`{SCHEMA_VERSION}` (`protocol/messages.SCHEMA_VERSION`)" in text
+
+
+# ---------------------------------------------------------------- the listener
+
+# The launcher's `wrap` hook holds agent A1 back until the listener is subscribed (at most
+# 30 s), so that it sees the run from its start states on, however slow the machine.
+LAUNCH = r"""
+import sys
+from pathlib import Path
+from trailerflock import scenario as S
+from trailerflock.experiment.launcher import run_distributed
+from trailerflock.experiment.options import RunOptions
+
+out, flag, t_max = Path(sys.argv[1]), sys.argv[2], float(sys.argv[3])
+GATE = 'i=0; while [ ! -e "$0" ] && [ $i -lt 1500 ]; do sleep 0.02; i=$((i+1)); done; exec "$@"'
+
+def wrap(name, cmd):
+    return ["sh", "-c", GATE, flag, *cmd] if name == "agent A1" else cmd
+
+sc = S.load("arrowhead").with_time(t_max=t_max)
+summary = run_distributed(sc, RunOptions(record=False, progress=False), out, wrap=wrap)
+print(summary["outcome"])
+"""
+
+
+def test_a_listener_decodes_every_row_bit_for_bit(tmp_path):
+    out, flag, poses = tmp_path / "run", tmp_path / "listening", tmp_path / "poses.npz"
+    procs = Processes()
+    try:
+        procs.start("launcher", [sys.executable, "-c", LAUNCH, str(out), str(flag), "20"],
+                    tmp_path / "launcher.log")  # fmt: skip
+        wait_for(out / "run.json", procs)
+        listener = program(PROGRAMS / "listener.py", out / "run.json", "--out", poses,
+                           "--ready-file", flag, "--timeout", "60")  # fmt: skip
+        procs.start("listener", listener, tmp_path / "listener.log")
+        assert procs.wait("launcher", 120) == 0, (tmp_path / "launcher.log").read_text()
+        rc = procs.wait("listener", 15)  # it exits on the Stop
+        log = (tmp_path / "listener.log").read_text()
+        assert rc == 0, log
+        assert not procs.leftovers(), "child processes left behind"
+    finally:
+        procs.kill()
+    arrays, summary = load_run(out)
+    got = np.load(poses)
+    assert summary["outcome"] == "t_max" and summary["ticks"] == 200, summary["reason"]
+    assert str(got["outcome"]) == "t_max" and int(got["stop_tick"]) == 200, log
+    ticks = got["ticks"]
+    # every row it saw, bit for bit, and here all of them: 0 (start states), 1..199 (Ticks),
+    # 200 (the Stop)
+    assert ticks.tolist() == list(range(201)), ticks
+    assert got["state"].tobytes() == arrays["state"][ticks].tobytes()
+    assert got["pose"].tobytes() == arrays["state"][ticks][..., :4].tobytes()
+    assert got["t"].tobytes() == arrays["t"][ticks].tobytes()
+    # a bundled state's sigma is the one applied over the period before it
+    assert got["sigma"][1:].tobytes() == arrays["sigma"][ticks[1:] - 1].tobytes()
+    assert json.loads(str(got["drops"])) == {}
+
+
+# ---------------------------------------------------------------- the external agent
+
+
+def join_entry(sc: S.Scenario, index: int, run_id: str, endpoint: str, scenario: Path) -> dict:
+    """What `trailerflock run --external ID` writes into run.json for robot `index`."""
+    return {
+        "index": index, "endpoint": endpoint, "run_id": run_id, "wire": "relay", "n": sc.n,
+        "H": sc.H, "dt": sc.dt, "start": sc.start_state()[index].tolist(),
+        "scenario": str(scenario),
+        "keys": {"tick": keys.tick_key(run_id), "stop": keys.stop_key(run_id),
+                 "state": keys.state_key(run_id, index),
+                 "token": keys.liveliness_key(run_id, "agent", index),
+                 "world_token": keys.liveliness_key(run_id, "world"),
+                 "states": keys.states_wildcard(run_id)},
+    }  # fmt: skip
+
+
+def test_an_external_agent_takes_a_robots_place(tmp_path):
+    """World and five agents started by hand, A3 is the external program: the run reaches an
+    ending of its own (not a timeout or a lost agent), A3's rows are exactly the states the
+    program published, and every process is gone afterwards."""
+    sc = S.load("arrowhead").with_time(t_max=20)
+    me = sc.ids.index("A3")
+    scenario, out = tmp_path / "scenario.toml", tmp_path / "run"
+    scenario.write_text(sc.to_toml())
+    run_id, endpoint = keys.new_run_id(), session.tcp_endpoint(session.free_port())
+    (tmp_path / "join.json").write_text(
+        json.dumps({"external": {"A3": join_entry(sc, me, run_id, endpoint, scenario)}})
+    )
+    common = ["--run-id", run_id, "--scenario", str(scenario)]
+    procs = Processes()
+    try:
+        procs.start("world", [sys.executable, "-m", "trailerflock.world.node", *common,
+                              "--listen", endpoint, "--out", str(out), "--agent-timeout", "30",
+                              "--quiet"], tmp_path / "world.log")  # fmt: skip
+        for i in range(sc.n):
+            if i != me:
+                cmd = [sys.executable, "-m", "trailerflock.agents.node", *common,
+                       "--index", str(i), "--connect", endpoint]  # fmt: skip
+                procs.start(f"agent {sc.ids[i]}", cmd, tmp_path / f"agent-{sc.ids[i]}.log")
+        ext = program(PROGRAMS / "external_agent.py", tmp_path / "join.json", "--robot", "A3",
+                      "--log", tmp_path / "a3.npz")  # fmt: skip
+        procs.start("external", ext, tmp_path / "external.log")
+        rc = procs.wait("world", 120)
+        log = (tmp_path / "external.log").read_text()
+        assert procs.wait("external", 15) == 0, log
+        for name in procs.procs:
+            assert procs.wait(name, 15) is not None
+        assert not procs.leftovers(), "child processes left behind"
+    finally:
+        procs.kill()
+    arrays, summary = load_run(out)
+    assert summary["outcome"] not in ("agent_timeout", "agent_lost", "interrupted"), summary
+    assert rc == (0 if summary["outcome"] == "converged" else 1)
+    assert re.search(rf"the world ended the run: {summary['outcome']} at tick", log), log
+    got = np.load(tmp_path / "a3.npz")
+    K = summary["ticks"]
+    assert got["ticks"].tolist() == list(range(K + 1))
+    assert arrays["state"][:, me].tobytes() == got["state"].tobytes()
+    assert arrays["sigma"][:-1, me].tobytes() == got["sigma"][1:].tobytes()
+    assert summary["dropped_messages"] == {}
+    # it is A3 that moved by another law: the others' rows are not those of the LbCS flock
+    assert abs(got["state"][-1, 4]) < 0.1 * abs(got["state"][0, 4])  # damped
