@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from helpers import alive, descendants, load_run
+from helpers import Launch, alive, descendants, load_run
 
 from trailerflock import scenario as S
 from trailerflock.protocol import codec, keys, session
@@ -204,35 +204,74 @@ def test_a_listener_decodes_every_row_bit_for_bit(tmp_path):
 # ---------------------------------------------------------------- the external agent
 
 
+def check_external(out: Path, states: Path, log: str, me: int) -> None:
+    """The run reached an ending of its own (not a timeout or a lost agent), robot `me`'s rows
+    are exactly the states the external program published (`states`), and it ended on the
+    Stop."""
+    arrays, summary = load_run(out)
+    assert summary["outcome"] not in ("agent_timeout", "agent_lost", "interrupted"), summary
+    assert re.search(rf"the world ended the run: {summary['outcome']} at tick", log), log
+    got = np.load(states)
+    K = summary["ticks"]
+    assert K > 0 and got["ticks"].tolist() == list(range(K + 1))
+    assert arrays["state"][:, me].tobytes() == got["state"].tobytes()
+    assert arrays["sigma"][:-1, me].tobytes() == got["sigma"][1:].tobytes()
+    assert summary["dropped_messages"] == {}
+    # its own law drove it: sigma = -K (v, omega1, omega2) damped it, unlike its LbCS twin
+    assert abs(got["state"][-1, 4]) < 0.1 * abs(got["state"][0, 4])
+    assert np.array_equal(got["sigma"][1:], -0.2 * got["state"][:-1, 4:7])
+
+
+def test_an_external_agent_takes_a_robots_place(tmp_path):
+    """`trailerflock run arrowhead --external A3`: the program joins from run.json's entry;
+    every other process is gone afterwards."""
+    out, states = tmp_path / "run", tmp_path / "a3.npz"
+    run = Launch(["arrowhead", "--t-max", "20", "--no-record", "--external", "A3",
+                  "--agent-timeout", "30"], out)  # fmt: skip
+    procs = Processes()
+    try:
+        info = run.info()
+        assert "agent A3" not in info["pids"] and info["external"]["A3"]["index"] == 2
+        ext = program(PROGRAMS / "external_agent.py", out / "run.json", "--robot", "A3",
+                      "--log", states)  # fmt: skip
+        procs.start("external", ext, tmp_path / "external.log")
+        rc, _, err = run.wait(timeout=120)
+        assert procs.wait("external", 15) == 0, (tmp_path / "external.log").read_text()
+        assert not run.leftovers() and not procs.leftovers(), "child processes left behind"
+    finally:
+        procs.kill()
+        run.cleanup()
+    assert "external robot A3 (index 2): join run" in err
+    check_external(out, states, (tmp_path / "external.log").read_text(), 2)
+
+
 def join_entry(sc: S.Scenario, index: int, run_id: str, endpoint: str, scenario: Path) -> dict:
-    """What `trailerflock run --external ID` writes into run.json for robot `index`."""
+    """The join information of robot `index` (run.json's `external` entry, written here)."""
     return {
         "index": index, "endpoint": endpoint, "run_id": run_id, "wire": "relay", "n": sc.n,
         "H": sc.H, "dt": sc.dt, "start": sc.start_state()[index].tolist(),
         "scenario": str(scenario),
-        "keys": {"tick": keys.tick_key(run_id), "stop": keys.stop_key(run_id),
-                 "state": keys.state_key(run_id, index),
-                 "token": keys.liveliness_key(run_id, "agent", index),
-                 "world_token": keys.liveliness_key(run_id, "world"),
-                 "states": keys.states_wildcard(run_id)},
     }  # fmt: skip
 
 
-def test_an_external_agent_takes_a_robots_place(tmp_path):
-    """World and five agents started by hand, A3 is the external program: the run reaches an
-    ending of its own (not a timeout or a lost agent), A3's rows are exactly the states the
-    program published, and every process is gone afterwards."""
+def test_an_external_agent_joins_a_world_started_by_hand(tmp_path):
+    """World and five agents started by hand (`python -m trailerflock.world.node`, `...agents.node`
+    as on several hosts, deploy/README.md), A3 the external program given only the entry's
+    essentials: the keys it derives from docs/wire.md."""
     sc = S.load("arrowhead").with_time(t_max=20)
     me = sc.ids.index("A3")
-    scenario, out = tmp_path / "scenario.toml", tmp_path / "run"
+    scenario, out, states = tmp_path / "scenario.toml", tmp_path / "run", tmp_path / "a3.npz"
     scenario.write_text(sc.to_toml())
     run_id, endpoint = keys.new_run_id(), session.tcp_endpoint(session.free_port())
     (tmp_path / "join.json").write_text(
-        json.dumps({"external": {"A3": join_entry(sc, me, run_id, endpoint, scenario)}})
+        json.dumps(join_entry(sc, me, run_id, endpoint, scenario))
     )
     common = ["--run-id", run_id, "--scenario", str(scenario)]
     procs = Processes()
     try:
+        # the program first: it retries the endpoint until the world listens
+        ext = program(PROGRAMS / "external_agent.py", tmp_path / "join.json", "--log", states)
+        procs.start("external", ext, tmp_path / "external.log")
         procs.start("world", [sys.executable, "-m", "trailerflock.world.node", *common,
                               "--listen", endpoint, "--out", str(out), "--agent-timeout", "30",
                               "--quiet"], tmp_path / "world.log")  # fmt: skip
@@ -241,26 +280,13 @@ def test_an_external_agent_takes_a_robots_place(tmp_path):
                 cmd = [sys.executable, "-m", "trailerflock.agents.node", *common,
                        "--index", str(i), "--connect", endpoint]  # fmt: skip
                 procs.start(f"agent {sc.ids[i]}", cmd, tmp_path / f"agent-{sc.ids[i]}.log")
-        ext = program(PROGRAMS / "external_agent.py", tmp_path / "join.json", "--robot", "A3",
-                      "--log", tmp_path / "a3.npz")  # fmt: skip
-        procs.start("external", ext, tmp_path / "external.log")
         rc = procs.wait("world", 120)
-        log = (tmp_path / "external.log").read_text()
-        assert procs.wait("external", 15) == 0, log
+        assert procs.wait("external", 15) == 0, (tmp_path / "external.log").read_text()
         for name in procs.procs:
-            assert procs.wait(name, 15) is not None
+            procs.wait(name, 15)
         assert not procs.leftovers(), "child processes left behind"
     finally:
         procs.kill()
-    arrays, summary = load_run(out)
-    assert summary["outcome"] not in ("agent_timeout", "agent_lost", "interrupted"), summary
+    check_external(out, states, (tmp_path / "external.log").read_text(), me)
+    _, summary = load_run(out)
     assert rc == (0 if summary["outcome"] == "converged" else 1)
-    assert re.search(rf"the world ended the run: {summary['outcome']} at tick", log), log
-    got = np.load(tmp_path / "a3.npz")
-    K = summary["ticks"]
-    assert got["ticks"].tolist() == list(range(K + 1))
-    assert arrays["state"][:, me].tobytes() == got["state"].tobytes()
-    assert arrays["sigma"][:-1, me].tobytes() == got["sigma"][1:].tobytes()
-    assert summary["dropped_messages"] == {}
-    # it is A3 that moved by another law: the others' rows are not those of the LbCS flock
-    assert abs(got["state"][-1, 4]) < 0.1 * abs(got["state"][0, 4])  # damped

@@ -5,11 +5,12 @@ numpy, the standard library).
 
 JOIN_JSON is a run.json with an "external" entry (or a file holding the entry itself): index,
 endpoint, run_id, wire, n, H, dt, start (7 floats), scenario (the path of scenario.toml, for the
-tractor length L1) and optionally the keys. The program takes robot `index`'s place: it drives
-its robot with its own damping law sigma = -K (v, omega1, omega2), integrated with classical
-RK4 at dt on the kinodynamics of docs/model.md §1, and answers every Tick k with its state for
-tick k + 1. `--log` writes every state it published (ticks (K,), state (K, 7), sigma (K, 3)).
-Exit 0 on the world's Stop, 3 when the world is lost or nothing is heard for --idle-timeout s.
+tractor length L1), optionally schema, zenoh_config and the keys. The program takes robot
+`index`'s place: it drives its robot with its own damping law sigma = -K (v, omega1, omega2),
+integrated with classical RK4 at dt on the kinodynamics of docs/model.md §1, and answers every
+Tick k with its state for tick k + 1. `--log` writes every state it published (ticks (K,),
+state (K, 7), sigma (K, 3)). Exit 0 on the world's Stop, 3 when the world is lost or nothing
+is heard for --idle-timeout s.
 """
 
 from __future__ import annotations
@@ -124,10 +125,11 @@ def decode(payload: bytes, keys: set[str], kind: str, run_id: str, n: int) -> di
     return {**d, "agents": agents, "ticks": ticks, "block": floats[1].reshape(m, 7)}
 
 
-def open_client(endpoint: str) -> zenoh.Session:
+def open_client(endpoint: str, config_file: str | None = None) -> zenoh.Session:
     """A client session to the run's router: its endpoint, multicast scouting off, retrying
-    for up to 10 s while the router does not listen yet."""
-    config = zenoh.Config()
+    for up to 10 s while the router does not listen yet; `config_file` (the entry's
+    zenoh_config, with --acl: the robot's credentials) underneath."""
+    config = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     config.insert_json5("mode", json.dumps("client"))
     config.insert_json5("connect/endpoints", json.dumps([endpoint]))
     config.insert_json5("scouting/multicast/enabled", "false")
@@ -161,6 +163,8 @@ def main(argv: list[str] | None = None) -> int:
     run_id, me, n, H, dt = e["run_id"], int(e["index"]), int(e["n"]), float(e["H"]), float(e["dt"])
     if e.get("wire", "relay") != "relay":
         raise SystemExit("external_agent: this program speaks the relay wire only")
+    if e.get("schema", SCHEMA) != SCHEMA:
+        raise SystemExit(f"external_agent: the run speaks schema {e['schema']}, not {SCHEMA}")
     half_l1 = 0.5 * float(tomllib.loads(Path(e["scenario"]).read_text())["robot"]["L1"])
     p = f"trailerflock/{run_id}"
     keys = {"tick": f"{p}/tick", "stop": f"{p}/world/stop", "state": f"{p}/agent/{me}/state",
@@ -178,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     world_seen = started = False
     why, code = "", 3
 
-    with open_client(e["endpoint"]) as zs:
+    with open_client(e["endpoint"], e.get("zenoh_config")) as zs:
         pub = zs.declare_publisher(
             keys["state"],
             congestion_control=zenoh.CongestionControl.BLOCK,
@@ -200,10 +204,20 @@ def main(argv: list[str] | None = None) -> int:
         ]  # fmt: skip
         token = zs.liveliness().declare_token(keys["token"])  # after the subscribers
         start_msg = agent_state(run_id, me, 0, 0.0, state, np.zeros(3), np.zeros(n))
-        heard = last_start = time.monotonic()
+        heard = last_start = next_router_check = time.monotonic()
         world_gone_at = None
+        had_router, no_router = False, 0
         while True:
             now = time.monotonic()
+            if now >= next_router_check:  # a SIGKILLed world sends no DELETE: its router goes
+                next_router_check = now + 0.1
+                if list(zs.info.routers_zid()):
+                    had_router, no_router = True, 0
+                elif had_router:
+                    no_router += 1
+                    if no_router >= 2:
+                        why = "the world's router was lost"
+                        break
             if world_seen and not started and now - last_start >= START_REPEAT_S:
                 pub.put(start_msg)  # until the first Tick shows the world has it
                 last_start = now

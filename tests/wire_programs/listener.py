@@ -155,13 +155,16 @@ def main(argv: list[str] | None = None) -> int:
         ]
         if args.ready_file:
             Path(args.ready_file).touch()
-        heard = time.monotonic()
+        heard, no_router = time.monotonic(), 0
         while stop is None:
             try:
-                kind, payload = inbox.get(timeout=0.5)
+                kind, payload = inbox.get(timeout=0.1)
             except queue.Empty:
-                if time.monotonic() - heard > args.timeout:
-                    print(f"listener: nothing heard for {args.timeout:g} s", file=sys.stderr)
+                # a SIGKILLed world sends nothing more: its router is gone
+                no_router = 0 if list(zs.info.routers_zid()) else no_router + 1
+                if no_router >= 2 or time.monotonic() - heard > args.timeout:
+                    why = "the router was lost" if no_router >= 2 else "nothing heard"
+                    print(f"listener: {why}, no Stop", file=sys.stderr)
                     return 3
                 continue
             heard = time.monotonic()
