@@ -190,7 +190,9 @@ def run_distributed(
             kids.start("recorder", wrap("recorder", recorder_cmd), logs / "recorder.log")
         _await_ready(world, timeout=60)
         info = {"run_id": run_id, "endpoint": endpoint, "launcher_pid": os.getpid(),
-                "pids": {name: proc.pid for name, proc in kids.procs}}  # fmt: skip
+                "pids": {name: proc.pid for name, proc in kids.procs},
+                "wire": options.wire, "realtime": options.realtime, "n": scenario.n,
+                "robots": scenario.ids, "H": scenario.H, "dt": scenario.dt}  # fmt: skip
         if viewers is not None and viewers.web is not None:
             info["web_viewer"] = viewers.web.url
         if options.external:

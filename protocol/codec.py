@@ -3,7 +3,7 @@
 Wire form: a msgpack map ``{"type": KIND, "schema": 2, "run_id": ..., <field>: <value>, ...}``
 with exactly the dataclass fields (an AgentState's ``plant`` only when it has one: the key is
 optional, absent for a robot that moves as the model). Per-tick numbers travel as little-endian
-``bin`` blocks (float64 and int64, bit-exact) read with one ``numpy.frombuffer`` each; a
+``bin`` blocks (float64 and int32, bit-exact) read with one ``numpy.frombuffer`` each; a
 Tick's or Stop's ``states`` is one block map for all agents (:class:`~.messages.StateBlock`).
 Validation stays cheap and complete: lengths, schema, run id, agent range and order, tick
 bounds, finite values, and the shape of agents' reports (a short list of small maps with str
@@ -38,6 +38,7 @@ from .messages import (
     EMPTY_BLOCK,
     MESSAGE_TYPES,
     PLANT_DIM,
+    REPORT_KINDS,
     SCHEMA_VERSION,
     SIGMA_DIM,
     STATE_DIM,
@@ -168,6 +169,8 @@ def _report(v: Any, name: str = "report") -> tuple[dict, ...]:
                     raise _bad(f"{name}.{key} must be a short list of short strs")
             elif type(x) not in _SCALARS or (type(x) is str and len(x) > MAX_TEXT):
                 raise _bad(f"{name}.{key} must be a plain value, got {type(x).__name__}")
+        if item.get("kind") not in REPORT_KINDS or type(item.get("robots")) is not tuple:
+            raise _bad(f"{name} entries need a kind of {REPORT_KINDS} and a list of robots")
         out.append({k: list(x) if type(x) is tuple else x for k, x in item.items()})
     return tuple(out)  # lists as lists, like Violation.as_dict()
 

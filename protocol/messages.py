@@ -1,9 +1,9 @@
 """Message types on the wire (frozen dataclasses; :mod:`.codec` turns them into msgpack maps).
 
 Every message carries ``schema`` (keyword-only, defaults to :data:`SCHEMA_VERSION`) and its
-``run_id``. Numbers that travel every tick are numpy arrays (float64 / int64, little-endian
-msgpack ``bin`` on the wire: bit-exact, one ``numpy.frombuffer`` to read); the codec also accepts
-lists and tuples there when encoding. Decoded arrays are read-only views of the payload.
+``run_id``. Numbers that travel every tick are numpy arrays (float64, and int32 for ticks and
+agent indices; little-endian msgpack ``bin`` on the wire: bit-exact, one ``numpy.frombuffer`` to
+read); the codec also accepts lists and tuples there when encoding. Decoded arrays are read-only views of the payload.
 
 Lockstep protocol: the world publishes ``Tick(k)`` once every agent's state for tick k is in;
 each agent then integrates over one communication period and publishes its ``AgentState`` for
@@ -28,6 +28,12 @@ DEFAULT_AGENT_TIMEOUT = 10.0  # seconds an agent may take for one tick before th
 STATE_DIM = 7  # x, y, theta1, theta2, v, omega1, omega2
 SIGMA_DIM = 3  # sigma1, sigma2, sigma3
 PLANT_DIM = 6  # actuator (3), disturbance (3): agents.plant.PLANT_DIM, which the protocol is below
+# what an agent's report entry may be (agents.violations.KINDS + CONTROLLER_KINDS, tested equal):
+# a barrier of L its integration broke, or a control law that failed
+REPORT_KINDS = (
+    "contact", "constraint", "not_finite",
+    "controller_import", "controller_shape", "controller_nonfinite", "controller_error",
+)  # fmt: skip
 
 Report = tuple[Mapping[str, Any], ...]
 

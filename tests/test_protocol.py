@@ -717,3 +717,21 @@ def test_state_blocks_leave_the_plant_to_the_world():
     for msg in (Tick(RUN, 5, 0.5, StateBlock.of(states)), Stop(RUN, 5, 0.5, "contact", "", states)):
         assert encode(msg) == encode(replace(msg, states=StateBlock.of(bare)))
         assert b"plant" not in encode(msg)
+
+
+def test_a_report_the_world_cannot_read_is_dropped_not_assembled():
+    """A report entry must be a known kind with its robots: anything else is a bad value, so
+    the state is dropped and counted instead of losing the row in the world's assembly."""
+    from trailerflock.agents.violations import CONTROLLER_KINDS, KINDS
+    from trailerflock.protocol.messages import REPORT_KINDS
+
+    assert (*KINDS, *CONTROLLER_KINDS) == REPORT_KINDS
+    base = dict(run_id="r", agent=1, tick=5, t=0.5, state=np.zeros(7), sigma=np.zeros(3),
+                peer_ticks=np.full(3, 4, np.int64))  # fmt: skip
+    good = AgentState(**base, report=({"kind": "contact", "robots": ["A1", "A2"]},))
+    assert codec.decode(codec.encode(good), expect=AgentState, run_id="r", n_agents=3) == good
+    for bad in ({"note": "hi"}, {"kind": "nonsense", "robots": ["A1"]}, {"kind": "contact"}):
+        payload = codec.encode(AgentState(**base, report=(bad,)), check=False)
+        with pytest.raises(codec.DecodeError) as err:
+            codec.decode(payload, expect=AgentState, run_id="r", n_agents=3)
+        assert err.value.reason == codec.BAD_VALUE

@@ -159,8 +159,8 @@ class WorldNode:
 
     def on_alive(self, sample: zenoh.Sample) -> None:
         role = keys.role_from_liveliness_key(self.run_id, str(sample.key_expr))
-        if role is None:
-            return
+        if role is None or (role[0] == "agent" and role[1] >= self.sc.n):
+            return  # not a token of this run's processes
         with self.lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self.alive.add(role)
