@@ -3,7 +3,8 @@
 Every message carries ``schema`` (keyword-only, defaults to :data:`SCHEMA_VERSION`) and its
 ``run_id``. Numbers that travel every tick are numpy arrays (float64, and int32 for ticks and
 agent indices; little-endian msgpack ``bin`` on the wire: bit-exact, one ``numpy.frombuffer`` to
-read); the codec also accepts lists and tuples there when encoding. Decoded arrays are read-only views of the payload.
+read); the codec also accepts lists and tuples there when encoding. Decoded arrays are
+read-only views of the payload.
 
 Lockstep protocol: the world publishes ``Tick(k)`` once every agent's state for tick k is in;
 each agent then integrates over one communication period and publishes its ``AgentState`` for
