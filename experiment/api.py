@@ -332,6 +332,8 @@ def with_laws(
                 f"controllers[{rid!r}]: {type(law).__name__} has no method sigma(knowledge)"
             )
         spec = spec_of(law)
+        if spec is not None and not _tomlable(spec.params):
+            spec = None  # fields that a scenario file cannot hold: an object of this process
         if spec is None:
             if distributed:
                 raise OptionError(
@@ -362,6 +364,18 @@ def with_laws(
         return sc.with_controllers(specs), objects
     except ScenarioError as exc:
         raise OptionError(str(exc)) from None
+
+
+def _tomlable(params: Mapping[str, Any]) -> bool:
+    import tomli_w
+
+    from ..scenario.format import _plain
+
+    try:
+        tomli_w.dumps(_plain(dict(params)))
+    except (TypeError, ValueError):
+        return False
+    return True
 
 
 def run(

@@ -577,7 +577,11 @@ def cmd_margin(args: argparse.Namespace) -> int:
     )
     print(result.describe())
     if args.json is not None:
-        line = json.dumps(result.to_json()) + "\n"
+        record = result.to_json()
+        if not base.all_lbcs:  # which law each robot ran (absent: the paper's, everywhere)
+            laws = [c.describe() for c in base.controllers()]
+            record["controllers"] = dict(zip(base.ids, laws, strict=True))
+        line = json.dumps(record) + "\n"
         if args.json == "-":
             sys.stdout.write(line)
         else:

@@ -321,12 +321,12 @@ class Scenario:
             )
         data = to_dict(self)
         if "*" in laws:
-            data["controller"] = laws["*"].as_dict()
+            data["controller"] = _plain(laws["*"].as_dict())
             for r in data["robots"]:
                 r.pop("controller", None)
         for r in data["robots"]:
             if r["id"] in laws:
-                r["controller"] = laws[r["id"]].as_dict()
+                r["controller"] = _plain(laws[r["id"]].as_dict())
         return from_dict(data, source=f"{self.name} (with controllers)")
 
     def robot_plant(self) -> Plant:
@@ -394,6 +394,8 @@ def _plain(value: Any) -> Any:
     """numpy scalars and tuples as the Python values TOML would give (so validation sees them)."""
     if isinstance(value, np.generic):
         return value.item()
+    if isinstance(value, np.ndarray):
+        return _plain(value.tolist())
     if isinstance(value, tuple | list):
         return [_plain(v) for v in value]
     if isinstance(value, dict):
@@ -734,9 +736,17 @@ def from_dict(data: dict, source: str = "scenario") -> Scenario:
 def _read_controller(t: _Reader) -> ControllerSpec:
     """A [controller] table: `law` (a built-in name or 'package.module:Class') and its
     parameters (every other key, passed to the law's constructor as they are)."""
+    import tomli_w
+
     law = t.string("law")
     params = {k: v for k, v in t.data.items() if k != "law"}
     t.used.update(params)
+    for k, v in params.items():
+        try:
+            tomli_w.dumps({k: v})
+        except (TypeError, ValueError):
+            raise t.fail(k, f"must be a TOML value (number, string, bool, array, table), got"
+                         f" {type(v).__name__}") from None  # fmt: skip
     spec = ControllerSpec(law, params)
     problem = spec_problem(spec)
     if problem:

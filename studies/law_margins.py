@@ -1,0 +1,131 @@
+"""The delay margins of LbCS against the second law (apf) on the four formations (docs/findings.md,
+"LbCS against a second law").
+
+    python studies/law_margins.py [--laws lbcs,apf] [--plants ideal,mild] [--jobs 1]
+
+For every law x plant x formation x peer model (hold, predict, compensate) it runs
+
+    trailerflock margin FORMATION --controller LAW --peer-model M --max-delay 3 --t-max 800 \\
+        --accept-t-max [--plant mild] --jobs N --json docs/findings/laws/margins.jsonl
+
+(the settings of the earlier margins, docs/findings.md "Delay margins"), skipping searches the
+file holds already (resumable), then writes the table (margins.md) and the figure (margins.png).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+FORMATIONS = ("arrowhead", "double_platoon", "line", "column")
+MODELS = ("hold", "predict", "compensate")
+OUT = Path(__file__).resolve().parents[1] / "docs" / "findings" / "laws"
+JSONL = OUT / "margins.jsonl"
+
+
+def key(law: str, plant: str, form: str, model: str) -> tuple[str, str, str, str]:
+    return (law, plant, form, model)
+
+
+def done() -> dict[tuple, dict]:
+    out = {}
+    if JSONL.exists():
+        for line in JSONL.read_text().splitlines():
+            d = json.loads(line)
+            out[key(d["law"], d["plant"], d["scenario"], d["peer_model"])] = d
+    return out
+
+
+def run_one(law: str, plant: str, form: str, model: str, jobs: int) -> dict:
+    cmd = [sys.executable, "-m", "trailerflock.experiment.cli", "margin", form,
+           "--controller", law, "--peer-model", model, "--max-delay", "3", "--t-max", "800",
+           "--accept-t-max", "--jobs", str(jobs), "--json", "-"]  # fmt: skip
+    if plant != "ideal":
+        cmd += ["--plant", plant]
+    t0 = time.time()
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    d = json.loads(out.stdout.strip().splitlines()[-1])
+    d.update(law=law, plant=plant, command=" ".join(cmd[3:-2]), wall_total=time.time() - t0)
+    return d
+
+
+def cell(d: dict | None) -> str:
+    if d is None:
+        return "-"
+    if d["margin"] < 0:
+        return "none"
+    return f"≥ {d['margin']}" if d["capped"] else str(d["margin"])
+
+
+def table(results: dict, laws, plants) -> str:
+    lines = []
+    for plant in plants:
+        lines.append(f"\n{plant} robots: delay margin in ticks of 0.1 s (search capped at 3)\n")
+        head = "| formation | " + " | ".join(f"{law} {m}" for law in laws for m in MODELS) + " |"
+        lines += [head, "|" + "---|" * (1 + len(laws) * len(MODELS))]
+        for form in FORMATIONS:
+            row = [cell(results.get(key(law, plant, form, m))) for law in laws for m in MODELS]
+            lines.append(f"| {form} | " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def figure(results: dict, laws, plants) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(plants), figsize=(6 * len(plants), 4), squeeze=False)
+    width = 0.8 / (len(laws) * len(MODELS))
+    for ax, plant in zip(axes[0], plants, strict=True):
+        for a, law in enumerate(laws):
+            for b, m in enumerate(MODELS):
+                vals = []
+                for form in FORMATIONS:
+                    d = results.get(key(law, plant, form, m))
+                    vals.append(float("nan") if d is None else d["margin"] + 0.0)
+                pos = [i + (a * len(MODELS) + b - 2.5) * width for i in range(len(FORMATIONS))]
+                bars = [v + 1 for v in vals]  # none (-1) as 0 height
+                ax.bar(pos, bars, width, label=f"{law} {m}", hatch="//" if law != "lbcs" else "")
+        ax.set_xticks(range(len(FORMATIONS)), FORMATIONS)
+        ax.set_yticks(range(5), ["none", "0", "1", "2", "≥ 3"])
+        ax.set_title(f"delay margin, {plant} robots")
+        ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(OUT / "margins.png", dpi=120)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--laws", default="lbcs,apf")
+    ap.add_argument("--plants", default="ideal,mild")
+    ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--report", action="store_true", help="only write the table and the figure")
+    args = ap.parse_args()
+    laws, plants = args.laws.split(","), args.plants.split(",")
+    OUT.mkdir(parents=True, exist_ok=True)
+    have = done()
+    if not args.report:
+        for law in laws:
+            for plant in plants:
+                for form in FORMATIONS:
+                    for m in MODELS:
+                        if key(law, plant, form, m) in have:
+                            continue
+                        d = run_one(law, plant, form, m, args.jobs)
+                        with open(JSONL, "a") as fh:
+                            fh.write(json.dumps(d) + "\n")
+                        have[key(law, plant, form, m)] = d
+                        print(f"{law} {plant} {form} {m}: {cell(d)} ({d['wall']:.0f} s)",
+                              flush=True)  # fmt: skip
+    (OUT / "margins.md").write_text(table(have, laws, plants))
+    figure(have, laws, plants)
+    print(table(have, laws, plants))
+
+
+if __name__ == "__main__":
+    main()
