@@ -154,9 +154,7 @@ class LeaderFollowerAPF:
 
         # PD on p, |u| saturated, then the exact linearization
         ux, uy = _sat(self.k_v * (rx - px), self.k_v * (ry - py), self.a_max)
-        ub1, ub2 = c1 * ux + s1 * uy, -s1 * ux + c1 * uy
-        sigma1 = ub1 + hl * w1 * w1
-        sigma2 = (ub2 - v * w1) / hl
+        sigma1, sigma2 = _linearize(ux, uy, c1, s1, v, w1, hl)
 
         # the trailer: articulation PD, omega2 bounded
         w2_ref = w1 - self.k_theta * (th2 - th1) + w2_rep
@@ -172,6 +170,23 @@ def _sat(x: float, y: float, cap: float) -> tuple[float, float]:
         return x, y
     k = cap / n
     return x * k, y * k
+
+
+def _linearize(
+    ux: float, uy: float, c1: float, s1: float, v: float, w1: float, hl: float
+) -> tuple[float, float]:
+    """(sigma1, sigma2) that give the tractor centre the acceleration (ux, uy): with
+    u_b = R(theta1)^T u, sigma1 = u_b1 + hl omega1^2 and sigma2 = (u_b2 - v omega1) / hl."""
+    ub1, ub2 = c1 * ux + s1 * uy, -s1 * ux + c1 * uy
+    return ub1 + hl * w1 * w1, (ub2 - v * w1) / hl
+
+
+def hand_inputs(state: np.ndarray, u: np.ndarray, L1: float) -> tuple[float, float]:
+    """(sigma1, sigma2) that give the tractor centre of `state` (7,) the acceleration u (2,):
+    the exact inverse of `hand_acceleration` (docs/laws.md, "Linearization")."""
+    _, _, th1, _, v, w1, _ = np.asarray(state, dtype=np.float64).tolist()
+    ux, uy = np.asarray(u, dtype=np.float64).tolist()
+    return _linearize(ux, uy, math.cos(th1), math.sin(th1), v, w1, L1 / 2)
 
 
 def hand_acceleration(state: np.ndarray, sigma: np.ndarray, L1: float) -> np.ndarray:
