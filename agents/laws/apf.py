@@ -135,11 +135,9 @@ class LeaderFollowerAPF:
         fx1 = fy1 = fx2 = fy2 = 0.0
         near = rho < rho0
         if near.any():
-            r = np.maximum(rho[near], self.rho_floor)
-            mag = eta[near] * (1 / r - inv_rho0[near]) / (r * r * dist[near])
-            f = np.zeros(dz.shape, dtype=np.complex128)
-            f[near] = mag * dz[near]
-            f1, f2 = f.sum(axis=1).tolist()
+            r = np.maximum(rho, self.rho_floor)
+            mag = eta * (1 / r - inv_rho0) / (r * r * np.maximum(dist, 1e-9))
+            f1, f2 = (np.where(near, mag, 0.0) * dz).sum(axis=1).tolist()
             fx1, fy1, fx2, fy2 = f1.real, f1.imag, f2.real, f2.imag
         # the trailer's repulsion through its velocity Jacobian: (v along e1) and omega2
         along = fx2 * c1 + fy2 * s1
