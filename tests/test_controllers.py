@@ -306,3 +306,15 @@ def test_an_external_robot_that_never_joins_is_named(tmp_path):
     assert summary["outcome"] == "agent_timeout" and "A5" in summary["reason"], err
     with pytest.raises(tf.OptionError, match="no robot 'Z1'"):
         tf.run("arrowhead", distributed=True, external=["Z1"], record=False)
+
+
+def test_a_sampled_law_stale_overlap_is_no_ending_a_true_contact_is():
+    """`prediction` is LbCS's ending. Under apf (mild robots, hold, 0.4 s late) A4's own
+    integration meets A6's stale trailer at t = 93.1; that ends nothing, and the true flock's
+    contact of the same pair two ticks later does."""
+    sc = S.load("double_platoon").with_time(t_max=100.0).with_plant_file("mild")
+    sc = sc.with_controllers({"*": ControllerSpec("apf")}).with_comm(peer_model="hold", delay=0.4)
+    res = inprocess.run(sc)
+    assert (res.ending.outcome, round(res.ending.t, 1)) == ("contact", 93.3)
+    v = res.ending.violation
+    assert set(v.robots) == {"A4", "A6"} and v.detected_by == "world"

@@ -61,6 +61,9 @@ class Lockstep:
         self.carries_plant = not self.plant.moves_as_model  # agents send their plant rows
         self.ideal = self.plant.ideal  # read on every row
         self.lbcs = scenario.all_lbcs  # P is 0 by construction only under the model's own law
+        # robots under a sampled-data law: their agents' stale-view overlaps are not endings
+        laws = scenario.controllers()
+        self.sampled = {r for r, c in zip(scenario.ids, laws, strict=True) if not c.is_lbcs}
         self.log = TrajectoryLog(scenario.n, self.p.delta, self.carries_plant)
         self.last_tick = int(round(scenario.t_max / scenario.H))
 
@@ -101,9 +104,16 @@ class Lockstep:
         before = self.log.state[-1] if self.log.state else None
         P = math.nan if before is None else self.power(before, row, exact and self.lbcs)
         self.log.applied(row.sigma, P, row.plant)
+        reports = row.reports
+        if self.sampled and not exact:
+            # `prediction` is LbCS's ending (its law is evaluated outside the domain of L from
+            # then on); another law met a peer's stale row inside its own integration, which
+            # ends nothing: contacts are decided on the true flock
+            reports = [v for v in reports
+                       if not (v.between_robots and v.detected_by in self.sampled)]  # fmt: skip
         ending = check_tick(
             row.tick, row.t, row.state, clear, self.p, self.sc.ids, self.last_tick,
-            row.reports,
+            reports,
             exact=exact,
             geometry=self.geometry,
         )  # fmt: skip

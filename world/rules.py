@@ -11,7 +11,9 @@ A run ends as
 - `prediction`: two robots overlap inside an agent's integration while its view was stale,
   and the true flock at the tick did not touch. It ends the run: from that step on the agent's
   control law is evaluated outside the domain of L (the barrier terms change sign), so the
-  commands it applies are no longer the law of the paper;
+  commands it applies are no longer the law of the paper. Only LbCS robots' agents end a run
+  so (world/lockstep.py): a robot under another law (agents/controllers.py) is not evaluated on
+  the barriers of L, and its stale-view overlaps are not reported as endings;
 - `t_max`, or (distributed only) `agent_lost` / `agent_timeout` / `interrupted`;
 - `controller_import` / `controller_shape` / `controller_nonfinite` / `controller_error`: a
   robot's control law could not be imported or built, returned something that is not 3
