@@ -120,6 +120,7 @@ def main() -> None:
     ap.add_argument("--plants", default="ideal,mild")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--models", default=",".join(MODELS))
+    ap.add_argument("--formations", default=",".join(FORMATIONS))
     ap.add_argument("--max-delay", type=int, default=3)
     ap.add_argument("--capped", action="store_true", help="only cells whose search hit its cap")
     ap.add_argument("--report", action="store_true", help="only write the table and the figure")
@@ -127,8 +128,8 @@ def main() -> None:
     laws, plants = args.laws.split(","), args.plants.split(",")
     OUT.mkdir(parents=True, exist_ok=True)
     have = done()
-    cells = [key(law, plant, form, m) for law in laws for plant in plants for form in FORMATIONS
-             for m in args.models.split(",")]  # fmt: skip
+    cells = [key(law, plant, form, m) for law in laws for plant in plants
+             for form in args.formations.split(",") for m in args.models.split(",")]  # fmt: skip
     for k in [] if args.report else cells:
         runs = have.get(k, {})
         if args.max_delay in runs:
