@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -185,3 +186,24 @@ def load_run(out: Path) -> tuple[dict, dict]:
     with np.load(out / "trajectory.npz") as z:
         arrays = {k: z[k] for k in z.files}
     return arrays, json.loads((out / "summary.json").read_text())
+
+
+def execute_notebook(notebook: Path, work: Path, timeout: float = 1200):
+    """A copy of `notebook` executed in `work` (its runs/ and files go there) on an ipykernel;
+    the executed notebook (nbformat)."""
+    import nbclient
+    import nbformat
+
+    path = work / notebook.name
+    shutil.copy(notebook, path)
+    nb = nbformat.read(path, as_version=4)
+    client = nbclient.NotebookClient(
+        nb, timeout=timeout, kernel_name="python3", resources={"metadata": {"path": str(work)}}
+    )
+    client.execute()
+    return nb
+
+
+def stream_text(cell) -> str:
+    """What a notebook cell printed."""
+    return "".join(o.get("text", "") for o in cell.get("outputs", []) if o.output_type == "stream")

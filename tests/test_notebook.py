@@ -7,7 +7,6 @@ in-process runs of the same settings, and the claims of its closing text are che
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import pytest
@@ -15,6 +14,9 @@ import pytest
 nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 pytest.importorskip("ipykernel")
+
+from helpers import execute_notebook, stream_text  # noqa: E402
+
 pytest.importorskip("pandas")
 
 from trailerflock import scenario as S  # noqa: E402
@@ -38,21 +40,13 @@ def _row(d: float, summary: dict) -> list[str]:
     ]
 
 
-def _texts(cell) -> str:
-    return "".join(o.get("text", "") for o in cell.get("outputs", []) if o.output_type == "stream")
+_texts = stream_text
 
 
 @pytest.fixture(scope="module")
 def executed(tmp_path_factory):
     work = tmp_path_factory.mktemp("notebook")
-    path = work / NOTEBOOK.name
-    shutil.copy(NOTEBOOK, path)
-    nb = nbformat.read(path, as_version=4)
-    client = nbclient.NotebookClient(
-        nb, timeout=1200, kernel_name="python3", resources={"metadata": {"path": str(work)}}
-    )
-    client.execute()
-    return nb, work
+    return execute_notebook(NOTEBOOK, work), work
 
 
 def test_every_cell_ran_without_error(executed):

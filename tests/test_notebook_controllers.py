@@ -5,7 +5,6 @@ ending, and the LbCS-against-apf table its closing text sums up."""
 from __future__ import annotations
 
 import re
-import shutil
 from pathlib import Path
 
 import pytest
@@ -13,6 +12,8 @@ import pytest
 nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 pytest.importorskip("ipykernel")
+
+from helpers import execute_notebook, stream_text  # noqa: E402
 
 from trailerflock import scenario as S  # noqa: E402
 from trailerflock.agents.controllers import ControllerSpec  # noqa: E402
@@ -22,21 +23,11 @@ NOTEBOOK = Path(__file__).resolve().parents[1] / "examples" / "controllers.ipynb
 FORMATIONS = ("arrowhead", "double_platoon", "line", "column")
 
 
-def _text(cell) -> str:
-    return "".join(o.get("text", "") for o in cell.get("outputs", []) if o.output_type == "stream")
-
-
 @pytest.fixture(scope="module")
 def executed(tmp_path_factory):
     work = tmp_path_factory.mktemp("notebook")
-    path = work / NOTEBOOK.name
-    shutil.copy(NOTEBOOK, path)
-    nb = nbformat.read(path, as_version=4)
-    client = nbclient.NotebookClient(
-        nb, timeout=900, kernel_name="python3", resources={"metadata": {"path": str(work)}}
-    )
-    client.execute()
-    out = "\n".join(_text(c) for c in nb.cells if c.cell_type == "code")
+    nb = execute_notebook(NOTEBOOK, work, timeout=900)
+    out = "\n".join(stream_text(c) for c in nb.cells if c.cell_type == "code")
     return nb, work, out
 
 

@@ -47,11 +47,16 @@ try:
 except SystemExit as exc:
     code = exc.code
 ours = []
+installed = {Path(p).resolve() for p in (sys.prefix, sys.base_prefix)}  # a venv inside the tree
 for name, mod in list(sys.modules.items()):
     file = getattr(mod, "__file__", None)
-    if file and Path(file).resolve().is_relative_to(root):
-        if not Path(file).resolve().is_relative_to(programs):
-            ours.append(name)
+    if not file:
+        continue
+    where = Path(file).resolve()
+    if where.is_relative_to(root) and not where.is_relative_to(programs):
+        if not any(where.is_relative_to(p) for p in installed):
+            if "site-packages" not in where.parts:
+                ours.append(name)
 if ours or any(m.partition(".")[0] == "trailerflock" for m in sys.modules):
     print(f"wire program loaded trailerflock code: {sorted(ours)}", file=sys.stderr)
     code = 97
