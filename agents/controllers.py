@@ -29,11 +29,12 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from ..protocol.messages import FAULT_KINDS
 from . import kernel
 from .params import FlockParams
 
 LBCS = "lbcs"
-OUTCOMES = ("controller_import", "controller_shape", "controller_nonfinite", "controller_error")
+OUTCOMES = FAULT_KINDS  # what a ControllerFault ends a run as
 MAX_PARAMS = 64
 
 

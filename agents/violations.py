@@ -13,6 +13,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from ..protocol.messages import BARRIER_KINDS, FAULT_KINDS
 from .params import FlockParams
 
 BODY_NAMES = ("tractor", "trailer")
@@ -22,10 +23,8 @@ DC_NAMES = (
     "|omega2| < omega2_max",
     "|theta2 - theta1| < theta_max",
 )
-KINDS = ("contact", "constraint", "not_finite")
-CONTROLLER_KINDS = (  # a control law that failed (agents/controllers.OUTCOMES), not a barrier
-    "controller_import", "controller_shape", "controller_nonfinite", "controller_error",
-)  # fmt: skip
+KINDS = BARRIER_KINDS
+CONTROLLER_KINDS = FAULT_KINDS  # a control law that failed (agents/controllers.py), not a barrier
 MAX_DETAIL = 200  # characters of a fault's text (the wire's limit for a report's strings)
 
 

@@ -29,12 +29,11 @@ DEFAULT_AGENT_TIMEOUT = 10.0  # seconds an agent may take for one tick before th
 STATE_DIM = 7  # x, y, theta1, theta2, v, omega1, omega2
 SIGMA_DIM = 3  # sigma1, sigma2, sigma3
 PLANT_DIM = 6  # actuator (3), disturbance (3): agents.plant.PLANT_DIM, which the protocol is below
-# what an agent's report entry may be (agents.violations.KINDS + CONTROLLER_KINDS, tested equal):
-# a barrier of L its integration broke, or a control law that failed
-REPORT_KINDS = (
-    "contact", "constraint", "not_finite",
-    "controller_import", "controller_shape", "controller_nonfinite", "controller_error",
-)  # fmt: skip
+# what an agent's report entry may be: a barrier of L its integration broke, or a control law
+# that failed (agents.violations names them; the fault kinds are the runs' outcomes too)
+BARRIER_KINDS = ("contact", "constraint", "not_finite")
+FAULT_KINDS = ("controller_import", "controller_shape", "controller_nonfinite", "controller_error")
+REPORT_KINDS = (*BARRIER_KINDS, *FAULT_KINDS)
 
 Report = tuple[Mapping[str, Any], ...]
 

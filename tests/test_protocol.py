@@ -722,10 +722,11 @@ def test_state_blocks_leave_the_plant_to_the_world():
 def test_a_report_the_world_cannot_read_is_dropped_not_assembled():
     """A report entry must be a known kind with its robots: anything else is a bad value, so
     the state is dropped and counted instead of losing the row in the world's assembly."""
-    from trailerflock.agents.violations import CONTROLLER_KINDS, KINDS
-    from trailerflock.protocol.messages import REPORT_KINDS
+    from trailerflock.protocol.messages import BARRIER_KINDS, FAULT_KINDS
+    from trailerflock.world.rules import FAILURES, OUTCOMES
 
-    assert (*KINDS, *CONTROLLER_KINDS) == REPORT_KINDS
+    # every kind a report may carry ends a run: a barrier as a failure, a fault as itself
+    assert set(BARRIER_KINDS) <= set(FAILURES) and set(FAULT_KINDS) <= set(OUTCOMES)
     base = dict(run_id="r", agent=1, tick=5, t=0.5, state=np.zeros(7), sigma=np.zeros(3),
                 peer_ticks=np.full(3, 4, np.int64))  # fmt: skip
     good = AgentState(**base, report=({"kind": "contact", "robots": ["A1", "A2"]},))
