@@ -18,10 +18,11 @@ All re-evaluate sigma at every RK4 stage (model.md §8) and check every barrier 
 RK4 step, so a contact between two ticks is caught, not skipped over.
 
 Robots under another law than LbCS (agents/controllers.py; `Stepper.laws`) take their sigma
-once per period and hold it: the agent's own law on its knowledge, and (under the models that
-move the peers) each peer's declared law evaluated by the agent on its own view, as if the peer
-knew what the agent knows. LbCS robots are integrated by the compiled law as before; a flock
-without other laws is bitwise what it was (docs/controllers.md, "Peer models").
+at the start of every RK4 step and hold it over the step: the agent's own law on its knowledge,
+and (under the models that move the peers) each peer's declared law evaluated by the agent on
+its own view, as if the peer knew what the agent knows. LbCS robots are integrated by the
+compiled law as before; a flock without other laws is bitwise what it was (docs/controllers.md,
+"Peer models").
 
 Under a constant delay of D ticks on every link (nothing lost) agent i's view at tick k is the
 flock's row b = max(k - D, 0) with its own row of tick k, and `compensate` (and `inflate`)
@@ -95,9 +96,7 @@ class Stepper:
         """(n, 3) sigma of the moving robots under a sampled-data law (NaN rows: LbCS), each
         law evaluated on `flock` at `tick` (time t, default the tick's; robot `skip` left to
         LbCS); None if there are none. Raises `ControllerFault` for a law that fails."""
-        if self.laws is None:
-            return None
-        rows = [j for j, x in enumerate(self.laws) if x is not None and moving[j] and j != skip]
+        rows = self._sampled_rows(moving, skip)
         if not rows:
             return None
         n = len(flock)
@@ -114,11 +113,20 @@ class Stepper:
             out[j] = sigma_of(law, know, name)
         return out
 
+    def _sampled_rows(self, moving: np.ndarray, skip: int = -1) -> list[int]:
+        """The moving robots (but `skip`) under a sampled-data law."""
+        if self.laws is None:
+            return []
+        return [j for j, x in enumerate(self.laws) if x is not None and moving[j] and j != skip]
+
     def sampled(self, moving: np.ndarray, skip: int = -1) -> bool:
         """True if a moving robot (not `skip`) runs a sampled-data law."""
-        if self.laws is None:
-            return False
-        return any(x is not None and moving[j] and j != skip for j, x in enumerate(self.laws))
+        return bool(self._sampled_rows(moving, skip))
+
+    def ages(self, used: np.ndarray, tick: int) -> np.ndarray | None:
+        """How old each row of a view used at `tick` is (ticks), for the sampled-data laws
+        (None when there are none: LbCS needs no ages)."""
+        return None if self.laws is None else tick - np.asarray(used, dtype=np.int64)
 
     def flock(self, view: np.ndarray, tick: int = 0, ages: np.ndarray | None = None) -> Step:
         """The centralized step: every robot integrated from `view` (the 'predict' model)."""
@@ -227,7 +235,7 @@ class _Stateless:
     name: str
 
     def advance(self, view: np.ndarray, used: np.ndarray, tick: int) -> Step:
-        ages = None if self.stepper.laws is None else tick - np.asarray(used, dtype=np.int64)
+        ages = self.stepper.ages(used, tick)
         return self.stepper.advance(view, self.me, self.name, tick, ages)
 
 
@@ -289,7 +297,7 @@ class Compensate:
         flock = self.forward(view, used, tick)
         age = tick - int(np.delete(used, self.me).min()) if used.size > 1 else 0
         st = self.stepper
-        ages = None if st.laws is None else tick - np.asarray(used, dtype=np.int64)
+        ages = st.ages(used, tick)
         if not self.inflate or age <= 0:
             return st.flock(flock, tick, ages)
         p = st.params

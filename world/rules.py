@@ -79,7 +79,7 @@ class Ending:
 
 def fault_ending(tick: int, t: float, reports: Sequence[Violation]) -> Ending | None:
     """The ending at tick `tick` (time t) when an agent's answer to it reports a failed control
-    law (the lowest robot's first), else None."""
+    law (the one the failing robot's own agent reported first, if it did), else None."""
     faults = [v for v in reports if v.kind in CONTROLLER_KINDS]
     if not faults:
         return None
