@@ -232,25 +232,13 @@ def spec_of(obj: Any) -> ControllerSpec | None:
         return obj
     if isinstance(obj, str):
         return ControllerSpec(obj)
-    if type(obj) is LbCS:
-        return ControllerSpec()
-    for name, path in builtin_laws().items():
-        if f"{type(obj).__module__}:{type(obj).__qualname__}" == path and not _fields(obj):
-            return ControllerSpec(name)
     cls = type(obj)
+    path = f"{cls.__module__}:{cls.__qualname__}"
+    name = {known: name for name, known in builtin_laws().items()}.get(path, path)
     if dataclasses.is_dataclass(obj) and "<" not in cls.__qualname__:
-        path = f"{cls.__module__}:{cls.__qualname__}"
-        for name, known in builtin_laws().items():
-            if known == path:
-                path = name
-        return ControllerSpec(path, _fields(obj))
-    return None
-
-
-def _fields(obj: Any) -> dict[str, Any]:
-    if not dataclasses.is_dataclass(obj):
-        return {}
-    return {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj) if f.init}
+        fields = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj) if f.init}
+        return ControllerSpec(name, fields)
+    return ControllerSpec(name) if name != path else None  # a built-in without parameters
 
 
 def fresh(law: Controller) -> Controller:

@@ -34,6 +34,7 @@ from ..scenario import (
     to_dict,
     to_toml,
 )
+from ..scenario.format import is_toml_value
 from ..scenario.generate import GeneratorError, generate, generate_one
 from . import runfolder
 from .acl import acl_files
@@ -332,7 +333,7 @@ def with_laws(
                 f"controllers[{rid!r}]: {type(law).__name__} has no method sigma(knowledge)"
             )
         spec = spec_of(law)
-        if spec is not None and not _tomlable(spec.params):
+        if spec is not None and not is_toml_value(dict(spec.params)):
             spec = None  # fields that a scenario file cannot hold: an object of this process
         if spec is None:
             if distributed:
@@ -364,18 +365,6 @@ def with_laws(
         return sc.with_controllers(specs), objects
     except ScenarioError as exc:
         raise OptionError(str(exc)) from None
-
-
-def _tomlable(params: Mapping[str, Any]) -> bool:
-    import tomli_w
-
-    from ..scenario.format import _plain
-
-    try:
-        tomli_w.dumps(_plain(dict(params)))
-    except (TypeError, ValueError):
-        return False
-    return True
 
 
 def run(

@@ -733,20 +733,27 @@ def from_dict(data: dict, source: str = "scenario") -> Scenario:
     return sc
 
 
+def is_toml_value(value: Any) -> bool:
+    """True if a scenario file can hold `value` (numpy scalars and arrays as plain values)."""
+    import tomli_w
+
+    try:
+        tomli_w.dumps({"v": _plain(value)})
+    except (TypeError, ValueError):
+        return False
+    return True
+
+
 def _read_controller(t: _Reader) -> ControllerSpec:
     """A [controller] table: `law` (a built-in name or 'package.module:Class') and its
     parameters (every other key, passed to the law's constructor as they are)."""
-    import tomli_w
-
     law = t.string("law")
     params = {k: v for k, v in t.data.items() if k != "law"}
     t.used.update(params)
     for k, v in params.items():
-        try:
-            tomli_w.dumps({k: v})
-        except (TypeError, ValueError):
+        if not is_toml_value(v):
             raise t.fail(k, f"must be a TOML value (number, string, bool, array, table), got"
-                         f" {type(v).__name__}") from None  # fmt: skip
+                         f" {type(v).__name__}")  # fmt: skip
     spec = ControllerSpec(law, params)
     problem = spec_problem(spec)
     if problem:
