@@ -30,8 +30,8 @@ from typing import TYPE_CHECKING
 from ..protocol import keys, lifecycle, session
 from ..protocol.messages import SCHEMA_VERSION
 from ..scenario import Scenario, to_toml
-from ..world.trajectory import write_run
-from . import inprocess, recover, runfolder
+from ..world.trajectory import atomic_write, write_run
+from . import inprocess, recover
 from .acl import acl_files
 from .options import RunOptions
 
@@ -197,7 +197,8 @@ def run_distributed(
             info["web_viewer"] = viewers.web.url
         if options.external:
             info["external"] = external_info(scenario, options, run_id, endpoint, resolved)
-        runfolder.write_atomic(out / "run.json", json.dumps(info, indent=2))
+        text = json.dumps(info, indent=2)  # whole or absent for a program that polls for it
+        atomic_write(out / "run.json", lambda tmp: tmp.write_text(text))
         for rid, join in info.get("external", {}).items():
             print(join_line(rid, join, out / "run.json"), file=sys.stderr, flush=True)
         try:

@@ -173,11 +173,3 @@ def claim(
     if out is None:
         return _fresh(Path(root), name)
     return _explicit(Path(out), overwrite)
-
-
-def write_atomic(path: Path, text: str) -> None:
-    """Write `text` to `path` so that a reader never sees half of it (a program polling
-    run.json for the join information of an external robot)."""
-    tmp = path.with_name(f".{path.name}.part")
-    tmp.write_text(text)
-    os.replace(tmp, path)

@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import sys
 import threading
 import time
@@ -45,7 +44,7 @@ from .journal import JOURNAL_NAME, Journal, JournalHeader
 from .lockstep import Lockstep
 from .progress import Progress
 from .rules import Ending
-from .trajectory import summarize, write_run
+from .trajectory import atomic_write, summarize, write_run
 
 MAX_REALTIME_LAG = 50  # ticks the free-running clock may run ahead of the slowest agent
 PROGRESS_PERIOD_S = 0.5  # the progress line and progress.json, at most this often
@@ -505,9 +504,7 @@ def open_log(path: Path) -> logging.Handler:
 
 
 def _write_json(path: Path, data: dict) -> None:
-    tmp = path.with_name(path.name + ".part")
-    tmp.write_text(json.dumps(data))
-    os.replace(tmp, path)
+    atomic_write(path, lambda tmp: tmp.write_text(json.dumps(data)))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -242,7 +242,9 @@ def robot_settings(rp: RobotPlant) -> dict:
     return {k: plain(v) for k, v in asdict(rp).items()}
 
 
-def _atomic_write(path: Path, write) -> None:
+def atomic_write(path: Path, write) -> None:
+    """`write(tmp)` to a file beside `path`, then rename it over `path`: a reader (or a kill)
+    never sees half of it."""
     tmp = path.with_name(path.name + ".part")
     write(tmp)
     os.replace(tmp, path)
@@ -258,8 +260,8 @@ def write_run(
         with open(tmp, "wb") as fh:
             np.savez(fh, **arrays)
 
-    _atomic_write(directory / "trajectory.npz", npz)
-    _atomic_write(
+    atomic_write(directory / "trajectory.npz", npz)
+    atomic_write(
         directory / "summary.json", lambda tmp: tmp.write_text(json.dumps(summary, indent=2))
     )
-    _atomic_write(directory / "scenario.toml", lambda tmp: tmp.write_text(to_toml(scenario)))
+    atomic_write(directory / "scenario.toml", lambda tmp: tmp.write_text(to_toml(scenario)))
