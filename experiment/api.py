@@ -280,11 +280,8 @@ def run_with(
     `controllers`: robot id -> law (see `run`)."""
     sc.comm_model(strict=strict_delay)
     sc, objects = with_laws(sc, controllers or {}, opts.distributed)
-    bad = [rid for rid in opts.external if rid not in sc.ids]
-    if bad:
-        raise OptionError(
-            f"external: no robot {bad[0]!r} in scenario {sc.name} (robots: {', '.join(sc.ids)})"
-        )
+    for rid in opts.external:
+        _robot(sc, rid, "external")
     if opts.acl is not None:
         acl_files(opts.acl, sc.ids)  # a missing file is refused before the folder is claimed
     from ..agents.stepping import warm_up
@@ -314,6 +311,14 @@ def run_with(
     return result
 
 
+def _robot(sc: Scenario, rid: str, what: str) -> None:
+    """OptionError unless `rid` is one of the scenario's robots (`what` names the option)."""
+    if rid not in sc.ids:
+        raise OptionError(
+            f"{what}: no robot {rid!r} in scenario {sc.name} (robots: {', '.join(sc.ids)})"
+        )
+
+
 def with_laws(
     sc: Scenario, controllers: Mapping[str, Any], distributed: bool
 ) -> tuple[Scenario, dict[int, Any]]:
@@ -324,10 +329,8 @@ def with_laws(
     specs: dict[str, ControllerSpec] = {}
     objects: dict[int, Any] = {}
     for rid, law in controllers.items():
-        if rid != "*" and rid not in sc.ids:
-            raise OptionError(
-                f"controllers: no robot {rid!r} in scenario {sc.name} (robots: {', '.join(sc.ids)})"
-            )
+        if rid != "*":
+            _robot(sc, rid, "controllers")
         if not isinstance(law, str | ControllerSpec) and not callable(getattr(law, "sigma", None)):
             raise OptionError(
                 f"controllers[{rid!r}]: {type(law).__name__} has no method sigma(knowledge)"
