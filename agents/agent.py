@@ -148,7 +148,6 @@ class Agent:
             plant=step.plant,
         )
 
-
     def _faulted(self, k: int, used: np.ndarray, exc: ControllerFault) -> AgentState:
         """The answer to tick k when a law failed: the state of tick k (no period was computed)
         with the fault as its report; the world ends the run at tick k (rules.fault_ending)."""
