@@ -5,13 +5,15 @@
 
 Writes into ``--out``: ``router-acl.json5`` (a router config: user/password authentication and
 Zenoh ``access_control``), ``credentials.txt`` (``user:password`` lines the router reads) and one
-client config per user, ``client-agent-<ID>.json5``, ``client-recorder.json5`` and
-``client-world.json5``. With authentication on, agent ``<ID>`` may put only on its own state key
-and declare only its own liveliness token; agents and the recorder may subscribe to the run's
-ticks, stop, obstacles, states and the world's token; the recorder may declare its token and put
-nothing; the world may do anything (and the router's own session, when the world is the router,
-is not subject to the rules). Passwords already in ``--out``'s ``credentials.txt`` are kept, new
-users get random ones; ``--example`` writes ``change-me-<user>`` placeholders instead.
+client config per user, ``client-agent-<ID>.json5``, ``client-recorder.json5``,
+``client-listener.json5`` and ``client-world.json5``. With authentication on, agent ``<ID>`` may
+put only on its own state key and declare only its own liveliness token; agents, the recorder and
+the listener may subscribe to the run's ticks, rows, stop, obstacles, states and the world's
+token, and read the world's history (docs/wire.md); the recorder may declare its token and put
+nothing; the listener may only read; the world may do anything (and the router's own session,
+when the world is the router, is not subject to the rules). Passwords already in ``--out``'s
+``credentials.txt`` are kept, new users get random ones; ``--example`` writes
+``change-me-<user>`` placeholders instead.
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ ALL_MESSAGES = (
     "declare_liveliness_subscriber",
     "liveliness_query",
 )
-RECORDER, WORLD = acl_names.RECORDER_USER, "world"
+RECORDER, LISTENER, WORLD = acl_names.RECORDER_USER, acl_names.LISTENER_USER, "world"
 ROUTER_CONFIG, CREDENTIALS = acl_names.ROUTER_CONFIG, "credentials.txt"  # names `run --acl` reads
 _USER_RE = re.compile(r"[A-Za-z0-9_.-]{1,64}")
 _PASSWORD_RE = re.compile(r"[^\s:]{1,256}")
@@ -63,8 +65,8 @@ def agent_user(robot_id: str) -> str:
 
 
 def users(robot_ids: list[str]) -> list[str]:
-    """Every username of the fleet: one per agent, then the recorder and the world."""
-    return [agent_user(rid) for rid in robot_ids] + [RECORDER, WORLD]
+    """Every username of the fleet: one per agent, then the recorder, a listener, the world."""
+    return [agent_user(rid) for rid in robot_ids] + [RECORDER, LISTENER, WORLD]
 
 
 def run_prefix(run_id: str) -> str:
@@ -87,16 +89,35 @@ def _rule(rule_id: str, flow: str, messages: list[str], key_exprs: list[str]) ->
     }
 
 
+READ = (  # what every reader of a run may do: subscribe, read the history, watch the world
+    "read-run-subscribe",
+    "read-run-deliver",
+    "read-history-ask",
+    "read-history-deliver",
+    "watch-world-subscribe",
+    "watch-world-deliver",
+)
+
+
 def access_control(robot_ids: list[str], run_id: str = ANY_RUN) -> dict[str, Any]:
     """The ``access_control`` section: default deny, one policy per user."""
     p = run_prefix(run_id)
     agent_users = [agent_user(rid) for rid in robot_ids]
-    readable = [f"{p}/tick", f"{p}/world/stop", f"{p}/world/obstacles", f"{p}/agent/*/state"]
+    published = [f"{p}/tick", f"{p}/world/row", f"{p}/world/stop", f"{p}/world/obstacles"]
+    readable = [*published, f"{p}/agent/*/state"]
+    # the world's caches (zenoh-ext: a query, its publishers' tokens and heartbeats); a key's
+    # `@adv` chunk is matched only by name, never by a wildcard
+    history = [f"{key}/@adv/**" for key in published]
+    history_in = ["declare_subscriber", "query", "declare_liveliness_subscriber",
+                  "liveliness_query"]  # fmt: skip
     rules = [
-        _rule("world-all-in", "ingress", list(ALL_MESSAGES), [f"{p}/**"]),
-        _rule("world-all-out", "egress", list(ALL_MESSAGES), [f"{p}/**"]),
+        _rule("world-all-in", "ingress", list(ALL_MESSAGES), [f"{p}/**", *history]),
+        _rule("world-all-out", "egress", list(ALL_MESSAGES), [f"{p}/**", *history]),
         _rule("read-run-subscribe", "ingress", ["declare_subscriber"], readable),
-        _rule("read-run-deliver", "egress", ["put"], readable),
+        # a reply from the world's cache carries the sample's own key (P/world/row, ...)
+        _rule("read-run-deliver", "egress", ["put", "reply"], readable),
+        _rule("read-history-ask", "ingress", history_in, history),
+        _rule("read-history-deliver", "egress", ["put", "reply", "liveliness_token"], history),
         _rule(
             "watch-world-subscribe",
             "ingress",
@@ -114,13 +135,11 @@ def access_control(robot_ids: list[str], run_id: str = ANY_RUN) -> dict[str, Any
             "id": RECORDER,
             "subjects": [RECORDER],
             "rules": [
-                "read-run-subscribe",
-                "read-run-deliver",
-                "watch-world-subscribe",
-                "watch-world-deliver",
+                *READ,
                 "recorder-token",
             ],
         },
+        {"id": LISTENER, "subjects": [LISTENER], "rules": list(READ)},
     ]
     for index, user in enumerate(agent_users):
         own = f"{p}/agent/{index}/state"
@@ -136,10 +155,7 @@ def access_control(robot_ids: list[str], run_id: str = ANY_RUN) -> dict[str, Any
                     f"{user}-state",
                     "see-subscribers",
                     f"{user}-token",
-                    "read-run-subscribe",
-                    "read-run-deliver",
-                    "watch-world-subscribe",
-                    "watch-world-deliver",
+                    *READ,
                 ],
             }
         )
@@ -249,9 +265,10 @@ def write(
         f"  trailerflock router --config {ROUTER_CONFIG} --listen tcp/10.0.0.1:7447\n"
         f"  trailerflock world ... --listen tcp/10.0.0.1:7447 --zenoh-config {ROUTER_CONFIG}\n\n"
         "Default deny. agent-<ID> may put only on its own state key and declare only its own\n"
-        "liveliness token; agents and the recorder may subscribe to tick, stop, obstacles,\n"
-        "states and the world's token; the recorder declares its token and puts nothing; the\n"
-        "world may do anything. A denied message is dropped at the router without an error.\n"
+        "liveliness token; agents, the recorder and the listener may subscribe to tick, row,\n"
+        "stop, obstacles, states and the world's token and read the world's history; the\n"
+        "recorder declares its token and puts nothing; the listener only reads; the world may\n"
+        "do anything. A denied message is dropped at the router without an error.\n"
         "See deploy/README.md, 'Per-agent access control'."
     )
     path = out / ROUTER_CONFIG
@@ -305,7 +322,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{agent_user(rid)}: puts {prefix}/agent/{index}/state, token "
             f"{prefix}/alive/agent/{index}"
         )
-    print(f"{RECORDER}: subscribes only (token {prefix}/alive/recorder); {WORLD}: everything")
+    print(f"{RECORDER}: subscribes only (token {prefix}/alive/recorder); {LISTENER}: reads only;"
+          f" {WORLD}: everything")  # fmt: skip
     print(f"wrote {len(written)} files into {args.out} (credentials.txt and client-*: 0600)")
     return 0
 

@@ -2,8 +2,9 @@
 
 The world, which is the run's router, loads `router-acl.json5` (user/password authentication and
 Zenoh `access_control`); each agent connects with `client-agent-<ID>.json5`, the recorder with
-`client-recorder.json5`, so that an agent's credentials may put only on its own state key and
-declare only its own liveliness token (docs: deploy/README.md, "Access control").
+`client-recorder.json5` (a listener with `client-listener.json5`), so that an agent's
+credentials may put only on its own state key and declare only its own liveliness token (docs:
+deploy/README.md, "Access control").
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from ..scenario import InputError
 
 ROUTER_CONFIG = "router-acl.json5"
 RECORDER_USER = "recorder"
+LISTENER_USER = "listener"  # a program that only reads a run (docs/wire.md)
 
 
 def agent_user(robot_id: str) -> str:

@@ -388,6 +388,7 @@ def run(
     spawn: bool = False,
     controllers: Mapping[str, Any] | None = None,
     external: Iterable[str] = (),
+    linger: float = 0.0,
 ) -> Result:
     """Run a scenario (a Scenario, built-in name or TOML path) to its end; return the Result.
 
@@ -403,7 +404,8 @@ def run(
     `{"A3": MyLaw(gain=2.0)}`) replace the scenario's laws (docs/controllers.md); a law object
     that is not a dataclass runs in-process only. `external` (robot ids; distributed only)
     starts every process but those robots' agents and waits `agent_timeout` s for programs that
-    take their place (docs/wire.md); run.json's `external` says how to join."""
+    take their place (docs/wire.md); run.json's `external` says how to join. `linger` (s,
+    distributed) keeps the world serving the run's history after the end."""
     sc = as_scenario(scenario)
     opts = options(
         out=None if out is None else Path(out),
@@ -419,6 +421,7 @@ def run(
         wire=wire,
         progress=progress,
         external=tuple(external),
+        linger=linger,
     )
     return run_with(sc, opts, strict_delay=strict_delay, controllers=controllers)
 

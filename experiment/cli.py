@@ -83,6 +83,7 @@ def run_options(args: argparse.Namespace) -> RunOptions:
         progress=not args.quiet,
         acl=args.acl,
         external=tuple(args.external),
+        linger=args.linger,
     )
 
 
@@ -205,6 +206,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--external", action="append", metavar="ROBOT", default=[],
         help="start every process but ROBOT's agent and wait for a program that takes its place"
         " (docs/wire.md; how to join: printed, and in run.json under 'external'); repeatable",
+    )  # fmt: skip
+    p.add_argument(
+        "--linger", type=float, default=0.0, metavar="S",
+        help="distributed: the world keeps serving the run's history (docs/wire.md) for S s after"
+        " the end, for programs that join late",
     )  # fmt: skip
     session.add_wire_argument(p)
     p.add_argument(

@@ -126,6 +126,8 @@ def _child_commands(
         world.append("--expect-recorder")
     if not options.progress:
         world.append("--quiet")
+    if options.linger:
+        world += ["--linger", repr(options.linger)]
     if options.external:  # the outside programs join within the agent timeout
         world += ["--startup-timeout", repr(options.agent_timeout)]
     agent = [*NODE, "trailerflock.agents.node", *common, "--connect", endpoint]
@@ -137,7 +139,6 @@ def _child_commands(
         recorder += ["--out", str(out), *config(acl and acl.recorder)]
         for url in viewer_urls:
             recorder += ["--connect-viewer", url]
-        recorder += ["--realtime"] * bool(options.realtime)
     return world, agents, recorder
 
 
@@ -191,7 +192,7 @@ def run_distributed(
         _await_ready(world, timeout=60)
         info = {"run_id": run_id, "endpoint": endpoint, "launcher_pid": os.getpid(),
                 "pids": {name: proc.pid for name, proc in kids.procs},
-                "wire": options.wire, "realtime": options.realtime, "n": scenario.n,
+                "wire": options.wire, "realtime": options.realtime or 0.0, "n": scenario.n,
                 "robots": scenario.ids, "H": scenario.H, "dt": scenario.dt}  # fmt: skip
         if viewers is not None and viewers.web is not None:
             info["web_viewer"] = viewers.web.url

@@ -22,7 +22,8 @@ class RunOptions:
     progress line; plots: write the PNG figures at the end; acl: an ACL folder (deploy/acl.py)
     whose configs the world (as router), each agent and the recorder use (experiment/acl.py);
     external: robot ids whose agent process is not started: a program that is not trailerflock
-    takes each one's place (docs/wire.md), and the run waits agent_timeout seconds for it."""
+    takes each one's place (docs/wire.md), and the run waits agent_timeout seconds for it;
+    linger: seconds the world keeps serving the run's history after the end (distributed)."""
 
     out: Path | None = None
     overwrite: bool = False
@@ -38,6 +39,7 @@ class RunOptions:
     progress: bool = True
     acl: Path | None = None
     external: tuple[str, ...] = ()
+    linger: float = 0.0
 
     def __post_init__(self) -> None:
         if self.external and not self.distributed:
@@ -48,6 +50,8 @@ class RunOptions:
             raise ValueError(f"external names a robot twice: {list(self.external)}")
         if self.wire not in WIRES:
             raise ValueError(f"wire must be one of {WIRES}, got {self.wire!r}")
+        if not self.linger >= 0:
+            raise ValueError(f"linger must be >= 0 seconds, got {self.linger}")
         if self.agent_timeout <= 0:
             raise ValueError(f"agent_timeout must be > 0 seconds, got {self.agent_timeout}")
         if self.realtime is not None and not self.realtime > 0:

@@ -1,7 +1,8 @@
 """trailerflock.protocol: the wire between world, agents and recorder.
 
 - :mod:`.keys`: key expressions under ``trailerflock/<run_id>/``, run ids.
-- :mod:`.messages`: the message dataclasses (``Tick``, ``AgentState``, ``Obstacles``, ``Stop``).
+- :mod:`.messages`: the message dataclasses (``Tick``, ``AgentState``, ``Obstacles``, ``Stop``,
+  ``Row``).
 - :mod:`.codec`: msgpack ``encode``/``decode`` with strict validation, ``DropCounter``.
 - :mod:`.session`: Zenoh config (loopback, no multicast), sessions, fast publishers, liveliness.
 
@@ -9,7 +10,7 @@ This package imports no Zenoh; ``trailerflock.protocol.session`` does.
 """
 
 from .codec import DecodeError, DropCounter, decode, decode_or_count, encode
-from .messages import SCHEMA_VERSION, AgentState, Obstacles, Stop, Tick
+from .messages import SCHEMA_VERSION, AgentState, Obstacles, Row, Stop, Tick
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -17,6 +18,7 @@ __all__ = [
     "DecodeError",
     "DropCounter",
     "Obstacles",
+    "Row",
     "Stop",
     "Tick",
     "decode",

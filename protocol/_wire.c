@@ -13,7 +13,7 @@
 #include <stdint.h>
 #include <string.h>
 
-#define SCHEMA 2
+#define SCHEMA 3
 #define STATE_DIM 7
 #define SIGMA_DIM 3
 #define PLANT_DIM 6 /* the optional "plant" of an AgentState */

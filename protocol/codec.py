@@ -1,6 +1,6 @@
 """msgpack codec for :mod:`.messages`, with strict validation on decode.
 
-Wire form: a msgpack map ``{"type": KIND, "schema": 2, "run_id": ..., <field>: <value>, ...}``
+Wire form: a msgpack map ``{"type": KIND, "schema": 3, "run_id": ..., <field>: <value>, ...}``
 with exactly the dataclass fields (an AgentState's ``plant`` only when it has one: the key is
 optional, absent for a robot that moves as the model). Per-tick numbers travel as little-endian
 ``bin`` blocks (float64 and int32, bit-exact) read with one ``numpy.frombuffer`` each; a
@@ -45,6 +45,7 @@ from .messages import (
     AgentState,
     Message,
     Obstacles,
+    Row,
     StateBlock,
     Stop,
     Tick,
@@ -77,7 +78,7 @@ MAX_REPORTS = 64  # violations in one agent's report
 MAX_REPORT_KEYS = 16
 MAX_TEXT = 200  # characters of a str in a report
 
-M = TypeVar("M", Tick, AgentState, Obstacles, Stop)
+M = TypeVar("M", Tick, AgentState, Obstacles, Stop, Row)
 F8, I4 = np.dtype("<f8"), np.dtype("<i4")  # ticks and agent indices fit in 32 bits
 
 
@@ -261,7 +262,25 @@ def _build_stop(d: dict, n_agents: int | None) -> Stop:
         outcome,
         _str(d, "reason"),
         _state_block(d, tick, n_agents),
+        _int(d, "announced", low=-1),
     )
+
+
+def _build_row(d: dict, n_agents: int | None) -> Row:
+    tick = _int(d, "tick")
+    block = _state_block(d, tick, n_agents)
+    m = len(block)
+    if (n_agents is not None and m != n_agents) or block.agent.tolist() != list(range(m)):
+        raise _bad(f"a row holds every agent 0..n-1 once, got {block.agent.tolist()}")
+    if m and set(block.tick.tolist()) != {tick}:
+        raise _bad(f"a row's states are all of tick {tick}, got {block.tick.tolist()}")
+    age = _block(d, "peer_age", I4, m)
+    if m and min(age.tolist()) < 0:
+        raise _bad(f"peer_age entries must be >= 0, got {age.tolist()!r}")
+    plant = None
+    if "plant" in d:
+        plant = _all_finite(_block(d, "plant", F8, m * PLANT_DIM), "plant").reshape(m, PLANT_DIM)
+    return Row(d["run_id"], tick, _finite(d, "t"), block, age, plant)
 
 
 _BUILDERS: dict[type, Callable[[dict, int | None], Any]] = {
@@ -269,6 +288,7 @@ _BUILDERS: dict[type, Callable[[dict, int | None], Any]] = {
     AgentState: _build_state,
     Obstacles: _build_obstacles,
     Stop: _build_stop,
+    Row: _build_row,
 }
 _KEYS: dict[type, frozenset[str]] = {
     Tick: frozenset(("type", "schema", "run_id", "tick", "t", "states")),
@@ -277,10 +297,16 @@ _KEYS: dict[type, frozenset[str]] = {
         + ("report",)
     ),
     Obstacles: frozenset(("type", "schema", "run_id", "obstacles")),
-    Stop: frozenset(("type", "schema", "run_id", "tick", "t", "outcome", "reason", "states")),
+    Stop: frozenset(
+        ("type", "schema", "run_id", "tick", "t", "outcome", "reason", "states", "announced")
+    ),
+    Row: frozenset(("type", "schema", "run_id", "tick", "t", "states", "peer_age")),
 }
 _NONE: frozenset[str] = frozenset()
-_OPTIONAL: dict[type, frozenset[str]] = {AgentState: frozenset(("plant",))}  # keys it may have
+_OPTIONAL: dict[type, frozenset[str]] = {  # keys a message may have
+    AgentState: frozenset(("plant",)),
+    Row: frozenset(("plant",)),
+}
 
 
 # ---------------------------------------------------------------- encode
@@ -328,8 +354,13 @@ def _to_wire(msg: Message) -> dict[str, Any]:
         states = StateBlock.of(sorted(states, key=lambda st: st.agent))
     body = {"tick": operator.index(msg.tick), "t": float(msg.t)}
     if isinstance(msg, Stop):
-        body.update(outcome=msg.outcome, reason=msg.reason)
-    return {**head, **body, "states": _block_to_wire(states)}
+        body.update(outcome=msg.outcome, reason=msg.reason, announced=operator.index(msg.announced))
+    wire = {**head, **body, "states": _block_to_wire(states)}
+    if isinstance(msg, Row):
+        wire["peer_age"] = _bin(msg.peer_age, I4)
+        if msg.plant is not None:
+            wire["plant"] = _bin(msg.plant, F8)
+    return wire
 
 
 def encode(msg: Message, *, check: bool = True) -> bytes:

@@ -6,7 +6,7 @@ Layout (``P`` = ``trailerflock/<run_id>``)::
     P/agent/<i>/state           agent i -> all      AgentState   (i is the 0-based index)
     P/world/obstacles           world -> all        Obstacles
     P/world/stop                world -> all        Stop
-    P/ready/<role>[/<i>]        any -> world        optional hello/ready (payload free-form)
+    P/world/row                 world -> listeners  Row (each row as the world took it; history)
     P/alive/agent/<i>           liveliness token of agent i
     P/alive/world               liveliness token of the world
     P/alive/recorder            liveliness token of the recorder
@@ -89,6 +89,11 @@ def stop_key(run_id: str) -> str:
     return f"{run_prefix(run_id)}/world/stop"
 
 
+def row_key(run_id: str) -> str:
+    """Where the world publishes every row it took (kept for the whole run: docs/wire.md)."""
+    return f"{run_prefix(run_id)}/world/row"
+
+
 def _role_suffix(role: str, index: int | None) -> str:
     if role not in ROLES:
         raise ValueError(f"unknown role {role!r}; expected one of {ROLES}")
@@ -99,11 +104,6 @@ def _role_suffix(role: str, index: int | None) -> str:
     if index is not None:
         raise ValueError(f"role {role!r} takes no index")
     return role
-
-
-def ready_key(run_id: str, role: str, index: int | None = None) -> str:
-    """Optional hello/ready key of a process (``P/ready/agent/<i>``, ``P/ready/recorder``)."""
-    return f"{run_prefix(run_id)}/ready/{_role_suffix(role, index)}"
 
 
 def liveliness_key(run_id: str, role: str, index: int | None = None) -> str:

@@ -23,7 +23,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3  # 3: the Row message (P/world/row) and Stop.announced
 WIRES = ("relay", "p2p")  # relay: Ticks bundle every agent's state; p2p: agents hear each other
 DEFAULT_AGENT_TIMEOUT = 10.0  # seconds an agent may take for one tick before the world ends the run
 STATE_DIM = 7  # x, y, theta1, theta2, v, omega1, omega2
@@ -196,8 +196,9 @@ class Obstacles(_Equal):
 class Stop(_Equal):
     """World -> all: the run ended at ``tick``/``t`` with ``outcome`` (e.g. "converged").
 
-    ``states`` bundles the agents' states of the final tick, which no Tick announces (the
-    recorder logs the last row from it)."""
+    ``states`` bundles the agents' states of the final tick, which no Tick announces.
+    ``announced`` is the last Tick the world published (-1: none), so that a subscriber knows
+    which Ticks it should have (0..announced); the rows of the run are 0..``tick``."""
 
     KIND: ClassVar[str] = "stop"
 
@@ -207,8 +208,30 @@ class Stop(_Equal):
     outcome: str
     reason: str = ""
     states: StateBlock = field(default_factory=lambda: EMPTY_BLOCK)
+    announced: int = -1
     schema: int = field(default=SCHEMA_VERSION, kw_only=True)
 
 
-Message = Tick | AgentState | Obstacles | Stop
-MESSAGE_TYPES: tuple[type, ...] = (Tick, AgentState, Obstacles, Stop)
+@dataclass(frozen=True, slots=True, eq=False)
+class Row(_Equal):
+    """World -> listeners: row ``tick`` of the run as the world took it (trajectory.npz's row),
+    on ``P/world/row``, which the world keeps for the whole run (docs/wire.md, "History").
+
+    ``states``: every robot's state at ``tick`` (agents 0..n-1) and the sigma applied over the
+    period that ended there (zeros at tick 0); ``peer_age`` (n,): the age in ticks of the
+    oldest peer state each agent used for it; ``plant`` (n, 6): the robots' actuator outputs
+    and disturbances (AgentState.plant) when they do not move as the model, else None."""
+
+    KIND: ClassVar[str] = "row"
+
+    run_id: str
+    tick: int
+    t: float
+    states: StateBlock
+    peer_age: np.ndarray
+    plant: np.ndarray | None = None
+    schema: int = field(default=SCHEMA_VERSION, kw_only=True)
+
+
+Message = Tick | AgentState | Obstacles | Stop | Row
+MESSAGE_TYPES: tuple[type, ...] = (Tick, AgentState, Obstacles, Stop, Row)

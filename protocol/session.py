@@ -53,6 +53,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import zenoh
+import zenoh.ext
 
 from .messages import WIRES
 
@@ -388,6 +389,65 @@ def declare_fast_publisher(
         express=True,
         reliability=zenoh.Reliability.RELIABLE,
     )
+
+
+# ---------------------------------------------------------------- history and recovery
+
+HEARTBEAT_S = 0.5  # a history publisher tells its last sequence number this often (if it moved)
+
+
+def declare_history_publisher(
+    session: zenoh.Session, key: str, *, keep: int
+) -> zenoh.ext.AdvancedPublisher:
+    """A fast publisher (as :func:`declare_fast_publisher`) that keeps its last ``keep`` samples
+    and numbers them (zenoh-ext's AdvancedPublisher): a subscriber that joins late gets them as
+    history, one that missed some sees the gap (sequence numbers, and a heartbeat with the last
+    one) and gets them back from the cache. Cost per put: one copy into the cache; with no
+    subscriber nothing is sent. A plain ``get`` of ``<key>/@adv/**`` (consolidation none,
+    replies on any key) reads the cache too (docs/wire.md, "History and recovery")."""
+    return zenoh.ext.declare_advanced_publisher(
+        session,
+        key,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        priority=zenoh.Priority.DATA,
+        express=True,
+        reliability=zenoh.Reliability.RELIABLE,
+        cache=zenoh.ext.CacheConfig(max_samples=max(1, keep)),
+        sample_miss_detection=zenoh.ext.MissDetectionConfig(sporadic_heartbeat=HEARTBEAT_S),
+        publisher_detection=True,
+    )
+
+
+def declare_history_subscriber(
+    session: zenoh.Session,
+    key_expr: str,
+    callback: Callable[[zenoh.Sample], None],
+    *,
+    on_miss: Callable[[int], None] | None = None,
+) -> zenoh.ext.AdvancedSubscriber:
+    """Subscribe ``callback`` to a :func:`declare_history_publisher`'s samples: first everything
+    it keeps (history, also from a publisher that appears later), then live, in its order and
+    each once; missed samples are fetched again from its cache (recovery on its heartbeat).
+    ``on_miss(count)`` hears of samples that could not be recovered. Exceptions in the callbacks
+    are logged, never propagated. Use it as a context manager to undeclare it."""
+
+    def safe(sample: zenoh.Sample) -> None:
+        try:
+            callback(sample)
+        except Exception:
+            log.exception("subscriber callback on %s failed", key_expr)
+
+    sub = zenoh.ext.declare_advanced_subscriber(
+        session,
+        key_expr,
+        safe,
+        history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
+        recovery=zenoh.ext.RecoveryConfig(heartbeat=True),
+        subscriber_detection=True,
+    )
+    if on_miss is not None:
+        sub.sample_miss_listener(lambda miss: on_miss(miss.nb))
+    return sub
 
 
 def declare_subscriber(

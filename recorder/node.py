@@ -1,13 +1,14 @@
 """The recorder process: subscribes to a run and writes its Rerun recording.
 
 `python -m trailerflock.recorder.node --run-id R --scenario FILE --connect tcp/HOST:PORT --out
-DIR` (or `trailerflock record ...`) takes the rows of the flock from the world's bundled ticks
-(on the p2p wire, in free-running runs and when the robots do not move as the model it assembles
-them from the agents' states with the world's `Assembler`: only those carry each robot's plant,
-which the power P needs) and logs every tick to `DIR/recording.rrd` (and live to a viewer with
---connect-viewer/--serve-web/--spawn). Handlers only queue rows; the main thread writes them.
-Its liveliness token tells the world that it is listening (the world announces tick 0 only then)
-and, when it disappears after the end, that every tick is in the file.
+DIR` (or `trailerflock record ...`) takes the rows of the flock from the world's row stream
+(`P/world/row`: every row as the world took it, with the robots' plants where they do not move
+as the model, which the power P needs; the same on every wire and in free-running runs) and logs
+every tick to `DIR/recording.rrd` (and live to a viewer with --connect-viewer/--serve-web/--spawn).
+It reads the stream with history and recovery (`session.declare_history_subscriber`), so a row
+missed on the way is fetched again from the world's cache. Handlers only queue rows; the main
+thread writes them. Its liveliness token tells the world that it is listening (the world
+announces tick 0 only then) and, when it disappears after the end, that every tick is in the file.
 """
 
 from __future__ import annotations
@@ -25,11 +26,11 @@ import numpy as np
 import zenoh
 
 from ..agents.stepping import Stepper
-from ..protocol import codec, keys, lifecycle, session
-from ..protocol.messages import AgentState, Stop, Tick
+from ..protocol import codec, keys, lifecycle, messages, session
+from ..protocol.messages import Stop
 from ..protocol.session import SessionOptions
 from ..scenario import load
-from ..world.assembler import Assembler, Row, start_row
+from ..world.assembler import Row
 from ..world.lockstep import PowerMeter
 from .levels import event_kind
 
@@ -45,9 +46,7 @@ class RecorderOptions:
     """run_id: the run's id; scenario: the resolved scenario file; out: folder for
     recording.rrd; connect_viewer / serve_web / spawn: live viewing (viewer URLs, a web viewer
     served from this process, a native viewer; `trailerflock run` serves its web viewer and
-    spawns its native viewer itself and passes their URLs in connect_viewer); realtime: a
-    free-running run, whose ticks bundle only each agent's newest state, so the rows are
-    assembled from the agents' states themselves."""
+    spawns its native viewer itself and passes their URLs in connect_viewer)."""
 
     run_id: str
     scenario: str
@@ -56,7 +55,6 @@ class RecorderOptions:
     connect_viewer: tuple[str, ...] = ()
     serve_web: bool = False
     spawn: bool = False
-    realtime: bool = False
     parent_pid: int | None = None
 
     @staticmethod
@@ -69,7 +67,6 @@ class RecorderOptions:
             connect_viewer=tuple(args.connect_viewer or ()),
             serve_web=args.serve_web,
             spawn=args.spawn,
-            realtime=args.realtime,
             parent_pid=args.parent_pid,
         )
 
@@ -105,48 +102,44 @@ class RowLogger:
         self.logged = row.tick
 
 
+def row_of_message(msg: messages.Row) -> Row:
+    """The world's Row message as the row the world took."""
+    b = msg.states
+    return Row(msg.tick, msg.t, b.state, b.sigma, msg.peer_age, [], b, msg.plant)
+
+
 class RecorderNode:
-    """Handlers (`on_*`, Zenoh threads) turn samples into rows and queue them; `serve()`'s main
-    thread logs the queue to the recording a few times a second."""
+    """Handlers (`on_*`, Zenoh threads) turn samples into rows and queue them in tick order;
+    `serve()`'s main thread logs the queue to the recording a few times a second."""
 
     def __init__(self, opts: RecorderOptions):
         self.opts = opts
         self.sc = sc = load(opts.scenario)
         self.run_id = opts.run_id
-        self.agent_keys = keys.AgentKeys(opts.run_id)
         self.stepper = Stepper(sc.flock_params(), sc.dt, sc.substeps)
         self.stepper.lyapunov(sc.start_state())  # load the kernels now
-        # robots unlike the model send their plant with their state (a Tick carries none)
-        self.plants = not sc.robot_plant().moves_as_model
-        self.assembler = Assembler(sc.n, sc.H, first_tick=1)
-        self.queue: list[Row] = [start_row(sc)]  # agents published tick 0 before we listened
-        self.assembled = 0  # the newest row queued
+        self.queue: list[Row] = []
+        self.early: dict[int, Row] = {}  # rows that came before a row they follow
+        self.next_tick = 0  # the next row to queue
         self.stop: Stop | None = None
         self.drops = codec.DropCounter()
+        self.misses = 0  # rows the world could not give back (none: its cache holds the run)
         self.lock = threading.Lock()
         self.done = threading.Event()
         self.cut_short = False  # the launcher died: finish without compacting the file
 
     # ---------------------------------------------------------------- handlers (any thread)
 
-    def on_tick(self, sample: zenoh.Sample) -> None:
+    def on_row(self, sample: zenoh.Sample) -> None:
         msg = codec.decode_or_count(
-            sample.payload, self.drops, expect=Tick, run_id=self.run_id, n_agents=self.sc.n
-        )
-        if msg is not None and len(msg.states):
+            sample.payload, self.drops, expect=messages.Row, run_id=self.run_id,
+            n_agents=self.sc.n,
+        )  # fmt: skip
+        if msg is not None:
             with self.lock:
-                self.assembler.add_block(msg.states, self.run_id)
+                if msg.tick >= self.next_tick:
+                    self.early.setdefault(msg.tick, row_of_message(msg))
                 self._take()
-
-    def on_state(self, sample: zenoh.Sample) -> None:
-        msg = codec.decode_or_count(
-            sample.payload, self.drops, expect=AgentState, run_id=self.run_id, n_agents=self.sc.n
-        )
-        if msg is None or self.agent_keys.index(str(sample.key_expr)) != msg.agent:
-            return
-        with self.lock:
-            self.assembler.add(msg)
-            self._take()
 
     def on_stop(self, sample: zenoh.Sample) -> None:
         msg = codec.decode_or_count(
@@ -154,19 +147,12 @@ class RecorderNode:
         )
         if msg is not None:
             with self.lock:
-                self.stop = msg
-                if len(msg.states) and not self.plants:
-                    self.assembler.add_block(msg.states, self.run_id)
+                self.stop = self.stop or msg
                 self._take()
-            if len(msg.states) and self.plants:  # the agents' own last states bring the
-                # plants, which the Stop's bundle does not carry: it is only the fallback
-                lifecycle.start_timer(LAST_ROWS_WAIT_S / 2, self._last_row_of, msg)
 
-    def _last_row_of(self, stop: Stop) -> None:
-        """The Stop's bundled states, for the rows the agents' own states did not complete."""
+    def on_miss(self, count: int) -> None:
         with self.lock:
-            self.assembler.add_block(stop.states, self.run_id)
-            self._take()
+            self.misses += count
 
     def on_world(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.DELETE:
@@ -178,17 +164,18 @@ class RecorderNode:
         lifecycle.start_timer(lifecycle.PARENT_GRACE_S, self.done.set)
 
     def _take(self) -> None:
-        """(lock held) Queue the complete rows, never past the world's last tick."""
-        while (row := self.assembler.pop()) is not None:
+        """(lock held) Queue the rows that follow the last one queued, never past the world's
+        last tick."""
+        while (row := self.early.pop(self.next_tick, None)) is not None:
             if self.stop is not None and row.tick > self.stop.tick:
                 break
             self.queue.append(row)
-            self.assembled = row.tick
+            self.next_tick += 1
         if self._complete():
             self.done.set()
 
     def _complete(self) -> bool:
-        return self.stop is not None and self.assembled >= self.stop.tick
+        return self.stop is not None and self.next_tick > self.stop.tick
 
     # ---------------------------------------------------------------- main thread
 
@@ -204,21 +191,16 @@ class RecorderNode:
         rid, opts = self.run_id, self.opts
         opts.out.mkdir(parents=True, exist_ok=True)
         lifecycle.install_signal_handlers(lambda _name: self.done.set())
-        # rows from the agents' states (the plants are only there)
-        own_rows = opts.session.wire == "p2p" or opts.realtime or self.plants
         from .recording import Recorder  # rerun, here only: `trailerflock --help` needs none
 
         with (
             Recorder(self.sc, opts.out / "recording.rrd", connect=opts.connect_viewer,
                      serve_web=opts.serve_web, spawn=opts.spawn, recording_id=rid) as recorder,
             session.open_node(opts.session, "client") as zs,
-            # the rows: from the agents' states where the ticks carry none (p2p: no states;
-            # free-running: each agent's newest only) or not all (plants), else from the
-            # world's bundled ticks
-            session.declare_subscriber(zs, keys.states_wildcard(rid), self.on_state)
-            if own_rows
-            else session.declare_subscriber(zs, keys.tick_key(rid), self.on_tick),
-            session.declare_subscriber(zs, keys.stop_key(rid), self.on_stop),
+            session.declare_history_subscriber(
+                zs, keys.row_key(rid), self.on_row, on_miss=self.on_miss
+            ),
+            session.declare_history_subscriber(zs, keys.stop_key(rid), self.on_stop),
             session.watch_liveliness(zs, keys.liveliness_key(rid, "world"), self.on_world),
             session.declare_token(zs, keys.liveliness_key(rid, "recorder")),
         ):  # fmt: skip
@@ -269,9 +251,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--serve-web", action="store_true", help="serve the Rerun web viewer")
     p.add_argument("--spawn", action="store_true", help="open a native viewer (needs a display)")
-    p.add_argument(
-        "--realtime", action="store_true", help="a free-running run: rows from the agents' states"
-    )
 
 
 def serve(args: argparse.Namespace) -> int:

@@ -6,11 +6,13 @@ from __future__ import annotations
 import contextlib
 import importlib.util
 import re
+import signal
 import subprocess
 import sys
 import threading
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 from helpers import CLI, Launch, load_run
@@ -23,6 +25,7 @@ from trailerflock.protocol.messages import AgentState, Stop, Tick
 GENERATOR = DEPLOY / "acl.py"
 EXAMPLE = DEPLOY / "acl" / "arrowhead"
 EXAMPLE_DICTIONARY = "/etc/trailerflock/acl/credentials.txt"
+LISTENER = Path(__file__).parent / "wire_programs" / "listener.py"
 
 
 def _load_generator():
@@ -78,21 +81,27 @@ def test_rules_follow_the_scenarios_robot_ids_and_run_id():
     assert _allowed(section, "agent-B2", "ingress", "put") == {f"{p}/agent/1/state"}
     assert _allowed(section, "agent-B2", "ingress", "liveliness_token") == {f"{p}/alive/agent/1"}
     assert _allowed(section, "agent-Q", "ingress", "put") == {f"{p}/agent/2/state"}
-    assert _allowed(section, "agent-B2", "ingress", "declare_subscriber") == {
-        f"{p}/tick",
-        f"{p}/world/stop",
-        f"{p}/world/obstacles",
-        f"{p}/agent/*/state",
-    }
-    assert _allowed(section, "agent-B2", "egress", "liveliness_token") == {f"{p}/alive/world"}
+    history = {f"{p}/{k}/@adv/**" for k in ("tick", "world/row", "world/stop", "world/obstacles")}
+    readable = {f"{p}/tick", f"{p}/world/row", f"{p}/world/stop", f"{p}/world/obstacles",
+                f"{p}/agent/*/state"}  # fmt: skip
+    for reader in ("agent-B2", "recorder", "listener"):
+        assert _allowed(section, reader, "ingress", "declare_subscriber") == readable | history
+        assert _allowed(section, reader, "ingress", "query") == history  # the world's caches
+        assert _allowed(section, reader, "egress", "reply") == readable | history
+    for message in acl.ALL_MESSAGES:  # a listener reads and declares nothing of its own
+        if message not in ("declare_subscriber", "query", "declare_liveliness_subscriber",
+                           "liveliness_query"):  # fmt: skip
+            assert not _allowed(section, "listener", "ingress", message), message
+    tokens = _allowed(section, "agent-B2", "egress", "liveliness_token")
+    assert tokens == {f"{p}/alive/world"} | history  # and the world's history publishers
     assert _allowed(section, "agent-B2", "egress", "declare_subscriber") == {f"{p}/**"}
     assert not _allowed(section, "recorder", "egress", "declare_subscriber")
-    for message in ("put", "delete", "reply", "query", "declare_queryable"):
+    for message in ("put", "delete", "reply", "declare_queryable"):
         assert not _allowed(section, "recorder", "ingress", message), message
     assert _allowed(section, "recorder", "ingress", "liveliness_token") == {f"{p}/alive/recorder"}
     for message in acl.ALL_MESSAGES:
         for flow in ("ingress", "egress"):
-            assert _allowed(section, "world", flow, message) == {f"{p}/**"}
+            assert _allowed(section, "world", flow, message) == {f"{p}/**"} | history
     assert _allowed(acl.access_control(["Z9"]), "agent-Z9", "ingress", "put") == {
         "trailerflock/*/agent/0/state"
     }
@@ -113,7 +122,7 @@ def test_bad_ids_are_refused_with_the_field_named(tmp_path, capsys):
 def test_passwords_are_random_kept_across_runs_and_private(tmp_path):
     out = generate(tmp_path / "acl", "arrowhead")
     first = acl.read_credentials(out / "credentials.txt")
-    assert sorted(first) == sorted([f"agent-{r}" for r in IDS] + ["recorder", "world"])
+    assert sorted(first) == sorted([f"agent-{r}" for r in IDS] + ["recorder", "listener", "world"])
     assert len(set(first.values())) == len(first)
     assert all(len(pw) >= 24 and not pw.startswith("change-me") for pw in first.values())
     generate(out, "arrowhead", "--run-id", "field-2")
@@ -308,7 +317,8 @@ def test_run_with_acl_authenticates_every_process_and_equals_in_process(tmp_path
     """`trailerflock run --acl DIR`: the world routes with DIR's router config and every agent
     and the recorder connect with their own credentials; the run is the in-process run bit for
     bit. Meanwhile the run's router refuses a client with a wrong password or none, and takes the
-    recorder's credentials (a router without the ACL would refuse those too)."""
+    recorder's credentials (a router without the ACL would refuse those too). A listener with the
+    listener's credentials joins mid-run and gets every row from 0, bit for bit."""
     t_max = 400.0  # 4000 ticks: the run still goes on while the clients are tried
     conf = generate(tmp_path / "acl", "arrowhead")
     good = conf / "client-recorder.json5"
@@ -317,10 +327,17 @@ def test_run_with_acl_authenticates_every_process_and_equals_in_process(tmp_path
     password = re.search(r'"password": "([^"]+)"', text).group(1)
     bad.write_text(text.replace(password, password + "-wrong"))
     out = tmp_path / "run"
-    run = Launch(["arrowhead", "--t-max", repr(t_max), "--acl", str(conf)], out)
+    # --linger: the listener may still be reading the history when the run is over
+    run = Launch(["arrowhead", "--t-max", repr(t_max), "--acl", str(conf), "--linger", "60"], out)
     try:
         endpoint = run.info()["endpoint"]
         run.wait_tick(20)
+        rows = tmp_path / "rows.npz"
+        listener = subprocess.Popen(
+            [sys.executable, str(LISTENER), str(out / "run.json"), "--out", str(rows),
+             "--zenoh-config", str(conf / "client-listener.json5"), "--timeout", "60"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
         session.open_session("client", connect=[endpoint], config_file=good).close()
         for config in (bad, None):  # a wrong password, and no credentials at all
             with pytest.raises(zenoh.ZError):
@@ -328,8 +345,13 @@ def test_run_with_acl_authenticates_every_process_and_equals_in_process(tmp_path
                     "client", connect=[endpoint], config_file=config, connect_timeout=1
                 )
         assert run.proc.poll() is None, "the run ended before the checks: make t_max longer"
+        _, listened = listener.communicate(timeout=180)
+        assert listener.returncode == 0, listened
+        run.proc.send_signal(signal.SIGTERM)  # the world stops lingering
         rc, _, err = run.wait(timeout=120)
     finally:
+        with contextlib.suppress(NameError):
+            listener.kill()
         run.cleanup()
     assert rc == 1 and "Traceback" not in err, err  # t_max is not `converged`
     arrays, summary = load_run(out)
@@ -337,6 +359,9 @@ def test_run_with_acl_authenticates_every_process_and_equals_in_process(tmp_path
     assert_bitwise(arrays, t_max)
     assert (out / "recording.rrd").stat().st_size > 0
     assert not run.leftovers()
+    got = np.load(rows)
+    assert got["ticks"].tolist() == list(range(summary["ticks"] + 1))
+    assert got["state"].tobytes() == arrays["state"].tobytes()
 
 
 def test_run_with_acl_refuses_a_folder_without_every_robots_config(tmp_path):

@@ -32,6 +32,7 @@ from trailerflock.protocol.messages import (
     SCHEMA_VERSION,
     AgentState,
     Obstacles,
+    Row,
     StateBlock,
     Stop,
     Tick,
@@ -115,7 +116,7 @@ def test_keys_layout_and_parsing():
     assert keys.liveliness_key(RUN, "world") == f"trailerflock/{RUN}/alive/world"
     assert keys.liveliness_key(RUN, "recorder") == f"trailerflock/{RUN}/alive/recorder"
     assert keys.liveliness_wildcard(RUN, "agent") == f"trailerflock/{RUN}/alive/agent/*"
-    assert keys.ready_key(RUN, "agent", 1) == f"trailerflock/{RUN}/ready/agent/1"
+    assert keys.row_key(RUN) == f"trailerflock/{RUN}/world/row"
     for i in (0, 5, 123):
         assert keys.agent_index_from_key(RUN, keys.state_key(RUN, i)) == i
         assert keys.agent_index_from_key(RUN, keys.liveliness_key(RUN, "agent", i)) == i
@@ -326,7 +327,7 @@ def test_msgpack_but_not_a_map(obj):
     _expect_error(msgpack.packb(obj), NOT_MAP)
 
 
-@pytest.mark.parametrize("version", [0, 1, 3, -1, "2", 2.0, None, True])
+@pytest.mark.parametrize("version", [0, 1, 2, 4, -1, "3", 3.0, None, True])
 def test_wrong_schema_version(version):
     d = _raw(_state())
     d["schema"] = version
@@ -334,9 +335,10 @@ def test_wrong_schema_version(version):
     del d["schema"]
     _expect_error(msgpack.packb(d), BAD_SCHEMA)
     # a future version is reported as such even if its fields changed
-    _expect_error(msgpack.packb({"schema": 3, "type": "agent_state", "x": 1}), BAD_SCHEMA)
-    _expect_error(encode(replace(_state(), schema=3), check=False), BAD_SCHEMA)
+    _expect_error(msgpack.packb({"schema": 4, "type": "agent_state", "x": 1}), BAD_SCHEMA)
+    _expect_error(encode(replace(_state(), schema=4), check=False), BAD_SCHEMA)
     _expect_error(encode(replace(_state(), schema=1), check=False), BAD_SCHEMA)  # the old lists
+    _expect_error(encode(replace(_state(), schema=2), check=False), BAD_SCHEMA)  # before Row
 
 
 def test_wrong_message_type():
@@ -736,3 +738,48 @@ def test_a_report_the_world_cannot_read_is_dropped_not_assembled():
         with pytest.raises(codec.DecodeError) as err:
             codec.decode(payload, expect=AgentState, run_id="r", n_agents=3)
         assert err.value.reason == codec.BAD_VALUE
+
+
+# ---------------------------------------------------------------- schema 3: Row, Stop.announced
+
+
+def _row_msg(plant: bool = True) -> Row:
+    block = StateBlock(
+        np.arange(N), np.full(N, 7), np.full(N, 0.7), np.arange(N * 7.0).reshape(N, 7),
+        np.ones((N, 3)),
+    )  # fmt: skip
+    return Row(RUN, 7, 0.7, block, np.arange(N), np.full((N, 6), -0.5) if plant else None)
+
+
+@pytest.mark.parametrize("plant", [True, False])
+def test_a_row_round_trips_bit_for_bit(plant):
+    row = _row_msg(plant)
+    got = decode(encode(row), expect=Row, run_id=RUN, n_agents=N)
+    assert got == row
+    assert ("plant" in msgpack.unpackb(encode(row))) == plant
+
+
+def test_a_row_holds_every_robot_at_its_tick():
+    row = _row_msg()
+    b = row.states
+    some = StateBlock(b.agent[:2], b.tick[:2], b.t[:2], b.state[:2], b.sigma[:2])
+    for bad in (
+        replace(row, states=some, peer_age=row.peer_age[:2], plant=None),  # not every robot
+        replace(row, states=replace(b, tick=np.array([7] * (N - 1) + [6]))),  # another tick
+        replace(row, peer_age=-row.peer_age - 1),  # a negative age
+        replace(row, plant=np.full((N, 6), np.nan)),
+    ):
+        _expect_error(encode(bad, check=False), BAD_VALUE, expect=Row)
+    d = msgpack.unpackb(encode(row))
+    del d["peer_age"]
+    _expect_error(msgpack.packb(d), BAD_FIELDS, expect=Row)
+
+
+def test_the_stop_says_which_ticks_were_announced():
+    stop = Stop(RUN, 5, 0.5, "t_max", "", announced=4)
+    assert decode(encode(stop), expect=Stop, run_id=RUN).announced == 4
+    assert decode(encode(replace(stop, announced=-1)), expect=Stop, run_id=RUN).announced == -1
+    _expect_error(encode(replace(stop, announced=-2), check=False), BAD_VALUE, expect=Stop)
+    d = msgpack.unpackb(encode(stop))
+    del d["announced"]
+    _expect_error(msgpack.packb(d), BAD_FIELDS, expect=Stop)

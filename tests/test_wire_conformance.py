@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 from helpers import Launch, alive, descendants, load_run
 
 from trailerflock import scenario as S
@@ -173,37 +174,114 @@ print(summary["outcome"])
 """
 
 
-def test_a_listener_decodes_every_row_bit_for_bit(tmp_path):
-    out, flag, poses = tmp_path / "run", tmp_path / "listening", tmp_path / "poses.npz"
+def check_rows(got, out: Path, *, in_order: bool = True) -> None:
+    """The listener's rows are trajectory.npz's, every tick 0..T exactly once (in arrival
+    order too, with zenoh-ext), with the Stop, the obstacles and no drop."""
+    arrays, summary = load_run(out)
+    T = summary["ticks"]
+    assert summary["outcome"] == "t_max" and T == 200, summary["reason"]
+    assert str(got["outcome"]) == "t_max" and int(got["stop_tick"]) == T
+    assert int(got["announced"]) == T - 1  # Ticks 0..199; row 200 ends the run
+    ticks = got["ticks"]
+    assert ticks.tolist() == list(range(T + 1)), ticks
+    received = got["received"].tolist()
+    if in_order:
+        assert received == list(range(T + 1)), received
+    else:
+        assert sorted(set(received)) == list(range(T + 1))
+    assert got["state"].tobytes() == arrays["state"].tobytes()
+    assert got["pose"].tobytes() == arrays["state"][..., :4].tobytes()
+    assert got["t"].tobytes() == arrays["t"].tobytes()
+    # a row's sigma is the one applied over the period that ended at it (zeros at tick 0)
+    assert got["sigma"][1:].tobytes() == arrays["sigma"][:-1].tobytes()
+    assert not got["sigma"][0].any()
+    assert np.array_equal(got["peer_age"], arrays["peer_age"])
+    sc = S.load(str(out / "scenario.toml"))
+    want = [(o.x, o.y, o.radius) for o in sc.obstacles]
+    assert got["obstacles"].tolist() == [list(o) for o in want]
+    assert json.loads(str(got["drops"])) == {} and int(got["misses"]) == 0
+
+
+def listen(tmp_path: Path, out: Path, procs: Processes, name: str, *extra) -> list[str]:
+    """The listener's command line, writing tmp_path/<name>.npz."""
+    return program(PROGRAMS / "listener.py", out / "run.json", "--out", tmp_path / f"{name}.npz",
+                   "--timeout", "60", *extra)  # fmt: skip
+
+
+@pytest.mark.parametrize("mode", ["zenoh-ext", "plain"])
+def test_a_listener_from_tick_0_gets_every_row_bit_for_bit(tmp_path, mode):
+    out, flag = tmp_path / "run", tmp_path / "listening"
+    extra = ["--plain"] if mode == "plain" else []
     procs = Processes()
     try:
         procs.start("launcher", [sys.executable, "-c", LAUNCH, str(out), str(flag), "20"],
                     tmp_path / "launcher.log")  # fmt: skip
         wait_for(out / "run.json", procs)
-        listener = program(PROGRAMS / "listener.py", out / "run.json", "--out", poses,
-                           "--ready-file", flag, "--timeout", "60")  # fmt: skip
-        procs.start("listener", listener, tmp_path / "listener.log")
+        cmd = listen(tmp_path, out, procs, "rows", "--ready-file", flag, *extra)
+        procs.start("listener", cmd, tmp_path / "listener.log")
         assert procs.wait("launcher", 120) == 0, (tmp_path / "launcher.log").read_text()
-        rc = procs.wait("listener", 15)  # it exits on the Stop
+        rc = procs.wait("listener", 30)  # it exits on the Stop, with every row
         log = (tmp_path / "listener.log").read_text()
         assert rc == 0, log
         assert not procs.leftovers(), "child processes left behind"
     finally:
         procs.kill()
-    arrays, summary = load_run(out)
-    got = np.load(poses)
-    assert summary["outcome"] == "t_max" and summary["ticks"] == 200, summary["reason"]
-    assert str(got["outcome"]) == "t_max" and int(got["stop_tick"]) == 200, log
-    ticks = got["ticks"]
-    # every row it saw, bit for bit, and here all of them: 0 (start states), 1..199 (Ticks),
-    # 200 (the Stop)
-    assert ticks.tolist() == list(range(201)), ticks
-    assert got["state"].tobytes() == arrays["state"][ticks].tobytes()
-    assert got["pose"].tobytes() == arrays["state"][ticks][..., :4].tobytes()
-    assert got["t"].tobytes() == arrays["t"][ticks].tobytes()
-    # a bundled state's sigma is the one applied over the period before it
-    assert got["sigma"][1:].tobytes() == arrays["sigma"][ticks[1:] - 1].tobytes()
-    assert json.loads(str(got["drops"])) == {}
+    check_rows(np.load(tmp_path / "rows.npz"), out, in_order=mode == "zenoh-ext")
+
+
+def test_a_listener_that_joins_at_tick_150_gets_the_whole_run(tmp_path):
+    """An external A3 holds Tick 150 until the listener is subscribed: the listener gets rows
+    0..150 from the world's history, then the rest live, each once and in order."""
+    out, states = tmp_path / "run", tmp_path / "a3.npz"
+    paused, resume, ready = tmp_path / "paused", tmp_path / "resume", tmp_path / "ready"
+    run = Launch(["line", "--t-max", "20", "--no-record", "--external", "A3",
+                  "--agent-timeout", "60"], out)  # fmt: skip
+    procs = Processes()
+    try:
+        run.info()
+        ext = program(PROGRAMS / "external_agent.py", out / "run.json", "--robot", "A3",
+                      "--log", states, "--pause-at", "150", "--paused-file", paused,
+                      "--resume-file", resume)  # fmt: skip
+        procs.start("external", ext, tmp_path / "external.log")
+        wait_for(paused, procs, timeout=120)
+        procs.start("listener", listen(tmp_path, out, procs, "rows", "--ready-file", ready),
+                    tmp_path / "listener.log")  # fmt: skip
+        wait_for(ready, procs)
+        time.sleep(0.5)  # the history's query is on its way; the run must not wait for it
+        resume.touch()
+        rc, _, err = run.wait(timeout=120)
+        assert procs.wait("external", 15) == 0, (tmp_path / "external.log").read_text()
+        assert procs.wait("listener", 30) == 0, (tmp_path / "listener.log").read_text()
+        assert not run.leftovers() and not procs.leftovers(), "child processes left behind"
+    finally:
+        procs.kill()
+        run.cleanup()
+    got = np.load(tmp_path / "rows.npz")
+    check_rows(got, out)
+
+
+def test_listeners_after_the_stop_get_the_whole_run_while_the_world_lingers(tmp_path):
+    out = tmp_path / "run"
+    run = Launch(["line", "--t-max", "20", "--no-record", "--linger", "60"], out)
+    procs = Processes()
+    try:
+        run.info()
+        wait_for(out / "summary.json", procs, timeout=120)
+        assert run.proc.poll() is None  # the world still serves
+        for mode in ("zenoh-ext", "plain"):
+            extra = ["--plain"] if mode == "plain" else []
+            procs.start(mode, listen(tmp_path, out, procs, mode, *extra), tmp_path / f"{mode}.log")
+            assert procs.wait(mode, 30) == 0, (tmp_path / f"{mode}.log").read_text()
+            check_rows(np.load(tmp_path / f"{mode}.npz"), out)
+        t0 = time.monotonic()
+        run.proc.send_signal(signal.SIGTERM)  # stops lingering at once; the files stay as they are
+        rc, _, err = run.wait(timeout=30)
+        assert time.monotonic() - t0 < 15, err
+        assert not run.leftovers() and not procs.leftovers(), "child processes left behind"
+    finally:
+        procs.kill()
+        run.cleanup()
+    assert load_run(out)[1]["outcome"] == "t_max"
 
 
 # ---------------------------------------------------------------- the external agent

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..agents.violations import Violation
+from ..protocol import messages
 from ..protocol.messages import AgentState, StateBlock
 from ..scenario import Scenario
 
@@ -54,6 +55,17 @@ def row_of_block(
         age = np.zeros(len(block))
     reports = [Violation.from_dict(v) for _, rep in block.reports for v in rep]
     return Row(k, k * H, block.state, block.sigma, age.astype(np.int64), reports, block, plant)
+
+
+def row_message(run_id: str, row: Row) -> messages.Row:
+    """The Row message of a row the world took (its block; row 0 of a run that ended before
+    every start state came in has none, and gets one from the start state)."""
+    n = len(row.state)
+    block = row.states
+    if block is None:
+        agent = np.arange(n)
+        block = StateBlock(agent, np.full(n, row.tick), np.full(n, row.t), row.state, row.sigma)
+    return messages.Row(run_id, row.tick, row.t, block, row.peer_age, row.plant)
 
 
 def _plants(states: list[AgentState]) -> np.ndarray | None:

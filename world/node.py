@@ -39,7 +39,7 @@ from ..protocol.messages import (
 )
 from ..protocol.session import SessionOptions
 from ..scenario import load, to_toml
-from .assembler import Assembler
+from .assembler import Assembler, row_message, start_row
 from .journal import JOURNAL_NAME, Journal, JournalHeader
 from .lockstep import Lockstep
 from .progress import Progress
@@ -50,6 +50,7 @@ MAX_REALTIME_LAG = 50  # ticks the free-running clock may run ahead of the slowe
 PROGRESS_PERIOD_S = 0.5  # the progress line and progress.json, at most this often
 WAITING_LOG_PERIOD_S = 5.0  # while starting, world.log names whom the world waits for this often
 LOG_NAME = "world.log"  # in the run folder's logs/
+TICK_HISTORY = 1024  # Ticks the world keeps for recovery (the rows: the whole run)
 
 log = logging.getLogger("trailerflock.world")
 
@@ -67,7 +68,8 @@ class WorldOptions:
     realtime: free-running at this multiple of wall-clock time (0: lockstep); agent_timeout /
     startup_timeout: seconds to wait for a tick's / the start states; expect_recorder: wait for
     the recorder before tick 0 and after the end (up to recorder_timeout s); progress: show the
-    progress line."""
+    progress line; linger: seconds the world keeps serving the run's history (its router and
+    the caches of docs/wire.md, "History") after its files are written."""
 
     run_id: str
     scenario: str
@@ -79,6 +81,7 @@ class WorldOptions:
     expect_recorder: bool = False
     recorder_timeout: float = 30.0
     progress: bool = True
+    linger: float = 0.0
     parent_pid: int | None = None
 
     @staticmethod
@@ -94,6 +97,7 @@ class WorldOptions:
             expect_recorder=args.expect_recorder,
             recorder_timeout=args.recorder_timeout,
             progress=not args.quiet,
+            linger=args.linger,
             parent_pid=args.parent_pid,
         )
 
@@ -124,6 +128,8 @@ class WorldNode:
         self.latest: dict[int, AgentState] = {}  # newest state of each agent (free-running)
         self.agent_keys = keys.AgentKeys(self.run_id)
         self.tick_pub: zenoh.Publisher | None = None
+        self.row_pub: zenoh.Publisher | None = None  # every row taken, kept for the whole run
+        self.interrupted = threading.Event()  # a signal: stop lingering
         self.journal: Journal | None = None  # completed ticks on disk, for `recover`
         self.bar = Progress(sc.t_max, sc.substeps, f"{sc.name} distributed", opts.progress)
         self.pace0: float | None = None  # free-running: when tick 0 was announced
@@ -183,6 +189,7 @@ class WorldNode:
         self.on_signal("the launcher died")
 
     def on_signal(self, name: str) -> None:
+        self.interrupted.set()
         with self.lock:
             k = max(self.assembler.next_tick - 1, 0)
             self._finish(Ending("interrupted", k, k * self.sc.H, f"interrupted ({name})"))
@@ -201,7 +208,10 @@ class WorldNode:
     def _pump(self) -> None:
         """Log every complete row, then announce the next tick if the lockstep allows it."""
         while self.ending is None and (row := self.assembler.pop()) is not None:
+            logged = len(self.book.log.t)
             ending = self.book.take(row)
+            if len(self.book.log.t) > logged:
+                self._publish_row(row)
             if self.journal is not None:
                 self.journal.follow(self.book.log)
             if self.announced >= 0:  # before tick 0 the startup deadline holds
@@ -231,6 +241,11 @@ class WorldNode:
         if self.announced < ready:
             self._announce(ready)
 
+    def _publish_row(self, row) -> None:
+        """(lock held) Put a row the world took on P/world/row (its history for listeners)."""
+        if self.row_pub is not None:
+            self.row_pub.put(codec.encode(row_message(self.run_id, row), check=False))
+
     def _announce(self, tick: int) -> None:
         """Publish Tick(tick); relaying, it carries the newest state of every agent (in
         lockstep exactly the states of `tick`), so that agents need no peer subscriptions."""
@@ -242,7 +257,9 @@ class WorldNode:
             log.info("tick 0 announced %.3f s after the world's start", self.pace0 - self.t_start)
         self.announced = tick
         states = EMPTY_BLOCK
-        if self.relay and tick > 0:
+        if tick == 0:
+            states = self.last_block  # row 0, the start states (every wire: for listeners)
+        elif self.relay:
             if self.opts.realtime:
                 states = StateBlock.of([self.latest[i] for i in sorted(self.latest)])
             else:
@@ -377,8 +394,16 @@ class WorldNode:
         }
 
     def stop_message(self) -> bytes:
+        """(lock held) The Stop; row 0 goes out first if no start state made it (the rows of a
+        run are always 0..Stop.tick)."""
+        if not self.book.log.t:
+            row = start_row(self.sc)
+            self.book.take(row)
+            self._publish_row(row)
         e = self.ending
-        stop = Stop(self.run_id, e.tick, e.t, e.outcome, e.reason, self.final_states)
+        stop = Stop(
+            self.run_id, e.tick, e.t, e.outcome, e.reason, self.final_states, self.announced
+        )
         return codec.encode(stop, check=False)
 
     def write_files(self) -> int:
@@ -428,11 +453,17 @@ class WorldNode:
         )  # fmt: skip
         self.journal = Journal(opts.out / JOURNAL_NAME, header)
         lifecycle.watch(parent_pid=opts.parent_pid, on_parent_gone=self._parent_gone)
+        rows = self.book.last_tick + 1
+        written = False
         try:
             with (
                 session.open_node(opts.session, "router") as zs,
-                session.declare_fast_publisher(zs, keys.tick_key(rid)) as self.tick_pub,
-                session.declare_fast_publisher(zs, keys.stop_key(rid)) as stop_pub,
+                session.declare_history_publisher(
+                    zs, keys.tick_key(rid), keep=TICK_HISTORY
+                ) as self.tick_pub,
+                session.declare_history_publisher(zs, keys.row_key(rid), keep=rows) as self.row_pub,
+                session.declare_history_publisher(zs, keys.stop_key(rid), keep=1) as stop_pub,
+                session.declare_history_publisher(zs, keys.obstacles_key(rid), keep=1) as obs_pub,
                 session.declare_subscriber(
                     zs, keys.run_wildcard(rid), self.on_state, remote_only=True
                 ),
@@ -441,20 +472,28 @@ class WorldNode:
                 session.declare_token(zs, keys.liveliness_key(rid, "world")),
             ):
                 obstacles = tuple((o.x, o.y, o.radius) for o in self.sc.obstacles)
-                zs.put(keys.obstacles_key(rid), codec.encode(Obstacles(rid, obstacles)))
+                obs_pub.put(codec.encode(Obstacles(rid, obstacles)))
                 print(f"READY {' '.join(opts.session.listen)}", flush=True)
                 log.info("listening on %s", " ".join(opts.session.listen) or "(config file)")
                 self.run()
-                stop_pub.put(self.stop_message())
+                with self.lock:
+                    stop = self.stop_message()
+                stop_pub.put(stop)
                 if opts.expect_recorder:
                     self.wait_recorder_done()
+                code, written = self.write_files(), True
+                log.info("wrote the run's files: %s", self.ending.outcome)
+                if opts.linger > 0 and not self.interrupted.is_set():
+                    log.info("serving the run's history for %g s", opts.linger)
+                    self.interrupted.wait(opts.linger)
         except BaseException:
             log.exception("the world failed")
             raise
         finally:
             try:
-                code = self.write_files()
-                log.info("wrote the run's files: %s", self.ending.outcome)
+                if not written:
+                    code = self.write_files()
+                    log.info("wrote the run's files: %s", self.ending.outcome)
             finally:
                 logging.getLogger("trailerflock").removeHandler(handler)
                 handler.close()
@@ -481,6 +520,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="wait for the recorder before tick 0 and after the end",
     )
     p.add_argument("--recorder-timeout", type=float, default=30.0)
+    p.add_argument(
+        "--linger",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="keep serving the run's history (rows, ticks, obstacles, Stop) for S s after the end",
+    )
     p.add_argument("--quiet", action="store_true")
     lifecycle.add_arguments(p)
 

@@ -2,6 +2,7 @@
 numpy, the standard library).
 
     python external_agent.py JOIN_JSON [--robot A3] [--log states.npz] [--gain K]
+                             [--pause-at K --paused-file P --resume-file R]
 
 JOIN_JSON is a run.json with an "external" entry (or a file holding the entry itself): index,
 endpoint, run_id, wire, n, H, dt, start (7 floats), scenario (the path of scenario.toml, for the
@@ -10,7 +11,8 @@ tractor length L1), optionally schema, zenoh_config and the keys. The program ta
 integrated with classical RK4 at dt on the kinodynamics of docs/model.md §1, and answers every
 Tick k with its state for tick k + 1. `--log` writes every state it published (ticks (K,),
 state (K, 7), sigma (K, 3)). Exit 0 on the world's Stop, 3 when the world is lost or nothing
-is heard for --idle-timeout s.
+is heard for --idle-timeout s. `--pause-at K` holds the answer to Tick K (the run waits, up to
+its agent timeout) until the file --resume-file exists, touching --paused-file meanwhile.
 """
 
 from __future__ import annotations
@@ -28,12 +30,12 @@ import msgpack
 import numpy as np
 import zenoh
 
-SCHEMA = 2
+SCHEMA = 3
 F8, I4 = np.dtype("<f8"), np.dtype("<i4")
 START_REPEAT_S = 0.25
 WORLD_GRACE_S = 1.0
 TICK_KEYS = {"type", "schema", "run_id", "tick", "t", "states"}
-STOP_KEYS = {"type", "schema", "run_id", "tick", "t", "outcome", "reason", "states"}
+STOP_KEYS = {"type", "schema", "run_id", "tick", "t", "outcome", "reason", "states", "announced"}
 BLOCK_KEYS = {"agent", "tick", "t", "state", "sigma"}
 
 
@@ -158,6 +160,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--log", help="write the states published to this .npz")
     ap.add_argument("--gain", type=float, default=0.2, help="K of sigma = -K (v, w1, w2)")
     ap.add_argument("--idle-timeout", type=float, default=90.0)
+    ap.add_argument("--pause-at", type=int, help="hold the answer to this Tick")
+    ap.add_argument("--paused-file", help="touched while the answer is held")
+    ap.add_argument("--resume-file", help="answer once this file exists")
     args = ap.parse_args(argv)
     e = join_entry(args.join_json, args.robot)
     run_id, me, n, H, dt = e["run_id"], int(e["index"]), int(e["n"]), float(e["H"]), float(e["dt"])
@@ -253,6 +258,11 @@ def main(argv: list[str] | None = None) -> int:
             started = True
             if k != tick:  # a repeat, or a tick we cannot answer: nothing to do
                 continue
+            if k == args.pause_at and args.resume_file:
+                if args.paused_file:
+                    Path(args.paused_file).touch()
+                while not Path(args.resume_file).exists():
+                    time.sleep(0.01)
             sigma = law(state, args.gain)
             state = period(state, H, dt, half_l1, args.gain)
             tick = k + 1
