@@ -239,6 +239,7 @@ def test_a_listener_that_joins_at_tick_150_gets_the_whole_run(tmp_path):
     procs = Processes()
     try:
         run.info()
+        joined = (out / "scenario.toml").read_bytes()  # there before run.json, and final
         ext = program(PROGRAMS / "external_agent.py", out / "run.json", "--robot", "A3",
                       "--log", states, "--pause-at", "150", "--paused-file", paused,
                       "--resume-file", resume)  # fmt: skip
@@ -256,8 +257,8 @@ def test_a_listener_that_joins_at_tick_150_gets_the_whole_run(tmp_path):
     finally:
         procs.kill()
         run.cleanup()
-    got = np.load(tmp_path / "rows.npz")
-    check_rows(got, out)
+    check_rows(np.load(tmp_path / "rows.npz"), out)
+    assert (out / "scenario.toml").read_bytes() == joined
 
 
 def test_listeners_after_the_stop_get_the_whole_run_while_the_world_lingers(tmp_path):
