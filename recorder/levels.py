@@ -7,8 +7,8 @@ from __future__ import annotations
 
 LEVELS = {"split": "WARN", "rejoin": "INFO", "contact": "CRITICAL", "constraint": "CRITICAL",
           "prediction": "ERROR", "not_finite": "CRITICAL", "agent_lost": "ERROR",
-          "agent_timeout": "ERROR", "recorder_lost": "ERROR", "world_lost": "ERROR",
-          "info": "INFO"}  # fmt: skip
+          "agent_timeout": "ERROR", "implausible": "ERROR", "recorder_lost": "ERROR",
+          "world_lost": "ERROR", "info": "INFO"}  # fmt: skip
 EVENT_KINDS = tuple(LEVELS)
 
 

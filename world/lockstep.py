@@ -10,6 +10,7 @@ did. For every period the power P the imperfections fed into L is logged beside 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -18,8 +19,10 @@ from ..agents.plant import Plant, power, true_geometry
 from ..agents.stepping import Stepper
 from ..scenario import Scenario
 from .assembler import Row, start_row
-from .rules import Ending, check_tick, fault_ending, views_exact
+from .rules import FAILURES, Ending, check_tick, fault_ending, views_exact
 from .trajectory import TrajectoryLog
+
+Judge = Callable[[Row], Ending | None]  # the world's referee of a row (world/node.py)
 
 
 class PowerMeter:
@@ -91,19 +94,22 @@ class Lockstep:
         noise-free views under a model that moves the peers, and robots that move as the model."""
         return self.ideal and views_exact(self.sc.comm.peer_model, row.peer_age)
 
-    def take(self, row: Row) -> Ending | None:
-        """Log one complete row; return the ending if the run ends at it."""
+    def take(self, row: Row, judge: Judge | None = None) -> Ending | None:
+        """Log one complete row; return the ending if the run ends at it.
+
+        `judge(row)` (the world's referee): called for every row the stop rules do not end as a
+        failure (outside the domain of L a robot's motion is no longer bounded); an ending it
+        returns is the run's, and the row is not logged."""
         if row.reports and (fault := fault_ending(row.tick - 1, row.t - self.sc.H, row.reports)):
             return fault  # a law failed at the previous tick: this row was never computed
         if row.tick == 0:
+            if judge is not None and (ending := judge(row)) is not None:
+                return ending
             start = row.state
             self.log.append(0.0, start, self.stepper.lyapunov(start), self.clearances(start))
             return None
         clear = self.clearances(row.state)
         exact = self.exact(row)
-        before = self.log.state[-1] if self.log.state else None
-        P = math.nan if before is None else self.power(before, row, exact and self.lbcs)
-        self.log.applied(row.sigma, P, row.plant)
         reports = row.reports
         if self.sampled and not exact:
             # `prediction` is LbCS's ending (its law is evaluated outside the domain of L from
@@ -117,6 +123,12 @@ class Lockstep:
             exact=exact,
             geometry=self.geometry,
         )  # fmt: skip
+        judged = ending is None or ending.outcome not in FAILURES
+        if judged and judge is not None and (implausible := judge(row)) is not None:
+            return implausible  # not the robots' truth: nothing of the row is logged
+        before = self.log.state[-1] if self.log.state else None
+        P = math.nan if before is None else self.power(before, row, exact and self.lbcs)
+        self.log.applied(row.sigma, P, row.plant)
         if ending is not None and not np.isfinite(row.state).all():
             return ending
         self.log.append(row.t, row.state, self.stepper.lyapunov(row.state), clear, row.peer_age)

@@ -39,10 +39,11 @@ from ..protocol.messages import (
 )
 from ..protocol.session import SessionOptions
 from ..scenario import load, to_toml
-from .assembler import Assembler
+from .assembler import Assembler, Row
 from .journal import JOURNAL_NAME, Journal, JournalHeader
 from .lockstep import Lockstep
 from .progress import Progress
+from .referee import Bounds, Implausible, Referee, Refusals, refusal
 from .rules import Ending
 from .trajectory import atomic_write, summarize, write_run
 
@@ -130,6 +131,11 @@ class WorldNode:
         self.late_ticks = 0  # free-running: ticks announced more than one period after due
         self.clock_held = False  # free-running: the clock waits for the flock (MAX_REALTIME_LAG)
         self.max_late_s = 0.0
+        # the referee (world/referee.py): start states and times checked, rows judged
+        self.starts = [row.tobytes() for row in sc.start_state()]
+        self.refused = Refusals()
+        self.referee = Referee(Bounds.of(self.book.p, self.book.plant, sc.H))
+        self.implausible: Implausible | None = None
 
     # ---------------------------------------------------------------- handlers (any thread)
 
@@ -148,7 +154,7 @@ class WorldNode:
             self.drops.add("key_mismatch", f"{key} carries agent {msg.agent}")
             return
         with self.lock:
-            if self.ending is None:
+            if self.ending is None and not self._refused(msg, key):
                 self.assembler.add(msg)
                 if self.opts.realtime:
                     old = self.latest.get(msg.agent)
@@ -198,10 +204,34 @@ class WorldNode:
             log.info("ended: %s at tick %d, t = %.1f (%s)", ending.outcome, ending.tick,
                      ending.t, ending.reason)  # fmt: skip
 
+    def _refused(self, msg: AgentState, key: str) -> bool:
+        """Refuse (count and forget) a state for a tick still to complete whose `t` is not
+        tick·H or, at tick 0, whose state is not the robot's scenario start."""
+        nxt = self.assembler.next_tick
+        if msg.tick < nxt:
+            return False  # ignored anyway
+        why = refusal(msg.tick, msg.t, msg.state, self.starts[msg.agent], self.sc.H)
+        if why is None:
+            return False
+        self.refused.add(msg.agent, msg.tick, why, nxt)
+        self.drops.add(why, f"{key}: tick {msg.tick}, t {msg.t!r}")
+        return True
+
+    def _implausible(self, row: Row) -> Ending | None:
+        """The ending at the row before `row` if the referee does not believe it (the row is
+        then not the robots' truth: it is not taken)."""
+        found = self.referee.take(row.state)
+        if found is None:
+            return None
+        self.implausible, k = found, row.tick - 1
+        return Ending("implausible", k, k * self.sc.H, found.describe(self.sc.ids))
+
     def _pump(self) -> None:
-        """Log every complete row, then announce the next tick if the lockstep allows it."""
+        """Judge and log every complete row, then announce the next tick if the lockstep
+        allows it."""
         while self.ending is None and (row := self.assembler.pop()) is not None:
-            ending = self.book.take(row)
+            self.refused.forget_before(row.tick + 1)
+            ending = self.book.take(row, self._implausible)
             if self.journal is not None:
                 self.journal.follow(self.book.log)
             if self.announced >= 0:  # before tick 0 the startup deadline holds
@@ -251,7 +281,8 @@ class WorldNode:
         self.tick_pub.put(codec.encode(tick_msg, check=False))
 
     def _timeout(self) -> None:
-        missing = [self.sc.ids[i] for i in self.assembler.missing()]
+        late = self.assembler.missing()
+        missing = [self.sc.ids[i] for i in late]
         k = self.assembler.next_tick
         if self.announced < 0 and not missing:
             why = f"the recorder did not connect within {self.opts.startup_timeout:g} s"
@@ -260,7 +291,9 @@ class WorldNode:
         what = "start" if k == 0 else f"tick {k}"
         limit = self.opts.agent_timeout if k else self.opts.startup_timeout
         last = max(k - 1, 0)
-        why = f"no state for {what} from {', '.join(missing)} within {limit:g} s"
+        refused = self.refused.note(late, k, self.sc.ids)  # "" or ": 4 refused as wrong_start"
+        why = f"no {'valid ' if refused else ''}state for {what} from {', '.join(missing)}"
+        why += f" within {limit:g} s{refused}"
         self._finish(Ending("agent_timeout", last, last * self.sc.H, why))
 
     # ---------------------------------------------------------------- main thread
@@ -401,7 +434,10 @@ class WorldNode:
                 "startup_s": round((t0 or time.perf_counter()) - self.t_start, 3),
                 "lockstep_ticks_per_s": None if rate is None else round(rate, 1),
                 "rate_basis": RATE_BASIS,
+                "referee": self.referee.summary(),
             }
+            if self.implausible is not None:
+                extra["implausible"] = self.implausible.as_dict(sc.ids)
             if self.opts.realtime:
                 extra.update(self.realtime_figures(rate))
             arrays = book.arrays()

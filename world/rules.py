@@ -15,6 +15,9 @@ A run ends as
   so (world/lockstep.py): a robot under another law (agents/controllers.py) is not evaluated on
   the barriers of L, and its stale-view overlaps are not reported as endings;
 - `t_max`, or (distributed only) `agent_lost` / `agent_timeout` / `interrupted`;
+- `implausible` (distributed only): a robot claimed a state it cannot have reached in one period
+  from its previous one (world/referee.py, docs/model.md "What the world accepts as a robot's
+  motion"). The run ends at the last plausible row: the claimed one is not the robot's truth;
 - `controller_import` / `controller_shape` / `controller_nonfinite` / `controller_error`: a
   robot's control law could not be imported or built, returned something that is not 3
   accelerations or not finite, or raised (agents/controllers.py). The run ends at the last
@@ -53,6 +56,7 @@ OUTCOMES = (
     "t_max",
     "agent_lost",
     "agent_timeout",
+    "implausible",
     "recorder_lost",
     "world_lost",
     "interrupted",

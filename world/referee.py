@@ -1,0 +1,228 @@
+"""The world as referee: what a robot may claim of itself (docs/model.md, "What the world accepts
+as a robot's motion").
+
+Two checks of what agents send, free of I/O:
+
+- `refusal`: a state the world refuses (a counted drop, `REFUSALS`): a start state (tick 0) that
+  is not bit for bit the robot's scenario start, or a `t` that is not `tick * H` computed as every
+  trailerflock process computes it;
+- `judge`: a complete row the robots cannot have reached from the previous accepted row in one
+  period H. Each robot's motion over the period is measured in `QUANTITIES` (`motion`) and
+  compared with the limits its dynamic bounds allow (`Bounds.limits`, with a relative and an
+  absolute tolerance). The first robot beyond a limit gives an `Implausible`, which ends the run
+  as `implausible` at the previous row.
+
+Every check is vectorized numpy over the n robots of a row: a few tens of microseconds a row.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..agents.params import FlockParams
+from ..agents.plant import Plant, true_geometry
+
+WRONG_START = "wrong_start"  # a tick-0 state that is not bit for bit the robot's scenario start
+WRONG_TIME = "wrong_time"  # a state whose t is not tick * H
+REFUSALS = (WRONG_START, WRONG_TIME)
+
+QUANTITIES = (
+    "hitch displacement",  # |Δ (x, y) − (L1ᵗ/2)(cos θ1, sin θ1)|: the rear axle's centre
+    "trailer heading",  # |Δθ2|
+    "tractor heading",  # |Δθ1| (unbounded with unbounded steering)
+    "speed rise",  # rise of |v| over the period
+    "tractor rate rise",  # rise of |ω1|
+    "trailer rate rise",  # rise of |ω2|
+)
+UNITS = ("m", "rad", "rad", "m/s", "rad/s", "rad/s")
+
+# The documented defaults (docs/model.md): the largest rise of |v|, |ω1|, |ω2| an honest robot
+# shows in one period, per second (m/s², rad/s², rad/s²), and the tolerance on every limit.
+RISE = (5.0, 15.0, 5.0)
+REL_TOL = 0.05
+ABS_TOL = 1e-9
+
+
+def refusal(tick: int, t: float, state: np.ndarray, start: bytes, H: float) -> str | None:
+    """The reason the world refuses a state of `tick` at `t` (`REFUSALS`), or None. `start`: the
+    robot's scenario start state as float64 bytes (compared at tick 0 only)."""
+    if t != tick * H:  # the product every trailerflock process writes (agents/agent.py)
+        return WRONG_TIME
+    if tick == 0 and state.tobytes() != start:
+        return WRONG_START
+    return None
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """What a robot's motion over one period H may be: each robot's true L1ᵗ/2 (`half_l1`, (n,)),
+    the nominal dynamic bounds v_max, v_max/|ρ_min| (inf: unbounded steering), ω2_max, the rises
+    of |v|, |ω1|, |ω2| per second (`rise`) and the tolerance: a value is beyond its limit L when
+    it exceeds L (1 + rel_tol) + abs_tol."""
+
+    H: float
+    half_l1: np.ndarray
+    v_max: float
+    omega1_max: float
+    omega2_max: float
+    rise: tuple[float, float, float] = RISE
+    rel_tol: float = REL_TOL
+    abs_tol: float = ABS_TOL
+
+    @staticmethod
+    def of(p: FlockParams, plant: Plant, H: float, **tolerance) -> Bounds:
+        """The bounds of a flock (`p`) whose robots move as `plant` (their true lengths)."""
+        half_l1 = true_geometry(p, plant)[:, 0].copy()
+        return Bounds(H, half_l1, p.v_max, p.omega1_max, p.omega2_max, **tolerance)
+
+    def limits(self) -> np.ndarray:
+        """(6,): the bare limit of each quantity over one period (no tolerance)."""
+        H, (av, a1, a2) = self.H, self.rise
+        return np.array([H * self.v_max, H * self.omega2_max, H * self.omega1_max,
+                         av * H, a1 * H, a2 * H])  # fmt: skip
+
+    def allowed(self) -> np.ndarray:
+        """(6,): each limit with the tolerance, beyond which a motion is implausible."""
+        return self.limits() * (1.0 + self.rel_tol) + self.abs_tol
+
+
+def hitch(state: np.ndarray, half_l1: np.ndarray) -> np.ndarray:
+    """(n, 2): the centre of each tractor's rear axle, where the trailer is hitched; it moves
+    with velocity v (cos θ1, sin θ1) (docs/model.md §1), whatever the steering."""
+    th = state[:, 2]
+    return state[:, 0:2] - half_l1[:, None] * np.stack([np.cos(th), np.sin(th)], axis=1)
+
+
+def motion(before: np.ndarray, after: np.ndarray, half_l1: np.ndarray) -> np.ndarray:
+    """(n, 6): each robot's motion from row `before` to row `after` ((n, 7) each), in
+    `QUANTITIES`. A rise of |x| is |after| − |before| on one side of 0, and |after| where the
+    sign changed (it went through 0 on the way)."""
+    d = after - before
+    th = np.stack((after[:, 2], before[:, 2]))
+    c, s = np.cos(th), np.sin(th)
+    out = np.empty((before.shape[0], 6))
+    np.hypot(d[:, 0] - half_l1 * (c[0] - c[1]), d[:, 1] - half_l1 * (s[0] - s[1]), out=out[:, 0])
+    np.abs(d[:, 3], out=out[:, 1])
+    np.abs(d[:, 2], out=out[:, 2])
+    rates = after[:, 4:7]
+    same = rates * before[:, 4:7] > 0
+    np.subtract(np.abs(rates), np.abs(before[:, 4:7]) * same, out=out[:, 3:6])
+    return out
+
+
+def ratios(before: np.ndarray, after: np.ndarray, bounds: Bounds) -> np.ndarray:
+    """(n, 6): each robot's motion over its bare limits (0 where a limit is infinite)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = motion(before, after, bounds.half_l1) / bounds.limits()
+    return np.where(np.isfinite(r), r, 0.0)
+
+
+@dataclass(frozen=True)
+class Implausible:
+    """A robot's claimed motion beyond its limit: robot index, quantity (of `QUANTITIES`), the
+    value and the limit (tolerance included), in the quantity's unit."""
+
+    robot: int
+    quantity: str
+    value: float
+    limit: float
+
+    @property
+    def unit(self) -> str:
+        return UNITS[QUANTITIES.index(self.quantity)]
+
+    def describe(self, ids: list[str]) -> str:
+        u = self.unit
+        return (f"robot {ids[self.robot]}: {self.quantity} of {self.value:.4g} {u} in one period,"
+                f" beyond the {self.limit:.4g} {u} its bounds allow")  # fmt: skip
+
+    def as_dict(self, ids: list[str]) -> dict:
+        """summary.json's `implausible` entry (plain types)."""
+        return {"robot": ids[self.robot], "quantity": self.quantity, "value": self.value,
+                "limit": self.limit, "unit": self.unit}  # fmt: skip
+
+
+def judge(before: np.ndarray, after: np.ndarray, bounds: Bounds) -> Implausible | None:
+    """The first robot (in index order, then `QUANTITIES` order) whose motion from row `before`
+    to row `after` is beyond its limit, or None. NaN passes (the stop rules end a non-finite
+    row as `not_finite`)."""
+    return _beyond(motion(before, after, bounds.half_l1), bounds.allowed())
+
+
+def _beyond(m: np.ndarray, allowed: np.ndarray) -> Implausible | None:
+    """The first entry of the motion `m` (n, 6) beyond `allowed` (6,), or None."""
+    beyond = m > allowed
+    if not beyond.any():
+        return None
+    i, q = divmod(int(np.argmax(beyond.ravel())), len(QUANTITIES))
+    return Implausible(i, QUANTITIES[q], float(m[i, q]), float(allowed[q]))
+
+
+class Referee:
+    """The world's judge of complete rows (world/node.py): `take(tick, state)` before the row is
+    taken, against the last row it accepted. It keeps the worst ratio of each quantity to its
+    bare limit over the rows it accepted (`worst`, summary.json's `referee`)."""
+
+    def __init__(self, bounds: Bounds):
+        self.bounds = bounds
+        self.allowed = bounds.allowed()
+        with np.errstate(divide="ignore"):
+            self.scale = np.where(np.isfinite(bounds.limits()), 1.0 / bounds.limits(), 0.0)
+        self.before: np.ndarray | None = None  # the last accepted row
+        self.worst = np.zeros(len(QUANTITIES))
+
+    def take(self, state: np.ndarray) -> Implausible | None:
+        """None (and the row becomes the last accepted one) if every robot's motion to `state`
+        is plausible; else the first implausible one (the row is not accepted)."""
+        if self.before is not None:
+            m = motion(self.before, state, self.bounds.half_l1)
+            found = _beyond(m, self.allowed)
+            if found is not None:
+                return found
+            with np.errstate(invalid="ignore"):
+                np.fmax(self.worst, (m * self.scale).max(axis=0), out=self.worst)
+        self.before = state
+        return None
+
+    def summary(self) -> dict[str, float]:
+        """The worst ratio of each quantity to its bare limit (0 for an unbounded one)."""
+        return {q: round(float(r), 4) for q, r in zip(QUANTITIES, self.worst, strict=True)}
+
+
+class Refusals:
+    """How many states of each robot the world refused, by reason, for each tick it has yet to
+    complete (for the reason of an `agent_timeout`)."""
+
+    HORIZON = 64  # ticks past the next one that are remembered (free-running runs ahead <= 50)
+
+    def __init__(self) -> None:
+        self._counts: dict[tuple[int, int], dict[str, int]] = {}
+
+    def add(self, agent: int, tick: int, reason: str, next_tick: int) -> None:
+        if tick < next_tick + self.HORIZON:
+            got = self._counts.setdefault((agent, tick), {})
+            got[reason] = got.get(reason, 0) + 1
+
+    def forget_before(self, tick: int) -> None:
+        """Drop what is known of ticks before `tick` (they are complete)."""
+        if self._counts:
+            self._counts = {key: c for key, c in self._counts.items() if key[1] >= tick}
+
+    def describe(self, agent: int, tick: int) -> str:
+        """E.g. "4 refused as wrong_start"; "" if none was refused."""
+        got = self._counts.get((agent, tick))
+        if not got:
+            return ""
+        return " and ".join(f"{c} refused as {reason}" for reason, c in sorted(got.items()))
+
+    def note(self, robots: list[int], tick: int, ids: list[str]) -> str:
+        """What was refused of `robots` for `tick`, for a timeout's reason: "" if nothing,
+        ": 4 refused as wrong_start" for one robot, ": A2: 1 refused as ...; A3: ..." for more."""
+        said = [(ids[i], self.describe(i, tick)) for i in robots]
+        said = [(rid, text) for rid, text in said if text]
+        if not said:
+            return ""
+        one = len(robots) == 1
+        return ": " + "; ".join(text if one else f"{rid}: {text}" for rid, text in said)
