@@ -145,6 +145,22 @@ Triple = tuple[float, float, float]
 
 
 @dataclass(frozen=True)
+class RefereeSpec:
+    """[referee]: what the world accepts as a robot's motion over one period (docs/model.md,
+    "What the world accepts as a robot's motion"; world/referee.py): the largest rise of |v|,
+    |omega1|, |omega2| per second (m/s², rad/s², rad/s²) and the tolerance on every limit L (a
+    motion is implausible beyond L (1 + rel_tol) + abs_tol)."""
+
+    rise: Triple = (5.0, 15.0, 5.0)
+    rel_tol: float = 0.05
+    abs_tol: float = 1e-9
+
+    @property
+    def is_default(self) -> bool:
+        return self == RefereeSpec()
+
+
+@dataclass(frozen=True)
 class PlantOverride:
     """[[plant.robots]]: robot `id`'s own values of [plant] keys (None: the section's)."""
 
@@ -226,6 +242,7 @@ class Scenario:
     comm: Comm = field(default_factory=Comm)
     plant: PlantSpec = field(default_factory=PlantSpec)
     controller: ControllerSpec = field(default_factory=ControllerSpec)  # every robot's default
+    referee: RefereeSpec = field(default_factory=RefereeSpec)
 
     @property
     def n(self) -> int:
@@ -693,6 +710,7 @@ def from_dict(data: dict, source: str = "scenario") -> Scenario:
     comm = _read_comm(top.table("comm", {}), seen, source)
     plant = _read_plant(top.table("plant", {}), [r.id for r in robots], geometry)
     default_law = _read_controller(top.table("controller")) if top.has("controller") else None
+    referee = _read_referee(top.table("referee", {}))
     top.done()
 
     sc = Scenario(
@@ -710,6 +728,7 @@ def from_dict(data: dict, source: str = "scenario") -> Scenario:
         comm=comm,
         plant=plant,
         controller=default_law or ControllerSpec(),
+        referee=referee,
     )
     for rid, rp in zip(sc.ids, sc.robot_plant().robots, strict=True):
         if 0 < rp.lag < dt / 2:  # RK4 on a(t)' = (c - a) / tau is stable for dt / tau < 2.78
@@ -758,6 +777,17 @@ def _read_controller(t: _Reader) -> ControllerSpec:
     problem = spec_problem(spec)
     if problem:
         raise t.fail("law", problem)
+    t.done()
+    return spec
+
+
+def _read_referee(t: _Reader) -> RefereeSpec:
+    d = RefereeSpec()
+    spec = RefereeSpec(
+        rise=t.vector("rise", 3, list(d.rise), positive=True),
+        rel_tol=t.number("rel_tol", d.rel_tol, nonneg=True),
+        abs_tol=t.number("abs_tol", d.abs_tol, nonneg=True),
+    )
     t.done()
     return spec
 
@@ -1038,6 +1068,8 @@ def to_dict(sc: Scenario) -> dict:
         out["plant"] = _plant_dict(sc.plant)
     if not sc.controller.is_lbcs:  # likewise
         out["controller"] = sc.controller.as_dict()
+    if not sc.referee.is_default:  # likewise
+        out["referee"] = {**asdict(sc.referee), "rise": list(sc.referee.rise)}
     return out
 
 

@@ -116,7 +116,7 @@ def check(sc: S.Scenario, state: np.ndarray, outcome: str) -> dict:
     and after the first), and how many periods trip. The world does not judge the row a run
     ends at as a failure (`FAILURES`: outside the domain of L the bounds do not hold), so
     neither does this."""
-    b = Bounds.of(sc.flock_params(), sc.robot_plant(), sc.H)
+    b = Bounds.of(sc.flock_params(), sc.robot_plant(), sc.H, sc.referee)
     K, n = state.shape[0] - 1 - (outcome in FAILURES), state.shape[1]
     if K < 1:
         return {"periods": 0, "trips": 0}

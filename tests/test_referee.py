@@ -9,6 +9,7 @@ twin's; random values in every AgentState field never crash the world nor change
 from __future__ import annotations
 
 import math
+import re
 import subprocess
 import sys
 from dataclasses import replace
@@ -386,3 +387,28 @@ def test_random_values_in_every_field_never_crash_the_world_nor_change_a_row(tmp
     known = {*codec.REASONS, *REFUSALS, "key_mismatch", "foreign_key"} - {"internal"}
     assert sum(drops.values()) > 300 and set(drops) <= known, drops
     assert {"wrong_time", "wrong_start", "bad_value"} <= set(drops), drops
+
+
+# ---------------------------------------------------------------- the scenario's [referee]
+
+
+def test_a_scenarios_referee_section_sets_the_rises_and_tolerance_and_is_checked():
+    from helpers import builtin_dict
+
+    assert "referee" not in S.to_dict(SC)  # the defaults: scenario.toml as it was
+    data = builtin_dict("line")
+    data["referee"] = {"rise": [1.0, 2.0, 3.0], "rel_tol": 0.1}
+    sc = S.from_dict(data)
+    assert sc.referee == S.RefereeSpec(rise=(1.0, 2.0, 3.0), rel_tol=0.1)
+    assert S.loads(sc.to_toml()).referee == sc.referee
+    b = Bounds.of(sc.flock_params(), sc.robot_plant(), sc.H, sc.referee)
+    assert b.rise == (1.0, 2.0, 3.0) and b.rel_tol == 0.1 and b.abs_tol == S.RefereeSpec().abs_tol
+    for bad, msg in [
+        ({"rise": [1.0, 0.0, 1.0]}, "'referee.rise[1]' must be positive, got 0.0"),
+        ({"rise": 2.0}, "'referee.rise' must be a list of 3 numbers"),
+        ({"rel_tol": -0.1}, "'referee.rel_tol' must not be negative"),
+        ({"slack": 1}, "unknown key(s) ['slack'] in 'referee'"),
+    ]:
+        data["referee"] = bad
+        with pytest.raises(S.ScenarioError, match=re.escape(msg)):
+            S.from_dict(data)

@@ -134,7 +134,7 @@ class WorldNode:
         # the referee (world/referee.py): start states and times checked, rows judged
         self.starts = [row.tobytes() for row in sc.start_state()]
         self.refused = Refusals()
-        self.referee = Referee(Bounds.of(self.book.p, self.book.plant, sc.H))
+        self.referee = Referee(Bounds.of(self.book.p, self.book.plant, sc.H, sc.referee))
         self.implausible: Implausible | None = None
 
     # ---------------------------------------------------------------- handlers (any thread)

@@ -23,6 +23,7 @@ import numpy as np
 
 from ..agents.params import FlockParams
 from ..agents.plant import Plant, true_geometry
+from ..scenario import RefereeSpec
 
 WRONG_START = "wrong_start"  # a tick-0 state that is not bit for bit the robot's scenario start
 WRONG_TIME = "wrong_time"  # a state whose t is not tick * H
@@ -38,11 +39,7 @@ QUANTITIES = (
 )
 UNITS = ("m", "rad", "rad", "m/s", "rad/s", "rad/s")
 
-# The documented defaults (docs/model.md): the largest rise of |v|, |ω1|, |ω2| an honest robot
-# shows in one period, per second (m/s², rad/s², rad/s²), and the tolerance on every limit.
-RISE = (5.0, 15.0, 5.0)
-REL_TOL = 0.05
-ABS_TOL = 1e-9
+DEFAULTS = RefereeSpec()  # the scenario's [referee]: rises per second and the tolerance
 
 
 def refusal(tick: int, t: float, state: np.ndarray, start: bytes, H: float) -> str | None:
@@ -67,15 +64,17 @@ class Bounds:
     v_max: float
     omega1_max: float
     omega2_max: float
-    rise: tuple[float, float, float] = RISE
-    rel_tol: float = REL_TOL
-    abs_tol: float = ABS_TOL
+    rise: tuple[float, float, float] = DEFAULTS.rise
+    rel_tol: float = DEFAULTS.rel_tol
+    abs_tol: float = DEFAULTS.abs_tol
 
     @staticmethod
-    def of(p: FlockParams, plant: Plant, H: float, **tolerance) -> Bounds:
-        """The bounds of a flock (`p`) whose robots move as `plant` (their true lengths)."""
+    def of(p: FlockParams, plant: Plant, H: float, spec: RefereeSpec = DEFAULTS) -> Bounds:
+        """The bounds of a flock (`p`) whose robots move as `plant` (their true lengths), with
+        the scenario's [referee] `spec`."""
         half_l1 = true_geometry(p, plant)[:, 0].copy()
-        return Bounds(H, half_l1, p.v_max, p.omega1_max, p.omega2_max, **tolerance)
+        return Bounds(H, half_l1, p.v_max, p.omega1_max, p.omega2_max, spec.rise, spec.rel_tol,
+                      spec.abs_tol)  # fmt: skip
 
     def limits(self) -> np.ndarray:
         """(6,): the bare limit of each quantity over one period (no tolerance)."""
