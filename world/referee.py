@@ -88,23 +88,23 @@ class Bounds:
 
 
 def hitch(state: np.ndarray, half_l1: np.ndarray) -> np.ndarray:
-    """(n, 2): the centre of each tractor's rear axle, where the trailer is hitched; it moves
-    with velocity v (cos θ1, sin θ1) (docs/model.md §1), whatever the steering."""
+    """(2, n): the centre of each tractor's rear axle (x and y), where the trailer is hitched; it
+    moves with velocity v (cos θ1, sin θ1) (docs/model.md §1), whatever the steering."""
     th = state[:, 2]
-    return state[:, 0:2] - half_l1[:, None] * np.stack([np.cos(th), np.sin(th)], axis=1)
+    return np.stack((state[:, 0] - half_l1 * np.cos(th), state[:, 1] - half_l1 * np.sin(th)))
 
 
-def motion(before: np.ndarray, after: np.ndarray, half_l1: np.ndarray) -> np.ndarray:
+def motion(
+    before: np.ndarray, after: np.ndarray, half_l1: np.ndarray, hitches: tuple | None = None
+) -> np.ndarray:
     """(n, 6): each robot's motion from row `before` to row `after` ((n, 7) each), in
-    `QUANTITIES`. A rise of |x| is |after| − |before| on one side of 0, and |after| where the
-    sign changed (it went through 0 on the way)."""
-    d = after - before
-    th = np.stack((after[:, 2], before[:, 2]))
-    c, s = np.cos(th), np.sin(th)
+    `QUANTITIES` (`hitches`: their `hitch`es, if known). A rise of |x| is |after| − |before| on
+    one side of 0, and |after| where the sign changed (it went through 0 on the way)."""
+    hb, ha = hitches or (hitch(before, half_l1), hitch(after, half_l1))
+    d = ha - hb
     out = np.empty((before.shape[0], 6))
-    np.hypot(d[:, 0] - half_l1 * (c[0] - c[1]), d[:, 1] - half_l1 * (s[0] - s[1]), out=out[:, 0])
-    np.abs(d[:, 3], out=out[:, 1])
-    np.abs(d[:, 2], out=out[:, 2])
+    np.hypot(d[0], d[1], out=out[:, 0])
+    np.abs(after[:, 3:1:-1] - before[:, 3:1:-1], out=out[:, 1:3])
     rates = after[:, 4:7]
     same = rates * before[:, 4:7] > 0
     np.subtract(np.abs(rates), np.abs(before[:, 4:7]) * same, out=out[:, 3:6])
@@ -170,19 +170,21 @@ class Referee:
         with np.errstate(divide="ignore"):
             self.scale = np.where(np.isfinite(bounds.limits()), 1.0 / bounds.limits(), 0.0)
         self.before: np.ndarray | None = None  # the last accepted row
+        self._hitch: np.ndarray | None = None  # its hitches
         self.worst = np.zeros(len(QUANTITIES))
 
     def take(self, state: np.ndarray) -> Implausible | None:
         """None (and the row becomes the last accepted one) if every robot's motion to `state`
         is plausible; else the first implausible one (the row is not accepted)."""
+        now = hitch(state, self.bounds.half_l1)
         if self.before is not None:
-            m = motion(self.before, state, self.bounds.half_l1)
+            m = motion(self.before, state, self.bounds.half_l1, (self._hitch, now))
             found = _beyond(m, self.allowed)
             if found is not None:
                 return found
             with np.errstate(invalid="ignore"):
                 np.fmax(self.worst, (m * self.scale).max(axis=0), out=self.worst)
-        self.before = state
+        self.before, self._hitch = state, now
         return None
 
     def summary(self) -> dict[str, float]:
