@@ -148,10 +148,12 @@ Triple = tuple[float, float, float]
 class RefereeSpec:
     """[referee]: what the world accepts as a robot's motion over one period (docs/model.md,
     "What the world accepts as a robot's motion"; world/referee.py): the largest rise of |v|,
-    |omega1|, |omega2| per second (m/s², rad/s², rad/s²) and the tolerance on every limit L (a
-    motion is implausible beyond L (1 + rel_tol) + abs_tol)."""
+    |omega1|, |omega2| per second (m/s², rad/s², rad/s²) over any period but the first
+    (`rise`) and over the first, from the scenario's start state (`start_rise`), and the
+    tolerance on every limit L (a motion is implausible beyond L (1 + rel_tol) + abs_tol)."""
 
-    rise: Triple = (5.0, 15.0, 5.0)
+    rise: Triple = (3.0, 6.0, 8.0)
+    start_rise: Triple = (6.0, 20.0, 10.0)
     rel_tol: float = 0.05
     abs_tol: float = 1e-9
 
@@ -785,6 +787,7 @@ def _read_referee(t: _Reader) -> RefereeSpec:
     d = RefereeSpec()
     spec = RefereeSpec(
         rise=t.vector("rise", 3, list(d.rise), positive=True),
+        start_rise=t.vector("start_rise", 3, list(d.start_rise), positive=True),
         rel_tol=t.number("rel_tol", d.rel_tol, nonneg=True),
         abs_tol=t.number("abs_tol", d.abs_tol, nonneg=True),
     )
@@ -1069,7 +1072,8 @@ def to_dict(sc: Scenario) -> dict:
     if not sc.controller.is_lbcs:  # likewise
         out["controller"] = sc.controller.as_dict()
     if not sc.referee.is_default:  # likewise
-        out["referee"] = {**asdict(sc.referee), "rise": list(sc.referee.rise)}
+        r = sc.referee
+        out["referee"] = {**asdict(r), "rise": list(r.rise), "start_rise": list(r.start_rise)}
     return out
 
 

@@ -12,9 +12,10 @@ the `mild` and `realistic` plants (predict at delay 0, hold at 0.2 s); `--discs`
 one (peer model, delay) of that study's grid, with the ideal and the mild plant; and a few
 distributed runs, where the world's own check ran. Runs that drive the agents (apf, pose noise)
 stop at --t-max-agents s (past every formation's first obstacle passage); the rest run to their
-scenario's t_max. Prints each run's worst ratio (motion / bare limit) per quantity and writes
-runs.csv (one line per run) and worst.json (the worst ratio of each quantity, where it happened,
-and the largest per-period rise of |v|, |ω1|, |ω2| in m/s² and rad/s²) under --out.
+scenario's t_max. Prints each run's worst ratio (motion / bare limit: the first period's rises
+against `start_rise`) per quantity and writes runs.csv (one line per run) and worst.json (the
+worst ratio of each quantity, where it happened, and the largest rise of |v|, |ω1|, |ω2| per
+second in the first period and in any other, m/s² and rad/s²) under --out.
 """
 
 from __future__ import annotations
@@ -122,17 +123,19 @@ def check(sc: S.Scenario, state: np.ndarray, outcome: str) -> dict:
         return {"periods": 0, "trips": 0}
     before, after = state[:K].reshape(-1, 7), state[1 : K + 1].reshape(-1, 7)
     m = motion(before, after, np.tile(b.half_l1, K))  # (K n, 6)
+    limits = np.tile(b.limits(), (K * n, 1))
+    limits[:n] = b.limits(first=True)  # the first period, from the scenario's start state
     with np.errstate(divide="ignore", invalid="ignore"):
-        r = np.where(np.isfinite(b.limits()), m / b.limits(), 0.0)
-    trips = sum(judge(state[k], state[k + 1], b) is not None for k in range(K))
+        r = np.where(np.isfinite(limits), m / limits, 0.0)
+    trips = sum(judge(state[k], state[k + 1], b, first=k == 0) is not None for k in range(K))
     out = {"periods": K, "trips": int(trips)}
     for q, name in enumerate(QUANTITIES):
         j = int(np.argmax(r[:, q]))
         out[name] = {"ratio": float(r[j, q]), "value": float(m[j, q]), "tick": j // n,
                      "robot": sc.ids[j % n]}  # fmt: skip
-    out["max_rise_per_s"] = [float(m[:, q].max() / sc.H) for q in (3, 4, 5)]
     later = m[n:] if K > 1 else np.zeros((1, 6))
-    out["max_rise_per_s_after_tick_0"] = [float(later[:, q].max() / sc.H) for q in (3, 4, 5)]
+    out["max_rise_per_s_first"] = [float(m[:n, q].max() / sc.H) for q in (3, 4, 5)]
+    out["max_rise_per_s"] = [float(later[:, q].max() / sc.H) for q in (3, 4, 5)]
     return out
 
 
@@ -184,10 +187,10 @@ def main(argv: list[str] | None = None) -> int:
         w = worst[name]
         print(f"  {name:20s} {w['ratio']:.4f}  ({w['run']}, tick {w['tick']}, {w['robot']})")
     print(
-        "  largest rise per second |v|, |w1|, |w2|:",
+        "  largest rise per second |v|, |w1|, |w2| after the first period:",
         worst["max_rise_per_s"],
-        "after tick 0:",
-        worst["max_rise_per_s_after_tick_0"],
+        "in the first:",
+        worst["max_rise_per_s_first"],
     )
     trips = [r["label"] for r in results if r["trips"]]
     implausible = [r["label"] for r in results if r["outcome"] == "implausible"]
@@ -209,8 +212,8 @@ def summarize(results: list[dict]) -> dict:
         worst[name] = {"run": best["label"], **best[name]}
     rises = [r["max_rise_per_s"] for r in results if "max_rise_per_s" in r]
     worst["max_rise_per_s"] = [round(max(x[q] for x in rises), 4) for q in range(3)]
-    later = [r["max_rise_per_s_after_tick_0"] for r in results if "max_rise_per_s" in r]
-    worst["max_rise_per_s_after_tick_0"] = [round(max(x[q] for x in later), 4) for q in range(3)]
+    first = [r["max_rise_per_s_first"] for r in results if "max_rise_per_s" in r]
+    worst["max_rise_per_s_first"] = [round(max(x[q] for x in first), 4) for q in range(3)]
     worst["trips"] = sum(r["trips"] for r in results)
     worst["by_group"] = {
         g: {name: round(max(r[name]["ratio"] for r in results if r["group"] == g and name in r), 4)

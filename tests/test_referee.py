@@ -211,7 +211,7 @@ def test_the_referee_judges_from_the_last_row_it_accepted_and_keeps_the_worst_ra
     a = cruising()
     assert ref.take(a) is None and ref.summary() == dict.fromkeys(QUANTITIES, 0.0)
     b = a.copy()
-    b[:, 4] += 0.5 * BOUNDS.limits()[3]
+    b[:, 4] += 0.5 * BOUNDS.limits(first=True)[3]  # the first period
     assert ref.take(b) is None
     assert ref.summary()["speed rise"] == pytest.approx(0.5, abs=1e-4)
     jump = b.copy()
@@ -412,3 +412,22 @@ def test_a_scenarios_referee_section_sets_the_rises_and_tolerance_and_is_checked
         data["referee"] = bad
         with pytest.raises(S.ScenarioError, match=re.escape(msg)):
             S.from_dict(data)
+
+
+def test_the_first_period_from_the_scenarios_start_has_its_own_allowance():
+    """The start state is the scenario's, not the law's: the first period's transient is the
+    largest an honest robot shows (the column's leader turns 0.88 rad/s in it)."""
+    assert all(s >= r for s, r in zip(BOUNDS.start_rise, BOUNDS.rise, strict=True))
+    q = "tractor rate rise"
+    between = 0.5 * (BOUNDS.allowed()[4] + BOUNDS.allowed(first=True)[4])
+    assert judge(*moved(q, between), BOUNDS, first=True) is None
+    assert judge(*moved(q, between), BOUNDS).quantity == q
+    ref = Referee(BOUNDS)
+    before, after = moved(q, between)
+    assert ref.take(before) is None and ref.take(after) is None  # the first period
+    again = after.copy()
+    again[2, 5] += between
+    assert ref.take(again).quantity == q  # any later one
+    sc = inprocess.run(S.load("column").with_time(t_max=1)).arrays["state"]
+    b = Bounds.of(S.load("column").flock_params(), SC.robot_plant(), SC.H)
+    assert judge(sc[0], sc[1], b) is not None and judge(sc[0], sc[1], b, first=True) is None

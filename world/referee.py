@@ -56,8 +56,9 @@ def refusal(tick: int, t: float, state: np.ndarray, start: bytes, H: float) -> s
 class Bounds:
     """What a robot's motion over one period H may be: each robot's true L1ᵗ/2 (`half_l1`, (n,)),
     the nominal dynamic bounds v_max, v_max/|ρ_min| (inf: unbounded steering), ω2_max, the rises
-    of |v|, |ω1|, |ω2| per second (`rise`) and the tolerance: a value is beyond its limit L when
-    it exceeds L (1 + rel_tol) + abs_tol."""
+    of |v|, |ω1|, |ω2| per second (`rise`; `start_rise` over the first period, from the
+    scenario's start state) and the tolerance: a value is beyond its limit L when it exceeds
+    L (1 + rel_tol) + abs_tol."""
 
     H: float
     half_l1: np.ndarray
@@ -65,6 +66,7 @@ class Bounds:
     omega1_max: float
     omega2_max: float
     rise: tuple[float, float, float] = DEFAULTS.rise
+    start_rise: tuple[float, float, float] = DEFAULTS.start_rise
     rel_tol: float = DEFAULTS.rel_tol
     abs_tol: float = DEFAULTS.abs_tol
 
@@ -73,18 +75,19 @@ class Bounds:
         """The bounds of a flock (`p`) whose robots move as `plant` (their true lengths), with
         the scenario's [referee] `spec`."""
         half_l1 = true_geometry(p, plant)[:, 0].copy()
-        return Bounds(H, half_l1, p.v_max, p.omega1_max, p.omega2_max, spec.rise, spec.rel_tol,
-                      spec.abs_tol)  # fmt: skip
+        return Bounds(H, half_l1, p.v_max, p.omega1_max, p.omega2_max, spec.rise,
+                      spec.start_rise, spec.rel_tol, spec.abs_tol)  # fmt: skip
 
-    def limits(self) -> np.ndarray:
-        """(6,): the bare limit of each quantity over one period (no tolerance)."""
-        H, (av, a1, a2) = self.H, self.rise
+    def limits(self, first: bool = False) -> np.ndarray:
+        """(6,): the bare limit of each quantity over one period (no tolerance); `first`: the
+        first period, from the start state."""
+        H, (av, a1, a2) = self.H, self.start_rise if first else self.rise
         return np.array([H * self.v_max, H * self.omega2_max, H * self.omega1_max,
                          av * H, a1 * H, a2 * H])  # fmt: skip
 
-    def allowed(self) -> np.ndarray:
+    def allowed(self, first: bool = False) -> np.ndarray:
         """(6,): each limit with the tolerance, beyond which a motion is implausible."""
-        return self.limits() * (1.0 + self.rel_tol) + self.abs_tol
+        return self.limits(first) * (1.0 + self.rel_tol) + self.abs_tol
 
 
 def hitch(state: np.ndarray, half_l1: np.ndarray) -> np.ndarray:
@@ -111,10 +114,13 @@ def motion(
     return out
 
 
-def ratios(before: np.ndarray, after: np.ndarray, bounds: Bounds) -> np.ndarray:
-    """(n, 6): each robot's motion over its bare limits (0 where a limit is infinite)."""
+def ratios(
+    before: np.ndarray, after: np.ndarray, bounds: Bounds, first: bool = False
+) -> np.ndarray:
+    """(n, 6): each robot's motion over its bare limits (0 where a limit is infinite); `first`:
+    over the first period."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        r = motion(before, after, bounds.half_l1) / bounds.limits()
+        r = motion(before, after, bounds.half_l1) / bounds.limits(first)
     return np.where(np.isfinite(r), r, 0.0)
 
 
@@ -143,11 +149,13 @@ class Implausible:
                 "limit": self.limit, "unit": self.unit}  # fmt: skip
 
 
-def judge(before: np.ndarray, after: np.ndarray, bounds: Bounds) -> Implausible | None:
+def judge(
+    before: np.ndarray, after: np.ndarray, bounds: Bounds, first: bool = False
+) -> Implausible | None:
     """The first robot (in index order, then `QUANTITIES` order) whose motion from row `before`
-    to row `after` is beyond its limit, or None. NaN passes (the stop rules end a non-finite
-    row as `not_finite`)."""
-    return _beyond(motion(before, after, bounds.half_l1), bounds.allowed())
+    to row `after` is beyond its limit, or None (`first`: the first period, from the start
+    state). NaN passes (the stop rules end a non-finite row as `not_finite`)."""
+    return _beyond(motion(before, after, bounds.half_l1), bounds.allowed(first))
 
 
 def _beyond(m: np.ndarray, allowed: np.ndarray) -> Implausible | None:
@@ -166,11 +174,13 @@ class Referee:
 
     def __init__(self, bounds: Bounds):
         self.bounds = bounds
-        self.allowed = bounds.allowed()
+        self.allowed = bounds.allowed(), bounds.allowed(first=True)
         with np.errstate(divide="ignore"):
-            self.scale = np.where(np.isfinite(bounds.limits()), 1.0 / bounds.limits(), 0.0)
+            self.scale = tuple(np.where(np.isfinite(lim), 1.0 / lim, 0.0)
+                               for lim in (bounds.limits(), bounds.limits(first=True)))  # fmt: skip
         self.before: np.ndarray | None = None  # the last accepted row
         self._hitch: np.ndarray | None = None  # its hitches
+        self.rows = 0  # rows accepted
         self.worst = np.zeros(len(QUANTITIES))
 
     def take(self, state: np.ndarray) -> Implausible | None:
@@ -178,13 +188,15 @@ class Referee:
         is plausible; else the first implausible one (the row is not accepted)."""
         now = hitch(state, self.bounds.half_l1)
         if self.before is not None:
+            first = self.rows == 1
             m = motion(self.before, state, self.bounds.half_l1, (self._hitch, now))
-            found = _beyond(m, self.allowed)
+            found = _beyond(m, self.allowed[first])
             if found is not None:
                 return found
             with np.errstate(invalid="ignore"):
-                np.fmax(self.worst, (m * self.scale).max(axis=0), out=self.worst)
+                np.fmax(self.worst, (m * self.scale[first]).max(axis=0), out=self.worst)
         self.before, self._hitch = state, now
+        self.rows += 1
         return None
 
     def summary(self) -> dict[str, float]:
