@@ -32,7 +32,7 @@ import numpy as np
 
 from trailerflock.agents.node import AgentNode, AgentOptions
 from trailerflock.protocol import codec
-from trailerflock.protocol.messages import AgentState
+from trailerflock.protocol.messages import SCHEMA_VERSION, AgentState
 from trailerflock.protocol.session import SessionOptions
 
 FUZZ_PER_TICK = 20
@@ -127,7 +127,9 @@ class Liar(AgentNode):
                    "x", [1] * 70]  # fmt: skip
         d = {
             "type": ["agent_state", "tick", 5][rng.integers(3)] if rng.integers(8) else "?",
-            "schema": [2, 2, 2, 1, "2"][rng.integers(5)],
+            "schema": ([SCHEMA_VERSION] * 3 + [SCHEMA_VERSION - 1, str(SCHEMA_VERSION)])[
+                rng.integers(5)
+            ],
             "run_id": self.run_id if rng.integers(8) else "other",
             "agent": [self.me, self.me, integer()][rng.integers(3)],
             "tick": [tick, integer()][rng.integers(2)],
@@ -148,8 +150,9 @@ class Liar(AgentNode):
 
     def state_map(self, tick: int, t: float, state, sigma, peer_ticks) -> dict:
         """A well-formed AgentState map of the robot's."""
-        return {"type": "agent_state", "schema": 2, "run_id": self.run_id, "agent": self.me,
-                "tick": tick, "t": float(t), "state": np.asarray(state, "<f8").tobytes(),
+        return {"type": "agent_state", "schema": SCHEMA_VERSION, "run_id": self.run_id,
+                "agent": self.me, "tick": tick, "t": float(t),
+                "state": np.asarray(state, "<f8").tobytes(),
                 "sigma": np.asarray(sigma, "<f8").tobytes(),
                 "peer_ticks": np.asarray(peer_ticks, "<i4").tobytes(), "report": []}  # fmt: skip
 

@@ -271,7 +271,7 @@ class WorldNode:
         if self.announced < ready:
             self._announce(ready)
 
-    def _publish_row(self, row) -> None:
+    def _publish_row(self, row: Row) -> None:
         """(lock held) Put a row the world took on P/world/row (its history for listeners)."""
         if self.row_pub is not None:
             self.row_pub.put(codec.encode(row_message(self.run_id, row), check=False))
