@@ -7,7 +7,8 @@ is read from scenario.toml beside it) as a pure subscriber: it publishes nothing
 no token. Row 0 comes from the agents' start states (repeated until the first Tick), rows 1..T-1
 from the relayed Ticks, the last row T from the Stop. On Stop it writes OUT (ticks (K,), t (K,),
 state (K, n, 7), pose (K, n, 4) = x, y, theta1, theta2, sigma (K, n, 3), outcome, stop_tick,
-drops) and exits 0. Anything it cannot read is counted by reason and ignored.
+drops, received = the tick of every Tick in the order it was taken from the inbox, repeats
+included) and exits 0. Anything it cannot read is counted by reason and ignored.
 """
 
 from __future__ import annotations
@@ -135,6 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     sigmas: dict[int, np.ndarray] = {}
     times: dict[int, float] = {0: 0.0}
     start = np.full((n, 7), np.nan)
+    received: list[int] = []  # the tick of every Tick, in the order taken from the inbox
     stop = None
 
     def take(kind: str, sample: zenoh.Sample) -> None:
@@ -177,6 +179,8 @@ def main(argv: list[str] | None = None) -> int:
                 if msg["tick"] == 0 and np.isnan(start[msg["agent"]]).any():
                     start[msg["agent"]] = msg["state"]  # the first of the repeats
                 continue
+            if kind == "tick":
+                received.append(msg["tick"])
             got = row_of(msg)
             if got is not None:
                 k, state, sigma = got
@@ -200,6 +204,7 @@ def main(argv: list[str] | None = None) -> int:
         reason=stop["reason"],
         stop_tick=stop["tick"],
         drops=json.dumps(drops),
+        received=np.array(received, np.int64),
     )
     print(f"listener: {len(ticks)} rows, stop {stop['outcome']} at tick {stop['tick']}, "
           f"drops {drops}", file=sys.stderr)  # fmt: skip
