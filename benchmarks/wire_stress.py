@@ -1,7 +1,8 @@
 """Wire stress: the conformance listener against many short distributed runs; every tick must come.
 
     python benchmarks/wire_stress.py --runs 100 [--t-max 20] [--wire both] [--busy 0.5]
-        [--scenario arrowhead] [--listener PATH] [--seed 1] [--out DIR] [--json F]
+        [--loops N] [--nice N] [--stall MS] [--scenario arrowhead] [--listener PATH] [--seed 1]
+        [--out DIR] [--json F]
 
 Each run is a distributed lockstep run of `--scenario` with `--t-max` (20 s: 200 ticks), not
 recorded, watched by the listener of tests/wire_programs/ (or `--listener PATH`, a program with
@@ -9,8 +10,11 @@ the same command line and output) as in tests/test_wire_conformance.py: the list
 run.json is there, and the launcher's `wrap` hook holds agent A1 back until the listener has
 touched its ready file, so it hears the run from the start states on. `--wire both` alternates
 relay and p2p; `--busy F` puts a fraction F of the runs (spread evenly over both wires) under one
-busy-loop process per core, started before the run and killed after it. `--seed` shuffles the
-order in which the planned runs are carried out.
+busy-loop process per core (or `--loops N` of them), started before the run and killed after
+it. `--nice N` starts the listener at niceness N (a listener in the background: it then falls
+behind when the machine is busy); `--stall MS` stops it (SIGSTOP, SIGCONT) for MS ms at random
+moments, every 2 to 6 times MS, as a machine too busy to run it would. `--seed` shuffles the
+order in which the planned runs are carried out (and draws the stalls).
 
 A run passes when the world ended it at `t_max` after T ticks and the listener exited 0 on the
 Stop of tick T, having taken (its saved array `received`) every Tick 0..T-1 exactly once and in
@@ -68,6 +72,7 @@ class Trial:
     missing: list[int] = field(default_factory=list)
     duplicated: list[int] = field(default_factory=list)
     out_of_order: list[int] = field(default_factory=list)  # ticks taken after a greater one
+    stalls: int = 0  # times the listener was stopped (--stall)
     wall_s: float = 0.0
     problems: dict[str, str] = field(default_factory=dict)
 
@@ -117,46 +122,65 @@ def stop(procs: list[subprocess.Popen]) -> None:
 
 class Listener:
     """Starts the listener once `out`/run.json exists (from a thread, while the main thread runs
-    the launcher); `finish()` waits for its exit (it exits on the Stop) and kills it if late."""
+    the launcher) and, with `stall_ms`, stops it (SIGSTOP) for that long at random moments, once
+    every 2 to 6 stalls' time; `finish()` waits for its exit (it exits on the Stop) and kills it
+    if late."""
 
-    def __init__(self, program: Path, out: Path, poses: Path, flag: Path, log: Path) -> None:
+    def __init__(self, program: Path, out: Path, poses: Path, flag: Path, log: Path,
+                 nice: int = 0, stall_ms: float = 0.0, seed: int = 0) -> None:  # fmt: skip
         self.cmd = [sys.executable, "-I", str(program), str(out / "run.json"), "--out", str(poses),
                     "--ready-file", str(flag), "--timeout", "60"]  # fmt: skip
-        self.out, self.log = out, log
+        if nice:
+            self.cmd = ["nice", "-n", str(nice), *self.cmd]  # nice execs: the PID is the listener's
+        self.out, self.log, self.stall = out, log, stall_ms / 1e3
+        self.rng = random.Random(seed)
         self.proc: subprocess.Popen | None = None
-        self.done = threading.Event()
+        self.stalls = 0
+        self.done = threading.Event()  # no listener is started after it is set
         self.lock = threading.Lock()
         self.thread = threading.Thread(target=self._watch, daemon=True)
         self.thread.start()
 
     def _watch(self) -> None:
-        while not self.done.is_set():
+        while self.proc is None and not self.done.is_set():
             if (self.out / "run.json").exists():  # written whole (atomic) once the world listens
                 with self.lock, open(self.log, "wb") as fh:
                     if not self.done.is_set():
                         self.proc = subprocess.Popen(
                             self.cmd, stdout=fh, stderr=subprocess.STDOUT,
                             stdin=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
-                return
-            time.sleep(0.01)
+            else:
+                time.sleep(0.01)
+        while self.stall and self.proc is not None and self.proc.poll() is None:
+            time.sleep(self.rng.uniform(1.0, 5.0) * self.stall)
+            with self.lock:
+                if self.proc.poll() is not None:
+                    break
+                self.proc.send_signal(signal.SIGSTOP)
+                try:
+                    time.sleep(self.stall)
+                    self.stalls += 1
+                finally:
+                    self.proc.send_signal(signal.SIGCONT)
 
     def finish(self, timeout: float) -> int | None:
         """The listener's exit status (None: it never started or did not exit in time)."""
-        with self.lock:
-            self.done.set()
-        self.thread.join()
-        if self.proc is None:
-            return None
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            return self.proc.wait(timeout=timeout)
-        stop([self.proc])
-        return None
+        self.done.set()
+        with self.lock:  # started by now, or never
+            proc = self.proc
+        rc = None
+        if proc is not None:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                rc = proc.wait(timeout=timeout)
+        self.kill()
+        return rc
 
     def kill(self) -> None:
+        self.done.set()
         with self.lock:
-            self.done.set()
-        if self.proc is not None:
-            stop([self.proc])
+            if self.proc is not None:
+                stop([self.proc])
+        self.thread.join()
 
 
 def check_ticks(trial: Trial, received: list[int], last: int) -> None:
@@ -208,7 +232,7 @@ def check_rows(trial: Trial, got, arrays: dict, last: int) -> None:
         trial.problems["rows"] = "; ".join(problems)
 
 
-def one(trial: Trial, sc, base: Path, program: Path) -> Trial:
+def one(trial: Trial, sc, base: Path, program: Path, args: argparse.Namespace) -> Trial:
     """Carry out `trial` in base/run-NNN and check it."""
     name = f"run-{trial.index:03d}"
     out, poses = base / name, base / f"{name}-listener.npz"
@@ -219,8 +243,9 @@ def one(trial: Trial, sc, base: Path, program: Path) -> Trial:
     def wrap(child: str, cmd: list[str]) -> list[str]:
         return ["sh", "-c", GATE, str(flag), *cmd] if child == gated else cmd
 
-    loops = busy_loops(len(os.sched_getaffinity(0))) if trial.busy else []
-    listener = Listener(program, out, poses, flag, log)
+    loops = busy_loops(args.loops) if trial.busy else []
+    listener = Listener(program, out, poses, flag, log, args.nice, args.stall,
+                        seed=args.seed * 100_003 + trial.index)  # fmt: skip
     t0 = time.perf_counter()
     summary, rc = None, None
     try:
@@ -232,6 +257,7 @@ def one(trial: Trial, sc, base: Path, program: Path) -> Trial:
         rc = listener.finish(timeout=15)
     finally:
         listener.kill()
+        trial.stalls = listener.stalls
         stop(loops)
         trial.wall_s = round(time.perf_counter() - t0, 2)
         left = [p for p in descendants(os.getpid()) if alive(p)]
@@ -309,6 +335,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--t-max", type=float, default=20.0, help="sim seconds (20: 200 ticks)")
     ap.add_argument("--wire", choices=("relay", "p2p", "both"), default="both")
     ap.add_argument("--busy", type=float, default=0.5, help="fraction of runs under busy loops")
+    ap.add_argument("--loops", type=int, default=len(os.sched_getaffinity(0)),
+                    help="busy-loop processes of a busy run (default: one per core)")
+    ap.add_argument("--nice", type=int, default=0, help="the listener's niceness (0..19)")
+    ap.add_argument("--stall", type=float, default=0.0, metavar="MS",
+                    help="stop the listener for MS ms at random moments (a listener that lags)")
     ap.add_argument("--scenario", default="arrowhead")
     ap.add_argument("--listener", type=Path, default=LISTENER, help="the listener program")
     ap.add_argument("--seed", type=int, default=1, help="shuffles the order of the runs")
@@ -323,17 +354,19 @@ def main(argv: list[str] | None = None) -> int:
     base = args.out or Path(tempfile.mkdtemp(prefix="trailerflock-wire-stress-"))
     base.mkdir(parents=True, exist_ok=True)
     program = args.listener.resolve()
-    print(f"{sc.name}, {round(sc.t_max / sc.H)} ticks, listener {program}, folders in {base}",
+    print(f"{sc.name}, {round(sc.t_max / sc.H)} ticks, busy runs with {args.loops} loops,"
+          f" listener {program} (nice {args.nice}, stalls {args.stall:g} ms), folders in {base}",
           flush=True)  # fmt: skip
     trials: list[Trial] = []
     try:
         for trial in plan(args.runs, wires, args.busy, args.seed):
-            t = one(trial, sc, base, program)
+            t = one(trial, sc, base, program, args)
             trials.append(t)
             what = "; ".join(f"{k}: {v}" for k, v in t.problems.items())
             what = f"FAILED {what}" if what else "ok"
             print(f"run {t.index:3d} {t.wire:5s} {'busy' if t.busy else 'idle'}"
                   f" {t.outcome or '-':7s} ticks={t.ticks} taken={t.received} rows={t.rows}"
+                  f"{f' stalls={t.stalls}' if args.stall else ''}"
                   f" wall={t.wall_s:.1f} s {what}", flush=True)  # fmt: skip
             if t.outcome == "interrupted":
                 break
