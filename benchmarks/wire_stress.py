@@ -1,8 +1,8 @@
 """Wire stress: the conformance listener against many short distributed runs; every tick must come.
 
     python benchmarks/wire_stress.py --runs 100 [--t-max 20] [--wire both] [--busy 0.5]
-        [--loops N] [--nice N] [--stall MS] [--scenario arrowhead] [--listener PATH] [--seed 1]
-        [--out DIR] [--json F]
+        [--loops N] [--nice N] [--stall MS [--stall-at K]] [--scenario arrowhead]
+        [--listener PATH] [--seed 1] [--out DIR] [--json F]
 
 Each run is a distributed lockstep run of `--scenario` with `--t-max` (20 s: 200 ticks), not
 recorded, watched by the listener of tests/wire_programs/ (or `--listener PATH`, a program with
@@ -13,8 +13,10 @@ relay and p2p; `--busy F` puts a fraction F of the runs (spread evenly over both
 busy-loop process per core (or `--loops N` of them), started before the run and killed after
 it. `--nice N` starts the listener at niceness N (a listener in the background: it then falls
 behind when the machine is busy); `--stall MS` stops it (SIGSTOP, SIGCONT) for MS ms at random
-moments, every 2 to 6 times MS, as a machine too busy to run it would. `--seed` shuffles the
-order in which the planned runs are carried out (and draws the stalls).
+moments, every 2 to 6 times MS, as a machine too busy to run it would, or with `--stall-at K`
+once, when the world announces Tick T-K (this script subscribes to the run's ticks for that), so
+that the Stop comes while the listener is stopped. `--seed` shuffles the order in which the
+planned runs are carried out (and draws the stalls).
 
 A run passes when the world ended it at `t_max` after T ticks and the listener exited 0 on the
 Stop of tick T, having taken (its saved array `received`) every Tick 0..T-1 exactly once and in
@@ -43,11 +45,14 @@ from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import msgpack
 import numpy as np
+import zenoh
 from procs import alive, descendants  # benchmarks/procs.py, beside this script
 
 from trailerflock.experiment.launcher import run_distributed
 from trailerflock.experiment.options import RunOptions
+from trailerflock.protocol import keys, session
 from trailerflock.scenario import load
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -122,18 +127,20 @@ def stop(procs: list[subprocess.Popen]) -> None:
 
 class Listener:
     """Starts the listener once `out`/run.json exists (from a thread, while the main thread runs
-    the launcher) and, with `stall_ms`, stops it (SIGSTOP) for that long at random moments, once
-    every 2 to 6 stalls' time; `finish()` waits for its exit (it exits on the Stop) and kills it
-    if late."""
+    the launcher) and, with `stall_ms`, stops it (SIGSTOP) for that long: once, when the world
+    announces Tick `stall_tick` (this process subscribes to the run's ticks), or else at random
+    moments, once every 2 to 6 stalls' time. `finish()` waits for its exit (it exits on the
+    Stop) and kills it if late."""
 
     def __init__(self, program: Path, out: Path, poses: Path, flag: Path, log: Path,
-                 nice: int = 0, stall_ms: float = 0.0, seed: int = 0) -> None:  # fmt: skip
+                 nice: int = 0, stall_ms: float = 0.0, seed: int = 0,
+                 stall_tick: int | None = None) -> None:  # fmt: skip
         self.cmd = [sys.executable, "-I", str(program), str(out / "run.json"), "--out", str(poses),
                     "--ready-file", str(flag), "--timeout", "60"]  # fmt: skip
         if nice:
             self.cmd = ["nice", "-n", str(nice), *self.cmd]  # nice execs: the PID is the listener's
         self.out, self.log, self.stall = out, log, stall_ms / 1e3
-        self.rng = random.Random(seed)
+        self.rng, self.stall_tick = random.Random(seed), stall_tick
         self.proc: subprocess.Popen | None = None
         self.stalls = 0
         self.done = threading.Event()  # no listener is started after it is set
@@ -151,6 +158,9 @@ class Listener:
                             stdin=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
             else:
                 time.sleep(0.01)
+        if self.stall and self.stall_tick is not None and self.proc is not None:
+            self._stall_at_tick()
+            return
         while self.stall and self.proc is not None and self.proc.poll() is None:
             time.sleep(self.rng.uniform(1.0, 5.0) * self.stall)
             with self.lock:
@@ -162,6 +172,36 @@ class Listener:
                     self.stalls += 1
                 finally:
                     self.proc.send_signal(signal.SIGCONT)
+
+    def _stall_at_tick(self) -> None:
+        """Stop the listener for `stall` s on the first Tick >= `stall_tick` the world puts."""
+        info = json.loads((self.out / "run.json").read_text())
+        resumed = threading.Event()
+
+        def resume() -> None:
+            with self.lock:
+                if self.proc.poll() is None:
+                    self.proc.send_signal(signal.SIGCONT)
+            resumed.set()
+
+        def on_tick(sample: zenoh.Sample) -> None:
+            tick = msgpack.unpackb(sample.payload.to_bytes())["tick"]
+            with self.lock:
+                if tick < self.stall_tick or self.stalls or self.proc.poll() is not None:
+                    return
+                self.proc.send_signal(signal.SIGSTOP)
+                self.stalls += 1
+            threading.Timer(self.stall, resume).start()
+
+        opts = session.SessionOptions(connect=(info["endpoint"],))
+        with (
+            session.open_node(opts, "client") as zs,
+            session.declare_subscriber(zs, keys.tick_key(info["run_id"]), on_tick),
+        ):
+            while self.proc.poll() is None and not self.done.is_set():
+                time.sleep(0.02)
+        if self.stalls:
+            resumed.wait()
 
     def finish(self, timeout: float) -> int | None:
         """The listener's exit status (None: it never started or did not exit in time)."""
@@ -244,8 +284,9 @@ def one(trial: Trial, sc, base: Path, program: Path, args: argparse.Namespace) -
         return ["sh", "-c", GATE, str(flag), *cmd] if child == gated else cmd
 
     loops = busy_loops(args.loops) if trial.busy else []
+    at = None if args.stall_at is None else last - args.stall_at
     listener = Listener(program, out, poses, flag, log, args.nice, args.stall,
-                        seed=args.seed * 100_003 + trial.index)  # fmt: skip
+                        seed=args.seed * 100_003 + trial.index, stall_tick=at)  # fmt: skip
     t0 = time.perf_counter()
     summary, rc = None, None
     try:
@@ -340,6 +381,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--nice", type=int, default=0, help="the listener's niceness (0..19)")
     ap.add_argument("--stall", type=float, default=0.0, metavar="MS",
                     help="stop the listener for MS ms at random moments (a listener that lags)")
+    ap.add_argument("--stall-at", type=int, metavar="K",
+                    help="one stall only, when the world announces Tick T-K (e.g. 4)")
     ap.add_argument("--scenario", default="arrowhead")
     ap.add_argument("--listener", type=Path, default=LISTENER, help="the listener program")
     ap.add_argument("--seed", type=int, default=1, help="shuffles the order of the runs")
@@ -355,7 +398,8 @@ def main(argv: list[str] | None = None) -> int:
     base.mkdir(parents=True, exist_ok=True)
     program = args.listener.resolve()
     print(f"{sc.name}, {round(sc.t_max / sc.H)} ticks, busy runs with {args.loops} loops,"
-          f" listener {program} (nice {args.nice}, stalls {args.stall:g} ms), folders in {base}",
+          f" listener {program} (nice {args.nice}, stalls {args.stall:g} ms"
+          f"{'' if args.stall_at is None else f' at Tick T-{args.stall_at}'}), folders in {base}",
           flush=True)  # fmt: skip
     trials: list[Trial] = []
     try:
