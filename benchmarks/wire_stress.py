@@ -2,7 +2,7 @@
 
     python benchmarks/wire_stress.py --runs 100 [--t-max 20] [--wire both] [--busy 0.5]
         [--loops N] [--nice N] [--stall MS [--stall-at K]] [--scenario arrowhead]
-        [--listener PATH] [--seed 1] [--out DIR] [--json F]
+        [--listener PATH [--received ticks]] [--seed 1] [--out DIR] [--json F]
 
 Each run is a distributed lockstep run of `--scenario` with `--t-max` (20 s: 200 ticks), not
 recorded, watched by the listener of tests/wire_programs/ (or `--listener PATH`, a program with
@@ -18,13 +18,16 @@ once, when the world announces Tick T-K (this script subscribes to the run's tic
 that the Stop comes while the listener is stopped. `--seed` shuffles the order in which the
 planned runs are carried out (and draws the stalls).
 
-A run passes when the world ended it at `t_max` after T ticks and the listener exited 0 on the
-Stop of tick T, having taken (its saved array `received`) every Tick 0..T-1 exactly once and in
-increasing order, with every row it wrote (state, t, sigma) bit for bit trajectory.npz's, rows
-0..T all there on relay (on p2p a listener assembles rows 1..T-1 from the AgentStates, or none of
-them: 0 and T at least), no message dropped, and no process left. Prints one line per run (what
-was missing, duplicated or out of order), then the failures by kind with a Wilson 95 % interval
-of the failure rate, overall and per wire and load. Exits 1 if any run failed.
+A run passes when the world ended it at `t_max` after T ticks and the listener exited 0 with the
+Stop of tick T, having taken (its saved array `received`, in the order taken) every row 0..T of
+the world's row stream exactly once and in increasing order, with every row it wrote (state, t,
+sigma) bit for bit trajectory.npz's, no message dropped, and no process left.
+`--received ticks` checks a listener of schema 2 instead (`--listener` of the code before the
+row stream; its `received` are the Ticks 0..T-1, its rows 1..T-1 come with them on relay, on p2p
+from the AgentStates or not at all), which is how the old code's figures were measured. Prints
+one line per run (what was missing, duplicated or out of order), then the failures by kind with
+a Wilson 95 % interval of the failure rate, overall and per wire and load. Exits 1 if any run
+failed.
 """
 
 from __future__ import annotations
@@ -72,7 +75,7 @@ class Trial:
     outcome: str = ""
     ticks: int = -1
     stop_tick: int | None = None
-    received: int = 0  # Ticks the listener took
+    received: int = 0  # rows (or Ticks, --received ticks) the listener took
     rows: int = 0  # rows the listener wrote
     missing: list[int] = field(default_factory=list)
     duplicated: list[int] = field(default_factory=list)
@@ -224,7 +227,8 @@ class Listener:
 
 
 def check_ticks(trial: Trial, received: list[int], last: int) -> None:
-    """Every Tick 0..last-1 taken once, in increasing order (`received`: in the order taken)."""
+    """Every tick 0..last-1 taken once, in increasing order (`received`: in the order taken; for
+    rows pass last = T + 1)."""
     counts = Counter(received)
     trial.missing = [k for k in range(last) if k not in counts]
     trial.duplicated = sorted(k for k, c in counts.items() if c > 1)
@@ -247,14 +251,14 @@ def check_ticks(trial: Trial, received: list[int], last: int) -> None:
         )
 
 
-def check_rows(trial: Trial, got, arrays: dict, last: int) -> None:
-    """Every row the listener wrote is trajectory.npz's bit for bit; the rows it must have."""
+def check_rows(trial: Trial, got, arrays: dict, last: int, old: bool = False) -> None:
+    """Every row the listener wrote is trajectory.npz's bit for bit; the rows it must have: all
+    of 0..last (schema 2, `old`: on p2p rows 1..last-1 from the AgentStates, all or none)."""
     ticks = got["ticks"]
     trial.rows = len(ticks)
     problems = []
     inner = [k for k in ticks.tolist() if 0 < k < last]
-    # relay rows come with the Ticks; p2p rows 1..last-1 from the AgentStates, all or none
-    need = set(range(last + 1)) if trial.wire == "relay" or inner else {0, last}
+    need = set(range(last + 1)) if not old or trial.wire == "relay" or inner else {0, last}
     if lost := sorted(need - set(ticks.tolist())):
         problems.append(f"rows {ranges(lost)} missing")
     if ticks.size and (ticks.min() < 0 or ticks.max() > last):
@@ -322,13 +326,14 @@ def one(trial: Trial, sc, base: Path, program: Path, args: argparse.Namespace) -
         trial.problems["no_stop"] = f"listener's Stop: {got['outcome']} at tick {trial.stop_tick}"
     received = got["received"].tolist()
     trial.received = len(received)
-    check_ticks(trial, received, last)
+    old = args.received == "ticks"
+    check_ticks(trial, received, last if old else last + 1)
     if (drops := json.loads(str(got["drops"]))) != {}:
         trial.problems["drops"] = f"listener dropped {drops}"
     if summary is not None:
         with np.load(out / "trajectory.npz") as z:
             arrays = {k: z[k] for k in z.files}
-        check_rows(trial, got, arrays, last)
+        check_rows(trial, got, arrays, last, old)
     return trial
 
 
@@ -385,6 +390,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="one stall only, when the world announces Tick T-K (e.g. 4)")
     ap.add_argument("--scenario", default="arrowhead")
     ap.add_argument("--listener", type=Path, default=LISTENER, help="the listener program")
+    ap.add_argument("--received", choices=("rows", "ticks"), default="rows",
+                    help="what the listener's `received` holds: rows 0..T (schema 3, default)"
+                    " or Ticks 0..T-1 (a schema 2 listener, with --listener)")  # fmt: skip
     ap.add_argument("--seed", type=int, default=1, help="shuffles the order of the runs")
     ap.add_argument("--out", type=Path, help="keep the run folders here (default: a temp dir)")
     ap.add_argument("--json", type=Path, help="write the trials and the tally here")
