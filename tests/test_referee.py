@@ -221,6 +221,32 @@ def test_the_referee_judges_from_the_last_row_it_accepted_and_keeps_the_worst_ra
     assert ref.take(b) is None
 
 
+def test_a_lagged_robots_rises_are_not_judged_its_pose_is():
+    """With an actuator lag the speed loop is a lightly damped oscillator (the line under
+    delay 0.1 s with lag 0.15 s: A2's |v| rises 0.35 m/s in one period, honestly): only the
+    lagged robot's rises go unjudged, not its pose nor the other robots'."""
+    from trailerflock.agents.plant import Plant, RobotPlant
+
+    plant = Plant(tuple(RobotPlant(lag=0.15 if i == 2 else 0.0) for i in range(SC.n)))
+    bounds = Bounds.of(P, plant, SC.H)
+    assert bounds.lagged.tolist() == [i == 2 for i in range(SC.n)]
+    assert Bounds.of(P, SC.robot_plant(), SC.H).lagged is None  # the model: every rise judged
+    a = cruising()
+    for robot, want in ((2, None), (3, "speed rise")):
+        b = a.copy()
+        b[robot, 4] += 1.0  # a 1 m/s jump
+        found = judge(a, b, bounds)
+        assert (found and found.quantity) == want, robot
+    b = a.copy()
+    b[2, 0] += 10.0
+    assert judge(a, b, bounds).quantity == "hitch displacement"
+    ref = Referee(bounds)
+    ref.take(a)
+    b = a.copy()
+    b[2, 4] += 1.0
+    assert ref.take(b) is None and ref.summary()["speed rise"] == 0.0
+
+
 # ---------------------------------------------------------------- the lockstep's judge
 
 

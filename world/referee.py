@@ -58,7 +58,10 @@ class Bounds:
     the nominal dynamic bounds v_max, v_max/|ρ_min| (inf: unbounded steering), ω2_max, the rises
     of |v|, |ω1|, |ω2| per second (`rise`; `start_rise` over the first period, from the
     scenario's start state) and the tolerance: a value is beyond its limit L when it exceeds
-    L (1 + rel_tol) + abs_tol."""
+    L (1 + rel_tol) + abs_tol. `lagged` (n,): robots whose actuator lags (plant `lag` > 0):
+    their rates follow an actuator state the world does not see (the speed loop with a lag is a
+    lightly damped oscillator, docs/model.md §10), so their rises are not judged, only their
+    pose."""
 
     H: float
     half_l1: np.ndarray
@@ -69,14 +72,17 @@ class Bounds:
     start_rise: tuple[float, float, float] = DEFAULTS.start_rise
     rel_tol: float = DEFAULTS.rel_tol
     abs_tol: float = DEFAULTS.abs_tol
+    lagged: np.ndarray | None = None
 
     @staticmethod
     def of(p: FlockParams, plant: Plant, H: float, spec: RefereeSpec = DEFAULTS) -> Bounds:
         """The bounds of a flock (`p`) whose robots move as `plant` (their true lengths), with
         the scenario's [referee] `spec`."""
         half_l1 = true_geometry(p, plant)[:, 0].copy()
+        lagged = np.array([rp.lag > 0 for rp in plant.robots], bool)
         return Bounds(H, half_l1, p.v_max, p.omega1_max, p.omega2_max, spec.rise,
-                      spec.start_rise, spec.rel_tol, spec.abs_tol)  # fmt: skip
+                      spec.start_rise, spec.rel_tol, spec.abs_tol,
+                      lagged if lagged.any() else None)  # fmt: skip
 
     def limits(self, first: bool = False) -> np.ndarray:
         """(6,): the bare limit of each quantity over one period (no tolerance); `first`: the
@@ -86,8 +92,14 @@ class Bounds:
                          av * H, a1 * H, a2 * H])  # fmt: skip
 
     def allowed(self, first: bool = False) -> np.ndarray:
-        """(6,): each limit with the tolerance, beyond which a motion is implausible."""
-        return self.limits(first) * (1.0 + self.rel_tol) + self.abs_tol
+        """(6,), or (n, 6) with lagged robots (their rises: inf): each limit with the tolerance,
+        beyond which a motion is implausible."""
+        allowed = self.limits(first) * (1.0 + self.rel_tol) + self.abs_tol
+        if self.lagged is None:
+            return allowed
+        out = np.tile(allowed, (len(self.lagged), 1))
+        out[self.lagged, 3:] = np.inf
+        return out
 
 
 def hitch(state: np.ndarray, half_l1: np.ndarray) -> np.ndarray:
@@ -164,7 +176,8 @@ def _beyond(m: np.ndarray, allowed: np.ndarray) -> Implausible | None:
     if not beyond.any():
         return None
     i, q = divmod(int(np.argmax(beyond.ravel())), len(QUANTITIES))
-    return Implausible(i, QUANTITIES[q], float(m[i, q]), float(allowed[q]))
+    limit = allowed[i, q] if allowed.ndim == 2 else allowed[q]
+    return Implausible(i, QUANTITIES[q], float(m[i, q]), float(limit))
 
 
 class Referee:
@@ -178,6 +191,9 @@ class Referee:
         with np.errstate(divide="ignore"):
             self.scale = tuple(np.where(np.isfinite(lim), 1.0 / lim, 0.0)
                                for lim in (bounds.limits(), bounds.limits(first=True)))  # fmt: skip
+        if bounds.lagged is not None:  # unjudged rises do not count towards the worst ratios
+            self.scale = tuple(np.where(bounds.lagged[:, None] & (np.arange(6) >= 3), 0.0, sc)
+                               for sc in self.scale)  # fmt: skip
         self.before: np.ndarray | None = None  # the last accepted row
         self._hitch: np.ndarray | None = None  # its hitches
         self.rows = 0  # rows accepted
