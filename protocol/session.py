@@ -382,13 +382,29 @@ def declare_fast_publisher(
 
     Use the same priority for ticks and states: Zenoh keeps order only within one priority.
     """
-    return session.declare_publisher(
-        key,
-        congestion_control=zenoh.CongestionControl.BLOCK,
-        priority=priority,
-        express=True,
-        reliability=zenoh.Reliability.RELIABLE,
-    )
+    return session.declare_publisher(key, **_fast_qos(priority))
+
+
+def _fast_qos(priority: zenoh.Priority = zenoh.Priority.DATA) -> dict[str, Any]:
+    """The QoS of every lockstep publisher, plain or with history: express, BLOCK, RELIABLE."""
+    return {
+        "congestion_control": zenoh.CongestionControl.BLOCK,
+        "priority": priority,
+        "express": True,
+        "reliability": zenoh.Reliability.RELIABLE,
+    }
+
+
+def _logged(callback: Callable[[zenoh.Sample], None], what: str) -> Callable:
+    """`callback`, with any exception it raises logged (naming `what`), never propagated."""
+
+    def safe(sample: zenoh.Sample) -> None:
+        try:
+            callback(sample)
+        except Exception:
+            log.exception("%s failed", what)
+
+    return safe
 
 
 # ---------------------------------------------------------------- history and recovery
@@ -408,10 +424,7 @@ def declare_history_publisher(
     return zenoh.ext.declare_advanced_publisher(
         session,
         key,
-        congestion_control=zenoh.CongestionControl.BLOCK,
-        priority=zenoh.Priority.DATA,
-        express=True,
-        reliability=zenoh.Reliability.RELIABLE,
+        **_fast_qos(),
         cache=zenoh.ext.CacheConfig(max_samples=max(1, keep)),
         sample_miss_detection=zenoh.ext.MissDetectionConfig(sporadic_heartbeat=HEARTBEAT_S),
         publisher_detection=True,
@@ -430,17 +443,10 @@ def declare_history_subscriber(
     each once; missed samples are fetched again from its cache (recovery on its heartbeat).
     ``on_miss(count)`` hears of samples that could not be recovered. Exceptions in the callbacks
     are logged, never propagated. Use it as a context manager to undeclare it."""
-
-    def safe(sample: zenoh.Sample) -> None:
-        try:
-            callback(sample)
-        except Exception:
-            log.exception("subscriber callback on %s failed", key_expr)
-
     sub = zenoh.ext.declare_advanced_subscriber(
         session,
         key_expr,
-        safe,
+        _logged(callback, f"subscriber callback on {key_expr}"),
         history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
         recovery=zenoh.ext.RecoveryConfig(heartbeat=True),
         subscriber_detection=True,
@@ -464,14 +470,8 @@ def declare_subscriber(
     order), not on the caller's thread: share state with locks/events. Use the subscriber as a
     context manager (``with declare_subscriber(...):``) to undeclare it on exit.
     """
-
-    def safe(sample: zenoh.Sample) -> None:
-        try:
-            callback(sample)
-        except Exception:
-            log.exception("subscriber callback on %s failed", key_expr)
-
     origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
+    safe = _logged(callback, f"subscriber callback on {key_expr}")
     return session.declare_subscriber(key_expr, safe, allowed_origin=origin)
 
 
@@ -493,11 +493,5 @@ def watch_liveliness(
     """Call ``callback(sample)`` whenever a token matching ``key_expr`` appears
     (``sample.kind`` PUT) or disappears (DELETE); with ``history``, tokens that exist already are
     reported first. Exceptions in the callback are logged, never propagated."""
-
-    def safe(sample: zenoh.Sample) -> None:
-        try:
-            callback(sample)
-        except Exception:
-            log.exception("liveliness callback on %s failed", key_expr)
-
+    safe = _logged(callback, f"liveliness callback on {key_expr}")
     return session.liveliness().declare_subscriber(key_expr, safe, history=history)
