@@ -1,4 +1,4 @@
-"""The README keeps up with the code: its list of run endings is `world.rules.OUTCOMES`."""
+"""The guide keeps up with the code: its list of run endings is `world.rules.OUTCOMES`."""
 
 from __future__ import annotations
 
@@ -7,14 +7,14 @@ from pathlib import Path
 
 from trailerflock.world.rules import OUTCOMES
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+GUIDE = Path(__file__).resolve().parents[1] / "docs" / "running.md"
 HEADING = "A run ends with one `outcome` (`world/rules.OUTCOMES`):"
 
 
 def readme_outcomes() -> list[tuple[str, str]]:
     """(name, words) of each `- \\`name\\`: words` item of the list under HEADING."""
-    lines = README.read_text().splitlines()
-    assert HEADING in lines, f"README.md has no line {HEADING!r}"
+    lines = GUIDE.read_text().splitlines()
+    assert HEADING in lines, f"docs/running.md has no line {HEADING!r}"
     items = []
     for line in lines[lines.index(HEADING) + 1 :]:
         if not line.strip() and not items:
@@ -22,7 +22,7 @@ def readme_outcomes() -> list[tuple[str, str]]:
         if not line.startswith("- "):
             break
         m = re.fullmatch(r"- `([a-z_]+)`: (\S.*)", line)
-        assert m, f"README.md outcome item not `- \\`name\\`: words`: {line!r}"
+        assert m, f"docs/running.md outcome item not `- \\`name\\`: words`: {line!r}"
         items.append((m[1], m[2]))
     return items
 
