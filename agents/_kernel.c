@@ -1149,38 +1149,302 @@ fail:
     return NULL;
 }
 
-/* ------------------------------------------------------------------ the fused lockstep */
+/* ------------------------------------------------------------------ one agent's period */
 
-/* The in-process run over deterministic links, compiled (experiment/fastpath.py): the twin of
- * Agent + PeerBuffer + the peer models of agents/stepping.py when every link delays every
- * message by the same D whole ticks and loses none (robot plants: see below). Agent i's
- * view at tick k is the logged row max(k - D, 0) with its own row of tick k; 'predict' and
- * 'hold' integrate it (every robot, or robot i alone); 'compensate' first brings it forward
- * from that row, tick by tick to k, setting its own true row at every tick (Compensate.forward
- * under a constant delay), then integrates like 'predict'. Every integration is `run_rk4`, the
- * routine behind kernel.rk4 (rk4_call), with the very arguments the agents' Python path gives
- * it; the world's clearances, L and P are the bindings' own routines. Pinned bitwise to the
- * agents' path by tests/test_fastpath.py.
- *
- * With a plant (robots that do not move as the model, no pose noise): agent i's final
- * integration of each period is rk4_plant's, its own row following its plant (params and state
- * of plant.OwnPlant, this period's standard normals from the chunk's xi), so no two agents share
- * a step even at delay 0; the forwarding of compensate stays the model's (Stepper.period). Each
- * agent's actuator output and disturbance at the period's start go to plant_out, P is measured
- * with them (Row.accel) and each robot's true L1/2, and the clearances in the true geometry
- * when the lengths differ (world.lockstep.Lockstep). */
-enum { M_PREDICT, M_HOLD, M_COMPENSATE, M_INFLATE };
+/* The peer models' codes: agents/peer_models.py registers each model with its code and traits
+ * and passes the code; a model's per-period work is its case in `agent_period`, the one body
+ * both the agents' path (kernel.peer_period) and the fused lockstep run. */
+enum { M_PREDICT, M_HOLD, M_COMPENSATE, M_INFLATE, M_EXTRAPOLATE, N_MODELS };
 
 typedef struct {
     const Law *L;
-    double *hist, *sig, *lyap, *clr, *pw, *bad_step, *bad_state;
     int model;
+    Py_ssize_t me;
+    double dt;
+    long steps;
+    const double *first;        /* (n, 7) the flock the agent knows at the oldest tick b */
+    const double *rows;         /* (span + 1, n, 7) rows of the ticks b .. b + span, or NULL */
+    const unsigned char *known; /* (span + 1, n): rows[m][j] is a true row, or NULL */
+    long span;                  /* ticks to bring the flock forward (0: `first` is the view) */
+    const double *age;          /* (n) how old each row of the view is, ticks */
+    const Plant *plant;         /* the agent's robot's plant, or NULL (it moves as the model) */
+    double *trail;              /* (span + 1, n, 7): the flock known at each tick, or NULL */
+    /* scratch: view, x (n, 7), sg (n, 3), held (n, 3), wide_obst (q, 3), moving (n) */
+    double *view, *x, *sg, *held, *wide_obst;
+    unsigned char *moving;
+} Period;
+
+/* run_rk4 as rk4_call runs it (own_row: a single mover integrates its own row only) under the
+ * law `L`, with `held` sigma rows (NULL: none); -2 out of memory. */
+static long law_rk4(const Law *L, const double *held, const double *s0,
+                    const unsigned char *moving, double dt, long steps, int check,
+                    const Plant *pl, double *s, double *sg0, double *s_bad)
+{
+    Work w;
+    double local[LOCAL_DOUBLES];
+    if (!work_init(&w, L->n, L->q, 1, local))
+        return -2;
+    w.held = held;
+    long bad = run_rk4(s0, L, &w, moving, single_mover(moving, L->n), dt, steps, check, pl, s,
+                       sg0, s_bad);
+    work_free(&w);
+    return bad;
+}
+
+/* Row r dead-reckoned over `steps` RK4 steps of dt: the kinematics with zero accelerations (v,
+ * omega1, omega2 held), each stage as run_rk4 computes a row whose sigma is held at 0. */
+static void coast(double *r, double hl, double dt, long steps)
+{
+    double k[4][7] = {{0}}, t[7];
+    double half = 0.5 * dt, sixth = dt / 6.0;
+    for (long step = 0; step < steps; step++) {
+        for (int st = 0; st < 4; st++) {
+            const double *x = r;
+            if (st > 0) {
+                double h = st == 3 ? dt : half;
+                for (int c = 0; c < 7; c++)
+                    t[c] = r[c] + h * k[st - 1][c];
+                x = t;
+            }
+            double th1 = x[2], c1 = cos(th1), s1 = sin(th1), v = x[4], w1 = x[5];
+            k[st][0] = v * c1 - hl * w1 * s1;
+            k[st][1] = v * s1 + hl * w1 * c1;
+            k[st][2] = w1;
+            k[st][3] = x[6];
+        }
+        for (int c = 0; c < 7; c++)
+            r[c] = r[c] + sixth * (k[0][c] + 2.0 * k[1][c] + 2.0 * k[2][c] + k[3][c]);
+    }
+}
+
+/* Agent p->me's period under its peer model: the flock brought forward from tick b over
+ * p->span periods of the whole flock's closed loop (Stepper.period), the true rows it knows
+ * set at every tick (the forwarding of compensate and inflate: Compensate.forward), then the
+ * model's integration of the period with its barrier checks (its robot on its plant):
+ * predict, compensate: every robot by the closed loop; hold: its own robot alone;
+ * inflate: compensate's with the discs grown by what the stalest peer row can be off (v_max
+ * times its age, at most a quarter of the closest robot-robot clearance; obstacles shrunk by
+ * as much: Stepper.inflated); extrapolate: each peer dead-reckoned over its age, then over the
+ * period at zero accelerations beside its own robot. Returns run_rk4's bad step; -2 out of
+ * memory, -3 unknown model. */
+static long agent_period(const Period *p, double *s, double *sg0, double *s_bad)
+{
+    const Law *L = p->L;
+    Py_ssize_t n = L->n, len = 7 * n, me = p->me;
+    double *view = p->view;
+    memcpy(view, p->first, sizeof(double) * (size_t)len);
+    memset(p->moving, 1, (size_t)n);
+    for (long m = 0; p->known && m <= p->span; m++) {
+        if (m > 0) {
+            if (law_rk4(L, NULL, view, p->moving, p->dt, p->steps, 0, NULL, p->x, p->sg,
+                        s_bad) < -1)
+                return -2;
+            memcpy(view, p->x, sizeof(double) * (size_t)len);
+        }
+        const unsigned char *kn = p->known + m * n;
+        const double *rows = p->rows + m * len;
+        for (Py_ssize_t j = 0; j < n; j++)
+            if (kn[j])
+                memcpy(view + 7 * j, rows + 7 * j, sizeof(double) * 7);
+        if (p->trail)
+            memcpy(p->trail + m * len, view, sizeof(double) * (size_t)len);
+    }
+    double oldest = 0.0; /* the age of the stalest peer row */
+    for (Py_ssize_t j = 0; j < n; j++)
+        if (j != me && p->age[j] > oldest)
+            oldest = p->age[j];
+    const Law *law = L;
+    Law wide = *L;
+    double wide_sc[N_SCALARS];
+    const double *held = NULL;
+    switch (p->model) {
+    case M_PREDICT:
+    case M_COMPENSATE:
+        break;
+    case M_HOLD:
+        memset(p->moving, 0, (size_t)n);
+        p->moving[me] = 1;
+        break;
+    case M_INFLATE:
+        if (oldest > 0) {
+            Work w;
+            double local[LOCAL_DOUBLES], c[12];
+            if (!work_init(&w, n, L->q, 0, local))
+                return -2;
+            clearances(view, L, &w, -1, -1, NULL, c);
+            work_free(&w);
+            double grow = L->sc[VMAX] * oldest * p->dt * (double)p->steps;
+            double quarter = c[4] / 4;
+            double margin = quarter < grow ? quarter : grow; /* Python's min(grow, quarter) */
+            if (margin > 0) {
+                memcpy(wide_sc, L->sc, sizeof wide_sc);
+                wide_sc[R1] += margin;
+                wide_sc[R2] += margin;
+                memcpy(p->wide_obst, L->obst, sizeof(double) * 3 * (size_t)L->q);
+                for (Py_ssize_t o = 0; o < L->q; o++)
+                    p->wide_obst[3 * o + 2] -= margin;
+                wide.sc = wide_sc;
+                wide.obst = p->wide_obst;
+                law = &wide;
+            }
+        }
+        break;
+    case M_EXTRAPOLATE:
+        for (Py_ssize_t j = 0; j < n; j++) {
+            double *h = p->held + 3 * j;
+            h[0] = h[1] = h[2] = j == me ? NAN : 0.0;
+            if (j != me && p->age[j] > 0)
+                coast(view + 7 * j, L->sc[HALF_L1], p->dt, p->steps * (long)p->age[j]);
+        }
+        held = p->held;
+        break;
+    default:
+        return -3;
+    }
+    return law_rk4(law, held, view, p->moving, p->dt, p->steps, 1, p->plant, s, sg0, s_bad);
+}
+
+/* Scratch of `agent_period` for n robots and q obstacles in one block (free() it). */
+static void *period_scratch(Period *p, Py_ssize_t n, Py_ssize_t q)
+{
+    size_t len = 7 * (size_t)n;
+    double *mem = malloc(sizeof(double) * (2 * len + 6 * (size_t)n + 3 * (size_t)q + 1) +
+                         (size_t)n);
+    if (!mem)
+        return NULL;
+    p->view = mem;
+    p->x = p->view + len;
+    p->sg = p->x + len;
+    p->held = p->sg + 3 * n;
+    p->wide_obst = p->held + 3 * n;
+    p->moving = (unsigned char *)(p->wide_obst + 3 * q + 1);
+    return mem;
+}
+
+/* peer_period(first (n, 7), rows (span + 1, n, 7) or (0,), known (span + 1, n) bool or (0,),
+ * age (n), sc, off, hd, obst, model, me, dt, steps, params (N_PLANT) or (0,), plant_state
+ * (N_PSTATE), xi (steps, 3), trail (span + 1, n, 7) or (0,), s_out, sg_out, bad_out) -> bad:
+ * agent me's period under peer model `model` (agent_period), its robot on its plant when
+ * params are given (as rk4_plant). */
+static PyObject *py_peer_period(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Buffers bs = {.used = 0};
+    Law L;
+    Period p = {.L = &L};
+    Plant pl;
+    Py_ssize_t nrows, nq, npar, ntrail;
+    double *s, *sg0, *s_bad, *trail;
+    const double *par;
+    if (!check_nargs(nargs, 19, "peer_period") ||
+        !(p.first = doubles(&bs, args[0], -1, 0, "first", &nrows)) || nrows % 7 || !nrows) {
+        if (!PyErr_Occurred())
+            PyErr_SetString(PyExc_ValueError, "first: expected (n, 7) doubles");
+        goto fail;
+    }
+    Py_ssize_t n = nrows / 7, len = 7 * n;
+    L.n = n;
+    if (!(p.rows = doubles(&bs, args[1], -1, 0, "rows", &nrows)) || nrows % len ||
+        !(p.known = bytes_of(&bs, args[2], nrows / 7, "known")) ||
+        !(p.age = doubles(&bs, args[3], n, 0, "age", NULL)) ||
+        !(L.sc = doubles(&bs, args[4], N_SCALARS, 0, "scalars", NULL)) ||
+        !(L.off = doubles(&bs, args[5], 2 * n, 0, "offsets", NULL)) ||
+        !(L.hd = doubles(&bs, args[6], 2 * n, 0, "headings", NULL)) ||
+        !(L.obst = doubles(&bs, args[7], -1, 0, "obstacles", &nq))) {
+        if (!PyErr_Occurred())
+            PyErr_SetString(PyExc_ValueError, "rows: expected (span + 1, n, 7) doubles");
+        goto fail;
+    }
+    if (nq % 3) {
+        PyErr_SetString(PyExc_ValueError, "obstacles: expected (q, 3) doubles");
+        goto fail;
+    }
+    L.q = nq / 3;
+    p.span = nrows / len - 1;
+    if (!nrows)
+        p.rows = NULL, p.known = NULL, p.span = 0;
+    p.model = (int)PyLong_AsLong(args[8]);
+    p.me = PyLong_AsSsize_t(args[9]);
+    p.dt = PyFloat_AsDouble(args[10]);
+    p.steps = PyLong_AsLong(args[11]);
+    if (PyErr_Occurred())
+        goto fail;
+    if (p.model < 0 || p.model >= N_MODELS || p.me < 0 || p.me >= n || p.steps < 0) {
+        PyErr_SetString(PyExc_ValueError, "peer_period: bad model, robot or steps");
+        goto fail;
+    }
+    if (!(par = doubles(&bs, args[12], -1, 0, "params", &npar)))
+        goto fail;
+    p.plant = NULL;
+    if (npar) {
+        pl.me = p.me;
+        pl.par = par;
+        if (npar != N_PLANT ||
+            !(pl.st = doubles(&bs, args[13], N_PSTATE, 1, "plant_state", NULL)) ||
+            !(pl.xi = doubles(&bs, args[14], 3 * p.steps, 0, "xi", NULL))) {
+            if (!PyErr_Occurred())
+                PyErr_SetString(PyExc_ValueError, "params: expected (19,) doubles or (0,)");
+            goto fail;
+        }
+        p.plant = &pl;
+    }
+    if (!(trail = doubles(&bs, args[15], -1, 1, "trail", &ntrail)) ||
+        (ntrail && ntrail != nrows) ||
+        !(s = doubles(&bs, args[16], len, 1, "s_out", NULL)) ||
+        !(sg0 = doubles(&bs, args[17], 3 * n, 1, "sg_out", NULL)) ||
+        !(s_bad = doubles(&bs, args[18], len, 1, "bad_out", NULL))) {
+        if (!PyErr_Occurred())
+            PyErr_SetString(PyExc_ValueError, "trail: expected the shape of rows");
+        goto fail;
+    }
+    p.trail = ntrail ? trail : NULL;
+    void *mem = period_scratch(&p, n, L.q);
+    if (!mem)
+        NOMEM();
+    long bad;
+    Py_BEGIN_ALLOW_THREADS
+    bad = agent_period(&p, s, sg0, s_bad);
+    Py_END_ALLOW_THREADS
+    free(mem);
+    if (bad < -1)
+        NOMEM();
+    release(&bs);
+    return PyLong_FromLong(bad);
+fail:
+    release(&bs);
+    return NULL;
+}
+
+/* ------------------------------------------------------------------ the fused lockstep */
+
+/* The in-process run over deterministic links, compiled (experiment/fastpath.py): Agent +
+ * PeerBuffer + the peer models when every link delays every message by the same D whole ticks
+ * and loses none (robot plants: see below). Agent i's view at tick k is the logged row
+ * max(k - D, 0) = b with its own row of tick k; under a model that forwards (`forwards`, a
+ * trait of agents/peer_models.py) the flock it knows at tick b is row b, whole, and at every
+ * later tick its own true row (Compensate.forward under a constant delay). Each agent's period
+ * is `agent_period`, the routine the agents' kernel.peer_period runs, on those very inputs;
+ * the world's clearances, L and P are the bindings' own routines. Pinned bitwise to the
+ * agents' path by tests/test_fastpath.py and tests/test_peer_models.py.
+ *
+ * `exact` (the model's trait: every current view integrates the true flock): at a tick whose
+ * views are all current, one integration is every agent's (the CentralFlock shortcut) and P is
+ * 0 (Lockstep.exact). With a plant (robots that do not move as the model, no pose noise): agent
+ * i's period follows its plant (params and state of plant.OwnPlant, this period's standard
+ * normals from the chunk's xi), so no two agents share a step even at delay 0; each agent's
+ * actuator output and disturbance at the period's start go to plant_out, P is measured with
+ * them (Row.accel) and each robot's true L1/2, and the clearances in the true geometry when the
+ * lengths differ (world.lockstep.Lockstep). */
+typedef struct {
+    const Law *L;
+    double *hist, *sig, *lyap, *clr, *pw, *bad_step, *bad_state;
+    int model, forwards, exact;
     long D, steps;
     double dt;
     const double *conv; /* target x, y, radius (with slack), rest speed */
-    double *view, *s, *sg0, *s_bad, *x, *wide_obst, *acc;
+    double *view, *s, *sg0, *s_bad, *acc, *age;
     const double *hl;   /* (n) each robot's true L1/2 (nominal without length errors) */
-    unsigned char *all, *one;
+    unsigned char *all, *known;
+    Period p;           /* agent_period's scratch */
     /* the plant (ppar NULL: none): params (n, N_PLANT), state (n, N_PSTATE, in/out), this
      * chunk's standard normals xi (n, k_end - k0, steps, 3) from row k0, plant_out (T+1, n, 6),
      * geom (n, 4) the true geometry of the world's clearances (NULL: nominal) */
@@ -1189,24 +1453,8 @@ typedef struct {
     long k0, span;
 } Fused;
 
-/* run_rk4 as rk4_call runs it (own_row: a single mover integrates its own row only), under
- * the law `L` (f->L, or the inflated one). */
-static long fused_rk4(const Fused *f, const Law *L, const double *s0,
-                      const unsigned char *moving, int check, const Plant *pl, double *s,
-                      double *sg0, double *s_bad)
-{
-    Work w;
-    double local[LOCAL_DOUBLES];
-    if (!work_init(&w, L->n, L->q, 1, local))
-        return -2;
-    long bad = run_rk4(s0, L, &w, moving, single_mover(moving, L->n), f->dt, f->steps, check,
-                       pl, s, sg0, s_bad);
-    work_free(&w);
-    return bad;
-}
-
 /* Row k + 1 from the rows up to k; 0, or -1 out of memory. */
-static int fused_tick(const Fused *f, long k, int *stop)
+static int fused_tick(Fused *f, long k, int *stop)
 {
     const Law *L = f->L;
     Py_ssize_t n = L->n, len = 7 * n;
@@ -1215,9 +1463,9 @@ static int fused_tick(const Fused *f, long k, int *stop)
     long base = k - f->D < 0 ? 0 : k - f->D;
     const double *Sb = f->hist + base * len;
     int any_bad = 0;
-    if (base == k && f->model != M_HOLD && !f->ppar) {
+    if (base == k && f->exact && !f->ppar) {
         /* every view is row k: one integration is every agent's (the CentralFlock shortcut) */
-        long bad = fused_rk4(f, L, Sk, f->all, 1, NULL, Sn, sig, f->s_bad);
+        long bad = law_rk4(L, NULL, Sk, f->all, f->dt, f->steps, 1, NULL, Sn, sig, f->s_bad);
         if (bad < -1)
             return -1;
         for (Py_ssize_t i = 0; i < n; i++) {
@@ -1228,61 +1476,41 @@ static int fused_tick(const Fused *f, long k, int *stop)
         any_bad = bad >= 0;
     } else
         for (Py_ssize_t i = 0; i < n; i++) {
-            memcpy(f->view, Sb, sizeof(double) * (size_t)len);
-            memcpy(f->view + 7 * i, Sk + 7 * i, sizeof(double) * 7);
-            const unsigned char *moving = f->all;
-            if (f->model == M_HOLD) {
-                memset(f->one, 0, (size_t)n);
-                f->one[i] = 1;
-                moving = f->one;
-            } else if (f->model >= M_COMPENSATE) {
-                /* the flock known at row `base` is that row, whole; forward it period by period
-                 * (Stepper.period) to k, its own true row set at every tick (ending at row k's) */
+            Period *p = &f->p;
+            p->me = i;
+            for (Py_ssize_t j = 0; j < n; j++)
+                f->age[j] = j == i ? 0.0 : (double)(k - base);
+            p->age = f->age;
+            if (f->forwards) { /* row b whole, then its own true row at every tick to k */
+                p->first = Sb;
+                p->rows = Sb;
+                p->span = k - base;
+                memset(f->known, 0, (size_t)((p->span + 1) * n));
+                memset(f->known, 1, (size_t)n);
+                for (long m = 1; m <= p->span; m++)
+                    f->known[m * n + i] = 1;
+                p->known = f->known;
+            } else { /* PeerBuffer.view: row b with its own row of tick k */
                 memcpy(f->view, Sb, sizeof(double) * (size_t)len);
-                for (long m = base + 1; m <= k; m++) {
-                    if (fused_rk4(f, L, f->view, f->all, 0, NULL, f->x, f->sg0, f->s_bad) < -1)
-                        return -1;
-                    memcpy(f->view, f->x, sizeof(double) * (size_t)len);
-                    memcpy(f->view + 7 * i, f->hist + m * len + 7 * i, sizeof(double) * 7);
-                }
+                memcpy(f->view + 7 * i, Sk + 7 * i, sizeof(double) * 7);
+                p->first = f->view;
+                p->rows = NULL;
+                p->known = NULL;
+                p->span = 0;
             }
-            Law wide = *L;
-            const Law *law = L;
-            double wide_sc[N_SCALARS];
-            if (f->model == M_INFLATE) { /* Compensate.advance with inflate: age k - base > 0 */
-                Work w;
-                double local[LOCAL_DOUBLES], c[12];
-                if (!work_init(&w, n, L->q, 0, local))
-                    return -1;
-                clearances(f->view, L, &w, -1, -1, NULL, c);
-                work_free(&w);
-                double grow = L->sc[VMAX] * (double)(k - base) * f->dt * (double)f->steps;
-                double quarter = c[4] / 4;
-                double margin = quarter < grow ? quarter : grow; /* Python's min(grow, quarter) */
-                if (margin > 0) { /* Stepper.inflated(margin) */
-                    memcpy(wide_sc, L->sc, sizeof wide_sc);
-                    wide_sc[R1] += margin;
-                    wide_sc[R2] += margin;
-                    memcpy(f->wide_obst, L->obst, sizeof(double) * 3 * (size_t)L->q);
-                    for (Py_ssize_t o = 0; o < L->q; o++)
-                        f->wide_obst[3 * o + 2] -= margin;
-                    wide.sc = wide_sc;
-                    wide.obst = f->wide_obst;
-                    law = &wide;
-                }
-            }
-            Plant pl, *plant = NULL;
+            Plant pl;
+            p->plant = NULL;
             if (f->ppar) { /* agent i's OwnPlant: one period of its normals (Stepper._run) */
                 pl.me = i;
                 pl.par = f->ppar + N_PLANT * i;
                 pl.st = f->pst + N_PSTATE * i;
                 pl.xi = f->xi + ((i * f->span + (k - f->k0)) * f->steps) * 3;
-                plant = &pl;
+                p->plant = &pl;
             }
-            long bad = fused_rk4(f, law, f->view, moving, 1, plant, f->s, f->sg0, f->s_bad);
+            long bad = agent_period(p, f->s, f->sg0, f->s_bad);
             if (bad < -1)
                 return -1;
-            if (plant) /* AgentState.plant: OwnPlant.started */
+            if (p->plant) /* AgentState.plant: OwnPlant.started */
                 memcpy(f->pout + (k * n + i) * 6, pl.st + S_ACT0, sizeof(double) * 6);
             memcpy(Sn + 7 * i, f->s + 7 * i, sizeof(double) * 7);
             memcpy(sig + 3 * i, f->sg0 + 3 * i, sizeof(double) * 3);
@@ -1304,7 +1532,7 @@ static int fused_tick(const Fused *f, long k, int *stop)
         return -1;
     f->lyap[k + 1] = lyapunov(Sn, L, &w);
     work_free(&w);
-    int exact = !f->ppar && f->model != M_HOLD && base == k; /* Lockstep.exact */
+    int exact = !f->ppar && f->exact && base == k; /* Lockstep.exact */
     if (exact)
         f->pw[k] = 0.0;
     else {
@@ -1334,15 +1562,15 @@ static int fused_tick(const Fused *f, long k, int *stop)
     *stop = any_bad || !finite || !inside || near;
     return 0;
 }
-
 /* lockstep(hist (T+1, n, 7) in/out, sig (T+1, n, 3), lyap (T+1), clr (T+1, 12), pw (T+1),
  * bad_step (n), bad_state (n, n, 7), sc, off, hd, obst, model, D, dt, steps, k0, k_end,
  * conv (4), params (n, N_PLANT) or (0,), pstate (n, N_PSTATE), xi (n, k_end - k0, steps, 3),
- * plant_out (T+1, n, 6), geom (n, 4) or (0,), hl (n)) -> k: rows k0 + 1 .. k of hist (and
+ * plant_out (T+1, n, 6), geom (n, 4) or (0,), hl (n), forwards, exact) -> k: rows k0 + 1 .. k of hist (and
  * sig, pw, plant_out of their periods, lyap, clr of the rows) computed from rows 0 .. k0; k is
  * k_end or the first row that needs rules.check_tick (bad_step / bad_state: each agent's last
  * step, as kernel.rk4 returns them). Without a plant (params empty) pstate, xi and plant_out
- * are not read. */
+ * are not read. `model`, `forwards`, `exact`: the peer model's code and traits
+ * (agents/peer_models.py). */
 static PyObject *py_lockstep(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     Buffers bs = {.used = 0};
@@ -1350,7 +1578,7 @@ static PyObject *py_lockstep(PyObject *self, PyObject *const *args, Py_ssize_t n
     Fused f = {.L = &L};
     Py_ssize_t T1, n, nq;
     Py_ssize_t npar, ngeom;
-    if (!check_nargs(nargs, 24, "lockstep") ||
+    if (!check_nargs(nargs, 26, "lockstep") ||
         !(f.lyap = doubles(&bs, args[2], -1, 1, "lyap", &T1)) ||
         !(f.bad_step = doubles(&bs, args[5], -1, 1, "bad_step", &n)) || n == 0 ||
         !(f.hist = doubles(&bs, args[0], T1 * 7 * n, 1, "hist", NULL)) ||
@@ -1377,13 +1605,15 @@ static PyObject *py_lockstep(PyObject *self, PyObject *const *args, Py_ssize_t n
     L.n = n;
     L.q = nq / 3;
     f.model = (int)PyLong_AsLong(args[11]);
+    f.forwards = PyObject_IsTrue(args[24]);
+    f.exact = PyObject_IsTrue(args[25]);
     f.D = PyLong_AsLong(args[12]);
     f.dt = PyFloat_AsDouble(args[13]);
     f.steps = PyLong_AsLong(args[14]);
     long k0 = PyLong_AsLong(args[15]), k_end = PyLong_AsLong(args[16]);
-    if (PyErr_Occurred())
+    if (PyErr_Occurred() || f.forwards < 0 || f.exact < 0)
         goto fail;
-    if (f.model < M_PREDICT || f.model > M_INFLATE || f.D < 0 || f.steps < 0 || k0 < 0 ||
+    if (f.model < 0 || f.model >= N_MODELS || f.D < 0 || f.steps < 0 || k0 < 0 ||
         k_end <= k0 || k_end >= T1) {
         PyErr_SetString(PyExc_ValueError, "lockstep: bad model, delay, steps or tick range");
         goto fail;
@@ -1404,20 +1634,28 @@ static PyObject *py_lockstep(PyObject *self, PyObject *const *args, Py_ssize_t n
              !(f.pout = doubles(&bs, args[21], T1 * n * 6, 1, "plant_out", NULL)))
         goto fail;
     Py_ssize_t len = 7 * n;
-    double *mem = malloc(sizeof(double) * (size_t)(4 * len + 6 * n + 3 * L.q + 1) +
-                         2 * (size_t)n);
-    if (!mem)
+    size_t known = (size_t)(f.D + 1) * (size_t)n;
+    double *mem = malloc(sizeof(double) * (size_t)(3 * len + 7 * n) + (size_t)n + known);
+    void *scratch = period_scratch(&f.p, n, L.q);
+    if (!mem || !scratch) {
+        free(mem);
+        free(scratch);
         NOMEM();
+    }
     f.view = mem;
     f.s = f.view + len;
     f.s_bad = f.s + len;
-    f.x = f.s_bad + len;
-    f.sg0 = f.x + len;
+    f.sg0 = f.s_bad + len;
     f.acc = f.sg0 + 3 * n;
-    f.wide_obst = f.acc + 3 * n;
-    f.all = (unsigned char *)(f.wide_obst + 3 * L.q + 1);
-    f.one = f.all + n;
+    f.age = f.acc + 3 * n;
+    f.all = (unsigned char *)(f.age + n);
+    f.known = f.all + n;
     memset(f.all, 1, (size_t)n);
+    f.p.L = &L;
+    f.p.model = f.model;
+    f.p.dt = f.dt;
+    f.p.steps = f.steps;
+    f.p.trail = NULL;
     long k = k0;
     int err = 0, stop = 0;
     Py_BEGIN_ALLOW_THREADS
@@ -1430,6 +1668,7 @@ static PyObject *py_lockstep(PyObject *self, PyObject *const *args, Py_ssize_t n
     }
     Py_END_ALLOW_THREADS
     free(mem);
+    free(scratch);
     if (err)
         NOMEM();
     release(&bs);
@@ -1450,6 +1689,7 @@ static PyMethodDef methods[] = {
     {"add_noise", (PyCFunction)(void (*)(void))py_add_noise, METH_FASTCALL, "Pose noise."},
     {"clearances", (PyCFunction)(void (*)(void))py_clearances, METH_FASTCALL, "Clearances."},
     {"feasible", (PyCFunction)(void (*)(void))py_feasible, METH_FASTCALL, "In the domain."},
+    {"peer_period", (PyCFunction)(void (*)(void))py_peer_period, METH_FASTCALL, "A period."},
     {"lockstep", (PyCFunction)(void (*)(void))py_lockstep, METH_FASTCALL, "Fused lockstep."},
     {NULL, NULL, 0, NULL},
 };

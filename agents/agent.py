@@ -15,18 +15,17 @@ import numpy as np
 from ..protocol.messages import AgentState, StateBlock, Tick
 from .controllers import Controller, ControllerFault, build, fresh
 from .delay import PeerBuffer
+from .peer_models import get as peer_model_of
 from .plant import OwnPlant, PoseNoise
-from .stepping import PeerModel, Step, Stepper, make_peer_model
+from .stepping import Step, Stepper
 from .violations import MAX_DETAIL, Violation, agent_violations
 
 
 class Agent:
     """Robot `me`'s side of the lockstep protocol, free of I/O: messages in, messages out.
 
-    `peer_model` replaces the scenario's (the in-process run shares one 'predict' step between
-    agents whose views are the same). `controllers` (robot index -> law object) replace the
-    scenario's laws of those robots (the API's objects, in this process); the agent's models of
-    its peers' laws are copies."""
+    `controllers` (robot index -> law object) replace the scenario's laws of those robots (the
+    API's objects, in this process); the agent's models of its peers' laws are copies."""
 
     def __init__(
         self,
@@ -34,7 +33,6 @@ class Agent:
         me: int,
         run_id: str,
         realtime: bool = False,
-        peer_model: PeerModel | None = None,
         controllers: Mapping[int, Controller] | None = None,
     ):
         self.sc = scenario
@@ -55,15 +53,15 @@ class Agent:
         self.tick = 0  # the tick of self.own
         self.ticks: collections.deque[int] = collections.deque()
         self._robots = list(range(scenario.n))
-        self.peer_model = peer_model or make_peer_model(scenario.comm.peer_model, self.stepper, me)
+        self.peer_model = peer_model_of(scenario.comm.peer_model).make(self.stepper, me)
 
     def _laws(self, sc, me: int, given: Mapping[int, Controller]) -> list | None:
         """Each robot's sampled-data law as this agent runs it (its own) or models it (a peer,
-        only under a model that moves the peers); None for LbCS (compiled)."""
+        only under a model that integrates its peers' closed loop); None for LbCS (compiled)."""
         specs = sc.controllers()
         if all(spec.is_lbcs for spec in specs) and not given:
             return None
-        moves_peers = sc.comm.peer_model != "hold"
+        moves_peers = peer_model_of(sc.comm.peer_model).closed_loop
         laws: list = []
         for j, spec in enumerate(specs):
             if j != me and not moves_peers:

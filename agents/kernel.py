@@ -166,19 +166,41 @@ def clearances(s, sc, obst, geometry: np.ndarray | None = None) -> np.ndarray:
     return out
 
 
-def warm_up() -> None:
-    """Nothing to compile any more: the kernels are a C extension, loaded on import."""
-
-
-LOCKSTEP_MODELS = {"predict": 0, "hold": 1, "compensate": 2, "inflate": 3}
-
-
 _NONE = np.empty(0)
+_NO_FLAGS = np.empty(0, dtype=np.bool_)
+
+
+def peer_period(
+    first, rows, known, age, packed, code: int, me: int, dt: float, steps: int,
+    plant=None, trail=None,
+) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
+    """Agent `me`'s period under the peer model of `code` (agents/peer_models.py): the one
+    compiled routine of the peer models, which `lockstep` runs too (`agent_period` in
+    _kernel.c). From `first` (n, 7), the flock it knows at the oldest tick b of its view,
+    brought forward over the ticks b .. b + span by the closed loop with the true rows it knows
+    set at every tick (`rows` (span + 1, n, 7), `known` (span + 1, n) bool; None: `first` is
+    the view), then the model's period with barrier checks; `age` (n,) how old each row is,
+    ticks. `plant`: (params (19,), state (13,) in/out, xi (steps, 3)) of its robot's
+    `OwnPlant`, or None. `trail` (span + 1, n, 7): filled with the flock known at each tick.
+    Returns (state, sigma at the start, the first step outside the domain of L or -1, the
+    state after it), as `rk4`."""
+    n = len(first)
+    s, sg0, s_bad = np.empty((n, 7)), np.empty((n, 3)), np.empty((n, 7))
+    params, state, xi = (_NONE, _NONE, _NONE) if plant is None else plant
+    bad = _kernel.peer_period(
+        _f64(first), _NONE if rows is None else _f64(rows),
+        _NO_FLAGS if known is None else np.ascontiguousarray(known, dtype=np.bool_),
+        _f64(age), *packed, int(code), int(me), float(dt), int(steps), params, state, xi,
+        _NONE if trail is None else trail, s, sg0, s_bad,
+    )  # fmt: skip
+    return s, sg0, int(bad), s_bad
+
+
 
 
 def lockstep(
     hist, sig, lyap, clear, power, bad_step, bad_state, sc, off, hd, obst,
-    model: str, delay: int, dt: float, steps: int, k0: int, k_end: int, conv,
+    model, delay: int, dt: float, steps: int, k0: int, k_end: int, conv,
     plant=None, geometry=None, half_l1=None,
 ) -> int:
     """The fused in-process lockstep over deterministic links (every message `delay` ticks late,
@@ -188,9 +210,9 @@ def lockstep(
     rules (a step outside the domain of L: each agent's bad_step (n,) and bad_state (n, n, 7) of
     that period, as `rk4` returns them; a row outside the domain or not finite; perhaps
     converged: leader within conv[2] of (conv[0], conv[1]), every speed below conv[3]); returns
-    k. All buffers contiguous float64, written in place. The compiled twin of
-    experiment/fastpath.py's description; every integration is `rk4`'s (or `rk4_plant`'s) own
-    routine.
+    k. All buffers contiguous float64, written in place. `model`: the peer model's entry of
+    agents/peer_models.py (its code, `forwards` and `exact_when_current`); each agent's period
+    is `peer_period`'s routine (experiment/fastpath.py describes the views it is given).
 
     `plant`: robots that do not move as the model, as (params (n, 19), state (n, 13) in/out,
     xi (n, k_end - k0, steps, 3), plant_out (T+1, n, 6)): each robot's `OwnPlant` params and
@@ -203,6 +225,7 @@ def lockstep(
     params, state, xi, out = (_NONE, _NONE, _NONE, _NONE) if plant is None else plant
     return _kernel.lockstep(
         hist, sig, lyap, clear, power, bad_step, bad_state, sc, off, hd, obst,
-        LOCKSTEP_MODELS[model], int(delay), float(dt), int(steps), int(k0), int(k_end), conv,
+        int(model.code), int(delay), float(dt), int(steps), int(k0), int(k_end), conv,
         params, state, xi, out, _NONE if geometry is None else geometry, half_l1,
+        bool(model.forwards), bool(model.exact_when_current),
     )  # fmt: skip

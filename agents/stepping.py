@@ -24,12 +24,12 @@ its own view, as if the peer knew what the agent knows. LbCS robots are integrat
 compiled law as before; a flock without other laws is bitwise what it was (docs/controllers.md,
 "Peer models").
 
-Under a constant delay of D ticks on every link (nothing lost) agent i's view at tick k is the
-flock's row b = max(k - D, 0) with its own row of tick k, and `compensate` (and `inflate`)
-integrates k - b periods from that whole row b (its own true row set at every tick), then the
-period itself (with `own`, that last period follows the robot's plant). The in-process fast path
-(`kernel.lockstep`, experiment/fastpath.py) is the compiled twin of these models for such links,
-pinned to them bit for bit by tests/test_fastpath.py: a change here must be made there.
+Which model does what is declared once, in agents/peer_models.py (the registry: each model's
+code and traits). For LbCS agents every model's period is one compiled routine,
+`kernel.peer_period` (`agent_period` in agents/_kernel.c), which the in-process fast path
+(`kernel.lockstep`, experiment/fastpath.py) runs too: the classes here keep only the
+bookkeeping (which rows are known at which tick). Agents with a sampled-data law of their own
+integrate in Python, step by step, as the law needs.
 """
 
 from __future__ import annotations
@@ -45,7 +45,6 @@ from .params import R1, R2, FlockParams
 from .plant import OwnPlant
 from .violations import Clearances
 
-PEER_MODELS = ("predict", "hold", "compensate", "inflate")
 HORIZON = 300  # ticks: Compensate does not revisit older rows
 
 
@@ -132,25 +131,36 @@ class Stepper:
         """The centralized step: every robot integrated from `view` (the 'predict' model)."""
         return self._run(view, self._all, tick=tick, ages=ages)
 
-    def advance(
-        self, view: np.ndarray, me: int, peer_model: str, tick: int = 0,
-        ages: np.ndarray | None = None,
+    def alone(
+        self, view: np.ndarray, me: int, tick: int = 0, ages: np.ndarray | None = None
     ) -> Step:
-        """Robot `me`'s step from its view under `peer_model` ('predict' or 'hold')."""
-        if peer_model == "predict":
-            return self._run(view, self._all, tick=tick, ages=ages)
-        if peer_model == "hold":
-            return self._run(view, self._only[me], tick=tick, ages=ages)
-        raise ValueError(f"unknown peer model {peer_model!r}; expected one of {PEER_MODELS}")
+        """Robot `me`'s step with every other robot frozen (a model that holds its peers)."""
+        return self._run(view, self._only[me], tick=tick, ages=ages)
+
+    def model_step(
+        self, code: int, me: int, first: np.ndarray, age: np.ndarray,
+        rows: np.ndarray | None = None, known: np.ndarray | None = None,
+        trail: np.ndarray | None = None,
+    ) -> Step:
+        """Robot `me`'s period under the peer model of `code` (agents/peer_models.py), by the
+        compiled routine the fast path runs (`kernel.peer_period`): from `first`, brought
+        forward over the ticks of `rows` / `known` if given; `age` (n,) of each row, ticks."""
+        own = self.own
+        s, sg, bad, s_bad = kernel.peer_period(
+            first, rows, known, age, self.packed, code, me, self.dt, self.substeps,
+            None if own is None else (own.params, own.state, own.xi()), trail,
+        )  # fmt: skip
+        started = None if own is None else own.started.copy()
+        return Step(s, sg, bad, s_bad if bad >= 0 else None, started)
 
     def _run(
         self, view: np.ndarray, moving: np.ndarray, packed=None, tick: int = 0,
-        ages: np.ndarray | None = None,
+        ages: np.ndarray | None = None, coasting: np.ndarray | None = None,
     ) -> Step:
         s0 = np.ascontiguousarray(view, dtype=np.float64)
         law = packed or self.packed
         if self.sampled(moving):
-            return self._sampled(s0, moving, law, tick, ages)
+            return self._sampled(s0, moving, law, tick, ages, coasting=coasting)
         if self.own is None:
             s, sg, bad, s_bad = kernel.rk4(s0, *law, moving, self.dt, self.substeps, True)
             return Step(s, sg, int(bad), s_bad if bad >= 0 else None)
@@ -160,15 +170,22 @@ class Stepper:
         )
         return Step(s, sg, int(bad), s_bad if bad >= 0 else None, own.started.copy())
 
-    def _sampled(self, s0, moving, law, tick: int, ages, skip: int = -1, check: bool = True):
+    def _sampled(
+        self, s0, moving, law, tick: int, ages, skip: int = -1, check: bool = True,
+        coasting: np.ndarray | None = None,
+    ):
         """The period in RK4 steps of dt, each sampled-data law evaluated at the start of each
-        step (the control rate is 1/dt, the communication rate 1/H) and held over it."""
+        step (the control rate is 1/dt, the communication rate 1/H) and held over it; the
+        `coasting` robots (a mask) at zero accelerations."""
         own, dt = self.own, self.dt
         xi = own.xi() if own is not None else None
         s, sg0, bad, s_bad, started = s0, None, -1, None, None
         t0 = tick * dt * self.substeps
         for step in range(self.substeps):
             held = self.held(s, moving, tick, ages, skip, t0 + step * dt)
+            if coasting is not None:
+                held = np.full((len(s), 3), np.nan) if held is None else held
+                held[coasting] = 0.0
             if own is None:
                 s1, sg, b, sb = kernel.rk4(s, *law, moving, dt, 1, check, held=held)
             else:
@@ -198,6 +215,17 @@ class Stepper:
                 self.own = own
         return kernel.integrate(s0, *self.packed, self._all, self.dt, self.substeps)[0]
 
+    def coasted(self, view: np.ndarray, me: int, age: np.ndarray) -> np.ndarray:
+        """`view` with every peer row dead-reckoned over its age (zero accelerations, the RK4
+        of `kernel.peer_period`'s dead reckoning; for agents under a sampled-data law)."""
+        s = np.array(view, dtype=np.float64)
+        zero = np.zeros((len(s), 3))
+        for j in np.flatnonzero(np.asarray(age) > 0).tolist():
+            if j != me:
+                steps = self.substeps * int(age[j])
+                s = kernel.integrate(s, *self.packed, self._only[j], self.dt, steps, zero)[0]
+        return s
+
     def inflated(self, margin: float) -> tuple[np.ndarray, ...]:
         """Packed parameters with both protective radii grown by `margin` and the obstacles'
         radii shrunk by as much (robot-obstacle barriers unchanged)."""
@@ -219,6 +247,8 @@ class Stepper:
         return kernel.clearances(np.ascontiguousarray(state, dtype=np.float64), sc, obst)
 
 
+
+
 class PeerModel(Protocol):
     """How one agent advances over a period from its view of the flock.
 
@@ -228,19 +258,41 @@ class PeerModel(Protocol):
     def advance(self, view: np.ndarray, used: np.ndarray, tick: int) -> Step: ...
 
 
-@dataclass
-class _Stateless:
-    stepper: Stepper
-    me: int
-    name: str
+class Traits(Protocol):
+    """What a peer model's bookkeeping reads of its entry in agents/peer_models.py."""
+
+    code: int
+    peers: str  # "closed_loop", "held" or "dead_reckoned"
+    inflates: bool
+
+
+class Stateless:
+    """A model that keeps nothing between periods (e.g. predict, hold, extrapolate): the period
+    from the view as it is."""
+
+    def __init__(self, stepper: Stepper, me: int, model: Traits):
+        self.stepper = stepper
+        self.me = me
+        self.model = model
 
     def advance(self, view: np.ndarray, used: np.ndarray, tick: int) -> Step:
-        ages = self.stepper.ages(used, tick)
-        return self.stepper.advance(view, self.me, self.name, tick, ages)
+        st, me = self.stepper, self.me
+        age = tick - np.asarray(used, dtype=np.float64)
+        if st.laws is None:
+            return st.model_step(self.model.code, me, view, age)
+        ages = st.ages(used, tick)  # a sampled-data law of its own: integrated in Python
+        if self.model.peers == "held":
+            return st.alone(view, me, tick, ages)
+        if self.model.peers == "dead_reckoned":
+            coasting = np.ones(len(view), dtype=bool)
+            coasting[me] = False
+            return st._run(st.coasted(view, me, age), st._all, None, tick, ages, coasting)
+        return st.flock(view, tick, ages)
 
 
 class Compensate:
-    """The `compensate` peer model of agent `me` (module docstring); `inflate` with `inflate`.
+    """A model that forwards every stale row to the present first (compensate, inflate;
+    module docstring), for agent `me`.
 
     `known[m]` is the flock as the agent knows it at tick m: true rows where it has them (its
     own, and the peer rows received for m), the forwarded estimate elsewhere. A call recomputes
@@ -248,23 +300,20 @@ class Compensate:
     ticks it integrates D + 1 periods. Rows more than `horizon` ticks old are not revisited:
     the estimate forwarded so far stands for them (e.g. a peer out of range)."""
 
-    def __init__(
-        self, stepper: Stepper, me: int, inflate: bool = False, horizon: int = HORIZON
-    ):
+    def __init__(self, stepper: Stepper, me: int, model: Traits, horizon: int = HORIZON):
         self.stepper = stepper
         self.me = me
-        self.inflate = inflate
+        self.model = model
         self.horizon = horizon
         self.known: dict[int, np.ndarray] = {}
         self.true: dict[int, dict[int, np.ndarray]] = {}  # tick -> robot -> true row
         self.last: np.ndarray | None = None  # the ticks of the rows of the previous call
 
-    def forward(self, view: np.ndarray, used: np.ndarray, tick: int) -> np.ndarray:
-        """The flock at `tick`: every stale row of `view` brought forward to the present."""
-        used = np.asarray(used, dtype=np.int64)
+    def _plan(self, view: np.ndarray, used: np.ndarray, tick: int) -> int | None:
+        """Note the new true rows; the tick to forward from (None: every row is current)."""
         floor = tick - self.horizon
         new = np.ones(used.shape, dtype=bool) if self.last is None else used != self.last
-        fresh = [j for j in np.flatnonzero(new & (used >= floor)).tolist()]
+        fresh = np.flatnonzero(new & (used >= floor)).tolist()
         for j in fresh:
             self.true.setdefault(int(used[j]), {})[j] = np.array(view[j], dtype=np.float64)
         self.last = used.copy()
@@ -272,51 +321,82 @@ class Compensate:
         if begin == tick and int(used.min()) >= tick:  # every row current: nothing to forward
             self.known = {tick: np.array(view, dtype=np.float64)}
             self.true = {tick: self.true.get(tick, {})}
-            return view
+            return None
         if begin not in self.known:  # e.g. only its own row is new: forward the last estimate
             begin = max((m for m in self.known if m < begin), default=begin)
-        base = self.known.get(begin)
-        flock = np.array(view if base is None else base, dtype=np.float64)
-        laws = self.stepper.laws is not None
+        return begin
+
+    def _step(self, view: np.ndarray, used: np.ndarray, tick: int) -> tuple[Step, np.ndarray]:
+        """The period and the flock brought forward to `tick` (LbCS: one compiled call)."""
+        used = np.asarray(used, dtype=np.int64)
+        st, me = self.stepper, self.me
+        age = tick - used.astype(np.float64)
+        begin = self._plan(view, used, tick)
+        if begin is None:
+            return st.model_step(self.model.code, me, view, age), view
+        n, span = len(view), tick - begin
+        rows, known = np.zeros((span + 1, n, 7)), np.zeros((span + 1, n), dtype=bool)
         for m in range(begin, tick + 1):
-            if m > begin:
-                ages = np.maximum(m - 1 - used, 0) if laws else None
-                flock = self.stepper.period(flock, m - 1, ages, self.me)
             for j, row in self.true.get(m, {}).items():
-                flock[j] = row
-            self.known[m] = flock.copy()
-        keep = max(int(used.min()), floor)
+                rows[m - begin, j] = row
+                known[m - begin, j] = True
+        rows[span, me] = view[me]
+        known[span, me] = True
+        base = self.known.get(begin)
+        first = view if base is None else base
+        trail = np.empty_like(rows)
+        step = st.model_step(self.model.code, me, first, age, rows, known, trail)
+        for m in range(begin, tick + 1):
+            self.known[m] = trail[m - begin]
+        self._prune(used, tick)
+        return step, trail[span]
+
+    def _prune(self, used: np.ndarray, tick: int) -> None:
+        keep = max(int(used.min()), tick - self.horizon)
         for old in [m for m in self.known if m < keep]:
             del self.known[old]
         for old in [m for m in self.true if m < keep]:
             del self.true[old]
+
+    def forward(self, view: np.ndarray, used: np.ndarray, tick: int) -> np.ndarray:
+        """The flock at `tick`: every stale row of `view` brought forward to the present."""
+        if self.stepper.laws is None:
+            return self._step(view, used, tick)[1]
+        return self._forward_sampled(view, np.asarray(used, dtype=np.int64), tick)
+
+    def advance(self, view: np.ndarray, used: np.ndarray, tick: int) -> Step:
+        if self.stepper.laws is None:
+            return self._step(view, used, tick)[0]
+        flock = self._forward_sampled(view, np.asarray(used, dtype=np.int64), tick)
+        return self._sampled_period(flock, used, tick)
+
+    def _forward_sampled(self, view: np.ndarray, used: np.ndarray, tick: int) -> np.ndarray:
+        """`forward` period by period in Python, each peer's law as the agent models it."""
+        begin = self._plan(view, used, tick)
+        if begin is None:
+            return view
+        base = self.known.get(begin)
+        flock = np.array(view if base is None else base, dtype=np.float64)
+        for m in range(begin, tick + 1):
+            if m > begin:
+                flock = self.stepper.period(flock, m - 1, np.maximum(m - 1 - used, 0), self.me)
+            for j, row in self.true.get(m, {}).items():
+                flock[j] = row
+            self.known[m] = flock.copy()
+        self._prune(used, tick)
         flock[self.me] = view[self.me]
         return flock
 
-    def advance(self, view: np.ndarray, used: np.ndarray, tick: int) -> Step:
-        flock = self.forward(view, used, tick)
+    def _sampled_period(self, flock: np.ndarray, used: np.ndarray, tick: int) -> Step:
+        """The period of an agent under a sampled-data law, from the forwarded flock (inflate:
+        the margin of `agent_period` in agents/_kernel.c)."""
         age = tick - int(np.delete(used, self.me).min()) if used.size > 1 else 0
         st = self.stepper
         ages = st.ages(used, tick)
-        if not self.inflate or age <= 0:
+        if not self.model.inflates or age <= 0:
             return st.flock(flock, tick, ages)
-        p = st.params
         clear = Clearances.from_array(st.clearances(flock))
-        margin = min(p.v_max * age * st.dt * st.substeps, clear.robot / 4)
+        margin = min(st.params.v_max * age * st.dt * st.substeps, clear.robot / 4)
         if margin <= 0:
             return st.flock(flock, tick, ages)
         return st._run(flock, st._all, st.inflated(margin), tick, ages)
-
-
-def make_peer_model(name: str, stepper: Stepper, me: int) -> PeerModel:
-    """Agent `me`'s peer model `name` (one of PEER_MODELS), ready to advance views."""
-    if name not in PEER_MODELS:
-        raise ValueError(f"unknown peer model {name!r}; expected one of {PEER_MODELS}")
-    if name in ("compensate", "inflate"):
-        return Compensate(stepper, me, inflate=name == "inflate")
-    return _Stateless(stepper, me, name)
-
-
-def warm_up() -> None:
-    """Compile or load every kernel once (call before timing, or before spawning processes)."""
-    kernel.warm_up()

@@ -23,7 +23,7 @@ import numpy as np
 
 from trailerflock import scenario as S
 from trailerflock.agents.controllers import ControllerSpec, LbCS, build
-from trailerflock.agents.stepping import Stepper, warm_up
+from trailerflock.agents.stepping import Stepper
 from trailerflock.experiment import inprocess
 from trailerflock.experiment.api import with_laws
 
@@ -56,7 +56,6 @@ def main() -> None:
     ap.add_argument("--ticks", type=int, default=3000)
     ap.add_argument("--rounds", type=int, default=3)
     args = ap.parse_args()
-    warm_up()
     base = S.load(args.scenario)
     base = base.with_time(t_max=args.ticks * base.H)
     named = base.with_controllers({"*": ControllerSpec("lbcs")})

@@ -30,7 +30,7 @@ import numpy as np
 from trailerflock import scenario as S
 from trailerflock.agents import kernel
 from trailerflock.agents.plant import OwnPlant, Plant, PoseNoise, RobotPlant
-from trailerflock.agents.stepping import Stepper, warm_up
+from trailerflock.agents.stepping import Stepper
 from trailerflock.experiment import fastpath, inprocess
 from trailerflock.world.lockstep import Lockstep
 
@@ -196,7 +196,6 @@ def main() -> None:
     args = ap.parse_args()
     name = args.scenario
     t0 = time.perf_counter()
-    warm_up()
     print(f"compile/load kernels: {time.perf_counter() - t0:.2f} s")
     sc = S.load(name)
     if args.fast_path:

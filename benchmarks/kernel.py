@@ -71,8 +71,8 @@ def main() -> None:
             "clearances": (lambda pk=pk: kernel.clearances(s, pk[0], pk[3]), 1000),
             "feasible": (lambda pk=pk: kernel.feasible(s, pk[0], pk[3]), 1000),
             "flock (predict)": (lambda st=st: st.flock(s), 200),
-            "hold (leader)": (lambda st=st: st.advance(s, 0, "hold"), 300),
-            "hold (follower)": (lambda st=st: st.advance(s, 3, "hold"), 300),
+            "hold (leader)": (lambda st=st: st.alone(s, 0), 300),
+            "hold (follower)": (lambda st=st: st.alone(s, 3), 300),
         }
         print(f"-- {label}, n = {n}")
         for name, (fn, reps) in rows.items():

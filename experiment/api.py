@@ -284,7 +284,6 @@ def run_with(
         _robot(sc, rid, "external")
     if opts.acl is not None:
         acl_files(opts.acl, sc.ids)  # a missing file is refused before the folder is claimed
-    from ..agents.stepping import warm_up
     from . import launcher
 
     viewers = None
@@ -295,7 +294,6 @@ def run_with(
         viewers = Viewers(connect, opts.serve_web, opts.spawn)
     try:
         with runfolder.claim(opts.out, sc.name, overwrite=opts.overwrite) as claim:
-            warm_up()
             if opts.distributed:
                 launcher.run_distributed(sc, opts, claim.path, viewers)
             else:

@@ -1,18 +1,18 @@
 """The in-process run's fast path: the lockstep of the agents, compiled, many ticks per call.
 
 In the common study case (every link delays every message by the same D >= 0 whole ticks and
-loses none; peer model `predict`, `hold`, `compensate` or `inflate`; no pose noise; no
-observers) what each agent computes is a function of the logged rows alone (and of its robot's
-plant, when that is not the model): agent i's view at tick k is row max(k - D, 0) with its own
-row of tick k (`PeerBuffer.view`), and under `compensate` (and `inflate`, which then grows the
-discs) the flock it knew at each past tick is that row brought forward period by period with
-its own true row set (`Compensate.forward` under a constant delay). So `kernel.lockstep`
-(agents/_kernel.c) advances every agent and the world's check for up to `CHUNK` ticks per call,
-through the same compiled RK4 routine the agents' `kernel.rk4` (and `kernel.rk4_plant`) calls,
-and stops early at a row that needs the stop rules. It is the compiled twin of Agent,
-PeerBuffer and the peer models of agents/stepping.py (where their semantics are documented) for
-these links, pinned to them bit for bit by tests/test_fastpath.py; every other case runs the
-agents themselves (experiment/inprocess.py).
+loses none; a peer model whose `fast_path` trait says so (agents/peer_models.py, `MODELS`); no
+pose noise; no observers) what each agent computes is a function of the logged rows alone (and
+of its robot's plant, when that is not the model): agent i's view at tick k is row
+max(k - D, 0) with its own row of tick k (`PeerBuffer.view`), and under a model that forwards
+(compensate, inflate) the flock it knew at each past tick is that row brought forward period by
+period with its own true row set (`Compensate.forward` under a constant delay). So
+`kernel.lockstep` (agents/_kernel.c) advances every agent and the world's check for up to
+`CHUNK` ticks per call, each agent's period by the very routine the agents' `kernel.peer_period`
+runs (`agent_period`), and stops early at a row that needs the stop rules. It is Agent and
+PeerBuffer compiled for these links, pinned to them bit for bit by tests/test_fastpath.py and
+tests/test_peer_models.py; every other case runs the agents themselves
+(experiment/inprocess.py).
 
 Rows the kernel passes (no step outside the domain of L, inside every barrier, finite, not near
 convergence, before t_max) cannot end the run, so they are logged in bulk; the row it stops at,
@@ -36,6 +36,8 @@ import numpy as np
 
 from ..agents import kernel
 from ..agents.agent import report
+from ..agents.peer_models import REGISTRY
+from ..agents.peer_models import get as peer_model_of
 from ..agents.plant import OwnPlant
 from ..agents.stepping import HORIZON, Step
 from ..agents.violations import Violation
@@ -47,7 +49,7 @@ from ..world.rules import REST_SPEED, Ending
 from ..world.trajectory import TrajectoryLog
 
 CHUNK = 200  # ticks per kernel call: the granularity of progress and of should_stop
-MODELS = ("predict", "hold", "compensate", "inflate")
+MODELS = tuple(name for name, m in REGISTRY.items() if m.fast_path)  # the models it covers
 _NEAR = 1e-9  # relative slack of the kernel's convergence pre-test (check_tick decides)
 
 
@@ -95,7 +97,7 @@ def run(
     packed = book.stepper.packed
     radius = p.target_radius
     conv = np.array([p.target[0], p.target[1], radius * (1 + _NEAR) + _NEAR, REST_SPEED])
-    model = sc.comm.peer_model
+    model = peer_model_of(sc.comm.peer_model)
     plants = _Plants(sc, T) if book.carries_plant else None
     k = 0
     while True:

@@ -27,6 +27,7 @@ import numpy as np
 
 from ..agents.agent import Agent, report
 from ..agents.controllers import Controller
+from ..agents.peer_models import get as peer_model_of
 from ..agents.violations import Violation
 from ..protocol import lifecycle
 from ..protocol.messages import EMPTY_BLOCK, Tick
@@ -117,9 +118,9 @@ class CentralFlock:
 
 
 def shortcut_applies(scenario: Scenario) -> bool:
-    """True when one centralized step equals every agent's own (ideal links, 'predict', and
-    robots that move as the model)."""
-    if scenario.comm.peer_model != "predict" or not scenario.comm_model().ideal:
+    """True when one centralized step equals every agent's own (ideal links, a model whose
+    `shortcut` trait says so, and robots that move as the model)."""
+    if not peer_model_of(scenario.comm.peer_model).shortcut or not scenario.comm_model().ideal:
         return False
     if not scenario.all_lbcs:
         return False

@@ -25,8 +25,8 @@ from ..agents.controllers import ControllerSpec, spec_problem
 from ..agents.delay import Burst, CommModel, LinkModel, seconds_to_ticks
 from ..agents.lyapunov import domain_violations
 from ..agents.params import STATE_FIELDS, FlockParams
+from ..agents.peer_models import PEER_MODELS
 from ..agents.plant import INF3, ZERO3, ZERO7, Plant, RobotPlant, true_geometry
-from ..agents.stepping import PEER_MODELS
 from ..agents.violations import true_violations
 
 

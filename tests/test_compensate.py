@@ -9,7 +9,8 @@ from helpers import Launch, load_run
 
 from trailerflock import scenario as S
 from trailerflock.agents.delay import PeerBuffer
-from trailerflock.agents.stepping import Compensate, Stepper, make_peer_model
+from trailerflock.agents.peer_models import make_peer_model
+from trailerflock.agents.stepping import Stepper
 from trailerflock.experiment import inprocess
 
 
@@ -47,7 +48,7 @@ def test_fresh_view_takes_the_predict_step(arrowhead):
     st = Stepper(arrowhead.flock_params(), arrowhead.dt, arrowhead.substeps)
     s = arrowhead.start_state()
     used = np.full(arrowhead.n, 7)
-    got = Compensate(st, 2).advance(s, used, 7)
+    got = make_peer_model("compensate", st, 2).advance(s, used, 7)
     want = st.flock(s)
     assert np.array_equal(got.state, want.state) and np.array_equal(got.sigma, want.sigma)
 

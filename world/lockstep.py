@@ -15,6 +15,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..agents import kernel
+from ..agents.peer_models import get as peer_model_of
 from ..agents.plant import Plant, power, true_geometry
 from ..agents.stepping import Stepper
 from ..scenario import Scenario
@@ -69,6 +70,8 @@ class Lockstep:
         self.sampled = {r for r, c in zip(scenario.ids, laws, strict=True) if not c.is_lbcs}
         self.log = TrajectoryLog(scenario.n, self.p.delta, self.carries_plant)
         self.last_tick = int(round(scenario.t_max / scenario.H))
+        # its agents' stale-view overlaps are predictions (not contacts) unless views are exact
+        self.stale_predictions = peer_model_of(scenario.comm.peer_model).stale_predictions
 
     def start(self) -> None:
         """Log row 0 (the start state), unless a row is logged already."""
@@ -120,7 +123,7 @@ class Lockstep:
         ending = check_tick(
             row.tick, row.t, row.state, clear, self.p, self.sc.ids, self.last_tick,
             reports,
-            exact=exact,
+            exact=exact or not self.stale_predictions,
             geometry=self.geometry,
         )  # fmt: skip
         judged = ending is None or ending.outcome not in FAILURES

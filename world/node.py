@@ -26,7 +26,6 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from ..agents.stepping import warm_up
 from ..protocol import codec, keys, lifecycle, session
 from ..protocol.messages import (
     DEFAULT_AGENT_TIMEOUT,
@@ -569,7 +568,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def serve(args: argparse.Namespace) -> int:
     """`trailerflock world`: the parsed command line to a running world."""
-    warm_up()
     return WorldNode(WorldOptions.from_args(args)).serve()
 
 

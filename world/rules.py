@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..agents.params import FlockParams
+from ..agents.peer_models import get as peer_model_of
 from ..agents.violations import (
     BODY_NAMES,
     CONTROLLER_KINDS,
@@ -102,8 +103,8 @@ def converged(state: np.ndarray, p: FlockParams) -> bool:
 
 def views_exact(peer_model: str, peer_age: np.ndarray) -> bool:
     """True when every agent integrated the true flock over the period: every row it used was
-    current and its model moves its peers (anything but 'hold')."""
-    return peer_model != "hold" and not np.any(np.asarray(peer_age))
+    current and its model then integrates the true flock (its `exact_when_current` trait)."""
+    return peer_model_of(peer_model).exact_when_current and not np.any(np.asarray(peer_age))
 
 
 def outcome_of(v: Violation, exact: bool = True) -> str:
