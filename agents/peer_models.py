@@ -25,9 +25,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from .stepping import Compensate, PeerModel, Stateless, Stepper
+from .stepping import CLOSED_LOOP, DEAD_RECKONED, HELD, Compensate, PeerModel, Stateless, Stepper
 
-CLOSED_LOOP, HELD, DEAD_RECKONED = "closed_loop", "held", "dead_reckoned"
+__all__ = ["CLOSED_LOOP", "DEAD_RECKONED", "HELD", "PEER_MODELS", "REGISTRY", "PeerModelSpec",
+           "get", "make_peer_model", "register"]  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -46,6 +46,8 @@ from .plant import OwnPlant
 from .violations import Clearances
 
 HORIZON = 300  # ticks: Compensate does not revisit older rows
+# what a peer model does with the peer rows over the period (agents/peer_models.py `peers`)
+CLOSED_LOOP, HELD, DEAD_RECKONED = "closed_loop", "held", "dead_reckoned"
 
 
 @dataclass(frozen=True)
@@ -262,7 +264,7 @@ class Traits(Protocol):
     """What a peer model's bookkeeping reads of its entry in agents/peer_models.py."""
 
     code: int
-    peers: str  # "closed_loop", "held" or "dead_reckoned"
+    peers: str  # CLOSED_LOOP, HELD or DEAD_RECKONED
     inflates: bool
 
 
@@ -281,9 +283,9 @@ class Stateless:
         if st.laws is None:
             return st.model_step(self.model.code, me, view, age)
         ages = st.ages(used, tick)  # a sampled-data law of its own: integrated in Python
-        if self.model.peers == "held":
+        if self.model.peers == HELD:
             return st.alone(view, me, tick, ages)
-        if self.model.peers == "dead_reckoned":
+        if self.model.peers == DEAD_RECKONED:
             coasting = np.ones(len(view), dtype=bool)
             coasting[me] = False
             return st._run(st.coasted(view, me, age), st._all, None, tick, ages, coasting)
