@@ -13,23 +13,27 @@
   row can be off (v_max times its age, at most a quarter of the agent's current closest
   robot-robot clearance), so the agent keeps a wider berth while its information is old.
   Obstacle discs shrink by as much, so robot-obstacle barriers are unchanged.
+- `extrapolate`: each peer dead-reckoned from its last reported row at its reported velocities
+  (the kinematics with zero accelerations, the same RK4) over the row's age and then over the
+  period beside the agent's own robot.
 
 All re-evaluate sigma at every RK4 stage (model.md §8) and check every barrier after every
 RK4 step, so a contact between two ticks is caught, not skipped over.
 
 Robots under another law than LbCS (agents/controllers.py; `Stepper.laws`) take their sigma
 at the start of every RK4 step and hold it over the step: the agent's own law on its knowledge,
-and (under the models that move the peers) each peer's declared law evaluated by the agent on
-its own view, as if the peer knew what the agent knows. LbCS robots are integrated by the
-compiled law as before; a flock without other laws is bitwise what it was (docs/controllers.md,
-"Peer models").
+and (under the models that move the peers by the closed loop) each peer's declared law,
+evaluated by the agent on its own view as if the peer knew what the agent knows. LbCS robots
+are integrated by the compiled law as before; a flock without other laws is bitwise what it was
+(docs/controllers.md, "Peer models").
 
 Which model does what is declared once, in agents/peer_models.py (the registry: each model's
 code and traits). For LbCS agents every model's period is one compiled routine,
 `kernel.peer_period` (`agent_period` in agents/_kernel.c), which the in-process fast path
 (`kernel.lockstep`, experiment/fastpath.py) runs too: the classes here keep only the
-bookkeeping (which rows are known at which tick). Agents with a sampled-data law of their own
-integrate in Python, step by step, as the law needs.
+bookkeeping (which rows are known at which tick). An agent that integrates a sampled-data law
+(its own, or a peer's under a closed-loop model) does it in Python, step by step, as the law
+needs (the fast path is LbCS-only); `Compensate._sampled_period` then repeats inflate's margin.
 """
 
 from __future__ import annotations

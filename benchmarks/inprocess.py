@@ -16,6 +16,11 @@ makes, with the inputs recorded from it), their ratio (target: at most 1.5), and
 (`fast=False`) with the fast path's speed-up over it; then the same for the plant profile `mild`
 (robots that do not move as the model, which the fast path takes when there is no pose noise)
 under predict at delay 0 and compensate at 0.2 s. `--four`: also a 4-robot arrowhead.
+
+`--agents`: the agents' path alone (`inprocess.run(fast=False, shortcut=False)`, every agent on
+the bus) for predict, hold, compensate and inflate (and any other model `--models` names) at
+delay 0 and 0.2 s, in ticks/s (best of `--rounds`); run it with two checkouts' interpreters,
+alternately, to compare them on a shared machine.
 """
 
 from __future__ import annotations
@@ -185,6 +190,17 @@ def fast_path(sc, ticks: int, rounds: int = 5, cases=ALL_CASES, plant: str = "id
               f" {new / base:6.2f} {old:8.3f} {old / new:7.1f}x  {what}")  # fmt: skip
 
 
+def agents_path(sc, ticks: int, rounds: int, models) -> None:
+    """ticks/s of the agents' path (no fast path, no shortcut) per model and delay."""
+    print(f"agents' path, {sc.name} (n = {sc.n}), {ticks} ticks, best of {rounds}")
+    for model in models:
+        for delay in (0.0, 0.2):
+            run_sc = sc.with_overrides(peer_model=model, delay=delay, t_max=ticks * sc.H)
+            run = lambda run_sc=run_sc: inprocess.run(run_sc, fast=False, shortcut=False)  # noqa: E731
+            best = wall(run, rounds)
+            print(f"{model:11s} {delay:4.1f} {ticks / best:9,.0f} ticks/s")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scenario", nargs="?", default="arrowhead")
@@ -193,11 +209,15 @@ def main() -> None:
     ap.add_argument("--fast-path", action="store_true", help="only the fast path's ratios")
     ap.add_argument("--ticks", type=int, default=3000, help="ticks of the --fast-path runs")
     ap.add_argument("--four", action="store_true", help="--fast-path also on 4 robots")
+    ap.add_argument("--agents", action="store_true", help="only the agents' path, ticks/s")
+    ap.add_argument("--models", default="predict,hold,compensate,inflate", help="--agents' models")
+    ap.add_argument("--rounds", type=int, default=3, help="--agents: best of this many runs")
     args = ap.parse_args()
     name = args.scenario
-    t0 = time.perf_counter()
-    print(f"compile/load kernels: {time.perf_counter() - t0:.2f} s")
     sc = S.load(name)
+    if args.agents:
+        agents_path(sc, args.ticks, args.rounds, args.models.split(","))
+        return
     if args.fast_path:
         fast_path(sc, args.ticks)
         fast_path(sc.with_plant_file("mild"), args.ticks, cases=PLANT_CASES, plant="mild")
