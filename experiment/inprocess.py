@@ -6,12 +6,13 @@ advances with its peer model and answers with its `AgentState`, all through a `B
 are assembled and checked by the world's own `Assembler` and `Lockstep`. With the same scenario
 this run is therefore the bitwise reference for distributed runs.
 
-Shortcut: with ideal links and the 'predict' model every agent's view is the true flock and every
-agent integrates the same flock, so one centralized step gives every agent's row (bit for bit
-the same, tested; it just is not computed n times).
+Shortcut: with ideal links and a model whose `shortcut` trait says so ('predict';
+agents/peer_models.py) every agent's view is the true flock and every agent integrates the same
+flock, so one centralized step gives every agent's row (bit for bit the same, tested; it just is
+not computed n times).
 
-Fast path: with deterministic links (one constant delay on every link, nothing lost), the peer
-model 'predict', 'hold', 'compensate' or 'inflate', no pose noise and no observers (robots that
+Fast path: with deterministic links (one constant delay on every link, nothing lost), a peer
+model the fast path covers (its `fast_path` trait), no pose noise and no observers (robots that
 do not move as the model included), the run is the compiled twin of these agents
 (experiment/fastpath.py), bit for bit; `fast=False` drives the agents.
 """
