@@ -140,17 +140,24 @@ def test_extrapolate_dead_reckons_a_peer_exactly(arrowhead):
 
 
 def test_extrapolate_under_a_sampled_law_coasts_the_same_peers(arrowhead):
-    """An agent under a sampled-data law (the Python path) dead-reckons its peers exactly as
-    the compiled routine does."""
-    sc, me, tick = arrowhead, 0, 10
-    st = Stepper(sc.flock_params(), sc.dt, sc.substeps)
+    """An agent under a sampled-data law (its Python path, step by step) dead-reckons its peers
+    exactly as the compiled routine does: each peer row advanced over its age and then over the
+    period at zero accelerations, while its own robot follows its law."""
+    from trailerflock.agents.laws.apf import LeaderFollowerAPF
+
+    sc, me, tick = arrowhead, 1, 10
+    p = sc.flock_params()
+    laws = [None] * sc.n
+    laws[me] = (LeaderFollowerAPF(), "LeaderFollowerAPF")
+    st = Stepper(p, sc.dt, sc.substeps, laws=laws, ids=tuple(sc.ids))
     view = sc.start_state().copy()
+    view[3, 4:7] = (0.7, -0.04, 0.03)
     used = np.full(sc.n, tick)
     used[3] = tick - 2
-    compiled = make_peer_model("extrapolate", st, me).advance(view, used, tick)
-    ages = tick - used
-    coasted = st.coasted(view, me, ages)
-    assert coasted[3].tobytes() == _coasted(view[3], float(st.packed[0][0]), sc.dt,
-                                            2 * sc.substeps).tobytes()  # fmt: skip
-    assert np.array_equal(np.delete(coasted, 3, 0), np.delete(view, 3, 0))
-    assert np.isfinite(compiled.state).all()
+    step = make_peer_model("extrapolate", st, me).advance(view, used, tick)
+    hl = float(st.packed[0][0])
+    for j, periods in ((3, 3), (0, 1), (4, 1)):
+        want = _coasted(view[j], hl, sc.dt, periods * sc.substeps)
+        assert step.state[j].tobytes() == want.tobytes(), j
+    lbcs = make_peer_model("extrapolate", Stepper(p, sc.dt, sc.substeps), me)
+    assert not np.array_equal(step.state[me], lbcs.advance(view, used, tick).state[me])
