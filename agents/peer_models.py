@@ -37,7 +37,6 @@ class PeerModelSpec:
 
     name: str
     code: int  # its case in agent_period (agents/_kernel.c)
-    summary: str  # one line for docs and help
     peers: str = CLOSED_LOOP
     forwards: bool = False
     inflates: bool = False
@@ -68,25 +67,12 @@ def register(model: PeerModelSpec) -> PeerModelSpec:
     return model
 
 
-register(PeerModelSpec(
-    "predict", 0, "integrate the whole flock's closed loop from the view", shortcut=True,
-))  # fmt: skip
-register(PeerModelSpec(
-    "hold", 1, "peers frozen at their last received state; only the own robot moves",
-    peers=HELD, exact_when_current=False,
-))  # fmt: skip
-register(PeerModelSpec(
-    "compensate", 2, "predict, after bringing every stale row forward to the present",
-    forwards=True,
-))  # fmt: skip
-register(PeerModelSpec(
-    "inflate", 3, "compensate, with the discs grown by what the stalest row can be off",
-    forwards=True, inflates=True,
-))  # fmt: skip
-register(PeerModelSpec(
-    "extrapolate", 4, "each peer dead-reckoned at its last reported velocities",
-    peers=DEAD_RECKONED, exact_when_current=False,
-))  # fmt: skip
+# the built-ins (design.md, "Time stepping"); what each does is its case of agent_period
+register(PeerModelSpec("predict", 0, shortcut=True))
+register(PeerModelSpec("hold", 1, peers=HELD, exact_when_current=False))
+register(PeerModelSpec("compensate", 2, forwards=True))
+register(PeerModelSpec("inflate", 3, forwards=True, inflates=True))
+register(PeerModelSpec("extrapolate", 4, peers=DEAD_RECKONED, exact_when_current=False))
 
 PEER_MODELS = tuple(REGISTRY)  # every name, in registration order
 
