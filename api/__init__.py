@@ -14,6 +14,7 @@ __version__ = "0.1.0"
 _API = {  # name -> module that defines it (the experiment layer's API)
     name: "trailerflock.experiment.api"
     for name in (
+        "ExperimentError",
         "GeneratorError",
         "InputError",
         "OptionError",
@@ -31,6 +32,7 @@ _API = {  # name -> module that defines it (the experiment layer's API)
         "generate_one",
         "load",
         "loads",
+        "margin",
         "open_run",
         "options",
         "run",

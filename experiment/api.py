@@ -1,4 +1,4 @@
-"""The Python API (`import trailerflock`): scenarios, runs, results, sweeps.
+"""The Python API (`import trailerflock`): scenarios, runs, results, sweeps, studies, margins.
 
     sc = trailerflock.load("line").with_comm(delay=0.2, peer_model="hold")
     res = trailerflock.run(sc.with_time(t_max=200))     # in-process; distributed=True for Zenoh
@@ -7,13 +7,17 @@
     with trailerflock.run("line", serve_web=True) as res:  # the web viewer stays up until closed
         print(res.viewer.url)
 
-Bad input raises an `InputError` (`ScenarioError`, `RunFolderError`, `OptionError`) whose message
+    trailerflock.margin("arrowhead", "compensate", max_delay=10).margin   # delay, ticks of H
+
+Bad input raises an `InputError` (`ScenarioError`, `RunFolderError`, `OptionError`,
+`ExperimentError` for sweeps, studies and margin searches) whose message
 is the line the CLI prints after `trailerflock: error:`. The CLI is a thin layer over this module.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -38,14 +42,17 @@ from ..scenario.format import is_toml_value
 from ..scenario.generate import GeneratorError, generate, generate_one
 from . import runfolder
 from .acl import acl_files
+from .core import ExperimentError
 from .options import DEFAULT_AGENT_TIMEOUT, RunOptions
 from .runfolder import RunFolderError
 
 if TYPE_CHECKING:
     from ..recorder.live import WebViewer
+    from .margin import Margin
 
 __all__ = [
     "as_scenario",
+    "ExperimentError",
     "GeneratorError",
     "InputError",
     "OptionError",
@@ -62,6 +69,7 @@ __all__ = [
     "generate_one",
     "load",
     "loads",
+    "margin",
     "open_run",
     "options",
     "run",
@@ -201,7 +209,7 @@ class SweepResult:
 
     def to_dataframe(self):
         """The rows as a pandas DataFrame (columns as in sweep.csv)."""
-        from .sweep import COLUMNS
+        from .core import COLUMNS
 
         return _pandas().DataFrame(self.rows, columns=list(COLUMNS))
 
@@ -477,7 +485,7 @@ def sweep(
     overwrite: bool = False,
     progress: bool = False,
 ) -> SweepResult:
-    """Run every combination of peer model x delay x jitter x drop x seed (see
+    """Run every combination of peer model x delay x jitter x drop, with seeds 0..seeds-1 (see
     `trailerflock sweep`); the rows of sweep.csv, also written with sweep.png into `out`
     (default runs/sweep-NAME-TIMESTAMP)."""
     import os
@@ -488,25 +496,68 @@ def sweep(
     if t_max is not None:
         base = base.with_time(t_max=t_max)
     delays, jitters, drops = _values(delay), _values(jitter), _values(drop)
-    models = _values(peer_model)
-    unknown = [m for m in models if not isinstance(m, str) or m not in sw.PEER_MODELS]
-    if unknown:
-        raise OptionError(f"unknown peer model(s) {unknown}; choose from {list(sw.PEER_MODELS)}")
+    models = _peer_models(_values(peer_model))
     if jobs is not None and jobs < 1:
-        raise OptionError(f"jobs must be at least 1, got {jobs}")
+        raise ExperimentError(f"jobs must be at least 1, got {jobs}")
     sw.check_ranges(delays, jitters, drops)
-    settings = sw.plan(models, delays, jitters, drops, seeds)
-    sw.validate(base, settings, strict=strict_delay)
+    tasks = sw.plan(base, sw.cells(models, delays, jitters, drops), seeds, strict=strict_delay)
     with runfolder.claim(out, f"sweep-{base.name}", overwrite=overwrite) as claim:
-        rows = sw.sweep(
-            base,
-            settings,
-            claim.path,
-            jobs=jobs or os.cpu_count() or 1,
-            distributed=distributed,
-            progress=progress,
-        )
+        rows = sw.sweep(base, tasks, claim.path, jobs=jobs or os.cpu_count() or 1,
+                        distributed=distributed, progress=progress)  # fmt: skip
     return SweepResult(rows=rows, folder=claim.path)
+
+
+def _peer_models(models: tuple) -> tuple[str, ...]:
+    from ..scenario import PEER_MODELS
+
+    unknown = [m for m in models if not isinstance(m, str) or m not in PEER_MODELS]
+    if unknown:
+        raise ExperimentError(f"unknown peer model(s) {unknown}; choose from {list(PEER_MODELS)}")
+    return models
+
+
+def margin(
+    scenario: Scenario | str | Path,
+    peer_model: str,
+    *,
+    over: str = "delay",
+    low: float | None = None,
+    high: float | None = None,
+    tol: float | None = None,
+    scale: str | None = None,
+    harsher: str | None = None,
+    delay: float = 0.0,
+    drop: float = 0.0,
+    jitter: float = 0.0,
+    burst: tuple[float, float] | None = None,
+    range_m: float | None = None,
+    seed: int = 0,
+    max_delay: int | None = None,
+    t_max: float | None = None,
+    accept_t_max: bool = False,
+    jobs: int | None = None,
+    cluster: str | None = None,
+) -> Margin:
+    """The margin of a scenario under `peer_model` (see `trailerflock margin`): the harshest
+    value of the knob `over` ("delay", "jitter" in whole ticks of H up to `max_delay`; "drop" or
+    a [plant] key bisected over [low, high] to `tol`) for which the run converges (with
+    `accept_t_max`, also reaches t_max without a failure), every other setting fixed. The
+    result's `margin`, `first_fail`, `failure` (its row), `runs`; `describe()` is the text the
+    command prints and `to_json()` its `--json` line."""
+    from . import margin as mg
+
+    base = as_scenario(scenario)
+    if t_max is not None:
+        if not t_max > 0:
+            raise ExperimentError(f"t_max must be positive, got {t_max!r}")
+        base = base.with_overrides(t_max=t_max)
+    if jobs is not None and jobs < 1:
+        raise ExperimentError(f"jobs must be at least 1, got {jobs}")
+    return mg.margin(base, peer_model, over=over, low=low, high=high, tol=tol, scale=scale,
+                     harsher=harsher, delay=delay, drop=drop, jitter=jitter,
+                     burst=tuple(burst or ()), range_m=math.inf if range_m is None else range_m,
+                     seed=seed, max_delay=max_delay, accept_t_max=accept_t_max, jobs=jobs,
+                     cluster=cluster)  # fmt: skip
 
 
 def study(

@@ -31,19 +31,18 @@ import os
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 
 from ..agents.plant import RobotPlant
-from ..scenario import PEER_MODELS, Scenario, ScenarioError
-from . import sweep
+from ..scenario import PEER_MODELS, InputError, Scenario
+from . import core, sweep
+from .core import ExperimentError
+from .core_fields import PLANT_FIELDS
 from .executors import Executor, executor
 from .lawflags import add_controller_arguments, controllers_from_args
 from .plantflags import add_plant_arguments, plant_from_args
-from .sweep import Done, Setting
 
-
-class MarginError(ScenarioError):
-    """Invalid margin arguments."""
+MarginError = ExperimentError  # the experiment layer's one error type
 
 
 LARGER, SMALLER = "larger", "smaller"  # which way a knob is harsher
@@ -54,8 +53,9 @@ LINEAR, GEOMETRIC = "linear", "geometric"  # how a continuous bracket is bisecte
 class Knob:
     """A setting `margin` can bisect over.
 
-    section: "comm" (a field of sweep.Setting) or "plant" (applied as Scenario.with_plant(name=
-    value): a scalar for every component and every robot without its own value); integer: whole
+    section: "comm" (a [comm] key) or "plant" (a [plant] key, applied as a cell's value by
+    core.configure: a scalar for every component and every robot without its own value; every
+    plant field with a knob is one, core_fields.PLANT_FIELDS); integer: whole
     ticks of H (bracket 0..--max-delay); harsher: LARGER or SMALLER; low, high, scale: the
     default bracket and how it is bisected (continuous knobs)."""
 
@@ -69,22 +69,14 @@ class Knob:
     scale: str = LINEAR
 
 
-_ACC = "m/s^2, rad/s^2"  # (v', omega1', omega2')
 KNOBS: dict[str, Knob] = {
     k.name: k
     for k in (
         Knob("delay", "comm", "ticks", integer=True),
         Knob("jitter", "comm", "ticks", integer=True),
         Knob("drop", "comm", "1", high=0.95),
-        Knob("disturbance_std", "plant", _ACC, low=1e-3, high=1.0, scale=GEOMETRIC),
-        Knob("disturbance_bias", "plant", _ACC, high=0.5),
-        Knob("correlation_time", "plant", "s", low=0.02, high=100.0, scale=GEOMETRIC),
-        Knob("lag", "plant", "s", low=0.01, high=5.0, scale=GEOMETRIC),  # >= dt / 2
-        Knob("gain_error", "plant", "1", high=1.0),
-        Knob("saturation", "plant", _ACC, SMALLER, low=1e-2, high=10.0, scale=GEOMETRIC),
-        Knob("L1_error", "plant", "1", high=0.5),
-        Knob("L2_error", "plant", "1", high=0.5),
-        Knob("pose_noise", "plant", "m, rad", low=1e-4, high=1.0, scale=GEOMETRIC),
+        *(Knob(f.key, "plant", f.unit, f.knob.harsher, False, f.knob.low, f.knob.high,
+               f.knob.scale) for f in PLANT_FIELDS if f.knob is not None),  # fmt: skip
     )
 }
 DEFAULT_MAX_DELAY = 20
@@ -110,9 +102,9 @@ class Margin:
     margin: the harshest value that succeeded -- for integer knobs in ticks, -1 when even 0
     fails; for continuous knobs None when even the mildest end of the bracket fails. capped:
     every value up to the harshest end succeeded, so the margin is at least that. first_fail:
-    the mildest failing value found (None when capped) and `failure` its CSV row
-    (sweep.COLUMNS). runs: (value, outcome) of every run made, by value. low, high: the
-    bracket (0 and --max-delay for integer knobs); tol, scale, harsher: how it was bisected.
+    the mildest failing value found (None when capped) and `failure` its row (core.COLUMNS).
+    runs: (value, outcome) of every run made, by value. low, high: the bracket (0 and
+    --max-delay for integer knobs); tol, scale, harsher: how it was bisected.
     """
 
     scenario: str
@@ -258,29 +250,29 @@ def probes(lo: int, hi: int, k: int) -> list[int]:
 
 
 def search(
-    run: Callable[[Sequence[int]], dict[int, Done]],
+    run: Callable[[Sequence[int]], dict[int, dict]],
     max_delay: int,
     k: int,
     accept_t_max: bool,
-) -> tuple[int, int | None, dict[int, Done], list[int]]:
+) -> tuple[int, int | None, dict[int, dict], list[int]]:
     """k-ary bisection for the largest succeeding delay in 0..max_delay.
 
-    `run(delays)` runs each delay (in ticks) and returns its Done. Returns (margin, first failing
-    delay or None, every Done by delay, delays that succeeded above a failure)."""
+    `run(delays)` runs each delay (in ticks) and returns its row. Returns (margin, first failing
+    delay or None, every row by delay, delays that succeeded above a failure)."""
     lo, hi = -1, max_delay + 1  # lo: largest known success, hi: smallest known failure
-    done: dict[int, Done] = {}
+    done: dict[int, dict] = {}
     while todo := probes(lo, hi, k):
         done.update(run(todo))
-        fails = [d for d in todo if not ok(done[d].row["outcome"], accept_t_max)]
+        fails = [d for d in todo if not ok(done[d]["outcome"], accept_t_max)]
         if fails:
             hi = min(fails)
-        lo = max([lo] + [d for d in todo if d < hi and ok(done[d].row["outcome"], accept_t_max)])
-    odd = sorted(d for d, x in done.items() if d > hi and ok(x.row["outcome"], accept_t_max))
+        lo = max([lo] + [d for d in todo if d < hi and ok(done[d]["outcome"], accept_t_max)])
+    odd = sorted(d for d, x in done.items() if d > hi and ok(x["outcome"], accept_t_max))
     return lo, (hi if hi <= max_delay else None), done, odd
 
 
 def bisect(
-    run: Callable[[Sequence[float]], dict[float, Done]],
+    run: Callable[[Sequence[float]], dict[float, dict]],
     low: float,
     high: float,
     *,
@@ -289,15 +281,15 @@ def bisect(
     accept_t_max: bool,
     harsher: str = LARGER,
     scale: str = LINEAR,
-) -> tuple[float | None, float | None, dict[float, Done], list[float]]:
+) -> tuple[float | None, float | None, dict[float, dict], list[float]]:
     """k-ary bisection of [low, high] for the harshest succeeding value, to within `tol`.
 
     The search runs in s in [0, 1], harsher as s grows: s = 0 is the mildest end (low, or high
     when SMALLER is harsher); the value is linear in s, or geometric (low > 0). The first round
     runs both ends (and k - 2 values between), every later one k values evenly spread in s
     strictly inside (last success, first failure), until the two differ by at most tol.
-    `run(values)` returns each value's Done. Returns (margin or None when the mildest end fails,
-    first failing value or None when every value succeeded, every Done by value, values that
+    `run(values)` returns each value's row. Returns (margin or None when the mildest end fails,
+    first failing value or None when every value succeeded, every row by value, values that
     succeeded beyond a failure)."""
     mild, harsh = (low, high) if harsher == LARGER else (high, low)
 
@@ -309,9 +301,9 @@ def bisect(
         return mild + (harsh - mild) * s
 
     def good(s: float) -> bool:
-        return ok(done[at(s)].row["outcome"], accept_t_max)
+        return ok(done[at(s)]["outcome"], accept_t_max)
 
-    done: dict[float, Done] = {}
+    done: dict[float, dict] = {}
     tried: list[float] = []
     lo: float | None = None  # largest s known to succeed
     hi: float | None = None  # smallest s known to fail
@@ -331,8 +323,8 @@ def bisect(
     return (None if lo is None else at(lo)), (None if hi is None else at(hi)), done, odd
 
 
-Configure = Callable[[float], tuple[Scenario, Setting]]
-Run = Callable[[Sequence[float], Configure], dict[float, Done]]
+Configure = Callable[[float], Scenario]  # a knob's value -> the run's resolved scenario
+Run = Callable[[Sequence[float], Configure], dict[float, dict]]  # values -> their rows
 
 
 def margin(
@@ -358,10 +350,12 @@ def margin(
     cluster: str | None = None,
 ) -> Margin:
     """The margin of `base` under `peer_model` over the knob `over` (module doc), with the other
-    settings fixed: delay and jitter in s, drop, burst, range, seed, and the scenario's [plant].
-    `run(values, configure)` runs each value's (scenario, setting) and returns its Done (default:
-    in-process runs on `jobs` worker processes, or on the Dask cluster `cluster`, with as many
-    probes per round as it has worker threads)."""
+    settings fixed: delay and jitter in s, drop, burst, range, seed (of every draw, links and
+    plant alike), and the scenario's [plant]. A search over the experiment core's unit of work:
+    each value is a cell (core.configure) run by core.run_cell. `run(values, configure)` runs
+    each value's scenario and returns its row (default: in-process runs on `jobs` worker
+    processes, or on the Dask cluster `cluster`, with as many probes per round as it has worker
+    threads)."""
     kn = knob(over)
     if peer_model not in PEER_MODELS:
         known = ", ".join(PEER_MODELS)
@@ -371,16 +365,13 @@ def margin(
         raise MarginError(f"--{kn.name} is fixed at {fixed_comm[kn.name]!r} but it is the knob of"
                           f" --over {kn.name}; leave it out")  # fmt: skip
     sweep.check_ranges([delay], [jitter], [drop])
-    if kn.section == "plant" and not hasattr(base, "with_plant"):
-        raise MarginError(f"--over {kn.name} needs the scenario's [plant] section"
-                          f" (Scenario.with_plant), which this build does not have")  # fmt: skip
-    fixed = Setting(peer_model, delay, jitter, drop, tuple(burst), range_m, seed)
+    fixed = {"peer_model": peer_model, "delay": delay, "jitter": jitter, "drop": drop,
+             "burst": tuple(burst), "range": range_m}  # fmt: skip
     jobs = jobs or os.cpu_count() or 1
 
-    def configure(v: float) -> tuple[Scenario, Setting]:
-        if kn.section == "comm":
-            return base, replace(fixed, **{kn.name: v * base.H if kn.integer else float(v)})
-        return base.with_plant(**{kn.name: float(v)}), fixed
+    def configure(v: float) -> Scenario:
+        value = v * base.H if kn.integer else float(v)
+        return core.configure(base, {**fixed, kn.name: value}, seed)
 
     if kn.integer:
         given = {"--low": low, "--high": high, "--tol": tol, "--scale": scale, "--harsher": harsher}
@@ -400,10 +391,11 @@ def margin(
     ends = (0, max_delay) if kn.integer else (lo_v, hi_v)
     for flag, v in zip(("--low", "--high"), ends, strict=True):
         try:
-            sc, st = configure(v)
-            sweep.check_ranges([st.delay], [st.jitter], [st.drop])
-            sweep.validate(sc, [st], strict=False)
-        except ScenarioError as exc:
+            if kn.section == "comm":
+                at = {**fixed, kn.name: v * base.H if kn.integer else v}
+                sweep.check_ranges([at["delay"]], [at["jitter"]], [at["drop"]])
+            configure(v).comm_model(strict=False)
+        except InputError as exc:
             if kn.integer:
                 raise
             raise MarginError(f"{flag} {v!r} of --over {kn.name}: {exc}") from None
@@ -423,7 +415,7 @@ def margin(
         "delay": delay or "",
         "drop": drop or "",
         "jitter": jitter or "",
-        "burst": sweep.burst_text(fixed.burst),
+        "burst": core.burst_text(tuple(burst)),
         "range": "" if math.isinf(range_m) else range_m,
         **plant_settings(base),
     }
@@ -434,8 +426,8 @@ def margin(
         margin=got,
         capped=first is None,
         first_fail=first,
-        failure=done[first].row if first is not None else None,
-        runs=tuple((v, done[v].row["outcome"]) for v in sorted(done)),
+        failure=row_only(done[first]) if first is not None else None,
+        runs=tuple((v, done[v]["outcome"]) for v in sorted(done)),
         non_monotone=tuple(odd),
         wall_s=time.perf_counter() - t0,
         settings={k: v for k, v in settings.items() if k != kn.name},
@@ -446,6 +438,11 @@ def margin(
         scale=sc_,
         harsher=harsher_,
     )
+
+
+def row_only(row: dict) -> dict:
+    """A run's row without its cost (ticks, wall_s): what `failure` holds."""
+    return {k: v for k, v in row.items() if k not in core.COST_COLUMNS}
 
 
 def bracket(
@@ -525,16 +522,18 @@ class _Runner:
     def __exit__(self, *exc) -> None:
         self.ex.close()
 
-    def __call__(self, values: Sequence[float], configure: Configure) -> dict[float, Done]:
+    def __call__(self, values: Sequence[float], configure: Configure) -> dict[float, dict]:
         values = list(values)
-        pairs = [configure(v) for v in values]
-        return {values[i]: d for i, d in self.ex.map(sweep.run_pair, pairs)}
+        tasks = [core.task(configure(v), i) for i, v in enumerate(values)]
+        return {values[t.run]: row for t, row in core.execute(tasks, self.ex)}
 
 
 def cmd_margin(args: argparse.Namespace) -> int:
-    """`trailerflock margin`; bad input raises MarginError / ScenarioError, which the CLI prints
-    as one `trailerflock: error:` line (exit 2) before any run starts."""
+    """`trailerflock margin`; bad input raises ExperimentError / ScenarioError, which the CLI
+    prints as one `trailerflock: error:` line (exit 2) before any run starts. A thin layer over
+    `trailerflock.margin` (experiment/api.py)."""
     from ..scenario import load
+    from . import api
 
     kn = knob(args.over)
     if args.jobs is not None and args.jobs < 1:
@@ -548,14 +547,11 @@ def cmd_margin(args: argparse.Namespace) -> int:
             f"--{kn.name.replace('_', '-')} fixes the knob of --over {kn.name}; leave it out"
             + ("" if kn.integer else " and give its bracket with --low/--high")
         )
-    base = load(args.scenario)
-    if args.t_max is not None:
-        base = base.with_overrides(t_max=args.t_max)
-    base = plant_from_args(base, args)
-    base = controllers_from_args(base, args)
+    sweep.no_plant_seed(args)
+    base = controllers_from_args(plant_from_args(load(args.scenario), args), args)
     (burst,) = args.burst
     (range_m,) = args.range
-    result = margin(
+    result = api.margin(
         base,
         args.peer_model,
         over=kn.name,
@@ -571,6 +567,7 @@ def cmd_margin(args: argparse.Namespace) -> int:
         range_m=range_m,
         seed=args.seed,
         max_delay=args.max_delay,
+        t_max=args.t_max,
         accept_t_max=args.accept_t_max,
         jobs=args.jobs,
         cluster=args.cluster,
@@ -674,7 +671,8 @@ def register(sub) -> None:
         metavar="M",
         help="link range in m (default unlimited)",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed of the loss and jitter draws")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of every draw: loss, jitter, disturbance, pose noise")  # fmt: skip
     p.add_argument(
         "--max-delay",
         type=int,

@@ -372,10 +372,25 @@ def _workspace(ax: Axes, sc: Scenario, p: FlockParams, t, state, events, outcome
     ax.legend(loc="upper left", ncol=min(sc.n, 6), fontsize=12, framealpha=0.9)
 
 
-MARGIN_MODELS = ("hold", "predict", "compensate", "inflate")
-MARGIN_COLORS = {"hold": "tab:orange", "predict": "tab:blue", "compensate": "tab:green",
-                 "inflate": "tab:purple"}  # fmt: skip
+MODEL_COLORS = {"hold": "tab:orange", "predict": "tab:blue", "compensate": "tab:green",
+                "inflate": "tab:purple"}  # fmt: skip
+SPARE_COLORS = ("tab:red", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray")
 MARGIN_HATCH = ("", "//", "..", "xx")
+
+
+def model_color(model: str) -> str:
+    """A peer model's colour in every figure; a model without its own gets a spare one, the
+    same in every figure (chosen by a hash of its name)."""
+    import zlib
+
+    known = MODEL_COLORS.get(model)
+    return known or SPARE_COLORS[zlib.crc32(model.encode()) % len(SPARE_COLORS)]
+
+
+def model_order(models) -> list[str]:
+    """The peer models of a figure: the known ones in MODEL_COLORS order, then the others."""
+    models = list(dict.fromkeys(models))
+    return [m for m in MODEL_COLORS if m in models] + [m for m in models if m not in MODEL_COLORS]
 
 
 def plot_margins(rows: list[dict], path: Path, max_delay: int, title: str = "") -> Path:
@@ -385,7 +400,7 @@ def plot_margins(rows: list[dict], path: Path, max_delay: int, title: str = "") 
     capped bar reaches `max_delay` with an arrow on top; a bar below zero means no margin."""
     plt = _pyplot()
     forms = list(dict.fromkeys(r["form"] for r in rows))
-    models = [m for m in MARGIN_MODELS if any(r["model"] == m for r in rows)]
+    models = model_order(r["model"] for r in rows)
     links = list(dict.fromkeys(r["link"] for r in rows))
     fig, ax = plt.subplots(figsize=(14, 6.5), dpi=100)
     width = 0.8 / (len(models) * len(links))
@@ -394,20 +409,187 @@ def plot_margins(rows: list[dict], path: Path, max_delay: int, title: str = "") 
         x = forms.index(r["form"]) - 0.4 + (slot + 0.5) * width
         h = r["margin"] + 1  # bar height: delays that succeed, 0 .. margin
         hatch = MARGIN_HATCH[links.index(r["link"]) % 4]
-        ax.bar(x, max(h, 0.08), width * 0.92, color=MARGIN_COLORS[r["model"]], hatch=hatch,
+        ax.bar(x, max(h, 0.08), width * 0.92, color=model_color(r["model"]), hatch=hatch,
                edgecolor="black", lw=0.6)  # fmt: skip
         label = f"≥{r['margin']}" if r["capped"] else str(r["margin"]) if h > 0 else "none"
         ax.text(x, max(h, 0.08) + 0.15, label, ha="center", va="bottom", fontsize=9)
     ax.set_xticks(range(len(forms)), forms)
     ax.set_ylim(0, max_delay + 2.5)
     ax.set_ylabel("delays that succeed: margin + 1 (ticks of H = 0.1 s)")
-    handles = [plt.Rectangle((0, 0), 1, 1, color=MARGIN_COLORS[m]) for m in models]
+    handles = [plt.Rectangle((0, 0), 1, 1, color=model_color(m)) for m in models]
     handles += [plt.Rectangle((0, 0), 1, 1, fc="white", ec="black", hatch=MARGIN_HATCH[k % 4])
                 for k in range(len(links))]  # fmt: skip
     ax.legend(handles, [*models, *links], ncol=2, fontsize=11, loc="upper left")
     ax.set_title(title or "delay margin (largest delay in ticks with no failure)")
     ax.grid(True, axis="y", alpha=0.3)
     ax.grid(False, axis="x")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+# ---------------------------------------------------------------- sweeps and studies
+
+SWEEP_FIGSIZE, SWEEP_DPI = (12.0, 5.4), 110
+STYLES = ("-", "--", ":", "-.")
+
+
+def _agg():
+    """pyplot on the Agg backend, with matplotlib's own style (the sweep and study figures)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _num(text: str) -> float:
+    return float(text) if text else float("nan")
+
+
+def _clearance(row: dict) -> float:
+    """The run's closest approach: min of robot-robot and robot-obstacle clearance."""
+    return min(_num(row["min_clearance_robot"]), _num(row["min_clearance_obstacle"]))
+
+
+def _series(rows) -> tuple[list[float], list[float], list[float]]:
+    """(delays, worst clearance over seeds, mean time to converge over converged seeds)."""
+    delays = sorted({float(r["delay"]) for r in rows})
+    worst, conv = [], []
+    for d in delays:
+        at = [r for r in rows if float(r["delay"]) == d]
+        worst.append(min(_clearance(r) for r in at))
+        tc = [_num(r["t_converge"]) for r in at if r["t_converge"]]
+        conv.append(float(np.mean(tc)) if tc else float("nan"))
+    return delays, worst, conv
+
+
+def link_label(row: dict) -> str:
+    """'drop 0.1', with the burst and range settings where they apply."""
+    out = f"drop {float(row['drop']):g}"
+    if row.get("burst"):
+        out += f", burst {row['burst']}"
+    if row.get("range"):
+        out += f", range {float(row['range']):g} m"
+    return out
+
+
+def plot_sweep(rows: list[dict], path: Path, title: str = "") -> Path:
+    """sweep.png from sweep.csv's rows (text cells): min clearance and time to converge vs
+    delay, one line per (peer model, link setting).
+
+    Lines go through the worst clearance and the mean convergence time over seeds; each run is
+    a dot, and a run that ended in a contact is a cross (in the right panel at its contact time).
+    """
+    from ..world.rules import FAILURES
+
+    plt = _agg()
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=SWEEP_FIGSIZE, dpi=SWEEP_DPI)
+    links = sorted({link_label(r) for r in rows})
+    groups = sorted({(r["peer_model"], link_label(r)) for r in rows})
+    for model, link in groups:
+        group = [r for r in rows if r["peer_model"] == model and link_label(r) == link]
+        color = model_color(model)
+        style = STYLES[links.index(link) % len(STYLES)]
+        delays, worst, conv = _series(group)
+        ax1.plot(delays, worst, style, color=color, lw=1.5, label=f"{model}, {link}")
+        ax2.plot(delays, conv, style, color=color, lw=1.5)
+        for r in group:
+            d = float(r["delay"])
+            if r["outcome"] in FAILURES:
+                mark = dict(marker="X", color=color, ms=10, mec="black", mew=0.8, ls="none")
+                ax1.plot(d, _clearance(r), **mark)
+                ax2.plot(d, _num(r["t_contact"]), **mark)
+            else:
+                ax1.plot(d, _clearance(r), "o", color=color, ms=5)
+                ax2.plot(d, _num(r["t_converge"]), "o", color=color, ms=5)
+    ax1.axhline(0.0, color="black", lw=0.8)
+    ax1.set_yscale("symlog", linthresh=1e-5)
+    ax1.margins(y=0.06)
+    ax1.set_ylabel("min clearance over the run [m] (symlog)")
+    ax1.set_title("closest approach (robot-robot or robot-obstacle)")
+    ax2.set_ylabel("time [s]")
+    ax2.set_title("time to converge (X: contact, at its time)")
+    n_conv = sum(r["outcome"] == "converged" for r in rows)
+    ax2.text(0.98, 0.5, f"converged: {n_conv} of {len(rows)} runs", transform=ax2.transAxes,
+             ha="right", va="center", fontsize=9, bbox=dict(fc="white", ec="0.7"))  # fmt: skip
+    for ax in (ax1, ax2):
+        ax.set_xlabel("delay on every link [s]")
+        ax.grid(True, alpha=0.3)
+    handles, labels = ax1.get_legend_handles_labels()
+    handles.append(plt.Line2D([], [], marker="X", color="0.6", mec="black", ms=9, ls="none"))
+    labels.append("run ended at a broken barrier (contact, constraint, prediction)")
+    handles.append(plt.Line2D([], [], marker="o", color="0.4", ms=5, ls="none"))
+    labels.append("run without contact")
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 6), fontsize=9)
+    jit = sorted({float(r["jitter"]) for r in rows})
+    extra = f", jitter {', '.join(f'{j:g}' for j in jit)} s" if jit != [0.0] else ""
+    fig.suptitle(title + extra)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def _plain(v):
+    return v if isinstance(v, int | float | str | bool) or v is None else str(v)
+
+
+def plot_study(name: str, grid: dict, cells: list[dict], path: Path) -> Path:
+    """study.png: failure probability vs delay (or the first numeric grid setting) per peer
+    model, the Wilson 95 % interval as a band; one panel per combination of the other settings.
+    `grid`: the spec's grid (key -> values); `cells`: the per-cell statistics."""
+    import math
+
+    plt = _agg()
+    keys = list(grid)
+    numeric = [k for k in keys if k != "peer_model" and len(grid[k]) > 1
+               and all(isinstance(v, int | float) for v in grid[k])]  # fmt: skip
+    x_key = "delay" if "delay" in numeric else (numeric[0] if numeric else None)
+    others = [k for k in keys if k not in (x_key, "peer_model") and len(grid[k]) > 1]
+    panels = sorted({tuple(_plain(c[k]) for k in others) for c in cells}, key=str) or [()]
+    cols = min(3, len(panels))
+    rows_ = math.ceil(len(panels) / cols)
+    fig, axes = plt.subplots(rows_, cols, figsize=(5.5 * cols, 4.2 * rows_), dpi=110,
+                             squeeze=False)  # fmt: skip
+    models = list(dict.fromkeys(c.get("peer_model", "predict") for c in cells))
+    for ax, panel in zip(axes.flat, panels, strict=False):
+        at = [c for c in cells if tuple(_plain(c[k]) for k in others) == panel]
+        for m, model in enumerate(models):
+            line = [c for c in at if c.get("peer_model", "predict") == model and c["runs"]]
+            if not line:
+                continue
+            xs = [float(c[x_key]) for c in line] if x_key else [float(m)] * len(line)
+            order = sorted(range(len(xs)), key=xs.__getitem__)
+            xs = [xs[i] for i in order]
+            span = (max(xs) - min(xs)) or 1.0
+            xs = [x + (m - (len(models) - 1) / 2) * 0.015 * span for x in xs]  # dodge
+            p = [line[i]["failure_rate"] for i in order]
+            lo = [line[i]["wilson_low"] for i in order]
+            hi = [line[i]["wilson_high"] for i in order]
+            color = model_color(model)
+            ax.plot(xs, p, "-", marker="osD^v"[m % 5], color=color, label=f"{model}")
+            ax.fill_between(xs, lo, hi, color=color, alpha=0.15, lw=0)
+            ax.plot(xs, hi, ":", color=color, lw=0.8)
+            if not x_key:
+                ax.errorbar(xs, p, yerr=[[a - b for a, b in zip(p, lo, strict=True)],
+                            [b - a for a, b in zip(p, hi, strict=True)]], color=color,
+                            capsize=4, ls="none")  # fmt: skip
+        top = max([c["wilson_high"] for c in cells if c["runs"]], default=1.0)  # one scale
+        ax.set_ylim(-0.01, min(1.02, max(0.1, 1.15 * top)))  # the rates, not empty space
+        ax.set_xlabel(f"{x_key} [s]" if x_key == "delay" else (x_key or "peer model"))
+        ax.set_ylabel("failure probability (Wilson 95 % band)")
+        ax.set_title(", ".join(f"{k}={v}" for k, v in zip(others, panel, strict=True)) or
+                     name, fontsize=10)  # fmt: skip
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+    for ax in list(axes.flat)[len(panels):]:
+        ax.axis("off")
+    n_runs = sum(c["runs"] for c in cells)
+    fig.suptitle(f"{name}: {n_runs} runs, failure = contact, constraint, prediction or"
+                 " not_finite", fontsize=11)  # fmt: skip
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

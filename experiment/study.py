@@ -5,11 +5,13 @@
 The spec (docs/studies.md) names the scenarios (a generated family with its knobs, count and
 seed, or built-in names or files), the grid (any run override: peer_model, delay, drop, burst,
 plant profiles and plant keys, t_max, ...) and `seeds`. Every combination of a grid cell, a
-scenario and a seed is one in-process run (`run_task`), deterministic, keyed by the hash of its
-resolved scenario TOML, so any executor gives the same rows and a restart with the same spec and
-folder runs only the keys the table lacks.
+scenario and a seed is one run of the experiment core (experiment/core.py: `configure`, `plan`,
+`run_cell`), deterministic, keyed by the hash of its resolved scenario TOML, so any executor
+gives the same rows and a restart with the same spec and folder runs only the keys the table
+lacks.
 
-Files in DIR: `spec.toml` (the spec as given) and `study.json` (its hash and the plan's size);
+Files in DIR: `spec.toml` (the spec as given) and `study.json` (its hash, the plan's size and
+the result columns, core.COLUMNS: a folder of other columns is refused, not mixed);
 `study.parquet` and its copy `study.csv`, rewritten whole and atomically as runs finish (at most
 every FLUSH_S seconds), so a kill loses no finished row but those of the last seconds, which a
 restart runs again; `cells.csv` (per cell: runs, failures, the failure rate with its Wilson 95 %
@@ -23,35 +25,33 @@ import hashlib
 import itertools
 import json
 import math
-import os
 import sys
 import time
 import tomllib
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..agents.controllers import ControllerSpec
-from ..agents.delay import Burst
-from ..scenario import PLANT_KEYS, InputError, Scenario, ScenarioError, load, loads, to_toml
+from ..scenario import Scenario, load
 from ..world.rules import FAILURES
-from . import sweep
-from .executors import Executor, ExecutorError, executor
+from ..world.trajectory import atomic_write
+from . import core
+from .core import COLUMNS, ExperimentError, Task, cell_text, column_change
+from .core_fields import PLANT_FIELDS
+from .executors import Executor, executor
+from .plots import plot_study
 
 FLUSH_S = 2.0
 Z95 = 1.959963984540054  # the 97.5 % quantile of the standard normal
 COMM_GRID = ("peer_model", "delay", "jitter", "drop", "burst", "range", "range_exponent")
 RUN_GRID = ("t_max", "dt", "H")
-GRID_KEYS = (*COMM_GRID, "plant", "controller", *PLANT_KEYS, "alternate", *RUN_GRID)
-ORIGIN_COLUMNS = ("key", "run", "cell", "family", "knobs", "generator_seed", "scenario_index")
-TAIL_COLUMNS = ("ticks", "wall_s")
+PLANT_GRID = tuple(f.key for f in PLANT_FIELDS)  # [plant] keys
+GRID_KEYS = (*COMM_GRID, "plant", "controller", *PLANT_GRID, "alternate", *RUN_GRID)
 SPEC_KEYS = ("name", "description", "seeds", "scenarios", "grid", "run")
 
 
-class StudyError(InputError):
-    """A bad spec, or a study folder that belongs to another spec."""
-
+StudyError = ExperimentError  # a bad spec, or a study folder of another spec or columns
 
 # ---------------------------------------------------------------- the spec
 
@@ -199,114 +199,9 @@ def read_spec(path: Path | str) -> tuple[Spec, str]:
 # ---------------------------------------------------------------- the plan
 
 
-@dataclass(frozen=True)
-class Task:
-    """One run: its key, its place in the plan, and its resolved scenario."""
-
-    key: str
-    run: int
-    toml: str
-    origin: dict
-    cell: int
-
-
-def has_draws(sc: Scenario) -> bool:
-    """True when the run draws random numbers (drops, jitter, bursts, ranged loss, disturbance,
-    pose noise), so that its seed matters."""
-    for c in (sc.comm, *sc.comm.links):
-        if getattr(c, "drop", 0) or getattr(c, "jitter", 0) or getattr(c, "burst", None):
-            return True
-        if getattr(c, "range_exponent", 0):
-            return True
-    plant = sc.robot_plant()
-    return plant.noisy or any(r.random for r in plant.robots)
-
-
-def configure(sc: Scenario, cell: dict, t_max: float | None, seed: int) -> Scenario:
-    """The scenario with a cell's settings and the seed of every draw (comm and plant)."""
-    if "plant" in cell and cell["plant"] not in ("", "ideal", "none"):
-        sc = sc.with_plant_file(str(cell["plant"]))
-    if "controller" in cell:  # every robot's law: a built-in name or package.module:Class
-        sc = sc.with_controllers({"*": ControllerSpec(str(cell["controller"]))})
-    if t_max is not None:
-        sc = sc.with_time(t_max=t_max)
-    over: dict[str, Any] = {}
-    for key, value in cell.items():
-        if key in ("plant", "controller"):
-            continue
-        if key == "burst":
-            if value in ("none", "", None):
-                continue
-            value = _burst(value)
-        if key == "range" and isinstance(value, str) and value == "inf":
-            continue
-        over[key] = value
-    return sc.with_overrides(**over, seed=seed, plant_seed=seed)
-
-
-def _burst(value: Any) -> dict:
-    if isinstance(value, dict):
-        return value
-    if isinstance(value, str) and ":" in value:
-        to_bad, to_good = (float(v) for v in value.split(":"))
-        Burst(to_bad, to_good)  # validates
-        return {"to_bad": to_bad, "to_good": to_good}
-    raise ScenarioError(f"grid.burst: expected 'none' or 'TO_BAD:TO_GOOD', got {value!r}")
-
-
-def cell_text(cell: dict) -> str:
-    return " ".join(f"{k}={v}" for k, v in cell.items())
-
-
 def plan(spec: Spec) -> list[Task]:
-    """Every run of the study, in order: scenario, then cell, then seed. Runs without random
-    draws run once, with seed 0; two runs with the same resolved scenario run once."""
-    tasks: list[Task] = []
-    seen: set[str] = set()
-    cells = spec.cells()
-    for origin, base in spec.source.scenarios():
-        for ci, cell in enumerate(cells):
-            for seed in range(spec.seeds):
-                try:
-                    sc = configure(base, cell, spec.t_max, seed)
-                except ScenarioError as exc:
-                    raise StudyError(f"grid cell {cell_text(cell)} on {base.name}: {exc}") from None
-                if seed > 0 and not has_draws(sc):
-                    break
-                text = to_toml(sc)
-                key = hashlib.sha256(text.encode()).hexdigest()[:20]
-                if key in seen:
-                    continue
-                seen.add(key)
-                tasks.append(Task(key, len(tasks), text, origin, ci))
-    if not tasks:
-        raise StudyError("the study plans no run")
-    return tasks
-
-
-# ---------------------------------------------------------------- one run (the unit of work)
-
-
-def run_task(toml: str) -> dict:
-    """One in-process run of a resolved scenario: its row (sweep.make_row's columns, the ticks
-    and the wall time). Module-level, so local workers and Dask workers import it."""
-    from . import inprocess
-
-    sc = loads(toml, source="study task")
-    setting = sweep.Setting(
-        sc.comm.peer_model, sc.comm.delay, sc.comm.jitter, sc.comm.drop,
-        (sc.comm.burst.to_bad, sc.comm.burst.to_good) if sc.comm.burst else (),
-        math.inf if sc.comm.range is None else sc.comm.range, sc.comm.seed,
-    )  # fmt: skip
-    t0 = time.perf_counter()
-    result = inprocess.run(sc)
-    wall = time.perf_counter() - t0
-    row = sweep.make_row(sc, setting, result.arrays, result.summary)
-    return {**row, "ticks": int(result.summary["ticks"]), "wall_s": round(wall, 4)}
-
-
-def _run_one(task: Task) -> dict:
-    return run_task(task.toml)
+    """Every run of the study (core.plan): scenario, then cell, then seed."""
+    return core.plan(spec.source.scenarios(), spec.cells(), spec.seeds, t_max=spec.t_max)
 
 
 # ---------------------------------------------------------------- the table
@@ -356,22 +251,14 @@ def to_arrow(rows: Sequence[dict]):
     return pa.table(arrays)
 
 
-def _atomic(path: Path, write: Callable[[Path], None]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    write(tmp)
-    with open(tmp, "rb") as fh:
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
 def write_table(folder: Path, rows: Sequence[dict]) -> None:
     """study.parquet and study.csv, whole and atomic, rows in plan order."""
     import pyarrow.csv as pcsv
     import pyarrow.parquet as pq
 
     table = to_arrow(sorted(rows, key=lambda r: r["run"]))
-    _atomic(folder / "study.parquet", lambda p: pq.write_table(table, p))
-    _atomic(folder / "study.csv", lambda p: pcsv.write_csv(table, p))
+    atomic_write(folder / "study.parquet", lambda p: pq.write_table(table, p))
+    atomic_write(folder / "study.csv", lambda p: pcsv.write_csv(table, p))
 
 
 def read_rows(folder: Path) -> list[dict]:
@@ -443,65 +330,6 @@ def summary_lines(cells: Sequence[dict]) -> list[str]:
     return lines
 
 
-def plot(spec: Spec, cells: Sequence[dict], path: Path) -> None:
-    """study.png: failure probability vs delay (or the first numeric grid setting) per peer
-    model, the Wilson 95 % interval as a band; one panel per combination of the other settings."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    keys = list(spec.grid)
-    numeric = [k for k in keys if k != "peer_model" and len(spec.grid[k]) > 1
-               and all(isinstance(v, int | float) for v in spec.grid[k])]  # fmt: skip
-    x_key = "delay" if "delay" in numeric else (numeric[0] if numeric else None)
-    others = [k for k in keys if k not in (x_key, "peer_model") and len(spec.grid[k]) > 1]
-    panels = sorted({tuple(_plain(c[k]) for k in others) for c in cells}, key=str) or [()]
-    cols = min(3, len(panels))
-    rows_ = math.ceil(len(panels) / cols)
-    fig, axes = plt.subplots(rows_, cols, figsize=(5.5 * cols, 4.2 * rows_), dpi=110,
-                             squeeze=False)  # fmt: skip
-    models = list(dict.fromkeys(c.get("peer_model", "predict") for c in cells))
-    for ax, panel in zip(axes.flat, panels, strict=False):
-        at = [c for c in cells if tuple(_plain(c[k]) for k in others) == panel]
-        for m, model in enumerate(models):
-            line = [c for c in at if c.get("peer_model", "predict") == model and c["runs"]]
-            if not line:
-                continue
-            xs = [float(c[x_key]) for c in line] if x_key else [float(m)] * len(line)
-            order = sorted(range(len(xs)), key=xs.__getitem__)
-            xs = [xs[i] for i in order]
-            span = (max(xs) - min(xs)) or 1.0
-            xs = [x + (m - (len(models) - 1) / 2) * 0.015 * span for x in xs]  # dodge
-            p = [line[i]["failure_rate"] for i in order]
-            lo = [line[i]["wilson_low"] for i in order]
-            hi = [line[i]["wilson_high"] for i in order]
-            color = sweep.COLORS.get(model, f"C{m}")
-            ax.plot(xs, p, "-", marker="osD^v"[m % 5], color=color, label=f"{model}")
-            ax.fill_between(xs, lo, hi, color=color, alpha=0.15, lw=0)
-            ax.plot(xs, hi, ":", color=color, lw=0.8)
-            if not x_key:
-                ax.errorbar(xs, p, yerr=[[a - b for a, b in zip(p, lo, strict=True)],
-                            [b - a for a, b in zip(p, hi, strict=True)]], color=color,
-                            capsize=4, ls="none")  # fmt: skip
-        top = max([c["wilson_high"] for c in cells if c["runs"]], default=1.0)  # one scale
-        ax.set_ylim(-0.01, min(1.02, max(0.1, 1.15 * top)))  # the rates, not empty space
-        ax.set_xlabel(f"{x_key} [s]" if x_key == "delay" else (x_key or "peer model"))
-        ax.set_ylabel("failure probability (Wilson 95 % band)")
-        ax.set_title(", ".join(f"{k}={v}" for k, v in zip(others, panel, strict=True)) or
-                     spec.name, fontsize=10)  # fmt: skip
-        ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=8)
-    for ax in list(axes.flat)[len(panels):]:
-        ax.axis("off")
-    n_runs = sum(c["runs"] for c in cells)
-    fig.suptitle(f"{spec.name}: {n_runs} runs, failure = contact, constraint, prediction or"
-                 " not_finite", fontsize=11)  # fmt: skip
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-
-
 # ---------------------------------------------------------------- the folder
 
 
@@ -520,17 +348,22 @@ def open_folder(folder: Path, spec: Spec, text: str, planned: int) -> list[dict]
                 f"{folder} holds the table of another spec ({meta.get('name')!r}, digest"
                 f" {meta.get('spec_digest')}; this spec's is {spec.digest}): use another --out"
             )
+        change = column_change(meta.get("columns"))
+        if change:
+            raise StudyError(f"{folder} holds a table with other result columns ({change}):"
+                             " use another --out, or the version that wrote it")  # fmt: skip
         for stale in folder.glob(".*.tmp-*"):  # a write cut short by a kill
             stale.unlink(missing_ok=True)
         if not (folder / "spec.toml").exists():
-            _atomic(folder / "spec.toml", lambda p: p.write_text(text))
+            atomic_write(folder / "spec.toml", lambda p: p.write_text(text))
         return read_rows(folder)
     if folder.exists() and any(folder.iterdir()):
         raise StudyError(f"{folder} is not empty and holds no study: use another --out")
     folder.mkdir(parents=True, exist_ok=True)
-    meta = {"name": spec.name, "spec_digest": spec.digest, "runs": planned}
-    _atomic(meta_path, lambda p: p.write_text(json.dumps(meta, indent=1) + "\n"))
-    _atomic(folder / "spec.toml", lambda p: p.write_text(text))
+    meta = {"name": spec.name, "spec_digest": spec.digest, "runs": planned,
+            "columns": list(COLUMNS)}  # fmt: skip
+    atomic_write(meta_path, lambda p: p.write_text(json.dumps(meta, indent=1) + "\n"))
+    atomic_write(folder / "spec.toml", lambda p: p.write_text(text))
     return []
 
 
@@ -580,25 +413,21 @@ def study(
     complete = len(rows) == len(tasks)
     cells = cells_table(spec, rows)
     if complete:
-        sweep.write_table(folder / "cells.csv", list(cells[0]), cells)
-        plot(spec, cells, folder / "study.png")
+        core.write_csv(folder / "cells.csv", list(cells[0]), cells)
+        plot_study(spec.name, spec.grid, cells, folder / "study.png")
     return StudyOutcome(folder, spec, rows, cells, complete, ran,
                         time.perf_counter() - t0, workers)  # fmt: skip
 
 
 def _execute(spec, folder, tasks, todo, done, jobs, cluster, progress, ex) -> tuple[int, int]:
-    from tqdm import tqdm
-
     owned = ex is None
     ex = ex or executor(cluster=cluster, jobs=jobs, tasks=len(todo))
-    bar = tqdm(total=len(tasks), initial=len(done), unit="run", desc=f"study {spec.name}",
-               disable=not progress, file=sys.stderr, dynamic_ncols=True)  # fmt: skip
+    bar = core.progress_bar(len(tasks), f"study {spec.name}", progress, initial=len(done))
     cells = spec.cells()
     ran, last = 0, time.monotonic()
     failures = sum(r["outcome"] in FAILURES for r in done.values())
     try:
-        for i, result in ex.map(_run_one, todo):
-            task = todo[i]
+        for task, result in core.execute(todo, ex):
             done[task.key] = full_row(task, cells[task.cell], result)
             ran += 1
             failures += result["outcome"] in FAILURES
@@ -630,9 +459,6 @@ def cmd_study(args: argparse.Namespace) -> int:
         print("study interrupted: every finished run is in the table; run the same command"
               " again to resume", file=sys.stderr)  # fmt: skip
         return 130
-    except (InputError, ExecutorError) as exc:
-        print(f"trailerflock: error: {exc}", file=sys.stderr)
-        return 2
     for line in summary_lines(result.cells):
         print(line)
     rate = result.ran / result.wall_s if result.wall_s > 0 and result.ran else 0.0

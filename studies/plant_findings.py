@@ -34,8 +34,8 @@ from pathlib import Path
 
 from trailerflock import scenario as S
 from trailerflock.experiment import inprocess
+from trailerflock.experiment.core import configure, run_cell
 from trailerflock.experiment.margin import margin
-from trailerflock.experiment.sweep import Setting, run_inprocess
 
 FORMATIONS = ("arrowhead", "double_platoon", "line", "column")
 MODELS = ("hold", "predict", "compensate", "inflate")
@@ -74,20 +74,20 @@ def ablation(out: Path, formations, models, t_max: float, jobs: int) -> None:
                     sc = sc.with_plant(**plant)
                 elif plant is not None:
                     sc = sc.with_plant_file(plant)
-                tasks.append(((name, model, part), sc, Setting(model, 0.0, 0.0, 0.0)))
+                cell = {"peer_model": model, "delay": 0.0, "jitter": 0.0, "drop": 0.0}
+                tasks.append(((name, model, part), configure(sc, cell, 0).to_toml()))
     ctx = multiprocessing.get_context("spawn")
     with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-        futures = {pool.submit(run_inprocess, sc, st): key for key, sc, st in tasks}
+        futures = {pool.submit(run_cell, toml): key for key, toml in tasks}
         for fut in cf.as_completed(futures):
-            (name, model, part), done = futures[fut], fut.result()
-            row = done.row
+            (name, model, part), row = futures[fut], fut.result()
             rec = {"formation": name, "peer_model": model, "part": part,
                    "outcome": row["outcome"], "t_end": row["t_end"],
                    "robots": row["contact_robots"], "bodies": row["contact_bodies"],
                    "constraint": row["contact_constraint"], "x": row["contact_x"],
                    "y": row["contact_y"], "obstacle": row["contact_obstacle"],
                    "min_clearance_robot": row["min_clearance_robot"],
-                   "power_max": row.get("power_max"), "wall_s": done.wall_s}  # fmt: skip
+                   "power_max": row.get("power_max"), "wall_s": row["wall_s"]}  # fmt: skip
             emit(path, rec)
             print(json.dumps(rec), flush=True)
 
@@ -116,12 +116,13 @@ def robust(out: Path, formations, models, t_max: float, jobs: int, variants=None
             for model in [m for m in models if m != "hold"]:
                 for delay in (0.0, 0.1):
                     key = (name, variant, model, delay)
-                    tasks.append((key, sc, Setting(model, delay, 0.0, 0.0)))
+                    cell = {"peer_model": model, "delay": delay, "jitter": 0.0, "drop": 0.0}
+                    tasks.append((key, configure(sc, cell, 0).to_toml()))
     ctx = multiprocessing.get_context("spawn")
     with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-        futures = {pool.submit(run_inprocess, sc, st): key for key, sc, st in tasks}
+        futures = {pool.submit(run_cell, toml): key for key, toml in tasks}
         for fut in cf.as_completed(futures):
-            (name, variant, model, delay), row = futures[fut], fut.result().row
+            (name, variant, model, delay), row = futures[fut], fut.result()
             rec = {"formation": name, "variant": variant, "peer_model": model, "delay_s": delay,
                    "outcome": row["outcome"], "t_end": row["t_end"],
                    "robots": row["contact_robots"], "bodies": row["contact_bodies"],

@@ -7,7 +7,6 @@ import pytest
 from trailerflock import scenario as S
 from trailerflock.experiment import cli
 from trailerflock.experiment import margin as M
-from trailerflock.experiment.sweep import Done, Setting
 
 
 def fake(outcomes: dict[int, str], calls: list[int]):
@@ -15,8 +14,7 @@ def fake(outcomes: dict[int, str], calls: list[int]):
 
     def run(delays):
         calls.extend(delays)
-        st = Setting("predict", 0.0, 0.0, 0.0)
-        return {d: Done(st, {"outcome": outcomes.get(d, "converged")}, 0, 0.0) for d in delays}
+        return {d: {"outcome": outcomes.get(d, "converged")} for d in delays}
 
     return run
 
@@ -105,7 +103,7 @@ def test_the_knob_table_covers_every_knob_with_a_direction():
         assert k.harsher == (M.SMALLER if name == "saturation" else M.LARGER), name
         assert k.integer == (name in ("delay", "jitter")), name
         if k.section == "comm":
-            assert name in {f.name for f in fields(Setting)}, name
+            assert name in ("delay", "jitter", "drop"), name
         else:
             assert k.section == "plant" and name in plant_keys, name
         if not k.integer:
@@ -118,8 +116,7 @@ def fake_values(fails, calls: list[float]):
 
     def run(values):
         calls.extend(values)
-        st = Setting("predict", 0.0, 0.0, 0.0)
-        return {v: Done(st, dict(ROW, outcome="contact" if fails(v) else "converged"), 0, 0.0)
+        return {v: dict(ROW, outcome="contact" if fails(v) else "converged")
                 for v in values}  # fmt: skip
 
     return run
@@ -173,9 +170,9 @@ def test_delay_text_is_unchanged(arrowhead):
     def run(delays, configure):
         rows = {}
         for d in delays:
-            sc, st = configure(d)
-            assert sc is arrowhead and st.delay == d * 0.1 and st.drop == 0.1
-            rows[d] = Done(st, dict(ROW, outcome="contact" if d >= 3 else "converged"), 0, 0.0)
+            sc = configure(d)
+            assert sc.name == "arrowhead" and sc.comm.delay == d * 0.1 and sc.comm.drop == 0.1
+            rows[d] = dict(ROW, outcome="contact" if d >= 3 else "converged")
         return rows
 
     got = M.margin(arrowhead, "hold", drop=0.1, max_delay=10, jobs=1, run=run)
@@ -193,37 +190,20 @@ def test_delay_text_is_unchanged(arrowhead):
     assert js["bracket"] == [0.0, 10.0] and js["runs"][0] == [2, "converged"]
 
 
-@pytest.fixture
-def fake_plant(monkeypatch):
-    """Scenario.with_plant as a stand-in (until the [plant] section is there): a copy whose
-    description holds the settings, so a run function can see which value it was given."""
-    import json
-    from dataclasses import replace
-
-    from trailerflock.scenario import Scenario
-
-    def with_plant(self, **settings):
-        return replace(self, description=json.dumps(settings))
-
-    monkeypatch.setattr(Scenario, "with_plant", with_plant, raising=False)
-
-
 def plant_run(name: str, fails, calls: list):
-    import json
-
     def run(values, configure):
         out = {}
         for v in values:
-            sc, st = configure(v)
-            assert json.loads(sc.description) == {name: v}
+            sc = configure(v)
+            assert {getattr(p, name) for p in sc.robot_plant().robots} in ({v}, {(v, v, v)})
             calls.append(v)
-            out[v] = Done(st, dict(ROW, outcome="contact" if fails(v) else "converged"), 0, 0.0)
+            out[v] = dict(ROW, outcome="contact" if fails(v) else "converged")
         return out
 
     return run
 
 
-def test_a_plant_knob_is_applied_through_with_plant(arrowhead, fake_plant):
+def test_a_plant_knob_is_applied_to_every_robot(arrowhead):
     calls: list[float] = []
     run = plant_run("disturbance_std", lambda v: v > 0.05, calls)
     got = M.margin(arrowhead, "predict", over="disturbance_std", delay=0.1, jobs=2, run=run)
@@ -236,7 +216,7 @@ def test_a_plant_knob_is_applied_through_with_plant(arrowhead, fake_plant):
     assert "first failure at disturbance_std 0.05" in text and "contact of A2 A3" in text
 
 
-def test_saturation_is_harsher_when_smaller(arrowhead, fake_plant):
+def test_saturation_is_harsher_when_smaller(arrowhead):
     run = plant_run("saturation", lambda v: v < 0.3, [])
     got = M.margin(arrowhead, "compensate", over="saturation", tol=1e-3, jobs=1, run=run)
     assert got.harsher == M.SMALLER and got.first_fail < 0.3 <= got.margin
@@ -248,7 +228,7 @@ def test_saturation_is_harsher_when_smaller(arrowhead, fake_plant):
     assert "saturation margin <= 0.5" in capped.describe()
 
 
-def test_a_non_monotone_result_is_in_the_description(arrowhead, fake_plant):
+def test_a_non_monotone_result_is_in_the_description(arrowhead):
     run = plant_run("lag", lambda v: 0.05 <= v < 4.0, [])  # 0.0707 (middle) fails
     got = M.margin(arrowhead, "predict", over="lag", tol=0.01, jobs=3, run=run)
     assert got.non_monotone == (5.0,) and got.margin < 0.05 <= got.first_fail
@@ -259,9 +239,9 @@ def test_margin_over_jitter_in_ticks(arrowhead):
     def run(ticks, configure):
         out = {}
         for d in ticks:
-            _, st = configure(d)
-            assert st.jitter == d * 0.1 and st.delay == 0.2
-            out[d] = Done(st, dict(ROW, outcome="contact" if d >= 2 else "converged"), 0, 0.0)
+            sc = configure(d)
+            assert sc.comm.jitter == d * 0.1 and sc.comm.delay == 0.2
+            out[d] = dict(ROW, outcome="contact" if d >= 2 else "converged")
         return out
 
     got = M.margin(arrowhead, "hold", over="jitter", delay=0.2, max_delay=5, jobs=2, run=run)
@@ -295,7 +275,7 @@ def test_bad_margin_input_is_one_line(args, message, capsys, monkeypatch):
     def no_run(*a):
         raise AssertionError("a run started")
 
-    monkeypatch.setattr(M.sweep, "run_inprocess", no_run)
+    monkeypatch.setattr(M.core, "run_cell", no_run)
     rc = cli.main(["margin", "line", "--peer-model", "predict", "--jobs", "1", *args])
     captured = capsys.readouterr()
     assert rc == 2 and captured.out == ""
@@ -342,7 +322,6 @@ def test_a_plant_flag_that_fixes_the_knob_is_refused(monkeypatch, capsys):
         M.cmd_margin(ns)
 
 
-@pytest.mark.skipif(not hasattr(S.Scenario, "with_plant"), reason="no [plant] section yet")
 def test_a_plant_knob_reaches_every_robot_through_the_real_with_plant():
     line = S.load("line").with_overrides(t_max=5.0)
     seen: list[float] = []
@@ -350,10 +329,10 @@ def test_a_plant_knob_reaches_every_robot_through_the_real_with_plant():
     def run(values, configure):
         out = {}
         for v in values:
-            sc, st = configure(v)
+            sc = configure(v)
             assert {p.saturation for p in sc.robot_plant().robots} == {(v, v, v)}
             seen.append(v)
-            out[v] = Done(st, dict(ROW, outcome="contact" if v < 0.2 else "t_max"), 0, 0.0)
+            out[v] = dict(ROW, outcome="contact" if v < 0.2 else "t_max")
         return out
 
     got = M.margin(line, "predict", over="saturation", tol=0.01, accept_t_max=True, jobs=2,
@@ -361,12 +340,11 @@ def test_a_plant_knob_reaches_every_robot_through_the_real_with_plant():
     assert got.first_fail < 0.2 <= got.margin and len(seen) > 2
 
 
-@pytest.mark.skipif(not hasattr(S.Scenario, "with_plant"), reason="no [plant] section yet")
 def test_the_fixed_plant_is_named_beside_the_knob():
     line = S.load("line").with_plant(disturbance_std=0.1, robots=[{"id": "A2", "lag": 0.3}])
 
     def run(values, configure):
-        return {v: Done(configure(v)[1], dict(ROW, outcome="converged"), 0, 0.0) for v in values}
+        return {v: dict(ROW, outcome="converged") for v in values}
 
     got = M.margin(line, "predict", over="lag", delay=0.1, jobs=1, run=run)
     head = got.describe().splitlines()[0]

@@ -77,7 +77,7 @@ def test_plan_keys_and_seeds(spec_file):
     again = st.plan(st.read_spec(spec_file)[0])
     assert [t.key for t in again] == [t.key for t in tasks]  # keys come from spec alone
     # a deterministic cell runs once, a cell with drops once per seed
-    drops = [st.loads(t.toml).comm for t in tasks if t.origin["scenario_index"] == 0]
+    drops = [tf.loads(t.toml).comm for t in tasks if t.origin["scenario_index"] == 0]
     assert sorted((c.drop, c.seed) for c in drops if c.peer_model == "hold" and c.delay == 0) == [
         (0.0, 0), (0.1, 0), (0.1, 1)]  # fmt: skip
 
@@ -93,7 +93,7 @@ def test_table_statistics_and_figure(reference, spec_file):
         assert r["scenario"] in ("arrowhead", "line") and r["family"] == "named"
     csv_lines = (reference / "study.csv").read_text().splitlines()
     assert len(csv_lines) == RUNS + 1 and csv_lines[0].startswith('"key","run","cell"')
-    cells = st.sweep.read_table(reference / "cells.csv")
+    cells = st.core.read_csv(reference / "cells.csv")
     assert len(cells) == 8 and sum(int(c["runs"]) for c in cells) == RUNS
     for c in cells:
         k, n = int(c["failures"]), int(c["runs"])

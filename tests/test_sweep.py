@@ -14,10 +14,11 @@ from pathlib import Path
 
 import pytest
 
+from trailerflock import scenario as S
 from trailerflock.agents.delay import Burst
 from trailerflock.agents.plant import Plant, RobotPlant
 from trailerflock.agents.violations import Violation
-from trailerflock.experiment import cli, sweep
+from trailerflock.experiment import cli, core, plots, sweep
 
 CLI = [sys.executable, "-m", "trailerflock.experiment.cli"]
 SMALL = ["--delay", "0,0.2", "--peer-model", "predict,hold", "--t-max", "30", "--quiet"]
@@ -60,7 +61,7 @@ def test_small_sweep_writes_one_row_per_combination(small):
         assert float(r["min_clearance_obstacle"]) > 0
         ideal = {"plant_seed": "0", "saturation": "", "pose_noise": "0.0", "lag": "0.0"}
         assert {k: r[k] for k in ideal} == ideal
-        assert all(r[k] == "0.0" for k in sweep.PLANT_COLUMNS if k not in ideal)
+        assert all(r[k] == "0.0" for k in core.PLANT_COLUMNS if k not in ideal)
         assert float(r["lyapunov_max_rise"]) < 0  # L fell at every tick
         # P at each tick's start: none from current views, some from stale ones
         assert (float(r["power_max"]) > 0) == (r["delay"] != "0.0")
@@ -72,7 +73,7 @@ def test_small_sweep_writes_one_row_per_combination(small):
 def test_small_sweep_writes_the_figure(small):
     png = small / "sweep.png"
     assert png.stat().st_size > 10_000
-    assert png_size(png) == tuple(round(v * sweep.DPI) for v in sweep.FIGSIZE)
+    assert png_size(png) == tuple(round(v * plots.SWEEP_DPI) for v in plots.SWEEP_FIGSIZE)
 
 
 def test_same_seeds_give_identical_csv_bytes(small, tmp_path):
@@ -121,13 +122,13 @@ def test_plant_columns_write_the_settings_as_data():
     ids = ["A1", "A2", "A3"]
     same = RobotPlant(disturbance_std=(0.1, 0.1, 0.1), gain_error=(0.02, 0.0, 0.0))
     other = RobotPlant(disturbance_std=(0.1, 0.1, 0.1), L1_error=-0.03, saturation=(2.0, inf, inf))
-    got = sweep.plant_columns(Plant((same, same, other), seed=7), ids)
-    assert list(got) == list(sweep.PLANT_COLUMNS)
+    got = core.plant_columns(Plant((same, same, other), seed=7), ids)
+    assert list(got) == list(core.PLANT_COLUMNS)
     assert got["plant_seed"] == 7 and got["disturbance_std"] == 0.1 and got["lag"] == 0.0
     assert got["gain_error"] == "A1=0.02:0.0:0.0 A2=0.02:0.0:0.0 A3=0.0"
     assert got["L1_error"] == "A1=0.0 A2=0.0 A3=-0.03"
     assert got["saturation"] == "A1=inf A2=inf A3=2.0:inf:inf"
-    assert sweep.plant_columns(Plant.ideal_for(3), ids)["saturation"] is None  # no limit
+    assert core.plant_columns(Plant.ideal_for(3), ids)["saturation"] is None  # no limit
 
 
 # ---------------------------------------------------------------- invalid arguments
@@ -152,7 +153,7 @@ def test_bad_arguments_exit_non_zero_from_the_shell(tmp_path):
     cmd = [*CLI, "sweep", "arrowhead", "--delay", "-0.5", "--out", str(out)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 2
-    assert "trailerflock sweep: error: --delay must not be negative" in proc.stderr
+    assert "trailerflock: error: --delay must not be negative" in proc.stderr
     assert not out.exists()
 
 
@@ -185,20 +186,25 @@ def test_malformed_list_is_refused(tmp_path, capsys, text):
 # ---------------------------------------------------------------- pure parts
 
 
-def test_plan_runs_deterministic_combinations_once_and_sorts():
-    got = sweep.plan(["predict", "hold"], [0.2, 0.0], [0.0], [0.1, 0.0], seeds=2)
-    keys = [(s.peer_model, s.delay, s.drop, s.seed) for s in got]
-    assert keys == sorted(keys)
+def comms(tasks) -> list:
+    return [S.loads(t.toml).comm for t in tasks]
+
+
+def test_plan_runs_deterministic_combinations_once(arrowhead):
+    grid = sweep.cells(["predict", "hold"], [0.2, 0.0], [0.0], [0.1, 0.0])
+    got = comms(sweep.plan(arrowhead, grid, seeds=2))
     assert len(got) == 2 * 2 * (1 + 2)
-    assert all(s.seed == 0 for s in got if s.drop == 0)
+    assert all(c.seed == 0 for c in got if c.drop == 0)
+    assert sorted((c.peer_model, c.delay, c.drop, c.seed) for c in got if c.drop) == sorted(
+        (m, d, 0.1, s) for m in ("predict", "hold") for d in (0.2, 0.0) for s in (0, 1))
 
 
 def test_first_violation_reads_the_summary_fields():
     v = Violation("contact", ("A2", "A3"), ("tractor", "trailer"), value=-0.01, t=603.14,
                   detected_by="A2", x=38.5, y=13.7)  # fmt: skip
     summary = json.loads(json.dumps({"violation": v.as_dict()}))
-    assert sweep.first_violation(summary) == v
-    assert sweep.first_violation({"outcome": "converged"}) is None
+    assert core.first_violation(summary) == v
+    assert core.first_violation({"outcome": "converged"}) is None
 
 
 def test_contact_place_names_both_sides_of_a_gap(arrowhead):
@@ -206,10 +212,10 @@ def test_contact_place_names_both_sides_of_a_gap(arrowhead):
     state = arrowhead.start_state()
     state[1, :2], state[2, :2] = (38.5, 15.4), (38.5, 12.0)  # A2, A3 between the two discs
     state[4, :2] = (40.0, 24.0)  # A5 just above the upper disc
-    x, y = sweep.contact_place(state, p, ids, ["A2", "A3"], [])
+    x, y = core.contact_place(state, p, ids, ["A2", "A3"], [])
     assert (x, y) == pytest.approx((38.5, 13.7))
-    assert sweep.near_obstacles(x, y, p) == "2 1"  # the lower disc nearer, the upper across
-    assert sweep.near_obstacles(*sweep.contact_place(state, p, ids, ["A5"], ["tractor"]), p) == "1"
+    assert core.near_obstacles(x, y, p) == "2 1"  # the lower disc nearer, the upper across
+    assert core.near_obstacles(*core.contact_place(state, p, ids, ["A5"], ["tractor"]), p) == "1"
 
 
 def test_burst_and_range_settings_plan_and_configure(arrowhead):
@@ -218,25 +224,25 @@ def test_burst_and_range_settings_plan_and_configure(arrowhead):
     for bad in ("0.5", "0.1:2", "0:0", "a:b"):
         with pytest.raises(argparse.ArgumentTypeError, match="TO_BAD:TO_GOOD"):
             sweep.burst_list(bad)
-    got = sweep.plan(["compensate"], [0.1], [0.0], [0.0], 2, [(), (0.05, 0.5)], [math.inf, 30.0])
-    assert [(s.burst, s.range, s.seed) for s in got] == [
-        ((), 30.0, 0), ((), math.inf, 0),
-        ((0.05, 0.5), 30.0, 0), ((0.05, 0.5), 30.0, 1),
-        ((0.05, 0.5), math.inf, 0), ((0.05, 0.5), math.inf, 1),
+    grid = sweep.cells(["compensate"], [0.1], [0.0], [0.0], [(), (0.05, 0.5)], [math.inf, 30.0])
+    tasks = sweep.plan(arrowhead, grid, 2)
+    got = [core.comm_columns(S.loads(t.toml)) for t in tasks]
+    assert [(c["burst"], c["range"], c["seed"]) for c in got] == [
+        ("", None, 0), ("", 30.0, 0),
+        ("0.05:0.5", None, 0), ("0.05:0.5", None, 1),
+        ("0.05:0.5", 30.0, 0), ("0.05:0.5", 30.0, 1),
     ]  # fmt: skip
-    sc = sweep.configure(arrowhead, got[2])
+    sc = S.loads(tasks[4].toml)
     assert sc.comm.peer_model == "compensate" and sc.comm.range == 30.0
     assert sc.comm_model().link(0, 1).burst == Burst(0.05, 0.5)
-    cols = got[2].columns()
-    assert (cols["burst"], cols["range"]) == ("0.05:0.5", 30.0)
-    assert got[1].columns()["range"] is None and got[1].columns()["burst"] == ""
+    assert sc.comm.seed == sc.robot_plant().seed == 0  # one seed: links and plant
 
 
 def test_sweep_rows_carry_the_realised_disturbance():
     """The CSV's realised disturbance: pooled over the disturbed robots' logged ticks."""
     from trailerflock import scenario as S
     from trailerflock.experiment import inprocess
-    from trailerflock.experiment.sweep import realised_disturbance
+    from trailerflock.experiment.core import realised_disturbance
 
     sc = S.load("line").with_time(t_max=30.0).with_plant(
         seed=3, robots=[{"id": "A2", "disturbance_std": [0.01, 0.002, 0.0]},

@@ -243,10 +243,13 @@ def robot_settings(rp: RobotPlant) -> dict:
 
 
 def atomic_write(path: Path, write) -> None:
-    """`write(tmp)` to a file beside `path`, then rename it over `path`: a reader (or a kill)
-    never sees half of it."""
-    tmp = path.with_name(path.name + ".part")
+    """`write(tmp)` to a hidden file beside `path`, flush it to the disk, then rename it over
+    `path`: a reader, a kill or a power cut never sees half of it. The one atomic writer of the
+    project (run files, manifests, study tables); a cut-short write leaves `.NAME.tmp-PID`."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     write(tmp)
+    with open(tmp, "rb") as fh:
+        os.fsync(fh.fileno())
     os.replace(tmp, path)
 
 
