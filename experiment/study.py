@@ -37,7 +37,7 @@ from ..scenario import Scenario, load
 from ..world.rules import FAILURES
 from ..world.trajectory import atomic_write
 from . import core
-from .core import COLUMNS, ExperimentError, Task, cell_text, column_change
+from .core import ExperimentError, Task, cell_text, column_change
 from .core_fields import PLANT_FIELDS
 from .executors import Executor, executor
 from .plots import plot_study
@@ -361,7 +361,7 @@ def open_folder(folder: Path, spec: Spec, text: str, planned: int) -> list[dict]
         raise StudyError(f"{folder} is not empty and holds no study: use another --out")
     folder.mkdir(parents=True, exist_ok=True)
     meta = {"name": spec.name, "spec_digest": spec.digest, "runs": planned,
-            "columns": list(COLUMNS)}  # fmt: skip
+            "columns": list(core.COLUMNS)}  # fmt: skip
     atomic_write(meta_path, lambda p: p.write_text(json.dumps(meta, indent=1) + "\n"))
     atomic_write(folder / "spec.toml", lambda p: p.write_text(text))
     return []

@@ -294,7 +294,7 @@ def test_sweep_returns_its_rows(tmp_path):
         record=False,
     )
     assert res.rows[1]["min_clearance_robot"] == single.summary["min_clearance_robot"]
-    with pytest.raises(tf.OptionError, match="unknown peer model"):
+    with pytest.raises(tf.ExperimentError, match="unknown peer model"):
         tf.sweep("line", peer_model="guess", out=tmp_path / "bad")
 
 
