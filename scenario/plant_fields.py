@@ -1,0 +1,251 @@
+"""The plant fields, declared once (docs/scenario-format.md [plant], docs/model.md §9).
+
+One `PlantField` per [plant] key, in the order of the docs: its shape, unit, default, bound,
+whether its sign may alternate, its CLI help, margin's default bracket (`knob`), what it does
+to the robot (`role`) and the slots it fills in the C plant parameters (`slots`). Everything
+else is derived from this table: the dataclasses (scenario.PlantSpec / PlantOverride,
+agents.plant.RobotPlant), the TOML reader and writer, the CLI flags, margin's plant knobs, the
+result columns and the C layout (`header()`, checked in as agents/_plant_layout.h).
+
+This module imports nothing of the project: every layer may read it. Adding a plant term:
+docs/extending.md §3.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+LARGER, SMALLER = "larger", "smaller"  # which way a knob is harsher
+LINEAR, GEOMETRIC = "linear", "geometric"  # how margin bisects a knob's bracket
+
+# what a field does to its robot (agents.plant.RobotPlant's properties read it)
+DISTURBANCE = "disturbance"  # an additive acceleration disturbance (RobotPlant.disturbed)
+SHAPE = "shape"  # shapes another term; no effect on its own (correlation_time)
+ACTUATOR = "actuator"  # the actuator is not the identity (RobotPlant.actuated)
+GEOMETRY = "geometry"  # the true lengths differ (RobotPlant.mismatched)
+PEERS = "peers"  # what peers receive of the robot (RobotPlant.noisy)
+ROLES = (DISTURBANCE, SHAPE, ACTUATOR, GEOMETRY, PEERS)
+
+
+@dataclass(frozen=True)
+class Bound:
+    """What one component of a field must be: above `lower` (strictly when `open`), or inf
+    when `inf_ok`; `text` is the error's words ("... must not be negative, got -1.0")."""
+
+    lower: float
+    open: bool
+    inf_ok: bool
+    text: str
+
+    def problem(self, x: float) -> str | None:
+        """The error text for component value `x` (None: within the bound)."""
+        if self.inf_ok and x == math.inf:
+            return None
+        if x < self.lower or (self.open and x == self.lower):
+            return f"{self.text}, got {x}"
+        return None
+
+
+NONNEGATIVE = Bound(0.0, False, False, "must not be negative")
+ABOVE_MINUS_ONE = Bound(-1.0, True, False, "must be greater than -1")
+POSITIVE_OR_INF = Bound(0.0, True, True, "must be positive (or inf: no limit)")
+ANY = Bound(-math.inf, False, False, "")
+
+
+@dataclass(frozen=True)
+class Knob:
+    """margin's default bracket for a field: [low, high], bisected linearly or geometrically
+    (then low > 0), harsher LARGER or SMALLER (the search runs from the mildest end)."""
+
+    low: float
+    high: float
+    scale: str = LINEAR
+    harsher: str = LARGER
+
+
+@dataclass(frozen=True)
+class Slot:
+    """`size` consecutive doubles of the C plant parameters (agents/_plant_layout.h: P_<name>),
+    packed by agents.plant.plant_vector: the field's value as it is, unless agents/plant.py
+    derives the slot (e.g. GAIN = 1 + gain_error)."""
+
+    name: str
+    size: int = 1
+
+
+@dataclass(frozen=True)
+class PlantField:
+    """One [plant] key (also the result column and margin's knob name).
+
+    size: 1, 3 (per component of (v', omega1', omega2')) or 7 (pose_noise: x, y, theta1,
+    theta2, v, omega1, omega2); fill: how many leading components one number sets (the rest
+    keep the default 0), and the shortest list accepted besides `size` (pose_noise: 4);
+    default: each component's value when unset (the field then has no effect)."""
+
+    key: str
+    size: int
+    unit: str  # "1": dimensionless
+    default: float
+    bound: Bound
+    alternating: bool  # may be listed in [plant] `alternate` (signed: + even robots, - odd)
+    role: str
+    help: str  # the CLI flag's help
+    knob: Knob | None = None
+    slots: tuple[Slot, ...] = ()
+    fill: int = 0  # 0: size
+
+    def __post_init__(self) -> None:
+        if self.role not in ROLES:
+            raise ValueError(f"plant field {self.key}: unknown role {self.role!r}")
+
+    @property
+    def flag(self) -> str:
+        """The CLI flag: --key with '_' as '-' (--L1-error keeps its capital)."""
+        return "--" + self.key.replace("_", "-")
+
+    @property
+    def lower(self) -> float:
+        return self.bound.lower
+
+    @property
+    def lower_open(self) -> bool:
+        return self.bound.open
+
+    @property
+    def filled(self) -> int:
+        """Components one number sets."""
+        return self.fill or self.size
+
+    @property
+    def lengths(self) -> tuple[int, ...]:
+        """List lengths accepted in TOML ((): a number only)."""
+        if self.size == 1:
+            return ()
+        return (self.filled, self.size) if self.filled != self.size else (self.size,)
+
+    @property
+    def neutral(self) -> float | tuple[float, ...]:
+        """The value with no effect: a number, or a tuple of `size` numbers."""
+        return self.default if self.size == 1 else (self.default,) * self.size
+
+    def expand(self, x: float) -> float | tuple[float, ...]:
+        """One number as the field's value (the first `filled` components, the rest default)."""
+        if self.size == 1:
+            return x
+        return (x,) * self.filled + (self.default,) * (self.size - self.filled)
+
+    def compact(self, value: float | tuple[float, ...]) -> float | list[float]:
+        """A value as written to TOML: one number when it is what one number gives, the
+        shortest accepted list otherwise."""
+        if self.size == 1 or not isinstance(value, tuple):
+            return value
+        short = value[: self.filled]
+        if any(x != self.default for x in value[self.filled :]):
+            return list(value)
+        return short[0] if len(set(short)) == 1 else list(short)
+
+    def differs(self, value: float | tuple[float, ...]) -> bool:
+        """True when `value` has an effect (some component is not the default)."""
+        xs = value if isinstance(value, tuple) else (value,)
+        return any(x != self.default for x in xs)
+
+
+_ACC = "m/s^2, rad/s^2"  # (v', omega1', omega2')
+
+PLANT_FIELDS: tuple[PlantField, ...] = (
+    PlantField(
+        "disturbance_std", 3, _ACC, 0.0, NONNEGATIVE, False, DISTURBANCE,
+        "std of the acceleration disturbance on (v', omega1', omega2') (m/s^2, rad/s^2,"
+        " rad/s^2), >= 0: one number or three, comma-separated",
+        Knob(1e-3, 1.0, GEOMETRIC), (Slot("STD", 3),),
+    ),
+    PlantField(
+        "disturbance_bias", 3, _ACC, 0.0, ANY, True, DISTURBANCE,
+        "constant part of the disturbance, any sign: one number or three",
+        Knob(0.0, 0.5), (Slot("BIAS", 3),),
+    ),
+    PlantField(
+        "correlation_time", 1, "s", 0.0, NONNEGATIVE, False, SHAPE,
+        "s, >= 0: 0 white per RK4 step, > 0 Ornstein-Uhlenbeck with this correlation time",
+        Knob(0.02, 100.0, GEOMETRIC), (Slot("INNOV", 3), Slot("RHO"), Slot("MODE")),
+    ),
+    PlantField(
+        "lag", 1, "s", 0.0, NONNEGATIVE, False, ACTUATOR,
+        "first-order actuation lag tau, s: 0 (none) or >= dt/2",
+        Knob(0.01, 5.0, GEOMETRIC), (Slot("TAU"),),  # low >= dt / 2
+    ),
+    PlantField(
+        "gain_error", 3, "1", 0.0, ABOVE_MINUS_ONE, True, ACTUATOR,
+        "actuator gain error eps, applied = (1 + eps) sigma, each > -1: one number or three",
+        Knob(0.0, 1.0), (Slot("GAIN", 3),),
+    ),
+    PlantField(
+        "saturation", 3, _ACC, math.inf, POSITIVE_OR_INF, False, ACTUATOR,
+        "limit on |applied acceleration| per component, > 0 (inf: none): one number or three",
+        Knob(1e-2, 10.0, GEOMETRIC, SMALLER), (Slot("LIM", 3),),
+    ),
+    PlantField(
+        "L1_error", 1, "1", 0.0, ABOVE_MINUS_ONE, True, GEOMETRY,
+        "relative tractor length error: true L1 = (1 + this) L1, > -1",
+        Knob(0.0, 0.5), (Slot("HL"),),
+    ),
+    PlantField(
+        "L2_error", 1, "1", 0.0, ABOVE_MINUS_ONE, True, GEOMETRY,
+        "relative trailer length error: true L2 = (1 + this) L2, > -1",
+        Knob(0.0, 0.5),
+    ),
+    PlantField(
+        "pose_noise", 7, "m, rad", 0.0, NONNEGATIVE, False, PEERS,
+        "std of what peers receive of each robot, >= 0: one number (on x, y, theta1 and theta2),"
+        " 4 (x, y, theta1, theta2) or 7 (+ v, omega1, omega2), comma-separated",
+        Knob(1e-4, 1.0, GEOMETRIC), fill=4,
+    ),
+)  # fmt: skip
+
+FIELDS: dict[str, PlantField] = {f.key: f for f in PLANT_FIELDS}
+PLANT_KEYS: tuple[str, ...] = tuple(FIELDS)
+ALTERNATING: tuple[str, ...] = tuple(f.key for f in PLANT_FIELDS if f.alternating)
+
+
+def layout() -> tuple[tuple[str, int, int], ...]:
+    """(slot name, offset, size) of the C plant parameters, in the table's order."""
+    out, at = [], 0
+    for f in PLANT_FIELDS:
+        for s in f.slots:
+            out.append((s.name, at, s.size))
+            at += s.size
+    return tuple(out)
+
+
+N_PLANT = sum(size for _, _, size in layout())
+OFFSETS: dict[str, int] = {name: at for name, at, _ in layout()}
+
+
+def header() -> str:
+    """agents/_plant_layout.h: the C plant parameters' offsets (P_<slot>) and count N_PLANT."""
+    lines = [
+        "/* Generated by `python -m trailerflock.scenario.plant_fields` from the plant-field table",
+        " * (scenario/plant_fields.py); do not edit. Offsets of the plant parameters (N_PLANT",
+        " * doubles per robot) that agents/plant.py packs and agents/_kernel.c reads. */",
+        "#ifndef TRAILERFLOCK_PLANT_LAYOUT_H",
+        "#define TRAILERFLOCK_PLANT_LAYOUT_H",
+    ]
+    for f in PLANT_FIELDS:
+        for s in f.slots:
+            lines.append(f"#define P_{s.name} {OFFSETS[s.name]} /* {f.key}, {s.size} */")
+    lines += [f"#define N_PLANT {N_PLANT}", "#endif", ""]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    """Write agents/_plant_layout.h next to agents/_kernel.c (the source tree's copy)."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "agents" / "_plant_layout.h"
+    path.write_text(header())
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
