@@ -756,8 +756,7 @@ fail:
  * noise white (std xi) or Ornstein-Uhlenbeck (first std xi, then rho n + innov xi) from the
  * standard normals xi (steps, 3) of this period, held over each RK4 step. Its row of an
  * integration follows the plant; every other row the model. */
-enum { P_HL, P_TAU, P_GAIN, P_LIM = 5, P_BIAS = 8, P_STD = 11, P_INNOV = 14, P_RHO = 17,
-       P_MODE, N_PLANT };
+#include "_plant_layout.h" /* P_<slot> offsets and N_PLANT, from scenario/plant_fields.py */
 enum { S_LAG, S_OU = 3, S_STARTED = 6, S_ACT0 = 7, S_W0 = 10, N_PSTATE = 13 };
 enum { NOISE_NONE, NOISE_WHITE, NOISE_OU };
 

@@ -21,10 +21,20 @@ of that: parameters, streams, the true geometry and the power the imperfections 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field, make_dataclass
 
 import numpy as np
 
+from ..scenario.plant_fields import (
+    ACTUATOR,
+    DISTURBANCE,
+    GEOMETRY,
+    N_PLANT,
+    OFFSETS,
+    PEERS,
+    PLANT_FIELDS,
+)
 from . import kernel
 from .params import FlockParams, protective_radii
 
@@ -37,26 +47,17 @@ ZERO3 = (0.0, 0.0, 0.0)
 ZERO7 = (0.0,) * 7
 
 
-@dataclass(frozen=True)
-class RobotPlant:
-    """One robot's departures from the model (all zero / infinite: the plant is the model).
+class _RobotPlantTerms:
+    """What a RobotPlant's fields amount to, read from their roles in the plant-field table."""
 
-    Triples are per component of (v', omega1', omega2'); `pose_noise` is the standard deviation
-    of what peers receive of this robot's (x, y, theta1, theta2, v, omega1, omega2)."""
+    __slots__ = ()
 
-    disturbance_bias: tuple[float, float, float] = ZERO3
-    disturbance_std: tuple[float, float, float] = ZERO3
-    correlation_time: float = 0.0  # s; 0: white per RK4 step, > 0: Ornstein-Uhlenbeck
-    lag: float = 0.0  # tau, s; 0: none
-    gain_error: tuple[float, float, float] = ZERO3  # eps: applied = (1 + eps) sigma
-    saturation: tuple[float, float, float] = INF3  # |applied| limit per component
-    L1_error: float = 0.0  # relative: true L1 = (1 + L1_error) L1
-    L2_error: float = 0.0
-    pose_noise: tuple[float, ...] = ZERO7
+    def _any(self, role: str) -> bool:
+        return any(f.differs(getattr(self, f.key)) for f in PLANT_FIELDS if f.role == role)
 
     @property
     def disturbed(self) -> bool:
-        return any(self.disturbance_std) or any(self.disturbance_bias)
+        return self._any(DISTURBANCE)
 
     @property
     def random(self) -> bool:
@@ -65,13 +66,12 @@ class RobotPlant:
 
     @property
     def actuated(self) -> bool:
-        """The actuator is not the identity (lag, gain error or a finite limit)."""
-        finite = any(math.isfinite(x) for x in self.saturation)
-        return self.lag > 0 or any(self.gain_error) or finite
+        """The actuator is not the identity (lag, gain error, a finite limit, ...)."""
+        return self._any(ACTUATOR)
 
     @property
     def mismatched(self) -> bool:
-        return self.L1_error != 0 or self.L2_error != 0
+        return self._any(GEOMETRY)
 
     @property
     def moves_as_model(self) -> bool:
@@ -80,11 +80,28 @@ class RobotPlant:
 
     @property
     def noisy(self) -> bool:
-        return any(s > 0 for s in self.pose_noise)
+        return self._any(PEERS)
 
     @property
     def ideal(self) -> bool:
         return self.moves_as_model and not self.noisy
+
+
+def _value_type(f) -> type:
+    return float if f.size == 1 else tuple[float, ...]
+
+
+RobotPlant = make_dataclass(
+    "RobotPlant",
+    [(f.key, _value_type(f), field(default=f.neutral)) for f in PLANT_FIELDS],
+    bases=(_RobotPlantTerms,),
+    frozen=True,
+)
+RobotPlant.__module__ = __name__  # pickles by name (make_dataclass takes module= from 3.12)
+RobotPlant.__doc__ = """One robot's departures from the model: one field per row of the
+plant-field table (scenario/plant_fields.py), each at its neutral default (the plant is the
+model). Triples are per component of (v', omega1', omega2'); `pose_noise` is the standard
+deviation of what peers receive of this robot's (x, y, theta1, theta2, v, omega1, omega2)."""
 
 
 IDEAL = RobotPlant()
@@ -134,23 +151,35 @@ NOISE_NONE, NOISE_WHITE, NOISE_OU = 0, 1, 2
 XI_BLOCK = 512  # periods of standard normals drawn at a time (the values do not depend on it)
 
 
-def plant_vector(p: FlockParams, rp: RobotPlant, dt: float) -> np.ndarray:
-    """(19,) for `kernel.rk4_plant`: true L1/2, tau, the gains 1 + eps (3), the limits (3), the
-    disturbance's bias (3), std (3), OU innovation std sqrt(1 - rho^2) (3), rho, noise mode."""
-    v = np.zeros(19)
-    v[0] = p.L1 * (1.0 + rp.L1_error) / 2
-    v[1] = rp.lag
-    v[2:5] = [1.0 + e for e in rp.gain_error]
-    v[5:8] = rp.saturation
-    v[8:11] = rp.disturbance_bias
-    v[11:14] = rp.disturbance_std
+def _ou(rp: RobotPlant, dt: float) -> tuple[np.ndarray, float, int]:
+    """The disturbance's OU innovation std sqrt(1 - rho^2) std (3), rho and noise mode."""
     T = rp.correlation_time
     if rp.random and T > 0:
         rho = math.exp(-dt / T)
-        v[14:17] = np.array(rp.disturbance_std) * math.sqrt(1.0 - rho**2)
-        v[17], v[18] = rho, NOISE_OU
-    elif rp.random:
-        v[18] = NOISE_WHITE
+        return np.array(rp.disturbance_std) * math.sqrt(1.0 - rho**2), rho, NOISE_OU
+    return np.zeros(3), 0.0, NOISE_WHITE if rp.random else NOISE_NONE
+
+
+Derive = Callable[[FlockParams, "RobotPlant", float], object]
+DERIVED: dict[str, Derive] = {  # slots that are not their field's value as it is
+    "HL": lambda p, rp, dt: p.L1 * (1.0 + rp.L1_error) / 2,  # true L1/2
+    "GAIN": lambda p, rp, dt: [1.0 + e for e in rp.gain_error],  # 1 + eps
+    "INNOV": lambda p, rp, dt: _ou(rp, dt)[0],
+    "RHO": lambda p, rp, dt: _ou(rp, dt)[1],
+    "MODE": lambda p, rp, dt: _ou(rp, dt)[2],
+}
+
+
+def plant_vector(p: FlockParams, rp: RobotPlant, dt: float) -> np.ndarray:
+    """(N_PLANT,) for `kernel.rk4_plant`: each field's slots in the table's order
+    (agents/_plant_layout.h), the field's value as it is or as DERIVED computes it."""
+    v = np.zeros(N_PLANT)
+    at = 0
+    for f in PLANT_FIELDS:
+        for slot in f.slots:
+            derive = DERIVED.get(slot.name)
+            v[at : at + slot.size] = derive(p, rp, dt) if derive else getattr(rp, f.key)
+            at += slot.size
     return v
 
 
@@ -207,7 +236,7 @@ class OwnPlant:
         self.params = params
         self.state = np.zeros(13)
         self.substeps = int(substeps)
-        self.random = params[18] != NOISE_NONE
+        self.random = params[OFFSETS["MODE"]] != NOISE_NONE
         self.rng = _stream(seed, STREAM_DISTURBANCE, me)
         self._block = np.zeros((self.substeps, 3))
         self._next = XI_BLOCK if self.random else 0  # periods used of the block

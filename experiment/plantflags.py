@@ -11,46 +11,11 @@ from __future__ import annotations
 import argparse
 
 from ..scenario import Scenario, ScenarioError
-from ..scenario.format import PLANT_TRIPLES
+from ..scenario.plant_fields import PLANT_FIELDS
 
-# flag, [plant] key, help
-PLANT_FLAGS = (
-    (
-        "--disturbance-std",
-        "disturbance_std",
-        "std of the acceleration disturbance on (v', omega1', omega2') (m/s^2, rad/s^2,"
-        " rad/s^2), >= 0: one number or three, comma-separated",
-    ),
-    (
-        "--disturbance-bias",
-        "disturbance_bias",
-        "constant part of the disturbance, any sign: one number or three",
-    ),
-    (
-        "--correlation-time",
-        "correlation_time",
-        "s, >= 0: 0 white per RK4 step, > 0 Ornstein-Uhlenbeck with this correlation time",
-    ),
-    ("--lag", "lag", "first-order actuation lag tau, s: 0 (none) or >= dt/2"),
-    (
-        "--gain-error",
-        "gain_error",
-        "actuator gain error eps, applied = (1 + eps) sigma, each > -1: one number or three",
-    ),
-    (
-        "--saturation",
-        "saturation",
-        "limit on |applied acceleration| per component, > 0 (inf: none): one number or three",
-    ),
-    ("--L1-error", "L1_error", "relative tractor length error: true L1 = (1 + this) L1, > -1"),
-    ("--L2-error", "L2_error", "relative trailer length error: true L2 = (1 + this) L2, > -1"),
-    (
-        "--pose-noise",
-        "pose_noise",
-        "std of what peers receive of each robot, >= 0: one number (on x, y, theta1 and theta2),"
-        " 4 (x, y, theta1, theta2) or 7 (+ v, omega1, omega2), comma-separated",
-    ),
-)
+# flag, [plant] key, help: one per row of the plant-field table (scenario/plant_fields.py)
+PLANT_FLAGS = tuple((f.flag, f.key, f.help) for f in PLANT_FIELDS)
+_LISTS = {f.key for f in PLANT_FIELDS if f.size > 1}  # take a comma list
 
 
 def _dest(key: str) -> str:
@@ -70,7 +35,7 @@ def add_plant_arguments(p: argparse.ArgumentParser) -> None:
         " table, or of a built-in profile (realistic, mild); the flags below then set single keys",
     )
     for flag, key, text in PLANT_FLAGS:
-        metavar = "X[,X...]" if key in PLANT_TRIPLES or key == "pose_noise" else "X"
+        metavar = "X[,X...]" if key in _LISTS else "X"
         g.add_argument(flag, dest=_dest(key), metavar=metavar, help=text)
     g.add_argument(
         "--plant-seed",

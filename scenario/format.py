@@ -14,7 +14,7 @@ import math
 import operator
 import re
 import tomllib
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, make_dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -25,9 +25,10 @@ from ..agents.controllers import ControllerSpec, spec_problem
 from ..agents.delay import Burst, CommModel, LinkModel, seconds_to_ticks
 from ..agents.lyapunov import domain_violations
 from ..agents.params import STATE_FIELDS, FlockParams
-from ..agents.plant import INF3, ZERO3, ZERO7, Plant, RobotPlant, true_geometry
+from ..agents.plant import Plant, RobotPlant, true_geometry
 from ..agents.stepping import PEER_MODELS
 from ..agents.violations import true_violations
+from .plant_fields import ALTERNATING, FIELDS, PLANT_FIELDS, PLANT_KEYS
 
 
 class InputError(ValueError):
@@ -47,20 +48,6 @@ MAX_ID_LEN = 32  # a robot id names files (logs/agent-<ID>.log, client-agent-<ID
 ROBOT_ID = re.compile(rf"[A-Za-z0-9_-]{{1,{MAX_ID_LEN}}}")
 MAX_EXPR_LEN = 200  # characters of a number written as an expression, checked before parsing
 MAX_EXPR_DEPTH = 32  # operators nested in one another in such an expression
-PLANT_KEYS = (  # the [plant] keys a robot can override, in the order of docs/scenario-format.md
-    "disturbance_std",
-    "disturbance_bias",
-    "correlation_time",
-    "lag",
-    "gain_error",
-    "saturation",
-    "L1_error",
-    "L2_error",
-    "pose_noise",
-)
-PLANT_TRIPLES = ("disturbance_std", "disturbance_bias", "gain_error", "saturation")
-ALTERNATING = ("disturbance_bias", "gain_error", "L1_error", "L2_error")  # signed: `alternate`
-POSE_FIELDS = 4  # pose_noise as one number or 4: (x, y, theta1, theta2), the rates' noise 0
 
 
 @dataclass(frozen=True)
@@ -162,41 +149,22 @@ class RefereeSpec:
         return self == RefereeSpec()
 
 
-@dataclass(frozen=True)
-class PlantOverride:
-    """[[plant.robots]]: robot `id`'s own values of [plant] keys (None: the section's)."""
-
-    id: str
-    disturbance_std: Triple | None = None
-    disturbance_bias: Triple | None = None
-    correlation_time: float | None = None
-    lag: float | None = None
-    gain_error: Triple | None = None
-    saturation: Triple | None = None
-    L1_error: float | None = None
-    L2_error: float | None = None
-    pose_noise: tuple[float, ...] | None = None  # 7 numbers
+def _plant_type(f) -> Any:
+    return float if f.size == 1 else tuple[float, ...]
 
 
-@dataclass(frozen=True)
-class PlantSpec:
-    """The [plant] section as read: the values every robot gets, the keys whose sign alternates
-    from robot to robot (robot k in scenario order, from 0: +value for even k, -value for odd
-    k), and the per-robot overrides (which win, sign as written). Triples are expanded to three
-    numbers, `pose_noise` to seven. The default is the ideal plant (the plant is the model)."""
+PlantOverride = make_dataclass(
+    "PlantOverride",
+    [("id", str)] + [(f.key, _plant_type(f) | None, None) for f in PLANT_FIELDS],
+    frozen=True,
+)
+PlantOverride.__module__ = __name__
+PlantOverride.__doc__ = """[[plant.robots]]: robot `id`'s own values of [plant] keys (None: the
+section's); one field per row of the plant-field table (scenario/plant_fields.py)."""
 
-    seed: int = 0
-    disturbance_std: Triple = ZERO3
-    disturbance_bias: Triple = ZERO3
-    correlation_time: float = 0.0
-    lag: float = 0.0
-    gain_error: Triple = ZERO3
-    saturation: Triple = INF3
-    L1_error: float = 0.0
-    L2_error: float = 0.0
-    pose_noise: tuple[float, ...] = ZERO7
-    alternate: tuple[str, ...] = ()
-    robots: tuple[PlantOverride, ...] = ()
+
+class _PlantSpecMethods:
+    __slots__ = ()
 
     @property
     def is_default(self) -> bool:
@@ -219,6 +187,22 @@ class PlantSpec:
     def resolve(self, ids: list[str]) -> Plant:
         """The Plant of robots `ids` (scenario order)."""
         return Plant(tuple(self.robot(k, rid) for k, rid in enumerate(ids)), self.seed)
+
+
+PlantSpec = make_dataclass(
+    "PlantSpec",
+    [("seed", int, 0)]
+    + [(f.key, _plant_type(f), f.neutral) for f in PLANT_FIELDS]
+    + [("alternate", tuple[str, ...], ()), ("robots", tuple[PlantOverride, ...], ())],
+    bases=(_PlantSpecMethods,),
+    frozen=True,
+)
+PlantSpec.__module__ = __name__
+PlantSpec.__doc__ = """The [plant] section as read: the values every robot gets (one field per
+row of the plant-field table, scenario/plant_fields.py), the keys whose sign alternates from
+robot to robot (robot k in scenario order, from 0: +value for even k, -value for odd k), and the
+per-robot overrides (which win, sign as written). Triples are expanded to three numbers,
+`pose_noise` to seven. The default is the ideal plant (the plant is the model)."""
 
 
 def _negated(value: float | tuple[float, ...]) -> float | tuple[float, ...]:
@@ -881,41 +865,32 @@ def _read_comm(t: _Reader, ids: dict[str, int], source: str) -> Comm:
 def _plant_number(t: _Reader, key: str, val: Any, where: str | None = None) -> float:
     """One component (at `where`, default `key`) of [plant] key `key`, checked against its bound."""
     where = where or key
-    if key == "saturation" and isinstance(val, float) and val == math.inf:
+    bound = FIELDS[key].bound
+    if bound.inf_ok and isinstance(val, float) and val == math.inf:
         return val  # TOML `inf`: no limit
     x = t.check_number(where, val)
-    if key in ("disturbance_std", "correlation_time", "lag", "pose_noise") and x < 0:
-        raise t.fail(where, f"must not be negative, got {x}")
-    if key in ("gain_error", "L1_error", "L2_error") and x <= -1:
-        raise t.fail(where, f"must be greater than -1, got {x}")
-    if key == "saturation" and x <= 0:
-        raise t.fail(where, f"must be positive (or inf: no limit), got {x}")
+    problem = bound.problem(x)
+    if problem:
+        raise t.fail(where, problem)
     return x
 
 
 def _plant_values(t: _Reader) -> dict[str, Any]:
-    """The [plant] keys present in table `t`, triples as 3 numbers and pose noise as 7."""
+    """The [plant] keys present in table `t`, each expanded to its field's size."""
     out: dict[str, Any] = {}
-    for key in PLANT_KEYS:
+    for f in PLANT_FIELDS:
+        key = f.key
         if not t.has(key):
             continue
         val = t.raw(key)
-        lengths = (3,) if key in PLANT_TRIPLES else (POSE_FIELDS, 7) if key == "pose_noise" else ()
-        if not isinstance(val, list) or not lengths:
-            x = _plant_number(t, key, val)
-            out[key] = (
-                (x,) * 3
-                if key in PLANT_TRIPLES
-                else (x,) * POSE_FIELDS + (0.0,) * 3
-                if key == "pose_noise"
-                else x
-            )
+        if not isinstance(val, list) or not f.lengths:
+            out[key] = f.expand(_plant_number(t, key, val))
             continue
-        if len(val) not in lengths:
-            want = " or ".join(str(n) for n in lengths)
+        if len(val) not in f.lengths:
+            want = " or ".join(str(n) for n in f.lengths)
             raise t.fail(key, f"must be a number or a list of {want} numbers, got {_short(val)}")
         xs = tuple(_plant_number(t, key, x, f"{key}[{k}]") for k, x in enumerate(val))
-        out[key] = xs + (0.0,) * (7 - len(xs)) if key == "pose_noise" else xs
+        out[key] = xs + (f.default,) * (f.size - len(xs))
     return out
 
 
@@ -946,10 +921,10 @@ def _read_plant(t: _Reader, ids: list[str], geometry: Geometry) -> PlantSpec:
     for k, rid in enumerate(ids):
         rp = spec.robot(k, rid)
         fail = _PlantBlame(t.source, spec, seen, k, rid)
-        for key in ("gain_error", "L1_error", "L2_error"):
-            value = getattr(rp, key)
-            if min(value if isinstance(value, tuple) else (value,)) <= -1:
-                raise fail(key, f"must be greater than -1, got {_short(value)}")
+        for f in PLANT_FIELDS:  # alternation may have taken a value past its bound
+            value = getattr(rp, f.key)
+            if f.alternating and any(f.bound.problem(x) for x in _components(value)):
+                raise fail(f.key, f"{f.bound.text}, got {_short(value)}")
         L1, L2 = geometry.L1 * (1.0 + rp.L1_error), geometry.L2 * (1.0 + rp.L2_error)
         problem = _geometry_problem(L1, L2, geometry.c)
         if problem:
@@ -992,21 +967,15 @@ def true_contacts(sc: Scenario) -> list[str]:
     return [v.describe() for v in found if v.kind == "contact"]
 
 
-def _compact(key: str, value: tuple[float, ...]) -> Any:
-    """A [plant] value as written: one number when every component is the same, pose noise as
-    4 numbers when the rates' noise is 0."""
-    if key == "pose_noise" and not any(value[POSE_FIELDS:]):
-        value = value[:POSE_FIELDS]
-    if key == "pose_noise" and len(value) == 7:
-        return list(value)
-    return value[0] if len(set(value)) == 1 else list(value)
+def _components(value: float | tuple[float, ...]) -> tuple[float, ...]:
+    return value if isinstance(value, tuple) else (value,)
 
 
 def _plant_dict(spec: PlantSpec) -> dict:
     out: dict[str, Any] = {"seed": spec.seed}
     for key in PLANT_KEYS:
         value = getattr(spec, key)
-        out[key] = _compact(key, value) if isinstance(value, tuple) else value
+        out[key] = FIELDS[key].compact(value)
     if spec.alternate:
         out["alternate"] = list(spec.alternate)
     out["robots"] = [_override_dict(o) for o in spec.robots]
@@ -1021,7 +990,7 @@ def _override_dict(o: PlantOverride | dict) -> dict:
     for key in PLANT_KEYS:
         value = getattr(o, key)
         if value is not None:
-            out[key] = _compact(key, value) if isinstance(value, tuple) else value
+            out[key] = FIELDS[key].compact(value)
     return out
 
 

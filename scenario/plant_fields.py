@@ -238,11 +238,15 @@ def header() -> str:
     return "\n".join(lines)
 
 
-def main() -> None:
-    """Write agents/_plant_layout.h next to agents/_kernel.c (the source tree's copy)."""
+def main(argv: list[str] | None = None) -> None:
+    """Write agents/_plant_layout.h next to agents/_kernel.c (the source tree's copy), or to
+    the path given as the one argument."""
+    import sys
     from pathlib import Path
 
-    path = Path(__file__).resolve().parents[1] / "agents" / "_plant_layout.h"
+    args = sys.argv[1:] if argv is None else argv
+    here = Path(__file__).resolve().parents[1] / "agents" / "_plant_layout.h"
+    path = Path(args[0]) if args else here
     path.write_text(header())
     print(f"wrote {path}")
 

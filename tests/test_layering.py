@@ -18,6 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # Most specific prefix wins. Lower numbers are lower layers.
 LAYERS = {
     "trailerflock.protocol": 0,  # the wire: keys, messages, codec, Zenoh sessions
+    "trailerflock.scenario.plant_fields": 0,  # the plant-field table: imports nothing of ours
     "trailerflock.agents": 1,  # the numerical core, peer models, links and the pure Agent
     "trailerflock.scenario": 2,  # the scenario format every process reads
     "trailerflock.world": 3,  # lockstep bookkeeping, stop rules, events, the run journal
