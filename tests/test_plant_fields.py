@@ -102,3 +102,9 @@ def test_the_generator_writes_the_header(tmp_path):
     subprocess.run([sys.executable, "-m", "trailerflock.scenario.plant_fields", str(out)],
                    capture_output=True, check=True, timeout=60)  # fmt: skip
     assert out.read_text() == F.header()
+
+
+def test_every_field_has_a_row_in_the_format_docs():
+    text = (ROOT / "docs" / "scenario-format.md").read_text()
+    for f in F.PLANT_FIELDS:
+        assert f"\n| `{f.key}` |" in text, f.key
