@@ -36,10 +36,10 @@ from ..agents.delay import Burst
 from ..agents.plant import Plant
 from ..agents.violations import Violation
 from ..scenario import InputError, Scenario, ScenarioError, loads, to_toml
+from ..scenario.plant_fields import PLANT_FIELDS
 from ..world import events
 from ..world.rules import FAILURES
 from ..world.trajectory import atomic_write
-from .core_fields import PLANT_FIELDS
 from .executors import Executor
 
 

@@ -35,9 +35,9 @@ from dataclasses import dataclass, field, fields
 
 from ..agents.plant import RobotPlant
 from ..scenario import PEER_MODELS, InputError, Scenario
+from ..scenario.plant_fields import GEOMETRIC, LARGER, LINEAR, PLANT_FIELDS, SMALLER
 from . import core, sweep
 from .core import ExperimentError
-from .core_fields import PLANT_FIELDS
 from .executors import Executor, executor
 from .lawflags import add_controller_arguments, controllers_from_args
 from .plantflags import add_plant_arguments, plant_from_args
@@ -45,8 +45,6 @@ from .plantflags import add_plant_arguments, plant_from_args
 MarginError = ExperimentError  # the experiment layer's one error type
 
 
-LARGER, SMALLER = "larger", "smaller"  # which way a knob is harsher
-LINEAR, GEOMETRIC = "linear", "geometric"  # how a continuous bracket is bisected
 
 
 @dataclass(frozen=True)
@@ -55,7 +53,7 @@ class Knob:
 
     section: "comm" (a [comm] key) or "plant" (a [plant] key, applied as a cell's value by
     core.configure: a scalar for every component and every robot without its own value; every
-    plant field with a knob is one, core_fields.PLANT_FIELDS); integer: whole
+    plant field with a knob is one, scenario/plant_fields.py); integer: whole
     ticks of H (bracket 0..--max-delay); harsher: LARGER or SMALLER; low, high, scale: the
     default bracket and how it is bisected (continuous knobs)."""
 

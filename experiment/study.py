@@ -34,11 +34,11 @@ from pathlib import Path
 from typing import Any
 
 from ..scenario import Scenario, load
+from ..scenario.plant_fields import PLANT_FIELDS
 from ..world.rules import FAILURES
 from ..world.trajectory import atomic_write
 from . import core
 from .core import ExperimentError, Task, cell_text, column_change
-from .core_fields import PLANT_FIELDS
 from .executors import Executor, executor
 from .plots import plot_study
 
