@@ -79,6 +79,7 @@ RESULT_COLUMNS = (
     "power_max",
     "disturbance_mean",
     "disturbance_std_realised",
+    "path_length_leader",
 )
 COLUMNS = (*SETTING_COLUMNS, *RESULT_COLUMNS)  # a row of one run; its list is the schema
 COST_COLUMNS = ("ticks", "wall_s")
@@ -384,6 +385,14 @@ def realised_disturbance(arrays: dict) -> dict:
             "disturbance_std_realised": text(pooled.std(axis=0))}  # fmt: skip
 
 
+def path_length_leader(arrays: dict) -> float:
+    """The length (m) of the leader's tractor path over the run, tick to tick (robot 0's x, y
+    at every logged row): beside the straight distance to the target, how far the flock's
+    detours (obstacles, splits) made it drive."""
+    xy = arrays["state"][:, 0, :2]
+    return float(np.hypot(*np.diff(xy, axis=0).T).sum())
+
+
 def make_row(sc: Scenario, arrays: dict, summary: dict) -> dict:
     """The row (COLUMNS) of one finished run, pure: from its resolved scenario, its arrays
     (trajectory.npz) and summary.json."""
@@ -426,6 +435,7 @@ def make_row(sc: Scenario, arrays: dict, summary: dict) -> dict:
         "lyapunov_max_rise": summary.get("lyapunov_max_rise"),
         "power_max": summary.get("power_max"),
         **realised_disturbance(arrays),
+        "path_length_leader": path_length_leader(arrays),
     }
     return {c: row[c] for c in COLUMNS}
 

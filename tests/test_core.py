@@ -91,3 +91,18 @@ def test_an_unknown_peer_model_gets_a_colour_of_its_own():
     assert new in plots.SPARE_COLORS and new == plots.model_color("extrapolate")
     assert plots.model_order(["extrapolate", "predict", "hold"]) == ["hold", "predict",
                                                                      "extrapolate"]  # fmt: skip
+
+
+def test_path_length_leader_is_the_leaders_tractor_path():
+    """The column of docs/extending.md §4's worked example: from the run's own arrays."""
+    import numpy as np
+
+    from trailerflock.experiment import inprocess
+
+    sc = tf.load("line").with_time(t_max=T_MAX)
+    res = inprocess.run(sc)
+    row = core.make_row(sc, res.arrays, res.summary)
+    xy = res.arrays["state"][:, 0, :2]
+    steps = [float(np.hypot(*(b - a))) for a, b in zip(xy[:-1], xy[1:], strict=True)]
+    assert row["path_length_leader"] == pytest.approx(sum(steps), rel=1e-12)
+    assert row["path_length_leader"] >= float(np.hypot(*(xy[-1] - xy[0]))) > 0
