@@ -17,7 +17,6 @@ is the line the CLI prints after `trailerflock: error:`. The CLI is a thin layer
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -516,48 +515,18 @@ def _peer_models(models: tuple) -> tuple[str, ...]:
     return models
 
 
-def margin(
-    scenario: Scenario | str | Path,
-    peer_model: str,
-    *,
-    over: str = "delay",
-    low: float | None = None,
-    high: float | None = None,
-    tol: float | None = None,
-    scale: str | None = None,
-    harsher: str | None = None,
-    delay: float = 0.0,
-    drop: float = 0.0,
-    jitter: float = 0.0,
-    burst: tuple[float, float] | None = None,
-    range_m: float | None = None,
-    seed: int = 0,
-    max_delay: int | None = None,
-    t_max: float | None = None,
-    accept_t_max: bool = False,
-    jobs: int | None = None,
-    cluster: str | None = None,
-) -> Margin:
-    """The margin of a scenario under `peer_model` (see `trailerflock margin`): the harshest
-    value of the knob `over` ("delay", "jitter" in whole ticks of H up to `max_delay`; "drop" or
-    a [plant] key bisected over [low, high] to `tol`) for which the run converges (with
-    `accept_t_max`, also reaches t_max without a failure), every other setting fixed. The
-    result's `margin`, `first_fail`, `failure` (its row), `runs`; `describe()` is the text the
-    command prints and `to_json()` its `--json` line."""
+def margin(scenario: Scenario | str | Path, peer_model: str, **settings: Any) -> Margin:
+    """The margin of a scenario under `peer_model`, as `trailerflock margin` finds and prints it
+    (the command calls this): the harshest value of the knob `over` (default "delay"; "delay"
+    and "jitter" in whole ticks of H up to `max_delay`, "drop" or a [plant] field bisected over
+    [low, high] to `tol`) for which the run converges (with `accept_t_max=True`, also reaches
+    t_max without a failure), every other setting fixed: delay, jitter (s), drop, burst
+    ((to_bad, to_good)), range_m, seed, t_max, jobs, cluster (the keywords of
+    experiment.margin.margin). The Margin's `margin`, `first_fail`, `failure` (that run's row),
+    `runs`; `describe()` is the command's text and `to_json()` its --json line."""
     from . import margin as mg
 
-    base = as_scenario(scenario)
-    if t_max is not None:
-        if not t_max > 0:
-            raise ExperimentError(f"t_max must be positive, got {t_max!r}")
-        base = base.with_overrides(t_max=t_max)
-    if jobs is not None and jobs < 1:
-        raise ExperimentError(f"jobs must be at least 1, got {jobs}")
-    return mg.margin(base, peer_model, over=over, low=low, high=high, tol=tol, scale=scale,
-                     harsher=harsher, delay=delay, drop=drop, jitter=jitter,
-                     burst=tuple(burst or ()), range_m=math.inf if range_m is None else range_m,
-                     seed=seed, max_delay=max_delay, accept_t_max=accept_t_max, jobs=jobs,
-                     cluster=cluster)  # fmt: skip
+    return mg.margin(as_scenario(scenario), peer_model, **settings)
 
 
 def study(

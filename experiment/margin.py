@@ -342,6 +342,7 @@ def margin(
     range_m: float = math.inf,
     seed: int = 0,
     max_delay: int | None = None,
+    t_max: float | None = None,
     accept_t_max: bool = False,
     jobs: int | None = None,
     run: Run | None = None,
@@ -349,12 +350,18 @@ def margin(
 ) -> Margin:
     """The margin of `base` under `peer_model` over the knob `over` (module doc), with the other
     settings fixed: delay and jitter in s, drop, burst, range, seed (of every draw, links and
-    plant alike), and the scenario's [plant]. A search over the experiment core's unit of work:
-    each value is a cell (core.configure) run by core.run_cell. `run(values, configure)` runs
-    each value's scenario and returns its row (default: in-process runs on `jobs` worker
-    processes, or on the Dask cluster `cluster`, with as many probes per round as it has worker
-    threads)."""
+    plant alike), t_max (None: the scenario's), and the scenario's [plant]. A search over the
+    experiment core's unit of work: each value is a cell (core.configure) run by core.run_cell.
+    `run(values, configure)` runs each value's scenario and returns its row (default: in-process
+    runs on `jobs` worker processes, or on the Dask cluster `cluster`, with as many probes per
+    round as it has worker threads)."""
     kn = knob(over)
+    if jobs is not None and jobs < 1:
+        raise MarginError(f"jobs must be at least 1, got {jobs}")
+    if t_max is not None:
+        if not t_max > 0:
+            raise MarginError(f"t_max must be positive, got {t_max!r}")
+        base = base.with_overrides(t_max=t_max)
     if peer_model not in PEER_MODELS:
         known = ", ".join(PEER_MODELS)
         raise MarginError(f"unknown peer model {peer_model!r}; choose from {known}")
