@@ -161,6 +161,11 @@ def cell_text(cell: dict) -> str:
     return " ".join(f"{k}={v}" for k, v in cell.items())
 
 
+def plain(v: Any) -> Any:
+    """A cell's value as a table holds it: a number, text, bool or None (else its text)."""
+    return v if isinstance(v, int | float | str | bool) or v is None else str(v)
+
+
 # ---------------------------------------------------------------- the plan
 
 

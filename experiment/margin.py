@@ -405,11 +405,10 @@ def margin(
                 raise
             raise MarginError(f"{flag} {v!r} of --over {kn.name}: {exc}") from None
     t0 = time.perf_counter()
-    ex = None
-    if run is None:
-        ex = executor(cluster=cluster, jobs=jobs, tasks=jobs)
-        jobs = ex.workers if cluster else jobs
-    with _Runner(ex) if run is None else _nothing(run) as runner:
+    ex = Executor() if run is not None else executor(cluster=cluster, jobs=jobs, tasks=jobs)
+    jobs = ex.workers if cluster and run is None else jobs
+    runner = run or (lambda values, conf: run_values(ex, values, conf))
+    with ex:
         if kn.integer:
             found = search(lambda ds: runner(ds, configure), max_delay, jobs, accept_t_max)
         else:
@@ -502,35 +501,11 @@ def plant_settings(base: Scenario) -> dict:
     return out
 
 
-class _nothing:
-    """A given run function as a context manager (no pool to open or close)."""
-
-    def __init__(self, run: Run):
-        self.run = run
-
-    def __enter__(self) -> Run:
-        return self.run
-
-    def __exit__(self, *exc) -> None:
-        pass
-
-
-class _Runner:
-    """Runs the values of a round in-process on an executor (experiment/executors.py)."""
-
-    def __init__(self, ex: Executor):
-        self.ex = ex
-
-    def __enter__(self) -> _Runner:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.ex.close()
-
-    def __call__(self, values: Sequence[float], configure: Configure) -> dict[float, dict]:
-        values = list(values)
-        tasks = [core.task(configure(v), i) for i, v in enumerate(values)]
-        return {values[t.run]: row for t, row in core.execute(tasks, self.ex)}
+def run_values(ex: Executor, values: Sequence[float], configure: Configure) -> dict[float, dict]:
+    """The rows of a round's values, run by the unit of work (core.run_cell) on `ex`."""
+    values = list(values)
+    tasks = [core.task(configure(v), i) for i, v in enumerate(values)]
+    return {values[t.run]: row for t, row in core.execute(tasks, ex)}
 
 
 def cmd_margin(args: argparse.Namespace) -> int:

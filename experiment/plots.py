@@ -533,15 +533,13 @@ def plot_sweep(rows: list[dict], path: Path, title: str = "") -> Path:
     return path
 
 
-def _plain(v):
-    return v if isinstance(v, int | float | str | bool) or v is None else str(v)
-
-
 def plot_study(name: str, grid: dict, cells: list[dict], path: Path) -> Path:
     """study.png: failure probability vs delay (or the first numeric grid setting) per peer
     model, the Wilson 95 % interval as a band; one panel per combination of the other settings.
     `grid`: the spec's grid (key -> values); `cells`: the per-cell statistics."""
     import math
+
+    from .core import plain
 
     plt = _agg()
     keys = list(grid)
@@ -549,14 +547,14 @@ def plot_study(name: str, grid: dict, cells: list[dict], path: Path) -> Path:
                and all(isinstance(v, int | float) for v in grid[k])]  # fmt: skip
     x_key = "delay" if "delay" in numeric else (numeric[0] if numeric else None)
     others = [k for k in keys if k not in (x_key, "peer_model") and len(grid[k]) > 1]
-    panels = sorted({tuple(_plain(c[k]) for k in others) for c in cells}, key=str) or [()]
+    panels = sorted({tuple(plain(c[k]) for k in others) for c in cells}, key=str) or [()]
     cols = min(3, len(panels))
     rows_ = math.ceil(len(panels) / cols)
     fig, axes = plt.subplots(rows_, cols, figsize=(5.5 * cols, 4.2 * rows_), dpi=110,
                              squeeze=False)  # fmt: skip
     models = list(dict.fromkeys(c.get("peer_model", "predict") for c in cells))
     for ax, panel in zip(axes.flat, panels, strict=False):
-        at = [c for c in cells if tuple(_plain(c[k]) for k in others) == panel]
+        at = [c for c in cells if tuple(plain(c[k]) for k in others) == panel]
         for m, model in enumerate(models):
             line = [c for c in at if c.get("peer_model", "predict") == model and c["runs"]]
             if not line:

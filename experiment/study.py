@@ -38,7 +38,7 @@ from ..scenario.plant_fields import PLANT_FIELDS
 from ..world.rules import FAILURES
 from ..world.trajectory import atomic_write
 from . import core
-from .core import ExperimentError, Task, cell_text, column_change
+from .core import ExperimentError, Task, cell_text, column_change, plain
 from .executors import Executor, executor
 from .plots import plot_study
 
@@ -210,13 +210,9 @@ def plan(spec: Spec) -> list[Task]:
 def full_row(task: Task, cell: dict, result: dict) -> dict:
     """A table row: the run's origin and cell (`spec.cells()[task.cell]`), then the result
     columns."""
-    extra = {k: _plain(v) for k, v in cell.items() if k not in result}
+    extra = {k: plain(v) for k, v in cell.items() if k not in result}
     return {"key": task.key, "run": task.run, "cell": cell_text(cell), **task.origin,
             **extra, **result, "failed": result["outcome"] in FAILURES}  # fmt: skip
-
-
-def _plain(v: Any) -> Any:
-    return v if isinstance(v, int | float | str | bool) or v is None else str(v)
 
 
 def _column_type(values: Sequence[Any]):
@@ -299,7 +295,7 @@ def cells_table(spec: Spec, rows: Sequence[dict]) -> list[dict]:
         clear = [min(float(r["min_clearance_robot"]), float(r["min_clearance_obstacle"]))
                  for r in at]  # fmt: skip
         out.append({
-            "cell": text, **{k_: _plain(v) for k_, v in cell.items()},
+            "cell": text, **{k_: plain(v) for k_, v in cell.items()},
             "runs": n, "failures": k,
             "failure_rate": k / n if n else math.nan, "wilson_low": lo, "wilson_high": hi,
             "converged": len(conv), "t_max": sum(r["outcome"] == "t_max" for r in at),
