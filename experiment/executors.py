@@ -1,13 +1,14 @@
 """Where the runs of a study, a sweep or a margin search execute: here, in local worker
 processes, or on a Dask distributed cluster (docs/design.md "Studies").
 
-A unit of work is a module-level function applied to one picklable task (an in-process run of a
-resolved scenario); it is deterministic, so every executor gives the same results bit for bit.
+The unit of work is a module-level function applied to one picklable task (`core.run_cell`: an
+in-process run of a resolved scenario's TOML); it is deterministic, so every executor gives the
+same results bit for bit.
 `Executor.map(fn, tasks)` yields `(index, result)` as runs finish, in any order; closing the
 iterator early (an error, Ctrl-C) cancels what has not started.
 
     with executor(cluster="tcp://10.0.0.5:8786") as ex:   # or jobs=4, or a scheduler file
-        for i, result in ex.map(run_task, tasks): ...
+        for i, row in ex.map(core.run_cell, [t.toml for t in tasks]): ...
 
 Dask is an extra (`pip install 'trailerflock[cluster]'`); the workers run `dask worker` with
 trailerflock installed (deploy/README.md).

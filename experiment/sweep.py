@@ -12,7 +12,8 @@ the unit of work of every experiment: in-process, spread over `--jobs` worker pr
 (default: all cores), or with `--distributed` as `trailerflock run FILE --no-record` child
 processes (world + agents over Zenoh) on the run's resolved scenario, one at a time. A burst is
 TO_BAD:TO_GOOD of a Gilbert-Elliott model whose bad state loses every message
-(docs/scenario-format.md); a range of inf keeps the scenario's own.
+(docs/scenario-format.md); a burst of none and a range of inf keep the scenario's own (none and
+unlimited in every built-in scenario).
 
 Outputs in DIR:
 
