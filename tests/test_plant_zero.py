@@ -5,13 +5,13 @@ existed (commit ada240e), under four link settings, through the centralized step
 from __future__ import annotations
 
 import hashlib
-import math
 
 import numpy as np
 import pytest
 
 from trailerflock import scenario as S
 from trailerflock.experiment import inprocess
+from trailerflock.scenario.plant_fields import PLANT_FIELDS
 
 KEYS = ("t", "state", "sigma", "lyapunov", "clearance", "peer_age")
 CASES = {
@@ -70,11 +70,7 @@ GOLDEN_LONG = {
     "line/long700/hold":
         "07cdc598f9ba40353eb0503649d4b19ca932f6c0c2b56eea4cb365f525d800eb",
 }
-ZERO = {
-    "seed": 5, "disturbance_std": 0.0, "disturbance_bias": 0.0, "correlation_time": 0.0,
-    "lag": 0.0, "gain_error": 0.0, "saturation": math.inf, "L1_error": 0.0, "L2_error": 0.0,
-    "pose_noise": 0.0,
-}
+ZERO = {"seed": 5, **{f.key: f.default for f in PLANT_FIELDS}}  # every key of the table at 0
 
 
 def digest(arrays: dict) -> str:
