@@ -788,13 +788,17 @@ static void disturbance(const Plant *pl, long step, double *dw)
         pl->st[S_STARTED] = 1.0;
 }
 
-/* Actuator output c = clip(gain * sigma, -lim, lim) of the plant's robot at this evaluation. */
+/* Actuator output c = clip(gain * sigma, -lim, lim) of the plant's robot at this evaluation,
+ * then its dead band d: sign(c) max(|c| - d, 0) (d = 0: c untouched, bit for bit). */
 static void actuate(const Plant *pl, const Work *w, double *c)
 {
     const double *sg = w->sg + 3 * pl->me, *gain = pl->par + P_GAIN, *lim = pl->par + P_LIM;
+    const double *band = pl->par + P_BAND;
     for (int k = 0; k < 3; k++) {
-        double x = gain[k] * sg[k];
+        double x = gain[k] * sg[k], d = band[k];
         c[k] = x > lim[k] ? lim[k] : (x < -lim[k] ? -lim[k] : x);
+        if (d > 0.0)
+            c[k] = c[k] > d ? c[k] - d : (c[k] < -d ? c[k] + d : 0.0);
     }
 }
 

@@ -11,6 +11,7 @@
 #define P_TAU 11 /* lag, 1 */
 #define P_GAIN 12 /* gain_error, 3 */
 #define P_LIM 15 /* saturation, 3 */
-#define P_HL 18 /* L1_error, 1 */
-#define N_PLANT 19
+#define P_BAND 18 /* deadband, 3 */
+#define P_HL 21 /* L1_error, 1 */
+#define N_PLANT 22
 #endif

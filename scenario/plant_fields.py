@@ -186,6 +186,12 @@ PLANT_FIELDS: tuple[PlantField, ...] = (
         Knob(1e-2, 10.0, GEOMETRIC, SMALLER), (Slot("LIM", 3),),
     ),
     PlantField(
+        "deadband", 3, _ACC, 0.0, NONNEGATIVE, False, ACTUATOR,
+        "actuator dead band d per component, >= 0: applied = sign(c) max(|c| - d, 0) of the"
+        " clipped command c (0: none): one number or three",
+        Knob(1e-5, 1.0, GEOMETRIC), (Slot("BAND", 3),),
+    ),
+    PlantField(
         "L1_error", 1, "1", 0.0, ABOVE_MINUS_ONE, True, GEOMETRY,
         "relative tractor length error: true L1 = (1 + this) L1, > -1",
         Knob(0.0, 0.5), (Slot("HL"),),
