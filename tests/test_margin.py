@@ -7,6 +7,7 @@ import pytest
 from trailerflock import scenario as S
 from trailerflock.experiment import cli
 from trailerflock.experiment import margin as M
+from trailerflock.scenario.plant_fields import PLANT_FIELDS
 
 
 def fake(outcomes: dict[int, str], calls: list[int]):
@@ -82,8 +83,7 @@ def test_margin_command_refuses_bad_input(capsys):
 
 # ---------------------------------------------------------------- --over KNOB
 
-PLANT_KNOBS = ("disturbance_std", "disturbance_bias", "correlation_time", "lag", "gain_error",
-               "saturation", "L1_error", "L2_error", "pose_noise")  # fmt: skip
+PLANT_KNOBS = tuple(f.key for f in PLANT_FIELDS if f.knob is not None)  # every one a knob
 ROW = {"outcome": "contact", "contact_robots": "A2 A3", "contact_bodies": "tractor tractor",
        "contact_constraint": "", "contact_obstacle": None, "contact_x": 38.5757,
        "contact_y": 14.0794, "contact_near_obstacles": "1 2", "t_contact": 603.2,
@@ -97,6 +97,7 @@ def test_the_knob_table_covers_every_knob_with_a_direction():
     from trailerflock.agents.plant import RobotPlant
 
     assert set(M.KNOBS) == {"delay", "jitter", "drop", *PLANT_KNOBS}
+    assert {"disturbance_std", "saturation", "pose_noise"} <= set(PLANT_KNOBS)
     plant_keys = {f.name for f in fields(RobotPlant)}
     for name, k in M.KNOBS.items():
         assert k.name == name and k.unit
