@@ -40,7 +40,7 @@ from ..scenario import PEER_MODELS, Scenario
 from ..world.rules import FAILURES
 from . import core
 from .core import COLUMNS, SETTING_COLUMNS, ExperimentError
-from .executors import executor
+from .executors import Executor, executor
 from .lawflags import add_controller_arguments, controllers_from_args
 from .plantflags import add_plant_arguments, plant_from_args
 from .plots import plot_sweep
@@ -174,7 +174,8 @@ def sweep(
     bar = core.progress_bar(len(tasks), f"sweep {base.name}", progress)
     rows: list[dict] = []
     try:
-        with executor(cluster=cluster, jobs=jobs, tasks=len(tasks)) as ex:
+        ex = Executor() if distributed else executor(cluster=cluster, jobs=jobs, tasks=len(tasks))
+        with ex:
             for _, row in core.execute(tasks, ex, distributed=distributed):
                 rows.append(row)
                 bar.set_postfix_str(f"{row['peer_model']} delay={row['delay']:g}"
