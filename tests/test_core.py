@@ -106,3 +106,11 @@ def test_path_length_leader_is_the_leaders_tractor_path():
     steps = [float(np.hypot(*(b - a))) for a, b in zip(xy[:-1], xy[1:], strict=True)]
     assert row["path_length_leader"] == pytest.approx(sum(steps), rel=1e-12)
     assert row["path_length_leader"] >= float(np.hypot(*(xy[-1] - xy[0]))) > 0
+
+
+@pytest.mark.parametrize("command", [["sweep", "line"], ["margin", "line", "--peer-model", "hold"]])
+def test_plant_seed_is_refused_where_the_seed_drives_the_plant(command, tmp_path, capsys):
+    rc = cli.main([*command, "--plant-seed", "3", "--t-max", "1"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1
+    assert err.startswith("trailerflock: error: --plant-seed: the seed of a run drives its links")
