@@ -756,8 +756,7 @@ fail:
  * noise white (std xi) or Ornstein-Uhlenbeck (first std xi, then rho n + innov xi) from the
  * standard normals xi (steps, 3) of this period, held over each RK4 step. Its row of an
  * integration follows the plant; every other row the model. */
-enum { P_HL, P_TAU, P_GAIN, P_LIM = 5, P_BIAS = 8, P_STD = 11, P_INNOV = 14, P_RHO = 17,
-       P_MODE, N_PLANT };
+#include "_plant_layout.h" /* P_<slot> offsets and N_PLANT, from scenario/plant_fields.py */
 enum { S_LAG, S_OU = 3, S_STARTED = 6, S_ACT0 = 7, S_W0 = 10, N_PSTATE = 13 };
 enum { NOISE_NONE, NOISE_WHITE, NOISE_OU };
 
@@ -789,13 +788,17 @@ static void disturbance(const Plant *pl, long step, double *dw)
         pl->st[S_STARTED] = 1.0;
 }
 
-/* Actuator output c = clip(gain * sigma, -lim, lim) of the plant's robot at this evaluation. */
+/* Actuator output c = clip(gain * sigma, -lim, lim) of the plant's robot at this evaluation,
+ * then its dead band d: sign(c) max(|c| - d, 0) (d = 0: c untouched, bit for bit). */
 static void actuate(const Plant *pl, const Work *w, double *c)
 {
     const double *sg = w->sg + 3 * pl->me, *gain = pl->par + P_GAIN, *lim = pl->par + P_LIM;
+    const double *band = pl->par + P_BAND;
     for (int k = 0; k < 3; k++) {
-        double x = gain[k] * sg[k];
+        double x = gain[k] * sg[k], d = band[k];
         c[k] = x > lim[k] ? lim[k] : (x < -lim[k] ? -lim[k] : x);
+        if (d > 0.0)
+            c[k] = c[k] > d ? c[k] - d : (c[k] < -d ? c[k] + d : 0.0);
     }
 }
 

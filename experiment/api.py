@@ -1,4 +1,4 @@
-"""The Python API (`import trailerflock`): scenarios, runs, results, sweeps.
+"""The Python API (`import trailerflock`): scenarios, runs, results, sweeps, studies, margins.
 
     sc = trailerflock.load("line").with_comm(delay=0.2, peer_model="hold")
     res = trailerflock.run(sc.with_time(t_max=200))     # in-process; distributed=True for Zenoh
@@ -7,7 +7,10 @@
     with trailerflock.run("line", serve_web=True) as res:  # the web viewer stays up until closed
         print(res.viewer.url)
 
-Bad input raises an `InputError` (`ScenarioError`, `RunFolderError`, `OptionError`) whose message
+    trailerflock.margin("arrowhead", "compensate", max_delay=10).margin   # delay, ticks of H
+
+Bad input raises an `InputError` (`ScenarioError`, `RunFolderError`, `OptionError`,
+`ExperimentError` for sweeps, studies and margin searches) whose message
 is the line the CLI prints after `trailerflock: error:`. The CLI is a thin layer over this module.
 """
 
@@ -38,14 +41,17 @@ from ..scenario.format import is_toml_value
 from ..scenario.generate import GeneratorError, generate, generate_one
 from . import runfolder
 from .acl import acl_files
+from .core import ExperimentError
 from .options import DEFAULT_AGENT_TIMEOUT, RunOptions
 from .runfolder import RunFolderError
 
 if TYPE_CHECKING:
     from ..recorder.live import WebViewer
+    from .margin import Margin
 
 __all__ = [
     "as_scenario",
+    "ExperimentError",
     "GeneratorError",
     "InputError",
     "OptionError",
@@ -62,6 +68,7 @@ __all__ = [
     "generate_one",
     "load",
     "loads",
+    "margin",
     "open_run",
     "options",
     "run",
@@ -201,7 +208,7 @@ class SweepResult:
 
     def to_dataframe(self):
         """The rows as a pandas DataFrame (columns as in sweep.csv)."""
-        from .sweep import COLUMNS
+        from .core import COLUMNS
 
         return _pandas().DataFrame(self.rows, columns=list(COLUMNS))
 
@@ -475,7 +482,7 @@ def sweep(
     overwrite: bool = False,
     progress: bool = False,
 ) -> SweepResult:
-    """Run every combination of peer model x delay x jitter x drop x seed (see
+    """Run every combination of peer model x delay x jitter x drop, with seeds 0..seeds-1 (see
     `trailerflock sweep`); the rows of sweep.csv, also written with sweep.png into `out`
     (default runs/sweep-NAME-TIMESTAMP)."""
     import os
@@ -486,25 +493,38 @@ def sweep(
     if t_max is not None:
         base = base.with_time(t_max=t_max)
     delays, jitters, drops = _values(delay), _values(jitter), _values(drop)
-    models = _values(peer_model)
-    unknown = [m for m in models if not isinstance(m, str) or m not in sw.PEER_MODELS]
-    if unknown:
-        raise OptionError(f"unknown peer model(s) {unknown}; choose from {list(sw.PEER_MODELS)}")
+    models = _peer_models(_values(peer_model))
     if jobs is not None and jobs < 1:
-        raise OptionError(f"jobs must be at least 1, got {jobs}")
+        raise ExperimentError(f"jobs must be at least 1, got {jobs}")
     sw.check_ranges(delays, jitters, drops)
-    settings = sw.plan(models, delays, jitters, drops, seeds)
-    sw.validate(base, settings, strict=strict_delay)
+    tasks = sw.plan(base, sw.cells(models, delays, jitters, drops), seeds, strict=strict_delay)
     with runfolder.claim(out, f"sweep-{base.name}", overwrite=overwrite) as claim:
-        rows = sw.sweep(
-            base,
-            settings,
-            claim.path,
-            jobs=jobs or os.cpu_count() or 1,
-            distributed=distributed,
-            progress=progress,
-        )
+        rows = sw.sweep(base, tasks, claim.path, jobs=jobs or os.cpu_count() or 1,
+                        distributed=distributed, progress=progress)  # fmt: skip
     return SweepResult(rows=rows, folder=claim.path)
+
+
+def _peer_models(models: tuple) -> tuple[str, ...]:
+    from ..scenario import PEER_MODELS
+
+    unknown = [m for m in models if not isinstance(m, str) or m not in PEER_MODELS]
+    if unknown:
+        raise ExperimentError(f"unknown peer model(s) {unknown}; choose from {list(PEER_MODELS)}")
+    return models
+
+
+def margin(scenario: Scenario | str | Path, peer_model: str, **settings: Any) -> Margin:
+    """The margin of a scenario under `peer_model`, as `trailerflock margin` finds and prints it
+    (the command calls this): the harshest value of the knob `over` (default "delay"; "delay"
+    and "jitter" in whole ticks of H up to `max_delay`, "drop" or a [plant] field bisected over
+    [low, high] to `tol`) for which the run converges (with `accept_t_max=True`, also reaches
+    t_max without a failure), every other setting fixed: delay, jitter (s), drop, burst
+    ((to_bad, to_good)), range_m, seed, t_max, jobs, cluster (the keywords of
+    experiment.margin.margin). The Margin's `margin`, `first_fail`, `failure` (that run's row),
+    `runs`; `describe()` is the command's text and `to_json()` its --json line."""
+    from . import margin as mg
+
+    return mg.margin(as_scenario(scenario), peer_model, **settings)
 
 
 def study(
