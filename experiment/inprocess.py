@@ -11,9 +11,13 @@ agent integrates the same flock, so one centralized step gives every agent's row
 the same, tested; it just is not computed n times).
 
 Fast path: with deterministic links (one constant delay on every link, nothing lost), the peer
-model 'predict', 'hold', 'compensate' or 'inflate', no pose noise and no observers (robots that
-do not move as the model included), the run is the compiled twin of these agents
-(experiment/fastpath.py), bit for bit; `fast=False` drives the agents.
+model 'predict', 'hold', 'compensate' or 'inflate', no pose noise and only `chunked` observers
+(robots that do not move as the model included), the run is the compiled twin of these agents
+(experiment/fastpath.py), bit for bit; `fast=False` drives the agents. A chunked observer (the
+recorder, and through it the live viewers) is fed the fast path's rows after each of its chunks
+(`fastpath.CHUNK` ticks), with the same values tick by tick as the agents' path gives it, so its
+files are the same; any other observer needs every tick as it happens and keeps the agents' path.
+`RunResult.path` (summary.json's `path`) says which ran: "fast", "shortcut" or "agents".
 """
 
 from __future__ import annotations
@@ -43,12 +47,26 @@ RUN_ID = "inprocess"
 
 
 class Observer:
-    """Receives the run as it happens (the recorder is one)."""
+    """Receives the run as it happens (the recorder is one).
+
+    `chunked` True: it may be given the ticks a chunk at a time, after they were computed (so
+    the run may take the fast path); False (the default): every tick as it happens, so the run
+    keeps the agents' path. `ticks` gives rows k0 .. k0+m-1 at once (by default one `tick`
+    each)."""
+
+    chunked: bool = False
 
     def tick(
         self, k: int, t: float, state: np.ndarray, sigma: np.ndarray, L: float,
         power: float | None = None,
     ) -> None: ...
+
+    def ticks(
+        self, k0: int, t: np.ndarray, state: np.ndarray, sigma: np.ndarray, L: np.ndarray,
+        power: np.ndarray,
+    ) -> None:
+        for j in range(len(t)):
+            self.tick(k0 + j, float(t[j]), state[j], sigma[j], float(L[j]), float(power[j]))
 
     def event(self, k: int, t: float, kind: str, text: str) -> None: ...
 
@@ -57,9 +75,13 @@ class Observer:
 
 @dataclass
 class RunResult:
+    """`path`: which implementation ran, "fast", "shortcut" or "agents" (summary.json's
+    `path`, written by the launcher; the summary itself is the same on every path)."""
+
     arrays: dict[str, np.ndarray]
     ending: Ending
     summary: dict
+    path: str = "agents"
 
 
 class AgentFlock:
@@ -126,6 +148,35 @@ def shortcut_applies(scenario: Scenario) -> bool:
     return scenario.robot_plant().ideal
 
 
+class _Feed:
+    """The fast path's progress bar, which also hands the observers the rows of each chunk:
+    tick j as the agents' path gives it (j * H, the state of row j, the sigma and P of the
+    period after it, L at row j), for every j whose period is logged."""
+
+    def __init__(self, observers: Sequence[Observer], book: Lockstep, bar: Progress, H: float):
+        self.observers, self.log, self.bar, self.H, self.fed = observers, book.log, bar, H, 0
+
+    def feed(self) -> None:
+        log, a = self.log, self.fed
+        b = min(len(log.sigma), len(log.power), len(log.state), len(log.lyapunov))
+        if b <= a:
+            return
+        t = np.arange(a, b) * self.H
+        state, sigma = np.array(log.state[a:b]), np.array(log.sigma[a:b])
+        L, P = np.array(log.lyapunov[a:b]), np.array(log.power[a:b])
+        for ob in self.observers:
+            if hasattr(ob, "ticks"):
+                ob.ticks(a, t, state, sigma, L, P)
+            else:
+                for j in range(b - a):
+                    ob.tick(a + j, float(t[j]), state[j], sigma[j], float(L[j]), float(P[j]))
+        self.fed = b
+
+    def update(self, *args, **kw) -> None:
+        self.feed()
+        self.bar.update(*args, **kw)
+
+
 def run(
     scenario: Scenario,
     *,
@@ -137,7 +188,8 @@ def run(
     controllers: Mapping[int, Controller] | None = None,
 ) -> RunResult:
     """Run `scenario` to its end in this process; returns the trajectory arrays, the ending and
-    the summary (the dict of summary.json). `observers` see every tick (the recorder is one);
+    the summary (the dict of summary.json). `observers` see every tick (the recorder is one;
+    only `chunked` ones let the run take the fast path, see the module docstring);
     `should_stop()` true ends the run as `interrupted` (checked every `fastpath.CHUNK` ticks on
     the fast path), as does Ctrl-C. `fast=False` never takes the compiled fast path
     (experiment/fastpath.py); `shortcut=False` drives the agents even where one centralized step
@@ -149,13 +201,16 @@ def run(
     row = start_row(scenario)
     book.take(row)
     log = book.log
-    plain = fast and shortcut and not observers and not controllers
+    chunked = all(getattr(ob, "chunked", False) for ob in observers)
+    plain = fast and shortcut and chunked and not controllers
     delay = fastpath.delay_ticks(scenario) if plain else None
-    flock = None
+    flock, path = None, "fast"
     if delay is None:
         flock = CentralFlock(scenario, book) if shortcut and shortcut_applies(scenario) else None
+        path = "agents" if flock is None else "shortcut"
         flock = flock or AgentFlock(scenario, controllers)
     bar = Progress(scenario.t_max, scenario.substeps, f"{scenario.name} in-process", progress)
+    feed = _Feed(observers, book, bar, H)
     ending: Ending | None = None
     t0 = time.perf_counter()
     k = 0
@@ -163,7 +218,7 @@ def run(
     try:
         lifecycle.interrupt_once()  # SIGINT/SIGTERM end the run, even in a background job
         if delay is not None:
-            ending = fastpath.run(scenario, book, delay, bar, should_stop)
+            ending = fastpath.run(scenario, book, delay, feed, should_stop)
         while ending is None:
             nxt = flock.step(row)
             before, L = row, log.lyapunov[-1]
@@ -185,6 +240,8 @@ def run(
         ending = Ending("interrupted", k, k * H, f"interrupted ({str(exc) or 'Ctrl-C'})")
     finally:
         lifecycle.restore_handlers(previous)
+    if delay is not None:
+        feed.feed()  # the rows of the last chunk
     wall = time.perf_counter() - t0
     final = log.state[-1]
     arrays = book.arrays()
@@ -198,4 +255,5 @@ def run(
         ob.close()
     bar.close(f"{scenario.name}: {ending.outcome} at t = {ending.t:.1f} ({ending.reason})")
     summary = summarize(arrays, ending, scenario, wall_s=wall, mode="inprocess")
-    return RunResult(arrays=arrays, ending=ending, summary=summary)
+    return RunResult(arrays=arrays, ending=ending, summary=summary, path=path)
+

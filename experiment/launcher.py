@@ -283,11 +283,16 @@ def run_inprocess(
     out: Path | None = None,
     viewers: Viewers | None = None,
     controllers: Mapping[int, Controller] | None = None,
+    *,
+    fast: bool = True,
+    shortcut: bool = True,
 ) -> dict:
     """Run `scenario` in this process (`inprocess.run`), recording if `options.record` (and
     streaming to `viewers`, started here and left open); writes trajectory.npz, summary.json,
     scenario.toml (and recording.rrd) into the run folder (`out`, else `options.out`, else
-    runs/NAME-TIMESTAMP) and returns the summary."""
+    runs/NAME-TIMESTAMP) and returns the summary. The recorder is a chunked observer, so a run
+    that qualifies takes the fast path, recording included (the same files); `fast=False`
+    never takes the fast path, `shortcut=False` not the shortcut either (`inprocess.run`'s)."""
     out = Path(out or options.out or _default_out(scenario.name))
     observers = []
     if options.record:
@@ -300,7 +305,21 @@ def run_inprocess(
         recorder = Recorder(scenario, rrd, connect=urls, recording_id=recording_id)
         observers.append(InProcessRecording(recorder))
     result = inprocess.run(
-        scenario, observers=observers, progress=options.progress, controllers=controllers
+        scenario, observers=observers, progress=options.progress, controllers=controllers,
+        fast=fast, shortcut=shortcut,
     )
-    write_run(out, result.arrays, result.summary, scenario)
-    return result.summary
+    summary = with_path(result.summary, result.path)
+    write_run(out, result.arrays, summary, scenario)
+    return summary
+
+
+def with_path(summary: dict, path: str) -> dict:
+    """An in-process run's summary with `path` (which implementation ran: "fast", "shortcut",
+    "agents") placed right after `mode`."""
+    out = {}
+    for key, value in summary.items():
+        out[key] = value
+        if key == "mode":
+            out["path"] = path
+    out.setdefault("path", path)
+    return out

@@ -281,7 +281,11 @@ class InProcessRecording:
 
     `tick` gets sigma applied over the period starting at tick k, and P over that period when
     the run knows it; without P it is computed with accel = sigma, which is right only for a
-    plant that moves as the model (a run with another plant must pass P)."""
+    plant that moves as the model (a run with another plant must pass P). It is `chunked`: the
+    in-process fast path may give it a chunk of ticks at once (`ticks`, P always known), which
+    makes the same recording as one `tick` each (experiment/inprocess.py)."""
+
+    chunked = True
 
     def __init__(self, recorder: Recorder):
         self.recorder = recorder
@@ -290,6 +294,9 @@ class InProcessRecording:
     def tick(self, k: int, t: float, state, sigma, L: float, power: float | None = None) -> None:
         P = self.meter(state, sigma) if power is None else power
         self.recorder.log_tick(k, t, state, sigma, L, P)
+
+    def ticks(self, k0: int, t, state, sigma, L, power) -> None:
+        self.recorder.log_ticks(k0, t, state, sigma, L, power)
 
     def event(self, k: int, t: float, kind: str, text: str) -> None:
         self.recorder.log_event(k, t, event_kind(kind), f"{kind}: {text}")

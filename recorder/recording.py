@@ -472,6 +472,31 @@ class Recorder:
         if self._fill == self.batch or time.monotonic() - self._last_send > self.flush_s:
             self.flush()
 
+    def log_ticks(
+        self,
+        k0: int,
+        t: np.ndarray,
+        state: np.ndarray,
+        sigma: np.ndarray,
+        lyapunov: np.ndarray,
+        power: np.ndarray,
+    ) -> None:
+        """Record ticks k0 .. k0+m-1 at once (t, L, P (m,), state (m, n, 7), sigma (m, n, 3)):
+        the same rows as m calls of `log_tick` (the in-process fast path hands over its chunks
+        so)."""
+        m, a = len(t), 0
+        while a < m and not self._closed:
+            i = self._fill
+            b = min(m, a + self.batch - i)
+            j = i + b - a
+            self._k[i:j] = np.arange(k0 + a, k0 + b)
+            self._t[i:j], self._L[i:j], self._P[i:j] = t[a:b], lyapunov[a:b], power[a:b]
+            self._s[i:j] = state[a:b]
+            self._sg[i:j] = sigma[a:b]
+            self._fill, a = j, b
+            if self._fill == self.batch or time.monotonic() - self._last_send > self.flush_s:
+                self.flush()
+
     def log_event(self, k: int, t: float, kind: str, text: str) -> None:
         """An event (split, rejoin, contact, agent_lost, info) as a TextLog entry at tick k."""
         if kind not in EVENT_KINDS:

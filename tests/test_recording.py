@@ -89,6 +89,35 @@ def tick_rows(path: Path) -> dict[str, list[int]]:
     return rows
 
 
+FRESH = {"rerun.controls.RowId", "RecordingInfo:start_time"}
+"""Columns the SDK makes anew in every recording (row ids, the recording's start time)."""
+
+
+def rrd_content(path: Path) -> dict[tuple[str, bool], dict]:
+    """What a recording holds, per (entity path, static): the rows of its chunks in file order
+    (the repr of each column's values but `FRESH`'s: exact, and NaN equals NaN; sorted for
+    events, whose order within their chunk follows the batches' timing), each chunk's row count
+    and column names. Two runs that
+    logged the same things compare equal, whatever their recording ids and timestamps."""
+    from rerun.chunk import RrdReader
+
+    out: dict[tuple[str, bool], dict] = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        reader = RrdReader(path)
+    for chunk in reader.stream():
+        batch = chunk.to_record_batch()
+        names = [name for name in batch.schema.names if name not in FRESH]
+        entry = out.setdefault((chunk.entity_path, chunk.is_static), {"rows": [], "chunks": []})
+        entry["chunks"].append((batch.num_rows, tuple(names)))
+        columns = [batch.column(name).to_pylist() for name in names]
+        entry["rows"].extend(map(repr, zip(*columns, strict=True)))  # exact, NaN == NaN
+    for (entity, _), entry in out.items():
+        if entity == "/events":
+            entry["rows"].sort()
+    return out
+
+
 def static_entities(path: Path) -> set[str]:
     from rerun.chunk import RrdReader
 
@@ -281,6 +310,26 @@ def test_no_compacted_copy_left_behind(run, tmp_path):
         assert path.with_suffix(".compact.rrd").exists()  # written during the run
     assert not path.with_suffix(".compact.rrd").exists()
     assert sorted(tick_rows(path)["workspace/tractors"]) == list(range(100))
+
+
+@pytest.mark.parametrize("pieces", [(200,), (37, 27, 100, 36), (64, 64, 72)])
+def test_ticks_in_blocks_record_as_one_at_a_time(run, tmp_path, pieces):
+    """`log_ticks` (the in-process fast path's chunks) across batch boundaries: the same content
+    as `log_tick` tick by tick, and the same compacted chunks."""
+    P = np.linspace(-1.0, 1.0, TICKS)
+    one, blocks = tmp_path / "one.rrd", tmp_path / "blocks.rrd"
+    with Recorder(run["scenario"], one, batch=64) as rec:
+        for k in range(TICKS):
+            rec.log_tick(k, run["t"][k], run["state"][k], run["sigma"][k], run["lyapunov"][k], P[k])
+    with Recorder(run["scenario"], blocks, batch=64) as rec:
+        a = 0
+        for m in pieces:
+            cut = slice(a, a + m)
+            rec.log_ticks(a, run["t"][cut], run["state"][cut], run["sigma"][cut],
+                          run["lyapunov"][cut], P[cut])  # fmt: skip
+            a += m
+    assert a == TICKS
+    assert rrd_content(one) == rrd_content(blocks)
 
 
 def test_timelines_and_values(run, tmp_path):
