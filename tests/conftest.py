@@ -20,6 +20,7 @@ from collections import defaultdict
 from functools import cache
 from pathlib import Path
 
+import pace
 import pytest
 from helpers import builtin_dict
 
@@ -114,6 +115,13 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         for tier in sorted(tiers_of(item)):
             item.add_marker(getattr(pytest.mark, tier))
         _TIERS[item.nodeid] = sorted({m.name for m in item.iter_markers()} & set(TIERS))
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    """A module that bounds times with `pace.within` has the machine's pace measured before its
+    first test starts, not inside the window a test times."""
+    if getattr(getattr(item, "module", None), "within", None) is pace.within:
+        pace.slowdown()
 
 
 def pytest_runtest_logreport(report: pytest.TestReport) -> None:

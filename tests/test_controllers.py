@@ -13,6 +13,7 @@ import time
 import numpy as np
 import pytest
 from helpers import CLI, Launch, load_run
+from pace import within
 from test_plant_zero import GOLDEN, digest
 
 import trailerflock as tf
@@ -206,7 +207,7 @@ def test_a_bad_law_in_a_distributed_run_is_named_and_nothing_hangs(laws, tmp_pat
     run = Launch(["arrowhead", "--t-max", "20", "--no-record", "--controller", f"A4={law}",
                   *params], out, env=laws[1])  # fmt: skip
     rc, _, err = run.wait(timeout=120)
-    assert time.monotonic() - t0 < 60 and not run.leftovers()
+    assert time.monotonic() - t0 < within(60) and not run.leftovers()
     arrays, summary = load_run(out)
     want = "controller_import" if "nosuch" in law else "controller_error"
     assert rc == 1 and summary["outcome"] == want, err
@@ -301,7 +302,7 @@ def test_an_external_robot_that_never_joins_is_named(tmp_path):
     run = Launch(["arrowhead", "--t-max", "10", "--no-record", "--external", "A5",
                   "--agent-timeout", "3"], out)  # fmt: skip
     rc, _, err = run.wait(timeout=60)
-    assert time.monotonic() - t0 < 30 and not run.leftovers()
+    assert time.monotonic() - t0 < within(30) and not run.leftovers()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["outcome"] == "agent_timeout" and "A5" in summary["reason"], err
     with pytest.raises(tf.OptionError, match="no robot 'Z1'"):

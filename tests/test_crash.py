@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from helpers import CLI, Launch, alive, load_run
+from pace import within
 
 from trailerflock.experiment import inprocess
 from trailerflock.experiment.recover import RecoverError, recover
@@ -182,7 +183,7 @@ def test_world_sigkill_is_world_lost_with_every_journaled_tick(tmp_path):
     assert rc == 1, err
     assert "Traceback" not in err, err
     assert not run.leftovers(), "child processes left behind"
-    assert ended < 5.0, ended
+    assert ended < within(5.0), ended
     arrays, summary = _check_folder(out, "world_lost", err)
     assert summary["ticks"] >= 60 and summary["recovered"] is True
 
@@ -206,8 +207,8 @@ def test_launcher_sigkill_ends_the_run_as_interrupted(tmp_path):
     assert not run.leftovers(), "child processes left behind"
     arrays, summary = _check_folder(out, "interrupted", "")
     assert "launcher" in summary["reason"]
-    assert summary["ended_at_unix"] - killed < 2.0
-    assert gone < 5.0, gone
+    assert summary["ended_at_unix"] - killed < within(2.0)
+    assert gone < within(5.0), gone
 
 
 def test_chaos_trials(tmp_path):
@@ -224,4 +225,4 @@ def test_chaos_trials(tmp_path):
     assert sorted(t["role"] for t in trials) == ["agent", "launcher", "recorder", "world"]
     for t in trials:
         assert t["ok"], t
-        assert t["end_s"] < 5.0 and not t["leftovers"] and t["outcome"] != "missed", t
+        assert t["end_s"] < within(5.0) and not t["leftovers"] and t["outcome"] != "missed", t

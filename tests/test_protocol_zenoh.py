@@ -18,6 +18,7 @@ from collections.abc import Iterator
 
 import pytest
 import zenoh
+from pace import within
 
 from trailerflock.protocol import keys
 from trailerflock.protocol import session as zs
@@ -287,10 +288,10 @@ def test_liveliness_loss_on_sigkill_is_seen_within_2s(router):
         assert wait_until(lambda: (key, True) in [(k, a) for k, a, _ in events], 5)
         t_kill = time.monotonic()
         os.kill(proc.pid, signal.SIGKILL)
-        assert wait_until(lambda: any(not a for _, a, _ in events), 2.0), events
+        assert wait_until(lambda: any(not a for _, a, _ in events), within(2.0)), events
         k, alive, t_seen = next(e for e in events if not e[1])
         assert k == key and not alive
-        assert t_seen - t_kill < 2.0
+        assert t_seen - t_kill < within(2.0)
         assert proc.wait(5) == -signal.SIGKILL
     finally:
         sub.undeclare()

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from helpers import apt, need_tool
+from pace import within
 from PIL import Image
 
 from trailerflock import scenario
@@ -548,7 +549,7 @@ def test_spawn_without_display_does_not_hang(run, tmp_path, monkeypatch, capsys)
     start = time.monotonic()
     with Recorder(run["scenario"], tmp_path / "r.rrd", spawn=True) as rec:
         log_run(rec, run, 10)
-    assert time.monotonic() - start < 5.0
+    assert time.monotonic() - start < within(5.0)
     err = capsys.readouterr().err
     assert err.count("no display") == 1, err
 

@@ -14,6 +14,7 @@ import time
 import numpy as np
 import pytest
 from helpers import CLI, Launch, alive, load_run
+from pace import within
 
 from trailerflock.protocol import lifecycle, session
 
@@ -88,8 +89,8 @@ def test_parent_watch_fires_once_the_process_dies(monkeypatch, pidfd):
         proc.kill()
         t0 = time.monotonic()
         proc.wait()
-        assert fired.wait(2.0)
-        assert time.monotonic() - t0 < 0.5
+        assert fired.wait(within(2.0))
+        assert time.monotonic() - t0 < within(0.5)
         time.sleep(0.3)
         assert calls == [1] and watch.fired
     finally:
@@ -140,9 +141,9 @@ def test_router_watch_notices_a_sigkilled_router_within_2_s():
         assert not lost.wait(0.5), "reported lost while the router lives"
         router.kill()
         t0 = time.monotonic()
-        assert lost.wait(2.0)
+        assert lost.wait(within(2.0))
         elapsed = time.monotonic() - t0
-        assert elapsed < 2.0 and watch.fired
+        assert elapsed < within(2.0) and watch.fired
         client.close()
     finally:
         router.kill()

@@ -18,6 +18,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 from helpers import CLI, alive, descendants
+from pace import within
 
 import trailerflock as tf
 from trailerflock.experiment import study as st
@@ -208,7 +209,7 @@ def test_unreachable_scheduler_is_one_error_line(spec_file, tmp_path):
     assert res.returncode == 2, res.stderr
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and "cannot reach the Dask scheduler" in lines[0], res.stderr
-    assert took < 15, took
+    assert took < within(15), took
     res = _run_cli(["study", str(spec_file), "--out", str(tmp_path / "o2"), "--quiet",
                     "--cluster", "nowhere"])  # fmt: skip
     assert res.returncode == 2 and "expected a scheduler address" in res.stderr

@@ -81,3 +81,10 @@ def test_the_table_of_times(tmp_path):
     bad = subprocess.run([sys.executable, str(TESTS / "tiers.py"), str(tmp_path / "none.json")],
                          capture_output=True, text=True)  # fmt: skip
     assert bad.returncode == 2 and bad.stderr.startswith("tiers: cannot read")
+
+
+def test_time_bounds_stretch_with_the_machine_never_shrink():
+    import pace
+
+    assert pace.slowdown() >= 1.0 and pace.slowdown() is pace.slowdown()  # measured once
+    assert pace.within(2.0) == 2.0 * pace.slowdown() >= 2.0

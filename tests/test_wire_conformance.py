@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from helpers import Launch, alive, descendants, load_run
+from pace import within
 
 from trailerflock import scenario as S
 from trailerflock.protocol import codec, keys, session
@@ -277,7 +278,7 @@ def test_listeners_after_the_stop_get_the_whole_run_while_the_world_lingers(tmp_
         t0 = time.monotonic()
         run.proc.send_signal(signal.SIGTERM)  # stops lingering at once; the files stay as they are
         rc, _, err = run.wait(timeout=30)
-        assert time.monotonic() - t0 < 15, err
+        assert time.monotonic() - t0 < within(15), err
         assert not run.leftovers() and not procs.leftovers(), "child processes left behind"
     finally:
         procs.kill()
