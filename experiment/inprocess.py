@@ -22,9 +22,12 @@ files are the same; any other observer needs every tick as it happens and keeps 
 
 from __future__ import annotations
 
+import contextlib
 import math
+import signal
+import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -148,10 +151,30 @@ def shortcut_applies(scenario: Scenario) -> bool:
     return scenario.robot_plant().ideal
 
 
+@contextlib.contextmanager
+def _signals_held() -> Iterator[None]:
+    """SIGINT and SIGTERM noted during the block, raised again after it (in the main thread;
+    elsewhere a no-op: signals are the main thread's)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    note = lambda signum, frame: caught.append(signum)  # noqa: E731
+    previous = {sig: signal.signal(sig, note) for sig in lifecycle.SIGNALS}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        if caught:
+            signal.raise_signal(caught[0])
+
+
 class _Feed:
     """The fast path's progress bar, which also hands the observers the rows of each chunk:
     tick j as the agents' path gives it (j * H, the state of row j, the sigma and P of the
-    period after it, L at row j), for every j whose period is logged."""
+    period after it, L at row j), for every j whose period is logged. SIGINT and SIGTERM wait
+    while a chunk is handed over, so each observer has every tick once even after Ctrl-C."""
 
     def __init__(self, observers: Sequence[Observer], book: Lockstep, bar: Progress, H: float):
         self.observers, self.log, self.bar, self.H, self.fed = observers, book.log, bar, H, 0
@@ -164,13 +187,14 @@ class _Feed:
         t = np.arange(a, b) * self.H
         state, sigma = np.array(log.state[a:b]), np.array(log.sigma[a:b])
         L, P = np.array(log.lyapunov[a:b]), np.array(log.power[a:b])
-        for ob in self.observers:
-            if hasattr(ob, "ticks"):
-                ob.ticks(a, t, state, sigma, L, P)
-            else:
-                for j in range(b - a):
-                    ob.tick(a + j, float(t[j]), state[j], sigma[j], float(L[j]), float(P[j]))
-        self.fed = b
+        with _signals_held():
+            for ob in self.observers:
+                if hasattr(ob, "ticks"):
+                    ob.ticks(a, t, state, sigma, L, P)
+                else:
+                    for j in range(b - a):
+                        ob.tick(a + j, float(t[j]), state[j], sigma[j], float(L[j]), float(P[j]))
+            self.fed = b
 
     def update(self, *args, **kw) -> None:
         self.feed()

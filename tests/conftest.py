@@ -1,14 +1,14 @@
 """Shared fixtures (scenarios as dicts to mutate, random feasible states) and the test tiers.
 
 Tiers (markers registered in pyproject.toml, commands in docs/testing.md) are given here at
-collection, not in each test file: a test is `distributed`, `network`, `notebook` or `viewer`
-when its module is listed in MODULES, or when its source, that of a fixture it uses or of a
-function of its module they call holds one of SOURCE's strings (a test that launches a run,
-opens a Zenoh session, executes a notebook or needs a viewer tool says so in its code); `slow`
-when its node id starts with one of SLOW's (tests measured at 5 s or more here: tests/tiers.py
-lists them, re-balance from its table). A mark written on a test itself counts too.
-`--tier-times FILE` writes every test's time (setup + call + teardown) and tiers as JSON, which
-tests/tiers.py tabulates.
+collection, not in each test file: a test is `distributed`, `network`, `notebook`, `viewer` or
+`cluster` when its module is listed in MODULES, when it uses a fixture of FIXTURES, or when its
+source, that of a fixture it uses or of a function of its module they call holds one of
+SOURCE's strings (a test that launches a run, opens a Zenoh session, executes a notebook or
+needs a viewer tool says so in its code); `slow` when its node id is one of SLOW's (tests
+measured at 1 s or more: tests/tiers.py lists them, re-balance from its table). A
+mark written on a test itself counts too. `--tier-times FILE` writes every test's time (setup +
+call + teardown) and tiers as JSON, which tests/tiers.py tabulates.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from helpers import builtin_dict
 
 from trailerflock import scenario as S
 
-TIERS = ("slow", "distributed", "network", "notebook", "viewer")
+TIERS = ("slow", "distributed", "network", "notebook", "viewer", "cluster")
 
 MODULES: dict[str, tuple[str, ...]] = {
     "test_distributed.py": ("distributed",),
@@ -43,6 +43,7 @@ MODULES: dict[str, tuple[str, ...]] = {
     "test_protocol_zenoh.py": ("network",),
     "test_notebook.py": ("notebook",),
     "test_notebook_controllers.py": ("notebook",),
+    "test_study.py": ("slow",),  # its fixtures run studies: 50 s and more in all
 }
 
 SOURCE: dict[str, tuple[str, ...]] = {
@@ -54,8 +55,92 @@ SOURCE: dict[str, tuple[str, ...]] = {
     "viewer": ("need_tool(",),
 }  # fmt: skip
 
-SLOW: tuple[str, ...] = ()
-"""Node id prefixes of the tests that took 5 s or more (tests/tiers.py's table)."""
+FIXTURES: dict[str, tuple[str, ...]] = {"cluster": ("cluster",)}
+"""Fixtures whose users are in a tier: test_study.py's Dask scheduler and workers."""
+
+SLOW: tuple[str, ...] = (
+    "test_apf.py::test_arrowhead_converges_under_the_defaults",
+    "test_apf.py::test_formation_error_decays_without_obstacles",
+    "test_apf.py::test_repulsion_keeps_a_robot_off_a_disc_on_its_path",
+    "test_apf.py::test_speeds_saturate_below_v_max",
+    "test_api.py::test_plot_writes_the_figures",
+    "test_api.py::test_sweep_returns_its_rows",
+    "test_api.py::test_the_command_line_and_the_recorder_process_stay_light",
+    "test_cli.py::test_plot_writes_the_figures_of_a_run",
+    "test_cli.py::test_what_broke_the_launcher_is_one_line_in_distributed_mode",
+    "test_compensate.py::test_with_delay_jitter_and_loss_every_agent_replays_the_ideal_flock",
+    "test_controllers.py::test_a_sampled_law_stale_overlap_is_no_ending_a_true_contact_is",
+    "test_controllers.py::test_cli_controller_flags_errors_are_one_line",
+    "test_controllers.py::test_lbcs_through_the_interface_is_bitwise_today",
+    "test_fastpath.py::test_arrowhead_bitwise[0.0-inflate]",
+    "test_fastpath.py::test_arrowhead_bitwise[0.1-compensate]",
+    "test_fastpath.py::test_arrowhead_bitwise[0.1-inflate]",
+    "test_fastpath.py::test_arrowhead_bitwise[0.2-compensate]",
+    "test_fastpath.py::test_arrowhead_bitwise[0.2-inflate]",
+    "test_fastpath.py::test_arrowhead_bitwise[0.3-compensate]",
+    "test_fastpath.py::test_arrowhead_bitwise[0.3-inflate]",
+    "test_fastpath.py::test_arrowhead_bitwise[0.3-predict]",
+    "test_fastpath.py::test_each_imperfection_bitwise[compensate-0.2-lag]",
+    "test_fastpath.py::test_each_imperfection_bitwise[compensate-0.2-white]",
+    "test_fastpath.py::test_each_imperfection_bitwise[inflate-0.1-bias]",
+    "test_fastpath.py::test_each_imperfection_bitwise[inflate-0.1-white]",
+    "test_fastpath.py::test_failures_bitwise[1-predict-0.5-constraint]",
+    "test_fastpath.py::test_failures_bitwise[35-predict-0.2-contact]",
+    "test_fastpath.py::test_near_the_target_bitwise[hold-0.0-converged]",
+    "test_fastpath.py::test_near_the_target_bitwise[predict-0.0-converged]",
+    "test_fastpath.py::test_realistic_without_pose_noise_bitwise",
+    "test_fastpath.py::test_should_stop_ends_at_a_chunk",
+    "test_fuzz.py::test_a_wrong_type_at_every_key_names_that_key",
+    "test_fuzz.py::test_real_processes_never_print_a_traceback",
+    "test_fuzz.py::test_targeted_cases_refuse_bad_ids_and_long_expressions",
+    "test_fuzz.py::test_the_generator_finds_both_kinds",
+    "test_generate.py::test_500_seeds_give_valid_scenarios",
+    "test_inprocess.py::test_arrowhead_reaches_target_when_the_paper_says",
+    "test_inprocess.py::test_builtin_converges_in_formation",
+    "test_inprocess.py::test_cli_inprocess_writes_outputs",
+    "test_inprocess.py::test_delay_is_deterministic_and_changes_the_run",
+    "test_inprocess_recording.py::test_sigint_mid_run_keeps_every_tick_in_the_recording",
+    "test_inprocess_recording.py::test_cli_inprocess_takes_the_fast_path",
+    "test_inprocess_recording.py::test_constant_delay_hold_records_the_same",
+    "test_inprocess_recording.py::test_imperfect_plant_records_the_same",
+    "test_inprocess_recording.py::test_observers_chunked_or_not",
+    "test_journal.py::test_sigkill_of_the_writer_keeps_every_tick_flushed_before_it",
+    "test_law_margins.py::test_a_recorded_margin_is_what_margin_gives",
+    "test_layering.py::test_imports_point_down_the_layers",
+    "test_links.py::test_gilbert_elliott_matches_its_stationary_loss_and_burst_length",
+    "test_margin.py::test_hold_on_the_arrowhead_has_no_margin",
+    "test_margin.py::test_margin_command_prints_a_capped_margin",
+    "test_margin.py::test_margin_over_drop_on_the_line",
+    "test_plant.py::test_disturbance_streams_white_and_ornstein_uhlenbeck",
+    "test_plant_scenario.py::test_bad_plant_flag_in_a_real_distributed_run_starts_nothing",
+    "test_plant_zero.py::test_zero_imperfection_is_bitwise_today[arrowhead-zero]",
+    "test_plant_zero.py::test_zero_imperfection_is_bitwise_today[column-zero]",
+    "test_plant_zero.py::test_zero_imperfection_is_bitwise_today[double_platoon-zero]",
+    "test_plant_zero.py::test_zero_imperfection_is_bitwise_today[line-zero]",
+    "test_plots.py::test_lyapunov_figure_draws_the_power_and_the_true_derivative",
+    "test_plots.py::test_margin_figure",
+    "test_plots.py::test_plot_run_short_run_with_scenario_given",
+    "test_plots.py::test_plot_run_writes_every_figure",
+    "test_recording.py::test_hard_kill_keeps_data_and_repairs",
+    "test_recording.py::test_live_stream_to_a_headless_viewer",
+    "test_recording.py::test_sigint_half_way_still_verifies",
+    "test_recording.py::test_ticks_in_blocks_record_as_one_at_a_time[pieces1]",
+    "test_sweep.py::test_bad_arguments_exit_non_zero_from_the_shell",
+    "test_sweep.py::test_row_agrees_with_trailerflock_run_inprocess",
+    "test_sweep.py::test_same_seeds_give_identical_csv_bytes",
+    "test_sweep.py::test_seeds_apply_only_where_draws_are_made",
+    "test_sweep.py::test_small_sweep_writes_one_row_per_combination",
+    "test_sweep.py::test_small_sweep_writes_the_figure",
+    "test_tiers.py::test_modules_of_a_tier_are_out_of_the_quick_one",
+    "test_tiers.py::test_tests_that_launch_runs_are_distributed_wherever_they_are",
+    "test_tiers.py::test_the_quick_tier_keeps_the_core_math",
+)  # fmt: skip
+"""Node ids (under tests/; a name without [params] is all of them) of the tests that took 1 s or
+more when the tiers were set (2 cores shared with three other engineers' work, load 4-9), but
+for the core math, which stays quick whatever it takes: the golden
+digests (test_plant_zero.py, each scenario once), test_gradient.py and test_kernel.py. The
+meta tests of test_tiers.py that collect the whole suite are slow too. tests/tiers.py's table
+says what to move."""
 
 
 @cache
@@ -85,6 +170,9 @@ def tiers_of(item: pytest.Item) -> set[str]:
     module = item.path.name
     found = set(MODULES.get(module, ()))
     texts = _sources(getattr(item, "function", None))
+    for name, tiers in FIXTURES.items():
+        if name in getattr(item, "fixturenames", ()):
+            found.update(tiers)
     info = getattr(item, "_fixtureinfo", None)
     for defs in (info.name2fixturedefs.values() if info else ()):
         for d in defs:
@@ -93,8 +181,8 @@ def tiers_of(item: pytest.Item) -> set[str]:
     for tier, needles in SOURCE.items():
         if any(needle in text for text in texts for needle in needles):
             found.add(tier)
-    rel = item.nodeid
-    if any(rel.startswith(prefix) or rel.startswith(f"tests/{prefix}") for prefix in SLOW):
+    rel = item.nodeid.removeprefix("tests/")
+    if any(rel == name or rel.startswith(name + "[") for name in SLOW):
         found.add("slow")
     return found
 

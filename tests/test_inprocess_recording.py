@@ -8,16 +8,21 @@ An observer that is not chunked keeps the agents' path; summary.json's `path` sa
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from test_recording import event_texts, rrd_content
+from helpers import CLI, load_run
+from test_recording import event_texts, rrd_content, tick_rows
 
 from trailerflock.experiment import fastpath, inprocess, launcher
 from trailerflock.experiment.options import RunOptions
+from trailerflock.recorder.recording import TICK_ENTITIES
 
 WALL = ("wall_s", "ticks_per_s", "path")  # what may differ between the paths' summary.json
 
@@ -107,6 +112,26 @@ def test_observers_chunked_or_not(arrowhead):
     assert inprocess.run(arrowhead.with_overrides(t_max=1.0), fast=False).path == "shortcut"
 
 
+class Interrupter(Ticks):
+    """A chunked observer that sends this process SIGINT halfway through its second chunk."""
+
+    def tick(self, k, t, state, sigma, L, power=None):
+        super().tick(k, t, state, sigma, L, power)
+        if k == 300:
+            os.kill(os.getpid(), signal.SIGINT)
+
+
+def test_ctrl_c_while_a_chunk_is_handed_over(arrowhead):
+    """The signal waits for the chunk: every tick once, then the run ends as interrupted."""
+    sc = arrowhead.with_overrides(peer_model="hold", delay=0.1, t_max=100.0)
+    ob = Interrupter(True)
+    r = inprocess.run(sc, observers=[ob])
+    assert r.path == "fast" and r.ending.outcome == "interrupted"
+    K = len(r.arrays["t"])
+    assert [int(row[1 : row.index(",")]) for row in ob.rows] == list(range(K)), K
+    assert K >= 401  # the chunk ended (rows to 400, fed up to 399) before the signal struck
+
+
 def test_cli_inprocess_takes_the_fast_path(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "trailerflock.experiment.cli", "run", "arrowhead", "--inprocess",
@@ -124,3 +149,30 @@ def test_the_path_field_of_an_agents_run(arrowhead, tmp_path, record):
     sc = arrowhead.with_overrides(delay=0.1, t_max=1.0, pose_noise=0.001)
     opts = RunOptions(distributed=False, progress=False, record=record)
     assert launcher.run_inprocess(sc, opts, tmp_path / "run")["path"] == "agents"
+
+
+def test_sigint_mid_run_keeps_every_tick_in_the_recording(tmp_path):
+    """Ctrl-C inside the fast path (dt 0.001: minutes long): the rows the kernel logged are all
+    recorded, the last with its ending event. (`rerun rrd verify` would take 40 s on its 8 MB:
+    the compacted file's footer is tests/test_recording.py's.)"""
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [*CLI, "run", "arrowhead", "--inprocess", "--dt", "0.001", "--out", str(out), "--quiet"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
+    )  # fmt: skip
+    try:
+        time.sleep(4.0)
+        assert proc.poll() is None, proc.stderr.read().decode()
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=60)
+    finally:
+        proc.kill()
+        proc.wait()
+    arrays, summary = load_run(out)
+    assert summary["outcome"] == "interrupted" and summary["path"] == "fast"
+    K = arrays["t"].shape[0]
+    assert summary["ticks"] + 1 == K > 1
+    rows = tick_rows(out / "recording.rrd")
+    for entity in TICK_ENTITIES:
+        assert sorted(rows[entity]) == list(range(K)), entity
+    assert any("interrupted" in text for text in event_texts(out / "recording.rrd"))

@@ -192,7 +192,7 @@ def test_background_run_is_interrupted_with_files_written(tmp_path, sig):
     assert not run.leftovers(), "child processes left behind"
     arrays, summary = load_run(out)
     assert summary["outcome"] == "interrupted", err
-    assert summary["ended_at_unix"] - sent < 2.0
+    assert summary["ended_at_unix"] - sent < within(2.0)
     assert arrays["t"].shape[0] > 30 and np.all(np.isfinite(arrays["state"]))
 
 

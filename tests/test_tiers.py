@@ -11,9 +11,9 @@ import sys
 from pathlib import Path
 
 import pytest
-from tiers import table
+from tiers import TIERS, table
 
-QUICK = "not slow and not distributed and not network and not notebook and not viewer"
+QUICK = " and ".join(f"not {tier}" for tier in TIERS)
 TESTS = Path(__file__).parent
 
 
@@ -75,7 +75,8 @@ def test_the_table_of_times(tmp_path):
     assert "    1.00  drop  tests/test_b.py::test_short" in text
     path = tmp_path / "times.json"
     path.write_text(json.dumps(times))
-    done = subprocess.run([sys.executable, str(TESTS / "tiers.py"), str(path), "--top", "5"],
+    done = subprocess.run([sys.executable, str(TESTS / "tiers.py"), str(path), "--top", "5",
+                           "--slow", "5"],
                           capture_output=True, text=True)  # fmt: skip
     assert done.returncode == 0 and done.stdout.strip() == text
     bad = subprocess.run([sys.executable, str(TESTS / "tiers.py"), str(tmp_path / "none.json")],

@@ -2,7 +2,7 @@
 
 Usage:
     python -m pytest --tier-times times.json [-m EXPR]   # any selection; CI's is everything
-    python tests/tiers.py times.json [--slow 5] [--top 15]
+    python tests/tiers.py times.json [--slow 1] [--top 15]
 
 Prints, per tier (the markers tests/conftest.py gives; "quick" is a test with none of them),
 the number of tests and their seconds; then the slowest tests of the quick tier, and every test
@@ -17,7 +17,7 @@ import json
 import sys
 from pathlib import Path
 
-TIERS = ("slow", "distributed", "network", "notebook", "viewer")
+TIERS = ("slow", "distributed", "network", "notebook", "viewer", "cluster")
 
 
 def table(times: dict[str, dict], slow: float, top: int) -> str:
@@ -44,7 +44,7 @@ def table(times: dict[str, dict], slow: float, top: int) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python tests/tiers.py", description=__doc__.split("\n")[0])
     ap.add_argument("times", type=Path, help="the JSON of `pytest --tier-times FILE`")
-    ap.add_argument("--slow", type=float, default=5.0, help="seconds from which a test is slow")
+    ap.add_argument("--slow", type=float, default=1.0, help="seconds from which a test is slow")
     ap.add_argument("--top", type=int, default=15, help="how many quick tests to list")
     args = ap.parse_args(argv)
     try:
