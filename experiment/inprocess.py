@@ -182,7 +182,7 @@ class _Feed:
     def feed(self) -> None:
         log, a = self.log, self.fed
         b = min(len(log.sigma), len(log.power), len(log.state), len(log.lyapunov))
-        if b <= a:
+        if b <= a or not self.observers:
             return
         t = np.arange(a, b) * self.H
         state, sigma = np.array(log.state[a:b]), np.array(log.sigma[a:b])
