@@ -16,9 +16,10 @@ import sys
 import time
 from functools import cache
 
-REFERENCE_S = 0.6
+REFERENCE_S = 0.4
 """Seconds of `python -c "import trailerflock.world.node, trailerflock.agents.node"` on the
-reference machine (2 cores, 2026-12; 1.3-1.8 s with the cores shared four ways)."""
+reference machine where the bounds were set (2 cores, 2026-12: 0.37-0.52 s at load 3, 1.3-1.8 s
+at load 6.5)."""
 
 IMPORT = "import trailerflock.world.node, trailerflock.agents.node"
 
