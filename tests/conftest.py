@@ -200,8 +200,11 @@ _TIERS: dict[str, list[str]] = {}
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
-        for tier in sorted(tiers_of(item)):
+        tiers = sorted(tiers_of(item))
+        for tier in tiers:
             item.add_marker(getattr(pytest.mark, tier))
+        if not tiers and not set(TIERS) & {m.name for m in item.iter_markers()}:
+            item.add_marker(pytest.mark.quick)  # in no other tier: `pytest -m quick`
         _TIERS[item.nodeid] = sorted({m.name for m in item.iter_markers()} & set(TIERS))
 
 

@@ -31,6 +31,10 @@ def quick() -> set[str]:
     return collected("-m", QUICK)
 
 
+def test_the_quick_marker_is_the_complement_of_the_tiers(quick):
+    assert collected("-m", "quick") == quick
+
+
 @pytest.mark.parametrize("core", [
     "tests/test_gradient.py::test_lyapunov_identity_along_closed_loop",
     "tests/test_gradient.py::test_f_and_g_match_central_differences",
