@@ -189,7 +189,7 @@ PLANT_FIELDS: tuple[PlantField, ...] = (
         "deadband", 3, _ACC, 0.0, NONNEGATIVE, False, ACTUATOR,
         "actuator dead band d per component, >= 0: applied = sign(c) max(|c| - d, 0) of the"
         " clipped command c (0: none): one number or three",
-        Knob(1e-5, 1.0, GEOMETRIC), (Slot("BAND", 3),),
+        Knob(1e-6, 1.0, GEOMETRIC), (Slot("BAND", 3),),  # margins 1e-5 to 0.2 (built-ins)
     ),
     PlantField(
         "L1_error", 1, "1", 0.0, ABOVE_MINUS_ONE, True, GEOMETRY,
