@@ -269,6 +269,7 @@ IMPERFECTIONS = {
     "gain_saturation": {"gain_error": [0.05, -0.02, 0.02], "saturation": [0.5, 0.05, 0.05]},
     "mismatch": {"robots": [{"id": "A4", "L1_error": 0.03, "L2_error": -0.03}]},
     "pose_noise": {"seed": 9, "pose_noise": [0.005, 0.005, 0.0087, 0.0087]},
+    "deadband": {"deadband": [0.002, 0.01, 0.0005]},
     "all": {**DISTURBED, "saturation": 2.0, "pose_noise": [0.005, 0.005, 0.0087, 0.0087]},
 }
 

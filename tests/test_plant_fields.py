@@ -108,3 +108,32 @@ def test_every_field_has_a_row_in_the_format_docs():
     text = (ROOT / "docs" / "scenario-format.md").read_text()
     for f in F.PLANT_FIELDS:
         assert f"\n| `{f.key}` |" in text, f.key
+
+
+def _probe(f: F.PlantField) -> float:
+    """A value of `f` with an effect: its knob's mildest end, or a tenth of the harshest."""
+    k = f.knob
+    return k.low if f.differs(k.low) else k.high / 10
+
+
+MOVING = [f for f in F.PLANT_FIELDS if f.role in (F.DISTURBANCE, F.ACTUATOR, F.GEOMETRY)]
+
+
+@pytest.mark.parametrize("f", MOVING, ids=lambda f: f.key)
+def test_each_term_of_the_robots_motion_fast_path_is_the_agents_path(arrowhead, f):
+    """Every field that changes a robot's own motion, alone at a value with an effect: the fast
+    path (kernel.lockstep) gives the agents' bits (a new term is covered by being in the
+    table)."""
+    from trailerflock.experiment import fastpath, inprocess
+
+    sc = arrowhead.with_overrides(peer_model="predict", delay=0.1, t_max=15.0,
+                                  **{f.key: _probe(f)})  # fmt: skip
+    assert not sc.robot_plant().moves_as_model and fastpath.delay_ticks(sc) == 1
+    fast, slow = inprocess.run(sc), inprocess.run(sc, fast=False, shortcut=False)
+    assert fast.arrays.keys() == slow.arrays.keys() and "actuator" in fast.arrays
+    for key, a in fast.arrays.items():
+        assert a.tobytes() == slow.arrays[key].tobytes(), key
+    assert fast.ending == slow.ending
+    ideal = inprocess.run(arrowhead.with_overrides(delay=0.1, t_max=15.0)).arrays
+    moved = [k for k in ("state", "clearance") if not np.array_equal(fast.arrays[k], ideal[k])]
+    assert moved, "the value had no effect"  # L2_error moves only the trailers' bodies
