@@ -104,8 +104,9 @@ def test_the_generator_writes_the_header(tmp_path):
     assert out.read_text() == F.header()
 
 
-def test_every_field_has_a_row_in_the_format_docs():
+def test_the_format_docs_table_is_what_the_table_generates():
     text = (ROOT / "docs" / "scenario-format.md").read_text()
+    assert F.with_docs_table(text) == text
     for f in F.PLANT_FIELDS:
         assert f"\n| `{f.key}` |" in text, f.key
 
