@@ -38,10 +38,8 @@ def fastest(capacity: float) -> float:
 
 @pytest.mark.parametrize("rate,ticks", [(1, 30), (5, 100), (20, 300), ("fastest", 500)])
 def test_realtime_recording_holds_every_tick(tmp_path, capacity, rate, ticks):
-    if rate == "fastest":
-        rate = fastest(capacity)
-    elif rate > fastest(capacity):
-        pytest.skip(f"{rate / H:g} ticks/s: more than {HEADROOM} x this machine's {capacity}")
+    # a rate beyond what this machine's lockstep gives with headroom is asked at that instead
+    rate = fastest(capacity) if rate == "fastest" else min(rate, fastest(capacity))
     out = tmp_path / f"rt{rate:g}"
     run = Launch(["line", "--realtime", repr(rate), "--t-max", f"{ticks * H:g}"], out)
     rc, _, err = run.wait(timeout=300)
