@@ -40,7 +40,8 @@ def add_plant_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--plant-seed",
         metavar="INT",
-        help="seed of the disturbance and pose-noise draws (the plant's; --seed is the links')",
+        help="seed of the disturbance and pose-noise draws (run: the plant's, --seed is the"
+        " links'; sweep, study and margin refuse it: their seed drives both)",
     )
 
 
