@@ -41,7 +41,7 @@ def add_plant_arguments(p: argparse.ArgumentParser) -> None:
         "--plant-seed",
         metavar="INT",
         help="seed of the disturbance and pose-noise draws (run: the plant's, --seed is the"
-        " links'; sweep, study and margin refuse it: their seed drives both)",
+        " links'; sweep and margin refuse it: their seed drives both)",
     )
 
 
