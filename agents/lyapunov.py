@@ -13,10 +13,6 @@ import numpy as np
 from .params import TH1, TH2, W1, W2, FlockParams, V, X, Y
 
 
-class DomainError(ValueError):
-    """A state outside the domain of L: a contact or a violated dynamic constraint."""
-
-
 def body_positions(state: np.ndarray, p: FlockParams) -> np.ndarray:
     """(..., n, 2, 2): centre of body m (0 tractor, 1 trailer) of every robot, [..., i, m, (x, y)];
     any leading axes (e.g. time) are kept."""
@@ -117,7 +113,7 @@ def lyapunov_coords(bodies, theta, vel, p: FlockParams) -> float:
 
 
 def lyapunov(state: np.ndarray, p: FlockParams) -> float:
-    """L(s) of model.md §3. Meaningful only inside the domain (see `check_domain`)."""
+    """L(s) of model.md §3. Meaningful only inside the domain (`domain_violations`)."""
     return potentials(state, p).L
 
 
@@ -131,10 +127,3 @@ def domain_violations(
     from .violations import violations
 
     return [v.describe() for v in violations(state, p, names, robot)]
-
-
-def check_domain(state: np.ndarray, p: FlockParams, names=None) -> None:
-    """Raise DomainError naming each robot and violated constraint if `state` is outside L."""
-    problems = domain_violations(state, p, names)
-    if problems:
-        raise DomainError("state outside the domain of L: " + "; ".join(problems))

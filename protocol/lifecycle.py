@@ -10,7 +10,6 @@ run as `interrupted`, an agent stops stepping, the recorder closes its recording
   launcher's death at once through a pidfd (polling where pidfds are missing).
 - `RouterWatch`: a client whose router (the world) is SIGKILLed gets no liveliness DELETE, but
   `session.info.routers_zid()` is empty within milliseconds; a thread polls it.
-- `exit_after`: a last resort that ends the process if an orderly end hangs.
 """
 
 from __future__ import annotations
@@ -21,7 +20,6 @@ import select
 import signal
 import sys
 import threading
-import time
 from collections.abc import Callable, Iterable
 from typing import Any
 
@@ -277,30 +275,6 @@ def start_timer(seconds: float, fn: Callable[..., Any], *args: Any) -> threading
     timer.daemon = True
     timer.start()
     return timer
-
-
-def exit_after(seconds: float, code: int, why: str) -> threading.Timer:
-    """A daemon timer that ends the process with `code` (os._exit, no cleanup) after `seconds`,
-    saying `why` on stderr: for a child whose orderly end hangs once its run is over."""
-
-    def bail() -> None:
-        print(f"exiting: {why} (no orderly end within {seconds:g} s)", file=sys.stderr, flush=True)
-        os._exit(code)
-
-    timer = threading.Timer(seconds, bail)
-    timer.daemon = True
-    timer.start()
-    return timer
-
-
-def wait_gone(pids: Iterable[int], timeout: float) -> list[int]:
-    """Wait up to `timeout` s for every pid to end; the ones still alive."""
-    deadline = time.monotonic() + timeout
-    left = [p for p in pids if pid_alive(p)]
-    while left and time.monotonic() < deadline:
-        time.sleep(0.02)
-        left = [p for p in left if pid_alive(p)]
-    return left
 
 
 def die_with_parent(sig: int = signal.SIGKILL) -> bool:

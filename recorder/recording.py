@@ -219,24 +219,6 @@ def repair_rrd(path: Path) -> bool:
 CHUNK_BYTES = 2 << 20  # the size of one compacted chunk (rerun's object-store profile)
 
 
-def compact_rrd(path: Path) -> bool:
-    """Merge a closed recording's chunks into few large ones (`rerun rrd optimize`), in place.
-
-    The file is replaced only by a complete optimized copy; True if it was compacted.
-    """
-    path = Path(path)
-    tmp = path.with_suffix(".compact.rrd")
-    done = subprocess.run(
-        [rerun_cli(), "rrd", "optimize", "--profile", "object-store", str(path), "-o", str(tmp)],
-        capture_output=True,
-    )
-    if done.returncode != 0 or not tmp.exists() or tmp.stat().st_size == 0:
-        tmp.unlink(missing_ok=True)
-        return False
-    tmp.replace(path)
-    return True
-
-
 def workspace_bounds(sc: Scenario, margin: float = 5.0) -> tuple[list[float], list[float]]:
     """x and y ranges that hold the start, the target and the obstacles, with a margin."""
     pts = [(r.start[0], r.start[1], 0.0) for r in sc.robots]
@@ -312,7 +294,7 @@ class Recorder:
     Ticks are buffered and sent every `batch` ticks or `flush_s` seconds, whichever comes first.
     `compact`: also write a copy in few large chunks during the run and put it in place of the
     file at `close`; a file cut short (SIGKILL) keeps its batches as they were sent
-    (`repair_rrd` adds the footer, `compact_rrd` merges them offline).
+    (`repair_rrd` adds the footer).
     """
 
     def __init__(
