@@ -1385,7 +1385,7 @@ static PyObject *py_peer_period(PyObject *self, PyObject *const *args, Py_ssize_
             !(pl.st = doubles(&bs, args[13], N_PSTATE, 1, "plant_state", NULL)) ||
             !(pl.xi = doubles(&bs, args[14], 3 * p.steps, 0, "xi", NULL))) {
             if (!PyErr_Occurred())
-                PyErr_SetString(PyExc_ValueError, "params: expected (19,) doubles or (0,)");
+                PyErr_Format(PyExc_ValueError, "params: expected (%d,) doubles or (0,)", N_PLANT);
             goto fail;
         }
         p.plant = &pl;
@@ -1622,8 +1622,8 @@ static PyObject *py_lockstep(PyObject *self, PyObject *const *args, Py_ssize_t n
         goto fail;
     }
     if ((npar != 0 && npar != N_PLANT * n) || (ngeom != 0 && ngeom != 4 * n)) {
-        PyErr_SetString(PyExc_ValueError, "lockstep: params (n, 19) or (0,), geometry (n, 4) "
-                                          "or (0,)");
+        PyErr_Format(PyExc_ValueError, "lockstep: params (n, %d) or (0,), geometry (n, 4) or (0,)",
+                     N_PLANT);
         goto fail;
     }
     f.k0 = k0;

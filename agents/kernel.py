@@ -99,11 +99,11 @@ def rk4_plant(
 ) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
     """`rk4` with robot `me`'s row following its plant (model.md §9).
 
-    `params` (19,) and `state` (13,) are packed by `plant.OwnPlant`: true L1/2, tau, gains,
-    limits, bias, std, OU innovation and rho, noise mode; lag state, OU state, started flag, and
-    (written here) the actuator output at s0 and the first step's disturbance. `state` is
-    updated in place; `xi` (steps, 3) are this period's standard normals. `me` must move.
-    `held` as in `rk4` (the plant then actuates the held sigma)."""
+    `params` (N_PLANT,) and `state` (13,) are packed by `plant.OwnPlant`: the plant fields' C
+    slots in the order of agents/_plant_layout.h (generated from scenario/plant_fields.py); lag
+    state, OU state, started flag, and (written here) the actuator output at s0 and the first
+    step's disturbance. `state` is updated in place; `xi` (steps, 3) are this period's standard
+    normals. `me` must move. `held` as in `rk4` (the plant then actuates the held sigma)."""
     n = len(s0)
     s, sg0, s_bad = np.empty((n, 7)), np.empty((n, 3)), np.empty((n, 7))
     rest = (float(dt), int(steps), bool(check), own_row, int(me), params, state, xi, s, sg0, s_bad,
@@ -180,7 +180,7 @@ def peer_period(
     brought forward over the ticks b .. b + span by the closed loop with the true rows it knows
     set at every tick (`rows` (span + 1, n, 7), `known` (span + 1, n) bool; None: `first` is
     the view), then the model's period with barrier checks; `age` (n,) how old each row is,
-    ticks. `plant`: (params (19,), state (13,) in/out, xi (steps, 3)) of its robot's
+    ticks. `plant`: (params (N_PLANT,), state (13,) in/out, xi (steps, 3)) of its robot's
     `OwnPlant`, or None. `trail` (span + 1, n, 7): filled with the flock known at each tick.
     Returns (state, sigma at the start, the first step outside the domain of L or -1, the
     state after it), as `rk4`."""
@@ -214,7 +214,7 @@ def lockstep(
     agents/peer_models.py (its code, `forwards` and `exact_when_current`); each agent's period
     is `peer_period`'s routine (experiment/fastpath.py describes the views it is given).
 
-    `plant`: robots that do not move as the model, as (params (n, 19), state (n, 13) in/out,
+    `plant`: robots that do not move as the model, as (params (n, N_PLANT), state (n, 13) in/out,
     xi (n, k_end - k0, steps, 3), plant_out (T+1, n, 6)): each robot's `OwnPlant` params and
     state, the standard normals of its periods k0 .. k_end - 1 (`OwnPlant.xi_chunk`), and
     plant_out[k] written with its actuator output and disturbance at row k (`Step.plant`).

@@ -87,13 +87,9 @@ class _RobotPlantTerms:
         return self.moves_as_model and not self.noisy
 
 
-def _value_type(f) -> type:
-    return float if f.size == 1 else tuple[float, ...]
-
-
 RobotPlant = make_dataclass(
     "RobotPlant",
-    [(f.key, _value_type(f), field(default=f.neutral)) for f in PLANT_FIELDS],
+    [(f.key, f.value_type, field(default=f.neutral)) for f in PLANT_FIELDS],
     bases=(_RobotPlantTerms,),
     frozen=True,
 )

@@ -136,8 +136,8 @@ def run(
 
 
 class _Plants:
-    """Every robot's `OwnPlant` as the kernel takes them: params (n, 19), the state (n, 13) each
-    `OwnPlant.state` is a row of, and the standard normals of a chunk's periods, those the
+    """Every robot's `OwnPlant` as the kernel takes them: params (n, N_PLANT), the state (n, 13)
+    each `OwnPlant.state` is a row of, and the standard normals of a chunk's periods, those the
     kernel did not use (it stopped early) kept for the next chunk."""
 
     def __init__(self, sc: Scenario, T: int):

@@ -13,10 +13,6 @@ import argparse
 from ..scenario import Scenario, ScenarioError
 from ..scenario.plant_fields import PLANT_FIELDS
 
-# flag, [plant] key, help: one per row of the plant-field table (scenario/plant_fields.py)
-PLANT_FLAGS = tuple((f.flag, f.key, f.help) for f in PLANT_FIELDS)
-_LISTS = {f.key for f in PLANT_FIELDS if f.size > 1}  # take a comma list
-
 
 def _dest(key: str) -> str:
     return f"plant_{key}"
@@ -34,9 +30,9 @@ def add_plant_arguments(p: argparse.ArgumentParser) -> None:
         help="replace the scenario's [plant] section by that of a TOML file holding a [plant]"
         " table, or of a built-in profile (realistic, mild); the flags below then set single keys",
     )
-    for flag, key, text in PLANT_FLAGS:
-        metavar = "X[,X...]" if key in _LISTS else "X"
-        g.add_argument(flag, dest=_dest(key), metavar=metavar, help=text)
+    for f in PLANT_FIELDS:  # one flag per row of the plant-field table
+        metavar = "X[,X...]" if f.size > 1 else "X"  # a triple or more takes a comma list
+        g.add_argument(f.flag, dest=_dest(f.key), metavar=metavar, help=f.help)
     g.add_argument(
         "--plant-seed",
         metavar="INT",
@@ -72,10 +68,10 @@ def plant_from_args(sc: Scenario, args: argparse.Namespace) -> Scenario:
         except ScenarioError as exc:
             raise ScenarioError(f"--plant {_text(profile)}: {exc}") from None
     settings: list[tuple[str, str, str, object]] = []  # flag, its text, key, value
-    for flag, key, _ in PLANT_FLAGS:
-        text = getattr(args, _dest(key), None)
+    for f in PLANT_FIELDS:
+        text = getattr(args, _dest(f.key), None)
         if text is not None:
-            settings.append((flag, text, key, numbers(flag, text)))
+            settings.append((f.flag, text, f.key, numbers(f.flag, text)))
     seed = getattr(args, "plant_seed", None)
     if seed is not None:
         try:

@@ -149,13 +149,9 @@ class RefereeSpec:
         return self == RefereeSpec()
 
 
-def _plant_type(f) -> Any:
-    return float if f.size == 1 else tuple[float, ...]
-
-
 PlantOverride = make_dataclass(
     "PlantOverride",
-    [("id", str)] + [(f.key, _plant_type(f) | None, None) for f in PLANT_FIELDS],
+    [("id", str)] + [(f.key, f.value_type | None, None) for f in PLANT_FIELDS],
     frozen=True,
 )
 PlantOverride.__module__ = __name__
@@ -192,7 +188,7 @@ class _PlantSpecMethods:
 PlantSpec = make_dataclass(
     "PlantSpec",
     [("seed", int, 0)]
-    + [(f.key, _plant_type(f), f.neutral) for f in PLANT_FIELDS]
+    + [(f.key, f.value_type, f.neutral) for f in PLANT_FIELDS]
     + [("alternate", tuple[str, ...], ()), ("robots", tuple[PlantOverride, ...], ())],
     bases=(_PlantSpecMethods,),
     frozen=True,

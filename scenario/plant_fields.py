@@ -109,12 +109,9 @@ class PlantField:
         return "--" + self.key.replace("_", "-")
 
     @property
-    def lower(self) -> float:
-        return self.bound.lower
-
-    @property
-    def lower_open(self) -> bool:
-        return self.bound.open
+    def value_type(self) -> type:
+        """The type of a value: a float, or a tuple of `size` floats."""
+        return float if self.size == 1 else tuple[float, ...]
 
     @property
     def filled(self) -> int:

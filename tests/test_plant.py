@@ -26,6 +26,7 @@ from trailerflock.agents.plant import (
     true_geometry,
 )
 from trailerflock.experiment import inprocess
+from trailerflock.scenario.plant_fields import N_PLANT
 
 ME = 2  # A3
 
@@ -164,7 +165,7 @@ def test_xi_chunk_is_xi_period_by_period():
     assert len(chunked) == 3 * XI_BLOCK + 9
     want = np.stack([ref.xi().copy() for _ in range(len(chunked))])
     assert chunked.tobytes() == want.tobytes()
-    quiet = OwnPlant(0, np.zeros(19), 7, 5)
+    quiet = OwnPlant(0, np.zeros(N_PLANT), 7, 5)
     assert quiet.xi_chunk(4).shape == (4, 5, 3) and not quiet.xi_chunk(4).any()
 
 

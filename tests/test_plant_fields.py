@@ -3,6 +3,7 @@ the dataclasses, the TOML reader and writer, the CLI flags and the C layout all 
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import math
 import subprocess
@@ -14,7 +15,7 @@ import pytest
 
 from trailerflock import scenario as S
 from trailerflock.agents.plant import RobotPlant, plant_vector
-from trailerflock.experiment.plantflags import PLANT_FLAGS
+from trailerflock.experiment.plantflags import add_plant_arguments, plant_from_args
 from trailerflock.scenario import plant_fields as F
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -47,12 +48,20 @@ def test_the_dataclasses_have_one_field_per_row_in_table_order():
     assert tuple(f.key for f in F.PLANT_FIELDS if f.alternating) == S.ALTERNATING
 
 
-def test_the_flags_follow_the_table():
-    assert [(flag, key) for flag, key, _ in PLANT_FLAGS] == [
-        (f.flag, f.key) for f in F.PLANT_FIELDS
-    ]
+def test_the_flags_follow_the_table(arrowhead):
+    """The parser has one flag per row, in table order, and each flag sets its own key."""
+    p = argparse.ArgumentParser()
+    add_plant_arguments(p)
+    flags = [a.option_strings[0] for a in p._actions if a.dest.startswith("plant_")]
+    assert flags == [*(f.flag for f in F.PLANT_FIELDS), "--plant-seed"]
     assert F.FIELDS["L1_error"].flag == "--L1-error"
     assert F.FIELDS["disturbance_std"].flag == "--disturbance-std"
+    for f in F.PLANT_FIELDS:
+        value = 0.01 if f.key != "lag" else 0.05  # inside every bound (lag >= dt / 2)
+        sc = plant_from_args(arrowhead, p.parse_args([f.flag, str(value)]))
+        got = getattr(sc.robot_plant().robots[0], f.key)
+        assert got != f.neutral, f.key
+        assert (got if f.size == 1 else got[0]) == value, (f.key, got)
 
 
 def test_every_field_has_an_effect_on_its_robot():
