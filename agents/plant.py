@@ -170,12 +170,11 @@ def plant_vector(p: FlockParams, rp: RobotPlant, dt: float) -> np.ndarray:
     """(N_PLANT,) for `kernel.rk4_plant`: each field's slots in the table's order
     (agents/_plant_layout.h), the field's value as it is or as DERIVED computes it."""
     v = np.zeros(N_PLANT)
-    at = 0
     for f in PLANT_FIELDS:
         for slot in f.slots:
             derive = DERIVED.get(slot.name)
+            at = OFFSETS[slot.name]  # the header's offset, not a count of its own
             v[at : at + slot.size] = derive(p, rp, dt) if derive else getattr(rp, f.key)
-            at += slot.size
     return v
 
 
