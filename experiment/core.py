@@ -36,7 +36,7 @@ from ..agents.delay import Burst
 from ..agents.plant import Plant
 from ..agents.violations import Violation
 from ..scenario import InputError, Scenario, ScenarioError, loads, to_toml
-from ..scenario.plant_fields import PLANT_FIELDS
+from ..scenario.plant_fields import PLANT_KEYS
 from ..world import events
 from ..world.rules import FAILURES
 from ..world.trajectory import atomic_write
@@ -49,7 +49,7 @@ class ExperimentError(InputError):
 
 
 COMM_COLUMNS = ("scenario", "peer_model", "delay", "jitter", "drop", "burst", "range", "seed")
-PLANT_COLUMNS = ("plant_seed", *(f.key for f in PLANT_FIELDS))  # plant_seed: Plant.seed
+PLANT_COLUMNS = ("plant_seed", *PLANT_KEYS)  # plant_seed: Plant.seed
 SETTING_COLUMNS = (*COMM_COLUMNS, *PLANT_COLUMNS)
 RESULT_COLUMNS = (
     "outcome",

@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from ..scenario import Scenario, load
-from ..scenario.plant_fields import PLANT_FIELDS
+from ..scenario.plant_fields import PLANT_KEYS
 from ..world.rules import FAILURES
 from ..world.trajectory import atomic_write
 from . import core
@@ -46,8 +46,7 @@ FLUSH_S = 2.0
 Z95 = 1.959963984540054  # the 97.5 % quantile of the standard normal
 COMM_GRID = ("peer_model", "delay", "jitter", "drop", "burst", "range", "range_exponent")
 RUN_GRID = ("t_max", "dt", "H")
-PLANT_GRID = tuple(f.key for f in PLANT_FIELDS)  # [plant] keys
-GRID_KEYS = (*COMM_GRID, "plant", "controller", *PLANT_GRID, "alternate", *RUN_GRID)
+GRID_KEYS = (*COMM_GRID, "plant", "controller", *PLANT_KEYS, "alternate", *RUN_GRID)
 SPEC_KEYS = ("name", "description", "seeds", "scenarios", "grid", "run")
 
 

@@ -45,8 +45,7 @@ from .lawflags import add_controller_arguments, controllers_from_args
 from .plantflags import add_plant_arguments, plant_from_args
 from .plots import plot_sweep
 
-SweepError = ExperimentError  # the experiment layer's one error type
-TIMING_COLUMNS = (*SETTING_COLUMNS, "ticks", "wall_s")
+TIMING_COLUMNS = (*SETTING_COLUMNS, *core.COST_COLUMNS)
 
 
 # ---------------------------------------------------------------- arguments
