@@ -584,7 +584,8 @@ def open_log(path: Path) -> logging.Handler:
 
 
 def _write_json(path: Path, data: dict) -> None:
-    atomic_write(path, lambda tmp: tmp.write_text(json.dumps(data)))
+    """progress.json, every PROGRESS_PERIOD_S: atomic, not fsynced (the journal it names is not)."""
+    atomic_write(path, lambda tmp: tmp.write_text(json.dumps(data)), durable=False)
 
 
 def main(argv: list[str] | None = None) -> int:

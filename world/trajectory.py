@@ -242,14 +242,17 @@ def robot_settings(rp: RobotPlant) -> dict:
     return {k: plain(v) for k, v in asdict(rp).items()}
 
 
-def atomic_write(path: Path, write) -> None:
-    """`write(tmp)` to a hidden file beside `path`, flush it to the disk, then rename it over
-    `path`: a reader, a kill or a power cut never sees half of it. The one atomic writer of the
-    project (run files, manifests, study tables); a cut-short write leaves `.NAME.tmp-PID`."""
+def atomic_write(path: Path, write, durable: bool = True) -> None:
+    """`write(tmp)` to a hidden file beside `path`, flush it to the disk (`durable`), then rename
+    it over `path`: a reader, a kill or (when durable) a power cut never sees half of it. The one
+    atomic writer of the project (run files, manifests, study tables); a cut-short write leaves
+    `.NAME.tmp-PID`. `durable=False` skips the fsync, for a file rewritten every fraction of a
+    second whose content is only as durable as the journal it points at (progress.json)."""
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     write(tmp)
-    with open(tmp, "rb") as fh:
-        os.fsync(fh.fileno())
+    if durable:
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
     os.replace(tmp, path)
 
 
