@@ -160,16 +160,14 @@ def _signals_held() -> Iterator[None]:
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    caught: list[int] = []
-    note = lambda signum, frame: caught.append(signum)  # noqa: E731
-    previous = {sig: signal.signal(sig, note) for sig in lifecycle.SIGNALS}
+    caught: list[str] = []
+    previous = lifecycle.install_signal_handlers(caught.append)
     try:
         yield
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        lifecycle.restore_handlers(previous)
         if caught:
-            signal.raise_signal(caught[0])
+            signal.raise_signal(signal.Signals[caught[0]])
 
 
 class _Feed:
@@ -193,9 +191,8 @@ class _Feed:
             for ob in self.observers:
                 if hasattr(ob, "ticks"):
                     ob.ticks(a, t, state, sigma, L, P)
-                else:
-                    for j in range(b - a):
-                        ob.tick(a + j, float(t[j]), state[j], sigma[j], float(L[j]), float(P[j]))
+                else:  # Observer's own default, tick by tick
+                    Observer.ticks(ob, a, t, state, sigma, L, P)
             self.fed = b
 
     def update(self, *args, **kw) -> None:
