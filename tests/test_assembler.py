@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from trailerflock.protocol.messages import AgentState, StateBlock
+from trailerflock.protocol.messages import AgentState
 from trailerflock.world.assembler import Assembler
 
 RUN = "test-run_1"
@@ -47,13 +47,3 @@ def test_rows_without_a_whole_set_of_plants_have_none():
         assert row is not None and row.tick == k and row.plant is None
         assert row.accel is row.sigma
     assert asm.pop() is None
-
-
-def test_rows_from_bundles_have_no_plant():
-    """A relayed bundle (a Tick's states) never carries plants."""
-    asm = Assembler(N, 0.1, first_tick=1)
-    states = [_state(i, 1, _plant(i, 1)) for i in range(N)]
-    asm.add_block(StateBlock.of(states), RUN)
-    row = asm.pop()
-    assert row is not None and row.plant is None
-    assert np.array_equal(row.state, np.stack([s.state for s in states]))

@@ -83,40 +83,25 @@ class Assembler:
         self.H = H
         self.next_tick = first_tick
         self._rows: dict[int, dict[int, AgentState]] = {}
-        self._blocks: dict[int, StateBlock] = {}
 
     def add(self, msg: AgentState) -> None:
         if msg.tick < self.next_tick:
             return
         self._rows.setdefault(msg.tick, {}).setdefault(msg.agent, msg)
 
-    def add_block(self, block: StateBlock, run_id: str) -> None:
-        """Every state of a bundle; a complete lockstep bundle is kept whole (no re-assembly)."""
-        if len(block) == self.n and block.tick[0] == block.tick[-1]:
-            k = int(block.tick[0])
-            if (block.tick == k).all() and k >= self.next_tick and k not in self._rows:
-                self._blocks.setdefault(k, block)
-                return
-        for msg in block.states(run_id):
-            self.add(msg)
-
     def missing(self) -> list[int]:
         """Agents whose state for the next tick has not arrived."""
-        if self.next_tick in self._blocks:
-            return []
         got = self._rows.get(self.next_tick, {})
         return [i for i in range(self.n) if i not in got]
 
     def pop(self) -> Row | None:
         """The next complete row, or None if some agent's state for it is still missing."""
         k = self.next_tick
-        block, plant = self._blocks.pop(k, None), None
-        if block is None:  # from the agents' own states
-            got = self._rows.get(k)
-            if got is None or len(got) < self.n:
-                return None
-            states = [got[i] for i in range(self.n)]
-            block, plant = StateBlock.of(states), _plants(states)
+        got = self._rows.get(k)
+        if got is None or len(got) < self.n:
+            return None
+        states = [got[i] for i in range(self.n)]
+        block, plant = StateBlock.of(states), _plants(states)
         self._rows.pop(k, None)
         self.next_tick += 1
         return row_of_block(block, k, self.H, plant)
