@@ -220,7 +220,8 @@ class RecorderNode:
             watches.stop()
             self.finish(rows, recorder)
         # the token is gone now: the world, which waits for that, knows everything is in the file
-        print(f"recorder: wrote {opts.out / 'recording.rrd'} up to tick {rows.logged}",
+        lost = f"; {self.misses} rows the world could not give back" if self.misses else ""
+        print(f"recorder: wrote {opts.out / 'recording.rrd'} up to tick {rows.logged}{lost}",
               file=sys.stderr)  # fmt: skip
         return 0
 
