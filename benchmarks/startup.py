@@ -17,15 +17,13 @@ import argparse
 import json
 import os
 import random
-import signal
-import subprocess
 import sys
 import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from procs import alive, descendants  # benchmarks/procs.py, beside this script
+from procs import alive, busy_loops, descendants, stop  # benchmarks/procs.py, beside this
 
 from trailerflock.experiment.launcher import run_distributed
 from trailerflock.experiment.options import RunOptions
@@ -125,11 +123,6 @@ def one(trial: Trial, late_name: str | None, sc, out: Path, ignore: set[int]) ->
     return trial
 
 
-def busy_loops(n: int) -> list[subprocess.Popen]:
-    code = "while True:\n    pass\n"
-    return [subprocess.Popen([sys.executable, "-c", code]) for _ in range(n)]
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", type=int, default=200)
@@ -155,9 +148,7 @@ def main(argv: list[str] | None = None) -> int:
                   f" wall={t.wall_s:.1f} s {'ok' if t.ok else 'FAILED: ' + t.error}",
                   flush=True)  # fmt: skip
     finally:
-        for p in loops:
-            p.send_signal(signal.SIGKILL)
-            p.wait()
+        stop(loops)
     failed = [t for t in trials if not t.ok]
     starts = sorted(t.startup_s for t in trials if t.startup_s is not None)
     median = starts[len(starts) // 2] if starts else None

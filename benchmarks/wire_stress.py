@@ -51,10 +51,11 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import zenoh
-from procs import alive, descendants  # benchmarks/procs.py, beside this script
+from procs import alive, busy_loops, descendants, stop  # benchmarks/procs.py, beside this
 
 from trailerflock.experiment.launcher import run_distributed
 from trailerflock.experiment.options import RunOptions
+from trailerflock.experiment.study import wilson
 from trailerflock.protocol import keys, session
 from trailerflock.scenario import load
 
@@ -111,21 +112,6 @@ def ranges(ticks: list[int]) -> str:
         else:
             out.append(str(k))
     return ", ".join(out)
-
-
-def busy_loops(n: int) -> list[subprocess.Popen]:
-    code = "while True:\n    pass\n"
-    return [subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.DEVNULL,
-                             start_new_session=True) for _ in range(n)]  # fmt: skip
-
-
-def stop(procs: list[subprocess.Popen]) -> None:
-    """SIGKILL each of `procs` (each leads a session of its own) and reap it."""
-    for p in procs:
-        if p.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(p.pid, signal.SIGKILL)
-        p.wait()
 
 
 class Listener:
@@ -335,16 +321,6 @@ def one(trial: Trial, sc, base: Path, program: Path, args: argparse.Namespace) -
             arrays = {k: z[k] for k in z.files}
         check_rows(trial, got, arrays, last, old)
     return trial
-
-
-def wilson(failed: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """The Wilson score interval (95 % for z = 1.96) of a rate seen as failed / n."""
-    if n == 0:
-        return 0.0, 1.0
-    p = failed / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def rate(trials: list[Trial], failed: int) -> str:
