@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import CLI, load_run
+from helpers import Launch, load_run
+from pace import within
 from test_recording import event_texts, rrd_content, tick_rows
 
 from trailerflock.experiment import fastpath, inprocess, launcher
@@ -156,18 +157,14 @@ def test_sigint_mid_run_keeps_every_tick_in_the_recording(tmp_path):
     recorded, the last with its ending event. (`rerun rrd verify` would take 40 s on its 8 MB:
     the compacted file's footer is tests/test_recording.py's.)"""
     out = tmp_path / "run"
-    proc = subprocess.Popen(
-        [*CLI, "run", "arrowhead", "--inprocess", "--dt", "0.001", "--out", str(out), "--quiet"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
-    )  # fmt: skip
+    run = Launch(["arrowhead", "--inprocess", "--dt", "0.001"], out, start_new_session=True)
     try:
-        time.sleep(4.0)
-        assert proc.poll() is None, proc.stderr.read().decode()
-        proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=60)
+        time.sleep(within(4.0))  # past the imports and into the fast path, on this machine too
+        assert run.proc.poll() is None, run.proc.stderr.read().decode()
+        run.proc.send_signal(signal.SIGINT)
+        run.wait(timeout=60)
     finally:
-        proc.kill()
-        proc.wait()
+        run.cleanup()
     arrays, summary = load_run(out)
     assert summary["outcome"] == "interrupted" and summary["path"] == "fast"
     K = arrays["t"].shape[0]
