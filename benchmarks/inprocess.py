@@ -34,6 +34,7 @@ import numpy as np
 
 from trailerflock import scenario as S
 from trailerflock.agents import kernel
+from trailerflock.agents.peer_models import PEER_MODELS
 from trailerflock.agents.plant import OwnPlant, Plant, PoseNoise, RobotPlant
 from trailerflock.agents.stepping import Stepper
 from trailerflock.experiment import fastpath, inprocess
@@ -210,7 +211,7 @@ def main() -> None:
     ap.add_argument("--ticks", type=int, default=3000, help="ticks of the --fast-path runs")
     ap.add_argument("--four", action="store_true", help="--fast-path also on 4 robots")
     ap.add_argument("--agents", action="store_true", help="only the agents' path, ticks/s")
-    ap.add_argument("--models", default="predict,hold,compensate,inflate", help="--agents' models")
+    ap.add_argument("--models", default=",".join(PEER_MODELS), help="--agents' models")
     ap.add_argument("--rounds", type=int, default=3, help="--agents: best of this many runs")
     args = ap.parse_args()
     name = args.scenario

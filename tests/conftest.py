@@ -23,10 +23,9 @@ from pathlib import Path
 import pace
 import pytest
 from helpers import builtin_dict
+from tiers import TIERS  # the markers, declared once (tests/tiers.py)
 
 from trailerflock import scenario as S
-
-TIERS = ("slow", "distributed", "network", "notebook", "viewer", "cluster")
 
 MODULES: dict[str, tuple[str, ...]] = {
     "test_distributed.py": ("distributed",),
