@@ -364,12 +364,6 @@ class Compensate:
         for old in [m for m in self.true if m < keep]:
             del self.true[old]
 
-    def forward(self, view: np.ndarray, used: np.ndarray, tick: int) -> np.ndarray:
-        """The flock at `tick`: every stale row of `view` brought forward to the present."""
-        if self.stepper.laws is None:
-            return self._step(view, used, tick)[1]
-        return self._forward_sampled(view, np.asarray(used, dtype=np.int64), tick)
-
     def advance(self, view: np.ndarray, used: np.ndarray, tick: int) -> Step:
         if self.stepper.laws is None:
             return self._step(view, used, tick)[0]
@@ -377,7 +371,8 @@ class Compensate:
         return self._sampled_period(flock, used, tick)
 
     def _forward_sampled(self, view: np.ndarray, used: np.ndarray, tick: int) -> np.ndarray:
-        """`forward` period by period in Python, each peer's law as the agent models it."""
+        """The view brought forward to `tick` period by period in Python, each peer's law as
+        the agent models it."""
         begin = self._plan(view, used, tick)
         if begin is None:
             return view

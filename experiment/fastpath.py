@@ -6,7 +6,7 @@ pose noise; no observers) what each agent computes is a function of the logged r
 of its robot's plant, when that is not the model): agent i's view at tick k is row
 max(k - D, 0) with its own row of tick k (`PeerBuffer.view`), and under a model that forwards
 (compensate, inflate) the flock it knew at each past tick is that row brought forward period by
-period with its own true row set (`Compensate.forward` under a constant delay). So
+period with its own true row set (`Compensate` under a constant delay). So
 `kernel.lockstep` (agents/_kernel.c) advances every agent and the world's check for up to
 `CHUNK` ticks per call, each agent's period by the very routine the agents' `kernel.peer_period`
 runs (`agent_period`), and stops early at a row that needs the stop rules. It is Agent and

@@ -65,11 +65,12 @@ def test_estimate_is_exact_when_the_peers_follow_the_model(arrowhead):
     """A1 hears everything 4 ticks late; every other agent hears the true flock at once, so its
     motion is the closed loop of the true flock: A1's forwarded rows must be the true ones."""
     sc = one_late_receiver(arrowhead, 0.4, "compensate")
-    worst = 0.0
-    for k, state, views, used, models in drive(sc, 30):
+    worst, before = 0.0, None
+    for k, state, _, used, models in drive(sc, 31):
+        if before is not None:  # A1's flock as its advance at k - 1 brought it forward
+            worst = max(worst, float(np.abs(models[0].known[k - 1] - before).max()))
         assert used[0, 1:].max() == max(k - 4, 0)
-        forwarded = models[0].forward(views[0], used[0], k)
-        worst = max(worst, float(np.abs(forwarded - state).max()))
+        before = state
     assert worst < 1e-12
     stale = 0.0  # what `predict` would use instead: the rows 4 ticks old
     for _, state, views, _, _ in drive(one_late_receiver(arrowhead, 0.4, "predict"), 30):
