@@ -5,6 +5,7 @@ sign(c) max(|c| - d, 0) to the actuator's command, and the fast path has it bit 
 from __future__ import annotations
 
 import argparse
+import hashlib
 
 import numpy as np
 import pytest
@@ -61,15 +62,24 @@ def test_the_flag(arrowhead):
     assert str(err.value).startswith("--deadband '-1': ") and "'plant.deadband'" in str(err.value)
 
 
-def test_zero_band_is_no_band_bit_for_bit(arrowhead):
-    """deadband 0 beside another actuator term: the kernel's plant path with the band slot 0
-    gives the bits of the same plant without the key (the golden digests of the ideal plant are
-    tests/test_plant_zero.py's, which sets every key of the table to its default)."""
-    sc = arrowhead.with_time(t_max=20.0).with_plant(gain_error=0.05, alternate=["gain_error"])
-    a = inprocess.run(sc, fast=False).arrays
-    b = inprocess.run(sc.with_plant(deadband=0.0), fast=False).arrays
-    assert a.keys() == b.keys()
-    assert all(a[k].tobytes() == b[k].tobytes() for k in a)
+# sha256 of t, state, sigma, lyapunov, clearance, peer_age, actuator of the run below, computed by
+# the code before the dead band existed (c2f2888), on the agents' path and the fast path alike
+BEFORE_THE_BAND = "051df5010fc72387fb9704bcaf5f9b10f01d39126f8c6cedf47136cc8c24ebed"
+
+
+@pytest.mark.parametrize("fast", [False, True])
+def test_zero_band_is_the_plant_before_the_band_bit_for_bit(arrowhead, fast):
+    """deadband 0 beside every other actuator term (gain error, lag, saturation): the kernel's
+    plant path gives the bits the code before the band gave for the same plant (the golden
+    digests of the ideal plant are tests/test_plant_zero.py's)."""
+    sc = arrowhead.with_time(t_max=20.0).with_plant(
+        gain_error=0.05, alternate=["gain_error"], lag=0.1, saturation=1.0, deadband=0.0
+    )
+    a = inprocess.run(sc, fast=fast).arrays
+    h = hashlib.sha256()
+    for k in ("t", "state", "sigma", "lyapunov", "clearance", "peer_age", "actuator"):
+        h.update(np.ascontiguousarray(a[k]).tobytes())
+    assert h.hexdigest() == BEFORE_THE_BAND
     assert arrowhead.with_plant(deadband=0.0).robot_plant().ideal
 
 
