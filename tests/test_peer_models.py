@@ -1,8 +1,10 @@
 """The peer models' conformance, generated from the registry (agents/peer_models.py): every
-registered model gets the same tests by being registered. Its in-process fast path is the
-agents' run bit for bit (where its `fast_path` trait says it is covered) without delay and
-under a constant delay, its distributed run is the in-process run bit for bit, and its traits
-are the ones the world reads. Plus `extrapolate`'s own unit test: a peer dead-reckoned exactly."""
+registered model gets the same tests by being registered. Its distributed run is the in-process
+run bit for bit, and its traits are the ones the world reads; its in-process fast path is the
+agents' run bit for bit (where its `fast_path` trait says it is covered) in tests/test_fastpath.py,
+whose models are `fastpath.MODELS`, taken from the registry (without delay and under constant
+delays, ideal and imperfect robots). Plus `extrapolate`'s own unit test: a peer dead-reckoned
+exactly."""
 
 from __future__ import annotations
 
@@ -13,39 +15,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 from helpers import Launch, load_run
-from test_fastpath import assert_same
 
 from trailerflock import scenario as S
 from trailerflock.agents import peer_models
 from trailerflock.agents.peer_models import REGISTRY, make_peer_model
 from trailerflock.agents.stepping import Stepper
-from trailerflock.experiment import fastpath, inprocess
+from trailerflock.experiment import inprocess
 from trailerflock.world import rules
 
 MODELS = sorted(REGISTRY)
-COVERED = [m for m in MODELS if REGISTRY[m].fast_path]
 ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.mark.parametrize("model", COVERED)
-@pytest.mark.parametrize("delay, D", [(0.0, 0), (0.2, 2)])
-def test_fast_path_is_the_agents_path_bitwise(arrowhead, model, delay, D):
-    sc = arrowhead.with_overrides(peer_model=model, delay=delay, t_max=3.0)
-    assert fastpath.delay_ticks(sc) == D
-    fast = inprocess.run(sc)
-    assert_same(fast, inprocess.run(sc, fast=False, shortcut=False))
-    assert fast.summary["ticks"] == 30
-
-
-@pytest.mark.parametrize("model", COVERED)
-def test_fast_path_under_a_plant_is_the_agents_path_bitwise(arrowhead, model):
-    """Each agent's period on its robot's plant (a lagged, disturbed robot) in both paths."""
-    sc = arrowhead.with_overrides(
-        peer_model=model, delay=0.2, t_max=3.0, disturbance_std=0.05, correlation_time=1.0,
-        lag=0.1,
-    )  # fmt: skip
-    assert fastpath.delay_ticks(sc) == 2
-    assert_same(inprocess.run(sc), inprocess.run(sc, fast=False, shortcut=False))
 
 
 @pytest.mark.parametrize("model", MODELS)
