@@ -119,32 +119,43 @@ class Agent:
 
     def advance(self) -> AgentState:
         """Compute the state for the tick after the next announced one."""
-        k = self.ticks.popleft()
-        if k != self.tick:
-            raise RuntimeError(f"agent {self.me}: tick {k} announced while at tick {self.tick}")
-        view, used = self.buffer.view(k, self.own)
-        if self.noise is not None:
-            self.noise.apply(view, used)
+        k, view, used = self.next_view()
         try:
             if self.fault is not None:
                 raise self.fault
             step = self.peer_model.advance(view, used, k)
         except ControllerFault as exc:
             return self._faulted(k, used, exc)
-        self.own = step.state[self.me].copy()
+        state, sigma = step.state[self.me], step.sigma[self.me]
+        return self.answer(k, used, state, sigma, report(self.sc, self.stepper, self.me, k, step),
+                           plant=step.plant)  # fmt: skip
+
+    def next_view(self) -> tuple[int, np.ndarray, np.ndarray]:
+        """The next announced tick k, taken, and what this robot knows at it: the view (n, 7)
+        under the run's links (its own row its true state; pose noise applied) and the tick of
+        each row (-1: none). Whoever computes the period (this agent, or a program that plays
+        the robot: ros2/bridge.py) then gives the result to `answer`."""
+        k = self.ticks.popleft()
+        if k != self.tick:
+            raise RuntimeError(f"agent {self.me}: tick {k} announced while at tick {self.tick}")
+        view, used = self.buffer.view(k, self.own)
+        if self.noise is not None:
+            self.noise.apply(view, used)
+        return k, view, used
+
+    def answer(
+        self, k: int, used: np.ndarray, state: np.ndarray, sigma: np.ndarray,
+        reports: tuple[dict, ...] = (), plant: np.ndarray | None = None,
+    ) -> AgentState:  # fmt: skip
+        """The AgentState of tick k + 1: the robot's `state` reached over the period from tick
+        k and the `sigma` at its start, computed from the view whose row ticks are `used`."""
+        self.own = np.array(state, dtype=np.float64)
         self.tick = k + 1
         used[self.me] = k
         return AgentState(
-            self.run_id,
-            self.me,
-            self.tick,
-            self.tick * self.sc.H,
-            self.own,
-            step.sigma[self.me].copy(),
-            used,
-            report(self.sc, self.stepper, self.me, k, step),
-            plant=step.plant,
-        )
+            self.run_id, self.me, self.tick, self.tick * self.sc.H, self.own,
+            np.array(sigma, dtype=np.float64), used, reports, plant=plant,
+        )  # fmt: skip
 
     def _faulted(self, k: int, used: np.ndarray, exc: ControllerFault) -> AgentState:
         """The answer to tick k when a law failed: the state of tick k (no period was computed)

@@ -16,6 +16,7 @@ import contextlib
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import zenoh
@@ -161,11 +162,27 @@ class AgentNode:
 
     def serve(self) -> int:
         """Run until the world announces the end, the world disappears, or a signal."""
-        rid, me, opts = self.run_id, self.me, self.opts
         lifecycle.install_signal_handlers(self.end)
-        p2p = opts.session.wire == "p2p"
+        with session.open_node(self.opts.session, "client") as zs, self.joined(zs):
+            watches = lifecycle.watch(
+                zs,
+                self.opts.parent_pid,
+                on_router_lost=lambda: self.end("the world's router was lost"),
+                on_parent_gone=lambda: self.end("the launcher died"),
+                parent_grace=lifecycle.PARENT_GRACE_S,
+            )
+            self.wait_end()
+            watches.stop()
+        return self.report()
+
+    @contextlib.contextmanager
+    def joined(self, zs: zenoh.Session) -> Iterator[None]:
+        """The robot's place in the run on session `zs`: its state publisher, its subscribers
+        and, last, its liveliness token; the start state goes out once the world is seen. On
+        leaving, no handler publishes any more and everything is undeclared."""
+        rid, me = self.run_id, self.me
+        p2p = self.opts.session.wire == "p2p"
         with (
-            session.open_node(opts.session, "client") as zs,
             session.declare_fast_publisher(zs, keys.state_key(rid, me)) as self.pub,
             session.declare_subscriber(zs, keys.tick_key(rid), self.on_tick),
             session.declare_subscriber(zs, keys.stop_key(rid), self.on_stop),
@@ -177,21 +194,14 @@ class AgentNode:
             else contextlib.nullcontext(),
             session.declare_token(zs, keys.liveliness_key(rid, "agent", me)),
         ):
-            watches = lifecycle.watch(
-                zs,
-                opts.parent_pid,
-                on_router_lost=lambda: self.end("the world's router was lost"),
-                on_parent_gone=lambda: self.end("the launcher died"),
-                parent_grace=lifecycle.PARENT_GRACE_S,
-            )
             with self.lock:
                 self.declared = True
                 self._publish_start()
-            self.wait_end()
-            watches.stop()
-            with self.lock:  # no handler publishes after this
-                self.done.set()
-        return self.report()
+            try:
+                yield
+            finally:
+                with self.lock:  # no handler publishes after this
+                    self.done.set()
 
     def report(self) -> int:
         """The final log lines (the reason, samples delivered by kind, drops); the exit code."""

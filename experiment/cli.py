@@ -84,6 +84,9 @@ def run_options(args: argparse.Namespace) -> RunOptions:
         acl=args.acl,
         external=tuple(args.external),
         linger=args.linger,
+        ros2=args.ros2,
+        ros2_namespace=args.ros2_namespace,
+        ros2_wait=args.ros2_wait,
     )
 
 
@@ -99,6 +102,10 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from . import api
 
+    if args.ros2:
+        from ..ros2.bridge import require_rclpy
+
+        require_rclpy()  # one line with the install command, before anything starts
     if args.keep_viewer is not None and not args.keep_viewer >= 0:
         raise api.OptionError(f"--keep-viewer must be >= 0 seconds, got {args.keep_viewer}")
     res = api.run_with(scenario_from_args(args), run_options(args))
@@ -212,6 +219,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="distributed: the world keeps serving the run's history (docs/wire.md) for S s after"
         " the end, for programs that join late",
     )  # fmt: skip
+    p.add_argument(
+        "--ros2", action="store_true",
+        help="publish the run on ROS 2 topics with the bridge (docs/ros2.md); with --external,"
+        " the bridge plays those robots for ROS 2 nodes",
+    )  # fmt: skip
+    p.add_argument("--ros2-namespace", metavar="NS",
+                   help="the bridge's topic namespace (default: /trailerflock/r<run id>)")
+    p.add_argument("--ros2-wait", type=int, default=0, metavar="N",
+                   help="the run starts once N subscribers listen to the first robot's odom")
     session.add_wire_argument(p)
     p.add_argument(
         "--acl",
@@ -240,6 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     from ..agents import node as agent_process
     from ..recorder import node as record
+    from ..ros2 import bridge
     from ..world import node as world_process
     from ..world import router
 
@@ -251,6 +268,7 @@ def build_parser() -> argparse.ArgumentParser:
             agent_process,
         ),
         ("record", "the recorder process (started by `run`)", record),
+        ("ros2", "the ROS 2 bridge of a running run (started by `run --ros2`)", bridge),
         ("router", "a Zenoh router for multi-host runs", router),
     )
     for name, help_text, module in roles:

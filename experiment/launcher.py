@@ -124,6 +124,8 @@ def _child_commands(
         world += ["--realtime", repr(options.realtime)]
     if options.record:
         world.append("--expect-recorder")
+    if options.ros2:
+        world.append("--expect-bridge")
     if not options.progress:
         world.append("--quiet")
     if options.linger:
@@ -198,10 +200,21 @@ def run_distributed(
             info["web_viewer"] = viewers.web.url
         if options.external:
             info["external"] = external_info(scenario, options, run_id, endpoint, resolved)
+        if options.ros2:
+            info["ros2"] = ros2_info(options, run_id)
         text = json.dumps(info, indent=2)  # whole or absent for a program that polls for it
         atomic_write(out / "run.json", lambda tmp: tmp.write_text(text))
+        if options.ros2:  # it joins from run.json; the world waits for it before tick 0
+            bridge = wrap("ros2 bridge", bridge_command(options, out / "run.json"))
+            kids.start("ros2 bridge", bridge, logs / "ros2-bridge.log")
         for rid, join in info.get("external", {}).items():
-            print(join_line(rid, join, out / "run.json"), file=sys.stderr, flush=True)
+            line = join_line(rid, join, out / "run.json")
+            if options.ros2:
+                ns = info["ros2"]["namespace"]
+                line = (f"external robot {rid} is played by the ROS 2 bridge: a ROS 2 node answers"
+                        f" {ns}/{rid}/view on {ns}/{rid}/answer (docs/ros2.md); waiting"
+                        f" {join['agent_timeout']:g} s")  # fmt: skip
+            print(line, file=sys.stderr, flush=True)
         try:
             world.wait()
         except KeyboardInterrupt:
@@ -226,6 +239,26 @@ def run_distributed(
         return recover.finish_run(out, recorder_killed=killed, interrupted=interrupted)
     except recover.RecoverError as exc:
         raise RuntimeError(f"the run left no files: {exc} (see {logs})") from exc
+
+
+def ros2_info(options: RunOptions, run_id: str) -> dict:
+    """run.json's `ros2`: the bridge's namespace and node name, the robots it plays."""
+    from ..ros2 import topics
+
+    ns = options.ros2_namespace or topics.namespace(run_id)
+    return {"namespace": ns, "node": topics.node_name(run_id), "play": list(options.external)}
+
+
+def bridge_command(options: RunOptions, run_json: Path) -> list[str]:
+    """The ROS 2 bridge's command line: it plays every external robot for ROS 2 nodes."""
+    cmd = [*NODE, "trailerflock.ros2.bridge", str(run_json), "--parent-pid", str(os.getpid())]
+    for rid in options.external:
+        cmd += ["--play", rid]
+    if options.ros2_namespace:
+        cmd += ["--namespace", options.ros2_namespace]
+    if options.ros2_wait:
+        cmd += ["--wait-subscribers", str(options.ros2_wait)]
+    return cmd
 
 
 def external_info(

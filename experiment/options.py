@@ -23,7 +23,10 @@ class RunOptions:
     whose configs the world (as router), each agent and the recorder use (experiment/acl.py);
     external: robot ids whose agent process is not started: a program that is not trailerflock
     takes each one's place (docs/wire.md), and the run waits agent_timeout seconds for it;
-    linger: seconds the world keeps serving the run's history after the end (distributed)."""
+    linger: seconds the world keeps serving the run's history after the end (distributed);
+    ros2: start the ROS 2 bridge with the run (ros2/bridge.py; it plays the external robots for
+    ROS 2 nodes), on namespace ros2_namespace (None: /trailerflock/r<run id>), first waiting
+    for ros2_wait subscribers of the first robot's odometry."""
 
     out: Path | None = None
     overwrite: bool = False
@@ -40,8 +43,24 @@ class RunOptions:
     acl: Path | None = None
     external: tuple[str, ...] = ()
     linger: float = 0.0
+    ros2: bool = False
+    ros2_namespace: str | None = None
+    ros2_wait: int = 0
 
     def __post_init__(self) -> None:
+        if self.ros2 and not self.distributed:
+            raise ValueError("ros2: the ROS 2 bridge joins a distributed run (not --inprocess)")
+        if self.ros2 and self.acl is not None:
+            raise ValueError("ros2 with acl: the bridge has no ACL user yet; run without --acl")
+        if (self.ros2_namespace or self.ros2_wait) and not self.ros2:
+            raise ValueError("ros2_namespace and ros2_wait configure the bridge: need ros2=True")
+        if self.ros2_namespace is not None and not _ros_name(self.ros2_namespace):
+            raise ValueError(
+                f"ros2_namespace must be an absolute ROS name (/a/b: letters, digits, '_'),"
+                f" got {self.ros2_namespace!r}"
+            )
+        if self.ros2_wait < 0:
+            raise ValueError(f"ros2_wait must be >= 0 subscribers, got {self.ros2_wait}")
         if self.external and not self.distributed:
             raise ValueError(
                 "external robots join a distributed run over Zenoh: not with the in-process run"
@@ -63,3 +82,11 @@ class RunOptions:
             )
         if self.acl is not None and not self.distributed:
             raise ValueError("acl applies to distributed runs only (it configures their Zenoh)")
+
+
+def _ros_name(name: str) -> bool:
+    """An absolute ROS 2 namespace: /token(/token)*, tokens of letters, digits and '_', not
+    starting with a digit."""
+    import re
+
+    return re.fullmatch(r"(/[A-Za-z_][A-Za-z0-9_]*)+", name) is not None

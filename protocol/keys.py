@@ -10,6 +10,7 @@ Layout (``P`` = ``trailerflock/<run_id>``)::
     P/alive/agent/<i>           liveliness token of agent i
     P/alive/world               liveliness token of the world
     P/alive/recorder            liveliness token of the recorder
+    P/alive/bridge              liveliness token of the ROS 2 bridge
 
 A run id is letters, digits, ``-`` and ``_`` (1 to 64 characters), so it can never contain
 ``/`` or a Zenoh wildcard: two runs never share a key.
@@ -22,7 +23,7 @@ import secrets
 import time
 
 ROOT = "trailerflock"
-ROLES = ("agent", "world", "recorder")
+ROLES = ("agent", "world", "recorder", "bridge")
 MAX_RUN_ID_LEN = 64
 
 _RUN_ID_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
@@ -107,7 +108,8 @@ def _role_suffix(role: str, index: int | None) -> str:
 
 
 def liveliness_key(run_id: str, role: str, index: int | None = None) -> str:
-    """Liveliness token key: ``P/alive/agent/<i>``, ``P/alive/world`` or ``P/alive/recorder``."""
+    """Liveliness token key: ``P/alive/agent/<i>``, ``P/alive/world``, ``P/alive/recorder`` or
+    ``P/alive/bridge``."""
     return f"{run_prefix(run_id)}/alive/{_role_suffix(role, index)}"
 
 
@@ -159,7 +161,8 @@ class AgentKeys:
 
 
 def role_from_liveliness_key(run_id: str, key: str) -> tuple[str, int | None] | None:
-    """("agent", i), ("world", None) or ("recorder", None) from a token key, else None."""
+    """("agent", i), ("world", None), ("recorder", None) or ("bridge", None) (the ROS 2
+    bridge, ros2/bridge.py) from a token key, else None."""
     prefix = run_prefix(run_id) + "/alive/"
     key = str(key)
     if not key.startswith(prefix):
@@ -168,6 +171,6 @@ def role_from_liveliness_key(run_id: str, key: str) -> tuple[str, int | None] | 
     if len(parts) == 2 and parts[0] == "agent":
         index = _parse_index(parts[1])
         return None if index is None else ("agent", index)
-    if len(parts) == 1 and parts[0] in ("world", "recorder"):
+    if len(parts) == 1 and parts[0] in ("world", "recorder", "bridge"):
         return (parts[0], None)
     return None

@@ -26,12 +26,12 @@ import numpy as np
 import zenoh
 
 from ..agents.stepping import Stepper
-from ..protocol import codec, keys, lifecycle, messages, session
-from ..protocol.messages import Stop
+from ..protocol import keys, lifecycle, session
 from ..protocol.session import SessionOptions
 from ..scenario import load
 from ..world.assembler import Row
 from ..world.lockstep import PowerMeter
+from ..world.rowqueue import RowQueue
 from .levels import event_kind
 
 if TYPE_CHECKING:
@@ -102,12 +102,6 @@ class RowLogger:
         self.logged = row.tick
 
 
-def row_of_message(msg: messages.Row) -> Row:
-    """The world's Row message as the row the world took."""
-    b = msg.states
-    return Row(msg.tick, msg.t, b.state, b.sigma, msg.peer_age, [], b, msg.plant)
-
-
 class RecorderNode:
     """Handlers (`on_*`, Zenoh threads) turn samples into rows and queue them in tick order;
     `serve()`'s main thread logs the queue to the recording a few times a second."""
@@ -118,41 +112,21 @@ class RecorderNode:
         self.run_id = opts.run_id
         self.stepper = Stepper(sc.flock_params(), sc.dt, sc.substeps)
         self.stepper.lyapunov(sc.start_state())  # load the kernels now
-        self.queue: list[Row] = []
-        self.early: dict[int, Row] = {}  # rows that came before a row they follow
-        self.next_tick = 0  # the next row to queue
-        self.stop: Stop | None = None
-        self.drops = codec.DropCounter()
-        self.misses = 0  # rows the world could not give back (none: its cache holds the run)
-        self.lock = threading.Lock()
+        self.rows = RowQueue(opts.run_id, sc.n)
         self.done = threading.Event()
         self.cut_short = False  # the launcher died: finish without compacting the file
 
     # ---------------------------------------------------------------- handlers (any thread)
 
     def on_row(self, sample: zenoh.Sample) -> None:
-        msg = codec.decode_or_count(
-            sample.payload, self.drops, expect=messages.Row, run_id=self.run_id,
-            n_agents=self.sc.n,
-        )  # fmt: skip
-        if msg is not None:
-            with self.lock:
-                if msg.tick >= self.next_tick:
-                    self.early.setdefault(msg.tick, row_of_message(msg))
-                self._take()
+        self.rows.on_row(sample.payload)
+        if self.rows.complete.is_set():
+            self.done.set()
 
     def on_stop(self, sample: zenoh.Sample) -> None:
-        msg = codec.decode_or_count(
-            sample.payload, self.drops, expect=Stop, run_id=self.run_id, n_agents=self.sc.n
-        )
-        if msg is not None:
-            with self.lock:
-                self.stop = self.stop or msg
-                self._take()
-
-    def on_miss(self, count: int) -> None:
-        with self.lock:
-            self.misses += count
+        self.rows.on_stop(sample.payload)
+        if self.rows.complete.is_set():
+            self.done.set()
 
     def on_world(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.DELETE:
@@ -163,27 +137,11 @@ class RecorderNode:
         self.cut_short = True
         lifecycle.start_timer(lifecycle.PARENT_GRACE_S, self.done.set)
 
-    def _take(self) -> None:
-        """(lock held) Queue the rows that follow the last one queued, never past the world's
-        last tick."""
-        while (row := self.early.pop(self.next_tick, None)) is not None:
-            if self.stop is not None and row.tick > self.stop.tick:
-                break
-            self.queue.append(row)
-            self.next_tick += 1
-        if self._complete():
-            self.done.set()
-
-    def _complete(self) -> bool:
-        return self.stop is not None and self.next_tick > self.stop.tick
-
     # ---------------------------------------------------------------- main thread
 
     def write(self, rows: RowLogger) -> None:
         """Log the queued rows (main thread)."""
-        with self.lock:
-            queued, self.queue = self.queue, []
-        for row in queued:
+        for row in self.rows.take():
             rows.add(row)
 
     def serve(self) -> int:
@@ -198,7 +156,7 @@ class RecorderNode:
                      serve_web=opts.serve_web, spawn=opts.spawn, recording_id=rid) as recorder,
             session.open_node(opts.session, "client") as zs,
             session.declare_history_subscriber(
-                zs, keys.row_key(rid), self.on_row, on_miss=self.on_miss
+                zs, keys.row_key(rid), self.on_row, on_miss=self.rows.on_miss
             ),
             session.declare_history_subscriber(zs, keys.stop_key(rid), self.on_stop),
             session.watch_liveliness(zs, keys.liveliness_key(rid, "world"), self.on_world),
@@ -214,20 +172,22 @@ class RecorderNode:
             while not self.done.wait(WRITE_PERIOD_S):
                 self.write(rows)
             deadline = time.monotonic() + LAST_ROWS_WAIT_S
-            while self.stop is not None and not self._complete() and time.monotonic() < deadline:
+            while (self.rows.stop is not None and not self.rows.complete.is_set()
+                   and time.monotonic() < deadline):  # fmt: skip
                 time.sleep(0.01)  # the last rows may still be on their way
             self.write(rows)
             watches.stop()
             self.finish(rows, recorder)
         # the token is gone now: the world, which waits for that, knows everything is in the file
-        lost = f"; {self.misses} rows the world could not give back" if self.misses else ""
+        misses = self.rows.misses
+        lost = f"; {misses} rows the world could not give back" if misses else ""
         print(f"recorder: wrote {opts.out / 'recording.rrd'} up to tick {rows.logged}{lost}",
               file=sys.stderr)  # fmt: skip
         return 0
 
     def finish(self, rows: RowLogger, recorder: Recorder) -> None:
         """The last row, the ending as an event, and the file closed."""
-        stop = self.stop
+        stop = self.rows.stop
         if stop is None or stop.outcome == "interrupted" or self.cut_short:
             recorder.compact = False  # cut short (world or launcher lost, a signal): end now
         rows.finish(stop.tick if stop else None)

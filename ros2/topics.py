@@ -41,7 +41,9 @@ class Qos:
 
 STREAM = Qos()  # every tick's messages: a subscriber that keeps up loses none
 LATCHED = Qos(depth=1, durability="transient_local")  # once per run: a late RViz sees it
-LOCKSTEP = Qos(depth=0)  # a played robot's view and answer: keep all, never drop one
+# a played robot's view and answer: one question at a time, and the latest one reaches a node (or
+# a bridge) that matched after it was published
+LOCKSTEP = Qos(depth=1, durability="transient_local")
 
 
 @dataclass(frozen=True)
@@ -57,6 +59,11 @@ def namespace(run: str) -> str:
     letters, digits and '_'; a token must not start with a digit)."""
     token = re.sub(r"[^A-Za-z0-9_]", "_", run)
     return f"/trailerflock/r{token}"
+
+
+def node_name(run: str) -> str:
+    """The bridge's ROS node name for run `run`: trailerflock_bridge_r<run id with '_'>."""
+    return "trailerflock_bridge_r" + re.sub(r"[^A-Za-z0-9_]", "_", run)
 
 
 def topics(ns: str, ids: Sequence[str], played: Sequence[str] = ()) -> list[Topic]:

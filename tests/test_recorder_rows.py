@@ -54,8 +54,8 @@ def test_rows_are_queued_in_tick_order_once_with_their_plants(tmp_path):
     rows = [_row(nd, k, plants=True) for k in range(6)]
     for k in (0, 2, 1, 1, 4, 3, 0, 5):  # out of order, repeats
         _put(nd, rows[k])
-    assert [r.tick for r in nd.queue] == list(range(6))
-    for got, want in zip(nd.queue, rows, strict=True):
+    assert [r.tick for r in nd.rows.queue] == list(range(6))
+    for got, want in zip(nd.rows.queue, rows, strict=True):
         assert got.state.tobytes() == want.states.state.tobytes()
         assert got.sigma.tobytes() == want.states.sigma.tobytes()
         assert got.plant.tobytes() == want.plant.tobytes()
@@ -66,7 +66,7 @@ def test_rows_are_queued_in_tick_order_once_with_their_plants(tmp_path):
 def test_a_model_like_flock_has_no_plants(tmp_path):
     nd = _node(tmp_path)
     _put(nd, _row(nd, 0, plants=False))
-    (row,) = nd.queue
+    (row,) = nd.rows.queue
     assert row.plant is None and row.accel is row.sigma
 
 
@@ -77,10 +77,10 @@ def test_the_stop_waits_for_every_row_and_nothing_past_it_is_queued(tmp_path):
     _stop(nd, 3)  # before rows 2 and 3
     assert not nd.done.is_set()
     _put(nd, _row(nd, 3, plants=False))
-    assert not nd.done.is_set() and [r.tick for r in nd.queue] == [0, 1]
+    assert not nd.done.is_set() and [r.tick for r in nd.rows.queue] == [0, 1]
     _put(nd, _row(nd, 4, plants=False))  # past the world's last row: never queued
     _put(nd, _row(nd, 2, plants=False))
-    assert nd.done.is_set() and [r.tick for r in nd.queue] == [0, 1, 2, 3]
+    assert nd.done.is_set() and [r.tick for r in nd.rows.queue] == [0, 1, 2, 3]
 
 
 def test_a_row_it_cannot_read_is_counted_not_queued(tmp_path):
@@ -89,4 +89,4 @@ def test_a_row_it_cannot_read_is_counted_not_queued(tmp_path):
     good = _row(nd, 0, plants=False)
     bad = Row(RUN, 0, 0.0, good.states, good.peer_age[:2])  # two ages for six robots
     nd.on_row(Sample(codec.encode(bad, check=False), keys.row_key(RUN)))
-    assert nd.queue == [] and nd.drops.counts() == {"not_msgpack": 1, "bad_value": 1}
+    assert nd.rows.queue == [] and nd.rows.drops.counts() == {"not_msgpack": 1, "bad_value": 1}

@@ -67,9 +67,10 @@ class WorldOptions:
     """run_id: the run's id; scenario: a scenario file or built-in name; out: the run folder;
     realtime: free-running at this multiple of wall-clock time (0: lockstep); agent_timeout /
     startup_timeout: seconds to wait for a tick's / the start states; expect_recorder: wait for
-    the recorder before tick 0 and after the end (up to recorder_timeout s); progress: show the
-    progress line; linger: seconds the world keeps serving the run's history (its router and
-    the caches of docs/wire.md, "History") after its files are written."""
+    the recorder before tick 0 and after the end (up to recorder_timeout s); expect_bridge: the
+    same for the ROS 2 bridge (whose loss mid-run ends nothing: ROS 2 only watches); progress:
+    show the progress line; linger: seconds the world keeps serving the run's history (its
+    router and the caches of docs/wire.md, "History") after its files are written."""
 
     run_id: str
     scenario: str
@@ -80,6 +81,7 @@ class WorldOptions:
     startup_timeout: float = 60.0
     expect_recorder: bool = False
     recorder_timeout: float = 30.0
+    expect_bridge: bool = False
     progress: bool = True
     linger: float = 0.0
     parent_pid: int | None = None
@@ -96,6 +98,7 @@ class WorldOptions:
             startup_timeout=args.startup_timeout,
             expect_recorder=args.expect_recorder,
             recorder_timeout=args.recorder_timeout,
+            expect_bridge=args.expect_bridge,
             progress=not args.quiet,
             linger=args.linger,
             parent_pid=args.parent_pid,
@@ -178,6 +181,9 @@ class WorldNode:
                 return
             self.alive.discard(role)
             kind, index = role
+            if kind == "bridge" and self.ending is None:
+                log.warning("the ROS 2 bridge was lost at tick %d; the run goes on",
+                            max(self.assembler.next_tick - 1, 0))  # fmt: skip
             if kind == "recorder" and self.opts.expect_recorder and self.ending is None:
                 k = max(self.assembler.next_tick - 1, 0)
                 why = "the recorder process was lost: ticks after it would not be recorded"
@@ -254,8 +260,7 @@ class WorldNode:
                 self._finish(ending)
         if self.ending is not None:
             return
-        waiting = self.opts.expect_recorder and ("recorder", None) not in self.alive
-        if self.announced < 0 and waiting:
+        if self.announced < 0 and self.listeners_missing():
             return
         if self.opts.realtime and self.announced >= 0:
             # a due tick is announced right here, with no hand-off to the main thread's clock;
@@ -300,8 +305,9 @@ class WorldNode:
         late = self.assembler.missing()
         missing = [self.sc.ids[i] for i in late]
         k = self.assembler.next_tick
-        if self.announced < 0 and not missing:
-            why = f"the recorder did not connect within {self.opts.startup_timeout:g} s"
+        if self.announced < 0 and k > 0 and self.listeners_missing():  # start states are in
+            who = " and ".join(self.listeners_missing())
+            why = f"{who} did not connect within {self.opts.startup_timeout:g} s"
             self._finish(Ending("agent_timeout", 0, 0.0, why))
             return
         what = "start" if k == 0 else f"tick {k}"
@@ -375,9 +381,15 @@ class WorldNode:
         if self.assembler.next_tick == 0:
             missing = [self.sc.ids[i] for i in self.assembler.missing()]
             return f"start states from {', '.join(missing)} {age}"
-        if self.opts.expect_recorder and ("recorder", None) not in self.alive:
-            return f"the recorder {age}"
+        if who := self.listeners_missing():
+            return f"{' and '.join(who)} {age}"
         return ""
+
+    def listeners_missing(self) -> list[str]:
+        """(lock held) The listeners the world waits for before tick 0 that are not in yet."""
+        expected = (("recorder", self.opts.expect_recorder, "the recorder"),
+                    ("bridge", self.opts.expect_bridge, "the ROS 2 bridge"))  # fmt: skip
+        return [name for role, on, name in expected if on and (role, None) not in self.alive]
 
     def show_progress(self) -> None:
         """The progress line and progress.json (main thread, a few times a second). The journal is
@@ -400,17 +412,23 @@ class WorldNode:
         if durable >= 0:
             _write_json(self.opts.out / "progress.json", {"tick": durable, "t": t_durable})
 
-    def wait_recorder_done(self) -> None:
-        """After Stop, wait until the recorder has written everything (its token disappears)."""
+    def wait_listeners_done(self) -> None:
+        """After Stop, wait until the recorder has written everything and the ROS 2 bridge has
+        published everything (their tokens disappear), the two together within
+        recorder_timeout."""
         t0 = time.monotonic()
         deadline = t0 + self.opts.recorder_timeout
-        while ("recorder", None) in self.alive and time.monotonic() < deadline:
-            self.wake.wait(0.1)
-            self.wake.clear()
-        if ("recorder", None) in self.alive:
-            log.warning("the recorder did not finish within %g s", self.opts.recorder_timeout)
-        else:
-            log.info("the recorder finished %.2f s after the Stop", time.monotonic() - t0)
+        roles = [(role, name) for role, on, name in (
+            ("recorder", self.opts.expect_recorder, "the recorder"),
+            ("bridge", self.opts.expect_bridge, "the ROS 2 bridge")) if on]  # fmt: skip
+        for role, name in roles:
+            while (role, None) in self.alive and time.monotonic() < deadline:
+                self.wake.wait(0.1)
+                self.wake.clear()
+            if (role, None) in self.alive:
+                log.warning("%s did not finish within %g s", name, self.opts.recorder_timeout)
+            else:
+                log.info("%s finished %.2f s after the Stop", name, time.monotonic() - t0)
 
     def realtime_figures(self, achieved: float | None) -> dict:
         """(lock held) summary.json's free-running figures: the requested and achieved tick
@@ -514,8 +532,8 @@ class WorldNode:
                 with self.lock:
                     stop = self.stop_message()
                 stop_pub.put(stop)
-                if opts.expect_recorder:
-                    self.wait_recorder_done()
+                if opts.expect_recorder or opts.expect_bridge:
+                    self.wait_listeners_done()
                 code, written = self.write_files(), True
                 log.info("wrote the run's files: %s", self.ending.outcome)
                 if opts.linger > 0 and not self.interrupted.is_set():
@@ -555,6 +573,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="wait for the recorder before tick 0 and after the end",
     )
     p.add_argument("--recorder-timeout", type=float, default=30.0)
+    p.add_argument(
+        "--expect-bridge",
+        action="store_true",
+        help="wait for the ROS 2 bridge (ros2/bridge.py) before tick 0 and after the end",
+    )
     p.add_argument(
         "--linger",
         type=float,
