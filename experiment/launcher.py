@@ -191,6 +191,9 @@ def run_distributed(
                 kids.start(f"agent {rid}", wrap(f"agent {rid}", cmd), logs / f"agent-{rid}.log")
         if recorder_cmd:
             kids.start("recorder", wrap("recorder", recorder_cmd), logs / "recorder.log")
+        if options.ros2:  # it joins from run.json (it waits for the file); the world waits for it
+            bridge = wrap("ros2 bridge", bridge_command(options, out / "run.json"))
+            kids.start("ros2 bridge", bridge, logs / "ros2-bridge.log")
         _await_ready(world, timeout=60)
         info = {"run_id": run_id, "endpoint": endpoint, "launcher_pid": os.getpid(),
                 "pids": {name: proc.pid for name, proc in kids.procs},
@@ -204,9 +207,6 @@ def run_distributed(
             info["ros2"] = ros2_info(options, run_id)
         text = json.dumps(info, indent=2)  # whole or absent for a program that polls for it
         atomic_write(out / "run.json", lambda tmp: tmp.write_text(text))
-        if options.ros2:  # it joins from run.json; the world waits for it before tick 0
-            bridge = wrap("ros2 bridge", bridge_command(options, out / "run.json"))
-            kids.start("ros2 bridge", bridge, logs / "ros2-bridge.log")
         for rid, join in info.get("external", {}).items():
             line = join_line(rid, join, out / "run.json")
             if options.ros2:
@@ -252,6 +252,7 @@ def ros2_info(options: RunOptions, run_id: str) -> dict:
 def bridge_command(options: RunOptions, run_json: Path) -> list[str]:
     """The ROS 2 bridge's command line: it plays every external robot for ROS 2 nodes."""
     cmd = [*NODE, "trailerflock.ros2.bridge", str(run_json), "--parent-pid", str(os.getpid())]
+    cmd += ["--wait-run-json", "60"]
     for rid in options.external:
         cmd += ["--play", rid]
     if options.ros2_namespace:

@@ -78,6 +78,7 @@ class BridgeOptions:
     marker_every: int = topics.MARKER_EVERY
     wait_subscribers: int = 0
     wait_timeout: float = 30.0
+    wait_run_json: float = 0.0
     domain_id: int | None = None
     parent_pid: int | None = None
     quiet: bool = False
@@ -89,7 +90,8 @@ class BridgeOptions:
         return BridgeOptions(
             run_json=Path(args.run_json), play=tuple(args.play), namespace=args.namespace,
             marker_every=args.marker_every, wait_subscribers=args.wait_subscribers,
-            wait_timeout=args.wait_timeout, domain_id=args.domain_id,
+            wait_timeout=args.wait_timeout, wait_run_json=args.wait_run_json,
+            domain_id=args.domain_id,
             parent_pid=args.parent_pid, quiet=args.quiet,
         )  # fmt: skip
 
@@ -105,7 +107,12 @@ class RunInfo:
     scenario: Path
 
     @staticmethod
-    def read(path: Path) -> RunInfo:
+    def read(path: Path, wait: float = 0.0) -> RunInfo:
+        """run.json's facts; `wait`: seconds to wait for the file to appear (the launcher starts
+        the bridge before it writes run.json, which it does atomically)."""
+        deadline = time.monotonic() + wait
+        while not Path(path).exists() and time.monotonic() < deadline:
+            time.sleep(0.02)
         try:
             info = json.loads(Path(path).read_text())
         except FileNotFoundError:
@@ -257,7 +264,7 @@ class Bridge:
     def __init__(self, opts: BridgeOptions):
         require_rclpy()
         self.opts = opts
-        self.info = info = RunInfo.read(opts.run_json)
+        self.info = info = RunInfo.read(opts.run_json, opts.wait_run_json)
         self.sc = sc = load(str(info.scenario))
         for rid in opts.play:
             if rid not in sc.ids:
@@ -415,6 +422,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--wait-subscribers", type=int, default=0, metavar="N",
                    help="before joining, wait for N subscribers of the first robot's odom")
     p.add_argument("--wait-timeout", type=float, default=30.0, metavar="S")
+    p.add_argument("--wait-run-json", type=float, default=0.0, metavar="S",
+                   help="wait up to S s for RUN_JSON to appear (the launcher writes it)")
     p.add_argument("--domain-id", type=int, help="ROS domain id (default: ROS_DOMAIN_ID or 0)")
     p.add_argument("--quiet", action="store_true", help="no status lines")
 
