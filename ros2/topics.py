@@ -496,3 +496,25 @@ def marker_rows(last: int, every: int = MARKER_EVERY) -> list[int]:
     if out[-1] != last:
         out.append(last)
     return out
+
+
+def health_values(arrays, delta: Sequence[float] | None = None) -> np.ndarray:
+    """The health rows (K, 7 + n), in `health_labels` order, of a run's trajectory arrays (the
+    keys of trajectory.npz: t, lyapunov, power, clearance, peer_age, and dissipation when the
+    run recorded it, else computed from state with the gains' `delta`). dLdt = dissipation +
+    power (NaN where power is: the last row)."""
+    from ..agents.plant import dissipation
+
+    t = np.asarray(arrays["t"], dtype=np.float64)
+    if "dissipation" in arrays:
+        diss = np.asarray(arrays["dissipation"], dtype=np.float64)
+    elif delta is not None:
+        diss = np.asarray(dissipation(arrays["state"], tuple(delta)), dtype=np.float64)
+    else:
+        raise ValueError("no dissipation in the arrays and no delta to compute it")
+    power = np.asarray(arrays["power"], dtype=np.float64)
+    clearance = np.asarray(arrays["clearance"], dtype=np.float64).reshape(len(t), 2)
+    age = np.asarray(arrays["peer_age"], dtype=np.float64).reshape(len(t), -1)
+    cols = [t, np.asarray(arrays["lyapunov"], dtype=np.float64), diss + power, diss, power,
+            clearance[:, 0], clearance[:, 1]]  # fmt: skip
+    return np.column_stack([*cols, age])
