@@ -238,6 +238,10 @@ def build_parser() -> argparse.ArgumentParser:
     study.register(sub)
     generate_cmd.register(sub)
 
+    from ..ros2 import export
+
+    export.register(sub)
+
     from ..agents import node as agent_process
     from ..recorder import node as record
     from ..world import node as world_process
