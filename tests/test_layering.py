@@ -26,8 +26,9 @@ LAYERS = {
     "trailerflock.world.node": 4,
     "trailerflock.world.router": 4,
     "trailerflock.recorder": 4,
-    "trailerflock.experiment": 5,  # launcher, in-process run, sweeps, plots, CLI, Python API
-    "trailerflock": 6,  # `import trailerflock`: the API, loaded lazily
+    "trailerflock.ros2": 5,  # ROS 2 messages, the MCAP export, the bridge (the CLI runs them)
+    "trailerflock.experiment": 6,  # launcher, in-process run, sweeps, plots, CLI, Python API
+    "trailerflock": 7,  # `import trailerflock`: the API, loaded lazily
 }
 
 
