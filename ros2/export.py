@@ -64,6 +64,18 @@ def _library() -> str:
     return f"trailerflock/{own}"
 
 
+def offered_qos(qos) -> str:
+    """A topic's QoS (`topics.Qos`) as rosbag2's `offered_qos_profiles` channel metadata (YAML,
+    the form rosbag2 writes since Jazzy; `ros2 bag play` offers it, so /obstacles, /run and
+    /end stay latched on replay). Infinite durations are RMW_DURATION_INFINITE."""
+    forever = "\n    sec: 9223372036\n    nsec: 854775807"
+    history = "keep_last" if qos.depth > 0 else "keep_all"
+    return (f"- history: {history}\n  depth: {qos.depth}\n  reliability: {qos.reliability}\n"
+            f"  durability: {qos.durability}\n  deadline:{forever}\n  lifespan:{forever}\n"
+            f"  liveliness: automatic\n  liveliness_lease_duration:{forever}\n"
+            "  avoid_ros_namespace_conventions: false")  # fmt: skip
+
+
 def _read_run(run_dir: Path):
     """(scenario, arrays, summary, run_id) of a run folder; InputError when it is not one."""
     from ..scenario import load
@@ -173,7 +185,9 @@ def export_mcap(
                 schemas[tp.typename] = w.register_schema(
                     tp.typename, "ros2msg", cdr.schema(tp.typename).encode()
                 )
-            channels[tp.name] = w.register_channel(tp.name, "cdr", schemas[tp.typename])
+            channels[tp.name] = w.register_channel(
+                tp.name, "cdr", schemas[tp.typename], {"offered_qos_profiles": offered_qos(tp.qos)}
+            )
         stats["channels"] = len(channels)
         add = w.add_message
         count = 0

@@ -239,6 +239,27 @@ def test_metadata_run_and_end(decoded, npz, run_dir):
     assert set(msgs) == expected
 
 
+def test_channels_offer_their_qos_to_rosbag2(exported, run_dir):
+    """rosbag2's `offered_qos_profiles` of every channel, parsed by rosbags' reader: the latched
+    topics are transient_local with depth 1, the streams reliable and volatile."""
+    from mcap.reader import make_reader
+    from rosbags.interfaces import QosDurability, QosHistory, QosReliability
+    from rosbags.rosbag2.metadata import parse_qos
+
+    ns = ns_of(run_dir)
+    with open(exported, "rb") as fh:
+        channels = make_reader(fh).get_summary().channels.values()
+    offered = {c.topic: parse_qos(c.metadata["offered_qos_profiles"]) for c in channels}
+    latched = {f"{ns}/obstacles", f"{ns}/run", f"{ns}/end"}
+    for topic, (qos,) in offered.items():
+        assert qos.reliability == QosReliability.RELIABLE and qos.history == QosHistory.KEEP_LAST
+        if topic in latched:
+            assert (qos.durability, qos.depth) == (QosDurability.TRANSIENT_LOCAL, 1), topic
+        else:
+            assert (qos.durability, qos.depth) == (QosDurability.VOLATILE, 100), topic
+        assert qos.deadline.sec == 9223372036 and not qos.avoid_ros_namespace_conventions
+
+
 def test_the_same_folder_gives_the_same_bytes(exported, run_dir, tmp_path, capsys):
     again = tmp_path / "again.mcap"
     assert cli.main(["export", str(run_dir), "--mcap", str(again), "--quiet"]) == 0
