@@ -303,17 +303,20 @@ def test_rerun_loads_one_entity_per_robot(exported, npz, run_dir, tmp_path):
 
     arrays, sc = npz
     rrd = tmp_path / "run.rrd"
-    convert = [sys.executable, "-m", "rerun", "mcap", "convert", str(exported), "-o", str(rrd)]
+    convert = [sys.executable, "-m", "rerun", "mcap", "convert", str(exported), "-o", str(rrd),
+               "--timeline-type", "duration", "--application-id", "trailerflock"]  # fmt: skip
     done = subprocess.run(convert, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     columns = defaultdict(set)
     rows = defaultdict(int)
     translations = defaultdict(list)
+    times = defaultdict(list)
     for chunk in RrdReader(rrd).stream():
         batch = chunk.to_record_batch()
         columns[chunk.entity_path] |= set(batch.schema.names)
         if not chunk.is_static:
             rows[chunk.entity_path] += chunk.num_rows
+            times[chunk.entity_path] += batch.column("message_log_time").cast("int64").to_pylist()
             if "InstancePoses3D:translations" in batch.schema.names:
                 translations[chunk.entity_path] += batch.column(
                     "InstancePoses3D:translations").to_pylist()  # fmt: skip
@@ -325,6 +328,7 @@ def test_rerun_loads_one_entity_per_robot(exported, npz, run_dir, tmp_path):
         assert rows[f"{ns}/{rid}/odom"] == rows[f"{ns}/{rid}/trailer"] == K
         got = np.array([p[0] for p in translations[f"{ns}/{rid}/trailer"]])
         np.testing.assert_allclose(got[:, :2], bodies[:, i, 1], rtol=1e-6)  # float32
+        assert sorted(times[f"{ns}/{rid}/trailer"]) == [round(k * sc.H * 1e9) for k in range(K)]
     assert rows["/tf"] == 2 * len(sc.ids) * K
     assert "Transform3D:translation" in columns["/tf"]
     assert "Scalars:scalars" in columns[f"{ns}/health"]
