@@ -307,6 +307,9 @@ def test_rerun_loads_one_entity_per_robot(exported, npz, run_dir, tmp_path):
                "--timeline-type", "duration", "--application-id", "trailerflock"]  # fmt: skip
     done = subprocess.run(convert, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
+    verify = [sys.executable, "-m", "rerun", "rrd", "verify", str(rrd)]
+    done = subprocess.run(verify, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stdout + done.stderr
     columns = defaultdict(set)
     rows = defaultdict(int)
     translations = defaultdict(list)
