@@ -224,7 +224,7 @@ def run_distributed(
             with contextlib.suppress(subprocess.TimeoutExpired):  # stopped below
                 world.wait(timeout=60)
         for name, proc in kids.procs:  # (a world that died wrote nothing: stop the rest now)
-            if name == "recorder" and (out / "summary.json").exists():
+            if name in ("recorder", "ros2 bridge") and (out / "summary.json").exists():
                 with contextlib.suppress(subprocess.TimeoutExpired):
                     proc.wait(timeout=60)
     except KeyboardInterrupt:

@@ -46,7 +46,7 @@ from . import topics
 from .topics import ANSWER_FIELDS, Qos
 
 INSTALL = "pip install 'trailerflock[ros2]' (Python 3.11), or source a ROS 2 installation"
-PUBLISH_PERIOD_S = 0.01  # the main thread publishes queued rows this often
+PUBLISH_PERIOD_S = 0.02  # the main thread publishes the rows queued since, this often
 ACK_WAIT_S = 5.0  # at the end, how long reliable subscribers may take to acknowledge
 LAST_ROWS_WAIT_S = 5.0  # after the Stop, how long the last rows may take to arrive
 
@@ -150,7 +150,8 @@ def message_class(typename: str):
 
 
 class RowPublisher:
-    """Rows of the run in, ROS 2 messages out (main thread). Health of row k waits for row
+    """Rows of the run in, ROS 2 messages out (main thread), a batch of rows at a time (the
+    Encoder fills each topic's messages of the batch at once). Health of row k waits for row
     k + 1 (the power P of the period that starts at k), as in trajectory.npz; `finish` gives
     the last row its own (P NaN) and its MarkerArray."""
 
@@ -158,54 +159,72 @@ class RowPublisher:
         self.sc, self.enc, self.pubs, self.every = sc, enc, pubs, every
         self.mirror = Lockstep(sc)  # the world's own measures: L, clearances, P
         self.delta = sc.flock_params().delta
-        self.ns = enc.ns
-        self.xy: list[np.ndarray] = []  # tractor centres of every row (trails)
-        self.prev: Row | None = None
-        self.prev_measures: tuple[float, tuple[float, float]] | None = None
+        ns = enc.ns
+        self.clock = pubs["/clock"]
+        self.robot_pubs = [(pubs[f"{ns}/{rid}/odom"], pubs[f"{ns}/{rid}/trailer"])
+                           for rid in sc.ids]  # fmt: skip
+        self.health_pub, self.marker_pub = pubs[f"{ns}/health"], pubs[f"{ns}/markers"]
+        self.xy = np.zeros((1024, sc.n, 2))  # tractor centres of every row (trails), grown
+        self.prev: tuple[Row, float, float, float] | None = None  # row, L, clearances
         self.published = -1  # the last row published
         self.marked = -1  # the last row with a MarkerArray
 
-    def add(self, row: Row) -> None:
-        k, state = row.tick, row.state
-        clock, odom, trailer = self.enc.row(row.t, state)
-        self.pubs["/clock"].publish(clock)
-        for rid, o, tr in zip(self.sc.ids, odom, trailer, strict=True):
-            self.pubs[f"{self.ns}/{rid}/odom"].publish(o)
-            self.pubs[f"{self.ns}/{rid}/trailer"].publish(tr)
-        self.xy.append(np.array(state[:, :2]))
-        measures = self._measures(state)
-        if self.prev is not None:
-            lm = self.mirror
-            P = lm.power(self.prev.state, row, lm.exact(row) and lm.lbcs)
-            self._health(self.prev, P)
-        self.prev, self.prev_measures = row, measures
-        if k % self.every == 0:
-            self._markers(row)
-        self.published = k
+    def add(self, rows: Sequence[Row]) -> None:
+        if not rows:
+            return
+        enc = self.enc
+        t = np.array([r.t for r in rows])
+        state = np.stack([r.state for r in rows])
+        ticks = [r.tick for r in rows]
+        while ticks[-1] >= len(self.xy):
+            self.xy = np.concatenate([self.xy, np.zeros_like(self.xy)])
+        self.xy[ticks] = state[:, :, :2]
+        for clock, odom, trailer in enc.rows(t, state):
+            self.clock.publish(clock)
+            for (o_pub, t_pub), o, tr in zip(self.robot_pubs, odom, trailer, strict=True):
+                o_pub.publish(o)
+                t_pub.publish(tr)
+        health = []
+        lm = self.mirror
+        for row in rows:
+            clear = lm.clearances(row.state)
+            measures = (row, lm.stepper.lyapunov(row.state), float(clear[0]), float(clear[4]))
+            if self.prev is not None:
+                health.append((self.prev, lm.power(self.prev[0].state, row,
+                                                   lm.exact(row) and lm.lbcs)))  # fmt: skip
+            self.prev = measures
+        self._health(health)
+        marked = [j for j, k in enumerate(ticks) if k % self.every == 0]
+        if marked:
+            self._markers([rows[j] for j in marked])
+        self.published = ticks[-1]
 
     def finish(self) -> None:
         """The last row's health (no period starts at it: P NaN) and its MarkerArray."""
         if self.prev is not None:
-            self._health(self.prev, math.nan)
-            if self.marked != self.prev.tick:
-                self._markers(self.prev)
+            self._health([(self.prev, math.nan)])
+            if self.marked != self.prev[0].tick:
+                self._markers([self.prev[0]])
 
-    def _measures(self, state: np.ndarray) -> tuple[float, tuple[float, float]]:
-        clear = self.mirror.clearances(state)
-        return self.mirror.stepper.lyapunov(state), (float(clear[0]), float(clear[4]))
+    def _health(self, done: list[tuple[tuple[Row, float, float, float], float]]) -> None:
+        if not done:
+            return
+        rows = [d[0][0] for d in done]
+        diss = np.atleast_1d(dissipation(np.stack([r.state for r in rows]), self.delta))
+        values = np.array([
+            [row.t, L, d + P, d, P, c_obst, c_robot, *row.peer_age.tolist()]
+            for ((row, L, c_obst, c_robot), P), d in zip(done, diss.tolist(), strict=True)
+        ])  # fmt: skip
+        for msg in self.enc.health(values):
+            self.health_pub.publish(msg.tobytes())
 
-    def _health(self, row: Row, P: float) -> None:
-        L, (c_obst, c_robot) = self.prev_measures
-        diss = float(dissipation(row.state, self.delta))
-        values = [row.t, L, diss + P, diss, P, c_obst, c_robot, *row.peer_age.tolist()]
-        self.pubs[f"{self.ns}/health"].publish(self.enc.health_one(values))
-
-    def _markers(self, row: Row) -> None:
-        xy = np.asarray(self.xy)
-        trail = xy[topics.trail_ticks(row.tick, self.every)].transpose(1, 0, 2)
-        msg = self.enc.markers(np.array([row.t]), row.state[None], trail[None])
-        self.pubs[f"{self.ns}/markers"].publish(msg[0].tobytes())
-        self.marked = row.tick
+    def _markers(self, rows: list[Row]) -> None:
+        trail = np.stack([self.xy[topics.trail_ticks(r.tick, self.every)] for r in rows])
+        msgs = self.enc.markers(np.array([r.t for r in rows]), np.stack([r.state for r in rows]),
+                                trail.transpose(0, 2, 1, 3))  # fmt: skip
+        for msg in msgs:
+            self.marker_pub.publish(msg.tobytes())
+        self.marked = rows[-1].tick
 
 
 class PlayedAgent(AgentNode):
@@ -306,7 +325,8 @@ class Bridge:
         played: list[PlayedAgent] = []
         sopts = SessionOptions(connect=(info.endpoint,), wire=info.wire)
         try:
-            spinner.start()
+            if opts.play:  # the answers' subscriptions; a bridge that only publishes needs none
+                spinner.start()
             pubs[f"{self.ns}/run"].publish(self.enc.json(topics.provenance(self.sc, rid)))
             pubs[f"{self.ns}/obstacles"].publish(self.enc.obstacles())
             for robot in opts.play:
@@ -338,7 +358,8 @@ class Bridge:
             self._finish(rows, pubs)
         finally:
             context.try_shutdown()  # the spinner's executor.spin() returns
-            spinner.join(timeout=2.0)
+            if spinner.is_alive():
+                spinner.join(timeout=2.0)
             executor.shutdown(timeout_sec=1.0)
             node.destroy_node()
         return 0 if self.rows.complete.is_set() else 3
@@ -384,18 +405,15 @@ class Bridge:
             lifecycle.start_timer(1.0, self.end, "the world disappeared")
 
     def _publish_until_end(self, rows: RowPublisher) -> None:
-        while not self.done.is_set():
-            self.rows.arrived.wait(PUBLISH_PERIOD_S)
-            for row in self.rows.take():
-                rows.add(row)
+        while not self.done.wait(PUBLISH_PERIOD_S):  # a batch of rows each time
+            rows.add(self.rows.take())
             if self.rows.complete.is_set() and not self.rows.queue:
                 self.end("the run ended")
         deadline = time.monotonic() + LAST_ROWS_WAIT_S
         while (self.rows.stop is not None and not self.rows.complete.is_set()
                and time.monotonic() < deadline):  # fmt: skip
             time.sleep(0.01)
-        for row in self.rows.take():
-            rows.add(row)
+        rows.add(self.rows.take())
 
     def _finish(self, rows: RowPublisher, pubs: dict) -> None:
         from rclpy.duration import Duration

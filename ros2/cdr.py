@@ -146,6 +146,50 @@ class Template:
 _STRUCT = {FLOAT: "<d", INT32: "<i", UINT32: "<I"}
 
 
+class Bundle:
+    """Several templates' messages made in one numpy assignment (the live bridge's row: one
+    /clock, an Odometry and a trailer pose per robot). Each message sits in one buffer at an
+    8-aligned start, so its 8-byte fields stay aligned. `fill(floats, sec, nanosec)` takes the
+    FLOAT fields of every part in order and one stamp for every INT32 (sec) and UINT32
+    (nanosec) field, and gives each part's bytes: those its template's `one` gives."""
+
+    def __init__(self, parts: Sequence[tuple[Template, Sequence[Field]]]):
+        starts, at = [], 0
+        for template, _ in parts:
+            starts.append(at)
+            at += -(-template.size // 8) * 8
+        self.buffer = np.zeros(at, np.uint8)
+        self.spans = [(a, a + t.size) for a, (t, _) in zip(starts, parts, strict=True)]
+        f_idx, places = [], {INT32: [], UINT32: []}
+        for start, (template, names) in zip(starts, parts, strict=True):
+            self.buffer[start : start + template.size] = template.base
+            for name in names:
+                if template.fields[name] != FLOAT or len(template.offsets[name]) != 1:
+                    raise ValueError(f"{template.typename}.{name}: not one FLOAT field")
+                f_idx.append((start + template.offsets[name][0] - _HEADER) // 8)
+            for name, dtype in template.fields.items():
+                if dtype != FLOAT:
+                    places[dtype] += [(start + a) // 4 for a in template.offsets[name]]
+        self.f_idx = np.array(f_idx, np.intp)
+        self.sec_idx = np.array(places[INT32], np.intp)
+        self.ns_idx = np.array(places[UINT32], np.intp)
+
+    def fill(self, floats: np.ndarray, sec: np.ndarray, nanosec: np.ndarray) -> list[list[bytes]]:
+        """m rows of parts: floats (m, F), sec and nanosec (m,); row j's parts' bytes."""
+        f = np.asarray(floats, dtype=np.float64)
+        m = f.shape[0]
+        buf = np.tile(self.buffer, (m, 1))
+        width = (buf.shape[1] - _HEADER) // 8 * 8
+        buf[:, _HEADER : _HEADER + width].view(FLOAT)[:, self.f_idx] = f
+        buf.view(INT32)[:, self.sec_idx] = np.asarray(sec, np.int32).reshape(m, 1)
+        buf.view(UINT32)[:, self.ns_idx] = np.asarray(nanosec, np.uint32).reshape(m, 1)
+        spans = self.spans
+        out = []
+        for raw in map(bytes, buf):
+            out.append([raw[a:b] for a, b in spans])
+        return out
+
+
 def _mark(j: int, dtype: str) -> tuple[float | int, bytes]:
     """Field j's marker value and its bytes: digits of j (1..63, never 0) and a top byte (0x41
     for 8-byte floats, 0x7f for 4-byte integers) that no digit equals, so that no marker can be

@@ -30,6 +30,9 @@ ANSWER_FIELDS = ("tick", "x", "y", "theta1", "theta2", "v", "omega1", "omega2",
                  "sigma1", "sigma2", "sigma3")  # fmt: skip
 
 
+RowMessages = tuple[bytes, list[bytes], list[bytes]]  # /clock, odometry and trailer per robot
+
+
 @dataclass(frozen=True)
 class Qos:
     """A topic's QoS: reliability, history depth (0: keep all) and durability."""
@@ -178,6 +181,10 @@ class Encoder:
             tf_fields.update({f"{i}.x": "<f8", f"{i}.y": "<f8", f"{i}.qz": "<f8",
                               f"{i}.qw": "<f8"})  # fmt: skip
         self._tf = cdr.Template.of("tf2_msgs/msg/TFMessage", self._tf_message, tf_fields)
+        odom_f, pose_f = ("x", "y", "qz", "qw", "v", "w1"), ("x", "y", "qz", "qw")
+        self._bundle = cdr.Bundle([(self._clock, ()), *[
+            part for i in range(n) for part in ((self._odom[i], odom_f), (self._trailer, pose_f))
+        ]])  # fmt: skip
         fields = {name: cdr.FLOAT for name in self._marker_fields()}
         self._markers = cdr.Template.of(
             "visualization_msgs/msg/MarkerArray", self._marker_array,
@@ -306,28 +313,28 @@ class Encoder:
             {"sec": sec, "nanosec": ns, "x": b[:, 0], "y": b[:, 1], "qz": qz, "qw": qw}, len(t)
         )
 
-    def row(self, t: float, state: np.ndarray) -> tuple[bytes, list[bytes], list[bytes]]:
-        """One row's /clock, Odometry per robot and trailer pose per robot: the bytes `clock`,
-        `odometry` and `trailer` give for it, written one by one (the live bridge's path)."""
-        sec, ns = (int(a[0]) for a in cdr.stamp([t]))
+    def rows(self, t: np.ndarray, state: np.ndarray) -> list[RowMessages]:
+        """Rows' /clock, Odometry per robot and trailer pose per robot (times t (m,), states
+        (m, n, 7)): the bytes `clock`, `odometry` and `trailer` give, made in one assignment
+        per batch (the live bridge's path)."""
+        sec, ns = cdr.stamp(t)
         s = np.asarray(state, dtype=np.float64)
         bodies, heading = self.poses(s)
         qz, qw = quaternion_zw(heading)
-        s, b, qz, qw = s.tolist(), bodies[:, 1].tolist(), qz.tolist(), qw.tolist()
-        clock = self._clock.one({"clock.sec": sec, "clock.nanosec": ns})
-        odom, trailer = [], []
-        for i, template in enumerate(self._odom):
-            si = s[i]
-            odom.append(template.one({
-                "sec": sec, "nanosec": ns, "x": si[0], "y": si[1], "qz": qz[i][0],
-                "qw": qw[i][0], "v": si[4], "w1": si[5]}))  # fmt: skip
-            trailer.append(self._trailer.one({
-                "sec": sec, "nanosec": ns, "x": b[i][0], "y": b[i][1], "qz": qz[i][1],
-                "qw": qw[i][1]}))  # fmt: skip
-        return clock, odom, trailer
+        m, n = s.shape[0], s.shape[1]
+        v = np.empty((m, n, 2, 4))  # per robot: odometry x y qz qw, then trailer x y qz qw
+        v[..., 0], v[..., 1] = bodies[..., 0], bodies[..., 1]
+        v[..., 2], v[..., 3] = qz, qw
+        floats = np.concatenate([v[:, :, 0], s[:, :, 4:6], v[:, :, 1]], axis=2)  # + v, w1
+        return [(p[0], p[1::2], p[2::2]) for p in self._bundle.fill(floats.reshape(m, -1), sec, ns)]
+
+    def row(self, t: float, state: np.ndarray) -> RowMessages:
+        """`rows` of one row."""
+        return self.rows(np.array([t]), np.asarray(state)[None])[0]
 
     def health_one(self, values: Sequence[float]) -> bytes:
-        return self._health.one({f"data.{j}": float(v) for j, v in enumerate(values)})
+        """One row's health (the bytes `health` gives for it)."""
+        return self._health.fill_floats(np.asarray(values, np.float64)[None])[0].tobytes()
 
     def health(self, values: np.ndarray) -> np.ndarray:
         """values (m, 7 + n) in the order of `health_labels`."""
