@@ -207,6 +207,9 @@ def run_distributed(
         if options.ros2:  # it joins from run.json; the world waits for it before tick 0
             bridge = wrap("ros2 bridge", bridge_command(options, out / "run.json"))
             kids.start("ros2 bridge", bridge, logs / "ros2-bridge.log")
+            info["pids"]["ros2 bridge"] = kids.procs[-1][1].pid  # run.json again, with its PID
+            text = json.dumps(info, indent=2)
+            atomic_write(out / "run.json", lambda tmp: tmp.write_text(text))
         for rid, join in info.get("external", {}).items():
             line = join_line(rid, join, out / "run.json")
             if options.ros2:
