@@ -60,8 +60,9 @@ def require_rclpy() -> None:
     try:
         for module in ("rclpy", "nav_msgs.msg", "visualization_msgs.msg", "rosgraph_msgs.msg"):
             importlib.import_module(module)
-    except ImportError as exc:
-        raise BridgeError(f"the ROS 2 bridge needs rclpy ({exc}): {INSTALL}") from None
+    except ImportError as exc:  # rclpy's own message may go on over lines: the first is the cause
+        why = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise BridgeError(f"the ROS 2 bridge needs rclpy ({why}): {INSTALL}") from None
 
 
 @dataclass(frozen=True)

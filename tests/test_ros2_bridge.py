@@ -317,7 +317,9 @@ def test_bridge_bad_input(ros):
 def test_run_ros2_without_rclpy(tmp_path):
     fake = tmp_path / "fake" / "rclpy"
     fake.mkdir(parents=True)
-    (fake / "__init__.py").write_text("raise ImportError('no rclpy here (a test)')\n")
+    (fake / "__init__.py").write_text(  # as rclpy says it when its C libraries are not found
+        "raise ImportError('librcl_action.so: cannot open shared object file\\n"
+        "The C extension failed to be imported while being present on the system')\n")
     run = Launch(["arrowhead", "--ros2", "--no-record"], tmp_path / "run",
                  env={"PYTHONPATH": str(fake.parent)})  # fmt: skip
     rc, _, err = run.wait(timeout=60)
