@@ -189,7 +189,8 @@ def test_agent_step_is_the_agents_own_period():
 
     sc = load("arrowhead")
     me = 2
-    step = AgentStep(_scenario_file(sc), "A3")
+    path = _scenario_file(sc)
+    step = AgentStep(path, "A3")
     agent = Agent(sc, me, "x")
     view = sc.start_state()
     used = np.zeros(sc.n, np.int64)
@@ -201,20 +202,18 @@ def test_agent_step_is_the_agents_own_period():
     assert np.array_equal(got[1:8], want.state[me]) and np.array_equal(got[8:], want.sigma[me])
     assert step.answer(data) == got  # a view delivered twice: the same answer
     with pytest.raises(InputError, match="Z9"):
-        AgentStep(_scenario_file(sc), "Z9")
+        AgentStep(path, "Z9")
 
 
-def _scenario_file(sc, _cache={}):
+def _scenario_file(sc):
     import tempfile
     from pathlib import Path
 
     from trailerflock.scenario import to_toml
 
-    if "path" not in _cache:
-        path = Path(tempfile.mkdtemp()) / "scenario.toml"
-        path.write_text(to_toml(sc))
-        _cache["path"] = path
-    return _cache["path"]
+    path = Path(tempfile.mkdtemp(prefix="tf-ros2-")) / "scenario.toml"
+    path.write_text(to_toml(sc))
+    return path
 
 
 def test_answers_are_checked():
