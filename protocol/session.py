@@ -456,6 +456,23 @@ def declare_history_subscriber(
     return sub
 
 
+def declare_history_queue(
+    session: zenoh.Session, key_expr: str, *, capacity: int = 1 << 16
+) -> zenoh.ext.AdvancedSubscriber:
+    """:func:`declare_history_subscriber`'s samples (history, then live, recovered) kept in a
+    queue for the caller's thread to take (`sub.handler.try_recv()`, None when empty), with no
+    callback: no thread wakes per sample, for a reader that takes them in batches (the ROS 2
+    bridge). A full queue holds the sender back; it never drops. A context manager."""
+    return zenoh.ext.declare_advanced_subscriber(
+        session,
+        key_expr,
+        zenoh.handlers.FifoChannel(capacity),
+        history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
+        recovery=zenoh.ext.RecoveryConfig(heartbeat=True),
+        subscriber_detection=True,
+    )
+
+
 def declare_subscriber(
     session: zenoh.Session,
     key_expr: str,

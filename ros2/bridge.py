@@ -24,6 +24,7 @@ import contextlib
 import importlib
 import json
 import math
+import os
 import sys
 import threading
 import time
@@ -49,6 +50,7 @@ INSTALL = "pip install 'trailerflock[ros2]' (Python 3.11), or source a ROS 2 ins
 PUBLISH_PERIOD_S = 0.02  # the main thread publishes the rows queued since, this often
 ACK_WAIT_S = 5.0  # at the end, how long reliable subscribers may take to acknowledge
 LAST_ROWS_WAIT_S = 5.0  # after the Stop, how long the last rows may take to arrive
+NICE = 10  # a bridge that plays no robot runs at this lower CPU priority (`--nice`)
 
 
 class BridgeError(InputError):
@@ -80,6 +82,7 @@ class BridgeOptions:
     wait_subscribers: int = 0
     wait_timeout: float = 30.0
     wait_run_json: float = 0.0
+    nice: int = NICE
     domain_id: int | None = None
     parent_pid: int | None = None
     quiet: bool = False
@@ -91,7 +94,7 @@ class BridgeOptions:
         return BridgeOptions(
             run_json=Path(args.run_json), play=tuple(args.play), namespace=args.namespace,
             marker_every=args.marker_every, wait_subscribers=args.wait_subscribers,
-            wait_timeout=args.wait_timeout, wait_run_json=args.wait_run_json,
+            wait_timeout=args.wait_timeout, wait_run_json=args.wait_run_json, nice=args.nice,
             domain_id=args.domain_id,
             parent_pid=args.parent_pid, quiet=args.quiet,
         )  # fmt: skip
@@ -154,7 +157,9 @@ class RowPublisher:
     """Rows of the run in, ROS 2 messages out (main thread), a batch of rows at a time (the
     Encoder fills each topic's messages of the batch at once). Health of row k waits for row
     k + 1 (the power P of the period that starts at k), as in trajectory.npz; `finish` gives
-    the last row its own (P NaN) and its MarkerArray."""
+    the last row its own (P NaN) and its MarkerArray. MarkerArrays: every `every`-th row, but
+    at most one per batch (the newest), so that a run faster than 50 such rows per second of
+    wall-clock time is drawn at ~50 Hz, not at its own rate."""
 
     def __init__(self, sc, enc: topics.Encoder, pubs: dict, every: int):
         self.sc, self.enc, self.pubs, self.every = sc, enc, pubs, every
@@ -196,8 +201,8 @@ class RowPublisher:
             self.prev = measures
         self._health(health)
         marked = [j for j, k in enumerate(ticks) if k % self.every == 0]
-        if marked:
-            self._markers([rows[j] for j in marked])
+        if marked:  # the newest one of the batch: a viewer needs no more than ~50 per second
+            self._markers([rows[marked[-1]]])
         self.published = ticks[-1]
 
     def finish(self) -> None:
@@ -311,6 +316,10 @@ class Bridge:
         from rclpy.signals import SignalHandlerOptions
 
         opts, info, rid = self.opts, self.info, self.info.run_id
+        if not opts.play and opts.nice:
+            # a watcher: it reads the run's history at its own pace, so on a busy machine it
+            # yields to the lockstep (the world and the agents) instead of slowing it down
+            os.nice(opts.nice)
         lifecycle.install_signal_handlers(lambda name: self.end(f"interrupted ({name})"))
         context = rclpy.Context()
         rclpy.init(context=context, domain_id=opts.domain_id,
@@ -336,8 +345,9 @@ class Bridge:
             rows = RowPublisher(self.sc, self.enc, pubs, opts.marker_every)
             with contextlib.ExitStack() as stack:
                 zs = stack.enter_context(session.open_node(sopts, "client"))
-                stack.enter_context(session.declare_history_subscriber(
-                    zs, keys.row_key(rid), self._on_row, on_miss=self.rows.on_miss))
+                self.row_sub = stack.enter_context(
+                    session.declare_history_queue(zs, keys.row_key(rid)))
+                self.row_sub.sample_miss_listener(lambda miss: self.rows.on_miss(miss.nb))
                 stack.enter_context(
                     session.declare_history_subscriber(zs, keys.stop_key(rid), self._on_stop))
                 stack.enter_context(session.watch_liveliness(
@@ -395,8 +405,12 @@ class Bridge:
         if got < want:
             self.say(f"{got} of {want} subscribers after {self.opts.wait_timeout:g} s; going on")
 
-    def _on_row(self, sample: zenoh.Sample) -> None:
-        self.rows.on_row(sample.payload)
+    def _take_rows(self) -> list[Row]:
+        """The rows that arrived since the last call (main thread), in order."""
+        recv = self.row_sub.handler.try_recv
+        while (sample := recv()) is not None:
+            self.rows.on_row(sample.payload)
+        return self.rows.take()
 
     def _on_stop(self, sample: zenoh.Sample) -> None:
         self.rows.on_stop(sample.payload)
@@ -407,14 +421,16 @@ class Bridge:
 
     def _publish_until_end(self, rows: RowPublisher) -> None:
         while not self.done.wait(PUBLISH_PERIOD_S):  # a batch of rows each time
-            rows.add(self.rows.take())
+            rows.add(self._take_rows())
             if self.rows.complete.is_set() and not self.rows.queue:
                 self.end("the run ended")
         deadline = time.monotonic() + LAST_ROWS_WAIT_S
+        batch = self._take_rows()
         while (self.rows.stop is not None and not self.rows.complete.is_set()
                and time.monotonic() < deadline):  # fmt: skip
             time.sleep(0.01)
-        rows.add(self.rows.take())
+            batch += self._take_rows()
+        rows.add(batch)
 
     def _finish(self, rows: RowPublisher, pubs: dict) -> None:
         from rclpy.duration import Duration
@@ -443,6 +459,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--wait-timeout", type=float, default=30.0, metavar="S")
     p.add_argument("--wait-run-json", type=float, default=0.0, metavar="S",
                    help="wait up to S s for RUN_JSON to appear (the launcher writes it)")
+    p.add_argument("--nice", type=int, default=NICE, metavar="N",
+                   help="CPU priority decrement of a bridge that plays no robot (default:"
+                   " %(default)s; 0: none); one that plays a robot keeps its priority")
     p.add_argument("--domain-id", type=int, help="ROS domain id (default: ROS_DOMAIN_ID or 0)")
     p.add_argument("--quiet", action="store_true", help="no status lines")
 

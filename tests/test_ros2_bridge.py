@@ -182,10 +182,12 @@ def test_every_tick_on_ros2_equals_the_trajectory(ros):
     assert np.isnan(h[-1, 4]) and not np.isnan(h[:-1, 4]).any()
     for j, label in enumerate(health_labels(IDS)):
         assert np.array_equal(h[:, j], expect[:, j], equal_nan=True), label
-    rows = marker_rows(ROWS - 1)
+    # the flock every 5th row, at most one per batch of the bridge (the newest), and the last
     markers = w[f"{ns}/markers"]
-    assert len(markers) == len(rows)
-    for k, array in zip(rows, markers, strict=True):
+    marked = [want.index(list(array[0]["stamp"])) for array in markers]
+    assert marked == sorted(set(marked)) and set(marked) <= set(marker_rows(ROWS - 1))
+    assert len(marked) > 0 and marked[-1] == ROWS - 1
+    for k, array in zip(marked, markers, strict=True):
         assert sorted((m["ns"], m["id"]) for m in array) == [(r, j) for r in IDS for j in range(8)]
         assert {tuple(m["stamp"]) for m in array} == {tuple(want[k])}
         assert {m["frame"] for m in array} == {"map"}

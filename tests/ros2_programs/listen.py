@@ -22,8 +22,6 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, String
 from visualization_msgs.msg import MarkerArray
 
-from trailerflock.ros2.topics import marker_rows
-
 STREAM = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)  # fmt: skip
@@ -31,6 +29,10 @@ LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
 
 def stamp(header) -> list[int]:
     return [header.stamp.sec, header.stamp.nanosec]
+
+
+def _ns(stamp: list[int]) -> int:
+    return stamp[0] * 1_000_000_000 + stamp[1]
 
 
 def odom(m: Odometry) -> dict:
@@ -94,7 +96,10 @@ def main() -> None:
             return False
         rows = json.loads(ends[0])["tick"] + 1
         streams = [t for t in got if t.endswith(("/odom", "/trailer", "/clock", "/health"))]
-        if f"{ns}/markers" in got and len(got[f"{ns}/markers"]) < len(marker_rows(rows - 1)):
+        # live MarkerArrays: some of the marker rows (one per batch of the bridge), and the last
+        last = round(json.loads(ends[0])["t"] * 1e9)
+        marks = got.get(f"{ns}/markers")
+        if marks is not None and not (marks and _ns(marks[-1][0]["stamp"]) == last):
             return False
         return all(len(got[t]) >= rows for t in streams)
 
