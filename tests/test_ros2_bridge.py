@@ -244,6 +244,21 @@ def test_a_node_plays_a3_bit_for_bit(ros, wire):
         assert np.array_equal(arr[key], ref.arrays[key], equal_nan=True), key
 
 
+def test_a_node_plays_a3_free_running(ros):
+    """Under --realtime the world announces ticks on its clock; the node still answers every
+    one, in order, and the run is complete (its views may be older than in lockstep)."""
+    run = ros.launch("--t-max", str(T_MAX), "--external", "A3", "--realtime", "5")
+    try:
+        run.info()
+        ros.start(PLAY, run.out, "A3", ros.ns)
+    finally:
+        rc, arr, summary, err = finished(run)
+    assert summary["outcome"] == "t_max" and summary["ticks"] == ROWS - 1, (summary, err)
+    assert summary["realtime_requested_ticks_per_s"] == 50.0
+    assert np.isfinite(arr["state"]).all() and arr["state"].shape == (ROWS, SC.n, 7)
+    assert not np.array_equal(arr["state"][-1, 2], arr["state"][0, 2])  # A3 moved
+
+
 def test_a_node_that_never_answers_times_out(ros):
     run = ros.launch("--t-max", str(T_MAX), "--external", "A3", "--agent-timeout", "3")
     try:
