@@ -53,8 +53,9 @@ from .live import Viewers, free_port, has_display
 from .live import say as _say
 from .palette import OBSTACLE_COLOR, TARGET_COLOR, robot_colors
 from .sdk import rr, rrb
+from .shapes import outlines
 
-__all__ = ["Recorder", "free_port", "has_display", "robot_colors"]
+__all__ = ["Recorder", "free_port", "has_display", "outlines", "robot_colors"]
 
 if TYPE_CHECKING:
     from ..agents.params import FlockParams
@@ -75,29 +76,6 @@ TICK_ENTITIES = (
     "plots/theta1", "plots/theta2", "plots/formation/distortion", "plots/clearance",
 )  # fmt: skip
 """Entities with exactly one row per tick (plus ghost targets and formation error when n > 1)."""
-
-
-def outlines(state: np.ndarray, p: FlockParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Closed outlines (..., n, 5, 2) of tractors and trailers, and drawbars (..., n, 2, 2).
-
-    Tractor: L1 x w rectangle centred at (x, y), heading theta1; trailer: L2 x w rectangle at the
-    trailer centre, heading theta2; drawbar: hitch (tractor rear axle) to the trailer's front.
-    """
-    s = np.asarray(state, dtype=np.float64)
-    b = ev.bodies(s, p)
-    u1 = np.stack([np.cos(s[..., 2]), np.sin(s[..., 2])], axis=-1)
-    u2 = np.stack([np.cos(s[..., 3]), np.sin(s[..., 3])], axis=-1)
-    corners = np.array([(1, 1), (1, -1), (-1, -1), (-1, 1), (1, 1)], dtype=np.float64)
-
-    def rect(centre: np.ndarray, u: np.ndarray, length: float) -> np.ndarray:
-        nrm = np.stack([-u[..., 1], u[..., 0]], axis=-1)
-        along = corners[:, 0, None] * (length / 2) * u[..., None, :]
-        across = corners[:, 1, None] * (p.w / 2) * nrm[..., None, :]
-        return centre[..., None, :] + along + across
-
-    hitch = b[..., 0, :] - p.L1 / 2 * u1
-    bar = np.stack([hitch, hitch - p.d * u2], axis=-2)
-    return rect(b[..., 0, :], u1, p.L1), rect(b[..., 1, :], u2, p.L2), bar
 
 
 def _geometry(s: np.ndarray, p: FlockParams) -> tuple[np.ndarray, ...]:

@@ -17,6 +17,7 @@ import numpy as np
 
 from ..agents.lyapunov import body_positions, targets
 from ..recorder.palette import OBSTACLE_COLOR, TARGET_COLOR, robot_colors
+from ..recorder.shapes import outlines
 from . import cdr
 
 FRAME = "map"  # the fixed frame of every pose and marker (RViz: Fixed Frame = map)
@@ -374,8 +375,6 @@ class Encoder:
         (marker namespace = its id): the tractor and trailer outlines (ids 0, 1), the drawbar
         (2), the two protective discs (3, 4), its ghost target (5; the leader's: its target),
         the trail (6) and the label (7)."""
-        from ..recorder.recording import outlines
-
         s = np.asarray(state, dtype=np.float64)
         m, n = s.shape[0], s.shape[1]
         tractor, trailer, bar = outlines(s, self.p)
