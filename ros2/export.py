@@ -127,8 +127,9 @@ def export_mcap(
     progress: bool = False,
 ) -> dict:
     """Write run folder `run_dir` to `path` as MCAP (atomically; refused when `path` exists,
-    unless `overwrite`). Namespace default: `topics.namespace` of run.json's run_id, else of the
-    folder's name. Returns stats: path, namespace, rows, messages, channels, bytes, seconds."""
+    unless `overwrite`). Namespace default: the live bridge's (run.json's `ros2.namespace`, for
+    a run that had one), else `topics.namespace` of run.json's run_id, else of the folder's
+    name. Returns stats: path, namespace, rows, messages, channels, bytes, seconds."""
     started = time.perf_counter()
     run_dir, path = Path(run_dir), Path(path)
     writer_mod = _need_mcap()
@@ -145,7 +146,7 @@ def export_mcap(
 
     if namespace is not None and not re.fullmatch(r"(/[A-Za-z_][A-Za-z0-9_]*)+", namespace):
         raise InputError(f"--namespace {namespace!r}: not a ROS namespace (e.g. /trailerflock/r1)")
-    ns = namespace or topics.namespace(run_id or run_dir.resolve().name)
+    ns = namespace or _live_namespace(run_dir) or topics.namespace(run_id or run_dir.resolve().name)
     ids = list(sc.ids)
     enc = topics.Encoder(sc, ns)
     t = np.asarray(arrays["t"], dtype=np.float64)
@@ -253,6 +254,14 @@ def export_mcap(
         "bytes": path.stat().st_size,
         "seconds": time.perf_counter() - started,
     }
+
+
+def _live_namespace(run_dir: Path) -> str | None:
+    """The namespace a run's live bridge used (run.json's `ros2`), None without one."""
+    try:
+        return json.loads((run_dir / "run.json").read_text())["ros2"]["namespace"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def cmd_export(args) -> int:

@@ -294,6 +294,10 @@ def test_namespace_from_run_json_and_from_the_flag(run_dir, tmp_path):
     with open(tmp_path / "b.mcap", "rb") as fh:
         names = {c.topic for c in make_reader(fh).get_summary().channels.values()}
     assert "/fleet/one/A1/trailer" in names and "/tf" in names
+    # a run that had a live bridge: its namespace, so that the file and the live topics agree
+    live = {"run_id": "20261224-0135-ab12", "ros2": {"namespace": "/flock/live"}}
+    (copy / "run.json").write_text(json.dumps(live))
+    assert export_mcap(copy, tmp_path / "c.mcap")["namespace"] == "/flock/live"
 
 
 def test_rerun_loads_one_entity_per_robot(exported, npz, run_dir, tmp_path):
