@@ -613,10 +613,29 @@ static unsigned char *bytes_of(Buffers *bs, PyObject *obj, Py_ssize_t count, con
     return (unsigned char *)v->buf;
 }
 
+/* Parse the law's packed parameters (sc, off, hd, obst) of n robots into a Law (obst gives
+ * q); 0 with the error set when one is not what it must be. */
+static int law_params(Buffers *bs, PyObject *const *args, Py_ssize_t n, Law *L)
+{
+    Py_ssize_t nq;
+    L->n = n;
+    if (!(L->sc = doubles(bs, args[0], N_SCALARS, 0, "scalars", NULL)) ||
+        !(L->off = doubles(bs, args[1], 2 * n, 0, "offsets", NULL)) ||
+        !(L->hd = doubles(bs, args[2], 2 * n, 0, "headings", NULL)) ||
+        !(L->obst = doubles(bs, args[3], -1, 0, "obstacles", &nq)))
+        return 0;
+    if (nq % 3) {
+        PyErr_SetString(PyExc_ValueError, "obstacles: expected (q, 3) doubles");
+        return 0;
+    }
+    L->q = nq / 3;
+    return 1;
+}
+
 /* Parse (s, sc, off, hd, obst) into a Law; s gives n, obst gives q. */
 static const double *law_of(Buffers *bs, PyObject *const *args, Law *L)
 {
-    Py_ssize_t ns, nq;
+    Py_ssize_t ns;
     const double *s = doubles(bs, args[0], -1, 0, "state", &ns);
     if (!s)
         return NULL;
@@ -624,18 +643,7 @@ static const double *law_of(Buffers *bs, PyObject *const *args, Law *L)
         PyErr_SetString(PyExc_ValueError, "state: expected (n, 7) doubles");
         return NULL;
     }
-    L->n = ns / 7;
-    if (!(L->sc = doubles(bs, args[1], N_SCALARS, 0, "scalars", NULL)) ||
-        !(L->off = doubles(bs, args[2], 2 * L->n, 0, "offsets", NULL)) ||
-        !(L->hd = doubles(bs, args[3], 2 * L->n, 0, "headings", NULL)) ||
-        !(L->obst = doubles(bs, args[4], -1, 0, "obstacles", &nq)))
-        return NULL;
-    if (nq % 3) {
-        PyErr_SetString(PyExc_ValueError, "obstacles: expected (q, 3) doubles");
-        return NULL;
-    }
-    L->q = nq / 3;
-    return s;
+    return law_params(bs, args + 1, ns / 7, L) ? s : NULL;
 }
 
 /* -1 if several (or no) robots move, else the one that does. */
@@ -1335,7 +1343,7 @@ static PyObject *py_peer_period(PyObject *self, PyObject *const *args, Py_ssize_
     Law L;
     Period p = {.L = &L};
     Plant pl;
-    Py_ssize_t nrows, nq, npar, ntrail;
+    Py_ssize_t nrows, npar, ntrail;
     double *s, *sg0, *s_bad, *trail;
     const double *par;
     if (!check_nargs(nargs, 19, "peer_period") ||
@@ -1345,23 +1353,14 @@ static PyObject *py_peer_period(PyObject *self, PyObject *const *args, Py_ssize_
         goto fail;
     }
     Py_ssize_t n = nrows / 7, len = 7 * n;
-    L.n = n;
     if (!(p.rows = doubles(&bs, args[1], -1, 0, "rows", &nrows)) || nrows % len ||
         !(p.known = bytes_of(&bs, args[2], nrows / 7, "known")) ||
         !(p.age = doubles(&bs, args[3], n, 0, "age", NULL)) ||
-        !(L.sc = doubles(&bs, args[4], N_SCALARS, 0, "scalars", NULL)) ||
-        !(L.off = doubles(&bs, args[5], 2 * n, 0, "offsets", NULL)) ||
-        !(L.hd = doubles(&bs, args[6], 2 * n, 0, "headings", NULL)) ||
-        !(L.obst = doubles(&bs, args[7], -1, 0, "obstacles", &nq))) {
+        !law_params(&bs, args + 4, n, &L)) {
         if (!PyErr_Occurred())
             PyErr_SetString(PyExc_ValueError, "rows: expected (span + 1, n, 7) doubles");
         goto fail;
     }
-    if (nq % 3) {
-        PyErr_SetString(PyExc_ValueError, "obstacles: expected (q, 3) doubles");
-        goto fail;
-    }
-    L.q = nq / 3;
     p.span = nrows / len - 1;
     if (!nrows)
         p.rows = NULL, p.known = NULL, p.span = 0;
@@ -1579,7 +1578,7 @@ static PyObject *py_lockstep(PyObject *self, PyObject *const *args, Py_ssize_t n
     Buffers bs = {.used = 0};
     Law L;
     Fused f = {.L = &L};
-    Py_ssize_t T1, n, nq;
+    Py_ssize_t T1, n;
     Py_ssize_t npar, ngeom;
     if (!check_nargs(nargs, 26, "lockstep") ||
         !(f.lyap = doubles(&bs, args[2], -1, 1, "lyap", &T1)) ||
@@ -1589,10 +1588,7 @@ static PyObject *py_lockstep(PyObject *self, PyObject *const *args, Py_ssize_t n
         !(f.clr = doubles(&bs, args[3], T1 * 12, 1, "clr", NULL)) ||
         !(f.pw = doubles(&bs, args[4], T1, 1, "pw", NULL)) ||
         !(f.bad_state = doubles(&bs, args[6], n * n * 7, 1, "bad_state", NULL)) ||
-        !(L.sc = doubles(&bs, args[7], N_SCALARS, 0, "scalars", NULL)) ||
-        !(L.off = doubles(&bs, args[8], 2 * n, 0, "offsets", NULL)) ||
-        !(L.hd = doubles(&bs, args[9], 2 * n, 0, "headings", NULL)) ||
-        !(L.obst = doubles(&bs, args[10], -1, 0, "obstacles", &nq)) ||
+        !law_params(&bs, args + 7, n, &L) ||
         !(f.conv = doubles(&bs, args[17], 4, 0, "conv", NULL)) ||
         !(f.ppar = doubles(&bs, args[18], -1, 0, "params", &npar)) ||
         !(f.geom = doubles(&bs, args[22], -1, 0, "geometry", &ngeom)) ||
@@ -1601,12 +1597,6 @@ static PyObject *py_lockstep(PyObject *self, PyObject *const *args, Py_ssize_t n
             PyErr_SetString(PyExc_ValueError, "lockstep: no robots");
         goto fail;
     }
-    if (nq % 3) {
-        PyErr_SetString(PyExc_ValueError, "obstacles: expected (q, 3) doubles");
-        goto fail;
-    }
-    L.n = n;
-    L.q = nq / 3;
     f.model = (int)PyLong_AsLong(args[11]);
     f.forwards = PyObject_IsTrue(args[24]);
     f.exact = PyObject_IsTrue(args[25]);
