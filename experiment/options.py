@@ -54,7 +54,7 @@ class RunOptions:
             raise ValueError("ros2 with acl: the bridge has no ACL user yet; run without --acl")
         if (self.ros2_namespace or self.ros2_wait) and not self.ros2:
             raise ValueError("ros2_namespace and ros2_wait configure the bridge: need ros2=True")
-        if self.ros2_namespace is not None and not _ros_name(self.ros2_namespace):
+        if self.ros2_namespace is not None and not _ros_namespace(self.ros2_namespace):
             raise ValueError(
                 f"ros2_namespace must be an absolute ROS name (/a/b: letters, digits, '_'),"
                 f" got {self.ros2_namespace!r}"
@@ -84,9 +84,7 @@ class RunOptions:
             raise ValueError("acl applies to distributed runs only (it configures their Zenoh)")
 
 
-def _ros_name(name: str) -> bool:
-    """An absolute ROS 2 namespace: /token(/token)*, tokens of letters, digits and '_', not
-    starting with a digit."""
-    import re
+def _ros_namespace(name: str) -> bool:
+    from ..ros2.topics import is_namespace  # the bridge's own check (numpy, no ROS 2 import)
 
-    return re.fullmatch(r"(/[A-Za-z_][A-Za-z0-9_]*)+", name) is not None
+    return is_namespace(name)

@@ -36,7 +36,6 @@ import numpy as np
 import zenoh
 
 from ..agents.node import AgentNode, AgentOptions
-from ..agents.plant import dissipation
 from ..protocol import codec, keys, lifecycle, session
 from ..protocol.session import SessionOptions
 from ..scenario import InputError, load
@@ -91,6 +90,8 @@ class BridgeOptions:
     def from_args(args: argparse.Namespace) -> BridgeOptions:
         if args.marker_every < 1:
             raise BridgeError(f"--marker-every must be >= 1 tick, got {args.marker_every}")
+        if args.namespace is not None and not topics.is_namespace(args.namespace):
+            raise BridgeError(f"--namespace {args.namespace!r}: not a ROS namespace (e.g. /flock)")
         return BridgeOptions(
             run_json=Path(args.run_json), play=tuple(args.play), namespace=args.namespace,
             marker_every=args.marker_every, wait_subscribers=args.wait_subscribers,
@@ -213,23 +214,27 @@ class RowPublisher:
                 self._markers([self.prev[0]])
 
     def _health(self, done: list[tuple[tuple[Row, float, float, float], float]]) -> None:
+        """The health of rows whose period's P is known (P NaN for the last row)."""
         if not done:
             return
-        rows = [d[0][0] for d in done]
-        diss = np.atleast_1d(dissipation(np.stack([r.state for r in rows]), self.delta))
-        values = np.array([
-            [row.t, L, d + P, d, P, c_obst, c_robot, *row.peer_age.tolist()]
-            for ((row, L, c_obst, c_robot), P), d in zip(done, diss.tolist(), strict=True)
-        ])  # fmt: skip
-        for msg in self.enc.health(values):
-            self.health_pub.publish(msg.tobytes())
+        rows = [row for (row, _, _, _), _ in done]
+        columns = {
+            "t": [row.t for row in rows],
+            "state": np.stack([row.state for row in rows]),
+            "lyapunov": [L for (_, L, _, _), _ in done],
+            "clearance": [(c_obst, c_robot) for (_, _, c_obst, c_robot), _ in done],
+            "power": [P for _, P in done],
+            "peer_age": np.stack([row.peer_age for row in rows]),
+        }
+        for msg in self.enc.health(topics.health_values(columns, self.delta)):
+            self.health_pub.publish(msg)
 
     def _markers(self, rows: list[Row]) -> None:
-        trail = np.stack([self.xy[topics.trail_ticks(r.tick, self.every)] for r in rows])
+        trail = topics.trails(self.xy, [r.tick for r in rows], self.every)
         msgs = self.enc.markers(np.array([r.t for r in rows]), np.stack([r.state for r in rows]),
-                                trail.transpose(0, 2, 1, 3))  # fmt: skip
+                                trail)  # fmt: skip
         for msg in msgs:
-            self.marker_pub.publish(msg.tobytes())
+            self.marker_pub.publish(msg)
         self.marked = rows[-1].tick
 
 

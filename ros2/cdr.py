@@ -117,22 +117,6 @@ class Template:
                     words[:, idx] = np.asarray(values[name], dtype=dtype).reshape(-1, 1)
         return out
 
-    def fill_floats(self, values: np.ndarray) -> np.ndarray:
-        """m messages from a (m, F) array holding the FLOAT fields in their order (each field
-        in one place), with the other fields as in the prototype: one numpy assignment."""
-        v = np.asarray(values, dtype=np.float64)
-        m = v.shape[0]
-        out = np.tile(self.base, (m, 1))
-        if not hasattr(self, "_flat"):
-            named = self._words[FLOAT]
-            if any(idx.size != 1 for _, idx in named):
-                raise ValueError(f"{self.typename}: a FLOAT field sits in several places")
-            self._flat = np.array([int(idx[0]) for _, idx in named], dtype=np.intp)
-        width = 8
-        words = out[:, _HEADER : _HEADER + (self.size - _HEADER) // width * width].view(FLOAT)
-        words[:, self._flat] = v
-        return out
-
     def one(self, values: Mapping[Field, float | int]) -> bytes:
         """One message, written with struct (Python numbers): `fill`'s bytes, faster for one."""
         buf = bytearray(self.raw)
@@ -147,8 +131,8 @@ _STRUCT = {FLOAT: "<d", INT32: "<i", UINT32: "<I"}
 
 
 class Bundle:
-    """Several templates' messages made in one numpy assignment (the live bridge's row: one
-    /clock, an Odometry and a trailer pose per robot). Each message sits in one buffer at an
+    """Several templates' messages made in one numpy assignment (a row's /clock, Odometry and
+    trailer pose per robot; a MarkerArray of the flock). Each message sits in one buffer at an
     8-aligned start, so its 8-byte fields stay aligned. `fill(floats, sec, nanosec)` takes the
     FLOAT fields of every part in order and one stamp for every INT32 (sec) and UINT32
     (nanosec) field, and gives each part's bytes: those its template's `one` gives."""
@@ -216,8 +200,13 @@ def rows_bytes(block: np.ndarray) -> list[bytes]:
     return [row.tobytes() for row in block]
 
 
+def stamp_ns(t: Sequence[float] | np.ndarray) -> np.ndarray:
+    """Times t (s) as int64 ns, round(t * 1e9): a tick's stamp and MCAP log time, the same in
+    the live bridge and the export."""
+    return np.rint(np.asarray(t, dtype=np.float64) * 1e9).astype(np.int64)
+
+
 def stamp(t: Sequence[float] | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """builtin_interfaces/Time of times t (s): sec and nanosec of round(t * 1e9) ns, so that a
-    tick's stamp is the same in the live bridge and the export."""
-    ns = np.rint(np.asarray(t, dtype=np.float64) * 1e9).astype(np.int64)
+    """builtin_interfaces/Time of times t (s): sec and nanosec of `stamp_ns`."""
+    ns = stamp_ns(t)
     return (ns // 1_000_000_000).astype(np.int32), (ns % 1_000_000_000).astype(np.uint32)

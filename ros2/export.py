@@ -10,7 +10,6 @@ folder exported twice gives the same bytes. docs/ros2.md "Export to MCAP".
 from __future__ import annotations
 
 import json
-import re
 import sys
 import time
 from pathlib import Path
@@ -54,16 +53,6 @@ def _compression(writer):
         return writer.CompressionType.NONE
 
 
-def _library() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        own = version("trailerflock")
-    except PackageNotFoundError:
-        own = "unknown"
-    return f"trailerflock/{own}"
-
-
 def offered_qos(qos) -> str:
     """A topic's QoS (`topics.Qos`) as rosbag2's `offered_qos_profiles` channel metadata (YAML,
     the form rosbag2 writes since Jazzy; `ros2 bag play` offers it, so /obstacles, /run and
@@ -77,7 +66,8 @@ def offered_qos(qos) -> str:
 
 
 def _read_run(run_dir: Path):
-    """(scenario, arrays, summary, run_id) of a run folder; InputError when it is not one."""
+    """(scenario, arrays, summary, run.json's content ({} without one)) of a run folder;
+    InputError when it is not one."""
     from ..scenario import load
 
     if not run_dir.is_dir():
@@ -94,7 +84,7 @@ def _read_run(run_dir: Path):
         summary_file = run_dir / "summary.json"
         summary = json.loads(summary_file.read_text()) if summary_file.is_file() else None
         info_file = run_dir / "run.json"
-        run_id = json.loads(info_file.read_text()).get("run_id") if info_file.is_file() else None
+        info = json.loads(info_file.read_text()) if info_file.is_file() else {}
     except (OSError, ValueError) as exc:
         raise InputError(f"{run_dir}: the run's files cannot be read ({exc})") from None
     missing = [k for k in ("t", "state", "lyapunov", "clearance", "peer_age", "power")
@@ -103,7 +93,7 @@ def _read_run(run_dir: Path):
         raise InputError(f"{npz} lacks {', '.join(missing)}")
     if len(arrays["t"]) == 0:
         raise InputError(f"{npz} holds no rows")
-    return sc, arrays, summary, run_id
+    return sc, arrays, summary, info
 
 
 def ending(summary: dict, t: np.ndarray) -> dict:
@@ -133,7 +123,8 @@ def export_mcap(
     started = time.perf_counter()
     run_dir, path = Path(run_dir), Path(path)
     writer_mod = _need_mcap()
-    sc, arrays, summary, run_id = _read_run(run_dir)
+    sc, arrays, summary, info = _read_run(run_dir)
+    run_id = info.get("run_id")
     if path.is_dir():
         raise InputError(f"{path} is a folder, not an MCAP file")
     if path.exists() and not overwrite:
@@ -144,16 +135,18 @@ def export_mcap(
     from ..world.trajectory import atomic_write
     from . import cdr, topics
 
-    if namespace is not None and not re.fullmatch(r"(/[A-Za-z_][A-Za-z0-9_]*)+", namespace):
+    if namespace is not None and not topics.is_namespace(namespace):
         raise InputError(f"--namespace {namespace!r}: not a ROS namespace (e.g. /trailerflock/r1)")
-    ns = namespace or _live_namespace(run_dir) or topics.namespace(run_id or run_dir.resolve().name)
+    live = info.get("ros2") or {}  # a run that had a live bridge: the namespace it published on
+    ns = namespace or live.get("namespace") or topics.namespace(run_id or run_dir.resolve().name)
     ids = list(sc.ids)
     enc = topics.Encoder(sc, ns)
     t = np.asarray(arrays["t"], dtype=np.float64)
     state = np.asarray(arrays["state"], dtype=np.float64)
     health = topics.health_values(arrays, sc.gains.delta)
     K, n = len(t), len(ids)
-    stamps = np.rint(t * 1e9).astype(np.int64).tolist()
+    stamps = cdr.stamp_ns(t).tolist()
+    xy = state[..., :2]
     provenance = topics.provenance(sc, run_id)
     meta = dict(provenance)
     if summary is not None:
@@ -174,7 +167,7 @@ def export_mcap(
         from tqdm import tqdm
 
         w = writer_mod.Writer(fh, chunk_size=CHUNK_SIZE, compression=_compression(writer_mod))
-        w.start(profile=PROFILE, library=_library())
+        w.start(profile=PROFILE, library=f"trailerflock/{topics.version_string()}")
         schemas: dict[str, int] = {}
         channels: dict[str, int] = {}
         wanted = topics.topics(ns, ids)
@@ -207,28 +200,24 @@ def export_mcap(
         for a in range(0, K, BLOCK):
             b = min(K, a + BLOCK)
             tb, sb = t[a:b], state[a:b]
-            clock = cdr.rows_bytes(enc.clock(tb))
-            odom = [cdr.rows_bytes(enc.odometry(i, tb, sb)) for i in range(n)]
-            trailer = [cdr.rows_bytes(enc.trailer(i, tb, sb)) for i in range(n)]
-            tf = cdr.rows_bytes(enc.tf(tb, sb))
-            hb = cdr.rows_bytes(enc.health(health[a:b]))
+            rows = enc.rows(tb, sb)
+            tf = enc.tf(tb, sb)
+            hb = enc.health(health[a:b])
             mrows = []
             while mi < len(marker_rows) and marker_rows[mi] < b:
                 mrows.append(marker_rows[mi])
                 mi += 1
             markers = {}
             if mrows:
-                ticks = np.stack([topics.trail_ticks(k) for k in mrows])  # (m, P)
-                trail = state[ticks][..., :2].transpose(0, 2, 1, 3)  # (m, n, P, 2)
-                block = enc.markers(t[mrows], state[mrows], trail)
-                markers = dict(zip(mrows, cdr.rows_bytes(block), strict=True))
-            for j in range(b - a):
+                trail = topics.trails(xy, mrows)
+                markers = dict(zip(mrows, enc.markers(t[mrows], state[mrows], trail), strict=True))
+            for j, (clock, odom, trailer) in enumerate(rows):
                 k = a + j
                 ts = stamps[k]
-                add(c_clock, ts, clock[j], ts)
+                add(c_clock, ts, clock, ts)
                 for i in range(n):
-                    add(c_odom[i], ts, odom[i][j], ts)
-                    add(c_trailer[i], ts, trailer[i][j], ts)
+                    add(c_odom[i], ts, odom[i], ts)
+                    add(c_trailer[i], ts, trailer[i], ts)
                 add(c_tf, ts, tf[j], ts)
                 add(c_health, ts, hb[j], ts)
                 count += 3 + 2 * n
@@ -254,14 +243,6 @@ def export_mcap(
         "bytes": path.stat().st_size,
         "seconds": time.perf_counter() - started,
     }
-
-
-def _live_namespace(run_dir: Path) -> str | None:
-    """The namespace a run's live bridge used (run.json's `ros2`), None without one."""
-    try:
-        return json.loads((run_dir / "run.json").read_text())["ros2"]["namespace"]
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
 
 
 def cmd_export(args) -> int:

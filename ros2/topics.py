@@ -65,6 +65,21 @@ def namespace(run: str) -> str:
     return f"/trailerflock/r{token}"
 
 
+def is_namespace(name: str) -> bool:
+    """An absolute ROS 2 namespace: /token(/token)*, tokens of letters, digits and '_', not
+    starting with a digit (the check of `--ros2-namespace`, `ros2 --namespace`, `export
+    --namespace`)."""
+    return re.fullmatch(r"(/[A-Za-z_][A-Za-z0-9_]*)+", name) is not None
+
+
+def version_string() -> str:
+    """This trailerflock's version ("unknown" when it is not installed as a package)."""
+    try:
+        return version("trailerflock")
+    except PackageNotFoundError:
+        return "unknown"
+
+
 def node_name(run: str) -> str:
     """The bridge's ROS node name for run `run`: trailerflock_bridge_r<run id with '_'>."""
     return "trailerflock_bridge_r" + re.sub(r"[^A-Za-z0-9_]", "_", run)
@@ -119,10 +134,7 @@ def provenance(scenario, run_id: str | None, extra: dict | None = None) -> dict[
     """What produced a run, as str -> str (the MCAP file's metadata and the `run` topic)."""
     from ..scenario import to_toml
 
-    try:
-        own = version("trailerflock")
-    except PackageNotFoundError:
-        own = "unknown"
+    own = version_string()
     comm, plant = scenario.comm, scenario.plant
     laws = sorted({c.describe() for c in scenario.controllers()})
     out = {
@@ -186,13 +198,12 @@ class Encoder:
         self._bundle = cdr.Bundle([(self._clock, ()), *[
             part for i in range(n) for part in ((self._odom[i], odom_f), (self._trailer, pose_f))
         ]])  # fmt: skip
-        fields = {name: cdr.FLOAT for name in self._marker_fields()}
-        self._markers = cdr.Template.of(
+        names = self._marker_fields()
+        markers = cdr.Template.of(
             "visualization_msgs/msg/MarkerArray", self._marker_array,
-            {**fields, "sec": cdr.INT32, "nanosec": cdr.UINT32},
+            {**{name: cdr.FLOAT for name in names}, "sec": cdr.INT32, "nanosec": cdr.UINT32},
         )  # fmt: skip
-        self._marker_sec = (np.array(self._markers.offsets["sec"]) - 4) // 4
-        self._marker_ns = (np.array(self._markers.offsets["nanosec"]) - 4) // 4
+        self._markers = cdr.Bundle([(markers, names)])
         self.view_rows = n + 1
         view_width = 8 * (n + 1)
         self._view = cdr.Template.of(
@@ -291,33 +302,10 @@ class Encoder:
         s = np.asarray(state, dtype=np.float64)
         return body_positions(s, self.p), s[..., 2:4]
 
-    def clock(self, t: np.ndarray) -> np.ndarray:
-        sec, ns = cdr.stamp(t)
-        return self._clock.fill({"clock.sec": sec, "clock.nanosec": ns}, len(sec))
-
-    def odometry(self, i: int, t: np.ndarray, state: np.ndarray) -> np.ndarray:
-        """Robot i's Odometry at times t (m,) and flock states (m, n, 7): (m, size) bytes."""
-        sec, ns = cdr.stamp(t)
-        s = state[:, i]
-        qz, qw = quaternion_zw(s[:, 2])
-        return self._odom[i].fill(
-            {"sec": sec, "nanosec": ns, "x": s[:, 0], "y": s[:, 1], "qz": qz, "qw": qw,
-             "v": s[:, 4], "w1": s[:, 5]}, len(t),
-        )  # fmt: skip
-
-    def trailer(self, i: int, t: np.ndarray, state: np.ndarray) -> np.ndarray:
-        sec, ns = cdr.stamp(t)
-        bodies, heading = self.poses(state[:, i : i + 1])
-        qz, qw = quaternion_zw(heading[:, 0, 1])
-        b = bodies[:, 0, 1]
-        return self._trailer.fill(
-            {"sec": sec, "nanosec": ns, "x": b[:, 0], "y": b[:, 1], "qz": qz, "qw": qw}, len(t)
-        )
-
     def rows(self, t: np.ndarray, state: np.ndarray) -> list[RowMessages]:
         """Rows' /clock, Odometry per robot and trailer pose per robot (times t (m,), states
-        (m, n, 7)): the bytes `clock`, `odometry` and `trailer` give, made in one assignment
-        per batch (the live bridge's path)."""
+        (m, n, 7)), made in one assignment per batch: the tractor's centre, heading theta1 and
+        twist (v, omega1), the trailer body's centre and heading theta2."""
         sec, ns = cdr.stamp(t)
         s = np.asarray(state, dtype=np.float64)
         bodies, heading = self.poses(s)
@@ -333,16 +321,13 @@ class Encoder:
         """`rows` of one row."""
         return self.rows(np.array([t]), np.asarray(state)[None])[0]
 
-    def health_one(self, values: Sequence[float]) -> bytes:
-        """One row's health (the bytes `health` gives for it)."""
-        return self._health.fill_floats(np.asarray(values, np.float64)[None])[0].tobytes()
-
-    def health(self, values: np.ndarray) -> np.ndarray:
-        """values (m, 7 + n) in the order of `health_labels`."""
+    def health(self, values: np.ndarray) -> list[bytes]:
+        """values (m, 7 + n) in the order of `health_labels` (`health_values`)."""
         v = np.asarray(values, dtype=np.float64)
-        return self._health.fill({f"data.{j}": v[:, j] for j in range(v.shape[1])}, len(v))
+        fields = {f"data.{j}": v[:, j] for j in range(v.shape[1])}
+        return cdr.rows_bytes(self._health.fill(fields, len(v)))
 
-    def tf(self, t: np.ndarray, state: np.ndarray) -> np.ndarray:
+    def tf(self, t: np.ndarray, state: np.ndarray) -> list[bytes]:
         """/tf (the export's): map -> <id>/tractor and map -> <id>/trailer for every robot."""
         sec, ns = cdr.stamp(t)
         bodies, heading = self.poses(state)
@@ -353,7 +338,7 @@ class Encoder:
                 j = 2 * i + m
                 values.update({f"{j}.x": bodies[:, i, m, 0], f"{j}.y": bodies[:, i, m, 1],
                                f"{j}.qz": qz, f"{j}.qw": qw})  # fmt: skip
-        return self._tf.fill(values, len(t))
+        return cdr.rows_bytes(self._tf.fill(values, len(t)))
 
     def view(self, k: int, t: float, me: int, view: np.ndarray, ticks: np.ndarray) -> bytes:
         """A played robot's view of tick k: its header row and one row per robot (its state in
@@ -369,9 +354,9 @@ class Encoder:
 
     # ------------------------------------------------------------ markers and one-off messages
 
-    def markers(self, t: np.ndarray, state: np.ndarray, trail: np.ndarray) -> np.ndarray:
+    def markers(self, t: np.ndarray, state: np.ndarray, trail: np.ndarray) -> list[bytes]:
         """The flock at rows of times t (m,), states (m, n, 7) and trails (m, n, TRAIL_POINTS,
-        2) (tractor centres at `trail_ticks`) as MarkerArrays, (m, size) bytes. Per robot
+        2) (`trails`: the tractor centres at `trail_ticks`) as MarkerArrays. Per robot
         (marker namespace = its id): the tractor and trailer outlines (ids 0, 1), the drawbar
         (2), the two protective discs (3, 4), its ghost target (5; the leader's: its target),
         the trail (6) and the label (7)."""
@@ -385,14 +370,7 @@ class Encoder:
                  np.asarray(trail, dtype=np.float64), label]  # fmt: skip
         values = np.concatenate([x.reshape(m, n, -1) for x in parts], axis=2).reshape(m, -1)
         sec, ns = cdr.stamp(t)
-        out = self._markers.fill_floats(values)
-        return self._markers_stamp(out, sec, ns)
-
-    def _markers_stamp(self, out: np.ndarray, sec: np.ndarray, ns: np.ndarray) -> np.ndarray:
-        words = out[:, 4 : 4 + (out.shape[1] - 4) // 4 * 4]
-        words.view("<i4")[:, self._marker_sec] = sec.reshape(-1, 1)
-        words.view("<u4")[:, self._marker_ns] = ns.reshape(-1, 1)
-        return out
+        return [parts[0] for parts in self._markers.fill(values, sec, ns)]
 
     def _marker_array(self, **kw):
         """The flock's MarkerArray prototype; kw: the FLOAT fields (`_marker_fields`)."""
@@ -501,6 +479,13 @@ def trail_ticks(k: int, every: int = MARKER_EVERY) -> np.ndarray:
     """The ticks whose tractor centres make row k's trail: k, k - every, ... (TRAIL_POINTS of
     them, oldest first, none before 0: the start repeats until the trail is full)."""
     return np.maximum(k - every * np.arange(TRAIL_POINTS - 1, -1, -1), 0)
+
+
+def trails(xy: np.ndarray, ticks: Sequence[int], every: int = MARKER_EVERY) -> np.ndarray:
+    """The trails (m, n, TRAIL_POINTS, 2) of rows `ticks` (m,), from the tractor centres xy
+    (K, n, 2) of every row up to them: `markers`' trail argument."""
+    idx = np.stack([trail_ticks(k, every) for k in ticks])  # (m, P)
+    return np.asarray(xy)[idx].transpose(0, 2, 1, 3)
 
 
 def marker_rows(last: int, every: int = MARKER_EVERY) -> list[int]:

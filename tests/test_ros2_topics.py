@@ -58,9 +58,10 @@ def _odometry_by_rosbags(enc, i, t, s):
 
 def test_odometry_is_rosbags_bytes_and_its_values(enc, flock):
     t, state = flock
+    rows = enc.rows(t, state)
     for k in (0, 3, 39):
         for i in range(len(enc.ids)):
-            got = enc.odometry(i, t, state)[k].tobytes()
+            got = rows[k][1][i]
             assert got == _odometry_by_rosbags(enc, i, t[k], state[k, i].tolist())
             back = cdr.decode(got, "nav_msgs/msg/Odometry")
             p, q = back.pose.pose, back.pose.pose.orientation
@@ -71,26 +72,25 @@ def test_odometry_is_rosbags_bytes_and_its_values(enc, flock):
             assert abs(d) <= 1e-15 * max(1.0, abs(state[k, i, 2]))
 
 
-def test_the_bridges_batched_rows_are_the_exports_messages(enc, flock):
+def test_a_batch_of_rows_is_its_rows_one_by_one(enc, flock):
+    """The bridge publishes batches of any size, the export blocks of 2048: a row's bytes do
+    not depend on the batch it came in."""
     t, state = flock
     batch = enc.rows(t, state)
-    clock = enc.clock(t)
-    odom = [enc.odometry(i, t, state) for i in range(len(enc.ids))]
-    trailer = [enc.trailer(i, t, state) for i in range(len(enc.ids))]
-    for k, (c, o, tr) in enumerate(batch):
-        assert c == clock[k].tobytes()
-        assert o == [x[k].tobytes() for x in odom]
-        assert tr == [x[k].tobytes() for x in trailer]
-        assert enc.row(t[k], state[k]) == (c, o, tr)
+    for k in range(len(t)):
+        assert enc.row(t[k], state[k]) == batch[k]
+    assert enc.rows(t[5:9], state[5:9]) == batch[5:9]
+    clock = cdr.decode(batch[7][0], "rosgraph_msgs/msg/Clock").clock
+    assert [clock.sec, clock.nanosec] == [int(a[0]) for a in cdr.stamp([t[7]])]
 
 
 def test_trailer_pose_is_the_trailer_bodys_centre(enc, flock):
     t, state = flock
     b = body_positions(state, enc.p)
+    rows = enc.rows(t, state)
     for i in range(len(enc.ids)):
-        msgs = enc.trailer(i, t, state)
         for k in (0, 17):
-            back = cdr.decode(msgs[k].tobytes(), "geometry_msgs/msg/PoseStamped")
+            back = cdr.decode(rows[k][2][i], "geometry_msgs/msg/PoseStamped")
             assert (back.pose.position.x, back.pose.position.y) == tuple(b[k, i, 1])
             assert back.header.frame_id == "map"
 
@@ -106,10 +106,9 @@ def test_health_and_views_keep_every_bit(enc):
     values[4, 4] = math.nan
     msgs = enc.health(values)
     for k in range(5):
-        back = cdr.decode(msgs[k].tobytes(), "std_msgs/msg/Float64MultiArray")
+        back = cdr.decode(msgs[k], "std_msgs/msg/Float64MultiArray")
         assert back.layout.dim[0].label == ",".join(enc.health_labels)
         np.testing.assert_array_equal(back.data, values[k])
-        assert enc.health_one(values[k]) == msgs[k].tobytes()
     sc = load("arrowhead")
     view = sc.start_state() + rng.normal(size=(sc.n, 7))
     ticks = np.array([4, 5, 5, -1, 3, 5])
@@ -124,8 +123,9 @@ def test_health_and_views_keep_every_bit(enc):
 def test_markers_one_set_per_robot_and_the_obstacles(enc, flock):
     t, state = flock
     k = 11
-    trail = state[topics.trail_ticks(k), :, :2].transpose(1, 0, 2)
-    msg = enc.markers(t[k : k + 1], state[k : k + 1], trail[None])[0].tobytes()
+    trail = topics.trails(state[..., :2], [k])
+    assert np.array_equal(trail[0], state[topics.trail_ticks(k), :, :2].transpose(1, 0, 2))
+    msg = enc.markers(t[k : k + 1], state[k : k + 1], trail)[0]
     back = cdr.decode(msg, "visualization_msgs/msg/MarkerArray")
     by_ns: dict[str, list[int]] = {}
     for m in back.markers:
