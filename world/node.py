@@ -385,11 +385,16 @@ class WorldNode:
             return f"{' and '.join(who)} {age}"
         return ""
 
-    def listeners_missing(self) -> list[str]:
-        """(lock held) The listeners the world waits for before tick 0 that are not in yet."""
+    def expected_listeners(self) -> list[tuple[str, str]]:
+        """(role, name) of the listeners the world waits for, before tick 0 and after the end:
+        the recorder (--expect-recorder) and the ROS 2 bridge (--expect-bridge)."""
         expected = (("recorder", self.opts.expect_recorder, "the recorder"),
                     ("bridge", self.opts.expect_bridge, "the ROS 2 bridge"))  # fmt: skip
-        return [name for role, on, name in expected if on and (role, None) not in self.alive]
+        return [(role, name) for role, on, name in expected if on]
+
+    def listeners_missing(self) -> list[str]:
+        """(lock held) The expected listeners that are not in yet."""
+        return [name for role, name in self.expected_listeners() if (role, None) not in self.alive]
 
     def show_progress(self) -> None:
         """The progress line and progress.json (main thread, a few times a second). The journal is
@@ -418,10 +423,7 @@ class WorldNode:
         recorder_timeout."""
         t0 = time.monotonic()
         deadline = t0 + self.opts.recorder_timeout
-        roles = [(role, name) for role, on, name in (
-            ("recorder", self.opts.expect_recorder, "the recorder"),
-            ("bridge", self.opts.expect_bridge, "the ROS 2 bridge")) if on]  # fmt: skip
-        for role, name in roles:
+        for role, name in self.expected_listeners():
             while (role, None) in self.alive and time.monotonic() < deadline:
                 self.wake.wait(0.1)
                 self.wake.clear()
@@ -532,8 +534,7 @@ class WorldNode:
                 with self.lock:
                     stop = self.stop_message()
                 stop_pub.put(stop)
-                if opts.expect_recorder or opts.expect_bridge:
-                    self.wait_listeners_done()
+                self.wait_listeners_done()
                 code, written = self.write_files(), True
                 log.info("wrote the run's files: %s", self.ending.outcome)
                 if opts.linger > 0 and not self.interrupted.is_set():
