@@ -49,6 +49,8 @@ typedef struct {
     void *heap;
     const double *held; /* (n,3) or NULL: rows not NaN are sigma held over the call (a robot
                            under another control law, agents/controllers.py), not the law's */
+    const double *add;  /* (n,3) or NULL: rows not NaN are added to the law's sigma at every
+                           evaluation (a residual held over the call: agents/controllers.py) */
 } Work;
 
 #define S(s, i, c) ((s)[(i) * 7 + (c)])
@@ -67,6 +69,7 @@ static int work_init(Work *w, Py_ssize_t n, Py_ssize_t q, int stages, double *lo
     double *mem = local;
     w->heap = NULL;
     w->held = NULL;
+    w->add = NULL;
     if (need > LOCAL_DOUBLES) {
         if (!(mem = malloc(sizeof(double) * need)))
             return 0;
@@ -432,6 +435,20 @@ static void apply_held(Work *w, Py_ssize_t n)
             memcpy(w->sg + 3 * i, w->held + 3 * i, sizeof(double) * 3);
 }
 
+/* The added rows of sigma (w->add, rows that are not NaN) onto w->sg, after apply_held. A zero
+ * component adds nothing (skipped, so that a zero residual is bit for bit no residual, -0.0
+ * included). */
+static void apply_add(Work *w, Py_ssize_t n)
+{
+    if (!w->add)
+        return;
+    for (Py_ssize_t i = 0; i < n; i++)
+        if (!isnan(w->add[3 * i]))
+            for (int c = 0; c < 3; c++)
+                if (w->add[3 * i + c] != 0.0)
+                    w->sg[3 * i + c] += w->add[3 * i + c];
+}
+
 /* ds/dt into out (n,7); frozen rows zero. own >= 0: robot `own` is the only one moving. */
 static void derivative(const double *s, const Law *L, Work *w, const unsigned char *moving,
                        Py_ssize_t own, double *out)
@@ -440,11 +457,13 @@ static void derivative(const double *s, const Law *L, Work *w, const unsigned ch
     if (own >= 0) {
         sigma_one(s, L, w, own);
         apply_held(w, L->n);
+        apply_add(w, L->n);
         kinematics(s, L, w, out, own);
         return;
     }
     sigma_all(s, L, w);
     apply_held(w, L->n);
+    apply_add(w, L->n);
     for (Py_ssize_t i = 0; i < L->n; i++)
         if (moving[i])
             kinematics(s, L, w, out, i);
@@ -850,12 +869,14 @@ static long run_rk4(const double *s0, const Law *L, Work *w, const unsigned char
     if (own >= 0) {
         sigma_one(s0, L, w, own);
         apply_held(w, n);
+        apply_add(w, n);
         for (Py_ssize_t x = 0; x < 3 * n; x++)
             sg0[x] = NAN;
         memcpy(sg0 + 3 * own, w->sg + 3 * own, sizeof(double) * 3);
     } else {
         sigma_all(s0, L, w);
         apply_held(w, n);
+        apply_add(w, n);
         memcpy(sg0, w->sg, sizeof(double) * 3 * (size_t)n);
     }
     if (pl) {
@@ -914,11 +935,12 @@ static long run_rk4(const double *s0, const Law *L, Work *w, const unsigned char
 }
 
 /* rk4(s0, sc, off, hd, obst, moving, dt, steps, check, own_row, s_out, sg_out, bad_out
- * [, held]) -> bad;
+ * [, held [, add]]) -> bad;
  * rk4_plant(s0, sc, off, hd, obst, moving, dt, steps, check, own_row, me, params (N_PLANT),
  * state (N_PSTATE, in/out), xi (steps, 3), s_out, sg_out, bad_out) -> bad: rk4 with robot me's
  * row following its plant (see Plant and agents/plant.py, which packs both vectors). `held`
- * (n,3) or None: rows that are not NaN are sigma held constant over the call (Work.held). */
+ * (n,3) or None: rows that are not NaN are sigma held constant over the call (Work.held);
+ * `add` (n,3) or None: rows that are not NaN are added to the law's sigma (Work.add). */
 static PyObject *rk4_call(PyObject *const *args, Py_ssize_t nargs, int planted)
 {
     Buffers bs = {.used = 0};
@@ -930,7 +952,8 @@ static PyObject *rk4_call(PyObject *const *args, Py_ssize_t nargs, int planted)
     const double *s0;
     const unsigned char *moving;
     Py_ssize_t out = planted ? 14 : 10; /* the first output argument */
-    const double *held = NULL;
+    const double *held = NULL, *add = NULL;
+    PyObject *add_obj = nargs == out + 5 ? args[--nargs] : Py_None;
     PyObject *held_obj = nargs == out + 4 ? args[--nargs] : Py_None;
     if (!check_nargs(nargs, out + 3, planted ? "rk4_plant" : "rk4") ||
         !(s0 = law_of(&bs, args, &L)) || !(moving = bytes_of(&bs, args[5], L.n, "moving")))
@@ -957,9 +980,12 @@ static PyObject *rk4_call(PyObject *const *args, Py_ssize_t nargs, int planted)
     Py_ssize_t own = own_row ? single_mover(moving, L.n) : -1;
     if (held_obj != Py_None && !(held = doubles(&bs, held_obj, 3 * L.n, 0, "held", NULL)))
         goto fail;
+    if (add_obj != Py_None && !(add = doubles(&bs, add_obj, 3 * L.n, 0, "add", NULL)))
+        goto fail;
     if (!work_init(&w, L.n, L.q, 1, local))
         NOMEM();
     w.held = held;
+    w.add = add;
     long bad;
     const Plant *plant = planted ? &pl : NULL;
     Py_BEGIN_ALLOW_THREADS
@@ -1180,14 +1206,19 @@ typedef struct {
     const double *age;          /* (n) how old each row of the view is, ticks */
     const Plant *plant;         /* the agent's robot's plant, or NULL (it moves as the model) */
     double *trail;              /* (span + 1, n, 7): the flock known at each tick, or NULL */
-    /* scratch: view, x (n, 7), sg (n, 3), held (n, 3), wide_obst (q, 3), moving (n) */
-    double *view, *x, *sg, *held, *wide_obst;
+    const double *act;          /* (3) its robot's action over the period, or NULL */
+    int act_add;                /* 1: act is added to its law's sigma (a residual); 0: act is
+                                   its sigma, held over the period */
+    /* scratch: view, x (n, 7), sg (n, 3), held (n, 3), add (n, 3), wide_obst (q, 3),
+     * moving (n) */
+    double *view, *x, *sg, *held, *add, *wide_obst;
     unsigned char *moving;
 } Period;
 
 /* run_rk4 as rk4_call runs it (own_row: a single mover integrates its own row only) under the
- * law `L`, with `held` sigma rows (NULL: none); -2 out of memory. */
-static long law_rk4(const Law *L, const double *held, const double *s0,
+ * law `L`, with `held` sigma rows and `add` rows added to the law's (NULL: none); -2 out of
+ * memory. */
+static long law_rk4(const Law *L, const double *held, const double *add, const double *s0,
                     const unsigned char *moving, double dt, long steps, int check,
                     const Plant *pl, double *s, double *sg0, double *s_bad)
 {
@@ -1196,6 +1227,7 @@ static long law_rk4(const Law *L, const double *held, const double *s0,
     if (!work_init(&w, L->n, L->q, 1, local))
         return -2;
     w.held = held;
+    w.add = add;
     long bad = run_rk4(s0, L, &w, moving, single_mover(moving, L->n), dt, steps, check, pl, s,
                        sg0, s_bad);
     work_free(&w);
@@ -1247,7 +1279,7 @@ static long agent_period(const Period *p, double *s, double *sg0, double *s_bad)
     memset(p->moving, 1, (size_t)n);
     for (long m = 0; p->known && m <= p->span; m++) {
         if (m > 0) {
-            if (law_rk4(L, NULL, view, p->moving, p->dt, p->steps, 0, NULL, p->x, p->sg,
+            if (law_rk4(L, NULL, NULL, view, p->moving, p->dt, p->steps, 0, NULL, p->x, p->sg,
                         s_bad) < -1)
                 return -2;
             memcpy(view, p->x, sizeof(double) * (size_t)len);
@@ -1312,14 +1344,29 @@ static long agent_period(const Period *p, double *s, double *sg0, double *s_bad)
     default:
         return -3;
     }
-    return law_rk4(law, held, view, p->moving, p->dt, p->steps, 1, p->plant, s, sg0, s_bad);
+    const double *add = NULL;
+    if (p->act) { /* its robot's action over the period (the environment, trailerflock.env) */
+        double *row = p->act_add ? p->add : p->held;
+        if (!p->act_add && !held)
+            for (Py_ssize_t x = 0; x < 3 * n; x++)
+                p->held[x] = NAN;
+        if (p->act_add)
+            for (Py_ssize_t x = 0; x < 3 * n; x++)
+                p->add[x] = NAN;
+        memcpy(row + 3 * me, p->act, sizeof(double) * 3);
+        if (p->act_add)
+            add = p->add;
+        else
+            held = p->held;
+    }
+    return law_rk4(law, held, add, view, p->moving, p->dt, p->steps, 1, p->plant, s, sg0, s_bad);
 }
 
 /* Scratch of `agent_period` for n robots and q obstacles in one block (free() it). */
 static void *period_scratch(Period *p, Py_ssize_t n, Py_ssize_t q)
 {
     size_t len = 7 * (size_t)n;
-    double *mem = malloc(sizeof(double) * (2 * len + 6 * (size_t)n + 3 * (size_t)q + 1) +
+    double *mem = malloc(sizeof(double) * (2 * len + 9 * (size_t)n + 3 * (size_t)q + 1) +
                          (size_t)n);
     if (!mem)
         return NULL;
@@ -1327,16 +1374,18 @@ static void *period_scratch(Period *p, Py_ssize_t n, Py_ssize_t q)
     p->x = p->view + len;
     p->sg = p->x + len;
     p->held = p->sg + 3 * n;
-    p->wide_obst = p->held + 3 * n;
+    p->add = p->held + 3 * n;
+    p->wide_obst = p->add + 3 * n;
     p->moving = (unsigned char *)(p->wide_obst + 3 * q + 1);
     return mem;
 }
 
 /* peer_period(first (n, 7), rows (span + 1, n, 7) or (0,), known (span + 1, n) bool or (0,),
  * age (n), sc, off, hd, obst, model, me, dt, steps, params (N_PLANT) or (0,), plant_state
- * (N_PSTATE), xi (steps, 3), trail (span + 1, n, 7) or (0,), s_out, sg_out, bad_out) -> bad:
- * agent me's period under peer model `model` (agent_period), its robot on its plant when
- * params are given (as rk4_plant). */
+ * (N_PSTATE), xi (steps, 3), trail (span + 1, n, 7) or (0,), s_out, sg_out, bad_out
+ * [, action (3) or None, add]) -> bad: agent me's period under peer model `model`
+ * (agent_period), its robot on its plant when params are given (as rk4_plant), its robot's
+ * sigma over the period the action (held) or its law's plus the action (`add` true). */
 static PyObject *py_peer_period(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     Buffers bs = {.used = 0};
@@ -1346,6 +1395,11 @@ static PyObject *py_peer_period(PyObject *self, PyObject *const *args, Py_ssize_
     Py_ssize_t nrows, npar, ntrail;
     double *s, *sg0, *s_bad, *trail;
     const double *par;
+    PyObject *act_obj = NULL, *act_add_obj = NULL;
+    if (nargs == 21) { /* the optional action and its mode */
+        act_add_obj = args[--nargs];
+        act_obj = args[--nargs];
+    }
     if (!check_nargs(nargs, 19, "peer_period") ||
         !(p.first = doubles(&bs, args[0], -1, 0, "first", &nrows)) || nrows % 7 || !nrows) {
         if (!PyErr_Occurred())
@@ -1399,6 +1453,13 @@ static PyObject *py_peer_period(PyObject *self, PyObject *const *args, Py_ssize_
         goto fail;
     }
     p.trail = ntrail ? trail : NULL;
+    if (act_obj && act_obj != Py_None) {
+        if (!(p.act = doubles(&bs, act_obj, 3, 0, "action", NULL)))
+            goto fail;
+        p.act_add = PyObject_IsTrue(act_add_obj);
+        if (p.act_add < 0)
+            goto fail;
+    }
     void *mem = period_scratch(&p, n, L.q);
     if (!mem)
         NOMEM();
@@ -1467,7 +1528,7 @@ static int fused_tick(Fused *f, long k, int *stop)
     int any_bad = 0;
     if (base == k && f->exact && !f->ppar) {
         /* every view is row k: one integration is every agent's (the CentralFlock shortcut) */
-        long bad = law_rk4(L, NULL, Sk, f->all, f->dt, f->steps, 1, NULL, Sn, sig, f->s_bad);
+        long bad = law_rk4(L, NULL, NULL, Sk, f->all, f->dt, f->steps, 1, NULL, Sn, sig, f->s_bad);
         if (bad < -1)
             return -1;
         for (Py_ssize_t i = 0; i < n; i++) {
@@ -1649,6 +1710,8 @@ static PyObject *py_lockstep(PyObject *self, PyObject *const *args, Py_ssize_t n
     f.p.dt = f.dt;
     f.p.steps = f.steps;
     f.p.trail = NULL;
+    f.p.act = NULL;
+    f.p.act_add = 0;
     long k = k0;
     int err = 0, stop = 0;
     Py_BEGIN_ALLOW_THREADS

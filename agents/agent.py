@@ -13,11 +13,11 @@ from collections.abc import Mapping
 import numpy as np
 
 from ..protocol.messages import AgentState, StateBlock, Tick
-from .controllers import Controller, ControllerFault, build, fresh
+from .controllers import Controller, ControllerFault, Knowledge, build, fresh, is_residual, sigma_of
 from .delay import PeerBuffer
 from .peer_models import get as peer_model_of
 from .plant import OwnPlant, PoseNoise
-from .stepping import Step, Stepper
+from .stepping import Action, Step, Stepper
 from .violations import MAX_DETAIL, Violation, agent_violations
 
 
@@ -44,6 +44,7 @@ class Agent:
         # the robot is its plant (model.md §9): its own row follows it, every other the model
         own = None if plant.moves_as_model else OwnPlant.of(params, plant, me, dt, substeps)
         self.fault: ControllerFault | None = None  # a law that could not be built
+        self.residual: tuple[Controller, str] | None = None  # its own residual law, if any
         laws = self._laws(scenario, me, controllers or {})
         self.stepper = Stepper(params, dt, substeps, own, laws, tuple(scenario.ids))
         self.noise = PoseNoise(plant, me) if plant.noisy else None
@@ -57,28 +58,36 @@ class Agent:
 
     def _laws(self, sc, me: int, given: Mapping[int, Controller]) -> list | None:
         """Each robot's sampled-data law as this agent runs it (its own) or models it (a peer,
-        only under a model that integrates its peers' closed loop); None for LbCS (compiled)."""
+        only under a model that integrates its peers' closed loop); None for LbCS (compiled),
+        and for a residual law (compiled LbCS plus its residual: its own in `self.residual`, a
+        peer's modelled as plain LbCS, agents/controllers.py)."""
         specs = sc.controllers()
         if all(spec.is_lbcs for spec in specs) and not given:
             return None
         moves_peers = peer_model_of(sc.comm.peer_model).closed_loop
         laws: list = []
         for j, spec in enumerate(specs):
-            if j != me and not moves_peers:
+            if j != me and (not moves_peers or spec.is_residual):
                 laws.append(None)
                 continue
             if j in given:
-                law = given[j] if j == me else fresh(given[j])
-                laws.append((law, type(law).__name__))
-                continue
-            if spec.is_lbcs:
+                law, name = (given[j] if j == me else fresh(given[j])), type(given[j]).__name__
+            elif spec.is_lbcs:
                 laws.append(None)
                 continue
-            try:
-                laws.append((build(spec, j, sc.ids[j]), spec.describe()))
-            except ControllerFault as exc:
-                self.fault = self.fault or exc
+            else:
+                try:
+                    law, name = build(spec, j, sc.ids[j]), spec.describe()
+                except ControllerFault as exc:
+                    self.fault = self.fault or exc
+                    laws.append(None)
+                    continue
+            if is_residual(law):
+                if j == me:
+                    self.residual = (law, name)
                 laws.append(None)
+                continue
+            laws.append((law, name))
         return laws
 
     def first_message(self) -> AgentState:
@@ -117,18 +126,47 @@ class Agent:
             return False
         return self.realtime or self.buffer.complete(self.ticks[0])
 
-    def advance(self) -> AgentState:
-        """Compute the state for the tick after the next announced one."""
+    def advance(self, action: Action | None = None) -> AgentState:
+        """Compute the state for the tick after the next announced one (`action`: its robot's
+        sigma over the period from outside its law, e.g. a learning environment's)."""
         k, view, used = self.next_view()
+        return self.period(k, view, used, action)
+
+    def period(
+        self, k: int, view: np.ndarray, used: np.ndarray, action: Action | None = None
+    ) -> AgentState:
+        """The answer to tick k from the view `next_view` gave: its robot's period under its
+        peer model, with `action` (or its residual law's residual) over it."""
         try:
             if self.fault is not None:
                 raise self.fault
-            step = self.peer_model.advance(view, used, k)
+            if action is None and self.residual is not None:
+                action = Action(self.me, self.residual_of(k, view, used), add=True)
+            self.stepper.action = action
+            try:
+                step = self.peer_model.advance(view, used, k)
+            finally:
+                self.stepper.action = None
         except ControllerFault as exc:
             return self._faulted(k, used, exc)
         state, sigma = step.state[self.me], step.sigma[self.me]
         return self.answer(k, used, state, sigma, report(self.sc, self.stepper, self.me, k, step),
                            plant=step.plant)  # fmt: skip
+
+    def knowledge(self, k: int, view: np.ndarray, used: np.ndarray) -> Knowledge:
+        """What its robot knows at tick k (`next_view`'s view, read-only, and the rows' ages)."""
+        sc = self.sc
+        seen = np.array(view, dtype=np.float64)
+        seen.flags.writeable = False
+        age = k - np.asarray(used, dtype=np.int64)
+        age.flags.writeable = False
+        return Knowledge(self.me, k, k * sc.H, sc.H, sc.dt, seen, age, self.stepper.params,
+                         tuple(sc.ids))  # fmt: skip
+
+    def residual_of(self, k: int, view: np.ndarray, used: np.ndarray) -> np.ndarray:
+        """Its residual law's residual at tick k (checked: 3 finite numbers)."""
+        law, name = self.residual
+        return sigma_of(law, self.knowledge(k, view, used), name, "residual")
 
     def next_view(self) -> tuple[int, np.ndarray, np.ndarray]:
         """The next announced tick k, taken, and what this robot knows at it: the view (n, 7)

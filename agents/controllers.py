@@ -13,6 +13,13 @@ kernel re-evaluates it at every RK4 stage (model.md §8), so a flock without oth
 exactly as before. `LbCSSampled` is the same law sampled like any other controller (the fair
 baseline for a sampled-data law); `apf` is the second built-in law (agents/laws/apf.py).
 
+A residual law (`ResidualLaw`: a method `residual(knowledge)`) keeps LbCS and adds a correction:
+its residual is evaluated once per period, at the tick, on the robot's knowledge, held over the
+period and added to the LbCS sigma at every RK4 stage (the compiled path; `LbCSResidual`, the
+built-in `lbcs-residual`, adds a constant). It is what a learning environment's residual
+action is (trailerflock.env): the robot's own correction, which its peers do not know, so an
+agent models a peer under a residual law as plain LbCS.
+
 A scenario names a robot's law by a built-in name or a dotted path `package.module:Class`,
 with its parameters as a table (`ControllerSpec`); `build` imports and constructs it. What
 goes wrong with a controller is a `ControllerFault` whose `outcome` names the run's ending.
@@ -34,6 +41,7 @@ from . import kernel
 from .params import FlockParams
 
 LBCS = "lbcs"
+RESIDUAL = "lbcs-residual"
 OUTCOMES = FAULT_KINDS  # what a ControllerFault ends a run as
 MAX_PARAMS = 64
 
@@ -114,6 +122,31 @@ class LbCS:
         return kernel.sigma(knowledge.flock, *packed)[knowledge.me]
 
 
+@runtime_checkable
+class ResidualLaw(Protocol):
+    """A correction added to LbCS: residual (3,) of robot `knowledge.me` for the coming period
+    (m/s², rad/s², rad/s²), held over it (module docstring)."""
+
+    def residual(self, knowledge: Knowledge) -> Any: ...
+
+
+def is_residual(law: Any) -> bool:
+    """True for a residual law (module docstring): it has a method `residual`."""
+    return callable(getattr(law, "residual", None))
+
+
+@dataclass
+class LbCSResidual:
+    """LbCS plus the constant residual `r` (3,) (the built-in `lbcs-residual`)."""
+
+    r: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    name = RESIDUAL
+
+    def residual(self, knowledge: Knowledge) -> np.ndarray:
+        return np.asarray(self.r, dtype=np.float64)
+
+
 class LbCSSampled(LbCS):
     """The paper's law sampled like every other controller (evaluated at the start of each RK4
     step and held over it): the LbCS baseline under the sampling of a digital controller."""
@@ -139,6 +172,7 @@ def builtin_laws() -> dict[str, str]:
     return {
         LBCS: "trailerflock.agents.controllers:LbCS",
         "lbcs-sampled": "trailerflock.agents.controllers:LbCSSampled",
+        RESIDUAL: "trailerflock.agents.controllers:LbCSResidual",
         "apf": "trailerflock.agents.laws.apf:LeaderFollowerAPF",
     }
 
@@ -154,6 +188,12 @@ class ControllerSpec:
     @property
     def is_lbcs(self) -> bool:
         return self.law == LBCS and not self.params
+
+    @property
+    def is_residual(self) -> bool:
+        """The built-in residual law (a residual law named by a dotted path is only known as
+        one once imported: `is_residual`)."""
+        return self.law == RESIDUAL
 
     @property
     def path(self) -> str:
@@ -217,9 +257,10 @@ def build(spec: ControllerSpec, robot: int = 0, rid: str = "") -> Controller:
             "controller_import", robot,
             f"{who}cannot construct {spec.describe()}: {type(exc).__name__}: {exc}",
         ) from None  # fmt: skip
-    if not callable(getattr(law, "sigma", None)):
+    if not callable(getattr(law, "sigma", None)) and not is_residual(law):
         raise ControllerFault(
-            "controller_import", robot, f"{who}{spec.path} has no method sigma(knowledge)"
+            "controller_import", robot,
+            f"{who}{spec.path} has no method sigma(knowledge) or residual(knowledge)"
         )
     return law
 
@@ -246,12 +287,15 @@ def fresh(law: Controller) -> Controller:
     return copy.deepcopy(law)
 
 
-def sigma_of(law: Controller, knowledge: Knowledge, name: str) -> np.ndarray:
-    """`law.sigma(knowledge)` checked: 3 finite floats, else a ControllerFault naming `name`."""
+def sigma_of(
+    law: Controller, knowledge: Knowledge, name: str, what: str = "sigma"
+) -> np.ndarray:
+    """`law.sigma(knowledge)` (or its `what` method, e.g. "residual") checked: 3 finite floats,
+    else a ControllerFault naming `name`."""
     me = knowledge.me
     who = f"robot {knowledge.ids[me]}'s controller {name}"
     try:
-        out = law.sigma(knowledge)
+        out = getattr(law, what)(knowledge)
     except Exception as exc:  # noqa: BLE001 - the law's own failure ends the run, named
         raise ControllerFault(
             "controller_error", me,
@@ -270,6 +314,6 @@ def sigma_of(law: Controller, knowledge: Knowledge, name: str) -> np.ndarray:
     if not np.isfinite(sig).all():
         raise ControllerFault(
             "controller_nonfinite", me,
-            f"{who} returned a non-finite sigma {sig.tolist()} at t = {knowledge.t:g}",
+            f"{who} returned a non-finite {what} {sig.tolist()} at t = {knowledge.t:g}",
         )  # fmt: skip
     return sig

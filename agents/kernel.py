@@ -70,7 +70,7 @@ def feasible(s, sc, obst) -> bool:
 
 def rk4(
     s0, sc, off, hd, obst, moving, dt: float, steps: int, check: bool, own_row: bool = True,
-    held: np.ndarray | None = None,
+    held: np.ndarray | None = None, add: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
     """`steps` classical RK4 steps of size dt, sigma re-evaluated at every stage.
 
@@ -79,15 +79,17 @@ def rk4(
     With one moving robot only its row of sigma at s0 is evaluated; the other rows are NaN
     (`own_row=False` evaluates them all). `held` (n, 3): rows that are not NaN are sigma held
     constant over the call instead of the law's (robots under another law, agents/controllers.py).
+    `add` (n, 3): rows that are not NaN are added to the law's sigma at every evaluation (a
+    residual held over the call; its zero components add nothing, bit for bit).
     """
     n = len(s0)
     s, sg0, s_bad = np.empty((n, 7)), np.empty((n, 3)), np.empty((n, 7))
-    rest = (float(dt), int(steps), bool(check), own_row, s, sg0, s_bad, held)
+    rest = (float(dt), int(steps), bool(check), own_row, s, sg0, s_bad, held, add)
     try:
         bad = _kernel.rk4(s0, sc, off, hd, obst, moving, *rest)
     except _REFUSED:
         flags = np.ascontiguousarray(moving, dtype=np.bool_)
-        rest = (*rest[:-1], None if held is None else _f64(held))
+        rest = (*rest[:-2], *(None if a is None else _f64(a) for a in (held, add)))
         bad = _kernel.rk4(*_law(s0, sc, off, hd, obst), flags, *rest)
     return s, sg0, bad, s_bad
 
@@ -95,7 +97,7 @@ def rk4(
 def rk4_plant(
     s0, sc, off, hd, obst, moving, dt: float, steps: int, check: bool, me: int,
     params: np.ndarray, state: np.ndarray, xi: np.ndarray, own_row: bool = True,
-    held: np.ndarray | None = None,
+    held: np.ndarray | None = None, add: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
     """`rk4` with robot `me`'s row following its plant (model.md §9).
 
@@ -103,17 +105,18 @@ def rk4_plant(
     slots in the order of agents/_plant_layout.h (generated from scenario/plant_fields.py); lag
     state, OU state, started flag, and (written here) the actuator output at s0 and the first
     step's disturbance. `state` is updated in place; `xi` (steps, 3) are this period's standard
-    normals. `me` must move. `held` as in `rk4` (the plant then actuates the held sigma)."""
+    normals. `me` must move. `held` and `add` as in `rk4` (the plant then actuates the held
+    sigma, or the law's plus `add`)."""
     n = len(s0)
     s, sg0, s_bad = np.empty((n, 7)), np.empty((n, 3)), np.empty((n, 7))
     rest = (float(dt), int(steps), bool(check), own_row, int(me), params, state, xi, s, sg0, s_bad,
-            held)  # fmt: skip
+            held, add)  # fmt: skip
     try:
         bad = _kernel.rk4_plant(s0, sc, off, hd, obst, moving, *rest)
     except _REFUSED:
         flags = np.ascontiguousarray(moving, dtype=np.bool_)
-        held = None if held is None else _f64(held)
-        rest = (*rest[:5], _f64(params), state, _f64(xi), s, sg0, s_bad, held)
+        held, add = (None if a is None else _f64(a) for a in (held, add))
+        rest = (*rest[:5], _f64(params), state, _f64(xi), s, sg0, s_bad, held, add)
         bad = _kernel.rk4_plant(*_law(s0, sc, off, hd, obst), flags, *rest)
     return s, sg0, bad, s_bad
 
@@ -172,7 +175,7 @@ _NO_FLAGS = np.empty(0, dtype=np.bool_)
 
 def peer_period(
     first, rows, known, age, packed, code: int, me: int, dt: float, steps: int,
-    plant=None, trail=None,
+    plant=None, trail=None, action=None, add: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
     """Agent `me`'s period under the peer model of `code` (agents/peer_models.py): the one
     compiled routine of the peer models, which `lockstep` runs too (`agent_period` in
@@ -182,8 +185,9 @@ def peer_period(
     the view), then the model's period with barrier checks; `age` (n,) how old each row is,
     ticks. `plant`: (params (N_PLANT,), state (13,) in/out, xi (steps, 3)) of its robot's
     `OwnPlant`, or None. `trail` (span + 1, n, 7): filled with the flock known at each tick.
-    Returns (state, sigma at the start, the first step outside the domain of L or -1, the
-    state after it), as `rk4`."""
+    `action` (3,): robot `me`'s sigma over the period, held (or, with `add`, added to its law's
+    at every evaluation: a residual); None: its law's. Returns (state, sigma at the start, the
+    first step outside the domain of L or -1, the state after it), as `rk4`."""
     n = len(first)
     s, sg0, s_bad = np.empty((n, 7)), np.empty((n, 3)), np.empty((n, 7))
     params, state, xi = (_NONE, _NONE, _NONE) if plant is None else plant
@@ -192,6 +196,7 @@ def peer_period(
         _NO_FLAGS if known is None else np.ascontiguousarray(known, dtype=np.bool_),
         _f64(age), *packed, int(code), int(me), float(dt), int(steps), params, state, xi,
         _NONE if trail is None else trail, s, sg0, s_bad,
+        *(() if action is None else (_f64(action), bool(add))),
     )  # fmt: skip
     return s, sg0, int(bad), s_bad
 

@@ -55,6 +55,36 @@ CLOSED_LOOP, HELD, DEAD_RECKONED = "closed_loop", "held", "dead_reckoned"
 
 
 @dataclass(frozen=True)
+class Action:
+    """Robot `me`'s sigma over one period from outside its law (a learning environment's
+    action, trailerflock.env; a residual law's residual, agents/controllers.py): `sigma` (3,)
+    held over the period as the robot's sigma, or with `add` added to its LbCS sigma at every
+    evaluation (a residual; its zero components add nothing, bit for bit). The robot's peers,
+    as the agent models them, do not know it."""
+
+    me: int
+    sigma: np.ndarray
+    add: bool
+
+    def held(self, out: np.ndarray | None, n: int) -> np.ndarray | None:
+        """`out` (n, 3 held rows, NaN: the law's, or None) with robot me's row the action
+        (not `add`); unchanged for a residual."""
+        if self.add:
+            return out
+        out = np.full((n, 3), np.nan) if out is None else out
+        out[self.me] = self.sigma
+        return out
+
+    def added(self, n: int) -> np.ndarray | None:
+        """The (n, 3) rows added to the law's sigma (NaN: none), or None (not `add`)."""
+        if not self.add:
+            return None
+        out = np.full((n, 3), np.nan)
+        out[self.me] = self.sigma
+        return out
+
+
+@dataclass(frozen=True)
 class Step:
     """The outcome of one period: the integrated flock, the sigma applied at its start, and the
     first RK4 step (if any) at which the integrated flock left the domain of L."""
@@ -93,6 +123,7 @@ class Stepper:
         self._only = [np.eye(n, dtype=np.bool_)[i] for i in range(n)]
         self.ids = tuple(ids) or tuple(f"A{i + 1}" for i in range(n))
         self.laws = laws if laws is not None and any(x is not None for x in laws) else None
+        self.action: Action | None = None  # the next period's action of one robot (Agent)
 
     def held(
         self, flock: np.ndarray, moving: np.ndarray, tick: int, ages: np.ndarray | None,
@@ -151,10 +182,13 @@ class Stepper:
         """Robot `me`'s period under the peer model of `code` (agents/peer_models.py), by the
         compiled routine the fast path runs (`kernel.peer_period`): from `first`, brought
         forward over the ticks of `rows` / `known` if given; `age` (n,) of each row, ticks."""
-        own = self.own
+        own, act = self.own, self.action
+        if act is not None and act.me != me:
+            raise ValueError(f"an action of robot {act.me} in robot {me}'s period")
         s, sg, bad, s_bad = kernel.peer_period(
             first, rows, known, age, self.packed, code, me, self.dt, self.substeps,
             None if own is None else (own.params, own.state, own.xi()), trail,
+            None if act is None else act.sigma, act is not None and act.add,
         )  # fmt: skip
         started = None if own is None else own.started.copy()
         return Step(s, sg, bad, s_bad if bad >= 0 else None, started)
@@ -167,12 +201,18 @@ class Stepper:
         law = packed or self.packed
         if self.sampled(moving):
             return self._sampled(s0, moving, law, tick, ages, coasting=coasting)
+        act, n = self.action, len(s0)
+        held = None if act is None else act.held(None, n)
+        add = None if act is None else act.added(n)
         if self.own is None:
-            s, sg, bad, s_bad = kernel.rk4(s0, *law, moving, self.dt, self.substeps, True)
+            s, sg, bad, s_bad = kernel.rk4(
+                s0, *law, moving, self.dt, self.substeps, True, held=held, add=add
+            )
             return Step(s, sg, int(bad), s_bad if bad >= 0 else None)
         own = self.own
         s, sg, bad, s_bad = kernel.rk4_plant(
-            s0, *law, moving, self.dt, self.substeps, True, own.me, own.params, own.state, own.xi()
+            s0, *law, moving, self.dt, self.substeps, True, own.me, own.params, own.state,
+            own.xi(), held=held, add=add,
         )
         return Step(s, sg, int(bad), s_bad if bad >= 0 else None, own.started.copy())
 
@@ -187,17 +227,23 @@ class Stepper:
         xi = own.xi() if own is not None else None
         s, sg0, bad, s_bad, started = s0, None, -1, None, None
         t0 = tick * dt * self.substeps
+        act = self.action if check else None  # an action is its robot's period, not a model's
+        add = None if act is None else act.added(len(s0))
+        if act is not None and not act.add:
+            skip = act.me  # its law is not asked: the action is its sigma
         for step in range(self.substeps):
             held = self.held(s, moving, tick, ages, skip, t0 + step * dt)
             if coasting is not None:
                 held = np.full((len(s), 3), np.nan) if held is None else held
                 held[coasting] = 0.0
+            if act is not None:
+                held = act.held(held, len(s))
             if own is None:
-                s1, sg, b, sb = kernel.rk4(s, *law, moving, dt, 1, check, held=held)
+                s1, sg, b, sb = kernel.rk4(s, *law, moving, dt, 1, check, held=held, add=add)
             else:
                 s1, sg, b, sb = kernel.rk4_plant(
                     s, *law, moving, dt, 1, check, own.me, own.params, own.state,
-                    xi[step : step + 1], held=held,
+                    xi[step : step + 1], held=held, add=add,
                 )  # fmt: skip
             if step == 0:
                 sg0 = sg

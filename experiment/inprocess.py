@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..agents.agent import Agent, report
-from ..agents.controllers import Controller
+from ..agents.controllers import Controller, is_residual
 from ..agents.peer_models import get as peer_model_of
 from ..agents.violations import Violation
 from ..protocol import lifecycle
@@ -220,7 +220,9 @@ def run(
     `controllers` (robot index -> law object) run those robots' laws as these objects (the
     API's objects that cannot be rebuilt from the scenario; the scenario names their class)."""
     H = scenario.H
-    book = Lockstep(scenario)
+    residual = {scenario.ids[i]: "residual" for i, law in (controllers or {}).items()
+                if is_residual(law)}  # fmt: skip
+    book = Lockstep(scenario, laws=residual)
     row = start_row(scenario)
     book.take(row)
     log = book.log

@@ -51,9 +51,15 @@ class PowerMeter:
 class Lockstep:
     """Rows of the flock in, the trajectory log and the ending out (world and in-process run).
 
-    `plant`: the flock's true plant (default: the scenario's)."""
+    `plant`: the flock's true plant (default: the scenario's). `laws`: each robot's kind of law
+    where the scenario's specs do not tell (robot id -> "lbcs", "residual" or "sampled"; e.g. a
+    residual law given as an object, a learning environment's robots): a residual law keeps
+    LbCS's endings, and P is measured unless every robot runs the paper's law as it is."""
 
-    def __init__(self, scenario: Scenario, plant: Plant | None = None):
+    def __init__(
+        self, scenario: Scenario, plant: Plant | None = None,
+        laws: dict[str, str] | None = None,
+    ):  # fmt: skip
         self.sc = scenario
         self.p = scenario.flock_params()
         self.stepper = Stepper(self.p, scenario.dt, scenario.substeps)
@@ -64,10 +70,13 @@ class Lockstep:
         self.meter = PowerMeter(self.stepper.packed, self.half_l1)
         self.carries_plant = not self.plant.moves_as_model  # agents send their plant rows
         self.ideal = self.plant.ideal  # read on every row
-        self.lbcs = scenario.all_lbcs  # P is 0 by construction only under the model's own law
+        kinds = {r: "lbcs" if c.is_lbcs else "residual" if c.is_residual else "sampled"
+                 for r, c in zip(scenario.ids, scenario.controllers(), strict=True)}  # fmt: skip
+        kinds.update(laws or {})
+        # P is 0 by construction only under the model's own law, as it is
+        self.lbcs = all(kind == "lbcs" for kind in kinds.values())
         # robots under a sampled-data law: their agents' stale-view overlaps are not endings
-        laws = scenario.controllers()
-        self.sampled = {r for r, c in zip(scenario.ids, laws, strict=True) if not c.is_lbcs}
+        self.sampled = {r for r, kind in kinds.items() if kind == "sampled"}
         self.log = TrajectoryLog(scenario.n, self.p.delta, self.carries_plant)
         self.last_tick = int(round(scenario.t_max / scenario.H))
         # its agents' stale-view overlaps are predictions (not contacts) unless views are exact
