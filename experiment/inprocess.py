@@ -30,12 +30,14 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from ..agents.agent import Agent, report
 from ..agents.controllers import Controller, is_residual
 from ..agents.peer_models import get as peer_model_of
+from ..agents.stepping import Action
 from ..agents.violations import Violation
 from ..protocol import lifecycle
 from ..protocol.messages import EMPTY_BLOCK, Tick
@@ -89,9 +91,22 @@ class RunResult:
     path: str = "agents"
 
 
+class View(NamedTuple):
+    """What one agent knows at a tick (`Agent.next_view`): the tick, its view (n, 7) of the
+    flock (its own row its true state) and the tick of each row."""
+
+    tick: int
+    view: np.ndarray
+    used: np.ndarray
+
+
 class AgentFlock:
     """The n agents on a bus: `step(row)` announces the row's tick, returns the next row.
-    `controllers` (robot index -> law object) are given to the agents (Agent's argument)."""
+    `controllers` (robot index -> law object) are given to the agents (Agent's argument).
+
+    `step` is `announce` (the Tick out; each agent's view of the tick, `Agent.next_view`) then
+    `answer` (each agent's period from its view, with an action where one is given; the next
+    row): a learning environment (trailerflock.env) acts between the two."""
 
     def __init__(self, scenario: Scenario, controllers: Mapping[int, Controller] | None = None):
         self.H = scenario.H
@@ -101,28 +116,38 @@ class AgentFlock:
         self.assembler = Assembler(scenario.n, scenario.H)
         self.bus.subscribe("state", self.assembler.add)
         for agent in self.agents:
-            self.bus.subscribe("tick", self._handler(agent))
+            self.bus.subscribe("tick", agent.on_tick)
             self.bus.publish("state", agent.first_message())
         self.bus.drain()
         self.assembler.pop()  # row 0: every agent's start state
 
-    def _handler(self, agent: Agent) -> Callable[[Tick], None]:
-        def on_tick(msg: Tick) -> None:
-            agent.on_tick(msg)
-            while agent.ready():
-                self.bus.publish("state", agent.advance())
-
-        return on_tick
-
-    def step(self, row: Row) -> Row:
+    def announce(self, row: Row) -> list[View]:
+        """The tick of `row` to every agent; what each knows at it (its view, the rows' ticks)."""
         k = row.tick
         states = row.states if row.states is not None else EMPTY_BLOCK
         self.bus.publish("tick", Tick(RUN_ID, k, k * self.H, states))
         self.bus.drain()
+        views = []
+        for agent in self.agents:
+            if not agent.ready():
+                raise RuntimeError(f"agent {agent.me} is not ready for tick {k}")
+            views.append(View(*agent.next_view()))
+        return views
+
+    def answer(self, views: Sequence[View], actions: Sequence[Action | None] = ()) -> Row:
+        """Each agent's period from its view (`actions[i]`: robot i's, None: its law's); the
+        next row."""
+        for i, (agent, v) in enumerate(zip(self.agents, views, strict=True)):
+            action = actions[i] if i < len(actions) else None
+            self.bus.publish("state", agent.period(v.tick, v.view, v.used, action))
+        self.bus.drain()
         nxt = self.assembler.pop()
         if nxt is None:
-            raise RuntimeError(f"agents {self.assembler.missing()} did not answer tick {k}")
+            raise RuntimeError(f"agents {self.assembler.missing()} did not answer")
         return nxt
+
+    def step(self, row: Row) -> Row:
+        return self.answer(self.announce(row))
 
 
 class CentralFlock:
