@@ -221,6 +221,23 @@ def spec_problem(spec: ControllerSpec) -> str | None:
     return None
 
 
+def law_kind(spec: ControllerSpec) -> str:
+    """"lbcs" (the paper's law as it is), "residual" (a residual law: LbCS plus a correction)
+    or "sampled" (any other law): what the world needs to know of a robot's law. A dotted
+    path's class is imported (not constructed) to tell; one that cannot be imported counts
+    as sampled (its agent then ends the run as controller_import)."""
+    if spec.is_lbcs:
+        return "lbcs"
+    module, _, name = spec.path.partition(":")
+    try:
+        obj: Any = importlib.import_module(module)
+        for part in name.split("."):
+            obj = getattr(obj, part)
+    except Exception:  # noqa: BLE001 - the agent reports it; here it is just not residual
+        return "sampled"
+    return "residual" if is_residual(obj) else "sampled"
+
+
 class ControllerFault(Exception):
     """A controller that cannot run: `outcome` (one of OUTCOMES) names the run's ending,
     `robot` the index of the robot whose law failed, the message says what happened."""

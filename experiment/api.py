@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..agents.controllers import ControllerSpec, spec_of
+from ..agents.controllers import ControllerSpec, is_residual, spec_of
 from ..agents.params import STATE_FIELDS
 from ..scenario import (
     InputError,
@@ -336,9 +336,11 @@ def with_laws(
     for rid, law in controllers.items():
         if rid != "*":
             _robot(sc, rid, "controllers")
-        if not isinstance(law, str | ControllerSpec) and not callable(getattr(law, "sigma", None)):
+        if (not isinstance(law, str | ControllerSpec) and not callable(getattr(law, "sigma", None))
+                and not is_residual(law)):  # fmt: skip
             raise OptionError(
                 f"controllers[{rid!r}]: {type(law).__name__} has no method sigma(knowledge)"
+                " or residual(knowledge)"
             )
         spec = spec_of(law)
         if spec is not None and not is_toml_value(dict(spec.params)):

@@ -28,7 +28,8 @@ LAYERS = {
     "trailerflock.recorder": 4,
     "trailerflock.ros2": 5,  # ROS 2 messages, the MCAP export, the bridge (the CLI runs them)
     "trailerflock.experiment": 6,  # launcher, in-process run, sweeps, plots, CLI, Python API
-    "trailerflock": 7,  # `import trailerflock`: the API, loaded lazily
+    "trailerflock.env": 7,  # the learning environments (PettingZoo, Gymnasium) over the experiment
+    "trailerflock": 8,  # `import trailerflock`: the API, loaded lazily
 }
 
 

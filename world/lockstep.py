@@ -15,6 +15,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..agents import kernel
+from ..agents.controllers import law_kind
 from ..agents.peer_models import get as peer_model_of
 from ..agents.plant import Plant, power, true_geometry
 from ..agents.stepping import Stepper
@@ -51,10 +52,10 @@ class PowerMeter:
 class Lockstep:
     """Rows of the flock in, the trajectory log and the ending out (world and in-process run).
 
-    `plant`: the flock's true plant (default: the scenario's). `laws`: each robot's kind of law
-    where the scenario's specs do not tell (robot id -> "lbcs", "residual" or "sampled"; e.g. a
-    residual law given as an object, a learning environment's robots): a residual law keeps
-    LbCS's endings, and P is measured unless every robot runs the paper's law as it is."""
+    `plant`: the flock's true plant (default: the scenario's). `laws`: robot id -> the kind of
+    its law ("lbcs", "residual" or "sampled", `controllers.law_kind`) where the scenario's specs
+    do not tell (a law object of this process, a learning environment's robots): a residual
+    law keeps LbCS's endings, and P is measured unless every robot runs the paper's law."""
 
     def __init__(
         self, scenario: Scenario, plant: Plant | None = None,
@@ -70,8 +71,7 @@ class Lockstep:
         self.meter = PowerMeter(self.stepper.packed, self.half_l1)
         self.carries_plant = not self.plant.moves_as_model  # agents send their plant rows
         self.ideal = self.plant.ideal  # read on every row
-        kinds = {r: "lbcs" if c.is_lbcs else "residual" if c.is_residual else "sampled"
-                 for r, c in zip(scenario.ids, scenario.controllers(), strict=True)}  # fmt: skip
+        kinds = {r: law_kind(c) for r, c in zip(scenario.ids, scenario.controllers(), strict=True)}
         kinds.update(laws or {})
         # P is 0 by construction only under the model's own law, as it is
         self.lbcs = all(kind == "lbcs" for kind in kinds.values())

@@ -1,0 +1,104 @@
+"""What one step of an episode gives a learner: the step's data, and the default reward.
+
+`StepData` holds everything the world knows of the period that just ended (true states before
+and after, sigma, the actions, L, the clearances, each robot's formation error and nearest
+barrier, the ending); a reward is any callable `reward(data) -> n numbers` (robot order) or a
+dict robot id -> number. `Reward` is the documented default (docs/env.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..agents.lyapunov import body_positions
+from ..agents.params import FlockParams
+from ..world.rules import FAILURES, Ending
+
+
+@dataclass(frozen=True)
+class StepData:
+    """One period, from tick `tick` to tick + 1 (all arrays in robot order)."""
+
+    tick: int
+    t: float  # time at the end of the period, s
+    before: np.ndarray  # (n, 7) true states at the start
+    state: np.ndarray  # (n, 7) true states at the end
+    sigma: np.ndarray  # (n, 3) sigma at the start of the period (as logged)
+    actions: np.ndarray  # (n, 3) the actions applied (NaN rows: robots that do not learn)
+    lyapunov: float  # L at the end
+    clearance: np.ndarray  # (12,) the world's closest approaches at the end (kernel.clearances)
+    error_before: np.ndarray  # (n,) each robot's distance to its target at the start, m
+    error: np.ndarray  # (n,) ... at the end
+    nearest: np.ndarray  # (n,) each robot's smallest clearance to a disc or another robot, m
+    ending: Ending | None  # the run's ending at this step, if it ended
+    ids: tuple[str, ...]
+
+
+def formation_error(state: np.ndarray, p: FlockParams) -> np.ndarray:
+    """(..., n) each robot's distance to its target: the leader's fixed target, a follower's
+    ghost target (x_1 - a_i, y_1 - b_i) in the true flock (model.md §2). `state` (..., n, 7)."""
+    goal = state[..., :1, :2] - p.offsets  # (..., n, 2); offsets of the leader are 0
+    goal[..., 0, :] = p.target
+    return np.hypot(*np.moveaxis(state[..., :2] - goal, -1, 0))
+
+
+def nearest_clearance(state: np.ndarray, p: FlockParams) -> np.ndarray:
+    """(..., n) each robot's smallest clearance (distance minus radii) from its two protective
+    discs to any obstacle or any other robot's discs, in the nominal geometry, m."""
+    b = body_positions(state, p)  # (..., n, 2, 2)
+    r = np.array(p.radii)
+    n = state.shape[-2]
+    best = np.full(state.shape[:-1], np.inf)
+    if len(p.obstacles):
+        ob = p.obstacles
+        d = np.linalg.norm(b[..., :, :, None, :] - ob[:, :2], axis=-1)  # (..., n, 2, q)
+        c = d - r[:, None] - ob[:, 2]
+        best = np.minimum(best, c.min(axis=(-1, -2)))
+    if n > 1:
+        flat = b.reshape(*b.shape[:-3], 2 * n, 2)  # (..., 2n, 2): robot i body m at 2i + m
+        d = np.linalg.norm(flat[..., :, None, :] - flat[..., None, :, :], axis=-1)
+        rr = np.tile(r, n)
+        c = d - rr[:, None] - rr[None, :]
+        owner = np.repeat(np.arange(n), 2)
+        c[..., owner[:, None] == owner[None, :]] = np.inf
+        per_body = c.min(axis=-1).reshape(*c.shape[:-2], n, 2)
+        best = np.minimum(best, per_body.min(axis=-1))
+    return best
+
+
+@dataclass(frozen=True)
+class Reward:
+    """The default reward of each learner (docs/env.md):
+
+        progress * (e_i before - e_i after)                  formation-error progress, m
+      - barrier * max(0, 1 - c_i / reach) ** 2               barrier proximity (c_i < reach m)
+      + failure   if the episode ends in a failure (contact, constraint, not_finite,
+                  prediction, a law's fault), for every learner
+      + converged if it ends converged
+    """
+
+    progress: float = 1.0
+    barrier: float = 1.0
+    reach: float = 0.5
+    failure: float = -10.0
+    converged: float = 10.0
+
+    def __call__(self, data: StepData) -> np.ndarray:
+        r = self.progress * (data.error_before - data.error)
+        near = np.clip(1.0 - data.nearest / self.reach, 0.0, None)
+        r = r - self.barrier * near**2
+        if data.ending is not None:
+            r = r + self.end_bonus(data.ending.outcome)
+        return r
+
+    def end_bonus(self, outcome: str) -> float:
+        if outcome == "converged":
+            return self.converged
+        return self.failure if is_failure(outcome) else 0.0
+
+
+def is_failure(outcome: str) -> bool:
+    """A failure ending: a broken barrier or a law's fault (not converged, t_max, interrupted)."""
+    return outcome in FAILURES or outcome.startswith("controller_")

@@ -1,0 +1,60 @@
+"""One learning robot among its peers as a Gymnasium `Env` (the others run their laws).
+
+    env = FlockEnv("arrowhead", robot="A3", action="residual")
+    obs, info = env.reset(seed=0)
+    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+
+The same episode, spaces, reward and seeding as `FlockParallelEnv` with robots=[robot].
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+
+from .parallel import FlockParallelEnv
+from .setup import RENDER_MODES
+
+
+class FlockEnv(gym.Env):
+    """Robot `robot` learns (default the last robot); the keyword arguments are `Setup`'s."""
+
+    metadata = {"render_modes": list(RENDER_MODES)}
+
+    def __init__(self, scenario: Any, robot: str | None = None, **settings: Any):
+        if "robots" in settings:
+            raise TypeError("FlockEnv takes one `robot`; FlockParallelEnv takes `robots`")
+        probe = FlockParallelEnv(scenario, **settings)
+        rid = robot if robot is not None else probe.setup.ids[-1]
+        self.par = FlockParallelEnv(scenario, robots=[rid], **settings)
+        self.robot = rid
+        self.render_mode = self.par.render_mode
+        self.observation_space = self.par.observation_space(rid)
+        self.action_space = self.par.action_space(rid)
+
+    @property
+    def setup(self):
+        return self.par.setup
+
+    @property
+    def episode(self):
+        return self.par.episode
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        obs, infos = self.par.reset(seed=seed, options=options)
+        return obs[self.robot], infos[self.robot]
+
+    def step(self, action: Any):
+        obs, rew, term, trunc, info = self.par.step({self.robot: action})
+        r = self.robot
+        return obs[r], rew[r], term[r], trunc[r], info[r]
+
+    def render(self) -> str | None:
+        return self.par.render()
+
+    def close(self) -> None:
+        self.par.close()
+
+
