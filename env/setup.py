@@ -69,6 +69,11 @@ class Setup:
         if not self.robots or len(set(self.robots)) != len(self.robots):
             raise OptionError("robots: give one or more distinct robot ids")
         self.learners = tuple(self.ids.index(r) for r in self.robots)
+        if "*" in self.controllers:  # every robot that does not learn
+            law = self.controllers.pop("*")
+            for rid in self.ids:
+                if rid not in self.robots:
+                    self.controllers.setdefault(rid, law)
         self.n, self.q = first.n, len(first.obstacles)
         b = first.referee.rise if bound is None else tuple(float(x) for x in bound)
         if len(b) != 3 or not all(np.isfinite(x) and x > 0 for x in b):
