@@ -22,7 +22,7 @@ from pettingzoo import ParallelEnv
 from ..agents.controllers import Knowledge
 from .episode import Episode
 from .observation import encode
-from .setup import RENDER_MODES, Setup, info_of
+from .setup import RENDER_MODES, Seeds, Setup, info_of
 
 TRUNCATIONS = ("t_max", "interrupted")  # the endings that cut an episode short
 
@@ -43,7 +43,7 @@ class FlockParallelEnv(ParallelEnv):
         self._obs_space = {a: obs for a in self.possible_agents}
         self._act_space = {a: act for a in self.possible_agents}
         self.episode: Episode | None = None
-        self._rng: np.random.Generator | None = None
+        self._seeds = Seeds()
         self._last_path: str | None = None
         self.seed_used: int | None = None
 
@@ -58,10 +58,7 @@ class FlockParallelEnv(ParallelEnv):
     ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
         """A new episode: `seed` picks its links' and plant's draws (Setup.scenario_of); None
         takes the next of the last seed's sequence (the scenario's own seeds before any)."""
-        if seed is not None:
-            self._rng = np.random.default_rng(seed)
-        elif self._rng is not None:
-            seed = int(self._rng.integers(2**31))
+        seed = self._seeds.next(seed)
         self._close_episode()
         self.episode = self.setup.episode(seed)
         self.seed_used = seed

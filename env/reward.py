@@ -86,12 +86,15 @@ class Reward:
     converged: float = 10.0
 
     def __call__(self, data: StepData) -> np.ndarray:
-        r = self.progress * (data.error_before - data.error)
-        near = np.clip(1.0 - data.nearest / self.reach, 0.0, None)
-        r = r - self.barrier * near**2
+        r = self.terms(data.error_before, data.error, data.nearest)
         if data.ending is not None:
             r = r + self.end_bonus(data.ending.outcome)
         return r
+
+    def terms(self, error_before: np.ndarray, error: np.ndarray, nearest: np.ndarray):
+        """The progress and barrier terms, elementwise (any leading axes: many flocks)."""
+        near = np.clip(1.0 - nearest / self.reach, 0.0, None)
+        return self.progress * (error_before - error) - self.barrier * near**2
 
     def end_bonus(self, outcome: str) -> float:
         if outcome == "converged":

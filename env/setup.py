@@ -144,6 +144,22 @@ class Setup:
         return r
 
 
+class Seeds:
+    """The seed of each episode of one environment: a given seed restarts the sequence, None
+    takes its next number (the scenario's own seeds before any seed was given)."""
+
+    def __init__(self) -> None:
+        self.rng: np.random.Generator | None = None
+
+    def next(self, seed: int | None) -> int | None:
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+            return int(seed)
+        if self.rng is not None:
+            return int(self.rng.integers(2**31))
+        return None
+
+
 def info_of(ep: Episode) -> dict[str, Any]:
     """What `infos` carries for a robot at a step: the tick, t, and once the episode ended its
     outcome, reason and the deciding violation (a dict, or None)."""

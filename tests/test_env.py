@@ -280,3 +280,47 @@ def test_render_records_each_episode(tmp_path):
             if not chunk.is_static and "tick" in chunk.timeline_names:
                 ticks.update(chunk.to_record_batch().column("tick").to_pylist())
     assert ticks == set(range(21))
+
+
+def test_vector_env_is_k_single_envs():
+    from trailerflock.env import FlockVectorEnv
+
+    sc = lossy("line", "hold", t_max=3)
+    K, T = 3, 70
+    vec = FlockVectorEnv(sc, num_envs=K, robot="A2", compiled=False)
+    obs, _ = vec.reset(seed=10)
+    rng = np.random.default_rng(0)
+    acts = rng.uniform(-0.05, 0.05, size=(T, K, 3))
+    seen, rewards, done = [obs], [], []
+    for t in range(T):
+        obs, r, te, tr, infos = vec.step(acts[t])
+        seen.append(obs), rewards.append(r), done.append(te | tr)
+    assert vec.path == "loop" and np.array(done).sum() >= K  # every env ended once (t_max 3 s)
+    for e in range(K):  # env e: FlockEnv with seed 10 + e, reset without a seed after each end
+        one = FlockEnv(sc, robot="A2")
+        o, _ = one.reset(seed=10 + e)
+        assert np.array_equal(o, seen[0][e])
+        ended = False
+        for t in range(T):
+            if ended:
+                o, r, ended = one.reset()[0], 0.0, False
+            else:
+                o, r, te, tr, _ = one.step(acts[t, e])
+                ended = te or tr
+            assert np.array_equal(o, seen[t + 1][e]) and r == rewards[t][e], (e, t)
+            assert ended == done[t][e]
+
+
+def test_vector_env_several_learners_and_errors():
+    from trailerflock.env import FlockVectorEnv
+
+    vec = FlockVectorEnv(tf.load("line").with_time(t_max=1), num_envs=2, robots=["A2", "A3"],
+                         compiled=False)  # fmt: skip
+    obs, _ = vec.reset(seed=0)
+    assert obs.shape == (2, 2, vec.setup.obs_size) and vec.action_space.shape == (2, 2, 3)
+    _, r, _, _, _ = vec.step(np.zeros((2, 2, 3)))
+    assert r.shape == (2,)
+    with pytest.raises(tf.OptionError, match="environments \\[1\\]: not finite"):
+        vec.step(np.array([np.zeros((2, 3)), np.full((2, 3), np.nan)]))
+    with pytest.raises(tf.OptionError, match="num_envs"):
+        FlockVectorEnv("line", num_envs=0)
