@@ -21,7 +21,14 @@ _NAMES = {
 
 def __getattr__(name: str) -> Any:
     if name in _NAMES:
-        return getattr(importlib.import_module(_NAMES[name]), name)
+        try:
+            module = importlib.import_module(_NAMES[name])
+        except ModuleNotFoundError as exc:
+            if exc.name in ("gymnasium", "pettingzoo"):
+                raise ImportError(f"trailerflock.env needs {exc.name}: pip install "
+                                  "'trailerflock[env]'") from None  # fmt: skip
+            raise
+        return getattr(module, name)
     raise AttributeError(f"module 'trailerflock.env' has no attribute {name!r}")
 
 
