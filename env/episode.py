@@ -43,6 +43,7 @@ class Episode:
         mode: str = "residual",
         controllers: Mapping[int, Any] | None = None,
         observers: Sequence[Observer] = (),
+        q: int | None = None,
     ):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -62,6 +63,7 @@ class Episode:
         self.ending: Ending | None = self.book.take(self.row)
         self.views: list[View] = self.flock.announce(self.row) if self.ending is None else []
         self.nominal = np.full((scenario.n, 3), np.nan)
+        self.q = len(scenario.obstacles) if q is None else q  # the discs an observation holds
 
     @property
     def tick(self) -> int:
@@ -78,7 +80,7 @@ class Episode:
 
     def observe(self, i: int, out: np.ndarray | None = None) -> np.ndarray:
         """Robot i's observation at the current tick (observation.encode of its knowledge)."""
-        return observation.encode(self.knowledge(i), out)
+        return observation.encode(self.knowledge(i), out, self.q)
 
     def step(self, actions: Mapping[int, np.ndarray]) -> StepData:
         """One tick: robot i's period with `actions[i]` (3,) (learners only); the world's row."""

@@ -8,7 +8,8 @@ The layout (docs/env.md), for n robots and q obstacles, d = 12 + 8 n + 3 q numbe
     flock    7n  its view of the flock, robot order (its own row = own; each peer's row the
                  newest message its links delivered, as its agent uses it)
     ages     n   how many ticks old each row is (0 for its own)
-    obstacles 3q x, y, radius of every disc
+    obstacles 3q x, y, radius of every disc (with `q` above the scenario's count, the rest
+                 are (0, 0, 0): radius 0, no disc; for families whose disc count varies)
     t        1   the time of the tick (s)
 
 The same function encodes a `Knowledge` for the environment and for a residual law that runs
@@ -42,16 +43,21 @@ def layout(n: int, q: int) -> dict[str, slice]:
     return out
 
 
-def encode(kn: Knowledge, out: np.ndarray | None = None) -> np.ndarray:
-    """The observation of robot `kn.me` (float64, `size(n, q)`)."""
-    n, q = kn.n, len(kn.obstacles)
+def encode(kn: Knowledge, out: np.ndarray | None = None, q: int | None = None) -> np.ndarray:
+    """The observation of robot `kn.me` (float64, `size(n, q)`; q default the discs' count,
+    a larger q pads with (0, 0, 0) rows)."""
+    n, have = kn.n, len(kn.obstacles)
+    q = have if q is None else q
+    if have > q:
+        raise ValueError(f"{have} discs do not fit an observation of {q}")
     obs = np.empty(size(n, q)) if out is None else out
     obs[0:7] = kn.flock[kn.me]
     obs[7:11] = kn.target
     at = 11 + 7 * n
     obs[11:at] = kn.flock.reshape(-1)
     obs[at : at + n] = kn.ages
-    obs[at + n : at + n + 3 * q] = np.asarray(kn.obstacles).reshape(-1)
+    obs[at + n : at + n + 3 * have] = np.asarray(kn.obstacles).reshape(-1)
+    obs[at + n + 3 * have : at + n + 3 * q] = 0.0
     obs[-1] = kn.t
     return obs
 
@@ -69,12 +75,15 @@ def bounds(n: int, q: int) -> tuple[np.ndarray, np.ndarray]:
 class PolicyLaw:
     """A policy (observation -> 3 numbers) as a residual law (agents/controllers.py): in any
     run its robot adds `policy(encode(knowledge))`, clipped to `bound`, to its LbCS sigma,
-    held over the period, exactly what the environment's residual action does."""
+    held over the period, exactly what the environment's residual action does (`max_obstacles`
+    as the environment's)."""
 
     policy: Callable[[np.ndarray], Any]
     bound: tuple[float, float, float] = (3.0, 6.0, 8.0)
+    max_obstacles: int | None = None
 
     def residual(self, kn: Knowledge) -> np.ndarray:
-        a = np.asarray(self.policy(encode(kn)), dtype=np.float64).reshape(3)
+        obs = encode(kn, q=self.max_obstacles)
+        a = np.asarray(self.policy(obs), dtype=np.float64).reshape(3)
         b = np.asarray(self.bound, dtype=np.float64)
         return np.clip(a, -b, b)

@@ -127,4 +127,4 @@ def final_observation(ep: Episode, i: int) -> np.ndarray:
     k = ep.row.tick
     kn = Knowledge(i, k, k * sc.H, sc.H, sc.dt, state, np.zeros(sc.n, np.int64), ep.params,
                    tuple(sc.ids))  # fmt: skip
-    return encode(kn)
+    return encode(kn, q=ep.q)

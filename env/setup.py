@@ -30,7 +30,9 @@ class Setup:
     to them. `controllers`: robot id or "*" -> the law of a robot that does not learn (as
     `tf.run`). `reward`: callable StepData -> n numbers or {id: number} (default `Reward()`).
     `render_mode` "rerun": each episode is recorded to `render_dir/episode-NNNN.rrd`, and to
-    the viewers at `connect` (rerun+http://HOST:PORT/proxy) or a web viewer (`serve_web`)."""
+    the viewers at `connect` (rerun+http://HOST:PORT/proxy) or a web viewer (`serve_web`).
+    `max_obstacles`: the discs an observation holds (default the first scenario's count; give
+    it for a family whose count varies: fewer discs are padded, observation.py)."""
 
     def __init__(
         self,
@@ -45,6 +47,7 @@ class Setup:
         render_dir: Path | str = "runs/env",
         connect: str | None = None,
         serve_web: bool = False,
+        max_obstacles: int | None = None,
     ):
         self.family = scenario if callable(scenario) else None
         self.base = None if callable(scenario) else as_scenario(scenario)
@@ -74,7 +77,11 @@ class Setup:
             for rid in self.ids:
                 if rid not in self.robots:
                     self.controllers.setdefault(rid, law)
-        self.n, self.q = first.n, len(first.obstacles)
+        self.n = first.n
+        self.q = len(first.obstacles) if max_obstacles is None else int(max_obstacles)
+        if self.q < len(first.obstacles):
+            raise OptionError(f"max_obstacles: scenario {first.name} has "
+                              f"{len(first.obstacles)} discs, more than {self.q}")  # fmt: skip
         b = first.referee.rise if bound is None else tuple(float(x) for x in bound)
         if len(b) != 3 or not all(np.isfinite(x) and x > 0 for x in b):
             raise OptionError(f"bound: expected 3 positive numbers, got {bound!r}")
@@ -99,15 +106,19 @@ class Setup:
     def episode(self, seed: int | None) -> Episode:
         """A new episode of `seed`, recorded if rendering."""
         sc = self.scenario_of(seed)
-        if sc.n != self.n or len(sc.obstacles) != self.q or tuple(sc.ids) != self.ids:
-            raise OptionError(f"scenario {sc.name} of seed {seed}: its robots or obstacles differ"
-                              " from the first episode's (the spaces would change)")  # fmt: skip
+        if sc.n != self.n or tuple(sc.ids) != self.ids:
+            raise OptionError(f"scenario {sc.name} of seed {seed}: its robots differ from the "
+                              "first episode's (the spaces would change)")  # fmt: skip
+        if len(sc.obstacles) > self.q:
+            raise OptionError(f"scenario {sc.name} of seed {seed}: {len(sc.obstacles)} discs, "
+                              f"more than the observation holds ({self.q}): give "
+                              "max_obstacles")  # fmt: skip
         sc, objects = with_laws(sc, self.controllers, False)
         observers = []
         if self.render_mode == "rerun":
             observers.append(self._recording(sc))
         self.episodes += 1
-        return Episode(sc, self.learners, self.action, objects, observers)
+        return Episode(sc, self.learners, self.action, objects, observers, q=self.q)
 
     def _recording(self, sc: Scenario):
         from ..recorder.node import InProcessRecording

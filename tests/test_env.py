@@ -324,3 +324,24 @@ def test_vector_env_several_learners_and_errors():
         vec.step(np.array([np.zeros((2, 3)), np.full((2, 3), np.nan)]))
     with pytest.raises(tf.OptionError, match="num_envs"):
         FlockVectorEnv("line", num_envs=0)
+
+
+def test_a_family_gives_a_scenario_per_episode():
+    def family(seed):
+        return tf.generate_one("discs", 0, seed, t_max=2.0)
+
+    counts = [len(family(s).obstacles) for s in range(6)]
+    with pytest.raises(tf.OptionError, match="max_obstacles"):
+        for s in range(6):
+            FlockParallelEnv(family, robots=["A2"]).reset(seed=s)
+    env = FlockParallelEnv(family, robots=["A2"], max_obstacles=max(counts))
+    part = layout(4, max(counts))
+    for s in range(6):
+        obs, _ = env.reset(seed=s)
+        sc = family(s)
+        discs = obs["A2"][part["obstacles"]].reshape(-1, 3)
+        assert np.array_equal(discs[: counts[s]], sc.flock_params().obstacles)
+        assert (discs[counts[s] :] == 0).all()
+        play(env, zero, seed=s)
+        assert same_arrays(env.episode.arrays(), inprocess.run(sc).arrays)
+    assert len(set(counts)) > 1  # the family's disc count varies
