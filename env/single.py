@@ -58,3 +58,8 @@ class FlockEnv(gym.Env):
         self.par.close()
 
 
+
+
+ENV_ID = "trailerflock/Flock-v0"
+if ENV_ID not in gym.registry:  # gym.make("trailerflock/Flock-v0", scenario="line", robot="A3")
+    gym.register(id=ENV_ID, entry_point="trailerflock.env.single:FlockEnv")

@@ -345,3 +345,17 @@ def test_a_family_gives_a_scenario_per_episode():
         play(env, zero, seed=s)
         assert same_arrays(env.episode.arrays(), inprocess.run(sc).arrays)
     assert len(set(counts)) > 1  # the family's disc count varies
+
+
+def test_gymnasium_make_and_its_render_check(tmp_path):
+    import gymnasium as gym
+    from gymnasium.utils.env_checker import check_env
+
+    import trailerflock.env.single  # noqa: F401 - registers trailerflock/Flock-v0
+
+    env = gym.make("trailerflock/Flock-v0", scenario=tf.load("line").with_time(t_max=2),
+                   robot="A3", render_mode="rerun", render_dir=tmp_path)  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        check_env(env.unwrapped)  # with its render check: render() gives the recording's path
+    assert env.unwrapped.render().endswith(".rrd") and list(tmp_path.glob("episode-*.rrd"))
