@@ -1734,6 +1734,547 @@ fail:
     return NULL;
 }
 
+/* ------------------------------------------------------------------ the batched flocks */
+
+/* K independent in-process flocks of one shape, one call per tick for all (agents/batch.py):
+ * the generalization of the fused lockstep to random links. Per env: a ring of its R most
+ * recent true rows (hist (K, R, n, 7), row m at m % R), every directed link's parameters
+ * (LK_* below, [e][src][dst]) and its seed; per agent the PeerBuffer's rows and ticks (rows
+ * (K, n, n, 7), used (K, n, n) int64: agent i's row of peer j). `batch_views` is
+ * PeerBuffer.view at each env's tick; `batch_step` is each agent's period by `agent_period`
+ * (its view, its action, its robot's plant) and the world's numbers of the new row, as
+ * fused_tick computes them. Pinned bitwise to the agents by tests/test_batch.py. */
+enum {
+    LK_DELAY, LK_JITTER, LK_DROP, LK_BURST, LK_TO_BAD, LK_TO_GOOD, LK_LOSS_GOOD, LK_LOSS_BAD,
+    LK_P_BAD, LK_RANGE, LK_RANGE_EXP, N_LINK
+};
+enum { ST_DROP = 1, ST_JITTER = 2, ST_BURST = 3, ST_BURST_LOSS = 4, ST_RANGE = 5 };
+
+static uint64_t splitmix64(uint64_t x)
+{
+    x += 0x9E3779B97F4A7C15ULL;
+    x = (x ^ (x >> 30)) * 0xBF58476D1CE4E5B9ULL;
+    x = (x ^ (x >> 27)) * 0x94D049BB133111EBULL;
+    return x ^ (x >> 31);
+}
+
+/* delay.uniform: a reproducible uniform number in [0, 1) for one (stream, link, tick). */
+static double link_uniform(uint64_t seed, long stream, long src, long dst, long tick)
+{
+    uint64_t x = splitmix64(seed);
+    x = splitmix64(x ^ (uint64_t)(int64_t)stream);
+    x = splitmix64(x ^ (uint64_t)(int64_t)src);
+    x = splitmix64(x ^ (uint64_t)(int64_t)dst);
+    x = splitmix64(x ^ (uint64_t)(int64_t)tick);
+    return (double)(x >> 11) * (1.0 / 9007199254740992.0);
+}
+
+/* Exact products and sums (Dekker, Knuth) for `py_hypot`. */
+static void exact_mul(double x, double y, double *hi, double *lo)
+{
+    double t = x * 134217729.0, xh = t - (t - x), xl = x - xh;
+    double u = y * 134217729.0, yh = u - (u - y), yl = y - yh;
+    double p = x * y;
+    *hi = p;
+    *lo = ((xh * yh - p) + xh * yl + xl * yh) + xl * yl;
+}
+
+static void fast_sum(double a, double b, double *hi, double *lo)
+{
+    double x = a + b;
+    *hi = x;
+    *lo = (a - x) + b;
+}
+
+/* math.hypot(x, y) as CPython computes it (its vector_norm of two numbers: scaled, compensated
+ * sum of squares, one differential correction), not libm's hypot, whose last bit can differ:
+ * the range test of a link compares this distance (PeerBuffer._in_range). */
+static double py_hypot(double x, double y)
+{
+    double v[2] = {fabs(x), fabs(y)};
+    double mx = v[0] > v[1] ? v[0] : v[1];
+    if (isinf(v[0]) || isinf(v[1]))
+        return INFINITY;
+    if (isnan(x) || isnan(y))
+        return NAN;
+    if (mx == 0.0)
+        return mx;
+    int e;
+    frexp(mx, &e);
+    if (e < -1023) { /* subnormal: as CPython, through DBL_MIN */
+        const double dmin = 2.2250738585072014e-308;
+        return dmin * py_hypot(x / dmin, y / dmin);
+    }
+    double scale = ldexp(1.0, -e), csum = 1.0, f1 = 0.0, f2 = 0.0, hi, lo, shi, slo;
+    for (int i = 0; i < 2; i++) {
+        double z = v[i] * scale;
+        exact_mul(z, z, &hi, &lo);
+        fast_sum(csum, hi, &shi, &slo);
+        csum = shi;
+        f1 += lo;
+        f2 += slo;
+    }
+    double h = sqrt(csum - 1.0 + (f1 + f2));
+    exact_mul(-h, h, &hi, &lo);
+    fast_sum(csum, hi, &shi, &slo);
+    csum = shi;
+    f1 += lo;
+    f2 += slo;
+    double r = csum - 1.0 + (f1 + f2);
+    h += r / (2.0 * h);
+    return h / scale;
+}
+
+/* Borrow obj's buffer as `count` int64 (numpy's int64: "l" or "q"). */
+static int64_t *int64s(Buffers *bs, PyObject *obj, Py_ssize_t count, int writable,
+                       const char *name)
+{
+    Py_buffer *v = &bs->view[bs->used];
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, v, flags) < 0)
+        return NULL;
+    bs->used++;
+    if (!(is_format(v, "l") || is_format(v, "q")) || v->itemsize != 8) {
+        PyErr_Format(PyExc_TypeError, "%s: expected contiguous int64", name);
+        return NULL;
+    }
+    if (v->len != count * 8) {
+        PyErr_Format(PyExc_ValueError, "%s: %zd bytes, expected %zd int64", name, v->len, count);
+        return NULL;
+    }
+    return (int64_t *)v->buf;
+}
+
+typedef struct {
+    Py_ssize_t K, n, R;
+    double *hist;          /* (K, R, n, 7) */
+    const int64_t *tick;   /* (K) each env's tick */
+    double *rows;          /* (K, n, n, 7) each agent's PeerBuffer.rows */
+    int64_t *used;         /* (K, n, n) their ticks */
+} Ring;
+
+static inline double *ring_row(const Ring *r, Py_ssize_t e, long m)
+{
+    return r->hist + ((e * r->R + m % r->R) * r->n) * 7;
+}
+
+/* The arrival tick of message k on a link (CommModel.arrival; -1: dropped), the link's
+ * Gilbert-Elliott state `bad` advanced to tick k first (CommModel.bad_state: stationary at tick
+ * 1, one step per tick). Called once per tick, in tick order. */
+static double link_arrival(const double *lk, uint64_t seed, long src, long dst, long k, double *bad)
+{
+    if (k == 0)
+        return 0.0;
+    int burst = lk[LK_BURST] != 0.0;
+    if (burst) {
+        double u = link_uniform(seed, ST_BURST, src, dst, k);
+        double p_next = k == 1 ? lk[LK_P_BAD] : (*bad != 0.0 ? 1 - lk[LK_TO_GOOD] : lk[LK_TO_BAD]);
+        *bad = u < p_next ? 1.0 : 0.0;
+    }
+    double drop = lk[LK_DROP];
+    if (drop > 0 && link_uniform(seed, ST_DROP, src, dst, k) < drop)
+        return -1.0;
+    if (burst) {
+        double p = *bad != 0.0 ? lk[LK_LOSS_BAD] : lk[LK_LOSS_GOOD];
+        if (p > 0 && link_uniform(seed, ST_BURST_LOSS, src, dst, k) < p)
+            return -1.0;
+    }
+    long jitter = (long)lk[LK_JITTER], extra = 0;
+    if (jitter)
+        extra = (long)(link_uniform(seed, ST_JITTER, src, dst, k) * (double)(jitter + 1));
+    return (double)(k + (long)lk[LK_DELAY] + extra);
+}
+
+/* CommModel.out_of_range of message m (m >= 1) sent from `d` m away. */
+static int link_out_of_range(const double *lk, uint64_t seed, long src, long dst, long m, double d)
+{
+    double range = lk[LK_RANGE];
+    if (isinf(range))
+        return 0;
+    if (!(d <= range))
+        return 1;
+    if (lk[LK_RANGE_EXP] > 0) {
+        double p = pow(d / range, lk[LK_RANGE_EXP]);
+        return link_uniform(seed, ST_RANGE, src, dst, m) < p;
+    }
+    return 0;
+}
+
+/* PeerBuffer.view of every agent of env e at its tick k: message k's arrival on every link,
+ * then for each peer j the newest message m <= k that has arrived by k, is not lost and is newer
+ * than the row kept (a ranged link judged against the receiver's own tractor at tick m). */
+static void views_env(const Ring *r, Py_ssize_t e, const double *links, uint64_t seed,
+                      double *chain, double *arr)
+{
+    Py_ssize_t n = r->n, R = r->R;
+    long k = (long)r->tick[e];
+    for (Py_ssize_t src = 0; src < n; src++)
+        for (Py_ssize_t dst = 0; dst < n; dst++) {
+            if (src == dst)
+                continue;
+            Py_ssize_t l = (e * n + src) * n + dst;
+            arr[l * R + k % R] =
+                link_arrival(links + l * N_LINK, seed, (long)src, (long)dst, k, chain + l);
+        }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double *rows = r->rows + (e * n + i) * n * 7;
+        int64_t *used = r->used + (e * n + i) * n;
+        for (Py_ssize_t j = 0; j < n; j++) {
+            if (j == i)
+                continue;
+            Py_ssize_t l = (e * n + j) * n + i;
+            const double *lk = links + l * N_LINK;
+            long lo = k - (long)lk[LK_DELAY] - (long)lk[LK_JITTER];
+            if (lo < (long)used[j] + 1)
+                lo = (long)used[j] + 1;
+            for (long m = k; m >= lo; m--) {
+                double a = arr[l * R + m % R];
+                if (a < 0 || a > (double)k)
+                    continue;
+                const double *msg = ring_row(r, e, m) + 7 * j, *own = ring_row(r, e, m) + 7 * i;
+                if (!isinf(lk[LK_RANGE]) &&
+                    link_out_of_range(lk, seed, (long)j, (long)i, m,
+                                      py_hypot(msg[0] - own[0], msg[1] - own[1])))
+                    continue;
+                memcpy(rows + 7 * j, msg, sizeof(double) * 7);
+                used[j] = m;
+                break;
+            }
+        }
+        memcpy(rows + 7 * i, ring_row(r, e, k) + 7 * i, sizeof(double) * 7);
+        used[i] = k;
+    }
+}
+
+/* batch_views(hist (K, R, n, 7), tick (K) int64, links (K, n, n, N_LINK), seeds (K) int64 (the
+ * seed's 64 bits), chain (K, n, n) in/out, arrival (K, n, n, R) in/out, rows (K, n, n, 7)
+ * in/out, used (K, n, n) int64 in/out, n, R): every agent's view at its env's tick, once per
+ * tick (the burst chains advance by one). */
+static PyObject *py_batch_views(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Buffers bs = {.used = 0};
+    Ring r;
+    const double *links;
+    const int64_t *seeds;
+    double *chain, *arr;
+    Py_ssize_t nt;
+    if (!check_nargs(nargs, 10, "batch_views"))
+        return NULL;
+    r.n = PyLong_AsSsize_t(args[8]);
+    r.R = PyLong_AsSsize_t(args[9]);
+    if (PyErr_Occurred())
+        return NULL;
+    Py_buffer tv;
+    if (PyObject_GetBuffer(args[1], &tv, PyBUF_C_CONTIGUOUS) < 0)
+        return NULL;
+    nt = tv.len / 8;
+    PyBuffer_Release(&tv);
+    r.K = nt;
+    Py_ssize_t K = r.K, n = r.n, R = r.R;
+    if (n < 1 || R < 1) {
+        PyErr_SetString(PyExc_ValueError, "batch_views: bad n or R");
+        return NULL;
+    }
+    if (!(r.hist = doubles(&bs, args[0], K * R * n * 7, 1, "hist", NULL)) ||
+        !(r.tick = int64s(&bs, args[1], K, 0, "tick")) ||
+        !(links = doubles(&bs, args[2], K * n * n * N_LINK, 0, "links", NULL)) ||
+        !(seeds = int64s(&bs, args[3], K, 0, "seeds")) ||
+        !(chain = doubles(&bs, args[4], K * n * n, 1, "chain", NULL)) ||
+        !(arr = doubles(&bs, args[5], K * n * n * R, 1, "arrival", NULL)) ||
+        !(r.rows = doubles(&bs, args[6], K * n * n * 7, 1, "rows", NULL)) ||
+        !(r.used = int64s(&bs, args[7], K * n * n, 1, "used")))
+        goto fail;
+    for (Py_ssize_t e = 0; e < K; e++)
+        if (r.tick[e] < 0) {
+            PyErr_SetString(PyExc_ValueError, "batch_views: negative tick");
+            goto fail;
+        }
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t e = 0; e < K; e++)
+        views_env(&r, e, links, (uint64_t)seeds[e], chain, arr);
+    Py_END_ALLOW_THREADS
+    release(&bs);
+    Py_RETURN_NONE;
+fail:
+    release(&bs);
+    return NULL;
+}
+
+typedef struct {
+    Ring r;
+    int model, exact_model;
+    long steps;
+    double dt;
+    /* per env: the law (sc (K, N_SCALARS), off, hd (K, n, 2), obst (K, q, 3)), geometry
+     * (K, n, 4) or NULL, true L1/2 (K, n), conv (K, 4), last tick (K) */
+    const double *sc, *off, *hd, *obst, *geom, *hl, *conv;
+    const int64_t *last;
+    Py_ssize_t q;
+    const double *act, *add;    /* (K, n, 3) or NULL; (K, n) 0/1 */
+    /* the plants (ppar NULL: none): params (K, n, N_PLANT), state (K, n, N_PSTATE) in/out,
+     * normals xi (K, n, C, steps, 3) with pos (K) the period of each env's chunk */
+    const double *ppar, *xi;
+    double *pst;
+    const int64_t *pos;
+    Py_ssize_t chunk;
+    /* outputs */
+    double *state, *sigma, *bad_step, *bad_state, *lyap, *clr, *pw, *stop, *pout;
+    int64_t *age;
+    /* scratch */
+    double *s, *sg0, *s_bad, *acc, *ages;
+    Period p;
+} Batch;
+
+/* Env e's tick: each agent's period from its view, the new row into the ring, the world's
+ * clearances and L of it, P over the period, the stop flag; 0, or -1 out of memory. */
+static int batch_env(Batch *b, Py_ssize_t e)
+{
+    const Ring *r = &b->r;
+    Py_ssize_t n = r->n, len = 7 * n;
+    long k = (long)r->tick[e];
+    Law L = {.sc = b->sc + e * N_SCALARS, .off = b->off + e * 2 * n, .hd = b->hd + e * 2 * n,
+             .obst = b->obst + e * 3 * b->q, .n = n, .q = b->q};
+    const double *Sk = ring_row(r, e, k);
+    double *state = b->state + e * len, *sigma = b->sigma + e * 3 * n;
+    Period *p = &b->p;
+    p->L = &L;
+    int any_bad = 0, current = 1;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const int64_t *used = r->used + (e * n + i) * n;
+        int64_t oldest = k;
+        for (Py_ssize_t j = 0; j < n; j++) {
+            b->ages[j] = (double)k - (double)used[j]; /* Stateless: tick - used as float64 */
+            if (j != i && used[j] < oldest)
+                oldest = used[j];
+        }
+        int64_t age = k - oldest > 0 ? k - oldest : 0; /* Row.peer_age (used[me] = k) */
+        b->age[e * n + i] = age;
+        current &= age == 0;
+        p->me = i;
+        p->first = r->rows + (e * n + i) * len;
+        p->rows = NULL;
+        p->known = NULL;
+        p->span = 0;
+        p->age = b->ages;
+        p->act = NULL;
+        p->act_add = 0;
+        if (b->act && !isnan(b->act[(e * n + i) * 3])) {
+            p->act = b->act + (e * n + i) * 3;
+            p->act_add = b->add[e * n + i] != 0.0;
+        }
+        Plant pl;
+        p->plant = NULL;
+        if (b->ppar) { /* its OwnPlant: this period's normals of the env's chunk */
+            pl.me = i;
+            pl.par = b->ppar + (e * n + i) * N_PLANT;
+            pl.st = b->pst + (e * n + i) * N_PSTATE;
+            pl.xi = b->xi + (((e * n + i) * b->chunk + b->pos[e]) * b->steps) * 3;
+            p->plant = &pl;
+        }
+        long bad = agent_period(p, b->s, b->sg0, b->s_bad);
+        if (bad < -1)
+            return -1;
+        if (p->plant)
+            memcpy(b->pout + (e * n + i) * 6, pl.st + S_ACT0, sizeof(double) * 6);
+        memcpy(state + 7 * i, b->s + 7 * i, sizeof(double) * 7);
+        memcpy(sigma + 3 * i, b->sg0 + 3 * i, sizeof(double) * 3);
+        b->bad_step[e * n + i] = (double)bad;
+        double *sb = b->bad_state + (e * n + i) * len;
+        if (bad >= 0) {
+            memcpy(sb, b->s_bad, sizeof(double) * (size_t)len);
+            any_bad = 1;
+        } else
+            for (Py_ssize_t x = 0; x < len; x++)
+                sb[x] = NAN;
+    }
+    double *Sn = ring_row(r, e, k + 1);
+    memcpy(Sn, state, sizeof(double) * (size_t)len);
+    /* the world's take(): clearances and L of row k + 1, P over the period from row k */
+    Work w;
+    double local[LOCAL_DOUBLES];
+    double *clr = b->clr + e * 12;
+    if (!work_init(&w, n, L.q, 0, local))
+        return -1;
+    clearances(Sn, &L, &w, -1, -1, b->geom ? b->geom + e * 4 * n : NULL, clr);
+    work_free(&w);
+    if (!work_init(&w, n, L.q, 0, local))
+        return -1;
+    b->lyap[e] = lyapunov(Sn, &L, &w);
+    work_free(&w);
+    if (!b->ppar && b->exact_model && current) /* Lockstep.exact: P is 0 */
+        b->pw[e] = 0.0;
+    else {
+        const double *acc = sigma; /* Row.accel */
+        if (b->ppar) {
+            const double *po = b->pout + e * n * 6;
+            for (Py_ssize_t i = 0; i < n; i++)
+                for (int c = 0; c < 3; c++)
+                    b->acc[3 * i + c] = po[6 * i + c] + po[6 * i + 3 + c];
+            acc = b->acc;
+        }
+        if (!work_init(&w, n, L.q, 0, local))
+            return -1;
+        b->pw[e] = power_at(Sk, &L, &w, acc, b->hl + e * n);
+        work_free(&w);
+    }
+    /* as fused_tick: a report, outside the domain of L or not finite, perhaps converged; and
+     * the last tick */
+    const double *conv = b->conv + 4 * e;
+    int finite = 1, rest = 1;
+    for (Py_ssize_t x = 0; x < len; x++)
+        finite &= isfinite(Sn[x]) != 0;
+    for (Py_ssize_t i = 0; i < n; i++)
+        for (int c = 4; c < 7; c++)
+            rest &= fabs(S(Sn, i, c)) < conv[3];
+    int inside = clr[0] > 0.0 && clr[4] > 0.0 && clr[9] > 0.0;
+    int near = rest && hypot(Sn[0] - conv[0], Sn[1] - conv[1]) <= conv[2];
+    b->stop[e] = (any_bad || !finite || !inside || near || k + 1 >= (long)b->last[e]) ? 1.0 : 0.0;
+    return 0;
+}
+
+/* batch_step(hist, tick, rows, used, n, R, sc (K, N_SCALARS), off (K, n, 2), hd (K, n, 2),
+ * obst (K, q, 3), model, exact_model, dt, steps, action (K, n, 3) or (0,), add (K, n),
+ * params (K, n, N_PLANT) or (0,), pstate (K, n, N_PSTATE), xi (K, n, C, steps, 3), pos (K) int64,
+ * geometry (K, n, 4) or (0,), half_l1 (K, n), conv (K, 4), last (K) int64, state (K, n, 7),
+ * sigma (K, n, 3), peer_age (K, n) int64, bad_step (K, n), bad_state (K, n, n, 7), lyap (K),
+ * clear (K, 12), power (K), stop (K), plant_out (K, n, 6)): every env's tick from the views of
+ * batch_views (rows, used), its new row written into the ring at tick + 1 (the caller advances
+ * tick). An action row whose first number is NaN: that robot's law. */
+static PyObject *py_batch_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Buffers bs = {.used = 0}, bo = {.used = 0};
+    Batch b;
+    memset(&b, 0, sizeof b);
+    Ring *r = &b.r;
+    if (!check_nargs(nargs, 34, "batch_step"))
+        return NULL;
+    r->n = PyLong_AsSsize_t(args[4]);
+    r->R = PyLong_AsSsize_t(args[5]);
+    b.model = (int)PyLong_AsLong(args[10]);
+    b.exact_model = PyObject_IsTrue(args[11]);
+    b.dt = PyFloat_AsDouble(args[12]);
+    b.steps = PyLong_AsLong(args[13]);
+    if (PyErr_Occurred() || b.exact_model < 0)
+        return NULL;
+    Py_buffer tv;
+    if (PyObject_GetBuffer(args[1], &tv, PyBUF_C_CONTIGUOUS) < 0)
+        return NULL;
+    r->K = tv.len / 8;
+    PyBuffer_Release(&tv);
+    Py_ssize_t K = r->K, n = r->n, R = r->R, nq, nact, npar, ngeom, nxi;
+    if (n < 1 || R < 2 || b.steps < 0 || b.model < 0 || b.model >= N_MODELS ||
+        b.model == M_COMPENSATE || b.model == M_INFLATE) {
+        PyErr_SetString(PyExc_ValueError, "batch_step: bad n, R, steps or model");
+        return NULL;
+    }
+    if (!(r->hist = doubles(&bs, args[0], K * R * n * 7, 1, "hist", NULL)) ||
+        !(r->tick = int64s(&bs, args[1], K, 0, "tick")) ||
+        !(r->rows = doubles(&bs, args[2], K * n * n * 7, 0, "rows", NULL)) ||
+        !(r->used = int64s(&bs, args[3], K * n * n, 0, "used")) ||
+        !(b.sc = doubles(&bs, args[6], K * N_SCALARS, 0, "scalars", NULL)) ||
+        !(b.off = doubles(&bs, args[7], K * 2 * n, 0, "offsets", NULL)) ||
+        !(b.hd = doubles(&bs, args[8], K * 2 * n, 0, "headings", NULL)) ||
+        !(b.obst = doubles(&bs, args[9], -1, 0, "obstacles", &nq)) ||
+        !(b.act = doubles(&bs, args[14], -1, 0, "action", &nact)) ||
+        !(b.add = doubles(&bs, args[15], K * n, 0, "add", NULL)) ||
+        !(b.ppar = doubles(&bs, args[16], -1, 0, "params", &npar)) ||
+        !(b.geom = doubles(&bs, args[20], -1, 0, "geometry", &ngeom)) ||
+        !(b.hl = doubles(&bs, args[21], K * n, 0, "half_l1", NULL)) ||
+        !(b.conv = doubles(&bs, args[22], K * 4, 0, "conv", NULL)) ||
+        !(b.last = int64s(&bs, args[23], K, 0, "last")))
+        goto fail;
+    if (nq % (3 * K) || (nact && nact != K * n * 3) || (npar && npar != K * n * N_PLANT) ||
+        (ngeom && ngeom != K * n * 4)) {
+        PyErr_SetString(PyExc_ValueError, "batch_step: obstacles, action, params or geometry");
+        goto fail;
+    }
+    b.q = nq / (3 * K);
+    if (!nact)
+        b.act = NULL;
+    if (!ngeom)
+        b.geom = NULL;
+    if (!npar)
+        b.ppar = NULL;
+    else if (!(b.pst = doubles(&bs, args[17], K * n * N_PSTATE, 1, "plant_state", NULL)) ||
+             !(b.xi = doubles(&bs, args[18], -1, 0, "xi", &nxi)) ||
+             !(b.pos = int64s(&bs, args[19], K, 0, "pos")))
+        goto fail;
+    if (b.ppar) {
+        Py_ssize_t per = K * n * b.steps * 3;
+        b.chunk = per ? nxi / per : 0;
+        if (!per || nxi % per || b.chunk < 1) {
+            PyErr_SetString(PyExc_ValueError, "batch_step: xi (K, n, C, steps, 3)");
+            goto fail;
+        }
+        for (Py_ssize_t e = 0; e < K; e++)
+            if (b.pos[e] < 0 || b.pos[e] >= b.chunk) {
+                PyErr_SetString(PyExc_ValueError, "batch_step: pos outside the chunk");
+                goto fail;
+            }
+    }
+    if (!(b.state = doubles(&bo, args[24], K * n * 7, 1, "state", NULL)) ||
+        !(b.sigma = doubles(&bo, args[25], K * n * 3, 1, "sigma", NULL)) ||
+        !(b.age = int64s(&bo, args[26], K * n, 1, "peer_age")) ||
+        !(b.bad_step = doubles(&bo, args[27], K * n, 1, "bad_step", NULL)) ||
+        !(b.bad_state = doubles(&bo, args[28], K * n * n * 7, 1, "bad_state", NULL)) ||
+        !(b.lyap = doubles(&bo, args[29], K, 1, "lyap", NULL)) ||
+        !(b.clr = doubles(&bo, args[30], K * 12, 1, "clear", NULL)) ||
+        !(b.pw = doubles(&bo, args[31], K, 1, "power", NULL)) ||
+        !(b.stop = doubles(&bo, args[32], K, 1, "stop", NULL)) ||
+        !(b.pout = doubles(&bo, args[33], K * n * 6, 1, "plant_out", NULL)))
+        goto fail;
+    for (Py_ssize_t e = 0; e < K; e++)
+        if (r->tick[e] < 0) {
+            PyErr_SetString(PyExc_ValueError, "batch_step: negative tick");
+            goto fail;
+        }
+    Py_ssize_t len = 7 * n;
+    double *mem = malloc(sizeof(double) * (size_t)(2 * len + 3 * n + 3 * n + n));
+    void *scratch = period_scratch(&b.p, n, b.q);
+    if (!mem || !scratch) {
+        free(mem);
+        free(scratch);
+        release(&bo);
+        NOMEM();
+    }
+    b.s = mem;
+    b.s_bad = b.s + len;
+    b.sg0 = b.s_bad + len;
+    b.acc = b.sg0 + 3 * n;
+    b.ages = b.acc + 3 * n;
+    b.p.model = b.model;
+    b.p.dt = b.dt;
+    b.p.steps = b.steps;
+    b.p.trail = NULL;
+    int err = 0;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t e = 0; e < K && !err; e++)
+        err = batch_env(&b, e) < 0;
+    Py_END_ALLOW_THREADS
+    free(mem);
+    free(scratch);
+    release(&bo);
+    if (err)
+        NOMEM();
+    release(&bs);
+    Py_RETURN_NONE;
+fail:
+    release(&bo);
+    release(&bs);
+    return NULL;
+}
+
+/* hypot(x, y) -> math.hypot's bits (py_hypot; for tests). */
+static PyObject *py_batch_hypot(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (!check_nargs(nargs, 2, "hypot"))
+        return NULL;
+    double x = PyFloat_AsDouble(args[0]), y = PyFloat_AsDouble(args[1]);
+    if (PyErr_Occurred())
+        return NULL;
+    return PyFloat_FromDouble(py_hypot(x, y));
+}
+
 static PyMethodDef methods[] = {
     {"gradient", (PyCFunction)(void (*)(void))py_gradient, METH_FASTCALL, "f, g into outputs."},
     {"sigma", (PyCFunction)(void (*)(void))py_sigma, METH_FASTCALL, "sigma into out."},
@@ -1747,6 +2288,9 @@ static PyMethodDef methods[] = {
     {"feasible", (PyCFunction)(void (*)(void))py_feasible, METH_FASTCALL, "In the domain."},
     {"peer_period", (PyCFunction)(void (*)(void))py_peer_period, METH_FASTCALL, "A period."},
     {"lockstep", (PyCFunction)(void (*)(void))py_lockstep, METH_FASTCALL, "Fused lockstep."},
+    {"batch_views", (PyCFunction)(void (*)(void))py_batch_views, METH_FASTCALL, "K flocks' views."},
+    {"batch_step", (PyCFunction)(void (*)(void))py_batch_step, METH_FASTCALL, "K flocks' tick."},
+    {"hypot", (PyCFunction)(void (*)(void))py_batch_hypot, METH_FASTCALL, "math.hypot's bits."},
     {NULL, NULL, 0, NULL},
 };
 
