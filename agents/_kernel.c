@@ -1801,9 +1801,15 @@ static double py_hypot(double x, double y)
         return mx;
     int e;
     frexp(mx, &e);
-    if (e < -1023) { /* subnormal: as CPython, through DBL_MIN */
-        const double dmin = 2.2250738585072014e-308;
-        return dmin * py_hypot(x / dmin, y / dmin);
+    if (e < -1023) { /* ldexp(1, -e) would overflow: CPython divides by the largest instead */
+        double cs = 1.0, frac = 0.0;
+        for (int i = 0; i < 2; i++) {
+            double z = v[i] / mx, old = cs;
+            z = z * z;
+            cs += z;
+            frac += (old - cs) + z;
+        }
+        return mx * sqrt(cs - 1.0 + frac);
     }
     double scale = ldexp(1.0, -e), csum = 1.0, f1 = 0.0, f2 = 0.0, hi, lo, shi, slo;
     for (int i = 0; i < 2; i++) {

@@ -1,0 +1,192 @@
+"""The batched flocks (agents/batch.py, `kernel.batch_views` / `batch_step`) are the agents bit
+for bit: for K envs with their own comm seeds, every agent's view equals
+`AgentFlock.announce`'s, and every new row (state, sigma, peer_age, plant) and the world's
+numbers of it (Lockstep's L, clearances and P) equal the agents' path with the same actions,
+under every covered peer model, over delayed, jittered, dropped, bursty and ranged links with
+robots that do not move as the model."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import trailerflock as tf
+from trailerflock.agents import _kernel
+from trailerflock.agents.batch import MODELS, BatchFlock, uncovered
+from trailerflock.agents.controllers import ControllerSpec
+from trailerflock.agents.stepping import Action
+from trailerflock.experiment.inprocess import AgentFlock
+from trailerflock.world.assembler import start_row
+from trailerflock.world.lockstep import Lockstep
+
+SEEDS = (1, 2, 3)
+TICKS = 150
+
+
+def scenario(seed: int, model: str, t_max: float = 30.0, **comm) -> tf.Scenario:
+    """The arrowhead over lossy links: delay 0.2 s, jitter, drop 0.1, a burst on every link,
+    two ranged links; the `mild` plant."""
+    base = tf.load("arrowhead")
+    ids = base.ids
+    settings = dict(
+        delay=0.2, jitter=0.1, drop=0.1, seed=seed, peer_model=model,
+        burst={"to_bad": 0.05, "to_good": 0.3},
+        links=[{"from": ids[1], "to": ids[0], "range": 9.0, "range_exponent": 2.0},
+               {"from": ids[2], "to": ids[3], "range": 8.0}],
+    )  # fmt: skip
+    settings.update(comm)
+    return base.with_comm(**settings).with_plant_file("mild").with_time(t_max=t_max)
+
+
+class Oracle:
+    """One env on the agents' path: AgentFlock with the world's Lockstep."""
+
+    def __init__(self, sc: tf.Scenario):
+        self.flock = AgentFlock(sc)
+        self.book = Lockstep(sc)
+        self.row = start_row(sc)
+        self.book.take(self.row)
+
+    def step(self, views, actions: np.ndarray, add: np.ndarray):
+        acts = [None if np.isnan(a[0]) else Action(i, a.copy(), bool(p))
+                for i, (a, p) in enumerate(zip(actions, add, strict=True))]  # fmt: skip
+        self.row = self.flock.answer(views, acts)
+        return self.book.take(self.row)
+
+
+def _actions(rng: np.random.Generator, K: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Robot 1 a residual, robot 3 a held sigma, the others (NaN) their law."""
+    acts = np.full((K, n, 3), np.nan)
+    add = np.zeros((K, n), bool)
+    acts[:, 1] = rng.normal(scale=0.02, size=(K, 3))
+    add[:, 1] = True
+    acts[:, 3] = rng.normal(scale=0.05, size=(K, 3))
+    return acts, add
+
+
+def _same(a, b) -> bool:
+    return np.asarray(a, np.float64).tobytes() == np.asarray(b, np.float64).tobytes()
+
+
+def check_tick(bf: BatchFlock, oracles: list[Oracle], k: int, rng) -> None:
+    """One tick of the batch against every env's agents."""
+    V, U = bf.views()
+    acts, add = _actions(rng, bf.K, bf.n)
+    out = bf.step(acts, add)
+    for e, orc in enumerate(oracles):
+        views = orc.flock.announce(orc.row)
+        for i, v in enumerate(views):
+            assert v.tick == k
+            assert _same(v.view, V[e, i]), (k, e, i)
+            assert np.array_equal(v.used, U[e, i]), (k, e, i, v.used, U[e, i])
+        ending = orc.step(views, acts[e], add[e])
+        r, log = orc.row, orc.book.log
+        assert _same(r.state, out.state[e]) and _same(r.sigma, out.sigma[e]), (k, e)
+        assert np.array_equal(r.peer_age, out.peer_age[e]), (k, e)
+        assert _same(r.plant, out.plant[e]), (k, e)
+        assert _same(log.lyapunov[-1], out.lyapunov[e]), (k, e)
+        assert _same(orc.book.clearances(r.state), out.clearance[e]), (k, e)
+        assert _same(log.clearance[-1], out.clearance[e, [0, 4]]), (k, e)
+        assert _same(log.power[-1], out.power[e]), (k, e)
+        assert ending is None or out.stop[e], (k, e, ending)  # every ending is flagged
+        row = bf.row(e)
+        assert row.tick == r.tick and _same(row.state, r.state) and row.t == r.t
+        assert [v.as_dict() for v in row.reports] == [v.as_dict() for v in r.reports]
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_batch_is_the_agents_bit_for_bit(model):
+    scs = [scenario(s, model) for s in SEEDS]
+    bf = BatchFlock(scs)
+    oracles = [Oracle(sc) for sc in scs]
+    rng = np.random.default_rng(7)
+    for k in range(TICKS):
+        check_tick(bf, oracles, k, rng)
+    assert (bf.tick == TICKS).all()
+    # the links did lose messages: stale rows were used, and some of them by range
+    ages = np.array([a for o in oracles for a in o.book.log.peer_age])
+    assert ages.max() >= 3
+    assert sum(a.buffer.range_lost for o in oracles for a in o.flock.agents) > 0
+
+
+def test_reset_mid_run_reproduces():
+    scs = [scenario(s, "predict") for s in SEEDS]
+    bf = BatchFlock(scs)
+    rng = np.random.default_rng(3)
+    first = []
+    for _ in range(40):
+        bf.views()
+        acts, add = _actions(rng, bf.K, bf.n)
+        first.append((acts, add, bf.step(acts, add).state[1].copy()))
+    bf.reset(1)
+    assert bf.tick.tolist() == [40, 0, 40]
+    for acts, add, state in first:
+        bf.views()
+        assert _same(bf.step(acts, add).state[1], state)
+    # a new scenario of the same shape: env 1 is that scenario's agents
+    other = scenario(9, "predict")
+    bf.reset(1, other)
+    orc = Oracle(other)
+    oracles = [orc]
+    for k in range(30):
+        V, U = bf.views()
+        acts, add = _actions(rng, bf.K, bf.n)
+        out = bf.step(acts, add)
+        views = orc.flock.announce(orc.row)
+        assert all(_same(v.view, V[1, i]) for i, v in enumerate(views)), k
+        oracles[0].step(views, acts[1], add[1])
+        assert _same(orc.row.state, out.state[1]), k
+    with pytest.raises(ValueError, match="shape"):
+        bf.reset(0, scenario(1, "hold"))
+
+
+def test_uncovered_names_what_the_batch_cannot_run():
+    sc = scenario(1, "predict")
+    assert uncovered(sc) is None
+    assert "pose noise" in uncovered(sc.with_plant(pose_noise=0.01))
+    apf = sc.with_controllers({"A2": ControllerSpec("apf")})
+    assert "LbCS" in uncovered(apf)
+    assert "compensate" in uncovered(scenario(1, "compensate"))
+    with pytest.raises(ValueError, match="pose noise"):
+        BatchFlock([sc, sc.with_plant(pose_noise=0.01)])
+
+
+def test_a_contact_stops_its_env():
+    """Held accelerations that drive two robots into each other: the env stops at the row the
+    world ends the run at (its agents' bad step reported), the other envs run on."""
+    scs = [scenario(s, "predict", t_max=30.0) for s in SEEDS]
+    bf = BatchFlock(scs)
+    orc = Oracle(scs[0])
+    stopped = None
+    for k in range(200):
+        V, U = bf.views()
+        acts = np.full((bf.K, bf.n, 3), np.nan)
+        acts[0, 1] = (1.0, 0.8, 0.0)  # A2 at full throttle, turning
+        add = np.zeros((bf.K, bf.n), bool)
+        out = bf.step(acts, add)
+        ending = orc.step(orc.flock.announce(orc.row), acts[0], add[0])
+        assert _same(orc.row.state, out.state[0]), k
+        if ending is not None:
+            assert out.stop[0] and ending.outcome in ("contact", "prediction", "constraint")
+            assert (out.bad_step[0] >= 0).any() or ending.tick == bf.tick[0]
+            stopped = k
+            break
+        assert not out.stop[1:].any()
+    assert stopped is not None
+
+
+def test_stop_at_the_last_tick():
+    bf = BatchFlock([scenario(1, "hold", t_max=0.5)])
+    for _ in range(5):
+        bf.views()
+        out = bf.step(None, None)
+    assert out.stop[0] and bf.tick[0] == 5
+
+
+def test_hypot_is_math_hypot():
+    rng = np.random.default_rng(0)
+    scale = rng.choice([1e-310, 1e-3, 1.0, 30.0, 1e300], size=(20000, 1))
+    for x, y in (rng.normal(size=(20000, 2)) * scale).tolist():
+        assert _kernel.hypot(x, y) == math.hypot(x, y)
