@@ -2029,10 +2029,109 @@ typedef struct {
     /* scratch */
     double *s, *sg0, *s_bad, *acc, *ages;
     Period p;
+    /* a model that forwards (compensate, inflate): each agent's Compensate bookkeeping over the
+     * last RT ticks: known (K, n, RT, n, 7) the flock it knew at tick m (slot m % RT, valid when
+     * ktag (K, n, RT) is m and m >= keep (K, n)), ttag (K, n, RT, n): ttag[m % RT][j] == m when
+     * the true row of robot j at m (the ring's) is in `true`, last (K, n, n) the ticks of the
+     * previous view (-1: none); scratch rows, trail (RT, n, 7), fknown (RT, n) */
+    int forwards;
+    Py_ssize_t RT;
+    double *cknown, *frows, *ftrail;
+    int64_t *ktag, *ttag, *clast, *keep;
+    unsigned char *fknown;
 } Batch;
 
+#define BATCH_HORIZON 300 /* stepping.HORIZON: Compensate does not revisit older rows */
+
+/* Compensate._plan and the inputs of its _step for agent i of env e at tick k: notes the new
+ * true rows, then either every row is current (the view is the flock: returns 0, p's first the
+ * view) or the flock is brought forward from `begin` (p's first, rows, known, span, trail set;
+ * returns 1, *from = begin); -4 if that reaches past the ring. */
+static int forward_plan(Batch *b, Py_ssize_t e, Py_ssize_t i, long k, Period *p, long *from)
+{
+    const Ring *r = &b->r;
+    Py_ssize_t n = r->n, len = 7 * n, RT = b->RT, a = e * n + i;
+    const int64_t *used = r->used + a * n;
+    int64_t *last = b->clast + a * n, *ktag = b->ktag + a * RT, *ttag = b->ttag + a * RT * n;
+    int64_t keep = b->keep[a];
+    double *known = b->cknown + a * RT * len;
+    const double *view = r->rows + a * len;
+    long floor = k - BATCH_HORIZON, begin = k, umin = k;
+    for (Py_ssize_t j = 0; j < n; j++) {
+        long u = (long)used[j];
+        if (u != (long)last[j] && u >= floor) { /* fresh: a true row of robot j at tick u */
+            ttag[(u % RT) * n + j] = u;
+            if (u < begin)
+                begin = u;
+        }
+        if (u < umin)
+            umin = u;
+    }
+    memcpy(last, used, sizeof(int64_t) * (size_t)n);
+    p->trail = NULL;
+    p->rows = NULL;
+    p->known = NULL;
+    p->span = 0;
+    p->first = view;
+    if (begin == k && umin >= k) { /* every row current: known = {k: view}, true = {k: ...} */
+        b->keep[a] = k;
+        memcpy(known + (k % RT) * len, view, sizeof(double) * (size_t)len);
+        ktag[k % RT] = k;
+        return 0;
+    }
+#define KNOWN_AT(m) ((m) >= keep && ktag[(m) % RT] == (m))
+    if (!KNOWN_AT(begin)) /* the newest tick before it that is known, if any */
+        for (long m = begin - 1; m >= keep && m > k - RT; m--)
+            if (KNOWN_AT(m)) {
+                begin = m;
+                break;
+            }
+    long span = k - begin;
+    if (span + 1 > RT)
+        return -4;
+    memset(b->fknown, 0, (size_t)((span + 1) * n));
+    for (long m = begin; m <= k; m++) {
+        const double *row = ring_row(r, e, m);
+        for (Py_ssize_t j = 0; j < n; j++)
+            if (m >= keep && ttag[(m % RT) * n + j] == m) {
+                memcpy(b->frows + (m - begin) * len + 7 * j, row + 7 * j, sizeof(double) * 7);
+                b->fknown[(m - begin) * n + j] = 1;
+            }
+    }
+    memcpy(b->frows + span * len + 7 * i, view + 7 * i, sizeof(double) * 7);
+    b->fknown[span * n + i] = 1;
+    p->first = KNOWN_AT(begin) ? known + (begin % RT) * len : view;
+#undef KNOWN_AT
+    p->rows = b->frows;
+    p->known = b->fknown;
+    p->span = span;
+    p->trail = b->ftrail;
+    *from = begin;
+    return 1;
+}
+
+/* After a forwarded period: the trail as the flock known at ticks from .. k, then the prune
+ * (Compensate._prune: keep = max(min(used), k - horizon)). */
+static void forward_keep(Batch *b, Py_ssize_t e, Py_ssize_t i, long k, long from)
+{
+    Py_ssize_t n = b->r.n, len = 7 * n, RT = b->RT, a = e * n + i;
+    const int64_t *used = b->r.used + a * n;
+    int64_t *ktag = b->ktag + a * RT;
+    double *known = b->cknown + a * RT * len;
+    for (long m = from; m <= k; m++) {
+        memcpy(known + (m % RT) * len, b->ftrail + (m - from) * len, sizeof(double) * (size_t)len);
+        ktag[m % RT] = m;
+    }
+    long umin = k;
+    for (Py_ssize_t j = 0; j < n; j++)
+        if ((long)used[j] < umin)
+            umin = (long)used[j];
+    b->keep[a] = umin > k - BATCH_HORIZON ? umin : k - BATCH_HORIZON;
+}
+
 /* Env e's tick: each agent's period from its view, the new row into the ring, the world's
- * clearances and L of it, P over the period, the stop flag; 0, or -1 out of memory. */
+ * clearances and L of it, P over the period, the stop flag; 0, -1 out of memory, -4 a forwarding
+ * model's view older than the ring. */
 static int batch_env(Batch *b, Py_ssize_t e)
 {
     const Ring *r = &b->r;
@@ -2077,9 +2176,15 @@ static int batch_env(Batch *b, Py_ssize_t e)
             pl.xi = b->xi + (((e * n + i) * b->chunk + b->pos[e]) * b->steps) * 3;
             p->plant = &pl;
         }
+        long from = 0;
+        int fwd = 0;
+        if (b->forwards && (fwd = forward_plan(b, e, i, k, p, &from)) < 0)
+            return fwd;
         long bad = agent_period(p, b->s, b->sg0, b->s_bad);
         if (bad < -1)
             return -1;
+        if (fwd)
+            forward_keep(b, e, i, k, from);
         if (p->plant)
             memcpy(b->pout + (e * n + i) * 6, pl.st + S_ACT0, sizeof(double) * 6);
         memcpy(state + 7 * i, b->s + 7 * i, sizeof(double) * 7);
@@ -2143,16 +2248,18 @@ static int batch_env(Batch *b, Py_ssize_t e)
  * params (K, n, N_PLANT) or (0,), pstate (K, n, N_PSTATE), xi (K, n, C, steps, 3), pos (K) int64,
  * geometry (K, n, 4) or (0,), half_l1 (K, n), conv (K, 4), last (K) int64, state (K, n, 7),
  * sigma (K, n, 3), peer_age (K, n) int64, bad_step (K, n), bad_state (K, n, n, 7), lyap (K),
- * clear (K, 12), power (K), stop (K), plant_out (K, n, 6)): every env's tick from the views of
- * batch_views (rows, used), its new row written into the ring at tick + 1 (the caller advances
- * tick). An action row whose first number is NaN: that robot's law. */
+ * clear (K, 12), power (K), stop (K), plant_out (K, n, 6), known (K, n, RT, n, 7) or (0,),
+ * known_tick (K, n, RT), true_tick (K, n, RT, n), last (K, n, n), keep (K, n) (int64; the
+ * forwarding models' bookkeeping, see Batch)): every env's tick from the views of batch_views
+ * (rows, used), its new row written into the ring at tick + 1 (the caller advances tick). An
+ * action row whose first number is NaN: that robot's law. */
 static PyObject *py_batch_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     Buffers bs = {.used = 0}, bo = {.used = 0};
     Batch b;
     memset(&b, 0, sizeof b);
     Ring *r = &b.r;
-    if (!check_nargs(nargs, 34, "batch_step"))
+    if (!check_nargs(nargs, 39, "batch_step"))
         return NULL;
     r->n = PyLong_AsSsize_t(args[4]);
     r->R = PyLong_AsSsize_t(args[5]);
@@ -2168,8 +2275,8 @@ static PyObject *py_batch_step(PyObject *self, PyObject *const *args, Py_ssize_t
     r->K = tv.len / 8;
     PyBuffer_Release(&tv);
     Py_ssize_t K = r->K, n = r->n, R = r->R, nq, nact, npar, ngeom, nxi;
-    if (n < 1 || R < 2 || b.steps < 0 || b.model < 0 || b.model >= N_MODELS ||
-        b.model == M_COMPENSATE || b.model == M_INFLATE) {
+    b.forwards = b.model == M_COMPENSATE || b.model == M_INFLATE;
+    if (n < 1 || R < 2 || b.steps < 0 || b.model < 0 || b.model >= N_MODELS) {
         PyErr_SetString(PyExc_ValueError, "batch_step: bad n, R, steps or model");
         return NULL;
     }
@@ -2229,13 +2336,30 @@ static PyObject *py_batch_step(PyObject *self, PyObject *const *args, Py_ssize_t
         !(b.stop = doubles(&bo, args[32], K, 1, "stop", NULL)) ||
         !(b.pout = doubles(&bo, args[33], K * n * 6, 1, "plant_out", NULL)))
         goto fail;
+    if (b.forwards) {
+        Py_ssize_t nk;
+        if (!(b.cknown = doubles(&bo, args[34], -1, 1, "known", &nk)))
+            goto fail;
+        b.RT = nk / (K * n * n * 7);
+        if (b.RT < 2 || nk != K * n * b.RT * n * 7 ||
+            !(b.ktag = int64s(&bo, args[35], K * n * b.RT, 1, "known_tick")) ||
+            !(b.ttag = int64s(&bo, args[36], K * n * b.RT * n, 1, "true_tick")) ||
+            !(b.clast = int64s(&bo, args[37], K * n * n, 1, "last")) ||
+            !(b.keep = int64s(&bo, args[38], K * n, 1, "keep"))) {
+            if (!PyErr_Occurred())
+                PyErr_SetString(PyExc_ValueError, "batch_step: known (K, n, RT, n, 7)");
+            goto fail;
+        }
+    }
     for (Py_ssize_t e = 0; e < K; e++)
         if (r->tick[e] < 0) {
             PyErr_SetString(PyExc_ValueError, "batch_step: negative tick");
             goto fail;
         }
     Py_ssize_t len = 7 * n;
-    double *mem = malloc(sizeof(double) * (size_t)(2 * len + 3 * n + 3 * n + n));
+    size_t fwd = b.forwards ? (size_t)(2 * b.RT * len) : 0;
+    double *mem = malloc(sizeof(double) * ((size_t)(2 * len + 3 * n + 3 * n + n) + fwd) +
+                         (b.forwards ? (size_t)(b.RT * n) : 0));
     void *scratch = period_scratch(&b.p, n, b.q);
     if (!mem || !scratch) {
         free(mem);
@@ -2248,6 +2372,11 @@ static PyObject *py_batch_step(PyObject *self, PyObject *const *args, Py_ssize_t
     b.sg0 = b.s_bad + len;
     b.acc = b.sg0 + 3 * n;
     b.ages = b.acc + 3 * n;
+    if (b.forwards) {
+        b.frows = b.ages + n;
+        b.ftrail = b.frows + b.RT * len;
+        b.fknown = (unsigned char *)(b.ftrail + b.RT * len);
+    }
     b.p.model = b.model;
     b.p.dt = b.dt;
     b.p.steps = b.steps;
@@ -2255,11 +2384,16 @@ static PyObject *py_batch_step(PyObject *self, PyObject *const *args, Py_ssize_t
     int err = 0;
     Py_BEGIN_ALLOW_THREADS
     for (Py_ssize_t e = 0; e < K && !err; e++)
-        err = batch_env(&b, e) < 0;
+        err = batch_env(&b, e);
     Py_END_ALLOW_THREADS
     free(mem);
     free(scratch);
     release(&bo);
+    if (err == -4) {
+        release(&bs);
+        PyErr_SetString(PyExc_RuntimeError, "batch_step: forwarding reaches past the ring");
+        return NULL;
+    }
     if (err)
         NOMEM();
     release(&bs);

@@ -10,10 +10,10 @@ path's kernel computes it (`kernel.batch_step`). Both live in agents/_kernel.c, 
 fused lockstep they generalize (random links, K envs); tests/test_batch.py pins them to the
 agents.
 
-Covered: LbCS robots (n >= 2), the stateless peer models (predict, hold, extrapolate), every
-link model (delay, jitter, drop, burst, range), robots that do not move as the model. Not
-covered (`uncovered` says why): pose noise, other laws, the forwarding models (compensate,
-inflate: their per-agent bookkeeping of known rows is not compiled here).
+Covered: LbCS robots (n >= 2), every built-in peer model (the stateless predict, hold,
+extrapolate; compensate and inflate with `Compensate`'s bookkeeping of the known and true rows
+per agent, compiled), every link model (delay, jitter, drop, burst, range), robots that do not
+move as the model. Not covered (`uncovered` says why): pose noise, other laws than LbCS.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from .plant import OwnPlant, true_geometry
 from .stepping import Step, Stepper
 from .violations import Violation
 
-MODELS = ("predict", "hold", "extrapolate")  # the peer models the batch covers
+MODELS = ("predict", "hold", "extrapolate", "compensate", "inflate")  # the models it covers
 CHUNK = 64  # periods of standard normals handed to the kernel at a time (values do not depend)
 N_LINK = 11  # numbers per link (LK_* of agents/_kernel.c)
 N_PSTATE = 13
@@ -121,7 +121,9 @@ class BatchFlock:
         self.planted = not first.robot_plant().moves_as_model
         self.mismatched = first.robot_plant().mismatched
         lag = max(_links(sc)[1] for sc in scenarios)
-        self.R = lag + 2  # rows kept per env: every message that can still arrive, and the next
+        # rows kept per env: every message that can still arrive, the next, and the oldest tick
+        # a forwarding model starts from (the newest it knew before its oldest new row)
+        self.R = lag + 3
         K, n, R, q = self.K, self.n, self.R, len(first.obstacles)
         self.scenarios: list[Scenario] = list(scenarios)
         self.tick = np.zeros(K, np.int64)
@@ -144,6 +146,13 @@ class BatchFlock:
         self._pstate = np.zeros((K, n, N_PSTATE))
         self._xi = np.zeros((K, n, CHUNK, self.substeps, 3)) if self.planted else _NONE
         self._pos = np.zeros(K, np.int64)
+        self.forwards = model.forwards  # Compensate's bookkeeping per agent (see _kernel.c Batch)
+        fw = self.forwards
+        self._known = np.zeros((K, n, R, n, 7)) if fw else _NONE
+        self._known_tick = np.full((K, n, R), -1, np.int64)
+        self._true_tick = np.full((K, n, R, n), -1, np.int64)
+        self._last_used = np.full((K, n, n), -1, np.int64)
+        self._keep = np.zeros((K, n), np.int64)
         self._owns: list[list[OwnPlant]] = [[] for _ in range(K)]
         self._steppers: list[Stepper] = [None] * K  # type: ignore[list-item]
         self._viewed = np.zeros(K, bool)  # views() done at the env's current tick
@@ -160,7 +169,7 @@ class BatchFlock:
             if _shape(sc) != self.shape:
                 raise ValueError(f"scenario {sc.name} differs in shape from the batch's")
             links, lag = _links(sc)
-            if lag + 2 > self.R:
+            if lag + 3 > self.R:
                 raise ValueError(f"scenario {sc.name}: links longer than the batch's ring")
         self.scenarios[e] = sc
         links, _ = _links(sc)
@@ -170,6 +179,10 @@ class BatchFlock:
         self._links[e] = links
         self._seeds[e] = np.array(sc.comm_model().seed & _MASK, np.uint64).view(np.int64)
         self._chain[e] = 0.0
+        self._known_tick[e] = -1
+        self._true_tick[e] = -1
+        self._last_used[e] = -1
+        self._keep[e] = 0
         self._arrival[e] = 0.0
         start = sc.start_state()
         self._hist[e, 0] = start
@@ -247,6 +260,7 @@ class BatchFlock:
             self._pos, self._geom, self._hl, self._conv, self._last,
             out.state, out.sigma, out.peer_age, out.bad_step, out.bad_state, out.lyapunov,
             out.clearance, out.power, out.stop, plant_out,
+            self._known, self._known_tick, self._true_tick, self._last_used, self._keep,
         )  # fmt: skip
         out.stop = out.stop != 0.0
         if self.planted:

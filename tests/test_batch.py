@@ -148,7 +148,6 @@ def test_uncovered_names_what_the_batch_cannot_run():
     assert "pose noise" in uncovered(sc.with_plant(pose_noise=0.01))
     apf = sc.with_controllers({"A2": ControllerSpec("apf")})
     assert "LbCS" in uncovered(apf)
-    assert "compensate" in uncovered(scenario(1, "compensate"))
     with pytest.raises(ValueError, match="pose noise"):
         BatchFlock([sc, sc.with_plant(pose_noise=0.01)])
 
