@@ -1954,8 +1954,8 @@ static void views_env(const Ring *r, Py_ssize_t e, const double *links, uint64_t
 
 /* batch_views(hist (K, R, n, 7), tick (K) int64, links (K, n, n, N_LINK), seeds (K) int64 (the
  * seed's 64 bits), chain (K, n, n) in/out, arrival (K, n, n, R) in/out, rows (K, n, n, 7)
- * in/out, used (K, n, n) int64 in/out, n, R): every agent's view at its env's tick, once per
- * tick (the burst chains advance by one). */
+ * in/out, used (K, n, n) int64 in/out, n, R, mask (K)): every agent's view at its env's tick
+ * in the envs whose mask is not 0, once per tick (the burst chains advance by one). */
 static PyObject *py_batch_views(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     Buffers bs = {.used = 0};
@@ -1964,7 +1964,8 @@ static PyObject *py_batch_views(PyObject *self, PyObject *const *args, Py_ssize_
     const int64_t *seeds;
     double *chain, *arr;
     Py_ssize_t nt;
-    if (!check_nargs(nargs, 10, "batch_views"))
+    const double *mask;
+    if (!check_nargs(nargs, 11, "batch_views"))
         return NULL;
     r.n = PyLong_AsSsize_t(args[8]);
     r.R = PyLong_AsSsize_t(args[9]);
@@ -1988,7 +1989,8 @@ static PyObject *py_batch_views(PyObject *self, PyObject *const *args, Py_ssize_
         !(chain = doubles(&bs, args[4], K * n * n, 1, "chain", NULL)) ||
         !(arr = doubles(&bs, args[5], K * n * n * R, 1, "arrival", NULL)) ||
         !(r.rows = doubles(&bs, args[6], K * n * n * 7, 1, "rows", NULL)) ||
-        !(r.used = int64s(&bs, args[7], K * n * n, 1, "used")))
+        !(r.used = int64s(&bs, args[7], K * n * n, 1, "used")) ||
+        !(mask = doubles(&bs, args[10], K, 0, "mask", NULL)))
         goto fail;
     for (Py_ssize_t e = 0; e < K; e++)
         if (r.tick[e] < 0) {
@@ -1997,7 +1999,8 @@ static PyObject *py_batch_views(PyObject *self, PyObject *const *args, Py_ssize_
         }
     Py_BEGIN_ALLOW_THREADS
     for (Py_ssize_t e = 0; e < K; e++)
-        views_env(&r, e, links, (uint64_t)seeds[e], chain, arr);
+        if (mask[e] != 0.0)
+            views_env(&r, e, links, (uint64_t)seeds[e], chain, arr);
     Py_END_ALLOW_THREADS
     release(&bs);
     Py_RETURN_NONE;

@@ -217,11 +217,10 @@ class BatchFlock:
     def views(self) -> tuple[np.ndarray, np.ndarray]:
         """Every agent's view (K, n, n, 7) and its rows' ticks (K, n, n) at its env's tick (each
         env's `AgentFlock.announce`); once per tick, before `step`."""
-        if not self._viewed.all():
-            if self._viewed.any():
-                raise RuntimeError("views() of some envs only: reset them between steps")
+        if not self._viewed.all():  # the envs not viewed at their tick yet (e.g. just reset)
             _kernel.batch_views(self._hist, self.tick, self._links, self._seeds, self._chain,
-                                self._arrival, self._rows, self._used, self.n, self.R)  # fmt: skip
+                                self._arrival, self._rows, self._used, self.n, self.R,
+                                (~self._viewed).astype(np.float64))  # fmt: skip
             self._viewed[:] = True
         return self._rows.copy(), self._used.copy()
 

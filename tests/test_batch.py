@@ -111,20 +111,42 @@ def test_batch_is_the_agents_bit_for_bit(model):
     assert sum(a.buffer.range_lost for o in oracles for a in o.flock.agents) > 0
 
 
+@pytest.mark.parametrize("model", ["compensate", "inflate"])
+def test_forwarding_past_the_horizon(model):
+    """A peer never heard from (out of range from the start): its row grows older than
+    Compensate's horizon (300 ticks), whose bookkeeping then stops revisiting it."""
+    sc = scenario(4, model, t_max=40.0, burst=None,
+                  links=[{"from": "A2", "to": "A1", "range": 1e-3}])  # fmt: skip
+    bf, orc = BatchFlock([sc]), Oracle(sc)
+    for k in range(320):
+        V, _ = bf.views()
+        out = bf.step()
+        views = orc.flock.announce(orc.row)
+        assert all(_same(v.view, V[0, i]) for i, v in enumerate(views)), k
+        orc.step(views, np.full((bf.n, 3), np.nan), np.zeros(bf.n, bool))
+        assert _same(orc.row.state, out.state[0]) and _same(orc.row.sigma, out.sigma[0]), k
+        assert _same(orc.book.log.power[-1], out.power[0]), k
+    assert out.peer_age[0, 0] > 300
+
+
 def test_reset_mid_run_reproduces():
     scs = [scenario(s, "predict") for s in SEEDS]
     bf = BatchFlock(scs)
     rng = np.random.default_rng(3)
     first = []
+    first_views = bf.views()[0][1]
     for _ in range(40):
         bf.views()
         acts, add = _actions(rng, bf.K, bf.n)
         first.append((acts, add, bf.step(acts, add).state[1].copy()))
-    bf.reset(1)
+    views = bf.views()
+    bf.reset(1)  # between views() and step(): env 1 is viewed again, the others are not
     assert bf.tick.tolist() == [40, 0, 40]
+    again = bf.views()
+    assert _same(again[0][[0, 2]], views[0][[0, 2]]) and _same(again[0][1], first_views)
     for acts, add, state in first:
-        bf.views()
         assert _same(bf.step(acts, add).state[1], state)
+        bf.views()
     # a new scenario of the same shape: env 1 is that scenario's agents
     other = scenario(9, "predict")
     bf.reset(1, other)
