@@ -97,13 +97,17 @@ class Batch:
     lyapunov: np.ndarray  # (K,) L of the new row
     clearance: np.ndarray  # (K, 12) kernel.clearances of the new row (true geometry)
     power: np.ndarray  # (K,) P over the period
-    stop: bool | np.ndarray  # (K,) bool: the row needs the stop rules (or is the last)
+    stop: np.ndarray  # (K,) bool: the row needs the stop rules (or is the last)
 
 
 class BatchFlock:
     """K in-process flocks of one shape (module docstring); env e runs `scenarios[e]`."""
 
-    def __init__(self, scenarios: Sequence[Scenario]):
+    def __init__(self, scenarios: Sequence[Scenario], laws: dict[str, str] | None = None) -> None:
+        """`laws`: each robot's kind of law as the world's `Lockstep(scenario, laws=...)` is
+        told it (robot id -> "lbcs", "residual" or "sampled", e.g. the robots a learning
+        environment acts for): with any but "lbcs", P is measured at every period, as Lockstep
+        does (it is 0 without evaluation only under the paper's law as it is)."""
         if not scenarios:
             raise ValueError("no scenarios")
         for sc in scenarios:
@@ -117,7 +121,9 @@ class BatchFlock:
         self.K, self.n = len(scenarios), first.n
         self.H, self.dt, self.substeps = first.H, first.dt, first.substeps
         model = peer_model_of(first.comm.peer_model)
-        self.code, self.exact_model = model.code, model.exact_when_current
+        kinds = {**{r: "lbcs" for r in first.ids}, **(laws or {})}
+        lbcs = all(kind == "lbcs" for kind in kinds.values())
+        self.code, self.exact_model = model.code, model.exact_when_current and lbcs
         self.planted = not first.robot_plant().moves_as_model
         self.mismatched = first.robot_plant().mismatched
         lag = max(_links(sc)[1] for sc in scenarios)
@@ -156,6 +162,7 @@ class BatchFlock:
         self._owns: list[list[OwnPlant]] = [[] for _ in range(K)]
         self._steppers: list[Stepper] = [None] * K  # type: ignore[list-item]
         self._viewed = np.zeros(K, bool)  # views() done at the env's current tick
+        self._stepped = np.zeros(K, bool)  # the last step's rows are the env's (not reset since)
         self._last_batch: Batch | None = None
         for e, sc in enumerate(scenarios):
             self.reset(e, sc)
@@ -191,6 +198,7 @@ class BatchFlock:
         self.state[e] = start
         self.tick[e] = 0
         self._viewed[e] = False
+        self._stepped[e] = False
         self._sc[e], self._off[e], self._hd[e] = packed[0], packed[1], packed[2]
         self._obst[e] = packed[3].reshape(-1, 3)
         plant = sc.robot_plant()
@@ -267,6 +275,7 @@ class BatchFlock:
         self.tick += 1
         self.state[:] = out.state
         self._viewed[:] = False
+        self._stepped[:] = True
         self._last_batch = out
         return out
 
@@ -276,8 +285,8 @@ class BatchFlock:
         Row = importlib.import_module("trailerflock.world.assembler").Row  # noqa: N806
 
         b = self._last_batch
-        if b is None:
-            raise RuntimeError("no step yet")
+        if b is None or not self._stepped[e]:
+            raise RuntimeError(f"env {e} has not stepped since its reset")
         sc, k1 = self.scenarios[e], int(self.tick[e])
         reports: list[Violation] = []
         for i in range(self.n):

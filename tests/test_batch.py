@@ -43,9 +43,9 @@ def scenario(seed: int, model: str, t_max: float = 30.0, **comm) -> tf.Scenario:
 class Oracle:
     """One env on the agents' path: AgentFlock with the world's Lockstep."""
 
-    def __init__(self, sc: tf.Scenario):
+    def __init__(self, sc: tf.Scenario, laws: dict[str, str] | None = None):
         self.flock = AgentFlock(sc)
-        self.book = Lockstep(sc)
+        self.book = Lockstep(sc, laws=laws)
         self.row = start_row(sc)
         self.book.take(self.row)
 
@@ -85,7 +85,8 @@ def check_tick(bf: BatchFlock, oracles: list[Oracle], k: int, rng) -> None:
         r, log = orc.row, orc.book.log
         assert _same(r.state, out.state[e]) and _same(r.sigma, out.sigma[e]), (k, e)
         assert np.array_equal(r.peer_age, out.peer_age[e]), (k, e)
-        assert _same(r.plant, out.plant[e]), (k, e)
+        assert (r.plant is None) == (out.plant is None), (k, e)
+        assert r.plant is None or _same(r.plant, out.plant[e]), (k, e)
         assert _same(log.lyapunov[-1], out.lyapunov[e]), (k, e)
         assert _same(orc.book.clearances(r.state), out.clearance[e]), (k, e)
         assert _same(log.clearance[-1], out.clearance[e, [0, 4]]), (k, e)
@@ -109,6 +110,26 @@ def test_batch_is_the_agents_bit_for_bit(model):
     ages = np.array([a for o in oracles for a in o.book.log.peer_age])
     assert ages.max() >= 3
     assert sum(a.buffer.range_lost for o in oracles for a in o.flock.agents) > 0
+
+
+@pytest.mark.parametrize("plant", ["ideal", "lengths", "residual"])
+def test_other_plants(plant):
+    """The ideal plant (P is 0 where every view is current: Lockstep.exact; measured with a
+    robot told to the world as under a residual law) and true lengths that differ from the
+    model's (clearances in the true geometry, P with the true L1/2)."""
+    base = tf.load("arrowhead")
+    if plant == "lengths":
+        base = base.with_plant(L1_error=0.05, L2_error=-0.04, lag=0.05, alternate=["L1_error"])
+    scs = [base.with_comm(drop=0.3, seed=s, peer_model="predict").with_time(t_max=10)
+           for s in SEEDS]  # fmt: skip
+    laws = {"A2": "residual"} if plant == "residual" else None
+    bf = BatchFlock(scs, laws)
+    oracles = [Oracle(sc, laws) for sc in scs]
+    rng = np.random.default_rng(11)
+    for k in range(60):
+        check_tick(bf, oracles, k, rng)
+    powers = np.array([p for o in oracles for p in o.book.log.power])
+    assert (powers == 0).any() == (plant == "ideal")
 
 
 @pytest.mark.parametrize("model", ["compensate", "inflate"])
@@ -141,6 +162,8 @@ def test_reset_mid_run_reproduces():
         first.append((acts, add, bf.step(acts, add).state[1].copy()))
     views = bf.views()
     bf.reset(1)  # between views() and step(): env 1 is viewed again, the others are not
+    with pytest.raises(RuntimeError, match="reset"):
+        bf.row(1)
     assert bf.tick.tolist() == [40, 0, 40]
     again = bf.views()
     assert _same(again[0][[0, 2]], views[0][[0, 2]]) and _same(again[0][1], first_views)
