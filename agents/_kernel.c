@@ -1749,6 +1749,7 @@ enum {
     LK_P_BAD, LK_RANGE, LK_RANGE_EXP, N_LINK
 };
 enum { ST_DROP = 1, ST_JITTER = 2, ST_BURST = 3, ST_BURST_LOSS = 4, ST_RANGE = 5 };
+#include <pthread.h>
 
 static uint64_t splitmix64(uint64_t x)
 {
@@ -2246,6 +2247,67 @@ static int batch_env(Batch *b, Py_ssize_t e)
     return 0;
 }
 
+/* One thread's share of a batch_step: envs first, first + stride, ..., with its own scratch
+ * (each env is one thread's, in the order of its ticks: the bits do not depend on threads). */
+typedef struct {
+    Batch b;
+    Py_ssize_t first, stride;
+    int err;
+    void *mem, *scratch;
+} BatchWorker;
+
+/* The worker's scratch (agent_period's, the period's outputs, the forwarding's); -1 no memory. */
+static int batch_scratch(BatchWorker *w)
+{
+    Batch *b = &w->b;
+    Py_ssize_t n = b->r.n, len = 7 * n;
+    size_t fwd = b->forwards ? (size_t)(2 * b->RT * len) : 0;
+    double *mem = malloc(sizeof(double) * ((size_t)(2 * len + 3 * n + 3 * n + n) + fwd) +
+                         (b->forwards ? (size_t)(b->RT * n) : 0));
+    w->mem = mem;
+    w->scratch = period_scratch(&b->p, n, b->q);
+    if (!mem || !w->scratch)
+        return -1;
+    b->s = mem;
+    b->s_bad = b->s + len;
+    b->sg0 = b->s_bad + len;
+    b->acc = b->sg0 + 3 * n;
+    b->ages = b->acc + 3 * n;
+    if (b->forwards) {
+        b->frows = b->ages + n;
+        b->ftrail = b->frows + b->RT * len;
+        b->fknown = (unsigned char *)(b->ftrail + b->RT * len);
+    }
+    return 0;
+}
+
+static void *batch_worker(void *arg)
+{
+    BatchWorker *w = arg;
+    for (Py_ssize_t e = w->first; e < w->b.r.K && !w->err; e += w->stride)
+        w->err = batch_env(&w->b, e);
+    return NULL;
+}
+
+/* The workers: all but the first on threads of their own (run here if one cannot start). */
+static void batch_run(BatchWorker *ws, Py_ssize_t nw)
+{
+    pthread_t *th = nw > 1 ? malloc(sizeof(pthread_t) * (size_t)nw) : NULL;
+    unsigned char *up = nw > 1 ? calloc((size_t)nw, 1) : NULL;
+    for (Py_ssize_t t = 1; t < nw; t++)
+        if (th && up && pthread_create(&th[t], NULL, batch_worker, &ws[t]) == 0)
+            up[t] = 1;
+    batch_worker(&ws[0]);
+    for (Py_ssize_t t = 1; t < nw; t++) {
+        if (up && up[t])
+            pthread_join(th[t], NULL);
+        else
+            batch_worker(&ws[t]);
+    }
+    free(th);
+    free(up);
+}
+
 /* batch_step(hist, tick, rows, used, n, R, sc (K, N_SCALARS), off (K, n, 2), hd (K, n, 2),
  * obst (K, q, 3), model, exact_model, dt, steps, action (K, n, 3) or (0,), add (K, n),
  * params (K, n, N_PLANT) or (0,), pstate (K, n, N_PSTATE), xi (K, n, C, steps, 3), pos (K) int64,
@@ -2253,16 +2315,17 @@ static int batch_env(Batch *b, Py_ssize_t e)
  * sigma (K, n, 3), peer_age (K, n) int64, bad_step (K, n), bad_state (K, n, n, 7), lyap (K),
  * clear (K, 12), power (K), stop (K), plant_out (K, n, 6), known (K, n, RT, n, 7) or (0,),
  * known_tick (K, n, RT), true_tick (K, n, RT, n), last (K, n, n), keep (K, n) (int64; the
- * forwarding models' bookkeeping, see Batch)): every env's tick from the views of batch_views
- * (rows, used), its new row written into the ring at tick + 1 (the caller advances tick). An
- * action row whose first number is NaN: that robot's law. */
+ * forwarding models' bookkeeping, see Batch), threads): every env's tick from the views of
+ * batch_views (rows, used), its new row written into the ring at tick + 1 (the caller advances
+ * tick). An action row whose first number is NaN: that robot's law. `threads` > 1: the envs
+ * shared among that many threads (each env whole on one: the same bits). */
 static PyObject *py_batch_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     Buffers bs = {.used = 0}, bo = {.used = 0};
     Batch b;
     memset(&b, 0, sizeof b);
     Ring *r = &b.r;
-    if (!check_nargs(nargs, 39, "batch_step"))
+    if (!check_nargs(nargs, 40, "batch_step"))
         return NULL;
     r->n = PyLong_AsSsize_t(args[4]);
     r->R = PyLong_AsSsize_t(args[5]);
@@ -2359,38 +2422,39 @@ static PyObject *py_batch_step(PyObject *self, PyObject *const *args, Py_ssize_t
             PyErr_SetString(PyExc_ValueError, "batch_step: negative tick");
             goto fail;
         }
-    Py_ssize_t len = 7 * n;
-    size_t fwd = b.forwards ? (size_t)(2 * b.RT * len) : 0;
-    double *mem = malloc(sizeof(double) * ((size_t)(2 * len + 3 * n + 3 * n + n) + fwd) +
-                         (b.forwards ? (size_t)(b.RT * n) : 0));
-    void *scratch = period_scratch(&b.p, n, b.q);
-    if (!mem || !scratch) {
-        free(mem);
-        free(scratch);
-        release(&bo);
-        NOMEM();
-    }
-    b.s = mem;
-    b.s_bad = b.s + len;
-    b.sg0 = b.s_bad + len;
-    b.acc = b.sg0 + 3 * n;
-    b.ages = b.acc + 3 * n;
-    if (b.forwards) {
-        b.frows = b.ages + n;
-        b.ftrail = b.frows + b.RT * len;
-        b.fknown = (unsigned char *)(b.ftrail + b.RT * len);
-    }
+    long threads = PyLong_AsLong(args[39]);
+    if (threads == -1 && PyErr_Occurred())
+        goto fail;
     b.p.model = b.model;
     b.p.dt = b.dt;
     b.p.steps = b.steps;
     b.p.trail = NULL;
+    Py_ssize_t nw = threads < 1 ? 1 : (threads > K ? K : threads);
+    BatchWorker *ws = calloc((size_t)nw, sizeof(BatchWorker));
+    if (!ws) {
+        release(&bo);
+        NOMEM();
+    }
     int err = 0;
-    Py_BEGIN_ALLOW_THREADS
-    for (Py_ssize_t e = 0; e < K && !err; e++)
-        err = batch_env(&b, e);
-    Py_END_ALLOW_THREADS
-    free(mem);
-    free(scratch);
+    for (Py_ssize_t t = 0; t < nw && !err; t++) {
+        ws[t].b = b;
+        ws[t].first = t;
+        ws[t].stride = nw;
+        err = batch_scratch(&ws[t]) < 0;
+    }
+    if (!err) {
+        Py_BEGIN_ALLOW_THREADS
+        batch_run(ws, nw);
+        Py_END_ALLOW_THREADS
+        for (Py_ssize_t t = 0; t < nw; t++)
+            if (ws[t].err && (!err || ws[t].err == -4))
+                err = ws[t].err;
+    }
+    for (Py_ssize_t t = 0; t < nw; t++) {
+        free(ws[t].mem);
+        free(ws[t].scratch);
+    }
+    free(ws);
     release(&bo);
     if (err == -4) {
         release(&bs);

@@ -103,11 +103,14 @@ class Batch:
 class BatchFlock:
     """K in-process flocks of one shape (module docstring); env e runs `scenarios[e]`."""
 
-    def __init__(self, scenarios: Sequence[Scenario], laws: dict[str, str] | None = None) -> None:
+    def __init__(
+        self, scenarios: Sequence[Scenario], laws: dict[str, str] | None = None, threads: int = 1
+    ) -> None:
         """`laws`: each robot's kind of law as the world's `Lockstep(scenario, laws=...)` is
         told it (robot id -> "lbcs", "residual" or "sampled", e.g. the robots a learning
         environment acts for): with any but "lbcs", P is measured at every period, as Lockstep
-        does (it is 0 without evaluation only under the paper's law as it is)."""
+        does (it is 0 without evaluation only under the paper's law as it is). `threads`: the
+        envs of a step shared among that many threads (each env on one: the same bits)."""
         if not scenarios:
             raise ValueError("no scenarios")
         for sc in scenarios:
@@ -119,6 +122,7 @@ class BatchFlock:
             raise ValueError("the scenarios differ in shape (n, obstacles, dt, H, peer model, "
                              "plant)")  # fmt: skip
         self.K, self.n = len(scenarios), first.n
+        self.threads = max(1, int(threads))
         self.H, self.dt, self.substeps = first.H, first.dt, first.substeps
         model = peer_model_of(first.comm.peer_model)
         kinds = {**{r: "lbcs" for r in first.ids}, **(laws or {})}
@@ -268,6 +272,7 @@ class BatchFlock:
             out.state, out.sigma, out.peer_age, out.bad_step, out.bad_state, out.lyapunov,
             out.clearance, out.power, out.stop, plant_out,
             self._known, self._known_tick, self._true_tick, self._last_used, self._keep,
+            self.threads,
         )  # fmt: skip
         out.stop = out.stop != 0.0
         if self.planted:

@@ -187,6 +187,20 @@ def test_reset_mid_run_reproduces():
         bf.reset(0, scenario(1, "hold"))
 
 
+@pytest.mark.parametrize("model", ["predict", "compensate"])
+def test_threads_give_the_same_bits(model):
+    scs = [scenario(s, model) for s in (1, 2, 3, 4, 5)]
+    one, two = BatchFlock(scs), BatchFlock(scs, threads=2)
+    rng = np.random.default_rng(2)
+    for _ in range(40):
+        acts, add = _actions(rng, one.K, one.n)
+        assert all(_same(a, b) for a, b in zip(one.views(), two.views(), strict=True))
+        a, b = one.step(acts, add), two.step(acts, add)
+        for key in ("state", "sigma", "plant", "bad_step", "lyapunov", "clearance", "power"):
+            assert _same(getattr(a, key), getattr(b, key)), key
+        assert np.array_equal(a.peer_age, b.peer_age) and np.array_equal(a.stop, b.stop)
+
+
 def test_uncovered_names_what_the_batch_cannot_run():
     sc = scenario(1, "predict")
     assert uncovered(sc) is None
