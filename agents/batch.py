@@ -38,6 +38,7 @@ CHUNK = 64  # periods of standard normals handed to the kernel at a time (values
 N_LINK = 11  # numbers per link (LK_* of agents/_kernel.c)
 N_PSTATE = 13
 _NEAR = 1e-9  # relative slack of the convergence pre-test (as experiment/fastpath.py)
+_REST_SPEED = 1e-3  # world.rules.REST_SPEED (a layer above; tests/test_batch.py checks it)
 _MASK = (1 << 64) - 1
 _NONE = np.empty(0)
 # trailerflock.scenario.Scenario and trailerflock.world.assembler.Row live in layers above the
@@ -179,11 +180,10 @@ class BatchFlock:
                 raise ValueError(f"scenario {sc.name}: {why}")
             if _shape(sc) != self.shape:
                 raise ValueError(f"scenario {sc.name} differs in shape from the batch's")
-            links, lag = _links(sc)
-            if lag + 3 > self.R:
-                raise ValueError(f"scenario {sc.name}: links longer than the batch's ring")
+        links, lag = _links(sc)
+        if lag + 3 > self.R:
+            raise ValueError(f"scenario {sc.name}: links longer than the batch's ring")
         self.scenarios[e] = sc
-        links, _ = _links(sc)
         p = sc.flock_params()
         packed = p.packed()
         self._steppers[e] = Stepper(p, sc.dt, sc.substeps)
@@ -211,7 +211,7 @@ class BatchFlock:
             self._geom[e] = geom
         self._hl[e] = packed[0][0] if geom is None else geom[:, 0]
         self._conv[e] = (p.target[0], p.target[1],
-                         p.target_radius * (1 + _NEAR) + _NEAR, 1e-3)  # fmt: skip
+                         p.target_radius * (1 + _NEAR) + _NEAR, _REST_SPEED)  # fmt: skip
         self._last[e] = int(round(sc.t_max / sc.H))
         if self.planted:
             self._owns[e] = [OwnPlant.of(p, plant, i, sc.dt, sc.substeps) for i in range(self.n)]

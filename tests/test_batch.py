@@ -243,6 +243,14 @@ def test_stop_at_the_last_tick():
     assert out.stop[0] and bf.tick[0] == 5
 
 
+def test_the_world_constants_it_repeats():
+    from trailerflock.agents import batch
+    from trailerflock.experiment import fastpath
+    from trailerflock.world import rules
+
+    assert batch._REST_SPEED == rules.REST_SPEED and batch._NEAR == fastpath._NEAR
+
+
 def test_hypot_is_math_hypot():
     rng = np.random.default_rng(0)
     scale = rng.choice([1e-310, 1e-3, 1.0, 30.0, 1e300], size=(20000, 1))
