@@ -57,12 +57,14 @@ class Oracle:
 
 
 def _actions(rng: np.random.Generator, K: int, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Robot 1 a residual, robot 3 a held sigma, the others (NaN) their law."""
+    """Robot 1 a residual, robot 3 now and then a held sigma (the law's otherwise, NaN), the
+    others their law."""
     acts = np.full((K, n, 3), np.nan)
     add = np.zeros((K, n), bool)
     acts[:, 1] = rng.normal(scale=0.02, size=(K, 3))
     add[:, 1] = True
-    acts[:, 3] = rng.normal(scale=0.05, size=(K, 3))
+    held = rng.random(K) < 0.2
+    acts[held, 3] = rng.normal(scale=0.05, size=(int(held.sum()), 3))
     return acts, add
 
 
@@ -211,28 +213,37 @@ def test_uncovered_names_what_the_batch_cannot_run():
         BatchFlock([sc, sc.with_plant(pose_noise=0.01)])
 
 
-def test_a_contact_stops_its_env():
-    """Held accelerations that drive two robots into each other: the env stops at the row the
-    world ends the run at (its agents' bad step reported), the other envs run on."""
-    scs = [scenario(s, "predict", t_max=30.0) for s in SEEDS]
+@pytest.mark.parametrize(
+    "model, robot, held, outcome",
+    [("predict", 1, (1.0, 0.8, 0.0), "constraint"), ("hold", 3, (0.3, 0.0, 0.0), "prediction")],
+)
+def test_an_ending_stops_its_env(model, robot, held, outcome):
+    """A held sigma that drives a robot out of the domain of L (a constraint; into a peer's
+    predicted row): `stop` is set at every row the world ends the run at, and the world's
+    Lockstep fed the batch's rows (`row(e)`, its agents' reports) ends as on the agents' path."""
+    scs = [scenario(s, model) for s in SEEDS]
     bf = BatchFlock(scs)
-    orc = Oracle(scs[0])
-    stopped = None
-    for k in range(200):
-        V, U = bf.views()
+    oracles = [Oracle(sc) for sc in scs]
+    books = [Lockstep(sc) for sc in scs]
+    for sc, book in zip(scs, books, strict=True):
+        book.take(start_row(sc))
+    ended = set()
+    for k in range(60):
+        bf.views()
         acts = np.full((bf.K, bf.n, 3), np.nan)
-        acts[0, 1] = (1.0, 0.8, 0.0)  # A2 at full throttle, turning
+        acts[:, robot] = held
         add = np.zeros((bf.K, bf.n), bool)
         out = bf.step(acts, add)
-        ending = orc.step(orc.flock.announce(orc.row), acts[0], add[0])
-        assert _same(orc.row.state, out.state[0]), k
-        if ending is not None:
-            assert out.stop[0] and ending.outcome in ("contact", "prediction", "constraint")
-            assert (out.bad_step[0] >= 0).any() or ending.tick == bf.tick[0]
-            stopped = k
+        for e, orc in enumerate(oracles):
+            ending = orc.step(orc.flock.announce(orc.row), acts[e], add[e])
+            assert _same(orc.row.state, out.state[e]), (k, e)
+            assert books[e].take(bf.row(e)) == ending, (k, e)
+            if ending is not None:
+                assert out.stop[e] and ending.outcome == outcome, (k, e, ending)
+                ended.add(e)
+        if ended:
             break
-        assert not out.stop[1:].any()
-    assert stopped is not None
+    assert ended
 
 
 def test_stop_at_the_last_tick():
