@@ -2038,6 +2038,7 @@ typedef struct {
      * ktag (K, n, RT) is m and m >= keep (K, n)), ttag (K, n, RT, n): ttag[m % RT][j] == m when
      * the true row of robot j at m (the ring's) is in `true`, last (K, n, n) the ticks of the
      * previous view (-1: none); scratch rows, trail (RT, n, 7), fknown (RT, n) */
+    const double *live; /* (K): envs not 0 are advanced, the others left as they are */
     int forwards;
     Py_ssize_t RT;
     double *cknown, *frows, *ftrail;
@@ -2285,7 +2286,8 @@ static void *batch_worker(void *arg)
 {
     BatchWorker *w = arg;
     for (Py_ssize_t e = w->first; e < w->b.r.K && !w->err; e += w->stride)
-        w->err = batch_env(&w->b, e);
+        if (w->b.live[e] != 0.0)
+            w->err = batch_env(&w->b, e);
     return NULL;
 }
 
@@ -2315,9 +2317,9 @@ static void batch_run(BatchWorker *ws, Py_ssize_t nw)
  * sigma (K, n, 3), peer_age (K, n) int64, bad_step (K, n), bad_state (K, n, n, 7), lyap (K),
  * clear (K, 12), power (K), stop (K), plant_out (K, n, 6), known (K, n, RT, n, 7) or (0,),
  * known_tick (K, n, RT), true_tick (K, n, RT, n), last (K, n, n), keep (K, n) (int64; the
- * forwarding models' bookkeeping, see Batch), threads): every env's tick from the views of
- * batch_views (rows, used), its new row written into the ring at tick + 1 (the caller advances
- * tick). An action row whose first number is NaN: that robot's law. `threads` > 1: the envs
+ * forwarding models' bookkeeping, see Batch), threads, live (K)): the tick of every env whose
+ * live is not 0 from the views of batch_views (rows, used), its new row written into the ring
+ * at tick + 1 (the caller advances tick; the outputs of the other envs are not written). An action row whose first number is NaN: that robot's law. `threads` > 1: the envs
  * shared among that many threads (each env whole on one: the same bits). */
 static PyObject *py_batch_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
@@ -2325,7 +2327,7 @@ static PyObject *py_batch_step(PyObject *self, PyObject *const *args, Py_ssize_t
     Batch b;
     memset(&b, 0, sizeof b);
     Ring *r = &b.r;
-    if (!check_nargs(nargs, 40, "batch_step"))
+    if (!check_nargs(nargs, 41, "batch_step"))
         return NULL;
     r->n = PyLong_AsSsize_t(args[4]);
     r->R = PyLong_AsSsize_t(args[5]);
@@ -2360,7 +2362,8 @@ static PyObject *py_batch_step(PyObject *self, PyObject *const *args, Py_ssize_t
         !(b.geom = doubles(&bs, args[20], -1, 0, "geometry", &ngeom)) ||
         !(b.hl = doubles(&bs, args[21], K * n, 0, "half_l1", NULL)) ||
         !(b.conv = doubles(&bs, args[22], K * 4, 0, "conv", NULL)) ||
-        !(b.last = int64s(&bs, args[23], K, 0, "last")))
+        !(b.last = int64s(&bs, args[23], K, 0, "last")) ||
+        !(b.live = doubles(&bs, args[40], K, 0, "live", NULL)))
         goto fail;
     if (nq % (3 * K) || (nact && nact != K * n * 3) || (npar && npar != K * n * N_PLANT) ||
         (ngeom && ngeom != K * n * 4)) {

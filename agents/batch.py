@@ -236,21 +236,29 @@ class BatchFlock:
             self._viewed[:] = True
         return self._rows.copy(), self._used.copy()
 
-    def step(self, actions: np.ndarray | None = None, add: np.ndarray | None = None) -> Batch:
+    def step(
+        self, actions: np.ndarray | None = None, add: np.ndarray | None = None,
+        live: np.ndarray | None = None,
+    ) -> Batch:  # fmt: skip
         """Every env's next row from the views of its tick: `actions` (K, n, 3), rows of NaN
         the robot's own law; `add` (K, n) bool, True: the action is added to the law's sigma at
-        every RK4 stage, False: held as its sigma. Advances every env by one tick."""
+        every RK4 stage, False: held as its sigma. Advances every env by one tick, or with
+        `live` (K,) bool only those it marks (the others' rows in the Batch are NaN, their stop
+        False: e.g. envs whose episode ended, until they are reset)."""
         if not self._viewed.all():
             self.views()
         K, n = self.K, self.n
+        on = np.ones(K, bool) if live is None else np.asarray(live, dtype=bool)
+        if on.shape != (K,):
+            raise ValueError(f"live: expected shape {(K,)}, got {on.shape}")
         if actions is None:
             act, plus = _NONE, np.zeros((K, n))
         else:
             act = np.ascontiguousarray(actions, dtype=np.float64)
             if act.shape != (K, n, 3):
                 raise ValueError(f"actions: expected shape {(K, n, 3)}, got {act.shape}")
-            nan = np.isnan(act)
-            if (nan.any(axis=2) != nan.all(axis=2)).any():
+            missing = np.isnan(act)
+            if (missing.any(axis=2) != missing.all(axis=2)).any():
                 raise ValueError("actions: a row is either all NaN (the law's) or has no NaN")
             plus = np.zeros((K, n)) if add is None else np.ascontiguousarray(add, np.float64)
             if plus.shape != (K, n):
@@ -258,10 +266,12 @@ class BatchFlock:
         if self.planted:
             for e in np.flatnonzero(self._pos >= CHUNK).tolist():
                 self._refill(e)
+        nan = np.nan
         out = Batch(
-            np.empty((K, n, 7)), np.empty((K, n, 3)), np.empty((K, n), np.int64),
-            np.full((K, n, 6), np.nan) if self.planted else None, np.empty((K, n)),
-            np.empty((K, n, n, 7)), np.empty(K), np.empty((K, 12)), np.empty(K), np.empty(K),
+            np.full((K, n, 7), nan), np.full((K, n, 3), nan), np.zeros((K, n), np.int64),
+            np.full((K, n, 6), nan) if self.planted else None, np.full((K, n), nan),
+            np.full((K, n, n, 7), nan), np.full(K, nan), np.full((K, 12), nan),
+            np.full(K, nan), np.zeros(K),
         )  # fmt: skip
         plant_out = out.plant if out.plant is not None else np.empty((K, n, 6))
         _kernel.batch_step(
@@ -272,15 +282,15 @@ class BatchFlock:
             out.state, out.sigma, out.peer_age, out.bad_step, out.bad_state, out.lyapunov,
             out.clearance, out.power, out.stop, plant_out,
             self._known, self._known_tick, self._true_tick, self._last_used, self._keep,
-            self.threads,
+            self.threads, on.astype(np.float64),
         )  # fmt: skip
         out.stop = out.stop != 0.0
         if self.planted:
-            self._pos += 1
-        self.tick += 1
-        self.state[:] = out.state
-        self._viewed[:] = False
-        self._stepped[:] = True
+            self._pos += on
+        self.tick += on
+        self.state[on] = out.state[on]
+        self._viewed[on] = False
+        self._stepped[:] = on
         self._last_batch = out
         return out
 
@@ -291,7 +301,7 @@ class BatchFlock:
 
         b = self._last_batch
         if b is None or not self._stepped[e]:
-            raise RuntimeError(f"env {e} has not stepped since its reset")
+            raise RuntimeError(f"env {e} has no new row (reset since, or not live in the step)")
         sc, k1 = self.scenarios[e], int(self.tick[e])
         reports: list[Violation] = []
         for i in range(self.n):

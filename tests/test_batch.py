@@ -203,6 +203,28 @@ def test_threads_give_the_same_bits(model):
         assert np.array_equal(a.peer_age, b.peer_age) and np.array_equal(a.stop, b.stop)
 
 
+def test_envs_not_live_wait():
+    """`live`: the envs it leaves out keep their tick and state (and their links and plants
+    their draws), and then go on as if they had not waited."""
+    scs = [scenario(s, "compensate") for s in SEEDS]
+    bf, ref = BatchFlock(scs), BatchFlock(scs)
+    rng = np.random.default_rng(4)
+    for k in range(30):
+        acts, add = _actions(rng, bf.K, bf.n)
+        bf.views()
+        wait = k % 3 == 1
+        out = bf.step(acts, add, live=np.array([True, not wait, True]))
+        if wait:
+            assert np.isnan(out.state[1]).all() and not out.stop[1]
+            with pytest.raises(RuntimeError, match="live"):
+                bf.row(1)
+            bf.views()
+            out = bf.step(acts, add, live=np.array([False, True, False]))
+            assert bf.tick.tolist() == [k + 1] * 3
+        ref.views()
+        assert _same(ref.step(acts, add).state[1], out.state[1]), k
+
+
 def test_uncovered_names_what_the_batch_cannot_run():
     sc = scenario(1, "predict")
     assert uncovered(sc) is None
