@@ -2319,8 +2319,9 @@ static void batch_run(BatchWorker *ws, Py_ssize_t nw)
  * known_tick (K, n, RT), true_tick (K, n, RT, n), last (K, n, n), keep (K, n) (int64; the
  * forwarding models' bookkeeping, see Batch), threads, live (K)): the tick of every env whose
  * live is not 0 from the views of batch_views (rows, used), its new row written into the ring
- * at tick + 1 (the caller advances tick; the outputs of the other envs are not written). An action row whose first number is NaN: that robot's law. `threads` > 1: the envs
- * shared among that many threads (each env whole on one: the same bits). */
+ * at tick + 1 (the caller advances tick; the outputs of the other envs are not written). An
+ * action row whose first number is NaN: that robot's law. `threads` > 1: the envs shared among
+ * that many threads (each env whole on one: the same bits). */
 static PyObject *py_batch_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     Buffers bs = {.used = 0}, bo = {.used = 0};
