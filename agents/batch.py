@@ -18,7 +18,6 @@ move as the model. Not covered (`uncovered` says why): pose noise, other laws th
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -294,25 +293,21 @@ class BatchFlock:
         self._last_batch = out
         return out
 
-    def row(self, e: int) -> Any:
-        """Env e's last new row as the world's Row (trailerflock.world.assembler; reports from
-        its agents' bad steps, as experiment/fastpath.py gives them), for `Lockstep.take`."""
-        Row = importlib.import_module("trailerflock.world.assembler").Row  # noqa: N806
-
+    def reports(self, e: int) -> list[Violation]:
+        """What env e's agents report of their last periods (their bad steps, as
+        experiment/fastpath.py gives them), for the world's Row of that tick
+        (env/compiled.py `row_of`)."""
         b = self._last_batch
         if b is None or not self._stepped[e]:
             raise RuntimeError(f"env {e} has no new row (reset since, or not live in the step)")
         sc, k1 = self.scenarios[e], int(self.tick[e])
-        reports: list[Violation] = []
+        found: list[Violation] = []
         for i in range(self.n):
             if b.bad_step[e, i] >= 0:
                 step = Step(b.state[e].copy(), b.sigma[e].copy(), int(b.bad_step[e, i]),
                             b.bad_state[e, i].copy())  # fmt: skip
-                reports += map(Violation.from_dict,
-                               report(sc, self._steppers[e], i, k1 - 1, step))  # fmt: skip
-        plant = None if b.plant is None else b.plant[e].copy()
-        return Row(k1, k1 * self.H, b.state[e].copy(), b.sigma[e].copy(), b.peer_age[e].copy(),
-                   reports, plant=plant)  # fmt: skip
+                found += map(Violation.from_dict, report(sc, self._steppers[e], i, k1 - 1, step))
+        return found
 
 
 __all__ = ["CHUNK", "MODELS", "Batch", "BatchFlock", "uncovered"]

@@ -28,7 +28,8 @@ class StepData:
     sigma: np.ndarray  # (n, 3) sigma at the start of the period (as logged)
     actions: np.ndarray  # (n, 3) the actions applied (NaN rows: robots that do not learn)
     lyapunov: float  # L at the end
-    clearance: np.ndarray  # (12,) the world's closest approaches at the end (kernel.clearances)
+    clearance: np.ndarray  # (2,) the world's closest approaches at the end: robot-obstacle,
+    # robot-robot (distance minus radii, m; as trajectory.npz)
     error_before: np.ndarray  # (n,) each robot's distance to its target at the start, m
     error: np.ndarray  # (n,) ... at the end
     nearest: np.ndarray  # (n,) each robot's smallest clearance to a disc or another robot, m

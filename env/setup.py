@@ -106,6 +106,16 @@ class Setup:
     def episode(self, seed: int | None) -> Episode:
         """A new episode of `seed`, recorded if rendering."""
         sc = self.scenario_of(seed)
+        self.check(sc, seed)
+        sc, objects = with_laws(sc, self.controllers, False)
+        observers = []
+        if self.render_mode == "rerun":
+            observers.append(self._recording(sc))
+        self.episodes += 1
+        return Episode(sc, self.learners, self.action, objects, observers, q=self.q)
+
+    def check(self, sc: Scenario, seed: int | None) -> None:
+        """OptionError if the scenario of an episode does not fit the spaces."""
         if sc.n != self.n or tuple(sc.ids) != self.ids:
             raise OptionError(f"scenario {sc.name} of seed {seed}: its robots differ from the "
                               "first episode's (the spaces would change)")  # fmt: skip
@@ -113,12 +123,6 @@ class Setup:
             raise OptionError(f"scenario {sc.name} of seed {seed}: {len(sc.obstacles)} discs, "
                               f"more than the observation holds ({self.q}): give "
                               "max_obstacles")  # fmt: skip
-        sc, objects = with_laws(sc, self.controllers, False)
-        observers = []
-        if self.render_mode == "rerun":
-            observers.append(self._recording(sc))
-        self.episodes += 1
-        return Episode(sc, self.learners, self.action, objects, observers, q=self.q)
 
     def _recording(self, sc: Scenario):
         from ..recorder.node import InProcessRecording

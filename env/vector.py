@@ -24,8 +24,10 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from ..experiment.api import OptionError
-from .episode import Episode
+from ..agents.batch import uncovered
+from ..experiment.api import OptionError, with_laws
+from ..scenario import Scenario
+from .compiled import Compiled, track
 from .parallel import TRUNCATIONS, final_observation
 from .setup import Seeds, Setup, info_of
 
@@ -64,10 +66,12 @@ class FlockVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
         self.seeds = [Seeds() for _ in range(num_envs)]
-        self.episodes: list[Episode | None] = [None] * num_envs
+        self.episodes: list[Any] = [None] * num_envs  # Episode (loop) or compiled.Track
         self.ended = np.zeros(num_envs, dtype=bool)
-        self.path = "loop"
-        self.batch = None
+        first = self.setup.scenario_of(None if self.setup.family is None else 0)
+        why = "compiled=False" if not compiled else self._uncovered(first)
+        self.path, self.why_loop = ("loop", why) if why else ("compiled", None)
+        self.batch: Compiled | None = None
 
     # ------------------------------------------------------------------ episodes
 
@@ -81,40 +85,48 @@ class FlockVectorEnv(VectorEnv):
             raise OptionError(f"reset: {len(seeds)} seeds for {self.num_envs} environments")
         return seeds
 
+    def _uncovered(self, sc: Scenario) -> str | None:
+        """Why the compiled batch cannot run `sc` with this setup's other laws, or None."""
+        return uncovered(with_laws(sc, self.setup.controllers, False)[0])
+
+    def _laws(self) -> dict[str, str]:
+        kind = "residual" if self.setup.action == "residual" else "sampled"
+        return {self.setup.ids[i]: kind for i in self.setup.learners}
+
     def _start(self, e: int, seed: int | None) -> None:
-        ep = self.episodes[e]
-        if ep is not None:
-            ep.close()
-        self.episodes[e] = self.setup.episode(self.seeds[e].next(seed))
-        self.ended[e] = False
+        old = self.episodes[e]
+        if old is not None:
+            old.close()
+        s = self.seeds[e].next(seed)
+        if self.path == "loop":
+            self.episodes[e] = self.setup.episode(s)
+        else:
+            sc = with_laws(self.setup.scenario_of(s), self.setup.controllers, False)[0]
+            self.setup.check(sc, s)
+            if (why := self._uncovered(sc)) is not None:
+                raise OptionError(f"scenario {sc.name} of seed {s}: the compiled batch cannot "
+                                  f"run it ({why}): give compiled=False")  # fmt: skip
+            self.episodes[e] = track(sc, self._laws(), self.setup.q)
+            if self.batch is not None:
+                self.batch.restart(e, self.episodes[e])
+        self.ended[e] = self.episodes[e].done
 
     def reset(self, *, seed: int | Sequence[int] | None = None, options: dict | None = None):
         """Every environment's new episode (`seed`: an int, env e gets seed + e; or one per
         environment; None: each its next)."""
         super().reset(seed=None if not isinstance(seed, int) else seed)
+        self.batch = None
         for e, s in enumerate(self._seed_list(seed)):
             self._start(e, s)
-        self.batch = self._batch() if self.compiled else None
-        self.path = "compiled" if self.batch is not None else "loop"
+        if self.path == "compiled":
+            self.batch = Compiled(self.episodes, self.setup, self._laws(), final_observation)
         obs = self._observe()
         return obs, self._infos(np.ones(self.num_envs, dtype=bool))
 
-    def _batch(self):
-        try:
-            from ..agents import batch
-        except ImportError:  # not built yet
-            return None
-        scenarios = [ep.sc for ep in self.episodes]
-        if any(batch.uncovered(sc) for sc in scenarios) or any(ep.done for ep in self.episodes):
-            return None
-        try:
-            return _Compiled(batch.BatchFlock(scenarios), self)
-        except ValueError:
-            return None
-
     def _observe(self) -> np.ndarray:
         if self.batch is not None:
-            return self.batch.observe()
+            out = self.batch.observe()
+            return out[:, 0] if self.m == 1 else out
         out = np.empty((self.num_envs, self.m, self.setup.obs_size))
         for e, ep in enumerate(self.episodes):
             for j, i in enumerate(self.setup.learners):
@@ -146,7 +158,7 @@ class FlockVectorEnv(VectorEnv):
         terms, truncs = np.zeros(K, dtype=bool), np.zeros(K, dtype=bool)
         live = ~restart
         if self.batch is not None:
-            rewards[live] = self.batch.step(a, live)
+            rewards = self.batch.step(a, live)
         else:
             for e in np.flatnonzero(live):
                 ep = self.episodes[e]
@@ -158,69 +170,12 @@ class FlockVectorEnv(VectorEnv):
                 self.ended[e] = True
                 truncs[e] = ending.outcome in TRUNCATIONS
                 terms[e] = not truncs[e]
-        infos = self._infos(np.ones(K, dtype=bool))
         for e in np.flatnonzero(restart):
-            self._start(e, None)
-            if self.batch is not None:
-                self.batch.restart(int(e))
+            self._start(int(e), None)
+        infos = self._infos(np.ones(K, dtype=bool))  # a restarted env: its reset infos
         return self._observe(), rewards, terms, truncs, infos
 
     def close_extras(self, **kwargs: Any) -> None:
         for ep in self.episodes:
             if ep is not None:
                 ep.close()
-
-
-class _Compiled:
-    """The K episodes advanced by one `BatchFlock` (agents/batch.py): the batch computes the
-    rows, each episode's Lockstep names the ending at the rows the batch flags (as the fast
-    path does), and the observations and the default reward are computed for all K at once."""
-
-    def __init__(self, flock, env: FlockVectorEnv):
-        self.flock, self.env = flock, env
-        setup = env.setup
-        self.learners = np.array(setup.learners)
-        sc = env.episodes[0].sc
-        self.p = sc.flock_params()
-        self.H = sc.H
-        self.obst = np.asarray(self.p.obstacles, dtype=np.float64).reshape(-1)
-        self.add = setup.action == "residual"
-        self.view = self.used = None
-
-    def observe(self) -> np.ndarray:
-        """Every learner's observation (observation.encode, for all K at once)."""
-        from .reward import formation_error  # noqa: F401  (kept beside the reward's imports)
-
-        env, p = self.env, self.p
-        view, used = self.flock.views()
-        self.view, self.used = view, used
-        K, n, m = env.num_envs, self.flock.n, env.m
-        L = self.learners
-        d = env.setup.obs_size
-        out = np.empty((K, m, d))
-        v = view[:, L]  # (K, m, n, 7): learner j's view
-        out[:, :, 0:7] = v[:, np.arange(m), L]
-        tgt = out[:, :, 7:11]
-        tgt[..., 0] = v[:, :, 0, 0] - p.offsets[L, 0]
-        tgt[..., 1] = v[:, :, 0, 1] - p.offsets[L, 1]
-        lead = L == 0
-        if lead.any():
-            tgt[:, lead, 0], tgt[:, lead, 1] = p.target[0], p.target[1]
-        tgt[..., 2:4] = p.headings[L]
-        at = 11 + 7 * n
-        out[:, :, 11:at] = v.reshape(K, m, 7 * n)
-        k = self.flock.tick.astype(np.int64)
-        out[:, :, at : at + n] = k[:, None, None] - used[:, L]
-        out[:, :, at + n : at + n + len(self.obst)] = self.obst
-        out[:, :, -1] = (k * self.H)[:, None]
-        for e, ep in enumerate(env.episodes):  # an ended episode: its final observation
-            if ep.done:
-                for j, i in enumerate(env.setup.learners):
-                    out[e, j] = final_observation(ep, i)
-        return out[:, 0] if m == 1 else out
-
-    def step(self, a: np.ndarray, live: np.ndarray) -> np.ndarray:
-        raise NotImplementedError
-
-    def restart(self, e: int) -> None:
-        self.flock.reset(e, self.env.episodes[e].sc)

@@ -17,6 +17,7 @@ from trailerflock.agents import _kernel
 from trailerflock.agents.batch import MODELS, BatchFlock, uncovered
 from trailerflock.agents.controllers import ControllerSpec
 from trailerflock.agents.stepping import Action
+from trailerflock.env.compiled import row_of
 from trailerflock.experiment.inprocess import AgentFlock
 from trailerflock.world.assembler import start_row
 from trailerflock.world.lockstep import Lockstep
@@ -94,7 +95,7 @@ def check_tick(bf: BatchFlock, oracles: list[Oracle], k: int, rng) -> None:
         assert _same(log.clearance[-1], out.clearance[e, [0, 4]]), (k, e)
         assert _same(log.power[-1], out.power[e]), (k, e)
         assert ending is None or out.stop[e], (k, e, ending)  # every ending is flagged
-        row = bf.row(e)
+        row = row_of(bf, e)
         assert row.tick == r.tick and _same(row.state, r.state) and row.t == r.t
         assert [v.as_dict() for v in row.reports] == [v.as_dict() for v in r.reports]
 
@@ -165,7 +166,7 @@ def test_reset_mid_run_reproduces():
     views = bf.views()
     bf.reset(1)  # between views() and step(): env 1 is viewed again, the others are not
     with pytest.raises(RuntimeError, match="reset"):
-        bf.row(1)
+        row_of(bf, 1)
     assert bf.tick.tolist() == [40, 0, 40]
     again = bf.views()
     assert _same(again[0][[0, 2]], views[0][[0, 2]]) and _same(again[0][1], first_views)
@@ -217,7 +218,7 @@ def test_envs_not_live_wait():
         if wait:
             assert np.isnan(out.state[1]).all() and not out.stop[1]
             with pytest.raises(RuntimeError, match="live"):
-                bf.row(1)
+                row_of(bf, 1)
             bf.views()
             out = bf.step(acts, add, live=np.array([False, True, False]))
             assert bf.tick.tolist() == [k + 1] * 3
@@ -259,7 +260,7 @@ def test_an_ending_stops_its_env(model, robot, held, outcome):
         for e, orc in enumerate(oracles):
             ending = orc.step(orc.flock.announce(orc.row), acts[e], add[e])
             assert _same(orc.row.state, out.state[e]), (k, e)
-            assert books[e].take(bf.row(e)) == ending, (k, e)
+            assert books[e].take(row_of(bf, e)) == ending, (k, e)
             if ending is not None:
                 assert out.stop[e] and ending.outcome == outcome, (k, e, ending)
                 ended.add(e)

@@ -282,12 +282,15 @@ def test_render_records_each_episode(tmp_path):
     assert ticks == set(range(21))
 
 
-def test_vector_env_is_k_single_envs():
+@pytest.mark.parametrize("compiled", [False, True])
+@pytest.mark.parametrize("model", ["hold", "compensate"])
+def test_vector_env_is_k_single_envs(compiled, model):
     from trailerflock.env import FlockVectorEnv
 
-    sc = lossy("line", "hold", t_max=3)
+    sc = lossy("line", model, t_max=3)
     K, T = 3, 70
-    vec = FlockVectorEnv(sc, num_envs=K, robot="A2", compiled=False)
+    vec = FlockVectorEnv(sc, num_envs=K, robot="A2", compiled=compiled)
+    assert vec.path == ("compiled" if compiled else "loop")
     obs, _ = vec.reset(seed=10)
     rng = np.random.default_rng(0)
     acts = rng.uniform(-0.05, 0.05, size=(T, K, 3))
@@ -295,7 +298,7 @@ def test_vector_env_is_k_single_envs():
     for t in range(T):
         obs, r, te, tr, infos = vec.step(acts[t])
         seen.append(obs), rewards.append(r), done.append(te | tr)
-    assert vec.path == "loop" and np.array(done).sum() >= K  # every env ended once (t_max 3 s)
+    assert np.array(done).sum() >= K  # every env ended once (t_max 3 s)
     for e in range(K):  # env e: FlockEnv with seed 10 + e, reset without a seed after each end
         one = FlockEnv(sc, robot="A2")
         o, _ = one.reset(seed=10 + e)
@@ -359,3 +362,40 @@ def test_gymnasium_make_and_its_render_check(tmp_path):
         warnings.simplefilter("ignore")
         check_env(env.unwrapped)  # with its render check: render() gives the recording's path
     assert env.unwrapped.render().endswith(".rrd") and list(tmp_path.glob("episode-*.rrd"))
+
+
+@pytest.mark.parametrize("action", ["residual", "sigma"])
+def test_compiled_vector_env_is_the_loop_with_endings_and_a_reward_callable(action):
+    from trailerflock.env import FlockVectorEnv
+
+    sc = lossy("line", "predict", seed=1, t_max=4)
+    K, T = 4, 90
+    rng = np.random.default_rng(3)
+    acts = rng.uniform(-0.01, 0.01, size=(T, K, 2, 3))
+    if action == "sigma":
+        acts[:, :, 0] = 0.0  # A1 coasts
+    acts[:, ::2, 0] = [3.0, 0.0, 8.0]  # envs 0 and 2: A1 pushed out of its bounds (a failure)
+    out = {}
+    for compiled in (False, True):
+        for reward in (None, lambda d: d.tick + d.error):
+            vec = FlockVectorEnv(sc, num_envs=K, robots=["A1", "A3"], action=action,
+                                 compiled=compiled, reward=reward)  # fmt: skip
+            assert vec.path == ("compiled" if compiled else "loop")
+            seen = [vec.reset(seed=0)]
+            for t in range(T):
+                seen.append(vec.step(acts[t]))
+            out[compiled, reward is None] = seen
+    for default in (True, False):
+        loop, comp = out[False, default], out[True, default]
+        for t, (a, b) in enumerate(zip(loop, comp, strict=True)):
+            for x, y in zip(a, b, strict=True):
+                if isinstance(x, dict):  # infos: arrays (of dicts, for violations)
+                    assert x.keys() == y.keys(), t
+                    for key in x:
+                        assert repr(np.asarray(x[key]).tolist()) == repr(
+                            np.asarray(y[key]).tolist()), (t, key)
+                else:
+                    assert np.array_equal(x, y), t
+    outcomes = {o for step in out[True, True][1:] for o in step[4].get("outcome", [])
+                if isinstance(o, str) and o}  # fmt: skip
+    assert "constraint" in outcomes and "t_max" in outcomes

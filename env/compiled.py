@@ -1,0 +1,158 @@
+"""The vector environment's compiled engine: K episodes advanced by one `BatchFlock`
+(agents/batch.py: every agent's view and period, and the world's numbers, in one C call per
+tick), each episode's ending named by its own `Lockstep` at the rows the batch flags (as the
+in-process fast path does), and the observations and the default reward computed for all K at
+once, with the same bits as the single environment's (tests/test_env.py).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..agents.batch import BatchFlock
+from ..scenario import Scenario
+from ..world.assembler import Row, start_row
+from ..world.lockstep import Lockstep
+from ..world.rules import Ending
+from .reward import Reward, StepData, formation_error, nearest_clearance
+
+
+def row_of(flock: BatchFlock, e: int) -> Row:
+    """Env e's last new row as the world's Row (its agents' reports included)."""
+    b, k1 = flock._last_batch, int(flock.tick[e])
+    reports = flock.reports(e)
+    plant = None if b.plant is None else b.plant[e].copy()
+    return Row(k1, k1 * flock.H, b.state[e].copy(), b.sigma[e].copy(), b.peer_age[e].copy(),
+               reports, plant=plant)  # fmt: skip
+
+
+@dataclass
+class Track:
+    """What the vector environment keeps of one compiled episode: its scenario, its world's
+    bookkeeping (for the ending), the last row and the ending (what `infos` and the final
+    observation read, as of an `Episode`)."""
+
+    sc: Scenario
+    book: Lockstep
+    row: Row
+    q: int
+    ending: Ending | None = None
+
+    @property
+    def tick(self) -> int:
+        return self.row.tick
+
+    @property
+    def done(self) -> bool:
+        return self.ending is not None
+
+    @property
+    def params(self):
+        return self.book.p
+
+    def close(self) -> None:
+        return None
+
+
+def track(sc: Scenario, laws: dict[str, str], q: int) -> Track:
+    book = Lockstep(sc, laws=laws)
+    row = start_row(sc)
+    return Track(sc, book, row, q, book.take(row))
+
+
+class Compiled:
+    """The K episodes of `tracks` on one BatchFlock, for the environments' `setup` (env/setup.py:
+    the learners, the action form, the discs per observation, the reward); `laws` as Lockstep's;
+    `final(track, i)`: robot i's observation after the ending."""
+
+    def __init__(self, tracks: list[Track], setup: Any, laws: dict[str, str], final) -> None:
+        self.tracks, self.setup = tracks, setup
+        self.flock = BatchFlock([t.sc for t in tracks], laws=laws)
+        self.L = np.array(setup.learners)
+        self.add, self.q, self.final = setup.action == "residual", setup.q, final
+        self.reward = setup.reward
+        p = tracks[0].params
+        self.p, self.H = p, tracks[0].sc.H
+        self.obst = np.asarray(p.obstacles, dtype=np.float64).reshape(-1)
+
+    def restart(self, e: int, t: Track) -> None:
+        self.tracks[e] = t
+        self.flock.reset(e, t.sc)
+
+    def observe(self) -> np.ndarray:
+        """(K, m, d) every learner's observation (`observation.encode`, all K at once)."""
+        p, L, flock = self.p, self.L, self.flock
+        view, used = flock.views()
+        K, n, m = flock.K, flock.n, len(L)
+        at = 11 + 7 * n
+        out = np.empty((K, m, at + n + 3 * self.q + 1))
+        v = view[:, L]  # (K, m, n, 7): learner j's view
+        out[:, :, 0:7] = v[:, np.arange(m), L]
+        out[:, :, 7] = v[:, :, 0, 0] - p.offsets[L, 0]
+        out[:, :, 8] = v[:, :, 0, 1] - p.offsets[L, 1]
+        lead = L == 0
+        if lead.any():  # the leader's target is fixed
+            out[:, lead, 7], out[:, lead, 8] = p.target[0], p.target[1]
+        out[:, :, 9:11] = np.asarray(p.headings)[L]
+        out[:, :, 11:at] = v.reshape(K, m, 7 * n)
+        k = flock.tick
+        out[:, :, at : at + n] = k[:, None, None] - used[:, L]
+        have = len(self.obst)
+        out[:, :, at + n : at + n + have] = self.obst
+        out[:, :, at + n + have : -1] = 0.0
+        out[:, :, -1] = (k * self.H)[:, None]
+        for e, t in enumerate(self.tracks):  # an ended episode: its final observation
+            if t.done:
+                for j, i in enumerate(L.tolist()):
+                    out[e, j] = self.final(t, i)
+        return out
+
+    def step(self, a: np.ndarray, live: np.ndarray) -> np.ndarray:
+        """Every live episode's tick with the learners' actions `a` (K, m, 3), clipped; the
+        rewards (K,) (the mean of the learners')."""
+        flock, L = self.flock, self.L
+        K, n = flock.K, flock.n
+        acts = np.full((K, n, 3), np.nan)
+        acts[:, L] = a
+        add = np.full((K, n), self.add)
+        before = flock.state.copy()
+        b = flock.step(acts, add, live)
+        rewards = np.zeros(K)
+        on = np.flatnonzero(live)
+        for e in on:
+            t = self.tracks[e]
+            row = row_of(flock, int(e)) if b.stop[e] else None
+            if row is not None:
+                t.ending = t.book.take(row)
+            if row is None or t.ending is None or t.ending.tick == row.tick:
+                t.row = row if row is not None else Row(
+                    int(flock.tick[e]), int(flock.tick[e]) * self.H, b.state[e].copy(),
+                    b.sigma[e].copy(), b.peer_age[e].copy(), [],
+                )  # fmt: skip
+        p = self.p
+        if isinstance(self.reward, Reward):
+            state = b.state[on]
+            r = self.reward.terms(formation_error(before[on], p), formation_error(state, p),
+                                  nearest_clearance(state, p))  # fmt: skip
+            for j, e in enumerate(on):
+                ending = self.tracks[e].ending
+                if ending is not None:
+                    r[j] = r[j] + self.reward.end_bonus(ending.outcome)
+            rewards[on] = r[:, L].mean(axis=1)
+            return rewards
+        for e in on:
+            rewards[e] = self.setup.rewards(self.data(e, before[e], acts[e], b))[L].mean()
+        return rewards
+
+    def data(self, e: int, before: np.ndarray, actions: np.ndarray, b) -> StepData:
+        t, p = self.tracks[e], self.p
+        state = t.row.state
+        return StepData(
+            tick=t.row.tick - 1, t=t.row.t, before=before, state=state, sigma=b.sigma[e],
+            actions=actions, lyapunov=float(b.lyapunov[e]), clearance=b.clearance[e, [0, 4]],
+            error_before=formation_error(before, p), error=formation_error(state, p),
+            nearest=nearest_clearance(state, p), ending=t.ending, ids=tuple(t.sc.ids),
+        )  # fmt: skip
