@@ -68,9 +68,11 @@ class Compiled:
     the learners, the action form, the discs per observation, the reward); `laws` as Lockstep's;
     `final(track, i)`: robot i's observation after the ending."""
 
-    def __init__(self, tracks: list[Track], setup: Any, laws: dict[str, str], final) -> None:
+    def __init__(
+        self, tracks: list[Track], setup: Any, laws: dict[str, str], final, threads: int = 1
+    ) -> None:
         self.tracks, self.setup = tracks, setup
-        self.flock = BatchFlock([t.sc for t in tracks], laws=laws)
+        self.flock = BatchFlock([t.sc for t in tracks], laws=laws, threads=threads)
         self.L = np.array(setup.learners)
         self.add, self.q, self.final = setup.action == "residual", setup.q, final
         self.reward = setup.reward

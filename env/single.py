@@ -14,7 +14,7 @@ from typing import Any
 import gymnasium as gym
 
 from .parallel import FlockParallelEnv
-from .setup import RENDER_MODES
+from .setup import RENDER_MODES, Setup
 
 
 class FlockEnv(gym.Env):
@@ -25,8 +25,9 @@ class FlockEnv(gym.Env):
     def __init__(self, scenario: Any, robot: str | None = None, **settings: Any):
         if "robots" in settings:
             raise TypeError("FlockEnv takes one `robot`; FlockParallelEnv takes `robots`")
-        probe = FlockParallelEnv(scenario, **settings)
-        rid = robot if robot is not None else probe.setup.ids[-1]
+        if robot is None:  # the last robot (its id, from the scenario alone)
+            robot = Setup(scenario, **{**settings, "controllers": None}).ids[-1]
+        rid = robot
         self.par = FlockParallelEnv(scenario, robots=[rid], **settings)
         self.robot = rid
         self.render_mode = self.par.render_mode

@@ -34,7 +34,8 @@ from .setup import Seeds, Setup, info_of
 
 class FlockVectorEnv(VectorEnv):
     """`num_envs` flocks of `scenario` whose robot `robot` (or robots `robots`) learn; the
-    other keyword arguments are `Setup`'s (no rendering). `compiled=False` always loops."""
+    other keyword arguments are `Setup`'s (no rendering). `compiled=False` always loops;
+    `threads`: the compiled batch's envs shared among that many threads (the same bits)."""
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
 
@@ -45,16 +46,18 @@ class FlockVectorEnv(VectorEnv):
         robot: str | None = None,
         robots: Sequence[str] | None = None,
         compiled: bool = True,
+        threads: int = 1,
         **settings: Any,
     ):
         if settings.get("render_mode") is not None:
             raise OptionError("FlockVectorEnv does not render: record one FlockEnv instead")
         if not isinstance(num_envs, int) or num_envs < 1:
             raise OptionError(f"num_envs must be a positive integer, got {num_envs!r}")
-        probe = Setup(scenario, **settings)
-        chosen = robots if robots is not None else [robot or probe.ids[-1]]
+        if robots is None and robot is None:  # the last robot (its id, from the scenario alone)
+            robot = Setup(scenario, robots=None, **{**settings, "controllers": None}).ids[-1]
+        chosen = robots if robots is not None else [robot]
         self.setup = Setup(scenario, robots=chosen, **settings)
-        self.num_envs, self.compiled = num_envs, compiled
+        self.num_envs, self.compiled, self.threads = num_envs, compiled, int(threads)
         m, d = len(self.setup.learners), self.setup.obs_size
         self.m = m
         shape = (d,) if m == 1 else (m, d)
@@ -119,7 +122,8 @@ class FlockVectorEnv(VectorEnv):
         for e, s in enumerate(self._seed_list(seed)):
             self._start(e, s)
         if self.path == "compiled":
-            self.batch = Compiled(self.episodes, self.setup, self._laws(), final_observation)
+            self.batch = Compiled(self.episodes, self.setup, self._laws(), final_observation,
+                                  self.threads)  # fmt: skip
         obs = self._observe()
         return obs, self._infos(np.ones(self.num_envs, dtype=bool))
 

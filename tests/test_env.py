@@ -289,7 +289,7 @@ def test_vector_env_is_k_single_envs(compiled, model):
 
     sc = lossy("line", model, t_max=3)
     K, T = 3, 70
-    vec = FlockVectorEnv(sc, num_envs=K, robot="A2", compiled=compiled)
+    vec = FlockVectorEnv(sc, num_envs=K, robot="A2", compiled=compiled, threads=1 + compiled)
     assert vec.path == ("compiled" if compiled else "loop")
     obs, _ = vec.reset(seed=10)
     rng = np.random.default_rng(0)
@@ -399,3 +399,16 @@ def test_compiled_vector_env_is_the_loop_with_endings_and_a_reward_callable(acti
     outcomes = {o for step in out[True, True][1:] for o in step[4].get("outcome", [])
                 if isinstance(o, str) and o}  # fmt: skip
     assert "constraint" in outcomes and "t_max" in outcomes
+
+
+def test_vector_env_loops_where_the_batch_does_not_reach():
+    from trailerflock.env import FlockVectorEnv
+
+    noisy = tf.load("line").with_plant(pose_noise=[0.01] * 7).with_time(t_max=1)
+    vec = FlockVectorEnv(noisy, num_envs=2, robot="A2")
+    assert vec.path == "loop" and "pose noise" in vec.why_loop
+    apf = FlockVectorEnv(tf.load("line").with_time(t_max=1), num_envs=2, robot="A2",
+                         controllers={"A1": "apf"})  # fmt: skip
+    assert apf.path == "loop" and apf.why_loop
+    obs, _ = vec.reset(seed=0)
+    assert obs.shape == (2, vec.setup.obs_size)
