@@ -1516,6 +1516,56 @@ typedef struct {
     long k0, span;
 } Fused;
 
+/* The world's take() of a new row Sn, compiled (fused_tick, batch_step): its clearances `clr`
+ * (12, in the true geometry `geom`, or NULL: nominal) and L, and P over the period from Sk: 0
+ * when `exact` (Lockstep.exact), else measured with the accelerations the robots had (Row.accel:
+ * sigma, or with a plant `pout` (n, 6) its actuator output + disturbance, summed into the
+ * scratch `acc` (n, 3)) and each robot's true L1/2 `hl`. Returns whether the row needs Python
+ * (rules.check_tick): a report (`any_bad`), a state outside the domain of L or not finite, or
+ * perhaps converged (conv: the leader's target x, y, its radius with slack, the rest speed);
+ * -1 out of memory. */
+static int world_row(const Law *L, const double *Sk, const double *Sn, const double *sigma,
+                     const double *pout, const double *geom, const double *hl, int exact,
+                     const double *conv, int any_bad, double *acc, double *clr, double *lyap,
+                     double *pw)
+{
+    Py_ssize_t n = L->n, len = 7 * n;
+    Work w;
+    double local[LOCAL_DOUBLES];
+    if (!work_init(&w, n, L->q, 0, local))
+        return -1;
+    clearances(Sn, L, &w, -1, -1, geom, clr);
+    work_free(&w);
+    if (!work_init(&w, n, L->q, 0, local))
+        return -1;
+    *lyap = lyapunov(Sn, L, &w);
+    work_free(&w);
+    if (exact)
+        *pw = 0.0;
+    else {
+        const double *a = sigma;
+        if (pout) {
+            for (Py_ssize_t i = 0; i < n; i++)
+                for (int c = 0; c < 3; c++)
+                    acc[3 * i + c] = pout[6 * i + c] + pout[6 * i + 3 + c];
+            a = acc;
+        }
+        if (!work_init(&w, n, L->q, 0, local))
+            return -1;
+        *pw = power_at(Sk, L, &w, a, hl);
+        work_free(&w);
+    }
+    int finite = 1, rest = 1;
+    for (Py_ssize_t x = 0; x < len; x++)
+        finite &= isfinite(Sn[x]) != 0;
+    for (Py_ssize_t i = 0; i < n; i++)
+        for (int c = 4; c < 7; c++)
+            rest &= fabs(S(Sn, i, c)) < conv[3];
+    int inside = clr[0] > 0.0 && clr[4] > 0.0 && clr[9] > 0.0;
+    int near = rest && hypot(Sn[0] - conv[0], Sn[1] - conv[1]) <= conv[2];
+    return any_bad || !finite || !inside || near;
+}
+
 /* Row k + 1 from the rows up to k; 0, or -1 out of memory. */
 static int fused_tick(Fused *f, long k, int *stop)
 {
@@ -1583,46 +1633,12 @@ static int fused_tick(Fused *f, long k, int *stop)
                 any_bad = 1;
             }
         }
-    /* the world's take(): clearances and L of row k + 1, P over the period from row k */
-    Work w;
-    double local[LOCAL_DOUBLES];
-    double *clr = f->clr + (k + 1) * 12;
-    if (!work_init(&w, n, L->q, 0, local))
+    int st = world_row(L, Sk, Sn, sig, f->ppar ? f->pout + k * n * 6 : NULL, f->geom, f->hl,
+                       !f->ppar && f->exact && base == k, f->conv, any_bad, f->acc,
+                       f->clr + (k + 1) * 12, f->lyap + k + 1, f->pw + k);
+    if (st < 0)
         return -1;
-    clearances(Sn, L, &w, -1, -1, f->geom, clr);
-    work_free(&w);
-    if (!work_init(&w, n, L->q, 0, local))
-        return -1;
-    f->lyap[k + 1] = lyapunov(Sn, L, &w);
-    work_free(&w);
-    int exact = !f->ppar && f->exact && base == k; /* Lockstep.exact */
-    if (exact)
-        f->pw[k] = 0.0;
-    else {
-        const double *acc = sig; /* Row.accel: actuator output + disturbance, else sigma */
-        if (f->ppar) {
-            const double *po = f->pout + k * n * 6;
-            for (Py_ssize_t i = 0; i < n; i++)
-                for (int c = 0; c < 3; c++)
-                    f->acc[3 * i + c] = po[6 * i + c] + po[6 * i + 3 + c];
-            acc = f->acc;
-        }
-        if (!work_init(&w, n, L->q, 0, local))
-            return -1;
-        f->pw[k] = power_at(Sk, L, &w, acc, f->hl);
-        work_free(&w);
-    }
-    /* what needs Python (rules.check_tick): a report, a state outside the domain of L or not
-     * finite, or perhaps converged (leader near its target disc, every speed below rest) */
-    int finite = 1, rest = 1;
-    for (Py_ssize_t x = 0; x < len; x++)
-        finite &= isfinite(Sn[x]) != 0;
-    for (Py_ssize_t i = 0; i < n; i++)
-        for (int c = 4; c < 7; c++)
-            rest &= fabs(S(Sn, i, c)) < f->conv[3];
-    int inside = clr[0] > 0.0 && clr[4] > 0.0 && clr[9] > 0.0;
-    int near = rest && hypot(Sn[0] - f->conv[0], Sn[1] - f->conv[1]) <= f->conv[2];
-    *stop = any_bad || !finite || !inside || near;
+    *stop = st;
     return 0;
 }
 /* lockstep(hist (T+1, n, 7) in/out, sig (T+1, n, 3), lyap (T+1), clr (T+1, 12), pw (T+1),
@@ -2205,46 +2221,15 @@ static int batch_env(Batch *b, Py_ssize_t e)
     }
     double *Sn = ring_row(r, e, k + 1);
     memcpy(Sn, state, sizeof(double) * (size_t)len);
-    /* the world's take(): clearances and L of row k + 1, P over the period from row k */
-    Work w;
-    double local[LOCAL_DOUBLES];
-    double *clr = b->clr + e * 12;
-    if (!work_init(&w, n, L.q, 0, local))
+    /* the world's numbers of row k + 1 and whether it needs the stop rules (as fused_tick),
+     * or is the last */
+    int st = world_row(&L, Sk, Sn, sigma, b->ppar ? b->pout + e * n * 6 : NULL,
+                       b->geom ? b->geom + e * 4 * n : NULL, b->hl + e * n,
+                       !b->ppar && b->exact_model && current, b->conv + 4 * e, any_bad, b->acc,
+                       b->clr + e * 12, b->lyap + e, b->pw + e);
+    if (st < 0)
         return -1;
-    clearances(Sn, &L, &w, -1, -1, b->geom ? b->geom + e * 4 * n : NULL, clr);
-    work_free(&w);
-    if (!work_init(&w, n, L.q, 0, local))
-        return -1;
-    b->lyap[e] = lyapunov(Sn, &L, &w);
-    work_free(&w);
-    if (!b->ppar && b->exact_model && current) /* Lockstep.exact: P is 0 */
-        b->pw[e] = 0.0;
-    else {
-        const double *acc = sigma; /* Row.accel */
-        if (b->ppar) {
-            const double *po = b->pout + e * n * 6;
-            for (Py_ssize_t i = 0; i < n; i++)
-                for (int c = 0; c < 3; c++)
-                    b->acc[3 * i + c] = po[6 * i + c] + po[6 * i + 3 + c];
-            acc = b->acc;
-        }
-        if (!work_init(&w, n, L.q, 0, local))
-            return -1;
-        b->pw[e] = power_at(Sk, &L, &w, acc, b->hl + e * n);
-        work_free(&w);
-    }
-    /* as fused_tick: a report, outside the domain of L or not finite, perhaps converged; and
-     * the last tick */
-    const double *conv = b->conv + 4 * e;
-    int finite = 1, rest = 1;
-    for (Py_ssize_t x = 0; x < len; x++)
-        finite &= isfinite(Sn[x]) != 0;
-    for (Py_ssize_t i = 0; i < n; i++)
-        for (int c = 4; c < 7; c++)
-            rest &= fabs(S(Sn, i, c)) < conv[3];
-    int inside = clr[0] > 0.0 && clr[4] > 0.0 && clr[9] > 0.0;
-    int near = rest && hypot(Sn[0] - conv[0], Sn[1] - conv[1]) <= conv[2];
-    b->stop[e] = (any_bad || !finite || !inside || near || k + 1 >= (long)b->last[e]) ? 1.0 : 0.0;
+    b->stop[e] = (st || k + 1 >= (long)b->last[e]) ? 1.0 : 0.0;
     return 0;
 }
 
