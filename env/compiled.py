@@ -17,6 +17,7 @@ from ..scenario import Scenario
 from ..world.assembler import Row, start_row
 from ..world.lockstep import Lockstep
 from ..world.rules import Ending
+from .episode import Place
 from .reward import Reward, StepData, formation_error, nearest_clearance
 
 
@@ -30,7 +31,7 @@ def row_of(flock: BatchFlock, e: int) -> Row:
 
 
 @dataclass
-class Track:
+class Track(Place):
     """What the vector environment keeps of one compiled episode: its scenario, its world's
     bookkeeping (for the ending), the last row and the ending (what `infos` and the final
     observation read, as of an `Episode`)."""
@@ -40,14 +41,6 @@ class Track:
     row: Row
     q: int
     ending: Ending | None = None
-
-    @property
-    def tick(self) -> int:
-        return self.row.tick
-
-    @property
-    def done(self) -> bool:
-        return self.ending is not None
 
     @property
     def params(self):

@@ -28,7 +28,23 @@ from .reward import StepData, formation_error, nearest_clearance
 MODES = ("residual", "sigma")
 
 
-class Episode:
+class Place:
+    """Where an episode is: its last row and its ending (what `infos` and the final
+    observation read; an `Episode` and the vector form's compiled `Track`)."""
+
+    row: Row
+    ending: Ending | None
+
+    @property
+    def tick(self) -> int:
+        return self.row.tick
+
+    @property
+    def done(self) -> bool:
+        return self.ending is not None
+
+
+class Episode(Place):
     """Robots `learners` (indices) of `scenario` act at every tick; the others run their laws
     (`controllers`: robot index -> law object, as `inprocess.run` takes them).
 
@@ -64,14 +80,6 @@ class Episode:
         self.views: list[View] = self.flock.announce(self.row) if self.ending is None else []
         self.nominal = np.full((scenario.n, 3), np.nan)
         self.q = len(scenario.obstacles) if q is None else q  # the discs an observation holds
-
-    @property
-    def tick(self) -> int:
-        return self.row.tick
-
-    @property
-    def done(self) -> bool:
-        return self.ending is not None
 
     def knowledge(self, i: int):
         """What robot i knows at the current tick (`controllers.Knowledge`)."""
