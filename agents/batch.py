@@ -60,9 +60,10 @@ def uncovered(scenario: Scenario) -> str | None:
 
 
 def _shape(sc: Scenario) -> tuple:
-    """What every env of a batch shares (n, obstacles, time steps, peer model, plant kind)."""
+    """What every env of a batch shares (n, time steps, peer model, plant kind; the number of
+    discs may differ, up to the batch's `max_obstacles`)."""
     plant = sc.robot_plant()
-    return (sc.n, len(sc.obstacles), sc.dt, sc.H, sc.substeps, sc.comm.peer_model,
+    return (sc.n, sc.dt, sc.H, sc.substeps, sc.comm.peer_model,
             plant.moves_as_model, plant.mismatched)  # fmt: skip
 
 
@@ -104,13 +105,16 @@ class BatchFlock:
     """K in-process flocks of one shape (module docstring); env e runs `scenarios[e]`."""
 
     def __init__(
-        self, scenarios: Sequence[Scenario], laws: dict[str, str] | None = None, threads: int = 1
-    ) -> None:
+        self, scenarios: Sequence[Scenario], laws: dict[str, str] | None = None, threads: int = 1,
+        max_obstacles: int | None = None,
+    ) -> None:  # fmt: skip
         """`laws`: each robot's kind of law as the world's `Lockstep(scenario, laws=...)` is
         told it (robot id -> "lbcs", "residual" or "sampled", e.g. the robots a learning
         environment acts for): with any but "lbcs", P is measured at every period, as Lockstep
         does (it is 0 without evaluation only under the paper's law as it is). `threads`: the
-        envs of a step shared among that many threads (each env on one: the same bits)."""
+        envs of a step shared among that many threads (each env on one: the same bits).
+        `max_obstacles`: the most discs an env may have (default the scenarios' largest count;
+        a reset to a scenario with more is refused)."""
         if not scenarios:
             raise ValueError("no scenarios")
         for sc in scenarios:
@@ -119,8 +123,7 @@ class BatchFlock:
         first = scenarios[0]
         self.shape = _shape(first)
         if any(_shape(sc) != self.shape for sc in scenarios):
-            raise ValueError("the scenarios differ in shape (n, obstacles, dt, H, peer model, "
-                             "plant)")  # fmt: skip
+            raise ValueError("the scenarios differ in shape (n, dt, H, peer model, plant)")
         self.K, self.n = len(scenarios), first.n
         self.threads = max(1, int(threads))
         self.H, self.dt, self.substeps = first.H, first.dt, first.substeps
@@ -134,7 +137,11 @@ class BatchFlock:
         # rows kept per env: every message that can still arrive, the next, and the oldest tick
         # a forwarding model starts from (the newest it knew before its oldest new row)
         self.R = lag + 3
-        K, n, R, q = self.K, self.n, self.R, len(first.obstacles)
+        most = max(len(sc.obstacles) for sc in scenarios)
+        q = most if max_obstacles is None else int(max_obstacles)
+        if q < most:
+            raise ValueError(f"max_obstacles {q}: a scenario has {most} discs")
+        K, n, R = self.K, self.n, self.R
         self.scenarios: list[Scenario] = list(scenarios)
         self.tick = np.zeros(K, np.int64)
         self.state = np.zeros((K, n, 7))
@@ -148,6 +155,7 @@ class BatchFlock:
         self._sc = np.zeros((K, len(first.flock_params().packed()[0])))
         self._off, self._hd = np.zeros((K, n, 2)), np.zeros((K, n, 2))
         self._obst = np.zeros((K, q, 3))
+        self._nobst = np.zeros(K, np.int64)  # each env's own count (its first rows of _obst)
         self._geom = np.zeros((K, n, 4)) if self.mismatched else _NONE
         self._hl = np.zeros((K, n))
         self._conv = np.zeros((K, 4))
@@ -203,7 +211,13 @@ class BatchFlock:
         self._viewed[e] = False
         self._stepped[e] = False
         self._sc[e], self._off[e], self._hd[e] = packed[0], packed[1], packed[2]
-        self._obst[e] = packed[3].reshape(-1, 3)
+        discs = packed[3].reshape(-1, 3)
+        if len(discs) > self._obst.shape[1]:
+            raise ValueError(f"scenario {sc.name}: {len(discs)} discs, more than the batch's "
+                             f"{self._obst.shape[1]} (max_obstacles)")  # fmt: skip
+        self._obst[e] = 0.0
+        self._obst[e, : len(discs)] = discs
+        self._nobst[e] = len(discs)
         plant = sc.robot_plant()
         geom = true_geometry(p, plant) if plant.mismatched else None
         if geom is not None:
@@ -281,7 +295,7 @@ class BatchFlock:
             out.state, out.sigma, out.peer_age, out.bad_step, out.bad_state, out.lyapunov,
             out.clearance, out.power, out.stop, plant_out,
             self._known, self._known_tick, self._true_tick, self._last_used, self._keep,
-            self.threads, on.astype(np.float64),
+            self.threads, on.astype(np.float64), self._nobst,
         )  # fmt: skip
         out.stop = out.stop != 0.0
         if self.planted:

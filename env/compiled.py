@@ -21,6 +21,13 @@ from .episode import Place
 from .reward import Reward, StepData, formation_error, nearest_clearance
 
 
+def _same_params(a, b) -> bool:
+    """The same targets, offsets, headings, discs and radii (a reward computed once for all)."""
+    return (a.target == b.target and a.radii == b.radii and a.L1 == b.L1 and a.h == b.h
+            and np.array_equal(a.offsets, b.offsets) and np.array_equal(a.headings, b.headings)
+            and np.array_equal(a.obstacles, b.obstacles))  # fmt: skip
+
+
 def row_of(flock: BatchFlock, e: int) -> Row:
     """Env e's last new row as the world's Row (its agents' reports included)."""
     b, k1 = flock._last_batch, int(flock.tick[e])
@@ -65,39 +72,50 @@ class Compiled:
         self, tracks: list[Track], setup: Any, laws: dict[str, str], final, threads: int = 1
     ) -> None:
         self.tracks, self.setup = tracks, setup
-        self.flock = BatchFlock([t.sc for t in tracks], laws=laws, threads=threads)
+        self.flock = BatchFlock([t.sc for t in tracks], laws=laws, threads=threads,
+                                max_obstacles=setup.q)  # fmt: skip
         self.L = np.array(setup.learners)
         self.add, self.q, self.final = setup.action == "residual", setup.q, final
         self.reward = setup.reward
-        p = tracks[0].params
-        self.p, self.H = p, tracks[0].sc.H
-        self.obst = np.asarray(p.obstacles, dtype=np.float64).reshape(-1)
+        self.H = tracks[0].sc.H
+        K, n = len(tracks), tracks[0].sc.n
+        # each env's targets (a family's episodes differ), and whether they all are the first's
+        self.offsets, self.target = np.zeros((K, n, 2)), np.zeros((K, 2))
+        self.headings = np.zeros((K, n, 2))
+        for e, t in enumerate(tracks):
+            self._params(e, t)
+
+    def _params(self, e: int, t: Track) -> None:
+        p = t.params
+        self.offsets[e], self.target[e], self.headings[e] = p.offsets, p.target, p.headings
+        first = self.tracks[0].params
+        self.same = all(_same_params(x.params, first) for x in self.tracks)
 
     def restart(self, e: int, t: Track) -> None:
         self.tracks[e] = t
         self.flock.reset(e, t.sc)
+        self._params(e, t)
 
     def observe(self) -> np.ndarray:
         """(K, m, d) every learner's observation (`observation.encode`, all K at once)."""
-        p, L, flock = self.p, self.L, self.flock
+        L, flock = self.L, self.flock
         view, used = flock.views()
         K, n, m = flock.K, flock.n, len(L)
         at = 11 + 7 * n
         out = np.empty((K, m, at + n + 3 * self.q + 1))
         v = view[:, L]  # (K, m, n, 7): learner j's view
         out[:, :, 0:7] = v[:, np.arange(m), L]
-        out[:, :, 7] = v[:, :, 0, 0] - p.offsets[L, 0]
-        out[:, :, 8] = v[:, :, 0, 1] - p.offsets[L, 1]
+        out[:, :, 7] = v[:, :, 0, 0] - self.offsets[:, L, 0]
+        out[:, :, 8] = v[:, :, 0, 1] - self.offsets[:, L, 1]
         lead = L == 0
         if lead.any():  # the leader's target is fixed
-            out[:, lead, 7], out[:, lead, 8] = p.target[0], p.target[1]
-        out[:, :, 9:11] = np.asarray(p.headings)[L]
+            out[:, lead, 7] = self.target[:, None, 0]
+            out[:, lead, 8] = self.target[:, None, 1]
+        out[:, :, 9:11] = self.headings[:, L]
         out[:, :, 11:at] = v.reshape(K, m, 7 * n)
         k = flock.tick
         out[:, :, at : at + n] = k[:, None, None] - used[:, L]
-        have = len(self.obst)
-        out[:, :, at + n : at + n + have] = self.obst
-        out[:, :, at + n + have : -1] = 0.0
+        out[:, :, at + n : -1] = flock._obst.reshape(K, 1, 3 * self.q)  # padded with zeros
         out[:, :, -1] = (k * self.H)[:, None]
         for e, t in enumerate(self.tracks):  # an ended episode: its final observation
             if t.done:
@@ -127,8 +145,8 @@ class Compiled:
                     int(flock.tick[e]), int(flock.tick[e]) * self.H, b.state[e].copy(),
                     b.sigma[e].copy(), b.peer_age[e].copy(), [],
                 )  # fmt: skip
-        p = self.p
-        if isinstance(self.reward, Reward):
+        if isinstance(self.reward, Reward) and self.same:
+            p = self.tracks[0].params
             state = b.state[on]
             r = self.reward.terms(formation_error(before[on], p), formation_error(state, p),
                                   nearest_clearance(state, p))  # fmt: skip
@@ -143,7 +161,8 @@ class Compiled:
         return rewards
 
     def data(self, e: int, before: np.ndarray, actions: np.ndarray, b) -> StepData:
-        t, p = self.tracks[e], self.p
+        t = self.tracks[e]
+        p = t.params
         state = t.row.state
         return StepData(
             tick=t.row.tick - 1, t=t.row.t, before=before, state=state, sigma=b.sigma[e],

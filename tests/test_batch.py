@@ -290,3 +290,22 @@ def test_hypot_is_math_hypot():
     scale = rng.choice([1e-310, 1e-3, 1.0, 30.0, 1e300], size=(20000, 1))
     for x, y in (rng.normal(size=(20000, 2)) * scale).tolist():
         assert _kernel.hypot(x, y) == math.hypot(x, y)
+
+
+def test_envs_with_different_numbers_of_discs():
+    """A generated family's fields differ in their number of discs: each env keeps its own."""
+    scs = [tf.generate_one("discs", 0, i, robots=6, t_max=20.0)
+           .with_comm(delay=0.2, drop=0.1, seed=i, peer_model="hold").with_plant_file("mild")
+           for i in (0, 4, 5)]  # fmt: skip
+    counts = [len(sc.obstacles) for sc in scs]
+    assert len(set(counts)) > 1
+    bf = BatchFlock(scs, max_obstacles=max(counts) + 1)
+    oracles = [Oracle(sc) for sc in scs]
+    rng = np.random.default_rng(3)
+    for k in range(60):
+        check_tick(bf, oracles, k, rng)
+    with pytest.raises(ValueError, match="max_obstacles"):
+        BatchFlock(scs, max_obstacles=0)
+    small = BatchFlock(scs[:1])
+    with pytest.raises(ValueError, match="max_obstacles"):
+        small.reset(0, max(scs, key=lambda sc: len(sc.obstacles)))

@@ -412,3 +412,28 @@ def test_vector_env_loops_where_the_batch_does_not_reach():
     assert apf.path == "loop" and apf.why_loop
     obs, _ = vec.reset(seed=0)
     assert obs.shape == (2, vec.setup.obs_size)
+
+
+def test_compiled_vector_env_over_a_family():
+    from trailerflock.env import FlockVectorEnv
+
+    def family(seed):
+        return (tf.generate_one("discs", 0, seed, robots=5, t_max=3.0)
+                .with_comm(delay=0.2, drop=0.1, seed=seed, peer_model="hold")
+                .with_plant_file("mild"))  # fmt: skip
+
+    q = 12  # room for the fields of the later episodes' seeds too
+    runs = {}
+    for compiled in (False, True):
+        vec = FlockVectorEnv(family, num_envs=3, robot="A4", compiled=compiled,
+                             max_obstacles=q)  # fmt: skip
+        assert vec.path == ("compiled" if compiled else "loop")
+        steps = [vec.reset(seed=[0, 4, 5])]
+        for t in range(70):  # each env ends at t_max (tick 30) and starts a new field
+            steps.append(vec.step(np.full((3, 3), 0.01 * (t % 3 - 1))))
+        runs[compiled] = steps
+    assert len({len(family(s).obstacles) for s in (0, 4, 5)}) > 1
+    for a, b in zip(runs[False], runs[True], strict=True):
+        assert np.array_equal(a[0], b[0])
+        if len(a) == 5:
+            assert all(np.array_equal(x, y) for x, y in zip(a[1:4], b[1:4], strict=True))
