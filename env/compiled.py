@@ -21,11 +21,9 @@ from .episode import Place
 from .reward import Reward, StepData, formation_error, nearest_clearance
 
 
-def _same_params(a, b) -> bool:
-    """The same targets, offsets, headings, discs and radii (a reward computed once for all)."""
-    return (a.target == b.target and a.radii == b.radii and a.L1 == b.L1 and a.h == b.h
-            and np.array_equal(a.offsets, b.offsets) and np.array_equal(a.headings, b.headings)
-            and np.array_equal(a.obstacles, b.obstacles))  # fmt: skip
+def _same_geometry(a, b) -> bool:
+    """The same robot lengths and disc radii (the default reward computed once for all)."""
+    return a.radii == b.radii and a.L1 == b.L1 and a.h == b.h
 
 
 def row_of(flock: BatchFlock, e: int) -> Row:
@@ -79,17 +77,22 @@ class Compiled:
         self.reward = setup.reward
         self.H = tracks[0].sc.H
         K, n = len(tracks), tracks[0].sc.n
-        # each env's targets (a family's episodes differ), and whether they all are the first's
+        # each env's targets and discs (a family's episodes differ; the discs padded with
+        # radius -inf rows, which no clearance reaches), and whether every robot geometry is
+        # the first's (the default reward is then computed for all K at once)
         self.offsets, self.target = np.zeros((K, n, 2)), np.zeros((K, 2))
         self.headings = np.zeros((K, n, 2))
+        self.discs = np.zeros((K, self.q, 3))
         for e, t in enumerate(tracks):
             self._params(e, t)
 
     def _params(self, e: int, t: Track) -> None:
         p = t.params
         self.offsets[e], self.target[e], self.headings[e] = p.offsets, p.target, p.headings
+        self.discs[e] = (0.0, 0.0, -np.inf)
+        self.discs[e, : len(p.obstacles)] = p.obstacles
         first = self.tracks[0].params
-        self.same = all(_same_params(x.params, first) for x in self.tracks)
+        self.same = all(_same_geometry(x.params, first) for x in self.tracks)
 
     def restart(self, e: int, t: Track) -> None:
         self.tracks[e] = t
@@ -147,9 +150,10 @@ class Compiled:
                 )  # fmt: skip
         if isinstance(self.reward, Reward) and self.same:
             p = self.tracks[0].params
-            state = b.state[on]
-            r = self.reward.terms(formation_error(before[on], p), formation_error(state, p),
-                                  nearest_clearance(state, p))  # fmt: skip
+            state, off, tgt = b.state[on], self.offsets[on], self.target[on]
+            r = self.reward.terms(formation_error(before[on], p, off, tgt),
+                                  formation_error(state, p, off, tgt),
+                                  nearest_clearance(state, p, self.discs[on]))  # fmt: skip
             for j, e in enumerate(on):
                 ending = self.tracks[e].ending
                 if ending is not None:

@@ -37,25 +37,34 @@ class StepData:
     ids: tuple[str, ...]
 
 
-def formation_error(state: np.ndarray, p: FlockParams) -> np.ndarray:
+def formation_error(
+    state: np.ndarray, p: FlockParams, offsets: np.ndarray | None = None,
+    target: np.ndarray | None = None,
+) -> np.ndarray:  # fmt: skip
     """(..., n) each robot's distance to its target: the leader's fixed target, a follower's
-    ghost target (x_1 - a_i, y_1 - b_i) in the true flock (model.md §2). `state` (..., n, 7)."""
-    goal = state[..., :1, :2] - p.offsets  # (..., n, 2); offsets of the leader are 0
-    goal[..., 0, :] = p.target
+    ghost target (x_1 - a_i, y_1 - b_i) in the true flock (model.md §2). `state` (..., n, 7);
+    `offsets` (..., n, 2) and `target` (..., 2), e.g. one per flock, replace p's."""
+    off = p.offsets if offsets is None else offsets
+    goal = state[..., :1, :2] - off  # (..., n, 2); offsets of the leader are 0
+    goal[..., 0, :] = p.target if target is None else target
     return np.hypot(*np.moveaxis(state[..., :2] - goal, -1, 0))
 
 
-def nearest_clearance(state: np.ndarray, p: FlockParams) -> np.ndarray:
+def nearest_clearance(
+    state: np.ndarray, p: FlockParams, obstacles: np.ndarray | None = None
+) -> np.ndarray:
     """(..., n) each robot's smallest clearance (distance minus radii) from its two protective
-    discs to any obstacle or any other robot's discs, in the nominal geometry, m."""
+    discs to any obstacle or any other robot's discs, in the nominal geometry, m. `obstacles`
+    (..., q, 3), e.g. one set per flock padded with radius -inf rows (no disc), replace p's."""
     b = body_positions(state, p)  # (..., n, 2, 2)
     r = np.array(p.radii)
     n = state.shape[-2]
     best = np.full(state.shape[:-1], np.inf)
-    if len(p.obstacles):
-        ob = p.obstacles
-        d = np.linalg.norm(b[..., :, :, None, :] - ob[:, :2], axis=-1)  # (..., n, 2, q)
-        c = d - r[:, None] - ob[:, 2]
+    ob = p.obstacles if obstacles is None else obstacles
+    if ob.shape[-2]:
+        at = ob[..., None, None, :, :]  # (..., 1, 1, q, 3)
+        d = np.linalg.norm(b[..., :, :, None, :] - at[..., :2], axis=-1)  # (..., n, 2, q)
+        c = d - r[:, None] - at[..., 2]
         best = np.minimum(best, c.min(axis=(-1, -2)))
     if n > 1:
         flat = b.reshape(*b.shape[:-3], 2 * n, 2)  # (..., 2n, 2): robot i body m at 2i + m
