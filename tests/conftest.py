@@ -43,6 +43,7 @@ MODULES: dict[str, tuple[str, ...]] = {
     "test_protocol_zenoh.py": ("network",),
     "test_notebook.py": ("notebook",),
     "test_notebook_controllers.py": ("notebook",),
+    "test_notebook_env.py": ("notebook",),
     "test_study.py": ("slow",),  # its fixtures run studies: 50 s and more in all
 }
 
