@@ -204,6 +204,13 @@ def execute_notebook(notebook: Path, work: Path, timeout: float = 1200):
     return nb
 
 
+def every_cell_ran(nb) -> bool:
+    """True if every code cell of an executed notebook ran and none raised."""
+    codes = [c for c in nb.cells if c.cell_type == "code"]
+    ran = bool(codes) and all(c.execution_count for c in codes)
+    return ran and not [o for c in codes for o in c.outputs if o.output_type == "error"]
+
+
 def stream_text(cell) -> str:
     """What a notebook cell printed."""
     return "".join(o.get("text", "") for o in cell.get("outputs", []) if o.output_type == "stream")

@@ -13,7 +13,7 @@ nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 pytest.importorskip("ipykernel")
 
-from helpers import execute_notebook, stream_text  # noqa: E402
+from helpers import every_cell_ran, execute_notebook, stream_text  # noqa: E402
 
 from trailerflock import scenario as S  # noqa: E402
 from trailerflock.agents.controllers import ControllerSpec  # noqa: E402
@@ -33,9 +33,7 @@ def executed(tmp_path_factory):
 
 def test_every_cell_ran(executed):
     nb, work, out = executed
-    codes = [c for c in nb.cells if c.cell_type == "code"]
-    assert codes and all(c.execution_count for c in codes)
-    assert not [o for c in codes for o in c.outputs if o.output_type == "error"]
+    assert every_cell_ran(nb)
     assert (work / "line_lbcs_vs_apf.png").stat().st_size > 10_000
 
 

@@ -22,7 +22,7 @@ pytest.importorskip("ipykernel")
 pytest.importorskip("gymnasium")
 pytest.importorskip("pettingzoo")
 
-from helpers import execute_notebook, stream_text  # noqa: E402
+from helpers import every_cell_ran, execute_notebook, stream_text  # noqa: E402
 
 import trailerflock as tf  # noqa: E402
 from trailerflock.env import FlockVectorEnv  # noqa: E402
@@ -91,9 +91,7 @@ def held_out(out: str) -> dict[str, dict[str, str]]:
 
 def test_every_cell_ran(executed):
     nb, work, out = executed
-    codes = [c for c in nb.cells if c.cell_type == "code"]
-    assert codes and all(c.execution_count for c in codes)
-    assert not [o for c in codes for o in c.outputs if o.output_type == "error"]
+    assert every_cell_ran(nb)
     assert (work / "learn_under_delay.png").stat().st_size > 10_000
     assert (work / "residual_policy.py").exists()
     (same,) = lines(out, "SAME")
