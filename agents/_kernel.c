@@ -14,6 +14,7 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
+#include <pthread.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -1344,20 +1345,19 @@ static long agent_period(const Period *p, double *s, double *sg0, double *s_bad)
     default:
         return -3;
     }
+    /* its robot's action over the period (stepping.Action): added to its law's sigma, or held
+     * as its sigma (in the held rows extrapolate has filled, else in NaN rows) */
     const double *add = NULL;
-    if (p->act) { /* its robot's action over the period (the environment, trailerflock.env) */
-        double *row = p->act_add ? p->add : p->held;
-        if (!p->act_add && !held)
+    if (p->act) {
+        double *rows = p->act_add ? p->add : p->held;
+        if (p->act_add || !held)
             for (Py_ssize_t x = 0; x < 3 * n; x++)
-                p->held[x] = NAN;
+                rows[x] = NAN;
+        memcpy(rows + 3 * me, p->act, sizeof(double) * 3);
         if (p->act_add)
-            for (Py_ssize_t x = 0; x < 3 * n; x++)
-                p->add[x] = NAN;
-        memcpy(row + 3 * me, p->act, sizeof(double) * 3);
-        if (p->act_add)
-            add = p->add;
+            add = rows;
         else
-            held = p->held;
+            held = rows;
     }
     return law_rk4(law, held, add, view, p->moving, p->dt, p->steps, 1, p->plant, s, sg0, s_bad);
 }
@@ -1765,7 +1765,6 @@ enum {
     LK_P_BAD, LK_RANGE, LK_RANGE_EXP, N_LINK
 };
 enum { ST_DROP = 1, ST_JITTER = 2, ST_BURST = 3, ST_BURST_LOSS = 4, ST_RANGE = 5 };
-#include <pthread.h>
 
 static uint64_t splitmix64(uint64_t x)
 {
@@ -2036,7 +2035,7 @@ typedef struct {
     const double *sc, *off, *hd, *obst, *geom, *hl, *conv;
     const int64_t *last;
     Py_ssize_t q;               /* obstacles per env in obst (the largest count) */
-    const int64_t *nobst;       /* (K) each env's own count (<= q; its first rows), or NULL */
+    const int64_t *nobst;       /* (K) each env's own count (<= q; its first rows) */
     const double *act, *add;    /* (K, n, 3) or NULL; (K, n) 0/1 */
     /* the plants (ppar NULL: none): params (K, n, N_PLANT), state (K, n, N_PSTATE) in/out,
      * normals xi (K, n, C, steps, 3) with pos (K) the period of each env's chunk */
@@ -2161,7 +2160,7 @@ static int batch_env(Batch *b, Py_ssize_t e)
     long k = (long)r->tick[e];
     Law L = {.sc = b->sc + e * N_SCALARS, .off = b->off + e * 2 * n, .hd = b->hd + e * 2 * n,
              .obst = b->obst + e * 3 * b->q, .n = n,
-             .q = b->nobst ? (Py_ssize_t)b->nobst[e] : b->q};
+             .q = (Py_ssize_t)b->nobst[e]};
     const double *Sk = ring_row(r, e, k);
     double *state = b->state + e * len, *sigma = b->sigma + e * 3 * n;
     Period *p = &b->p;
@@ -2304,8 +2303,8 @@ static void batch_run(BatchWorker *ws, Py_ssize_t nw)
  * sigma (K, n, 3), peer_age (K, n) int64, bad_step (K, n), bad_state (K, n, n, 7), lyap (K),
  * clear (K, 12), power (K), stop (K), plant_out (K, n, 6), known (K, n, RT, n, 7) or (0,),
  * known_tick (K, n, RT), true_tick (K, n, RT, n), last (K, n, n), keep (K, n) (int64; the
- * forwarding models' bookkeeping, see Batch), threads, live (K) [, nobst (K) int64: each env's
- * own number of obstacles, its first rows of obst]): the tick of every env whose
+ * forwarding models' bookkeeping, see Batch), threads, live (K), nobst (K) int64 (each env's
+ * own number of obstacles, its first rows of obst)): the tick of every env whose
  * live is not 0 from the views of batch_views (rows, used), its new row written into the ring
  * at tick + 1 (the caller advances tick; the outputs of the other envs are not written). An
  * action row whose first number is NaN: that robot's law. `threads` > 1: the envs shared among
@@ -2316,7 +2315,7 @@ static PyObject *py_batch_step(PyObject *self, PyObject *const *args, Py_ssize_t
     Batch b;
     memset(&b, 0, sizeof b);
     Ring *r = &b.r;
-    if (nargs != 42 && !check_nargs(nargs, 41, "batch_step"))
+    if (!check_nargs(nargs, 42, "batch_step"))
         return NULL;
     r->n = PyLong_AsSsize_t(args[4]);
     r->R = PyLong_AsSsize_t(args[5]);
@@ -2360,15 +2359,13 @@ static PyObject *py_batch_step(PyObject *self, PyObject *const *args, Py_ssize_t
         goto fail;
     }
     b.q = nq / (3 * K);
-    if (nargs == 42) {
-        if (!(b.nobst = int64s(&bs, args[41], K, 0, "nobst")))
+    if (!(b.nobst = int64s(&bs, args[41], K, 0, "nobst")))
+        goto fail;
+    for (Py_ssize_t e = 0; e < K; e++)
+        if (b.nobst[e] < 0 || b.nobst[e] > b.q) {
+            PyErr_SetString(PyExc_ValueError, "batch_step: nobst outside 0 .. q");
             goto fail;
-        for (Py_ssize_t e = 0; e < K; e++)
-            if (b.nobst[e] < 0 || b.nobst[e] > b.q) {
-                PyErr_SetString(PyExc_ValueError, "batch_step: nobst outside 0 .. q");
-                goto fail;
-            }
-    }
+        }
     if (!nact)
         b.act = NULL;
     if (!ngeom)
