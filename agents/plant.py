@@ -226,10 +226,12 @@ class OwnPlant:
     written by the kernel). The kernel computes the disturbance from this period's standard
     normals, `xi()`, exactly as `Disturbance` does; call `xi()` once per period, in tick order."""
 
+    N_STATE = 13  # the numbers of `state` (N_PSTATE in agents/_kernel.c)
+
     def __init__(self, me: int, params: np.ndarray, seed: int, substeps: int):
         self.me = me
         self.params = params
-        self.state = np.zeros(13)
+        self.state = np.zeros(self.N_STATE)
         self.substeps = int(substeps)
         self.random = params[OFFSETS["MODE"]] != NOISE_NONE
         self.rng = _stream(seed, STREAM_DISTURBANCE, me)

@@ -1,4 +1,4 @@
-"""Benchmark: one AgentFlock (the agents' path) against BatchFlock (agents/batch.py) with K envs.
+"""Benchmark: one AgentFlock (the agents' path) against BatchFlock (experiment/batch.py), K envs.
 
 Usage: python benchmarks/batch.py [--ticks N] [--rounds R] [--k 1 8 32] [--threads T]
 The arrowhead's six robots over links of delay 0.2 s and drop 0.1, under `predict` and `hold`
@@ -15,7 +15,7 @@ import argparse
 import time
 
 import trailerflock as tf
-from trailerflock.agents.batch import BatchFlock
+from trailerflock.experiment.batch import BatchFlock
 from trailerflock.experiment.inprocess import AgentFlock
 from trailerflock.world.assembler import start_row
 

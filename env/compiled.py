@@ -1,5 +1,5 @@
 """The vector environment's compiled engine: K episodes advanced by one `BatchFlock`
-(agents/batch.py: every agent's view and period, and the world's numbers, in one C call per
+(experiment/batch.py: every agent's view and period, and the world's numbers, in one C call per
 tick), each episode's ending named by its own `Lockstep` at the rows the batch flags (as the
 in-process fast path does), and the observations and the default reward computed for all K at
 once, with the same bits as the single environment's (tests/test_env.py).
@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from ..agents.batch import BatchFlock
+from ..experiment.batch import BatchFlock
 from ..scenario import Scenario
 from ..world.assembler import Row, start_row
 from ..world.lockstep import Lockstep
@@ -24,15 +24,6 @@ from .reward import Reward, StepData, formation_error, nearest_clearance
 def _same_geometry(a, b) -> bool:
     """The same robot lengths and disc radii (the default reward computed once for all)."""
     return a.radii == b.radii and a.L1 == b.L1 and a.h == b.h
-
-
-def row_of(flock: BatchFlock, e: int) -> Row:
-    """Env e's last new row as the world's Row (its agents' reports included)."""
-    b, k1 = flock._last_batch, int(flock.tick[e])
-    reports = flock.reports(e)
-    plant = None if b.plant is None else b.plant[e].copy()
-    return Row(k1, k1 * flock.H, b.state[e].copy(), b.sigma[e].copy(), b.peer_age[e].copy(),
-               reports, plant=plant)  # fmt: skip
 
 
 @dataclass
@@ -140,7 +131,7 @@ class Compiled:
         on = np.flatnonzero(live)
         for e in on:
             t = self.tracks[e]
-            row = row_of(flock, int(e)) if b.stop[e] else None
+            row = flock.row(int(e)) if b.stop[e] else None
             if row is not None:
                 t.ending = t.book.take(row)
             if row is None or t.ending is None or t.ending.tick == row.tick:

@@ -6,7 +6,7 @@
 
 Environment e is `FlockEnv` reset with seed `seed + e` (then without a seed after each of its
 episodes): the same episodes, observations and rewards, bit for bit. Where the compiled batch
-covers the scenario (agents/batch.py: LbCS robots, every link model, the plants without pose
+covers the scenario (experiment/batch.py: LbCS robots, every link model, the plants without pose
 noise, the peer models it implements) the K flocks advance in one C call per tick ("compiled");
 otherwise they are K episodes stepped in turn ("loop"); `path` says which. With several
 learning robots (`robots`), an environment's observation is (m, d), its action (m, 3) and its
@@ -24,8 +24,8 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from ..agents.batch import uncovered
 from ..experiment.api import OptionError, with_laws
+from ..experiment.batch import uncovered
 from ..scenario import Scenario
 from .compiled import Compiled, track
 from .parallel import TRUNCATIONS, final_observation

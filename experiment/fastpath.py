@@ -77,6 +77,14 @@ def delay_ticks(scenario: Scenario) -> int | None:
     return D if D < HORIZON else None
 
 
+def convergence(p) -> np.ndarray:
+    """The kernels' pre-test of convergence (`kernel.lockstep`, `kernel.batch_step`): the
+    leader's target x, y, its disc's radius with a slack of _NEAR, the rest speed (rows that
+    pass go to `rules.check_tick`, which decides)."""
+    radius = p.target_radius
+    return np.array([p.target[0], p.target[1], radius * (1 + _NEAR) + _NEAR, REST_SPEED])
+
+
 def run(
     scenario: Scenario,
     book: Lockstep,
@@ -95,8 +103,7 @@ def run(
     clear = np.empty((T + 1, 12))
     bad_step, bad_state = np.empty(n), np.empty((n, n, 7))
     packed = book.stepper.packed
-    radius = p.target_radius
-    conv = np.array([p.target[0], p.target[1], radius * (1 + _NEAR) + _NEAR, REST_SPEED])
+    conv = convergence(p)
     model = peer_model_of(sc.comm.peer_model)
     plants = _Plants(sc, T) if book.carries_plant else None
     k = 0

@@ -1,4 +1,4 @@
-"""The batched flocks (agents/batch.py, `kernel.batch_views` / `batch_step`) are the agents bit
+"""The batched flocks (experiment/batch.py, `kernel.batch_views` / `batch_step`) are the agents bit
 for bit: for K envs with their own comm seeds, every agent's view equals
 `AgentFlock.announce`'s, and every new row (state, sigma, peer_age, plant) and the world's
 numbers of it (Lockstep's L, clearances and P) equal the agents' path with the same actions,
@@ -14,10 +14,9 @@ import pytest
 
 import trailerflock as tf
 from trailerflock.agents import _kernel
-from trailerflock.agents.batch import MODELS, BatchFlock, uncovered
 from trailerflock.agents.controllers import ControllerSpec
 from trailerflock.agents.stepping import Action
-from trailerflock.env.compiled import row_of
+from trailerflock.experiment.batch import MODELS, BatchFlock, uncovered
 from trailerflock.experiment.inprocess import AgentFlock
 from trailerflock.world.assembler import start_row
 from trailerflock.world.lockstep import Lockstep
@@ -95,7 +94,7 @@ def check_tick(bf: BatchFlock, oracles: list[Oracle], k: int, rng) -> None:
         assert _same(log.clearance[-1], out.clearance[e, [0, 4]]), (k, e)
         assert _same(log.power[-1], out.power[e]), (k, e)
         assert ending is None or out.stop[e], (k, e, ending)  # every ending is flagged
-        row = row_of(bf, e)
+        row = bf.row(e)
         assert row.tick == r.tick and _same(row.state, r.state) and row.t == r.t
         assert [v.as_dict() for v in row.reports] == [v.as_dict() for v in r.reports]
 
@@ -166,7 +165,7 @@ def test_reset_mid_run_reproduces():
     views = bf.views()
     bf.reset(1)  # between views() and step(): env 1 is viewed again, the others are not
     with pytest.raises(RuntimeError, match="reset"):
-        row_of(bf, 1)
+        bf.row(1)
     assert bf.tick.tolist() == [40, 0, 40]
     again = bf.views()
     assert _same(again[0][[0, 2]], views[0][[0, 2]]) and _same(again[0][1], first_views)
@@ -218,7 +217,7 @@ def test_envs_not_live_wait():
         if wait:
             assert np.isnan(out.state[1]).all() and not out.stop[1]
             with pytest.raises(RuntimeError, match="live"):
-                row_of(bf, 1)
+                bf.row(1)
             bf.views()
             out = bf.step(acts, add, live=np.array([False, True, False]))
             assert bf.tick.tolist() == [k + 1] * 3
@@ -260,7 +259,7 @@ def test_an_ending_stops_its_env(model, robot, held, outcome):
         for e, orc in enumerate(oracles):
             ending = orc.step(orc.flock.announce(orc.row), acts[e], add[e])
             assert _same(orc.row.state, out.state[e]), (k, e)
-            assert books[e].take(row_of(bf, e)) == ending, (k, e)
+            assert books[e].take(bf.row(e)) == ending, (k, e)
             if ending is not None:
                 assert out.stop[e] and ending.outcome == outcome, (k, e, ending)
                 ended.add(e)
@@ -275,14 +274,6 @@ def test_stop_at_the_last_tick():
         bf.views()
         out = bf.step(None, None)
     assert out.stop[0] and bf.tick[0] == 5
-
-
-def test_the_world_constants_it_repeats():
-    from trailerflock.agents import batch
-    from trailerflock.experiment import fastpath
-    from trailerflock.world import rules
-
-    assert batch._REST_SPEED == rules.REST_SPEED and batch._NEAR == fastpath._NEAR
 
 
 def test_hypot_is_math_hypot():

@@ -20,30 +20,26 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
+from ..agents import _kernel
+from ..agents.agent import report
+from ..agents.peer_models import get as peer_model_of
+from ..agents.plant import OwnPlant, true_geometry
+from ..agents.stepping import Step, Stepper
+from ..agents.violations import Violation
+from ..scenario import Scenario
 from ..scenario.plant_fields import N_PLANT
-from . import _kernel
-from .agent import report
-from .peer_models import get as peer_model_of
-from .plant import OwnPlant, true_geometry
-from .stepping import Step, Stepper
-from .violations import Violation
+from ..world.assembler import Row
+from .fastpath import convergence
 
 MODELS = ("predict", "hold", "extrapolate", "compensate", "inflate")  # the models it covers
 CHUNK = 64  # periods of standard normals handed to the kernel at a time (values do not depend)
 N_LINK = 11  # numbers per link (LK_* of agents/_kernel.c)
-N_PSTATE = 13
-_NEAR = 1e-9  # relative slack of the convergence pre-test (as experiment/fastpath.py)
-_REST_SPEED = 1e-3  # world.rules.REST_SPEED (a layer above; tests/test_batch.py checks it)
+N_PSTATE = OwnPlant.N_STATE
 _MASK = (1 << 64) - 1
 _NONE = np.empty(0)
-# trailerflock.scenario.Scenario and trailerflock.world.assembler.Row live in layers above the
-# agents (tests/test_layering.py): the scenario is read by its attributes, as Agent reads it,
-# and `BatchFlock.row` resolves Row when it is called
-Scenario = Any
 
 
 def uncovered(scenario: Scenario) -> str | None:
@@ -223,8 +219,7 @@ class BatchFlock:
         if geom is not None:
             self._geom[e] = geom
         self._hl[e] = packed[0][0] if geom is None else geom[:, 0]
-        self._conv[e] = (p.target[0], p.target[1],
-                         p.target_radius * (1 + _NEAR) + _NEAR, _REST_SPEED)  # fmt: skip
+        self._conv[e] = convergence(p)
         self._last[e] = int(round(sc.t_max / sc.H))
         if self.planted:
             self._owns[e] = [OwnPlant.of(p, plant, i, sc.dt, sc.substeps) for i in range(self.n)]
@@ -307,21 +302,22 @@ class BatchFlock:
         self._last_batch = out
         return out
 
-    def reports(self, e: int) -> list[Violation]:
-        """What env e's agents report of their last periods (their bad steps, as
-        experiment/fastpath.py gives them), for the world's Row of that tick
-        (env/compiled.py `row_of`)."""
+    def row(self, e: int) -> Row:
+        """Env e's last new row as the world's Row (its agents' reports of their bad steps, as
+        experiment/fastpath.py gives them), for `Lockstep.take`."""
         b = self._last_batch
         if b is None or not self._stepped[e]:
             raise RuntimeError(f"env {e} has no new row (reset since, or not live in the step)")
         sc, k1 = self.scenarios[e], int(self.tick[e])
-        found: list[Violation] = []
+        reports: list[Violation] = []
         for i in range(self.n):
             if b.bad_step[e, i] >= 0:
                 step = Step(b.state[e].copy(), b.sigma[e].copy(), int(b.bad_step[e, i]),
                             b.bad_state[e, i].copy())  # fmt: skip
-                found += map(Violation.from_dict, report(sc, self._steppers[e], i, k1 - 1, step))
-        return found
+                reports += map(Violation.from_dict, report(sc, self._steppers[e], i, k1 - 1, step))
+        plant = None if b.plant is None else b.plant[e].copy()
+        return Row(k1, k1 * self.H, b.state[e].copy(), b.sigma[e].copy(), b.peer_age[e].copy(),
+                   reports, plant=plant)  # fmt: skip
 
 
 __all__ = ["CHUNK", "MODELS", "Batch", "BatchFlock", "uncovered"]
