@@ -13,7 +13,16 @@ from collections.abc import Mapping
 import numpy as np
 
 from ..protocol.messages import AgentState, StateBlock, Tick
-from .controllers import Controller, ControllerFault, Knowledge, build, fresh, is_residual, sigma_of
+from .controllers import (
+    Controller,
+    ControllerFault,
+    Knowledge,
+    build,
+    fresh,
+    frozen,
+    is_residual,
+    sigma_of,
+)
 from .delay import PeerBuffer
 from .peer_models import get as peer_model_of
 from .plant import OwnPlant, PoseNoise
@@ -67,7 +76,7 @@ class Agent:
         moves_peers = peer_model_of(sc.comm.peer_model).closed_loop
         laws: list = []
         for j, spec in enumerate(specs):
-            if j != me and (not moves_peers or spec.is_residual):
+            if j != me and not moves_peers:
                 laws.append(None)
                 continue
             if j in given:
@@ -156,10 +165,7 @@ class Agent:
     def knowledge(self, k: int, view: np.ndarray, used: np.ndarray) -> Knowledge:
         """What its robot knows at tick k (`next_view`'s view, read-only, and the rows' ages)."""
         sc = self.sc
-        seen = np.array(view, dtype=np.float64)
-        seen.flags.writeable = False
-        age = k - np.asarray(used, dtype=np.int64)
-        age.flags.writeable = False
+        seen, age = frozen(view, k - np.asarray(used, dtype=np.int64))
         return Knowledge(self.me, k, k * sc.H, sc.H, sc.dt, seen, age, self.stepper.params,
                          tuple(sc.ids))  # fmt: skip
 

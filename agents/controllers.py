@@ -30,7 +30,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import importlib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -190,12 +190,6 @@ class ControllerSpec:
         return self.law == LBCS and not self.params
 
     @property
-    def is_residual(self) -> bool:
-        """The built-in residual law (a residual law named by a dotted path is only known as
-        one once imported: `is_residual`)."""
-        return self.law == RESIDUAL
-
-    @property
     def path(self) -> str:
         return builtin_laws().get(self.law, self.law)
 
@@ -228,14 +222,26 @@ def law_kind(spec: ControllerSpec) -> str:
     as sampled (its agent then ends the run as controller_import)."""
     if spec.is_lbcs:
         return "lbcs"
-    module, _, name = spec.path.partition(":")
     try:
-        obj: Any = importlib.import_module(module)
-        for part in name.split("."):
-            obj = getattr(obj, part)
+        cls = _resolve(spec)
     except Exception:  # noqa: BLE001 - the agent reports it; here it is just not residual
         return "sampled"
-    return "residual" if is_residual(obj) else "sampled"
+    return "residual" if is_residual(cls) else "sampled"
+
+
+def residual_kinds(ids: Sequence[str], objects: Mapping[int, Any]) -> dict[str, str]:
+    """robot id -> "residual" for the law objects of this process that are residual laws (the
+    `laws` a Lockstep cannot tell from the scenario's specs when the class cannot be imported)."""
+    return {ids[i]: "residual" for i, law in objects.items() if is_residual(law)}
+
+
+def _resolve(spec: ControllerSpec) -> Any:
+    """The class (or factory) `spec.path` names, imported."""
+    module, _, name = spec.path.partition(":")
+    obj: Any = importlib.import_module(module)
+    for part in name.split("."):
+        obj = getattr(obj, part)
+    return obj
 
 
 class ControllerFault(Exception):
@@ -257,11 +263,8 @@ def build(spec: ControllerSpec, robot: int = 0, rid: str = "") -> Controller:
     problem = spec_problem(spec)
     if problem:
         raise ControllerFault("controller_import", robot, who + problem)
-    module, _, name = spec.path.partition(":")
     try:
-        obj: Any = importlib.import_module(module)
-        for part in name.split("."):
-            obj = getattr(obj, part)
+        obj = _resolve(spec)
     except Exception as exc:  # noqa: BLE001 - any failure to import is the same ending
         raise ControllerFault(
             "controller_import", robot,
@@ -297,6 +300,16 @@ def spec_of(obj: Any) -> ControllerSpec | None:
         fields = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj) if f.init}
         return ControllerSpec(name, fields)
     return ControllerSpec(name) if name != path else None  # a built-in without parameters
+
+
+def frozen(flock: np.ndarray, ages: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """A Knowledge's arrays: read-only copies of a view (float64) and of its rows' ages (int64;
+    None: all 0), which a law may read but not change."""
+    seen = np.array(flock, dtype=np.float64)
+    seen.flags.writeable = False
+    age = np.zeros(len(seen), np.int64) if ages is None else np.array(ages, dtype=np.int64)
+    age.flags.writeable = False
+    return seen, age
 
 
 def fresh(law: Controller) -> Controller:

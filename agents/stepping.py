@@ -44,7 +44,7 @@ from typing import Protocol
 import numpy as np
 
 from . import kernel
-from .controllers import Controller, Knowledge, sigma_of
+from .controllers import Controller, Knowledge, frozen, sigma_of
 from .params import R1, R2, FlockParams
 from .plant import OwnPlant
 from .violations import Clearances
@@ -135,12 +135,8 @@ class Stepper:
         rows = self._sampled_rows(moving, skip)
         if not rows:
             return None
-        n = len(flock)
-        seen = np.array(flock, dtype=np.float64)
-        seen.flags.writeable = False
-        age = np.zeros(n, np.int64) if ages is None else np.array(ages, dtype=np.int64)
-        age.flags.writeable = False
-        out = np.full((n, 3), np.nan)
+        seen, age = frozen(flock, ages)
+        out = np.full((len(seen), 3), np.nan)
         H = self.dt * self.substeps
         t = tick * H if t is None else t
         for j in rows:

@@ -19,7 +19,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from ..agents.controllers import Knowledge
+from ..agents.controllers import Knowledge, frozen
 from .episode import Episode
 from .observation import encode
 from .setup import RENDER_MODES, Seeds, Setup, info_of
@@ -123,8 +123,7 @@ def final_observation(ep: Episode, i: int) -> np.ndarray:
     """Robot i's observation at the episode's last row: the true flock at that tick (every row
     current), since no agent is told of a tick after the ending."""
     sc = ep.sc
-    state = np.array(ep.row.state, dtype=np.float64)
+    state, age = frozen(ep.row.state, None)
     k = ep.row.tick
-    kn = Knowledge(i, k, k * sc.H, sc.H, sc.dt, state, np.zeros(sc.n, np.int64), ep.params,
-                   tuple(sc.ids))  # fmt: skip
+    kn = Knowledge(i, k, k * sc.H, sc.H, sc.dt, state, age, ep.params, tuple(sc.ids))
     return encode(kn, q=ep.q)

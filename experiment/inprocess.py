@@ -35,7 +35,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..agents.agent import Agent, report
-from ..agents.controllers import Controller, is_residual
+from ..agents.controllers import Controller, residual_kinds
 from ..agents.peer_models import get as peer_model_of
 from ..agents.stepping import Action
 from ..agents.violations import Violation
@@ -245,9 +245,7 @@ def run(
     `controllers` (robot index -> law object) run those robots' laws as these objects (the
     API's objects that cannot be rebuilt from the scenario; the scenario names their class)."""
     H = scenario.H
-    residual = {scenario.ids[i]: "residual" for i, law in (controllers or {}).items()
-                if is_residual(law)}  # fmt: skip
-    book = Lockstep(scenario, laws=residual)
+    book = Lockstep(scenario, laws=residual_kinds(scenario.ids, controllers or {}))
     row = start_row(scenario)
     book.take(row)
     log = book.log
