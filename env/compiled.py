@@ -76,12 +76,15 @@ class Compiled:
         self.discs = np.zeros((K, self.q, 3))
         for e, t in enumerate(tracks):
             self._params(e, t)
+        self._geometry()
 
     def _params(self, e: int, t: Track) -> None:
         p = t.params
         self.offsets[e], self.target[e], self.headings[e] = p.offsets, p.target, p.headings
         self.discs[e] = (0.0, 0.0, -np.inf)
         self.discs[e, : len(p.obstacles)] = p.obstacles
+
+    def _geometry(self) -> None:
         first = self.tracks[0].params
         self.same = all(_same_geometry(x.params, first) for x in self.tracks)
 
@@ -89,6 +92,7 @@ class Compiled:
         self.tracks[e] = t
         self.flock.reset(e, t.sc)
         self._params(e, t)
+        self._geometry()
 
     def observe(self) -> np.ndarray:
         """(K, m, d) every learner's observation (`observation.encode`, all K at once)."""

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from ..agents.controllers import residual_kinds
 from ..agents.stepping import Action
 from ..experiment.inprocess import AgentFlock, Observer, View
 from ..scenario import Scenario
@@ -26,6 +27,13 @@ from . import observation
 from .reward import StepData, formation_error, nearest_clearance
 
 MODES = ("residual", "sigma")
+
+
+def learner_laws(ids: Sequence[str], learners: Sequence[int], mode: str) -> dict[str, str]:
+    """What the world is told of the learning robots' laws (Lockstep's `laws`): residual
+    actions keep LbCS ("residual"), sigma actions replace it ("sampled")."""
+    kind = "residual" if mode == "residual" else "sampled"
+    return {ids[i]: kind for i in learners}
 
 
 class Place:
@@ -65,20 +73,15 @@ class Episode(Place):
             raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
         self.sc, self.mode, self.learners = scenario, mode, tuple(learners)
         self.add = mode == "residual"
-        ids = scenario.ids
-        kind = "residual" if self.add else "sampled"
         self.flock = AgentFlock(scenario, controllers)
-        laws = {ids[i]: kind for i in self.learners}
-        for i, law in (controllers or {}).items():
-            if callable(getattr(law, "residual", None)) and i not in self.learners:
-                laws[ids[i]] = "residual"
+        laws = residual_kinds(scenario.ids, controllers or {})
+        laws.update(learner_laws(scenario.ids, self.learners, mode))
         self.book = Lockstep(scenario, laws=laws)
         self.params = self.book.p
         self.observers = list(observers)
         self.row: Row = start_row(scenario)
         self.ending: Ending | None = self.book.take(self.row)
         self.views: list[View] = self.flock.announce(self.row) if self.ending is None else []
-        self.nominal = np.full((scenario.n, 3), np.nan)
         self.q = len(scenario.obstacles) if q is None else q  # the discs an observation holds
 
     def knowledge(self, i: int):
@@ -95,7 +98,7 @@ class Episode(Place):
         if self.ending is not None:
             raise RuntimeError("the episode has ended: reset it")
         n, H = self.sc.n, self.sc.H
-        applied = self.nominal.copy()
+        applied = np.full((n, 3), np.nan)
         acts: list[Action | None] = [None] * n
         for i, a in actions.items():
             applied[i] = a

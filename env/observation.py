@@ -1,5 +1,5 @@
 """What a learning robot observes: its knowledge at a tick (`controllers.Knowledge`) as one
-flat float64 vector, and the bounds of its actions.
+flat float64 vector, and the bounds of that vector.
 
 The layout (docs/env.md), for n robots and q obstacles, d = 12 + 8 n + 3 q numbers:
 

@@ -23,7 +23,7 @@ ScenarioSource = Scenario | str | Path | dict | Callable[[int], Scenario]
 
 class Setup:
     """`scenario`: a Scenario, a built-in name, a TOML path, a dict, or a callable seed ->
-    Scenario (e.g. `lambda s: tf.generate_one("corridor", s, 0)`: a new scenario per episode).
+    Scenario (e.g. `lambda s: tf.generate_one("discs", 0, s)`: a new scenario per episode).
     `robots`: the ids of the learning robots (default every robot). `action`: "residual" or
     "sigma" (Episode). `bound` (3,): |action| limits, m/s², rad/s², rad/s² (default the
     scenario's [referee] rise: what the world accepts of a robot's motion); actions are clipped
@@ -103,11 +103,17 @@ class Setup:
                 sc = sc.with_plant(seed=int(seed))
         return sc
 
-    def episode(self, seed: int | None) -> Episode:
-        """A new episode of `seed`, recorded if rendering."""
+    def scenario(self, seed: int | None) -> tuple[Scenario, dict[int, Any]]:
+        """The scenario of an episode of `seed` with the other robots' laws written into it,
+        and the law objects only this process can run (experiment.api.with_laws); checked to
+        fit the spaces."""
         sc = self.scenario_of(seed)
         self.check(sc, seed)
-        sc, objects = with_laws(sc, self.controllers, False)
+        return with_laws(sc, self.controllers, False)
+
+    def episode(self, seed: int | None) -> Episode:
+        """A new episode of `seed`, recorded if rendering."""
+        sc, objects = self.scenario(seed)
         observers = []
         if self.render_mode == "rerun":
             observers.append(self._recording(sc))

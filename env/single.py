@@ -27,12 +27,11 @@ class FlockEnv(gym.Env):
             raise TypeError("FlockEnv takes one `robot`; FlockParallelEnv takes `robots`")
         if robot is None:  # the last robot (its id, from the scenario alone)
             robot = Setup(scenario, **{**settings, "controllers": None}).ids[-1]
-        rid = robot
-        self.par = FlockParallelEnv(scenario, robots=[rid], **settings)
-        self.robot = rid
+        self.par = FlockParallelEnv(scenario, robots=[robot], **settings)
+        self.robot = robot
         self.render_mode = self.par.render_mode
-        self.observation_space = self.par.observation_space(rid)
-        self.action_space = self.par.action_space(rid)
+        self.observation_space = self.par.observation_space(robot)
+        self.action_space = self.par.action_space(robot)
 
     @property
     def setup(self):
@@ -57,8 +56,6 @@ class FlockEnv(gym.Env):
 
     def close(self) -> None:
         self.par.close()
-
-
 
 
 ENV_ID = "trailerflock/Flock-v0"

@@ -24,10 +24,10 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from ..experiment.api import OptionError, with_laws
+from ..experiment.api import OptionError
 from ..experiment.batch import uncovered
-from ..scenario import Scenario
 from .compiled import Compiled, track
+from .episode import learner_laws
 from .parallel import TRUNCATIONS, final_observation
 from .setup import Seeds, Setup, info_of
 
@@ -57,7 +57,7 @@ class FlockVectorEnv(VectorEnv):
             robot = Setup(scenario, robots=None, **{**settings, "controllers": None}).ids[-1]
         chosen = robots if robots is not None else [robot]
         self.setup = Setup(scenario, robots=chosen, **settings)
-        self.num_envs, self.compiled, self.threads = num_envs, compiled, int(threads)
+        self.num_envs, self.threads = num_envs, int(threads)
         m, d = len(self.setup.learners), self.setup.obs_size
         self.m = m
         shape = (d,) if m == 1 else (m, d)
@@ -71,8 +71,8 @@ class FlockVectorEnv(VectorEnv):
         self.seeds = [Seeds() for _ in range(num_envs)]
         self.episodes: list[Any] = [None] * num_envs  # Episode (loop) or compiled.Track
         self.ended = np.zeros(num_envs, dtype=bool)
-        first = self.setup.scenario_of(None if self.setup.family is None else 0)
-        why = "compiled=False" if not compiled else self._uncovered(first)
+        first = self.setup.scenario(None if self.setup.family is None else 0)[0]
+        why = "compiled=False" if not compiled else uncovered(first)
         self.path, self.why_loop = ("loop", why) if why else ("compiled", None)
         self.batch: Compiled | None = None
 
@@ -88,13 +88,8 @@ class FlockVectorEnv(VectorEnv):
             raise OptionError(f"reset: {len(seeds)} seeds for {self.num_envs} environments")
         return seeds
 
-    def _uncovered(self, sc: Scenario) -> str | None:
-        """Why the compiled batch cannot run `sc` with this setup's other laws, or None."""
-        return uncovered(with_laws(sc, self.setup.controllers, False)[0])
-
     def _laws(self) -> dict[str, str]:
-        kind = "residual" if self.setup.action == "residual" else "sampled"
-        return {self.setup.ids[i]: kind for i in self.setup.learners}
+        return learner_laws(self.setup.ids, self.setup.learners, self.setup.action)
 
     def _start(self, e: int, seed: int | None) -> None:
         old = self.episodes[e]
@@ -104,9 +99,8 @@ class FlockVectorEnv(VectorEnv):
         if self.path == "loop":
             self.episodes[e] = self.setup.episode(s)
         else:
-            sc = with_laws(self.setup.scenario_of(s), self.setup.controllers, False)[0]
-            self.setup.check(sc, s)
-            if (why := self._uncovered(sc)) is not None:
+            sc = self.setup.scenario(s)[0]
+            if (why := uncovered(sc)) is not None:
                 raise OptionError(f"scenario {sc.name} of seed {s}: the compiled batch cannot "
                                   f"run it ({why}): give compiled=False")  # fmt: skip
             self.episodes[e] = track(sc, self._laws(), self.setup.q)
