@@ -43,7 +43,9 @@ class AgentStep:
             raise InputError(f"a view of robot index {int(rows[0, 2])}, not {self.me}")
         states = np.ascontiguousarray(rows[1:, :7])
         used = rows[1:, 7].astype(np.int64)
-        step = self.agent.peer_model.advance(states, used, k)
-        out = [float(k + 1), *step.state[self.me].tolist(), *step.sigma[self.me].tolist()]
+        msg = self.agent.period(k, states, used)  # the agents' own period (its law, its plant)
+        if self.agent.fault is not None:
+            raise self.agent.fault
+        out = [float(k + 1), *msg.state.tolist(), *msg.sigma.tolist()]
         self.last = (k, out)
         return out
