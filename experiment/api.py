@@ -536,10 +536,12 @@ def study(
     jobs: int | None = None,
     cluster: str | None = None,
     progress: bool = False,
+    flush_s: float = 2.0,
 ) -> StudyResult:
     """Run a study (docs/studies.md): `spec` is a TOML path or the same table as a dict; `out`
     its folder (default runs/study-NAME). Resumes a folder that holds this spec's table;
-    `cluster` is a Dask scheduler address or scheduler file (the `cluster` extra)."""
+    `cluster` is a Dask scheduler address or scheduler file (the `cluster` extra); the table is
+    rewritten at most every `flush_s` seconds as runs finish (0: after every run)."""
     import tomli_w
 
     from . import study as st
@@ -551,5 +553,6 @@ def study(
     else:
         parsed, text = st.read_spec(spec)
         folder = Path(out) if out is not None else st.default_folder(Path(spec))
-    res = st.study(parsed, text, folder, jobs=jobs, cluster=cluster, progress=progress)
+    res = st.study(parsed, text, folder, jobs=jobs, cluster=cluster, progress=progress,
+                   flush_s=flush_s)
     return StudyResult(res.rows, res.cells, res.folder, res.complete)

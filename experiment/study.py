@@ -389,8 +389,13 @@ def study(
     cluster: str | None = None,
     progress: bool = True,
     ex: Executor | None = None,
+    flush_s: float = FLUSH_S,
 ) -> StudyOutcome:
-    """Run what the folder's table lacks, then write cells.csv and study.png (complete only)."""
+    """Run what the folder's table lacks, then write cells.csv and study.png (complete only);
+    the table is rewritten when a run finishes and `flush_s` seconds have passed since the last
+    write (0: after every run), and at the end."""
+    if not (math.isfinite(flush_s) and flush_s >= 0):
+        raise StudyError(f"flush interval must be a number of seconds >= 0, got {flush_s}")
     tasks = plan(spec)
     rows = open_folder(folder, spec, text, len(tasks))
     keys = {t.key for t in tasks}
@@ -403,7 +408,8 @@ def study(
     ran = 0
     workers = 1
     if todo:
-        ran, workers = _execute(spec, folder, tasks, todo, done, jobs, cluster, progress, ex)
+        ran, workers = _execute(spec, folder, tasks, todo, done, jobs, cluster, progress, ex,
+                                 flush_s)
     rows = sorted(done.values(), key=lambda r: r["run"])
     complete = len(rows) == len(tasks)
     cells = cells_table(spec, rows)
@@ -414,7 +420,8 @@ def study(
                         time.perf_counter() - t0, workers)  # fmt: skip
 
 
-def _execute(spec, folder, tasks, todo, done, jobs, cluster, progress, ex) -> tuple[int, int]:
+def _execute(spec, folder, tasks, todo, done, jobs, cluster, progress, ex,
+             flush_s) -> tuple[int, int]:  # fmt: skip
     owned = ex is None
     ex = ex or executor(cluster=cluster, jobs=jobs, tasks=len(todo))
     bar = core.progress_bar(len(tasks), f"study {spec.name}", progress, initial=len(done))
@@ -428,7 +435,7 @@ def _execute(spec, folder, tasks, todo, done, jobs, cluster, progress, ex) -> tu
             failures += result["outcome"] in FAILURES
             bar.set_postfix_str(f"{failures} failed; last {result['outcome']}", refresh=False)
             bar.update(1)
-            if time.monotonic() - last >= FLUSH_S:
+            if time.monotonic() - last >= flush_s:
                 write_table(folder, list(done.values()))
                 last = time.monotonic()
     finally:
@@ -449,7 +456,7 @@ def cmd_study(args: argparse.Namespace) -> int:
         spec, text = read_spec(args.spec)
         folder = args.out or default_folder(args.spec)
         result = study(spec, text, folder, jobs=args.jobs, cluster=args.cluster,
-                       progress=not args.quiet)  # fmt: skip
+                       progress=not args.quiet, flush_s=args.flush_every)  # fmt: skip
     except KeyboardInterrupt:
         print("study interrupted: every finished run is in the table; run the same command"
               " again to resume", file=sys.stderr)  # fmt: skip
@@ -480,5 +487,8 @@ def register(sub) -> None:
                    help="local worker processes (default: every core)")  # fmt: skip
     p.add_argument("--cluster", metavar="ADDR",
                    help="run on a Dask cluster: tcp://HOST:8786 or a scheduler file")  # fmt: skip
+    p.add_argument("--flush-every", type=float, default=FLUSH_S, metavar="S",
+                   help="rewrite the table when a run finishes and S seconds have passed since"
+                   f" the last write (default {FLUSH_S:g}; 0: after every run)")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_study)

@@ -119,9 +119,11 @@ def _run_cli(args, **kw) -> subprocess.CompletedProcess:
 
 def test_resume_after_sigkill(spec_file, reference, tmp_path):
     out = tmp_path / "killed"
+    # --flush-every 0: a row is on disk as soon as its run ends, so the kill comes mid-study
+    # even when the whole study takes less than the default 2 s between writes
     proc = subprocess.Popen([*CLI, "study", str(spec_file), "--out", str(out), "--jobs", "2",
-                             "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            stdin=subprocess.DEVNULL)  # fmt: skip
+                             "--quiet", "--flush-every", "0"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, stdin=subprocess.DEVNULL)  # fmt: skip
     seen: set[int] = set()
     try:
         deadline = time.monotonic() + 120
@@ -181,6 +183,16 @@ def test_bad_spec_is_one_error_line(tmp_path, edit, says):
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(ONE_LINE) and says in lines[0], res.stderr
     assert not (tmp_path / "out" / "study.parquet").exists()
+
+
+@pytest.mark.parametrize("value", ["-1", "nan"])
+def test_bad_flush_interval_is_one_error_line(spec_file, tmp_path, value):
+    res = _run_cli(["study", str(spec_file), "--out", str(tmp_path / "out"), "--quiet",
+                    "--flush-every", value])  # fmt: skip
+    assert res.returncode == 2
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(ONE_LINE) and "flush interval" in lines[0]
+    assert not (tmp_path / "out").exists()
 
 
 def test_folder_of_another_spec_is_refused(reference, tmp_path):
@@ -298,7 +310,8 @@ def test_dask_cluster_equals_local_bit_for_bit(cluster, spec_file, reference, tm
 def test_dask_worker_sigkilled_mid_study(cluster, spec_file, reference, tmp_path):
     out = tmp_path / "dask-kill"
     proc = subprocess.Popen([*CLI, "study", str(spec_file), "--out", str(out), "--quiet",
-                             "--cluster", cluster.address], stdout=subprocess.PIPE,
+                             "--flush-every", "0", "--cluster", cluster.address],
+                            stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, stdin=subprocess.DEVNULL)  # fmt: skip
     try:
         deadline = time.monotonic() + 120
