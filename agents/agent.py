@@ -151,11 +151,7 @@ class Agent:
                 raise self.fault
             if action is None and self.residual is not None:
                 action = Action(self.me, self.residual_of(k, view, used), add=True)
-            self.stepper.action = action
-            try:
-                step = self.peer_model.advance(view, used, k)
-            finally:
-                self.stepper.action = None
+            step = self.peer_model.advance(view, used, k, action)
         except ControllerFault as exc:
             return self._faulted(k, used, exc)
         state, sigma = step.state[self.me], step.sigma[self.me]

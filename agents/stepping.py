@@ -123,7 +123,6 @@ class Stepper:
         self._only = [np.eye(n, dtype=np.bool_)[i] for i in range(n)]
         self.ids = tuple(ids) or tuple(f"A{i + 1}" for i in range(n))
         self.laws = laws if laws is not None and any(x is not None for x in laws) else None
-        self.action: Action | None = None  # the next period's action of one robot (Agent)
 
     def held(
         self, flock: np.ndarray, moving: np.ndarray, tick: int, ages: np.ndarray | None,
@@ -160,25 +159,30 @@ class Stepper:
         (None when there are none: LbCS needs no ages)."""
         return None if self.laws is None else tick - np.asarray(used, dtype=np.int64)
 
-    def flock(self, view: np.ndarray, tick: int = 0, ages: np.ndarray | None = None) -> Step:
-        """The centralized step: every robot integrated from `view` (the 'predict' model)."""
-        return self._run(view, self._all, tick=tick, ages=ages)
+    def flock(
+        self, view: np.ndarray, tick: int = 0, ages: np.ndarray | None = None,
+        action: Action | None = None,
+    ) -> Step:  # fmt: skip
+        """The centralized step: every robot integrated from `view` (the 'predict' model);
+        `action`: one robot's sigma from outside its law over the period, if any."""
+        return self._run(view, self._all, tick=tick, ages=ages, action=action)
 
     def alone(
-        self, view: np.ndarray, me: int, tick: int = 0, ages: np.ndarray | None = None
-    ) -> Step:
+        self, view: np.ndarray, me: int, tick: int = 0, ages: np.ndarray | None = None,
+        action: Action | None = None,
+    ) -> Step:  # fmt: skip
         """Robot `me`'s step with every other robot frozen (a model that holds its peers)."""
-        return self._run(view, self._only[me], tick=tick, ages=ages)
+        return self._run(view, self._only[me], tick=tick, ages=ages, action=action)
 
     def model_step(
         self, code: int, me: int, first: np.ndarray, age: np.ndarray,
         rows: np.ndarray | None = None, known: np.ndarray | None = None,
-        trail: np.ndarray | None = None,
+        trail: np.ndarray | None = None, action: Action | None = None,
     ) -> Step:
         """Robot `me`'s period under the peer model of `code` (agents/peer_models.py), by the
         compiled routine the fast path runs (`kernel.peer_period`): from `first`, brought
         forward over the ticks of `rows` / `known` if given; `age` (n,) of each row, ticks."""
-        own, act = self.own, self.action
+        own, act = self.own, action
         if act is not None and act.me != me:
             raise ValueError(f"an action of robot {act.me} in robot {me}'s period")
         s, sg, bad, s_bad = kernel.peer_period(
@@ -192,14 +196,15 @@ class Stepper:
     def _run(
         self, view: np.ndarray, moving: np.ndarray, packed=None, tick: int = 0,
         ages: np.ndarray | None = None, coasting: np.ndarray | None = None,
+        action: Action | None = None,
     ) -> Step:
         s0 = np.ascontiguousarray(view, dtype=np.float64)
         law = packed or self.packed
         if self.sampled(moving):
-            return self._sampled(s0, moving, law, tick, ages, coasting=coasting)
-        act, n = self.action, len(s0)
-        held = None if act is None else act.held(None, n)
-        add = None if act is None else act.added(n)
+            return self._sampled(s0, moving, law, tick, ages, coasting=coasting, action=action)
+        n = len(s0)
+        held = None if action is None else action.held(None, n)
+        add = None if action is None else action.added(n)
         if self.own is None:
             s, sg, bad, s_bad = kernel.rk4(
                 s0, *law, moving, self.dt, self.substeps, True, held=held, add=add
@@ -214,26 +219,25 @@ class Stepper:
 
     def _sampled(
         self, s0, moving, law, tick: int, ages, skip: int = -1, check: bool = True,
-        coasting: np.ndarray | None = None,
+        coasting: np.ndarray | None = None, action: Action | None = None,
     ):
         """The period in RK4 steps of dt, each sampled-data law evaluated at the start of each
         step (the control rate is 1/dt, the communication rate 1/H) and held over it; the
-        `coasting` robots (a mask) at zero accelerations."""
+        `coasting` robots (a mask) at zero accelerations; `action` over the period, if any."""
         own, dt = self.own, self.dt
         xi = own.xi() if own is not None else None
         s, sg0, bad, s_bad, started = s0, None, -1, None, None
         t0 = tick * dt * self.substeps
-        act = self.action if check else None  # an action is its robot's period, not a model's
-        add = None if act is None else act.added(len(s0))
-        if act is not None and not act.add:
-            skip = act.me  # its law is not asked: the action is its sigma
+        add = None if action is None else action.added(len(s0))
+        if action is not None and not action.add:
+            skip = action.me  # its law is not asked: the action is its sigma
         for step in range(self.substeps):
             held = self.held(s, moving, tick, ages, skip, t0 + step * dt)
             if coasting is not None:
                 held = np.full((len(s), 3), np.nan) if held is None else held
                 held[coasting] = 0.0
-            if act is not None:
-                held = act.held(held, len(s))
+            if action is not None:
+                held = action.held(held, len(s))
             if own is None:
                 s1, sg, b, sb = kernel.rk4(s, *law, moving, dt, 1, check, held=held, add=add)
             else:
@@ -301,9 +305,13 @@ class PeerModel(Protocol):
     """How one agent advances over a period from its view of the flock.
 
     `view` (n, 7) is the flock as the agent knows it at `tick` (its own row true), `used` (n,)
-    the tick of each row. Models may keep state between calls (e.g. the history of views)."""
+    the tick of each row; `action`, the agent's robot's sigma from outside its law over the
+    period (its peers, as the model integrates them, do not know it). Models may keep state
+    between calls (e.g. the history of views)."""
 
-    def advance(self, view: np.ndarray, used: np.ndarray, tick: int) -> Step: ...
+    def advance(
+        self, view: np.ndarray, used: np.ndarray, tick: int, action: Action | None = None
+    ) -> Step: ...
 
 
 class Traits(Protocol):
@@ -323,19 +331,21 @@ class Stateless:
         self.me = me
         self.model = model
 
-    def advance(self, view: np.ndarray, used: np.ndarray, tick: int) -> Step:
+    def advance(
+        self, view: np.ndarray, used: np.ndarray, tick: int, action: Action | None = None
+    ) -> Step:
         st, me = self.stepper, self.me
         age = tick - np.asarray(used, dtype=np.float64)
         if st.laws is None:
-            return st.model_step(self.model.code, me, view, age)
+            return st.model_step(self.model.code, me, view, age, action=action)
         ages = st.ages(used, tick)  # a sampled-data law of its own: integrated in Python
         if self.model.peers == HELD:
-            return st.alone(view, me, tick, ages)
+            return st.alone(view, me, tick, ages, action)
         if self.model.peers == DEAD_RECKONED:
             coasting = np.ones(len(view), dtype=bool)
             coasting[me] = False
-            return st._run(st.coasted(view, me, age), st._all, None, tick, ages, coasting)
-        return st.flock(view, tick, ages)
+            return st._run(st.coasted(view, me, age), st._all, None, tick, ages, coasting, action)
+        return st.flock(view, tick, ages, action)
 
 
 class Compensate:
@@ -374,14 +384,16 @@ class Compensate:
             begin = max((m for m in self.known if m < begin), default=begin)
         return begin
 
-    def _step(self, view: np.ndarray, used: np.ndarray, tick: int) -> tuple[Step, np.ndarray]:
+    def _step(
+        self, view: np.ndarray, used: np.ndarray, tick: int, action: Action | None
+    ) -> tuple[Step, np.ndarray]:
         """The period and the flock brought forward to `tick` (LbCS: one compiled call)."""
         used = np.asarray(used, dtype=np.int64)
         st, me = self.stepper, self.me
         age = tick - used.astype(np.float64)
         begin = self._plan(view, used, tick)
         if begin is None:
-            return st.model_step(self.model.code, me, view, age), view
+            return st.model_step(self.model.code, me, view, age, action=action), view
         n, span = len(view), tick - begin
         rows, known = np.zeros((span + 1, n, 7)), np.zeros((span + 1, n), dtype=bool)
         for m in range(begin, tick + 1):
@@ -393,7 +405,7 @@ class Compensate:
         base = self.known.get(begin)
         first = view if base is None else base
         trail = np.empty_like(rows)
-        step = st.model_step(self.model.code, me, first, age, rows, known, trail)
+        step = st.model_step(self.model.code, me, first, age, rows, known, trail, action)
         for m in range(begin, tick + 1):
             self.known[m] = trail[m - begin]
         self._prune(used, tick)
@@ -406,11 +418,13 @@ class Compensate:
         for old in [m for m in self.true if m < keep]:
             del self.true[old]
 
-    def advance(self, view: np.ndarray, used: np.ndarray, tick: int) -> Step:
+    def advance(
+        self, view: np.ndarray, used: np.ndarray, tick: int, action: Action | None = None
+    ) -> Step:
         if self.stepper.laws is None:
-            return self._step(view, used, tick)[0]
+            return self._step(view, used, tick, action)[0]
         flock = self._forward_sampled(view, np.asarray(used, dtype=np.int64), tick)
-        return self._sampled_period(flock, used, tick)
+        return self._sampled_period(flock, used, tick, action)
 
     def _forward_sampled(self, view: np.ndarray, used: np.ndarray, tick: int) -> np.ndarray:
         """The view brought forward to `tick` period by period in Python, each peer's law as
@@ -430,16 +444,18 @@ class Compensate:
         flock[self.me] = view[self.me]
         return flock
 
-    def _sampled_period(self, flock: np.ndarray, used: np.ndarray, tick: int) -> Step:
+    def _sampled_period(
+        self, flock: np.ndarray, used: np.ndarray, tick: int, action: Action | None
+    ) -> Step:
         """The period of an agent under a sampled-data law, from the forwarded flock (inflate:
         the margin of `agent_period` in agents/_kernel.c)."""
         age = tick - int(np.delete(used, self.me).min()) if used.size > 1 else 0
         st = self.stepper
         ages = st.ages(used, tick)
         if not self.model.inflates or age <= 0:
-            return st.flock(flock, tick, ages)
+            return st.flock(flock, tick, ages, action)
         clear = Clearances.from_array(st.clearances(flock))
         margin = min(st.params.v_max * age * st.dt * st.substeps, clear.robot / 4)
         if margin <= 0:
-            return st.flock(flock, tick, ages)
-        return st._run(flock, st._all, st.inflated(margin), tick, ages)
+            return st.flock(flock, tick, ages, action)
+        return st._run(flock, st._all, st.inflated(margin), tick, ages, action=action)

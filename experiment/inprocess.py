@@ -143,7 +143,8 @@ class AgentFlock:
         self.bus.drain()
         nxt = self.assembler.pop()
         if nxt is None:
-            raise RuntimeError(f"agents {self.assembler.missing()} did not answer")
+            missing, k = self.assembler.missing(), views[0].tick
+            raise RuntimeError(f"agents {missing} did not answer tick {k}")
         return nxt
 
     def step(self, row: Row) -> Row:
