@@ -135,11 +135,14 @@ class Setup:
         from ..recorder.recording import Recorder
 
         self.render_dir.mkdir(parents=True, exist_ok=True)
-        path = self.render_dir / f"episode-{self.episodes:04d}.rrd"
         k = self.episodes
-        while path.exists():  # never overwrite another run's recording
-            k += 1
+        while True:  # never overwrite another recording: the name is claimed by creating it
             path = self.render_dir / f"episode-{k:04d}.rrd"
+            try:
+                path.open("x").close()
+                break
+            except FileExistsError:
+                k += 1
         rec = Recorder(sc, path, connect=self.connect, serve_web=self.serve_web)
         return InProcessRecording(rec)
 

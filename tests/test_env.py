@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -280,6 +281,17 @@ def test_render_records_each_episode(tmp_path):
             if not chunk.is_static and "tick" in chunk.timeline_names:
                 ticks.update(chunk.to_record_batch().column("tick").to_pylist())
     assert ticks == set(range(21))
+
+
+def test_render_never_overwrites_a_recording(tmp_path):
+    (tmp_path / "episode-0000.rrd").write_bytes(b"another run's")
+    env = FlockParallelEnv(tf.load("line").with_time(t_max=1), robots=["A1"],
+                           render_mode="rerun", render_dir=tmp_path)  # fmt: skip
+    play(env, zero, seed=0)
+    path = env.render()
+    env.close()
+    assert Path(path).name == "episode-0001.rrd" and Path(path).stat().st_size > 1000
+    assert (tmp_path / "episode-0000.rrd").read_bytes() == b"another run's"
 
 
 @pytest.mark.parametrize("compiled", [False, True])
