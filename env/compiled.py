@@ -17,6 +17,7 @@ from ..scenario import Scenario
 from ..world.assembler import Row, start_row
 from ..world.lockstep import Lockstep
 from ..world.rules import Ending
+from . import observation
 from .episode import Place
 from .reward import Reward, StepData, formation_error, nearest_clearance
 
@@ -99,22 +100,23 @@ class Compiled:
         L, flock = self.L, self.flock
         view, used = flock.views()
         K, n, m = flock.K, flock.n, len(L)
-        at = 11 + 7 * n
-        out = np.empty((K, m, at + n + 3 * self.q + 1))
+        part = observation.layout(n, self.q)
+        out = np.empty((K, m, observation.size(n, self.q)))
         v = view[:, L]  # (K, m, n, 7): learner j's view
-        out[:, :, 0:7] = v[:, np.arange(m), L]
-        out[:, :, 7] = v[:, :, 0, 0] - self.offsets[:, L, 0]
-        out[:, :, 8] = v[:, :, 0, 1] - self.offsets[:, L, 1]
+        out[:, :, part["own"]] = v[:, np.arange(m), L]
+        x, y = part["target"].start, part["target"].start + 1  # then the two final headings
+        out[:, :, x] = v[:, :, 0, 0] - self.offsets[:, L, 0]
+        out[:, :, y] = v[:, :, 0, 1] - self.offsets[:, L, 1]
         lead = L == 0
         if lead.any():  # the leader's target is fixed
-            out[:, lead, 7] = self.target[:, None, 0]
-            out[:, lead, 8] = self.target[:, None, 1]
-        out[:, :, 9:11] = self.headings[:, L]
-        out[:, :, 11:at] = v.reshape(K, m, 7 * n)
+            out[:, lead, x] = self.target[:, None, 0]
+            out[:, lead, y] = self.target[:, None, 1]
+        out[:, :, y + 1 : part["target"].stop] = self.headings[:, L]
+        out[:, :, part["flock"]] = v.reshape(K, m, 7 * n)
         k = flock.tick
-        out[:, :, at : at + n] = k[:, None, None] - used[:, L]
-        out[:, :, at + n : -1] = flock._obst.reshape(K, 1, 3 * self.q)  # padded with zeros
-        out[:, :, -1] = (k * self.H)[:, None]
+        out[:, :, part["ages"]] = k[:, None, None] - used[:, L]
+        out[:, :, part["obstacles"]] = flock._obst.reshape(K, 1, 3 * self.q)  # padded: zeros
+        out[:, :, part["t"]] = (k * self.H)[:, None, None]
         for e, t in enumerate(self.tracks):  # an ended episode: its final observation
             if t.done:
                 for j, i in enumerate(L.tolist()):
@@ -161,11 +163,7 @@ class Compiled:
 
     def data(self, e: int, before: np.ndarray, actions: np.ndarray, b) -> StepData:
         t = self.tracks[e]
-        p = t.params
-        state = t.row.state
-        return StepData(
-            tick=t.row.tick - 1, t=t.row.t, before=before, state=state, sigma=b.sigma[e],
-            actions=actions, lyapunov=float(b.lyapunov[e]), clearance=b.clearance[e, [0, 4]],
-            error_before=formation_error(before, p), error=formation_error(state, p),
-            nearest=nearest_clearance(state, p), ending=t.ending, ids=tuple(t.sc.ids),
+        return StepData.of(
+            t.params, t.row.tick - 1, t.row.t, before, t.row.state, b.sigma[e], actions,
+            float(b.lyapunov[e]), b.clearance[e, [0, 4]], t.ending, tuple(t.sc.ids),
         )  # fmt: skip

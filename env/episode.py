@@ -24,7 +24,7 @@ from ..world.assembler import Row, start_row
 from ..world.lockstep import Lockstep
 from ..world.rules import Ending
 from . import observation
-from .reward import StepData, formation_error, nearest_clearance
+from .reward import StepData
 
 MODES = ("residual", "sigma")
 
@@ -116,14 +116,9 @@ class Episode(Place):
                         power=log.power[-1])  # fmt: skip
         self.ending = ending
         self.views = self.flock.announce(self.row) if ending is None else []
-        state = self.row.state
-        p = self.params
-        return StepData(
-            tick=before.tick, t=self.row.t, before=before.state, state=state,
-            sigma=nxt.sigma, actions=applied, lyapunov=log.lyapunov[-1],
-            clearance=np.asarray(log.clearance[-1]),
-            error_before=formation_error(before.state, p), error=formation_error(state, p),
-            nearest=nearest_clearance(state, p), ending=ending, ids=tuple(self.sc.ids),
+        return StepData.of(
+            self.params, before.tick, self.row.t, before.state, self.row.state, nxt.sigma,
+            applied, log.lyapunov[-1], np.asarray(log.clearance[-1]), ending, tuple(self.sc.ids),
         )  # fmt: skip
 
     def arrays(self) -> dict[str, np.ndarray]:

@@ -18,6 +18,7 @@ a trained policy in any run (`PolicyLaw`), so a policy sees the same numbers in 
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -34,13 +35,18 @@ def size(n: int, q: int) -> int:
 
 def layout(n: int, q: int) -> dict[str, slice]:
     """Each part's slice of an observation (the module docstring's table)."""
+    return dict(_layout(n, q))
+
+
+@functools.lru_cache(maxsize=64)
+def _layout(n: int, q: int) -> tuple[tuple[str, slice], ...]:
     parts = (("own", 7), ("target", 4), ("flock", 7 * n), ("ages", n), ("obstacles", 3 * q),
              ("t", 1))  # fmt: skip
-    out, at = {}, 0
+    out, at = [], 0
     for name, width in parts:
-        out[name] = slice(at, at + width)
+        out.append((name, slice(at, at + width)))
         at += width
-    return out
+    return tuple(out)
 
 
 def encode(kn: Knowledge, out: np.ndarray | None = None, q: int | None = None) -> np.ndarray:
@@ -50,20 +56,21 @@ def encode(kn: Knowledge, out: np.ndarray | None = None, q: int | None = None) -
     q = have if q is None else q
     if have > q:
         raise ValueError(f"{have} discs do not fit an observation of {q}")
+    own, target, flock, ages, obstacles, t = (s for _, s in _layout(n, q))
     obs = np.empty(size(n, q)) if out is None else out
-    obs[0:7] = kn.flock[kn.me]
-    obs[7:11] = kn.target
-    at = 11 + 7 * n
-    obs[11:at] = kn.flock.reshape(-1)
-    obs[at : at + n] = kn.ages
-    obs[at + n : at + n + 3 * have] = np.asarray(kn.obstacles).reshape(-1)
-    obs[at + n + 3 * have : at + n + 3 * q] = 0.0
-    obs[-1] = kn.t
+    obs[own] = kn.flock[kn.me]
+    obs[target] = kn.target
+    obs[flock] = kn.flock.reshape(-1)
+    obs[ages] = kn.ages
+    split = obstacles.start + 3 * have
+    obs[obstacles.start : split] = np.asarray(kn.obstacles).reshape(-1)
+    obs[split : obstacles.stop] = 0.0  # padding: radius 0, no disc
+    obs[t] = kn.t
     return obs
 
 
 def bounds(n: int, q: int) -> tuple[np.ndarray, np.ndarray]:
-    """(low, high) of an observation: ages >= 0, radii > 0, everything else unbounded."""
+    """(low, high) of an observation: ages >= 0 and t >= 0, everything else unbounded."""
     low, high = np.full(size(n, q), -np.inf), np.full(size(n, q), np.inf)
     part = layout(n, q)
     low[part["ages"]] = 0.0

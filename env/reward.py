@@ -14,6 +14,7 @@ import numpy as np
 
 from ..agents.lyapunov import body_positions
 from ..agents.params import FlockParams
+from ..protocol.messages import FAULT_KINDS
 from ..world.rules import FAILURES, Ending
 
 
@@ -35,6 +36,17 @@ class StepData:
     nearest: np.ndarray  # (n,) each robot's smallest clearance to a disc or another robot, m
     ending: Ending | None  # the run's ending at this step, if it ended
     ids: tuple[str, ...]
+
+    @classmethod
+    def of(
+        cls, p: FlockParams, tick: int, t: float, before: np.ndarray, state: np.ndarray,
+        sigma: np.ndarray, actions: np.ndarray, lyapunov: float, clearance: np.ndarray,
+        ending: Ending | None, ids: tuple[str, ...],
+    ) -> StepData:  # fmt: skip
+        """The step's data with the errors and nearest barriers measured on its flock `p`."""
+        return cls(tick, t, before, state, sigma, actions, lyapunov, clearance,
+                   formation_error(before, p), formation_error(state, p),
+                   nearest_clearance(state, p), ending, ids)  # fmt: skip
 
 
 def formation_error(
@@ -114,4 +126,4 @@ class Reward:
 
 def is_failure(outcome: str) -> bool:
     """A failure ending: a broken barrier or a law's fault (not converged, t_max, interrupted)."""
-    return outcome in FAILURES or outcome.startswith("controller_")
+    return outcome in FAILURES or outcome in FAULT_KINDS
