@@ -32,27 +32,13 @@ from ..agents.violations import Violation
 from ..scenario import Scenario
 from ..scenario.plant_fields import N_PLANT
 from ..world.assembler import Row
-from .fastpath import convergence
+from .fastpath import MODELS, convergence, uncovered  # the fast path's: both run agent_period
 
-MODELS = ("predict", "hold", "extrapolate", "compensate", "inflate")  # the models it covers
 CHUNK = 64  # periods of standard normals handed to the kernel at a time (values do not depend)
 N_LINK = 11  # numbers per link (LK_* of agents/_kernel.c)
 N_PSTATE = OwnPlant.N_STATE
 _MASK = (1 << 64) - 1
 _NONE = np.empty(0)
-
-
-def uncovered(scenario: Scenario) -> str | None:
-    """Why the batch cannot run `scenario` (None: it can)."""
-    if scenario.n < 2:
-        return "fewer than 2 robots"
-    if not scenario.all_lbcs:
-        return "a controller other than LbCS"
-    if scenario.comm.peer_model not in MODELS:
-        return f"peer model {scenario.comm.peer_model}"
-    if scenario.robot_plant().noisy:
-        return "pose noise"
-    return None
 
 
 def _shape(sc: Scenario) -> tuple:

@@ -53,13 +53,25 @@ MODELS = tuple(name for name, m in REGISTRY.items() if m.fast_path)  # the model
 _NEAR = 1e-9  # relative slack of the kernel's convergence pre-test (check_tick decides)
 
 
-def delay_ticks(scenario: Scenario) -> int | None:
-    """D when the fast path reproduces this scenario's in-process run, else None: n >= 2, a
-    peer model of MODELS, no pose noise, and every link a constant delay of D ticks with no
-    jitter, drop, burst or range (D < the compensate horizon)."""
-    if scenario.n < 2 or scenario.comm.peer_model not in MODELS or not scenario.all_lbcs:
-        return None
+def uncovered(scenario: Scenario) -> str | None:
+    """Why the compiled agents' periods (`agent_period`, which the fast path and the batch of
+    experiment/batch.py run) cannot stand for this scenario's agents (None: they can)."""
+    if scenario.n < 2:
+        return "fewer than 2 robots"
+    if not scenario.all_lbcs:
+        return "a controller other than LbCS"
+    if scenario.comm.peer_model not in MODELS:
+        return f"peer model {scenario.comm.peer_model}"
     if scenario.robot_plant().noisy:
+        return "pose noise"
+    return None
+
+
+def delay_ticks(scenario: Scenario) -> int | None:
+    """D when the fast path reproduces this scenario's in-process run, else None: nothing
+    `uncovered`, and every link a constant delay of D ticks with no jitter, drop, burst or
+    range (D < the compensate horizon)."""
+    if uncovered(scenario) is not None:
         return None
     comm = scenario.comm_model()
     delays = set()
