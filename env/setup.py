@@ -168,6 +168,12 @@ class Setup:
         return r
 
 
+def last_robot(scenario: ScenarioSource, settings: Mapping[str, Any]) -> str:
+    """The learner FlockEnv and FlockVectorEnv take when none is named: the last robot (its id,
+    from the scenario alone: the other robots' laws are not looked at)."""
+    return Setup(scenario, **{**settings, "controllers": None}).ids[-1]
+
+
 class Seeds:
     """The seed of each episode of one environment: a given seed restarts the sequence, None
     takes its next number (the scenario's own seeds before any seed was given)."""

@@ -14,7 +14,7 @@ from typing import Any
 import gymnasium as gym
 
 from .parallel import FlockParallelEnv
-from .setup import RENDER_MODES, Setup
+from .setup import RENDER_MODES, last_robot
 
 
 class FlockEnv(gym.Env):
@@ -25,8 +25,7 @@ class FlockEnv(gym.Env):
     def __init__(self, scenario: Any, robot: str | None = None, **settings: Any):
         if "robots" in settings:
             raise TypeError("FlockEnv takes one `robot`; FlockParallelEnv takes `robots`")
-        if robot is None:  # the last robot (its id, from the scenario alone)
-            robot = Setup(scenario, **{**settings, "controllers": None}).ids[-1]
+        robot = last_robot(scenario, settings) if robot is None else robot
         self.par = FlockParallelEnv(scenario, robots=[robot], **settings)
         self.robot = robot
         self.render_mode = self.par.render_mode

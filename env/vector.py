@@ -29,7 +29,7 @@ from ..experiment.batch import uncovered
 from .compiled import Compiled, track
 from .episode import learner_laws
 from .parallel import TRUNCATIONS, final_observation
-from .setup import Seeds, Setup, info_of
+from .setup import Seeds, Setup, info_of, last_robot
 
 
 class FlockVectorEnv(VectorEnv):
@@ -53,8 +53,8 @@ class FlockVectorEnv(VectorEnv):
             raise OptionError("FlockVectorEnv does not render: record one FlockEnv instead")
         if not isinstance(num_envs, int) or num_envs < 1:
             raise OptionError(f"num_envs must be a positive integer, got {num_envs!r}")
-        if robots is None and robot is None:  # the last robot (its id, from the scenario alone)
-            robot = Setup(scenario, robots=None, **{**settings, "controllers": None}).ids[-1]
+        if robots is None and robot is None:
+            robot = last_robot(scenario, settings)
         chosen = robots if robots is not None else [robot]
         self.setup = Setup(scenario, robots=chosen, **settings)
         self.num_envs, self.threads = num_envs, int(threads)
