@@ -2301,7 +2301,8 @@ static void batch_run(BatchWorker *ws, Py_ssize_t nw)
  * params (K, n, N_PLANT) or (0,), pstate (K, n, N_PSTATE), xi (K, n, C, steps, 3), pos (K) int64,
  * geometry (K, n, 4) or (0,), half_l1 (K, n), conv (K, 4), last (K) int64, state (K, n, 7),
  * sigma (K, n, 3), peer_age (K, n) int64, bad_step (K, n), bad_state (K, n, n, 7), lyap (K),
- * clear (K, 12), power (K), stop (K), plant_out (K, n, 6), known (K, n, RT, n, 7) or (0,),
+ * clear (K, 12), power (K), stop (K), plant_out (K, n, 6), known (K, n, RT, n, 7) (a model
+ * that forwards, agents/peer_models.py) or (0,),
  * known_tick (K, n, RT), true_tick (K, n, RT, n), last (K, n, n), keep (K, n) (int64; the
  * forwarding models' bookkeeping, see Batch), threads, live (K), nobst (K) int64 (each env's
  * own number of obstacles, its first rows of obst)): the tick of every env whose
@@ -2330,8 +2331,7 @@ static PyObject *py_batch_step(PyObject *self, PyObject *const *args, Py_ssize_t
         return NULL;
     r->K = tv.len / 8;
     PyBuffer_Release(&tv);
-    Py_ssize_t K = r->K, n = r->n, R = r->R, nq, nact, npar, ngeom, nxi;
-    b.forwards = b.model == M_COMPENSATE || b.model == M_INFLATE;
+    Py_ssize_t K = r->K, n = r->n, R = r->R, nq, nact, npar, ngeom, nxi, nk;
     if (n < 1 || R < 2 || b.steps < 0 || b.model < 0 || b.model >= N_MODELS) {
         PyErr_SetString(PyExc_ValueError, "batch_step: bad n, R, steps or model");
         return NULL;
@@ -2400,10 +2400,11 @@ static PyObject *py_batch_step(PyObject *self, PyObject *const *args, Py_ssize_t
         !(b.stop = doubles(&bo, args[32], K, 1, "stop", NULL)) ||
         !(b.pout = doubles(&bo, args[33], K * n * 6, 1, "plant_out", NULL)))
         goto fail;
+    /* the model forwards (its registry trait, agents/peer_models.py) when known is given */
+    if (!(b.cknown = doubles(&bo, args[34], -1, 1, "known", &nk)))
+        goto fail;
+    b.forwards = nk > 0;
     if (b.forwards) {
-        Py_ssize_t nk;
-        if (!(b.cknown = doubles(&bo, args[34], -1, 1, "known", &nk)))
-            goto fail;
         b.RT = nk / (K * n * n * 7);
         if (b.RT < 2 || nk != K * n * b.RT * n * 7 ||
             !(b.ktag = int64s(&bo, args[35], K * n * b.RT, 1, "known_tick")) ||
