@@ -204,11 +204,15 @@ def execute_notebook(notebook: Path, work: Path, timeout: float = 1200):
     return nb
 
 
-def every_cell_ran(nb) -> bool:
-    """True if every code cell of an executed notebook ran and none raised."""
+def cell_problems(nb) -> list[str]:
+    """What is wrong with an executed notebook: no code cell, a code cell that did not run, a
+    cell that raised (its error); empty when every code cell ran without error."""
     codes = [c for c in nb.cells if c.cell_type == "code"]
-    ran = bool(codes) and all(c.execution_count for c in codes)
-    return ran and not [o for c in codes for o in c.outputs if o.output_type == "error"]
+    if not codes:
+        return ["no code cell"]
+    out = [f"code cell {i} did not run" for i, c in enumerate(codes) if not c.execution_count]
+    return out + [f"code cell {i}: {o.get('ename')}: {o.get('evalue')}" for i, c in
+                  enumerate(codes) for o in c.outputs if o.output_type == "error"]  # fmt: skip
 
 
 def stream_text(cell) -> str:

@@ -15,7 +15,7 @@ nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 pytest.importorskip("ipykernel")
 
-from helpers import execute_notebook, stream_text  # noqa: E402
+from helpers import cell_problems, execute_notebook, stream_text  # noqa: E402
 
 pytest.importorskip("pandas")
 
@@ -51,10 +51,8 @@ def executed(tmp_path_factory):
 
 def test_every_cell_ran_without_error(executed):
     nb, _ = executed
-    codes = [c for c in nb.cells if c.cell_type == "code"]
-    assert codes and all(c.execution_count for c in codes)
-    errors = [o for c in codes for o in c.outputs if o.output_type == "error"]
-    assert not errors, errors
+    problems = cell_problems(nb)
+    assert not problems, problems
 
 
 def test_table_matches_independent_runs(executed):

@@ -13,7 +13,7 @@ nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 pytest.importorskip("ipykernel")
 
-from helpers import every_cell_ran, execute_notebook, stream_text  # noqa: E402
+from helpers import cell_problems, execute_notebook, stream_text  # noqa: E402
 
 from trailerflock import scenario as S  # noqa: E402
 from trailerflock.agents.controllers import ControllerSpec  # noqa: E402
@@ -33,7 +33,8 @@ def executed(tmp_path_factory):
 
 def test_every_cell_ran(executed):
     nb, work, out = executed
-    assert every_cell_ran(nb)
+    problems = cell_problems(nb)
+    assert not problems, problems
     assert (work / "line_lbcs_vs_apf.png").stat().st_size > 10_000
 
 

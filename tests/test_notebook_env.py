@@ -22,7 +22,7 @@ pytest.importorskip("ipykernel")
 pytest.importorskip("gymnasium")
 pytest.importorskip("pettingzoo")
 
-from helpers import every_cell_ran, execute_notebook, stream_text  # noqa: E402
+from helpers import cell_problems, execute_notebook, stream_text  # noqa: E402
 
 import trailerflock as tf  # noqa: E402
 from trailerflock.env import FlockVectorEnv  # noqa: E402
@@ -91,7 +91,8 @@ def held_out(out: str) -> dict[str, dict[str, str]]:
 
 def test_every_cell_ran(executed):
     nb, work, out = executed
-    assert every_cell_ran(nb)
+    problems = cell_problems(nb)
+    assert not problems, problems
     assert (work / "learn_under_delay.png").stat().st_size > 10_000
     assert (work / "residual_policy.py").exists()
     (same,) = lines(out, "SAME")
