@@ -4,7 +4,11 @@ tick/reply barrier with the same number of workers, and the full distributed arr
 Per n (and peer model): lockstep ticks/s of the protocol, the bare barrier's ticks/s in the same
 run (benchmarks/zenoh_baseline.py), their ratio, startup, CPU ms per tick of each role (world,
 one agent, recorder; from /proc/<pid>/stat over the lockstep phase), and resident MB per agent
-(/proc/<pid>/status VmRSS). Then `trailerflock run arrowhead --quiet` timed as a user runs it.
+(/proc/<pid>/status VmRSS). Then `trailerflock run arrowhead --quiet` timed as a user runs it,
+with its CPU ms per tick by role (world, each agent, all agents, recorder, launcher) beside the
+floor's measured in the same run: the bundled barrier whose workers each integrate the flock over
+H (`zenoh_baseline.py --bundle --kernel`; its coordinator stands for the world, a worker for an
+agent), once before and once after the run, and the ratios of the two.
 PIDs come from the run folder's run.json; ticks from its journal (else progress.json).
 
 Usage: python benchmarks/distributed.py [--ticks 1500] [--sizes 6,12,24] [--models 24:hold]
@@ -32,6 +36,10 @@ CLI = [sys.executable, "-m", "trailerflock.experiment.cli"]
 HERE = Path(__file__).resolve().parent
 TARGETS = "targets: full arrowhead <= 30 s; ratio <= 1.5x (n=6), <= 2x (n=12); n=24 hold >= 300," \
     " predict >= 100 ticks/s; startup <= 3 s; agent <= 120 MB"
+
+# issue 28's targets for the full arrowhead, as multiples of the floor's total CPU per tick (3.5,
+# 0.6 and 0.35 ms against the 2.38 ms it measured for the floor on its machine), and its rate
+FULL_TARGETS = {"total": 3.5 / 2.38, "world": 0.6 / 2.38, "agent": 0.35 / 2.38, "rate": 0.5}
 
 
 def grid_flock(n: int, ticks: int, peer_model: str = "predict") -> dict:
@@ -84,9 +92,9 @@ def rss_mb(pid: int) -> float | None:
 
 
 def role(name: str) -> str:
-    """world, agent, recorder (or the name itself) from a run.json process name."""
+    """world, agent, recorder, launcher (or the name itself) from a run.json process name."""
     low = name.lower()
-    for r in ("agent", "recorder", "world", "router"):
+    for r in ("agent", "recorder", "world", "router", "launcher"):
         if r in low:
             return r
     return low
@@ -131,13 +139,14 @@ def watched_run(args: list[str], out: Path, warm_ticks: int = 20) -> Measured:
     proc = subprocess.Popen([*CLI, "run", *args, "--quiet", "--out", str(out)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     pids: dict[str, int] = {}
+    launcher = {"launcher": proc.pid}  # the CLI process runs the launcher
     samples: list[Sample] = []
     while proc.poll() is None:
         time.sleep(0.2)
         if not pids:
             try:
                 pids = {k: int(v) for k, v in json.loads((out / "run.json").read_text())["pids"]
-                        .items()}
+                        .items()} | launcher
             except (OSError, ValueError, KeyError):
                 continue
         tick = ticks_done(out)
@@ -163,6 +172,8 @@ def watched_run(args: list[str], out: Path, warm_ticks: int = 20) -> Measured:
             if pid in b.rss:
                 mem.setdefault(role(name), []).append(b.rss[pid])
         m.cpu_ms = {r: sum(v) / len(v) for r, v in per.items()}
+        m.cpu_ms["total"] = sum(sum(v) for v in per.values())
+        m.cpu_ms["agents"] = sum(per.get("agent", []))
         m.rss = {r: sum(v) / len(v) for r, v in mem.items()}
         m.rss_max_agent = max(mem.get("agent", [0.0]))
     return m
@@ -176,6 +187,48 @@ def baseline(n: int, seconds: float) -> float:
 
     rate, _cpu = zenoh_baseline.measure(n, zenoh_baseline.Settings(bundle=True), seconds)
     return rate
+
+
+def floor(n: int, seconds: float) -> dict[str, float]:
+    """The floor (benchmarks/zenoh_baseline.py --bundle --kernel) with n workers: ticks/s and
+    CPU ms per tick of all its processes, of its coordinator and of one worker (mean)."""
+    sys.path.insert(0, str(HERE))
+    import zenoh_baseline
+
+    roles: dict[str, float] = {}
+    rate, cpu = zenoh_baseline.measure(
+        n, zenoh_baseline.Settings(bundle=True, kernel=True), seconds, roles
+    )
+    return {"ticks_per_s": rate, "total": cpu, **roles}
+
+
+def mean_floor(a: dict[str, float], b: dict[str, float]) -> dict[str, float]:
+    return {k: (a[k] + b[k]) / 2 for k in a}
+
+
+def full_report(m: Measured, fl: dict[str, float], n: int) -> list[str]:
+    """The full run's CPU ms per tick by role beside the floor's, and the ratios."""
+    c = m.cpu_ms
+    rate = m.summary.get("lockstep_ticks_per_s")
+    rows = [
+        ("total", c.get("total"), fl["total"], FULL_TARGETS["total"]),
+        ("world", c.get("world"), fl["coordinator"], FULL_TARGETS["world"]),
+        ("agent (each)", c.get("agent"), fl["worker"], FULL_TARGETS["agent"]),
+        (f"agents (all {n})", c.get("agents"), n * fl["worker"], None),
+        ("recorder", c.get("recorder"), None, None),
+        ("launcher", c.get("launcher"), None, None),
+    ]
+    out = [f"{'CPU ms per tick':>18} {'run':>7} {'floor':>7} {'run/floor':>9}"
+           f" {'/floor total':>12} {'target':>7}"]
+    for name, run, base, target in rows:
+        ratio = run / base if run is not None and base else None
+        share = run / fl["total"] if run is not None else None
+        out.append(f"{name:>18} {fmt(run, '7.3f')} {fmt(base, '7.3f')} {fmt(ratio, '9.2f')}"
+                   f" {fmt(share, '12.2f')} {fmt(target, '7.2f')}")
+    out.append(f"lockstep ticks/s {fmt(rate, '.0f')} against the floor's {fl['ticks_per_s']:.0f}:"
+               f" {fmt(rate / fl['ticks_per_s'] if rate else None, '.2f')} of the floor"
+               f" (target {FULL_TARGETS['rate']:.2f})")
+    return out
 
 
 def fmt(x: float | None, spec: str) -> str:
@@ -218,7 +271,9 @@ def main() -> None:
                   f" {fmt(m.cpu_ms.get('recorder'), '7.2f')} {fmt(m.rss.get('agent'), '8.0f')}"
                   f" {fmt(m.rss_max_agent or None, '7.0f')}", flush=True)
         if not args.no_full:
+            before = floor(6, 4.0)
             m = watched_run(["arrowhead"], tmp / "full")
+            fl = mean_floor(before, floor(6, 4.0))
             s = m.summary
             print(
                 f"full distributed arrowhead (recorder on): {s['outcome']} at t = {s['t_end']:.1f},"
@@ -230,6 +285,7 @@ def main() -> None:
                 f" MB",
                 flush=True,
             )
+            print("\n".join(full_report(m, fl, 6)), flush=True)
 
 
 if __name__ == "__main__":

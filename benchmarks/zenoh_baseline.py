@@ -264,8 +264,10 @@ def _cpu_seconds(pids: list[int]) -> float:
     return total / os.sysconf("SC_CLK_TCK")
 
 
-def measure(n: int, s: Settings, seconds: float) -> tuple[float, float]:
-    """(ticks/s, CPU ms per tick over all processes) of one barrier with ``n`` workers."""
+def measure(n: int, s: Settings, seconds: float,
+            roles: dict[str, float] | None = None) -> tuple[float, float]:
+    """(ticks/s, CPU ms per tick over all processes) of one barrier with ``n`` workers;
+    `roles`, if given, receives the CPU ms per tick of the coordinator and of a worker (mean)."""
     run = f"b{os.getpid()}x{time.monotonic_ns() % 10**9}"
     port = zs.free_port()
     endpoint = zs.tcp_endpoint(port)
@@ -311,13 +313,17 @@ def measure(n: int, s: Settings, seconds: float) -> tuple[float, float]:
         warm = time.perf_counter() + min(1.0, seconds / 3)
         pids = [os.getpid(), *(p.pid for p in procs)]
         start_tick, t0 = _run_until(bar, warm, chain)
-        cpu0 = _cpu_seconds(pids)
+        each0 = [_cpu_seconds([p]) for p in pids]
         end_tick, t1 = _run_until(bar, t0 + seconds, chain)
-        cpu1 = _cpu_seconds(pids)
+        each1 = [_cpu_seconds([p]) for p in pids]
         bar.publish(-1)
         del lsub
-        ticks = end_tick - start_tick
-        return ticks / (t1 - t0), 1e3 * (cpu1 - cpu0) / max(ticks, 1)
+        ticks = max(end_tick - start_tick, 1)
+        each = [1e3 * (b - a) / ticks for a, b in zip(each0, each1, strict=True)]
+        if roles is not None:
+            roles["coordinator"] = each[0]
+            roles["worker"] = sum(each[1:]) / n
+        return (end_tick - start_tick) / (t1 - t0), sum(each)
     finally:
         try:
             pub = sess.declare_publisher(f"bench/{run}/tick")
