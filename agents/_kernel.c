@@ -785,6 +785,7 @@ fail:
  * standard normals xi (steps, 3) of this period, held over each RK4 step. Its row of an
  * integration follows the plant; every other row the model. */
 #include "_plant_layout.h" /* P_<slot> offsets and N_PLANT, from scenario/plant_fields.py */
+#include "../protocol/_msgpack.h" /* the wire's reader and writer, shared with protocol/_wire.c */
 enum { S_LAG, S_OU = 3, S_STARTED = 6, S_ACT0 = 7, S_W0 = 10, N_PSTATE = 13 };
 enum { NOISE_NONE, NOISE_WHITE, NOISE_OU };
 
@@ -1475,6 +1476,137 @@ static PyObject *py_peer_period(PyObject *self, PyObject *const *args, Py_ssize_
 fail:
     release(&bs);
     return NULL;
+}
+
+/* ------------------------------------------------------------------ an agent process's tick */
+
+/* agent_tick(payload, run_id: str, tick: int, own (7), sc, off, hd, obst, model, me, dt, steps,
+ * H, out (10)) -> bytes or None: the agent process's whole tick in one call on its ordinary
+ * path (agents/node.py, Agent.fast_tick): the world's Tick `payload` read as codec.decode reads
+ * it (parse_tick, the checker of protocol/_wire.c), accepted only when it is the lockstep Tick
+ * of the agent's own tick (>= 1) bundling the row of that tick (agents 0..n-1, every state of
+ * that tick); the view PeerBuffer.view gives then (that row, its own row `own`; every row
+ * current); its period by `agent_period` (the peer models' one body, ages 0); and, when the
+ * period stayed inside the domain of L, the AgentState of tick + 1 encoded as codec.encode
+ * encodes it (no report, no plant; peer_ticks all `tick`), with its state and sigma in `out`.
+ * None for anything else: the caller takes the Python path, which decides everything (drops,
+ * reports, faults), so this call can only make the tick cheaper, never different
+ * (tests/test_agent_tick.py). */
+static PyObject *py_agent_tick(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Buffers bs = {.used = 0};
+    Law L;
+    Period p = {.L = &L};
+    Py_buffer pay;
+    const char *run;
+    Py_ssize_t run_len;
+    if (!check_nargs(nargs, 15, "agent_tick") || !PyUnicode_Check(args[1])) {
+        if (!PyErr_Occurred())
+            PyErr_SetString(PyExc_TypeError, "agent_tick: run_id must be a str");
+        return NULL;
+    }
+    if (!(run = PyUnicode_AsUTF8AndSize(args[1], &run_len)))
+        return NULL;
+    long long expect = PyLong_AsLongLong(args[2]);
+    p.model = (int)PyLong_AsLong(args[8]);
+    p.me = PyLong_AsSsize_t(args[9]);
+    p.dt = PyFloat_AsDouble(args[10]);
+    p.steps = PyLong_AsLong(args[11]);
+    double H = PyFloat_AsDouble(args[12]);
+    Py_ssize_t n = PyLong_AsSsize_t(args[13]);
+    if (PyErr_Occurred())
+        return NULL;
+    if (n < 1 || p.model < 0 || p.model >= N_MODELS || p.me < 0 || p.me >= n || p.steps < 0) {
+        PyErr_SetString(PyExc_ValueError, "agent_tick: bad n, model, robot or steps");
+        return NULL;
+    }
+    const double *own;
+    double *out;
+    if (!(own = doubles(&bs, args[3], 7, 0, "own", NULL)) || !law_params(&bs, args + 4, n, &L) ||
+        !(out = doubles(&bs, args[14], 10, 1, "out", NULL))) {
+        release(&bs);
+        return NULL;
+    }
+    if (PyObject_GetBuffer(args[0], &pay, PyBUF_SIMPLE) < 0) {
+        release(&bs);
+        return NULL;
+    }
+    int64_t tick = -1;
+    double t = 0.0;
+    Py_ssize_t m = 0, len = 7 * n;
+    const unsigned char *ticks = NULL, *floats[3] = {NULL};
+    int ok = parse_tick(pay.buf, pay.len, run, run_len, n, &tick, &t, &m, &ticks, floats);
+    ok = ok && tick == expect && tick >= 1 && m == n;
+    for (Py_ssize_t j = 0; ok && j < n; j++)
+        ok = i4(ticks, j) == tick;
+    PyObject *result = NULL;
+    if (!ok) {
+        PyBuffer_Release(&pay);
+        release(&bs);
+        return Py_NewRef(Py_None);
+    }
+    /* scratch: first (n, 7), age (n), s, s_bad (n, 7), sg0 (n, 3), then agent_period's */
+    double *mem = malloc(sizeof(double) * (size_t)(3 * len + n + 3 * n));
+    void *scratch = mem ? period_scratch(&p, n, L.q) : NULL;
+    if (!scratch) {
+        free(mem);
+        PyBuffer_Release(&pay);
+        NOMEM();
+    }
+    double *first = mem, *age = first + len, *s = age + n, *s_bad = s + len, *sg0 = s_bad + len;
+    memcpy(first, floats[1], sizeof(double) * (size_t)len); /* the row: little-endian hosts */
+    memcpy(first + 7 * p.me, own, sizeof(double) * 7);
+    for (Py_ssize_t j = 0; j < n; j++)
+        age[j] = 0.0;
+    p.first = first;
+    p.rows = NULL;
+    p.known = NULL;
+    p.span = 0;
+    p.age = age;
+    p.plant = NULL;
+    p.trail = NULL;
+    p.act = NULL;
+    p.act_add = 0;
+    PyBuffer_Release(&pay);
+    long bad = agent_period(&p, s, sg0, s_bad);
+    free(scratch);
+    if (bad < -1) {
+        free(mem);
+        NOMEM();
+    }
+    if (bad == -1) { /* inside the domain of L: no report, the AgentState as codec.encode's */
+        long long next = (long long)tick + 1;
+        Py_ssize_t size = 64 + run_len + 56 + 24 + 4 * n + 128;
+        result = PyBytes_FromStringAndSize(NULL, size);
+        if (result) {
+            unsigned char *b = (unsigned char *)PyBytes_AS_STRING(result);
+            Writer w = {b, b + size};
+            int32_t *pt = (int32_t *)(s_bad); /* s_bad is free again: the peer ticks */
+            for (Py_ssize_t j = 0; j < n; j++)
+                pt[j] = (int32_t)tick;
+            int wrote = write_head(&w, 10, "agent_state", run, run_len) &&
+                        write_key(&w, "agent") && write_int(&w, p.me) &&
+                        write_key(&w, "tick") && write_int(&w, next) &&
+                        write_key(&w, "t") && write_float(&w, (double)next * H) &&
+                        write_key(&w, "state") && write_bin(&w, s + 7 * p.me, 56) &&
+                        write_key(&w, "sigma") && write_bin(&w, sg0 + 3 * p.me, 24) &&
+                        write_key(&w, "peer_ticks") && write_bin(&w, pt, 4 * n) &&
+                        write_key(&w, "report") && put_bytes(&w, "\x90", 1);
+            if (!wrote || _PyBytes_Resize(&result, (Py_ssize_t)(w.p - b)) < 0) {
+                Py_CLEAR(result);
+                if (!PyErr_Occurred())
+                    PyErr_SetString(PyExc_RuntimeError, "agent_tick: the AgentState overflowed");
+            } else {
+                memcpy(out, s + 7 * p.me, sizeof(double) * 7);
+                memcpy(out + 7, sg0 + 3 * p.me, sizeof(double) * 3);
+            }
+        }
+    } else {
+        result = Py_NewRef(Py_None); /* a report to make: the Python path makes it */
+    }
+    free(mem);
+    release(&bs);
+    return result;
 }
 
 /* ------------------------------------------------------------------ the fused lockstep */
@@ -2493,6 +2625,7 @@ static PyMethodDef methods[] = {
     {"clearances", (PyCFunction)(void (*)(void))py_clearances, METH_FASTCALL, "Clearances."},
     {"feasible", (PyCFunction)(void (*)(void))py_feasible, METH_FASTCALL, "In the domain."},
     {"peer_period", (PyCFunction)(void (*)(void))py_peer_period, METH_FASTCALL, "A period."},
+    {"agent_tick", (PyCFunction)(void (*)(void))py_agent_tick, METH_FASTCALL, "An agent's tick."},
     {"lockstep", (PyCFunction)(void (*)(void))py_lockstep, METH_FASTCALL, "Fused lockstep."},
     {"batch_views", (PyCFunction)(void (*)(void))py_batch_views, METH_FASTCALL, "K flocks' views."},
     {"batch_step", (PyCFunction)(void (*)(void))py_batch_step, METH_FASTCALL, "K flocks' tick."},

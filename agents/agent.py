@@ -13,6 +13,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from ..protocol.messages import AgentState, StateBlock, Tick
+from . import _kernel
 from .controllers import (
     Controller,
     ControllerFault,
@@ -64,6 +65,20 @@ class Agent:
         self.ticks: collections.deque[int] = collections.deque()
         self._robots = list(range(scenario.n))
         self.peer_model = peer_model_of(scenario.comm.peer_model).make(self.stepper, me)
+        self._fast = self._fast_args()
+        self._fast_out = np.empty(10)
+
+    def _fast_args(self) -> tuple | None:
+        """The arguments of `fast_tick`'s compiled call after (payload, run_id, tick, own), or
+        None when this agent's tick is never the ordinary one `agent_tick` covers: a free-running
+        agent, a link into it that is not ideal, a law other than the compiled LbCS (or one
+        that failed to build), pose noise, or a plant that does not move as the model."""
+        st = self.stepper
+        if (self.realtime or not self.buffer.all_ideal or st.laws is not None or st.own is not None
+                or self.residual is not None or self.fault is not None or self.noise is not None):
+            return None
+        code = peer_model_of(self.sc.comm.peer_model).code
+        return (*st.packed, code, self.me, st.dt, st.substeps, float(self.sc.H), self.sc.n)
 
     def _laws(self, sc, me: int, given: Mapping[int, Controller]) -> list | None:
         """Each robot's sampled-data law as this agent runs it (its own) or models it (a peer,
@@ -128,6 +143,22 @@ class Agent:
             self.on_block(msg.states)
         if msg.tick >= self.tick and (not self.ticks or msg.tick > self.ticks[-1]):
             self.ticks.append(msg.tick)
+
+    def fast_tick(self, payload) -> bytes | None:
+        """The encoded AgentState answering the Tick `payload` (bytes) in one compiled call
+        (`agent_tick` in agents/_kernel.c), on the ordinary path: the lockstep Tick of this
+        agent's own tick, bundling that tick's whole row, a period that stays inside the domain
+        of L, nothing queued. None otherwise, with nothing changed: the caller then decodes the
+        Tick and takes `on_tick` / `advance`, which give the same bytes on the ordinary path
+        (tests/test_agent_tick.py) and decide everything else."""
+        if self._fast is None or self.ticks:
+            return None
+        out = self._fast_out
+        got = _kernel.agent_tick(payload, self.run_id, self.tick, self.own, *self._fast, out)
+        if got is not None:
+            self.own = out[:7].copy()
+            self.tick += 1
+        return got
 
     def ready(self) -> bool:
         """True if the next announced tick can be computed now (lockstep: all peers are in)."""

@@ -266,6 +266,11 @@ class PeerBuffer:
         self.range_lost = 0  # messages discarded by range
         self._row: tuple[int, np.ndarray] | None = None  # a whole lockstep row (receive_row)
 
+    @property
+    def all_ideal(self) -> bool:
+        """Every link into this agent is ideal: each peer's message of a tick is usable at it."""
+        return not self._lossy
+
     def receive(self, src: int, tick: int, state) -> None:
         if self._row is not None:
             self._spill()

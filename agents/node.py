@@ -86,12 +86,22 @@ class AgentNode:
         self.pub: zenoh.Publisher | None = None
         self.world_seen = False  # the world's token: its state subscriber is in place
         self.declared = False  # all our subscribers are declared (they travel before the state)
+        # on the relay wire the Tick bundles the row: its ordinary tick is one compiled call
+        self.fast = opts.session.wire == "relay"
 
     # ---------------------------------------------------------------- handlers
 
     def on_tick(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        if self.fast:  # the ordinary tick in one compiled call (Agent.fast_tick)
+            with self.lock:
+                if not self.done.is_set() and (out := self.agent.fast_tick(payload)) is not None:
+                    self.delivered["tick"] += 1
+                    self.heard = time.monotonic()
+                    self.pub.put(out)
+                    return
         msg = codec.decode_or_count(
-            sample.payload, self.drops, expect=Tick, run_id=self.run_id, n_agents=self.sc.n
+            payload, self.drops, expect=Tick, run_id=self.run_id, n_agents=self.sc.n
         )
         if msg is not None:
             with self.lock:
