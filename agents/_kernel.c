@@ -1773,6 +1773,225 @@ static int fused_tick(Fused *f, long k, int *stop)
     *stop = st;
     return 0;
 }
+/* ------------------------------------------------------------------ the world process's tick */
+
+/* world_state(payload, run_id: str, n, H, tick, index, states (n, 7), sigmas (n, 3),
+ * peer (n, n) int32, have (n) bool) -> 1 stored, 2 a repeat, 3 a state of an older tick
+ * (nothing to do for either), 0 the Python path's: the world's ordinary handling of agent `index`'s AgentState for the row `tick` it
+ * collects (world/fastlane.py): read as codec.decode reads it (parse_state, the checker of
+ * protocol/_wire.c), agent `index` (the key's), of that tick, at t = tick * H exactly (the
+ * referee's time check), with no plant and no report; its state, sigma and peer ticks stored
+ * in row `index`. A repeat of a state already stored is what the Assembler does with it: it
+ * keeps the first. */
+static PyObject *py_world_state(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Buffers bs = {.used = 0};
+    Py_buffer pay;
+    const char *run;
+    Py_ssize_t run_len;
+    if (!check_nargs(nargs, 10, "world_state") || !PyUnicode_Check(args[1])) {
+        if (!PyErr_Occurred())
+            PyErr_SetString(PyExc_TypeError, "world_state: run_id must be a str");
+        return NULL;
+    }
+    if (!(run = PyUnicode_AsUTF8AndSize(args[1], &run_len)))
+        return NULL;
+    Py_ssize_t n = PyLong_AsSsize_t(args[2]);
+    double H = PyFloat_AsDouble(args[3]);
+    long long tick = PyLong_AsLongLong(args[4]);
+    Py_ssize_t index = PyLong_AsSsize_t(args[5]);
+    if (PyErr_Occurred())
+        return NULL;
+    if (n < 1 || index < 0 || index >= n) {
+        PyErr_SetString(PyExc_ValueError, "world_state: bad n or index");
+        return NULL;
+    }
+    double *states, *sigmas;
+    unsigned char *have;
+    Py_buffer *pv = &bs.view[bs.used];
+    if (!(states = doubles(&bs, args[6], 7 * n, 1, "states", NULL)) ||
+        !(sigmas = doubles(&bs, args[7], 3 * n, 1, "sigmas", NULL)) ||
+        PyObject_GetBuffer(args[8], (pv = &bs.view[bs.used]), PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0 ||
+        (bs.used++, pv->len != 4 * n * n) ||
+        !(have = bytes_of(&bs, args[9], n, "have"))) {
+        if (!PyErr_Occurred())
+            PyErr_SetString(PyExc_ValueError, "peer: expected (n, n) int32");
+        release(&bs);
+        return NULL;
+    }
+    unsigned char *peer = pv->buf;
+    if (PyObject_GetBuffer(args[0], &pay, PyBUF_SIMPLE) < 0) {
+        release(&bs);
+        return NULL;
+    }
+    StateFields f;
+    int parsed = parse_state(pay.buf, pay.len, run, run_len, n, &f) && f.agent == index;
+    int ok = parsed && f.tick == tick && f.t == (double)tick * H && !f.plant;
+    long got = 0;
+    if (parsed && f.tick < tick)
+        got = 3; /* an old state: the Assembler ignores it, the referee does not judge it */
+    else if (ok && have[index])
+        got = 2;
+    else if (ok) {
+        memcpy(states + 7 * index, f.state, 56);
+        memcpy(sigmas + 3 * index, f.sigma, 24);
+        memcpy(peer + 4 * n * index, f.peer_ticks, 4 * (size_t)n);
+        have[index] = 1;
+        got = 1;
+    }
+    PyBuffer_Release(&pay);
+    release(&bs);
+    return PyLong_FromLong(got);
+}
+
+/* The block of a row's states as codec.encode writes a StateBlock: agents 0..n-1, every tick
+ * `tick`, every t `t`, the states and the sigmas. */
+static int write_row_block(Writer *w, Py_ssize_t n, int32_t tick, double t, const double *states,
+                           const double *sigmas, unsigned char *scratch)
+{
+    int ok = write_map(w, 5) && write_key(w, "agent");
+    int32_t *ints = (int32_t *)scratch;
+    double *ts = (double *)scratch;
+    for (Py_ssize_t j = 0; j < n; j++)
+        ints[j] = (int32_t)j;
+    ok = ok && write_bin(w, ints, 4 * n) && write_key(w, "tick");
+    for (Py_ssize_t j = 0; j < n; j++)
+        ints[j] = tick;
+    ok = ok && write_bin(w, ints, 4 * n) && write_key(w, "t");
+    for (Py_ssize_t j = 0; j < n; j++)
+        ts[j] = t;
+    return ok && write_bin(w, ts, 8 * n) && write_key(w, "state") &&
+           write_bin(w, states, 56 * n) && write_key(w, "sigma") && write_bin(w, sigmas, 24 * n);
+}
+
+/* world_tick(tick, before (n, 7), states (n, 7), sigmas (n, 3), peer (n, n) int32, sc, off, hd,
+ * obst, hl (n), exact_when_current, lbcs, conv (4), last_tick, run_id, H, clr (12), out (2),
+ * age (n) int64) -> (Row bytes, Tick bytes) or None: the world's take of the complete row `tick`
+ * on its ordinary path (world/fastlane.py): each agent's peer age, whether its views were exact
+ * (Lockstep.exact), the clearances, L and P by `world_row` (the fused lockstep's own), and when
+ * the stop rules cannot end the run at this row (world_row needs no Python, tick < last_tick)
+ * the Row message of the row and the Tick announcing it, encoded as codec.encode encodes them;
+ * L and P in `out`. None: the Python path decides (rules.check_tick). */
+static PyObject *py_world_tick(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Buffers bs = {.used = 0};
+    Law L;
+    const char *run;
+    Py_ssize_t run_len;
+    if (!check_nargs(nargs, 19, "world_tick") || !PyUnicode_Check(args[14])) {
+        if (!PyErr_Occurred())
+            PyErr_SetString(PyExc_TypeError, "world_tick: run_id must be a str");
+        return NULL;
+    }
+    if (!(run = PyUnicode_AsUTF8AndSize(args[14], &run_len)))
+        return NULL;
+    long long tick = PyLong_AsLongLong(args[0]);
+    int exact_trait = PyObject_IsTrue(args[10]), lbcs = PyObject_IsTrue(args[11]);
+    long long last = PyLong_AsLongLong(args[13]);
+    double H = PyFloat_AsDouble(args[15]);
+    if (PyErr_Occurred() || exact_trait < 0 || lbcs < 0)
+        return NULL;
+    Py_ssize_t ns;
+    const double *before, *states, *sigmas, *hl, *conv;
+    double *clr, *out;
+    Py_buffer *pv;
+    if (!(states = doubles(&bs, args[2], -1, 0, "states", &ns)) || ns % 7 || !ns) {
+        if (!PyErr_Occurred())
+            PyErr_SetString(PyExc_ValueError, "states: expected (n, 7) doubles");
+        release(&bs);
+        return NULL;
+    }
+    Py_ssize_t n = ns / 7;
+    if (!(before = doubles(&bs, args[1], 7 * n, 0, "before", NULL)) ||
+        !(sigmas = doubles(&bs, args[3], 3 * n, 0, "sigmas", NULL)) ||
+        PyObject_GetBuffer(args[4], (pv = &bs.view[bs.used]), PyBUF_C_CONTIGUOUS) < 0 ||
+        (bs.used++, pv->len != 4 * n * n) || !law_params(&bs, args + 5, n, &L) ||
+        !(hl = doubles(&bs, args[9], n, 0, "hl", NULL)) ||
+        !(conv = doubles(&bs, args[12], 4, 0, "conv", NULL)) ||
+        !(clr = doubles(&bs, args[16], 12, 1, "clr", NULL)) ||
+        !(out = doubles(&bs, args[17], 2, 1, "out", NULL))) {
+        if (!PyErr_Occurred())
+            PyErr_SetString(PyExc_ValueError, "peer: expected (n, n) int32");
+        release(&bs);
+        return NULL;
+    }
+    const unsigned char *peer = pv->buf;
+    Py_buffer *av = &bs.view[bs.used];
+    if (PyObject_GetBuffer(args[18], av, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) {
+        release(&bs);
+        return NULL;
+    }
+    bs.used++;
+    if (av->len != 8 * n) {
+        PyErr_SetString(PyExc_ValueError, "age: expected (n,) int64");
+        release(&bs);
+        return NULL;
+    }
+    int64_t *age = av->buf;
+    /* each agent's largest peer age (row_of_block) and whether every view was current */
+    int current = 1;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        int32_t oldest = i4(peer + 4 * n * i, 0);
+        for (Py_ssize_t j = 1; j < n; j++) {
+            int32_t v = i4(peer + 4 * n * i, j);
+            oldest = v < oldest ? v : oldest;
+        }
+        int64_t a = (int64_t)(tick - 1) - oldest;
+        age[i] = a > 0 ? a : 0;
+        current &= age[i] == 0;
+    }
+    double *acc = malloc(sizeof(double) * 3 * (size_t)n);
+    if (!acc)
+        NOMEM();
+    int exact = exact_trait && current && lbcs; /* P is 0 by construction (Lockstep.power) */
+    int st = world_row(&L, before, states, sigmas, NULL, NULL, hl, exact, conv, 0, acc, clr,
+                       &out[0], &out[1]);
+    free(acc);
+    if (st < 0)
+        NOMEM();
+    PyObject *result = NULL;
+    if (st || tick >= last) {
+        release(&bs);
+        return Py_NewRef(Py_None);
+    }
+    Py_ssize_t size = 2 * (96 + run_len + n * (4 + 4 + 8 + 56 + 24)) + 4 * n + 64;
+    unsigned char *scratch = malloc(8 * (size_t)n);
+    PyObject *row = PyBytes_FromStringAndSize(NULL, size);
+    PyObject *tk = PyBytes_FromStringAndSize(NULL, size);
+    if (scratch && row && tk) {
+        double t = (double)tick * H;
+        unsigned char *b = (unsigned char *)PyBytes_AS_STRING(row);
+        Writer w = {b, b + size};
+        int ok = write_head(&w, 7, "row", run, run_len) && write_key(&w, "tick") &&
+                 write_int(&w, tick) && write_key(&w, "t") && write_float(&w, t) &&
+                 write_key(&w, "states") &&
+                 write_row_block(&w, n, (int32_t)tick, t, states, sigmas, scratch) &&
+                 write_key(&w, "peer_age");
+        int32_t *a4 = (int32_t *)scratch;
+        for (Py_ssize_t i = 0; ok && i < n; i++)
+            a4[i] = (int32_t)age[i];
+        ok = ok && write_bin(&w, a4, 4 * n);
+        Py_ssize_t row_len = (Py_ssize_t)(w.p - b);
+        unsigned char *c = (unsigned char *)PyBytes_AS_STRING(tk);
+        Writer v = {c, c + size};
+        ok = ok && write_head(&v, 6, "tick", run, run_len) && write_key(&v, "tick") &&
+             write_int(&v, tick) && write_key(&v, "t") && write_float(&v, t) &&
+             write_key(&v, "states") &&
+             write_row_block(&v, n, (int32_t)tick, t, states, sigmas, scratch);
+        if (ok && _PyBytes_Resize(&row, row_len) == 0 &&
+            _PyBytes_Resize(&tk, (Py_ssize_t)(v.p - c)) == 0)
+            result = Py_BuildValue("(NN)", row, tk), row = tk = NULL;
+        else if (!PyErr_Occurred())
+            PyErr_SetString(PyExc_RuntimeError, "world_tick: a message overflowed");
+    } else if (!PyErr_Occurred())
+        PyErr_NoMemory();
+    Py_XDECREF(row);
+    Py_XDECREF(tk);
+    free(scratch);
+    release(&bs);
+    return result;
+}
+
 /* lockstep(hist (T+1, n, 7) in/out, sig (T+1, n, 3), lyap (T+1), clr (T+1, 12), pw (T+1),
  * bad_step (n), bad_state (n, n, 7), sc, off, hd, obst, model, D, dt, steps, k0, k_end,
  * conv (4), params (n, N_PLANT) or (0,), pstate (n, N_PSTATE), xi (n, k_end - k0, steps, 3),
@@ -2626,6 +2845,8 @@ static PyMethodDef methods[] = {
     {"feasible", (PyCFunction)(void (*)(void))py_feasible, METH_FASTCALL, "In the domain."},
     {"peer_period", (PyCFunction)(void (*)(void))py_peer_period, METH_FASTCALL, "A period."},
     {"agent_tick", (PyCFunction)(void (*)(void))py_agent_tick, METH_FASTCALL, "An agent's tick."},
+    {"world_state", (PyCFunction)(void (*)(void))py_world_state, METH_FASTCALL, "A row's state."},
+    {"world_tick", (PyCFunction)(void (*)(void))py_world_tick, METH_FASTCALL, "The world's tick."},
     {"lockstep", (PyCFunction)(void (*)(void))py_lockstep, METH_FASTCALL, "Fused lockstep."},
     {"batch_views", (PyCFunction)(void (*)(void))py_batch_views, METH_FASTCALL, "K flocks' views."},
     {"batch_step", (PyCFunction)(void (*)(void))py_batch_step, METH_FASTCALL, "K flocks' tick."},

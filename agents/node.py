@@ -86,8 +86,9 @@ class AgentNode:
         self.pub: zenoh.Publisher | None = None
         self.world_seen = False  # the world's token: its state subscriber is in place
         self.declared = False  # all our subscribers are declared (they travel before the state)
-        # on the relay wire the Tick bundles the row: its ordinary tick is one compiled call
-        self.fast = opts.session.wire == "relay"
+        # on the relay wire the Tick bundles the row: its ordinary tick is one compiled call,
+        # unless a subclass answers ticks itself (its own _pump: ros2/bridge.py's PlayedAgent)
+        self.fast = opts.session.wire == "relay" and type(self)._pump is AgentNode._pump
 
     # ---------------------------------------------------------------- handlers
 

@@ -11,6 +11,15 @@ as an agent does under ``predict``: the floor of a real run's rate, with no Pyth
     python benchmarks/zenoh_baseline.py --compare        # every setting against the default
     python benchmarks/zenoh_baseline.py --topology peer --recv channel --n 6
     python benchmarks/zenoh_baseline.py --n 6 --lowlatency --bundle --kernel   # + the RK4 work
+    python benchmarks/zenoh_baseline.py --put-cost --n 6   # what one put costs its caller
+
+``--put-cost`` times one ``put`` of a Tick-sized payload (700 bytes) in the caller (wall and the
+calling thread's CPU) and the whole process's CPU per put, at about 2,000 puts/s to N processes
+that only subscribe, for the publishers the world could use: plain express (the lockstep's),
+plain batched (express off), zenoh-ext's AdvancedPublisher with the world's caches (1,024
+samples, and a whole run's 40,000), a ZBytes payload made once (no copy from bytes per put), and
+with no subscriber at all; and, for the router in the caller against a router of its own
+process, the same with the publisher in a client session.
 
 Everything binds to 127.0.0.1 on free ports with multicast scouting off.
 """
@@ -462,6 +471,8 @@ def main(argv: list[str] | None = None) -> None:
                     help="workers integrate the arrowhead flock over H before each answer")
     ap.add_argument("--compare", action="store_true", help="vary one setting at a time")
     ap.add_argument("--codec", action="store_true", help="only time the message codec")
+    ap.add_argument("--put-cost", action="store_true", help="time one put in its caller")
+    ap.add_argument("--sink", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--repeat", type=int, default=1, help="interleaved rounds; prints medians")
     ap.add_argument("--worker", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--run", help=argparse.SUPPRESS)
@@ -475,6 +486,16 @@ def main(argv: list[str] | None = None) -> None:
         return
     if a.worker is not None:
         worker(a.worker, a.n[0], a.run, a.endpoint, s)
+        return
+    if a.sink is not None:
+        sink(a.sink, a.run, a.endpoint)
+        return
+    if a.put_cost:
+        print("# one put of 700 bytes to N subscriber processes, about 2,000 puts/s")
+        for n in a.n:
+            for name, wall, thread, cpu in put_cost(n):
+                print(f"N={n:3d}  {name:58s} {wall:7.1f} µs wall {thread:7.1f} µs thread CPU"
+                      f" {cpu:7.1f} µs process CPU", flush=True)
         return
     if a.codec:
         codec_timings(max(a.n))
@@ -501,6 +522,95 @@ def main(argv: list[str] | None = None) -> None:
             print(f"{v.label()}  N={n:3d}  best {max(rates):6.0f}  median "
                   f"{statistics.median(rates):6.0f} ({min(rates):.0f}-{max(rates):.0f})  "
                   f"{cpu_ms:6.2f} cpu-ms/tick")
+
+
+def sink(index: int, run: str, endpoint: str) -> None:
+    """A process that subscribes to the ticks and does nothing with them (--put-cost)."""
+    sess = zs.open_session("client", [], [endpoint])
+    got = [0]
+
+    def on_tick(sample: zenoh.Sample) -> None:
+        got[0] += 1
+
+    sub = sess.declare_subscriber(f"bench/{run}/tick", on_tick)
+    token = sess.liveliness().declare_token(f"bench/{run}/alive/{index}")
+    sys.stdin.read()
+    del sub, token
+    sess.close()
+
+
+def _publishers(sess: zenoh.Session, key: str, run: str, data: bytes) -> list[tuple]:
+    """(name, make the publisher, payload) of each variant --put-cost times."""
+    return [
+        ("plain express", lambda: zs.declare_fast_publisher(sess, key), data),
+        ("plain, express off", lambda: sess.declare_publisher(
+            key, congestion_control=zenoh.CongestionControl.BLOCK, express=False), data),
+        ("advanced, cache 1024", lambda: zs.declare_history_publisher(sess, key,
+                                                                      keep=1024), data),
+        ("advanced, cache 40000", lambda: zs.declare_history_publisher(sess, key,
+                                                                       keep=40000), data),
+        ("plain express, ZBytes made once", lambda: zs.declare_fast_publisher(sess, key),
+         zenoh.ZBytes(data)),
+        ("plain express, no subscriber", lambda: zs.declare_fast_publisher(
+            sess, f"bench/{run}/nobody"), data),
+    ]
+
+
+def put_cost(n: int, puts: int = 4000, size: int = 700) -> list[tuple[str, float, float, float]]:
+    """(variant, wall µs per put call, caller-thread CPU µs per put, process CPU µs per put)
+    with n subscriber processes (see the module docstring)."""
+    port = zs.free_port()
+    endpoint = zs.tcp_endpoint(port)
+    out = []
+    for topology in ("router", "router-proc"):
+        run = f"p{os.getpid()}x{time.monotonic_ns() % 10**9}"
+        procs: list[subprocess.Popen] = []
+        try:
+            if topology == "router-proc":
+                port = zs.free_port()
+                endpoint = zs.tcp_endpoint(port)
+                procs.append(_spawn(["--router", endpoint]))
+                time.sleep(0.5)
+                sess = zs.open_session("client", [], [endpoint])
+            else:
+                sess = zs.open_session("router", [endpoint])
+            alive: set[str] = set()
+            lsub = sess.liveliness().declare_subscriber(
+                f"bench/{run}/alive/*",
+                lambda smp, seen=alive: seen.add(str(smp.key_expr)), history=True)  # fmt: skip
+            for i in range(n):
+                procs.append(_spawn(["--sink", str(i), "--run", run, "--endpoint", endpoint]))
+            deadline = time.monotonic() + 60
+            while len(alive) < n and time.monotonic() < deadline:
+                time.sleep(0.05)
+            time.sleep(0.3)
+            key = f"bench/{run}/tick"
+            data = b"x" * size
+            variants = _publishers(sess, key, run, data)
+            if topology == "router-proc":
+                variants = variants[:1] + variants[2:3]
+            for name, make, payload in variants:
+                pub = make()
+                for _ in range(200):
+                    pub.put(payload)
+                wall = thread = 0
+                cpu0 = _cpu_seconds([os.getpid()])
+                for _ in range(puts):
+                    t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+                    pub.put(payload)
+                    wall += time.perf_counter_ns() - t0
+                    thread += time.thread_time_ns() - c0
+                    time.sleep(0.0003)
+                cpu = _cpu_seconds([os.getpid()]) - cpu0
+                pub.undeclare()
+                where = "router in the caller" if topology == "router" else "router process"
+                out.append((f"{name} ({where})", wall / puts / 1e3, thread / puts / 1e3,
+                            1e6 * cpu / puts))
+            del lsub
+            sess.close()
+        finally:
+            _stop(procs)
+    return out
 
 
 def _one_change(s: Settings) -> list[Settings]:

@@ -32,7 +32,8 @@ from ..agents.violations import Violation
 from ..scenario import Scenario
 from ..scenario.plant_fields import N_PLANT
 from ..world.assembler import Row
-from .fastpath import MODELS, convergence, uncovered  # the fast path's: both run agent_period
+from ..world.rules import convergence
+from .fastpath import MODELS, uncovered  # the fast path's: both run agent_period
 
 CHUNK = 64  # periods of standard normals handed to the kernel at a time (values do not depend)
 N_LINK = 11  # numbers per link (LK_* of agents/_kernel.c)

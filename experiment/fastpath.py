@@ -45,12 +45,11 @@ from ..scenario import Scenario
 from ..world.assembler import Row
 from ..world.lockstep import Lockstep
 from ..world.progress import Progress
-from ..world.rules import REST_SPEED, Ending
+from ..world.rules import Ending, convergence
 from ..world.trajectory import TrajectoryLog
 
 CHUNK = 200  # ticks per kernel call: the granularity of progress and of should_stop
 MODELS = tuple(name for name, m in REGISTRY.items() if m.fast_path)  # the models it covers
-_NEAR = 1e-9  # relative slack of the kernel's convergence pre-test (check_tick decides)
 
 
 def uncovered(scenario: Scenario) -> str | None:
@@ -87,14 +86,6 @@ def delay_ticks(scenario: Scenario) -> int | None:
         return None
     (D,) = delays
     return D if D < HORIZON else None
-
-
-def convergence(p) -> np.ndarray:
-    """The kernels' pre-test of convergence (`kernel.lockstep`, `kernel.batch_step`): the
-    leader's target x, y, its disc's radius with a slack of _NEAR, the rest speed (rows that
-    pass go to `rules.check_tick`, which decides)."""
-    radius = p.target_radius
-    return np.array([p.target[0], p.target[1], radius * (1 + _NEAR) + _NEAR, REST_SPEED])
 
 
 def run(

@@ -300,6 +300,80 @@ static int parse_tick(const unsigned char *buf, Py_ssize_t size, const char *run
     return ok;
 }
 
+static const char *const STATE_KEYS[] = {
+    "type", "schema", "run_id", "agent", "tick", "t", "state", "sigma", "peer_ticks", "report",
+    "plant",
+};
+
+/* The fields of a well-formed AgentState (codec.py's checks: exact keys, types, ranges, finite
+ * numbers, an empty report, the optional plant): pointers into the payload. */
+typedef struct {
+    int64_t agent, tick;
+    double t;
+    const unsigned char *state, *sigma, *peer_ticks, *plant; /* plant NULL: absent */
+} StateFields;
+
+static int parse_state(const unsigned char *buf, Py_ssize_t size, const char *run,
+                       Py_ssize_t run_len, Py_ssize_t n_agents, StateFields *f)
+{
+    Reader r = {buf, buf + size};
+    Py_ssize_t entries;
+    int seen = 0, ok = read_map(&r, &entries) && (entries == 10 || entries == 11);
+    int64_t agent = -1, tick = -1;
+    double t = 0.0;
+    const unsigned char *st = NULL, *sg = NULL, *pt = NULL, *pl = NULL;
+    Py_ssize_t len, pt_len = 0;
+    for (Py_ssize_t e = 0; ok && e < entries; e++) {
+        int key = next_key(&r, STATE_KEYS, 11, &seen);
+        if (key < 0) {
+            ok = 0;
+            break;
+        }
+        switch (key) {
+        case 0: case 1: case 2:
+            ok = read_head(&r, key, "agent_state", run, run_len);
+            break;
+        case 3:
+            ok = read_int(&r, &agent) && agent >= 0 && agent < n_agents;
+            break;
+        case 4:
+            ok = read_int(&r, &tick) && tick >= 0;
+            break;
+        case 5:
+            ok = read_finite(&r, &t);
+            break;
+        case 6:
+            ok = read_bin(&r, &st, &len) && len == 8 * STATE_DIM && all_finite(st, STATE_DIM);
+            break;
+        case 7:
+            ok = read_bin(&r, &sg, &len) && len == 8 * SIGMA_DIM && all_finite(sg, SIGMA_DIM);
+            break;
+        case 8:
+            ok = read_bin(&r, &pt, &pt_len) && pt_len == 4 * n_agents;
+            for (Py_ssize_t i = 0; ok && i < n_agents; i++)
+                ok = i4(pt, i) >= -1;
+            break;
+        case 9: {
+            const unsigned char *b;
+            ok = take(&r, 1, &b) && b[0] == 0x90; /* an empty report */
+            break;
+        }
+        case 10:
+            ok = read_bin(&r, &pl, &len) && len == 8 * PLANT_DIM && all_finite(pl, PLANT_DIM);
+            break;
+        }
+    }
+    ok = ok && r.p == r.end && (seen & 0x3ff) == 0x3ff; /* the 10 required keys, plant or not */
+    f->agent = agent;
+    f->tick = tick;
+    f->t = t;
+    f->state = st;
+    f->sigma = sg;
+    f->peer_ticks = pt;
+    f->plant = pl;
+    return ok;
+}
+
 /* ------------------------------------------------------------------ writing */
 
 typedef struct {

@@ -31,11 +31,6 @@ static int parse_args(PyObject *const *args, Py_ssize_t nargs, const char *name,
     return PyObject_GetBuffer(args[0], view, PyBUF_SIMPLE) == 0;
 }
 
-static const char *const STATE_KEYS[] = {
-    "type", "schema", "run_id", "agent", "tick", "t", "state", "sigma", "peer_ticks", "report",
-    "plant",
-};
-
 /* state(payload, run_id, n_agents) -> (agent, tick, t, state+sigma bytes, peer_ticks bytes,
  * plant bytes or None when the optional key is absent) or None. */
 static PyObject *py_state(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
@@ -45,54 +40,12 @@ static PyObject *py_state(PyObject *self, PyObject *const *args, Py_ssize_t narg
     Py_ssize_t run_len, n_agents;
     if (!parse_args(args, nargs, "state", &view, &run, &run_len, &n_agents))
         return NULL;
-    Reader r = {view.buf, (const unsigned char *)view.buf + view.len};
-    Py_ssize_t entries;
-    int seen = 0, ok = read_map(&r, &entries) && (entries == 10 || entries == 11);
-    int64_t agent = -1, tick = -1;
-    double t = 0.0;
-    const unsigned char *st = NULL, *sg = NULL, *pt = NULL, *pl = NULL;
-    Py_ssize_t len, pt_len = 0;
-    for (Py_ssize_t e = 0; ok && e < entries; e++) {
-        int key = next_key(&r, STATE_KEYS, 11, &seen);
-        if (key < 0) {
-            ok = 0;
-            break;
-        }
-        switch (key) {
-        case 0: case 1: case 2:
-            ok = read_head(&r, key, "agent_state", run, run_len);
-            break;
-        case 3:
-            ok = read_int(&r, &agent) && agent >= 0 && agent < n_agents;
-            break;
-        case 4:
-            ok = read_int(&r, &tick) && tick >= 0;
-            break;
-        case 5:
-            ok = read_finite(&r, &t);
-            break;
-        case 6:
-            ok = read_bin(&r, &st, &len) && len == 8 * STATE_DIM && all_finite(st, STATE_DIM);
-            break;
-        case 7:
-            ok = read_bin(&r, &sg, &len) && len == 8 * SIGMA_DIM && all_finite(sg, SIGMA_DIM);
-            break;
-        case 8:
-            ok = read_bin(&r, &pt, &pt_len) && pt_len == 4 * n_agents;
-            for (Py_ssize_t i = 0; ok && i < n_agents; i++)
-                ok = i4(pt, i) >= -1;
-            break;
-        case 9: {
-            const unsigned char *b;
-            ok = take(&r, 1, &b) && b[0] == 0x90; /* an empty report */
-            break;
-        }
-        case 10:
-            ok = read_bin(&r, &pl, &len) && len == 8 * PLANT_DIM && all_finite(pl, PLANT_DIM);
-            break;
-        }
-    }
-    ok = ok && r.p == r.end && (seen & 0x3ff) == 0x3ff; /* the 10 required keys, plant or not */
+    StateFields f;
+    int ok = parse_state(view.buf, view.len, run, run_len, n_agents, &f);
+    int64_t agent = f.agent, tick = f.tick;
+    double t = f.t;
+    const unsigned char *st = f.state, *sg = f.sigma, *pt = f.peer_ticks, *pl = f.plant;
+    Py_ssize_t pt_len = 4 * n_agents;
     PyObject *out = NULL;
     if (ok) {
         PyObject *floats = PyBytes_FromStringAndSize(NULL, 8 * (STATE_DIM + SIGMA_DIM));

@@ -3,7 +3,9 @@
 `Recorder` is used in-process by the run and by the recorder process. It buffers ticks in numpy
 arrays and sends them in batches with `send_columns` (one row per tick on every per-tick entity,
 on a `tick` sequence timeline and a `sim_time` duration timeline). Batches leave every `batch`
-ticks or `flush_s` seconds, so a recording cut short holds everything up to its last batch.
+ticks or `flush_s` seconds (LIVE_S: a live viewer is at most that far behind the run; at the
+distributed arrowhead's rate that is a few hundred ticks per call), so a recording cut short
+holds everything up to its last batch.
 While the run goes on, a compacted copy (FILE.compact.rrd) receives the same rows in few large
 chunks (about CHUNK_BYTES each) as soon as an entity has enough of them. `close()` (also run by
 `with`, and at exit after an unhandled KeyboardInterrupt) sends the last rows and the events to
@@ -62,6 +64,8 @@ if TYPE_CHECKING:
     from ..scenario import Scenario
 
 
+
+LIVE_S = 0.2  # s: buffered ticks are sent at least this often (live viewers lag by no more)
 
 _SCALARS = rr.Scalars.descriptor_scalars()
 _STRIPS_D = rr.LineStrips2D.descriptor_strips()
@@ -286,7 +290,7 @@ class Recorder:
         application_id: str = "trailerflock",
         recording_id: str | None = None,
         batch: int = 4096,
-        flush_s: float = 0.5,
+        flush_s: float = LIVE_S,
         compact: bool = True,
     ) -> None:
         self.scenario, self.path = scenario, None if path is None else Path(path)

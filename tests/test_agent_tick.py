@@ -212,3 +212,17 @@ def test_the_node_publishes_and_drops_as_the_python_path(tmp_path):
     assert len(sent) == 12 and tick == 12
     assert {"not_msgpack", "not_map", "bad_schema", "wrong_type", "wrong_run", "bad_fields",
             "bad_value", "unknown_agent"} <= set(drops)  # fmt: skip
+
+
+def test_a_node_that_answers_ticks_itself_keeps_the_python_path(tmp_path):
+    """A subclass with its own `_pump` (ros2/bridge.py's PlayedAgent, a test's liar) computes
+    its answers itself: the compiled tick must not answer for it."""
+
+    class Played(AgentNode):
+        def _pump(self) -> None:
+            pass
+
+    path = tmp_path / "scenario.toml"
+    path.write_text(to_toml(load("arrowhead")))
+    opts = AgentOptions(RUN, None, 1, str(path))
+    assert AgentNode(opts).fast and not Played(opts).fast

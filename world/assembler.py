@@ -89,6 +89,17 @@ class Assembler:
             return
         self._rows.setdefault(msg.tick, {}).setdefault(msg.agent, msg)
 
+    @property
+    def empty(self) -> bool:
+        """No state of any tick is held."""
+        return not self._rows
+
+    def skip(self, tick: int) -> None:
+        """Row `tick`, the next one, was taken elsewhere (world/fastlane.py): it is done."""
+        if tick != self.next_tick or tick in self._rows:
+            raise ValueError(f"row {tick} is not the next empty row {self.next_tick}")
+        self.next_tick += 1
+
     def missing(self) -> list[int]:
         """Agents whose state for the next tick has not arrived."""
         got = self._rows.get(self.next_tick, {})

@@ -39,6 +39,7 @@ from ..protocol.messages import (
 from ..protocol.session import SessionOptions
 from ..scenario import load, to_toml
 from .assembler import Assembler, Row, row_message, start_row
+from .fastlane import FastLane
 from .journal import JOURNAL_NAME, Journal, JournalHeader
 from .lockstep import Lockstep
 from .progress import Progress
@@ -144,6 +145,7 @@ class WorldNode:
         self.refused = Refusals()
         self.referee = Referee(Bounds.of(self.book.p, self.book.plant, sc.H, sc.referee))
         self.implausible: Implausible | None = None
+        self.fast = FastLane(self) if FastLane.applies(self) else None
 
     # ---------------------------------------------------------------- handlers (any thread)
 
@@ -153,22 +155,45 @@ class WorldNode:
         if index is None:
             self.drops.add("unknown_agent" if "/agent/" in key else "foreign_key", key)
             return
+        payload = sample.payload.to_bytes()
+        with self.lock:
+            if self.fast is not None:  # the ordinary tick in compiled calls (world/fastlane.py)
+                self.fast.offer(index, key, payload, self._state)
+            else:
+                self._state(key, index, payload)
+
+    def _state(self, key: str, index: int, payload: bytes) -> None:
+        """(lock held) Agent `index`'s state on `key`, on the Python path."""
         msg = codec.decode_or_count(
-            sample.payload, self.drops, expect=AgentState, run_id=self.run_id, n_agents=self.sc.n
+            payload, self.drops, expect=AgentState, run_id=self.run_id, n_agents=self.sc.n
         )
         if msg is None:
             return
         if msg.agent != index:
             self.drops.add("key_mismatch", f"{key} carries agent {msg.agent}")
             return
-        with self.lock:
-            if self.ending is None and not self._refused(msg, key):
-                self.assembler.add(msg)
-                if self.opts.realtime:
-                    old = self.latest.get(msg.agent)
-                    if old is None or msg.tick > old.tick:
-                        self.latest[msg.agent] = msg
-                self._pump()
+        if self.ending is None and not self._refused(msg, key):
+            self.assembler.add(msg)
+            if self.opts.realtime:
+                old = self.latest.get(msg.agent)
+                if old is None or msg.tick > old.tick:
+                    self.latest[msg.agent] = msg
+            self._pump()
+
+    def took_fast(self, k: int, row_bytes: bytes, tick_bytes: bytes) -> None:
+        """(lock held) Row k was taken and logged on the ordinary path (world/fastlane.py):
+        what `_pump` and `_announce` do after the Python path takes a row, with the messages
+        encoded already (`last_block` stays the newest row the Python path took: only it
+        announces rows from it)."""
+        self.assembler.skip(k)
+        self.refused.forget_before(k + 1)
+        if self.row_pub is not None:
+            self.row_pub.put(row_bytes)
+        if self.journal is not None:
+            self.journal.follow(self.book.log)
+        self.deadline = time.monotonic() + self.opts.agent_timeout
+        self.announced = k
+        self.tick_pub.put(tick_bytes)
 
     def on_alive(self, sample: zenoh.Sample) -> None:
         role = keys.role_from_liveliness_key(self.run_id, str(sample.key_expr))
@@ -302,6 +327,8 @@ class WorldNode:
         self.tick_pub.put(codec.encode(tick_msg, check=False))
 
     def _timeout(self) -> None:
+        if self.fast is not None:
+            self.fast.spill(self._state)  # what it holds, to the Assembler that names the late
         late = self.assembler.missing()
         missing = [self.sc.ids[i] for i in late]
         k = self.assembler.next_tick

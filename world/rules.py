@@ -101,6 +101,17 @@ def converged(state: np.ndarray, p: FlockParams) -> bool:
     return dist <= p.target_radius and float(np.max(np.abs(state[:, 4:7]))) < REST_SPEED
 
 
+NEAR = 1e-9  # relative slack of the kernels' convergence pre-test (check_tick decides)
+
+
+def convergence(p: FlockParams) -> np.ndarray:
+    """The kernels' pre-test of convergence (`kernel.lockstep`, `kernel.batch_step`, the
+    world's `world_tick`): the leader's target x, y, its disc's radius with a slack of NEAR, the
+    rest speed (rows that pass go to `check_tick`, which decides)."""
+    radius = p.target_radius
+    return np.array([p.target[0], p.target[1], radius * (1 + NEAR) + NEAR, REST_SPEED])
+
+
 def views_exact(peer_model: str, peer_age: np.ndarray) -> bool:
     """True when every agent integrated the true flock over the period: every row it used was
     current and its model then integrates the true flock (its `exact_when_current` trait)."""
