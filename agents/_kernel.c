@@ -1864,21 +1864,65 @@ static int write_row_block(Writer *w, Py_ssize_t n, int32_t tick, double t, cons
            write_bin(w, states, 56 * n) && write_key(w, "sigma") && write_bin(w, sigmas, 24 * n);
 }
 
+/* The referee's judgement of a row (world/referee.py Referee.take) from the last accepted one
+ * `before` with its hitches `hb` (2, n) to `after`, each robot's true L1/2 `half_l1`: the
+ * motion of each robot in the referee's six quantities (`motion`: hitch displacement, |dθ2|,
+ * |dθ1|, the rises of |v|, |ω1|, |ω2|), 0 if one is beyond `allowed` (n, 6) (the Python path
+ * then names it), else 1 with `worst` (6) raised to each quantity's largest motion times its
+ * `scale` (n, 6) and the new hitches in `ha` (2, n). The same operations as numpy's (libm's
+ * cos, sin and hypot; no contraction), so the same bits. */
+static int referee_row(Py_ssize_t n, const double *before, const double *hb, const double *after,
+                       const double *half_l1, const double *allowed, const double *scale,
+                       double *worst, double *ha, double *m)
+{
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const double *b = before + 7 * i, *a = after + 7 * i;
+        double x = a[0] - half_l1[i] * cos(a[2]), y = a[1] - half_l1[i] * sin(a[2]);
+        ha[i] = x;
+        ha[n + i] = y;
+        double *mi = m + 6 * i;
+        mi[0] = hypot(x - hb[i], y - hb[n + i]);
+        mi[1] = fabs(a[3] - b[3]);
+        mi[2] = fabs(a[2] - b[2]);
+        for (int c = 0; c < 3; c++) {
+            double r = a[4 + c], was = b[4 + c];
+            mi[3 + c] = fabs(r) - fabs(was) * (double)(r * was > 0);
+        }
+        for (int q = 0; q < 6; q++)
+            if (mi[q] > allowed[6 * i + q])
+                return 0;
+    }
+    for (int q = 0; q < 6; q++) {
+        double top = m[q] * scale[q];
+        for (Py_ssize_t i = 1; i < n; i++) {
+            double v = m[6 * i + q] * scale[6 * i + q];
+            top = v > top || isnan(v) ? v : top; /* numpy's max: the first NaN wins */
+            if (isnan(top))
+                break;
+        }
+        worst[q] = fmax(worst[q], top);
+    }
+    return 1;
+}
+
 /* world_tick(tick, before (n, 7), states (n, 7), sigmas (n, 3), peer (n, n) int32, sc, off, hd,
  * obst, hl (n), exact_when_current, lbcs, conv (4), last_tick, run_id, H, clr (12), out (2),
- * age (n) int64) -> (Row bytes, Tick bytes) or None: the world's take of the complete row `tick`
- * on its ordinary path (world/fastlane.py): each agent's peer age, whether its views were exact
+ * age (n) int64, hitches (2, n), allowed (n, 6), scale (n, 6), worst (6), new_hitches (2, n))
+ * -> (Row bytes, Tick bytes) or None: the world's take of the complete row `tick` on its
+ * ordinary path (world/fastlane.py): each agent's peer age, whether its views were exact
  * (Lockstep.exact), the clearances, L and P by `world_row` (the fused lockstep's own), and when
  * the stop rules cannot end the run at this row (world_row needs no Python, tick < last_tick)
- * the Row message of the row and the Tick announcing it, encoded as codec.encode encodes them;
- * L and P in `out`. None: the Python path decides (rules.check_tick). */
+ * and the referee believes it (`referee_row`, from the last accepted row `before` and its
+ * hitches; its worst ratios raised in `worst`, the row's hitches in `new_hitches`), the Row
+ * message of the row and the Tick announcing it, encoded as codec.encode encodes them; L and P
+ * in `out`. None (with `worst` untouched): the Python path decides. */
 static PyObject *py_world_tick(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     Buffers bs = {.used = 0};
     Law L;
     const char *run;
     Py_ssize_t run_len;
-    if (!check_nargs(nargs, 19, "world_tick") || !PyUnicode_Check(args[14])) {
+    if (!check_nargs(nargs, 24, "world_tick") || !PyUnicode_Check(args[14])) {
         if (!PyErr_Occurred())
             PyErr_SetString(PyExc_TypeError, "world_tick: run_id must be a str");
         return NULL;
@@ -1928,6 +1972,16 @@ static PyObject *py_world_tick(PyObject *self, PyObject *const *args, Py_ssize_t
         return NULL;
     }
     int64_t *age = av->buf;
+    const double *hb, *allowed, *scale;
+    double *worst, *ha;
+    if (!(hb = doubles(&bs, args[19], 2 * n, 0, "hitches", NULL)) ||
+        !(allowed = doubles(&bs, args[20], 6 * n, 0, "allowed", NULL)) ||
+        !(scale = doubles(&bs, args[21], 6 * n, 0, "scale", NULL)) ||
+        !(worst = doubles(&bs, args[22], 6, 1, "worst", NULL)) ||
+        !(ha = doubles(&bs, args[23], 2 * n, 1, "new_hitches", NULL))) {
+        release(&bs);
+        return NULL;
+    }
     /* each agent's largest peer age (row_of_block) and whether every view was current */
     int current = 1;
     for (Py_ssize_t i = 0; i < n; i++) {
@@ -1940,17 +1994,22 @@ static PyObject *py_world_tick(PyObject *self, PyObject *const *args, Py_ssize_t
         age[i] = a > 0 ? a : 0;
         current &= age[i] == 0;
     }
-    double *acc = malloc(sizeof(double) * 3 * (size_t)n);
+    double *acc = malloc(sizeof(double) * 9 * (size_t)n);
     if (!acc)
         NOMEM();
     int exact = exact_trait && current && lbcs; /* P is 0 by construction (Lockstep.power) */
     int st = world_row(&L, before, states, sigmas, NULL, NULL, hl, exact, conv, 0, acc, clr,
                        &out[0], &out[1]);
-    free(acc);
-    if (st < 0)
+    if (st < 0) {
+        free(acc);
         NOMEM();
+    }
+    /* the stop rules may end the run here, or the referee doubts the row: Python decides */
+    int ordinary = !st && tick < last &&
+                   referee_row(n, before, hb, states, hl, allowed, scale, worst, ha, acc);
+    free(acc);
     PyObject *result = NULL;
-    if (st || tick >= last) {
+    if (!ordinary) {
         release(&bs);
         return Py_NewRef(Py_None);
     }

@@ -85,7 +85,7 @@ def _feed(w: WorldNode, samples: list[tuple[str, bytes]]) -> dict:
                     .items()},  # fmt: skip
         "drops": w.drops.counts(),
         "refused": repr(w.refused.__dict__),
-        "referee": repr(w.referee.summary()),
+        "referee": (w.referee.worst.tobytes(), w.referee.rows, w.referee._hitch.tobytes()),
         "ending": None if w.ending is None else (w.ending.outcome, w.ending.tick, w.ending.reason),
         "announced": w.announced,
         "next": w.assembler.next_tick,
@@ -208,3 +208,54 @@ def test_the_lane_is_off_where_ticks_are_never_ordinary(tmp_path):
                             session=SessionOptions(wire="p2p" if what == "p2p" else "relay"))
         assert WorldNode(opts).fast is None, what
     assert isinstance(AgentState, type)
+
+
+def test_the_compiled_referee_judges_as_the_referee_bit_for_bit():
+    """Random rows around the referee's limits: `world_tick` accepts exactly the rows
+    `Referee.take` accepts, with the same worst ratios and hitches, bit for bit."""
+    from helpers import random_feasible_state
+
+    from trailerflock.agents import _kernel
+    from trailerflock.agents.stepping import Stepper
+    from trailerflock.world.referee import Bounds, Referee
+    from trailerflock.world.rules import convergence
+
+    sc = load("arrowhead")
+    p, n = sc.flock_params(), sc.n
+    packed = Stepper(p, sc.dt, sc.substeps).packed
+    bounds = Bounds.of(p, sc.robot_plant(), sc.H, sc.referee)
+    rng = np.random.default_rng(5)
+    hl = np.full(n, float(packed[0][0]))
+    accepted = doubted = 0
+    for _ in range(400):
+        before = random_feasible_state(p, rng)
+        after = before.copy()
+        limits = np.where(np.isfinite(bounds.allowed()), bounds.allowed(), 0.1)
+        step = rng.normal(0, 1, (n, 7)) * rng.choice([0.1, 0.3, 0.9], (n, 7))
+        after[:, :2] += step[:, :2] * limits[0] / 1.5
+        after[:, 2:4] += step[:, 2:4] * limits[[2, 1]] / 1.5
+        after[:, 4:7] += step[:, 4:7] * limits[3:6] * 0.5
+        py, c = Referee(bounds), Referee(bounds)
+        for ref in (py, c):
+            ref.take(before.copy())
+            ref.take(before.copy())
+        found = py.take(after.copy())
+        allowed, scale = c.full(n)[c.rows == 1]
+        hitches, worst = np.empty((2, n)), c.worst.copy()
+        got = _kernel.world_tick(
+            5, before, after, np.zeros((n, 3)), np.full((n, n), 4, np.int32), *packed, hl, True,
+            True, convergence(p), 100, RUN, sc.H, np.empty(12), np.empty(2),
+            np.empty(n, np.int64), c._hitch, allowed, scale, worst, hitches,
+        )  # fmt: skip
+        clear = Stepper(p, sc.dt, sc.substeps).clearances(after)
+        if not (clear[0] > 0 and clear[4] > 0 and clear[9] > 0):
+            continue  # the stop rules' row: not the referee's question
+        if found is None:
+            accepted += 1
+            assert got is not None
+            assert worst.tobytes() == py.worst.tobytes()
+            assert hitches.tobytes() == py._hitch.tobytes()
+        else:
+            doubted += 1
+            assert got is None and worst.tobytes() == c.worst.tobytes()
+    assert accepted > 30 and doubted > 30, (accepted, doubted)

@@ -41,7 +41,7 @@ class FastLane:
         self.tick = -1  # the row being collected
         packed = book.stepper.packed
         self.law = packed
-        self.hl = np.full(n, float(packed[0][0]))
+        self.hl = np.full(n, float(packed[0][0]))  # P's L1/2 and the referee's: the nominal
         self.conv = np.ascontiguousarray(convergence(book.p), dtype=np.float64)
         self.exact_trait = bool(peer_model_of(sc.comm.peer_model).exact_when_current)
         self.exact_trait = self.exact_trait and book.ideal
@@ -55,8 +55,10 @@ class FastLane:
         """The world's ticks can be ordinary: lockstep on the relay wire, robots that move as
         the model (no plant rows), the nominal geometry."""
         book = node.book
+        nominal = float(book.stepper.packed[0][0])
         return (node.relay and not node.opts.realtime and not book.carries_plant
-                and book.geometry is None)  # fmt: skip
+                and book.geometry is None
+                and bool(np.all(node.referee.bounds.half_l1 == nominal)))  # fmt: skip
 
     def _reset(self, tick: int) -> None:
         self.tick = tick
@@ -102,13 +104,20 @@ class FastLane:
         book = node.book
         before = book.log.state[-1]
         age = np.empty(self.n, dtype=np.int64)
+        ref = node.referee
+        if ref.rows != len(book.log.t):
+            return False  # (never on a run's rows: the referee accepted every logged row)
+        allowed, scale = ref.full(self.n)[ref.rows == 1]
+        hitches = np.empty((2, self.n))
         got = _kernel.world_tick(
             k, before, self.states, self.sigmas, self.peer, *self.law, self.hl, self.exact_trait,
             self.lbcs, self.conv, self.last_tick, self.run_id, self.H, self.clr, self.out, age,
+            ref._hitch, allowed, scale, ref.worst, hitches,
         )  # fmt: skip
-        state = self.states.copy()  # the referee and the log keep it
-        if got is None or node.referee.take(state) is not None:
+        if got is None:
             return False  # the stop rules may end the run here, or the referee doubts the row
+        state = self.states.copy()  # the referee and the log keep it
+        ref.accepted(state, hitches)
         row_bytes, tick_bytes = got
         log = book.log
         log.applied(self.sigmas, float(self.out[1]), None)

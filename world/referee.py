@@ -215,6 +215,23 @@ class Referee:
         self.rows += 1
         return None
 
+    def full(self, n: int) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+        """(allowed, scale) of `take` for a later period and for the first, each as (n, 6)
+        contiguous arrays (the world's compiled tick, `world_tick`, judges rows with them)."""
+        if getattr(self, "_full", None) is None:
+            self._full = tuple(
+                tuple(np.ascontiguousarray(np.broadcast_to(a, (n, 6)), dtype=np.float64)
+                      for a in (self.allowed[first], self.scale[first]))
+                for first in (False, True)
+            )  # fmt: skip
+        return self._full
+
+    def accepted(self, state: np.ndarray, hitches: np.ndarray) -> None:
+        """What `take` keeps of a row it accepts, for a row judged plausible by `world_tick`
+        (which raised `worst` itself): the row, its hitches (2, n), the count."""
+        self.before, self._hitch = state, hitches
+        self.rows += 1
+
     def summary(self) -> dict[str, float]:
         """The worst ratio of each quantity to its bare limit (0 for an unbounded one)."""
         return {q: round(float(r), 4) for q, r in zip(QUANTITIES, self.worst, strict=True)}
