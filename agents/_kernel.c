@@ -1844,6 +1844,59 @@ static PyObject *py_world_state(PyObject *self, PyObject *const *args, Py_ssize_
     return PyLong_FromLong(got);
 }
 
+static void referee_hitch(Py_ssize_t n, const double *s, const double *half_l1, double *h);
+static void referee_motion(Py_ssize_t n, const double *before, const double *hb,
+                           const double *after, const double *half_l1, double *ha, double *m);
+
+/* hitch(state (n, 7), half_l1 (n), out (2, n)): the referee's hitches (referee_hitch). */
+static PyObject *py_hitch(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Buffers bs = {.used = 0};
+    Py_ssize_t ns;
+    const double *st, *hl;
+    double *out;
+    if (!check_nargs(nargs, 3, "hitch") || !(st = doubles(&bs, args[0], -1, 0, "state", &ns)) ||
+        ns % 7 || !(hl = doubles(&bs, args[1], ns / 7, 0, "half_l1", NULL)) ||
+        !(out = doubles(&bs, args[2], 2 * (ns / 7), 1, "out", NULL))) {
+        if (!PyErr_Occurred())
+            PyErr_SetString(PyExc_ValueError, "hitch: expected (n, 7) doubles");
+        release(&bs);
+        return NULL;
+    }
+    referee_hitch(ns / 7, st, hl, out);
+    release(&bs);
+    Py_RETURN_NONE;
+}
+
+/* motion(before (n, 7), hitches of before (2, n), after (n, 7), half_l1 (n), hitches of after
+ * out (2, n), motion out (n, 6)): the referee's motion of each robot (referee_motion). */
+static PyObject *py_motion(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Buffers bs = {.used = 0};
+    Py_ssize_t ns;
+    const double *before, *hb, *after, *hl;
+    double *ha, *m;
+    if (!check_nargs(nargs, 6, "motion") ||
+        !(after = doubles(&bs, args[2], -1, 0, "after", &ns)) || ns % 7 || !ns) {
+        if (!PyErr_Occurred())
+            PyErr_SetString(PyExc_ValueError, "motion: expected (n, 7) doubles");
+        release(&bs);
+        return NULL;
+    }
+    Py_ssize_t n = ns / 7;
+    if (!(before = doubles(&bs, args[0], 7 * n, 0, "before", NULL)) ||
+        !(hb = doubles(&bs, args[1], 2 * n, 0, "hitches", NULL)) ||
+        !(hl = doubles(&bs, args[3], n, 0, "half_l1", NULL)) ||
+        !(ha = doubles(&bs, args[4], 2 * n, 1, "hitches_out", NULL)) ||
+        !(m = doubles(&bs, args[5], 6 * n, 1, "motion_out", NULL))) {
+        release(&bs);
+        return NULL;
+    }
+    referee_motion(n, before, hb, after, hl, ha, m);
+    release(&bs);
+    Py_RETURN_NONE;
+}
+
 /* The block of a row's states as codec.encode writes a StateBlock: agents 0..n-1, every tick
  * `tick`, every t `t`, the states and the sigmas. */
 static int write_row_block(Writer *w, Py_ssize_t n, int32_t tick, double t, const double *states,
@@ -1864,34 +1917,48 @@ static int write_row_block(Writer *w, Py_ssize_t n, int32_t tick, double t, cons
            write_bin(w, states, 56 * n) && write_key(w, "sigma") && write_bin(w, sigmas, 24 * n);
 }
 
-/* The referee's judgement of a row (world/referee.py Referee.take) from the last accepted one
+/* The referee's hitches (world/referee.py `hitch`: each tractor's rear axle centre, x row then
+ * y row, (2, n)), its motion (`motion`) and its judgement of a row (Referee.take), the one
+ * body of all three: from the last accepted one
  * `before` with its hitches `hb` (2, n) to `after`, each robot's true L1/2 `half_l1`: the
  * motion of each robot in the referee's six quantities (`motion`: hitch displacement, |dθ2|,
  * |dθ1|, the rises of |v|, |ω1|, |ω2|), 0 if one is beyond `allowed` (n, 6) (the Python path
  * then names it), else 1 with `worst` (6) raised to each quantity's largest motion times its
  * `scale` (n, 6) and the new hitches in `ha` (2, n). The same operations as numpy's (libm's
  * cos, sin and hypot; no contraction), so the same bits. */
-static int referee_row(Py_ssize_t n, const double *before, const double *hb, const double *after,
-                       const double *half_l1, const double *allowed, const double *scale,
-                       double *worst, double *ha, double *m)
+static void referee_hitch(Py_ssize_t n, const double *s, const double *half_l1, double *h)
 {
     for (Py_ssize_t i = 0; i < n; i++) {
+        h[i] = s[7 * i] - half_l1[i] * cos(s[7 * i + 2]);
+        h[n + i] = s[7 * i + 1] - half_l1[i] * sin(s[7 * i + 2]);
+    }
+}
+
+static void referee_motion(Py_ssize_t n, const double *before, const double *hb,
+                           const double *after, const double *half_l1, double *ha, double *m)
+{
+    referee_hitch(n, after, half_l1, ha);
+    for (Py_ssize_t i = 0; i < n; i++) {
         const double *b = before + 7 * i, *a = after + 7 * i;
-        double x = a[0] - half_l1[i] * cos(a[2]), y = a[1] - half_l1[i] * sin(a[2]);
-        ha[i] = x;
-        ha[n + i] = y;
         double *mi = m + 6 * i;
-        mi[0] = hypot(x - hb[i], y - hb[n + i]);
+        mi[0] = hypot(ha[i] - hb[i], ha[n + i] - hb[n + i]);
         mi[1] = fabs(a[3] - b[3]);
         mi[2] = fabs(a[2] - b[2]);
         for (int c = 0; c < 3; c++) {
             double r = a[4 + c], was = b[4 + c];
             mi[3 + c] = fabs(r) - fabs(was) * (double)(r * was > 0);
         }
-        for (int q = 0; q < 6; q++)
-            if (mi[q] > allowed[6 * i + q])
-                return 0;
     }
+}
+
+static int referee_row(Py_ssize_t n, const double *before, const double *hb, const double *after,
+                       const double *half_l1, const double *allowed, const double *scale,
+                       double *worst, double *ha, double *m)
+{
+    referee_motion(n, before, hb, after, half_l1, ha, m);
+    for (Py_ssize_t x = 0; x < 6 * n; x++)
+        if (m[x] > allowed[x])
+            return 0;
     for (int q = 0; q < 6; q++) {
         double top = m[q] * scale[q];
         for (Py_ssize_t i = 1; i < n; i++) {
@@ -2905,6 +2972,8 @@ static PyMethodDef methods[] = {
     {"peer_period", (PyCFunction)(void (*)(void))py_peer_period, METH_FASTCALL, "A period."},
     {"agent_tick", (PyCFunction)(void (*)(void))py_agent_tick, METH_FASTCALL, "An agent's tick."},
     {"world_state", (PyCFunction)(void (*)(void))py_world_state, METH_FASTCALL, "A row's state."},
+    {"hitch", (PyCFunction)(void (*)(void))py_hitch, METH_FASTCALL, "The referee's hitches."},
+    {"motion", (PyCFunction)(void (*)(void))py_motion, METH_FASTCALL, "The referee's motion."},
     {"world_tick", (PyCFunction)(void (*)(void))py_world_tick, METH_FASTCALL, "The world's tick."},
     {"lockstep", (PyCFunction)(void (*)(void))py_lockstep, METH_FASTCALL, "Fused lockstep."},
     {"batch_views", (PyCFunction)(void (*)(void))py_batch_views, METH_FASTCALL, "K flocks' views."},

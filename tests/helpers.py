@@ -218,3 +218,31 @@ def cell_problems(nb) -> list[str]:
 def stream_text(cell) -> str:
     """What a notebook cell printed."""
     return "".join(o.get("text", "") for o in cell.get("outputs", []) if o.output_type == "stream")
+
+
+# ---------------------------------------------------------------- a node's handlers without Zenoh
+
+
+class SentPuts:
+    """Stands for a Zenoh publisher: keeps every payload put, as bytes."""
+
+    def __init__(self) -> None:
+        self.sent: list[bytes] = []
+
+    def put(self, payload) -> None:
+        self.sent.append(bytes(payload))
+
+
+class FakeSample:
+    """Stands for a zenoh.Sample given to a node's handler: its key and payload bytes."""
+
+    def __init__(self, payload: bytes, key: str = "") -> None:
+        self.key_expr, self.payload = key, _FakeZBytes(payload)
+
+
+class _FakeZBytes:
+    def __init__(self, b: bytes) -> None:
+        self.b = b
+
+    def to_bytes(self) -> bytes:
+        return self.b

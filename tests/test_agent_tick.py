@@ -8,6 +8,7 @@ from __future__ import annotations
 import msgpack
 import numpy as np
 import pytest
+from helpers import FakeSample, SentPuts
 
 from trailerflock.agents.agent import Agent
 from trailerflock.agents.controllers import ControllerSpec
@@ -158,27 +159,6 @@ def test_agents_off_the_ordinary_path_never_take_it(why, change):
     assert agent._fast is None, why
 
 
-class _Pub:
-    def __init__(self) -> None:
-        self.sent: list[bytes] = []
-
-    def put(self, payload: bytes) -> None:
-        self.sent.append(bytes(payload))
-
-
-class _Sample:
-    def __init__(self, payload: bytes) -> None:
-        self.payload = _Bytes(payload)
-
-
-class _Bytes:
-    def __init__(self, b: bytes) -> None:
-        self.b = b
-
-    def to_bytes(self) -> bytes:
-        return self.b
-
-
 def test_the_node_publishes_and_drops_as_the_python_path(tmp_path):
     """An agent process's handler with and without the compiled tick, over a run's Ticks mixed
     with every kind of bad payload: the same states published, the same drops counted."""
@@ -201,11 +181,11 @@ def test_the_node_publishes_and_drops_as_the_python_path(tmp_path):
     runs = {}
     for fast in (True, False):
         node = AgentNode(AgentOptions(RUN, None, 3, str(path)))
-        node.pub, node.fast = _Pub(), fast
+        node.pub, node.fast = SentPuts(), fast
         for k, payload in enumerate(ticks):
-            node.on_tick(_Sample(payload))
-            node.on_tick(_Sample(bad[k % len(bad)]))
-            node.on_tick(_Sample(payload))  # a repeat: nothing new to answer
+            node.on_tick(FakeSample(payload))
+            node.on_tick(FakeSample(bad[k % len(bad)]))
+            node.on_tick(FakeSample(payload))  # a repeat: nothing new to answer
         runs[fast] = (node.pub.sent, node.drops.counts(), dict(node.delivered), node.agent.tick)
     assert runs[True] == runs[False]
     sent, drops, _, tick = runs[True]

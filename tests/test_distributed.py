@@ -121,7 +121,7 @@ def test_sigstop_of_an_agent_times_out(tmp_path):
 
 def test_garbage_on_the_wire_is_dropped_and_counted(tmp_path):
     out = tmp_path / "garbage"
-    run = Launch(["arrowhead", "--no-record", "--t-max", "150"], out)  # outlasts the puts
+    run = Launch(["arrowhead", "--no-record", "--t-max", "900"], out)  # outlasts the puts
     try:
         info = run.info()
         rid = info["run_id"]
@@ -153,7 +153,7 @@ def test_garbage_on_the_wire_is_dropped_and_counted(tmp_path):
     assert not run.leftovers()
     arrays, summary = load_run(out)
     assert summary["outcome"] == "t_max", err
-    assert np.array_equal(arrays["state"], inprocess_state("arrowhead", t_max=150.0))
+    assert np.array_equal(arrays["state"], inprocess_state("arrowhead", t_max=900.0))
     drops = summary["dropped_messages"]
     assert sum(drops.values()) >= 12, drops
     assert len(drops) >= 3, drops

@@ -457,3 +457,35 @@ def test_the_first_period_from_the_scenarios_start_has_its_own_allowance():
     sc = inprocess.run(S.load("column").with_time(t_max=1)).arrays["state"]
     b = Bounds.of(S.load("column").flock_params(), SC.robot_plant(), SC.H)
     assert judge(sc[0], sc[1], b) is not None and judge(sc[0], sc[1], b, first=True) is None
+
+
+def _motion_reference(before, after, half_l1):
+    """The referee's motion as docs/model.md §10 defines it, in numpy (the kernel computes it)."""
+    def axle(s):
+        return np.stack((s[:, 0] - half_l1 * np.cos(s[:, 2]), s[:, 1] - half_l1 * np.sin(s[:, 2])))
+
+    d = axle(after) - axle(before)
+    out = np.empty((before.shape[0], 6))
+    np.hypot(d[0], d[1], out=out[:, 0])
+    np.abs(after[:, 3:1:-1] - before[:, 3:1:-1], out=out[:, 1:3])
+    rates = after[:, 4:7]
+    same = rates * before[:, 4:7] > 0
+    np.subtract(np.abs(rates), np.abs(before[:, 4:7]) * same, out=out[:, 3:6])
+    return out
+
+
+def test_the_kernels_motion_is_the_definition_bit_for_bit():
+    from helpers import random_feasible_state
+
+    from trailerflock.world.referee import hitch, motion
+
+    rng = np.random.default_rng(3)
+    p = SC.flock_params()
+    for _ in range(200):
+        a, b = random_feasible_state(p, rng), random_feasible_state(p, rng)
+        b[rng.random(b.shape) < 0.2] *= -1.0  # rates through 0
+        b[0, 4] = 0.0
+        hl = np.full(p.n, p.packed()[0][0]) if rng.integers(2) else rng.uniform(0.1, 0.3, p.n)
+        want = _motion_reference(a, b, hl)
+        assert motion(a, b, hl).tobytes() == want.tobytes()
+        assert motion(a, b, hl, (hitch(a, hl), None)).tobytes() == want.tobytes()

@@ -11,6 +11,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
+from helpers import FakeSample, SentPuts
 
 from trailerflock.agents.agent import Agent
 from trailerflock.protocol import codec, keys
@@ -20,27 +21,6 @@ from trailerflock.world.journal import JOURNAL_NAME, Journal, JournalHeader, rea
 from trailerflock.world.node import WorldNode, WorldOptions
 
 RUN = "world-tick-test"
-
-
-class _Pub:
-    def __init__(self) -> None:
-        self.sent: list[bytes] = []
-
-    def put(self, payload: bytes) -> None:
-        self.sent.append(bytes(payload))
-
-
-class _Bytes:
-    def __init__(self, b: bytes) -> None:
-        self.b = b
-
-    def to_bytes(self) -> bytes:
-        return self.b
-
-
-class _Sample:
-    def __init__(self, key: str, payload: bytes) -> None:
-        self.key_expr, self.payload = key, _Bytes(payload)
 
 
 def _states(sc, ticks: int) -> list[list[bytes]]:
@@ -65,7 +45,7 @@ def _world(sc, tmp: Path, fast: bool) -> WorldNode:
     w = WorldNode(WorldOptions(RUN, str(path), out, progress=False))
     if not fast:
         w.fast = None
-    w.tick_pub, w.row_pub = _Pub(), _Pub()
+    w.tick_pub, w.row_pub = SentPuts(), SentPuts()
     hdr = JournalHeader(RUN, sc.name, sc.n, sc.H, to_toml(sc), plant=w.book.carries_plant)
     w.journal = Journal(out / JOURNAL_NAME, hdr)
     return w
@@ -74,7 +54,7 @@ def _world(sc, tmp: Path, fast: bool) -> WorldNode:
 def _feed(w: WorldNode, samples: list[tuple[str, bytes]]) -> dict:
     """Every sample to the world's handler; what it published, logged, counted and decided."""
     for key, payload in samples:
-        w.on_state(_Sample(key, payload))
+        w.on_state(FakeSample(payload, key))
     w.journal.flush()
     arrays = w.book.log.arrays(final_sigma=np.zeros((w.sc.n, 3)))
     return {

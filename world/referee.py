@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..agents import _kernel
 from ..agents.params import FlockParams
 from ..agents.plant import Plant, true_geometry
 from ..scenario import RefereeSpec
@@ -104,25 +105,27 @@ class Bounds:
 
 def hitch(state: np.ndarray, half_l1: np.ndarray) -> np.ndarray:
     """(2, n): the centre of each tractor's rear axle (x and y), where the trailer is hitched; it
-    moves with velocity v (cos θ1, sin θ1) (docs/model.md §1), whatever the steering."""
-    th = state[:, 2]
-    return np.stack((state[:, 0] - half_l1 * np.cos(th), state[:, 1] - half_l1 * np.sin(th)))
+    moves with velocity v (cos θ1, sin θ1) (docs/model.md §1), whatever the steering. Computed
+    by the kernel (`referee_hitch`, the body the world's compiled tick judges rows with)."""
+    s = np.ascontiguousarray(state, dtype=np.float64)
+    out = np.empty((2, len(s)))
+    _kernel.hitch(s, np.ascontiguousarray(half_l1, dtype=np.float64), out)
+    return out
 
 
 def motion(
     before: np.ndarray, after: np.ndarray, half_l1: np.ndarray, hitches: tuple | None = None
 ) -> np.ndarray:
     """(n, 6): each robot's motion from row `before` to row `after` ((n, 7) each), in
-    `QUANTITIES` (`hitches`: their `hitch`es, if known). A rise of |x| is |after| − |before| on
-    one side of 0, and |after| where the sign changed (it went through 0 on the way)."""
-    hb, ha = hitches or (hitch(before, half_l1), hitch(after, half_l1))
-    d = ha - hb
-    out = np.empty((before.shape[0], 6))
-    np.hypot(d[0], d[1], out=out[:, 0])
-    np.abs(after[:, 3:1:-1] - before[:, 3:1:-1], out=out[:, 1:3])
-    rates = after[:, 4:7]
-    same = rates * before[:, 4:7] > 0
-    np.subtract(np.abs(rates), np.abs(before[:, 4:7]) * same, out=out[:, 3:6])
+    `QUANTITIES` (`hitches`: the `hitch` of `before`, and of `after`, if known). A rise of |x|
+    is |after| − |before| on one side of 0, and |after| where the sign changed (it went through
+    0 on the way). Computed by the kernel (`referee_motion`, the world's compiled tick's own);
+    tests/test_referee.py holds it to this definition written in numpy."""
+    b = np.ascontiguousarray(before, dtype=np.float64)
+    hl = np.ascontiguousarray(half_l1, dtype=np.float64)
+    hb = hitch(b, hl) if hitches is None else np.ascontiguousarray(hitches[0], np.float64)
+    out, ha = np.empty((len(b), 6)), np.empty((2, len(b)))
+    _kernel.motion(b, hb, np.ascontiguousarray(after, dtype=np.float64), hl, ha, out)
     return out
 
 
