@@ -2,13 +2,15 @@
 tick/reply barrier with the same number of workers, and the full distributed arrowhead.
 
 Per n (and peer model): lockstep ticks/s of the protocol, the bare barrier's ticks/s in the same
-run (benchmarks/zenoh_baseline.py), their ratio, startup, CPU ms per tick of each role (world,
-one agent, recorder; from /proc/<pid>/stat over the lockstep phase), and resident MB per agent
-(/proc/<pid>/status VmRSS). Then `trailerflock run arrowhead --quiet` timed as a user runs it,
-with its CPU ms per tick by role (world, each agent, all agents, recorder, launcher) beside the
-floor's measured in the same run: the bundled barrier whose workers each integrate the flock over
-H (`zenoh_baseline.py --bundle --kernel`; its coordinator stands for the world, a worker for an
-agent), once before and once after the run, and the ratios of the two.
+run (benchmarks/zenoh_baseline.py), their ratio, the floor (the barrier whose workers each
+integrate the n-robot flock over H, as a `predict` agent does) and the run's share of it,
+startup, CPU ms per tick of each role (world, one agent, recorder; from /proc/<pid>/stat over
+the lockstep phase), and resident MB per agent (/proc/<pid>/status VmRSS). Then `trailerflock
+run arrowhead --quiet` timed as a user runs it, with its CPU ms per tick by role (world, each
+agent, all agents, recorder, launcher) beside the floor's measured in the same run: the bundled
+barrier whose workers each integrate the flock over H (`zenoh_baseline.py --bundle --kernel`;
+its coordinator stands for the world, a worker for an agent), once before and once after the
+run, and the ratios of the two.
 PIDs come from the run folder's run.json; ticks from its journal (else progress.json).
 
 Usage: python benchmarks/distributed.py [--ticks 1500] [--sizes 6,12,24] [--models 24:hold]
@@ -190,14 +192,15 @@ def baseline(n: int, seconds: float) -> float:
 
 
 def floor(n: int, seconds: float) -> dict[str, float]:
-    """The floor (benchmarks/zenoh_baseline.py --bundle --kernel) with n workers: ticks/s and
-    CPU ms per tick of all its processes, of its coordinator and of one worker (mean)."""
+    """The floor (benchmarks/zenoh_baseline.py --bundle --kernel) with n workers, each
+    integrating the n-robot flock (the arrowhead for 6, else the grid flock): ticks/s and CPU ms
+    per tick of all its processes, of its coordinator and of one worker (mean)."""
     sys.path.insert(0, str(HERE))
     import zenoh_baseline
 
     roles: dict[str, float] = {}
     rate, cpu = zenoh_baseline.measure(
-        n, zenoh_baseline.Settings(bundle=True, kernel=True), seconds, roles
+        n, zenoh_baseline.Settings(bundle=True, kernel=True, flock=n), seconds, roles
     )
     return {"ticks_per_s": rate, "total": cpu, **roles}
 
@@ -251,11 +254,13 @@ def main() -> None:
         runs.append((int(n), model))
     record = ["--no-record"] if args.no_record else []
     print(TARGETS)
-    print(f"{'n':>3} {'model':>7} {'ticks/s':>8} {'barrier':>8} {'ratio':>6} {'startup s':>9}"
-          f" {'world ms':>8} {'agent ms':>8} {'rec ms':>7} {'agent MB':>8} {'max MB':>7}")
+    print(f"{'n':>3} {'model':>7} {'ticks/s':>8} {'barrier':>8} {'ratio':>6} {'floor':>6}"
+          f" {'/floor':>6} {'startup s':>9} {'world ms':>8} {'agent ms':>8} {'rec ms':>7}"
+          f" {'agent MB':>8} {'max MB':>7}")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         bases: dict[int, float] = {}
+        floors: dict[int, float] = {}  # the floor with each worker's RK4 of the n-robot flock
         for n, model in runs:
             path = tmp / f"grid{n}-{model}.toml"
             path.write_text(tomli_w.dumps(grid_flock(n, args.ticks, model)))
@@ -263,9 +268,12 @@ def main() -> None:
             rate = m.summary.get("lockstep_ticks_per_s")
             if not args.no_baseline and n not in bases:
                 bases[n] = baseline(n, 3.0)
-            base = bases.get(n)
+                floors[n] = floor(n, 3.0)["ticks_per_s"]
+            base, low = bases.get(n), floors.get(n)
             ratio = base / rate if base and rate else None
+            share = rate / low if low and rate else None
             print(f"{n:3d} {model:>7} {fmt(rate, '8.0f')} {fmt(base, '8.0f')} {fmt(ratio, '6.2f')}"
+                  f" {fmt(low, '6.0f')} {fmt(share, '6.2f')}"
                   f" {fmt(m.summary.get('startup_s'), '9.1f')}"
                   f" {fmt(m.cpu_ms.get('world'), '8.2f')} {fmt(m.cpu_ms.get('agent'), '8.2f')}"
                   f" {fmt(m.cpu_ms.get('recorder'), '7.2f')} {fmt(m.rss.get('agent'), '8.0f')}"

@@ -4,8 +4,9 @@ One coordinator publishes tick k; N worker processes each answer on their own ke
 payload; once all N answers for k are in, the coordinator publishes k + 1. Prints ticks/s for
 each N. ``--all-to-all`` makes every worker also receive every other worker's answer and wait
 for all of them before answering the next tick (the traffic pattern of the real agents).
-``--kernel`` makes every worker integrate the arrowhead flock over one period before it answers,
-as an agent does under ``predict``: the floor of a real run's rate, with no Python per message.
+``--kernel`` makes every worker integrate the arrowhead flock (``--flock N``: the grid flock of
+N robots that benchmarks/distributed.py runs) over one period before it answers, as an agent
+does under ``predict``: the floor of a real run's rate, with no Python per message.
 
     python benchmarks/zenoh_baseline.py                  # N = 6, 12, 24, fastest settings
     python benchmarks/zenoh_baseline.py --compare        # every setting against the default
@@ -62,6 +63,7 @@ class Settings:
     all_to_all: bool = False
     bundle: bool = False
     kernel: bool = False  # each worker integrates the arrowhead flock over H per tick (predict)
+    flock: int = 6  # robots of the flock it integrates (6: the arrowhead; else the grid flock)
 
     def argv(self) -> list[str]:
         """Command-line flags that reproduce these settings."""
@@ -72,6 +74,7 @@ class Settings:
         out += ["--all-to-all"] if self.all_to_all else []
         out += ["--bundle"] if self.bundle else []
         out += ["--kernel"] if self.kernel else []
+        out += ["--flock", str(self.flock)] if self.flock != 6 else []
         return out
 
     def label(self) -> str:
@@ -116,13 +119,20 @@ def _subscribe(session: zenoh.Session, key: str, fn, recv: str):
 # ---------------------------------------------------------------- worker process
 
 
-def _flock_step():
-    """One period of the arrowhead flock's RK4 per call: an agent's numerical work per tick under
-    `predict` (trailerflock.agents.stepping), so that the barrier gives the floor of a real run."""
+def _flock_step(robots: int = 6):
+    """One period of the arrowhead flock's RK4 per call (robots != 6: the grid flock of
+    benchmarks/distributed.py): an agent's numerical work per tick under `predict`
+    (trailerflock.agents.stepping), so that the barrier gives the floor of a real run."""
     from trailerflock import scenario
     from trailerflock.agents.stepping import Stepper
 
-    sc = scenario.load("arrowhead")
+    if robots == 6:
+        sc = scenario.load("arrowhead")
+    else:
+        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+        from distributed import grid_flock
+
+        sc = scenario.from_dict(grid_flock(robots, 100))
     stepper = Stepper(sc.flock_params(), sc.dt, sc.substeps)
     start = sc.start_state()
 
@@ -145,7 +155,7 @@ def worker(index: int, n: int, run: str, endpoint: str, s: Settings) -> None:
     peers_seen: dict[int, int] = {}  # tick -> answers of peers received
     pending = [None]  # tick waiting for peers (all-to-all only)
 
-    work = _flock_step() if s.kernel else None
+    work = _flock_step(s.flock) if s.kernel else None
 
     def answer(tick: int) -> None:
         if work is not None and tick > 0:
@@ -467,6 +477,8 @@ def main(argv: list[str] | None = None) -> None:
                     help="workers also receive each other's answers and wait for them")
     ap.add_argument("--bundle", action="store_true",
                     help="each tick carries all N answers of the previous tick (N*200 bytes)")
+    ap.add_argument("--flock", type=int, default=6,
+                    help="with --kernel: the flock's robots (6: arrowhead, else the grid flock)")
     ap.add_argument("--kernel", action="store_true",
                     help="workers integrate the arrowhead flock over H before each answer")
     ap.add_argument("--compare", action="store_true", help="vary one setting at a time")
@@ -480,7 +492,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--router", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     s = Settings(a.topology, a.recv, a.coord, a.express, a.congestion, a.lowlatency,
-                 a.all_to_all, a.bundle, a.kernel)
+                 a.all_to_all, a.bundle, a.kernel, a.flock)
     if a.router:
         router_main(a.router)
         return
