@@ -64,6 +64,7 @@ class Settings:
     bundle: bool = False
     kernel: bool = False  # each worker integrates the arrowhead flock over H per tick (predict)
     flock: int = 6  # robots of the flock it integrates (6: the arrowhead; else the grid flock)
+    transport: str = "tcp"  # tcp (127.0.0.1) or unix (a unixsock-stream socket in /tmp)
 
     def argv(self) -> list[str]:
         """Command-line flags that reproduce these settings."""
@@ -75,6 +76,7 @@ class Settings:
         out += ["--bundle"] if self.bundle else []
         out += ["--kernel"] if self.kernel else []
         out += ["--flock", str(self.flock)] if self.flock != 6 else []
+        out += ["--transport", self.transport] if self.transport != "tcp" else []
         return out
 
     def label(self) -> str:
@@ -82,7 +84,8 @@ class Settings:
         return (f"{self.topology:11s} recv={self.recv:8s} coord={self.coord:7s} "
                 f"express={int(self.express)} cc={self.congestion:5s} "
                 f"lowlat={int(self.lowlatency)} a2a={int(self.all_to_all)} "
-                f"bundle={int(self.bundle)} kernel={int(self.kernel)}")
+                f"bundle={int(self.bundle)} kernel={int(self.kernel)}"
+                + ("" if self.transport == "tcp" else f" {self.transport}"))
 
 
 def _overrides(s: Settings) -> dict:
@@ -290,6 +293,8 @@ def measure(n: int, s: Settings, seconds: float,
     run = f"b{os.getpid()}x{time.monotonic_ns() % 10**9}"
     port = zs.free_port()
     endpoint = zs.tcp_endpoint(port)
+    if s.transport == "unix":
+        endpoint = f"unixsock-stream//tmp/zb-{run}.sock"
     procs: list[subprocess.Popen] = []
     try:
         if s.topology == "router-proc":
@@ -477,6 +482,8 @@ def main(argv: list[str] | None = None) -> None:
                     help="workers also receive each other's answers and wait for them")
     ap.add_argument("--bundle", action="store_true",
                     help="each tick carries all N answers of the previous tick (N*200 bytes)")
+    ap.add_argument("--transport", choices=("tcp", "unix"), default="tcp",
+                    help="tcp on 127.0.0.1, or a unixsock-stream socket")
     ap.add_argument("--flock", type=int, default=6,
                     help="with --kernel: the flock's robots (6: arrowhead, else the grid flock)")
     ap.add_argument("--kernel", action="store_true",
@@ -492,7 +499,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--router", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     s = Settings(a.topology, a.recv, a.coord, a.express, a.congestion, a.lowlatency,
-                 a.all_to_all, a.bundle, a.kernel, a.flock)
+                 a.all_to_all, a.bundle, a.kernel, a.flock, a.transport)
     if a.router:
         router_main(a.router)
         return
@@ -632,6 +639,7 @@ def _one_change(s: Settings) -> list[Settings]:
     out += [replace(s, recv=r) for r in RECV_MODES if r != s.recv]
     out += [replace(s, coord=c) for c in COORD_MODES if c != s.coord]
     out += [replace(s, express=not s.express), replace(s, lowlatency=not s.lowlatency)]
+    out += [replace(s, transport="unix" if s.transport == "tcp" else "tcp")]
     out += [replace(s, congestion="drop" if s.congestion == "block" else "block")]
     return out
 
