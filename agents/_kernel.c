@@ -1480,6 +1480,21 @@ fail:
 
 /* ------------------------------------------------------------------ an agent process's tick */
 
+/* check_nargs, and args[at] a str: the run id, as UTF-8 in *run (*len bytes); 0 with the error
+ * set otherwise. */
+static int run_id_arg(PyObject *const *args, Py_ssize_t nargs, Py_ssize_t want, Py_ssize_t at,
+                      const char *name, const char **run, Py_ssize_t *len)
+{
+    if (!check_nargs(nargs, want, name))
+        return 0;
+    if (!PyUnicode_Check(args[at])) {
+        PyErr_Format(PyExc_TypeError, "%s: run_id must be a str", name);
+        return 0;
+    }
+    return (*run = PyUnicode_AsUTF8AndSize(args[at], len)) != NULL;
+}
+
+
 /* agent_tick(payload, run_id: str, tick: int, own (7), sc, off, hd, obst, model, me, dt, steps,
  * H, out (10)) -> bytes or None: the agent process's whole tick in one call on its ordinary
  * path (agents/node.py, Agent.fast_tick): the world's Tick `payload` read as codec.decode reads
@@ -1500,12 +1515,7 @@ static PyObject *py_agent_tick(PyObject *self, PyObject *const *args, Py_ssize_t
     Py_buffer pay;
     const char *run;
     Py_ssize_t run_len;
-    if (!check_nargs(nargs, 15, "agent_tick") || !PyUnicode_Check(args[1])) {
-        if (!PyErr_Occurred())
-            PyErr_SetString(PyExc_TypeError, "agent_tick: run_id must be a str");
-        return NULL;
-    }
-    if (!(run = PyUnicode_AsUTF8AndSize(args[1], &run_len)))
+    if (!run_id_arg(args, nargs, 15, 1, "agent_tick", &run, &run_len))
         return NULL;
     long long expect = PyLong_AsLongLong(args[2]);
     p.model = (int)PyLong_AsLong(args[8]);
@@ -1773,12 +1783,13 @@ static int fused_tick(Fused *f, long k, int *stop)
     *stop = st;
     return 0;
 }
+
 /* ------------------------------------------------------------------ the world process's tick */
 
 /* world_state(payload, run_id: str, n, H, tick, index, states (n, 7), sigmas (n, 3),
  * peer (n, n) int32, have (n) bool) -> 1 stored, 2 a repeat, 3 a state of an older tick
- * (nothing to do for either), 0 the Python path's: the world's ordinary handling of agent `index`'s AgentState for the row `tick` it
- * collects (world/fastlane.py): read as codec.decode reads it (parse_state, the checker of
+ * (nothing to do for either), 0 the Python path's: the world's ordinary handling of agent
+ * `index`'s AgentState for the row `tick` it collects (world/fastlane.py): read as codec.decode reads it (parse_state, the checker of
  * protocol/_wire.c), agent `index` (the key's), of that tick, at t = tick * H exactly (the
  * referee's time check), with no plant and no report; its state, sigma and peer ticks stored
  * in row `index`. A repeat of a state already stored is what the Assembler does with it: it
@@ -1789,12 +1800,7 @@ static PyObject *py_world_state(PyObject *self, PyObject *const *args, Py_ssize_
     Py_buffer pay;
     const char *run;
     Py_ssize_t run_len;
-    if (!check_nargs(nargs, 10, "world_state") || !PyUnicode_Check(args[1])) {
-        if (!PyErr_Occurred())
-            PyErr_SetString(PyExc_TypeError, "world_state: run_id must be a str");
-        return NULL;
-    }
-    if (!(run = PyUnicode_AsUTF8AndSize(args[1], &run_len)))
+    if (!run_id_arg(args, nargs, 10, 1, "world_state", &run, &run_len))
         return NULL;
     Py_ssize_t n = PyLong_AsSsize_t(args[2]);
     double H = PyFloat_AsDouble(args[3]);
@@ -1989,12 +1995,7 @@ static PyObject *py_world_tick(PyObject *self, PyObject *const *args, Py_ssize_t
     Law L;
     const char *run;
     Py_ssize_t run_len;
-    if (!check_nargs(nargs, 24, "world_tick") || !PyUnicode_Check(args[14])) {
-        if (!PyErr_Occurred())
-            PyErr_SetString(PyExc_TypeError, "world_tick: run_id must be a str");
-        return NULL;
-    }
-    if (!(run = PyUnicode_AsUTF8AndSize(args[14], &run_len)))
+    if (!run_id_arg(args, nargs, 24, 14, "world_tick", &run, &run_len))
         return NULL;
     long long tick = PyLong_AsLongLong(args[0]);
     int exact_trait = PyObject_IsTrue(args[10]), lbcs = PyObject_IsTrue(args[11]);
