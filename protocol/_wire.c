@@ -1,5 +1,5 @@
-/* Fast decoding of the two per-tick messages (codec.py): a well-formed AgentState or lockstep
- * Tick, checked in one pass over its msgpack bytes.
+/* Fast decoding of the three per-tick messages (codec.py): a well-formed AgentState, lockstep
+ * Tick or Row, checked in one pass over its msgpack bytes.
  *
  * Each function accepts only payloads that the full Python checks accept (exact key set, types,
  * schema, run id, ranges, lengths, finite floats, nothing after the map) and returns their
@@ -101,9 +101,90 @@ static PyObject *py_tick(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     return out;
 }
 
+static const char *const ROW_KEYS[] = {"type", "schema", "run_id", "tick", "t", "states",
+                                       "peer_age", "plant"};
+
+/* row(payload, run_id, n_agents) -> (tick, t, ticks bytes, t+state+sigma bytes, peer_age bytes,
+ * plant bytes or None) or None: a well-formed Row (codec.py's checks: every agent 0..n-1 once,
+ * every state of the row's tick, peer ages >= 0, the optional plant finite). */
+static PyObject *py_row(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer view;
+    const char *run;
+    Py_ssize_t run_len, n_agents;
+    if (!parse_args(args, nargs, "row", &view, &run, &run_len, &n_agents))
+        return NULL;
+    Reader r = {view.buf, (const unsigned char *)view.buf + view.len};
+    Py_ssize_t entries, m = 0, len = 0;
+    int seen = 0, ok = read_map(&r, &entries) && (entries == 7 || entries == 8);
+    int64_t tick = -1;
+    double t = 0.0;
+    int32_t newest = 0;
+    const unsigned char *ticks = NULL, *floats[3] = {NULL}, *age = NULL, *pl = NULL;
+    Py_ssize_t age_len = 0, pl_len = 0;
+    for (Py_ssize_t e = 0; ok && e < entries; e++) {
+        int key = next_key(&r, ROW_KEYS, 8, &seen);
+        if (key < 0) {
+            ok = 0;
+            break;
+        }
+        switch (key) {
+        case 0: case 1: case 2:
+            ok = read_head(&r, key, "row", run, run_len);
+            break;
+        case 3:
+            ok = read_int(&r, &tick) && tick >= 0;
+            break;
+        case 4:
+            ok = read_finite(&r, &t);
+            break;
+        case 5:
+            ok = read_block(&r, n_agents, &m, &newest, &ticks, floats);
+            break;
+        case 6:
+            ok = read_bin(&r, &age, &age_len);
+            break;
+        case 7:
+            ok = read_bin(&r, &pl, &pl_len);
+            break;
+        }
+    }
+    ok = ok && r.p == r.end && (seen & 0x7f) == 0x7f && m == n_agents && age_len == 4 * m;
+    for (Py_ssize_t i = 0; ok && i < m; i++)
+        ok = i4(ticks, i) == tick && i4(age, i) >= 0;
+    if (ok && pl)
+        ok = pl_len == 8 * m * PLANT_DIM && all_finite(pl, m * PLANT_DIM);
+    (void)len;
+    PyObject *out = NULL;
+    if (ok) {
+        PyObject *tk = PyBytes_FromStringAndSize((const char *)ticks, 4 * m);
+        PyObject *f = PyBytes_FromStringAndSize(NULL, 8 * m * (1 + STATE_DIM + SIGMA_DIM));
+        PyObject *ag = PyBytes_FromStringAndSize((const char *)age, 4 * m);
+        PyObject *plant = pl ? PyBytes_FromStringAndSize((const char *)pl, pl_len)
+                             : Py_NewRef(Py_None);
+        if (tk && f && ag && plant) {
+            char *dst = PyBytes_AS_STRING(f);
+            memcpy(dst, floats[0], 8 * m);
+            memcpy(dst + 8 * m, floats[1], 8 * m * STATE_DIM);
+            memcpy(dst + 8 * m * (1 + STATE_DIM), floats[2], 8 * m * SIGMA_DIM);
+            out = Py_BuildValue("(LdNNNN)", (long long)tick, t, tk, f, ag, plant);
+        } else {
+            Py_XDECREF(tk);
+            Py_XDECREF(f);
+            Py_XDECREF(ag);
+            Py_XDECREF(plant);
+        }
+    } else {
+        out = Py_NewRef(Py_None);
+    }
+    PyBuffer_Release(&view);
+    return out;
+}
+
 static PyMethodDef methods[] = {
     {"state", (PyCFunction)(void (*)(void))py_state, METH_FASTCALL, "A well-formed AgentState."},
     {"tick", (PyCFunction)(void (*)(void))py_tick, METH_FASTCALL, "A well-formed lockstep Tick."},
+    {"row", (PyCFunction)(void (*)(void))py_row, METH_FASTCALL, "A well-formed Row."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -415,10 +415,8 @@ def decode(
     """
     if expect not in _BUILDERS:
         raise TypeError(f"not a trailerflock message type: {expect!r}")
-    if n_agents is not None and (expect is AgentState or expect is Tick) and _wire is not None:
-        fast = _wire_state(payload, run_id, n_agents) if expect is AgentState else _wire_tick(
-            payload, run_id, n_agents
-        )
+    if n_agents is not None and _wire is not None and expect in _FAST:
+        fast = _FAST[expect](payload, run_id, n_agents)
         if fast is not None:
             return fast
     try:
@@ -452,6 +450,26 @@ def _wire_state(payload: Any, run_id: str, n_agents: int) -> AgentState | None:
     )  # fmt: skip
 
 
+def _wire_row(payload: Any, run_id: str, n_agents: int) -> Row | None:
+    """A well-formed Row (every agent at the row's tick) read by `_wire.c`, else None."""
+    got = _wire.row(payload, run_id, n_agents)
+    if got is None:
+        return None
+    tick, t, ticks, floats, age, plant = got
+    f = np.frombuffer(floats, F8)
+    m = n_agents
+    cut = m + m * STATE_DIM
+    block = StateBlock(
+        _arange(m),
+        np.frombuffer(ticks, I4),
+        f[:m],
+        f[m:cut].reshape(m, STATE_DIM),
+        f[cut:].reshape(m, SIGMA_DIM),
+    )
+    pl = None if plant is None else np.frombuffer(plant, F8).reshape(m, PLANT_DIM)
+    return Row(run_id, tick, t, block, np.frombuffer(age, I4), pl)
+
+
 def _wire_tick(payload: Any, run_id: str, n_agents: int) -> Tick | None:
     """A well-formed lockstep Tick (agents 0..m-1 bundled) read by `_wire.c`, else None."""
     got = _wire.tick(payload, run_id, n_agents)
@@ -468,6 +486,10 @@ def _wire_tick(payload: Any, run_id: str, n_agents: int) -> Tick | None:
         f[cut:].reshape(m, SIGMA_DIM),
     )
     return Tick(run_id, tick, t, block)
+
+
+# the messages of every tick, read by `_wire.c` when well formed (the full checks otherwise)
+_FAST = {AgentState: _wire_state, Tick: _wire_tick, Row: _wire_row}
 
 
 # ---------------------------------------------------------------- drops

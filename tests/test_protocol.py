@@ -601,6 +601,8 @@ def test_fast_paths_decide_like_the_full_checks(monkeypatch):
         (_state(peer_ticks=np.array([16, -1, 16]), plant=PLANT), AgentState),
         (Tick(RUN, 17, 1.7, _block(*row)), Tick),
         (Tick(RUN, 17, 1.7, _block(row[0], row[2])), Tick),  # not a whole row: full path
+        (_row_msg(plant=False), Row),
+        (_row_msg(plant=True), Row),
     ]
     cases = accepted = 0
     for msg, kind in messages:
@@ -616,7 +618,7 @@ def test_fast_paths_decide_like_the_full_checks(monkeypatch):
             payloads.append(bytes(flipped))
         for payload in payloads:
             d = payload
-            for n_agents in (None, 3, 2):
+            for n_agents in (None, 3, 2, N):
                 compiled = _outcome(payload, kind, n_agents)
                 with monkeypatch.context() as m:
                     m.setattr(codec, "_wire", None)
@@ -631,6 +633,8 @@ def test_fast_paths_decide_like_the_full_checks(monkeypatch):
     assert codec._wire is not None and codec._wire_tick(encode(messages[2][0]), RUN, 3) == ok
     assert codec._wire_state(encode(messages[0][0]), RUN, 3) == messages[0][0]
     assert codec._wire_state(encode(messages[1][0]), RUN, 3) == messages[1][0]  # with a plant
+    for row in (_row_msg(plant=False), _row_msg(plant=True)):  # the recorder's Rows, compiled
+        assert codec._wire_row(encode(row), RUN, N) == row
 
 
 # ---------------------------------------------------------------- the optional plant
