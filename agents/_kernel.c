@@ -1789,11 +1789,11 @@ static int fused_tick(Fused *f, long k, int *stop)
 /* world_state(payload, run_id: str, n, H, tick, index, states (n, 7), sigmas (n, 3),
  * peer (n, n) int32, have (n) bool) -> 1 stored, 2 a repeat, 3 a state of an older tick
  * (nothing to do for either), 0 the Python path's: the world's ordinary handling of agent
- * `index`'s AgentState for the row `tick` it collects (world/fastlane.py): read as codec.decode reads it (parse_state, the checker of
- * protocol/_wire.c), agent `index` (the key's), of that tick, at t = tick * H exactly (the
- * referee's time check), with no plant and no report; its state, sigma and peer ticks stored
- * in row `index`. A repeat of a state already stored is what the Assembler does with it: it
- * keeps the first. */
+ * `index`'s AgentState for the row `tick` it collects (world/fastlane.py): read as
+ * codec.decode reads it (parse_state, the checker of protocol/_wire.c), agent `index` (the
+ * key's), of that tick, at t = tick * H exactly (the referee's time check), with no plant and
+ * no report; its state, sigma and peer ticks stored in row `index`. A repeat of a state
+ * already stored is what the Assembler does with it: it keeps the first. */
 static PyObject *py_world_state(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     Buffers bs = {.used = 0};
@@ -1817,7 +1817,8 @@ static PyObject *py_world_state(PyObject *self, PyObject *const *args, Py_ssize_
     Py_buffer *pv = &bs.view[bs.used];
     if (!(states = doubles(&bs, args[6], 7 * n, 1, "states", NULL)) ||
         !(sigmas = doubles(&bs, args[7], 3 * n, 1, "sigmas", NULL)) ||
-        PyObject_GetBuffer(args[8], (pv = &bs.view[bs.used]), PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0 ||
+        PyObject_GetBuffer(args[8], (pv = &bs.view[bs.used]),
+                           PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0 ||
         (bs.used++, pv->len != 4 * n * n) ||
         !(have = bytes_of(&bs, args[9], n, "have"))) {
         if (!PyErr_Occurred())

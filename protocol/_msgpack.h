@@ -219,7 +219,6 @@ static int read_head(Reader *r, int key, const char *kind, const char *run, Py_s
     return read_str(r, &s, &n) && same_str(s, n, run, run_len);
 }
 
-static const char *const TICK_KEYS[] = {"type", "schema", "run_id", "tick", "t", "states"};
 static const char *const BLOCK_KEYS[] = {"agent", "tick", "t", "state", "sigma"};
 
 /* The bundle of a Tick: agents 0..m-1 (1 <= m <= n_agents), ticks >= 0 (the largest into
@@ -260,43 +259,79 @@ static int read_block(Reader *r, Py_ssize_t n_agents, Py_ssize_t *m_out, int32_t
     return 1;
 }
 
-/* A well-formed lockstep Tick (codec.py's Tick with a bundle of agents 0..m-1): its tick, t,
- * the bundle's size m, its ticks (m int32) and its t, state and sigma (m, m*7, m*3 doubles). */
-static int parse_tick(const unsigned char *buf, Py_ssize_t size, const char *run, Py_ssize_t run_len,
-                      Py_ssize_t n_agents, int64_t *tick_out, double *t_out, Py_ssize_t *m_out,
-                      const unsigned char **ticks, const unsigned char **floats)
+static const char *const ROW_KEYS[] = {"type", "schema", "run_id", "tick", "t", "states",
+                                       "peer_age", "plant"};
+
+/* The fields of a Tick or a Row: pointers into the payload. */
+typedef struct {
+    int64_t tick;
+    double t;
+    Py_ssize_t m;                   /* the bundle's size */
+    const unsigned char *ticks;     /* (m) int32 */
+    const unsigned char *floats[3]; /* its t, state and sigma: (m), (m, 7), (m, 3) doubles */
+    const unsigned char *bins[2];   /* a Row's peer_age and plant (NULL: absent) */
+    Py_ssize_t bin_len[2];
+} BlockFields;
+
+/* A well-formed message of `kind` whose keys are the first `count` of ROW_KEYS, the last
+ * `optional` of them optional: {type, schema, run_id, tick, t, states} and, for a Row, the bins
+ * peer_age and plant, read as they are (the caller checks their sizes). The bundle is read by
+ * read_block: agents 0..m-1, finite, no tick after the message's. */
+static int parse_block_message(const unsigned char *buf, Py_ssize_t size, const char *kind,
+                               int count, int optional, const char *run, Py_ssize_t run_len,
+                               Py_ssize_t n_agents, BlockFields *f)
 {
     Reader r = {buf, buf + size};
-    Py_ssize_t entries, m = 0;
-    int seen = 0, ok = read_map(&r, &entries) && entries == 6;
-    int64_t tick = -1;
-    double t = 0.0;
+    Py_ssize_t entries;
+    int seen = 0, ok = read_map(&r, &entries) && entries >= count - optional && entries <= count;
     int32_t newest = 0;
+    f->tick = -1;
+    f->t = 0.0;
+    f->m = 0;
+    f->bins[0] = f->bins[1] = NULL;
+    f->bin_len[0] = f->bin_len[1] = 0;
     for (Py_ssize_t e = 0; ok && e < entries; e++) {
-        int key = next_key(&r, TICK_KEYS, 6, &seen);
+        int key = next_key(&r, ROW_KEYS, count, &seen);
         if (key < 0) {
             ok = 0;
             break;
         }
         switch (key) {
         case 0: case 1: case 2:
-            ok = read_head(&r, key, "tick", run, run_len);
+            ok = read_head(&r, key, kind, run, run_len);
             break;
         case 3:
-            ok = read_int(&r, &tick) && tick >= 0;
+            ok = read_int(&r, &f->tick) && f->tick >= 0;
             break;
         case 4:
-            ok = read_finite(&r, &t);
+            ok = read_finite(&r, &f->t);
             break;
         case 5:
-            ok = read_block(&r, n_agents, &m, &newest, ticks, floats);
+            ok = read_block(&r, n_agents, &f->m, &newest, &f->ticks, f->floats);
+            break;
+        default:
+            ok = read_bin(&r, &f->bins[key - 6], &f->bin_len[key - 6]);
             break;
         }
     }
-    ok = ok && r.p == r.end && newest <= tick; /* the tick may come after the bundle */
-    *tick_out = tick;
-    *t_out = t;
-    *m_out = m;
+    int required = (1 << (count - optional)) - 1;
+    return ok && r.p == r.end && (seen & required) == required && newest <= f->tick;
+}
+
+/* A well-formed lockstep Tick (codec.py's Tick with a bundle of agents 0..m-1): its tick, t,
+ * the bundle's size m, its ticks (m int32) and its t, state and sigma (m, m*7, m*3 doubles). */
+static int parse_tick(const unsigned char *buf, Py_ssize_t size, const char *run,
+                      Py_ssize_t run_len, Py_ssize_t n_agents, int64_t *tick_out, double *t_out,
+                      Py_ssize_t *m_out, const unsigned char **ticks, const unsigned char **floats)
+{
+    BlockFields f;
+    int ok = parse_block_message(buf, size, "tick", 6, 0, run, run_len, n_agents, &f);
+    *tick_out = f.tick;
+    *t_out = f.t;
+    *m_out = f.m;
+    *ticks = f.ticks;
+    for (int k = 0; k < 3; k++)
+        floats[k] = f.floats[k];
     return ok;
 }
 

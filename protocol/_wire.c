@@ -101,9 +101,6 @@ static PyObject *py_tick(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     return out;
 }
 
-static const char *const ROW_KEYS[] = {"type", "schema", "run_id", "tick", "t", "states",
-                                       "peer_age", "plant"};
-
 /* row(payload, run_id, n_agents) -> (tick, t, ticks bytes, t+state+sigma bytes, peer_age bytes,
  * plant bytes or None) or None: a well-formed Row (codec.py's checks: every agent 0..n-1 once,
  * every state of the row's tick, peer ages >= 0, the optional plant finite). */
@@ -114,47 +111,18 @@ static PyObject *py_row(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     Py_ssize_t run_len, n_agents;
     if (!parse_args(args, nargs, "row", &view, &run, &run_len, &n_agents))
         return NULL;
-    Reader r = {view.buf, (const unsigned char *)view.buf + view.len};
-    Py_ssize_t entries, m = 0, len = 0;
-    int seen = 0, ok = read_map(&r, &entries) && (entries == 7 || entries == 8);
-    int64_t tick = -1;
-    double t = 0.0;
-    int32_t newest = 0;
-    const unsigned char *ticks = NULL, *floats[3] = {NULL}, *age = NULL, *pl = NULL;
-    Py_ssize_t age_len = 0, pl_len = 0;
-    for (Py_ssize_t e = 0; ok && e < entries; e++) {
-        int key = next_key(&r, ROW_KEYS, 8, &seen);
-        if (key < 0) {
-            ok = 0;
-            break;
-        }
-        switch (key) {
-        case 0: case 1: case 2:
-            ok = read_head(&r, key, "row", run, run_len);
-            break;
-        case 3:
-            ok = read_int(&r, &tick) && tick >= 0;
-            break;
-        case 4:
-            ok = read_finite(&r, &t);
-            break;
-        case 5:
-            ok = read_block(&r, n_agents, &m, &newest, &ticks, floats);
-            break;
-        case 6:
-            ok = read_bin(&r, &age, &age_len);
-            break;
-        case 7:
-            ok = read_bin(&r, &pl, &pl_len);
-            break;
-        }
-    }
-    ok = ok && r.p == r.end && (seen & 0x7f) == 0x7f && m == n_agents && age_len == 4 * m;
+    BlockFields b;
+    int ok = parse_block_message(view.buf, view.len, "row", 8, 1, run, run_len, n_agents, &b);
+    Py_ssize_t m = b.m, pl_len = b.bin_len[1];
+    int64_t tick = b.tick;
+    double t = b.t;
+    const unsigned char *ticks = b.ticks, *const *floats = b.floats, *age = b.bins[0],
+                        *pl = b.bins[1];
+    ok = ok && m == n_agents && b.bin_len[0] == 4 * m;
     for (Py_ssize_t i = 0; ok && i < m; i++)
         ok = i4(ticks, i) == tick && i4(age, i) >= 0;
     if (ok && pl)
         ok = pl_len == 8 * m * PLANT_DIM && all_finite(pl, m * PLANT_DIM);
-    (void)len;
     PyObject *out = NULL;
     if (ok) {
         PyObject *tk = PyBytes_FromStringAndSize((const char *)ticks, 4 * m);

@@ -456,18 +456,9 @@ def _wire_row(payload: Any, run_id: str, n_agents: int) -> Row | None:
     if got is None:
         return None
     tick, t, ticks, floats, age, plant = got
-    f = np.frombuffer(floats, F8)
     m = n_agents
-    cut = m + m * STATE_DIM
-    block = StateBlock(
-        _arange(m),
-        np.frombuffer(ticks, I4),
-        f[:m],
-        f[m:cut].reshape(m, STATE_DIM),
-        f[cut:].reshape(m, SIGMA_DIM),
-    )
     pl = None if plant is None else np.frombuffer(plant, F8).reshape(m, PLANT_DIM)
-    return Row(run_id, tick, t, block, np.frombuffer(age, I4), pl)
+    return Row(run_id, tick, t, _fast_block(m, ticks, floats), np.frombuffer(age, I4), pl)
 
 
 def _wire_tick(payload: Any, run_id: str, n_agents: int) -> Tick | None:
@@ -476,16 +467,20 @@ def _wire_tick(payload: Any, run_id: str, n_agents: int) -> Tick | None:
     if got is None:
         return None
     tick, t, m, ticks, floats = got
+    return Tick(run_id, tick, t, _fast_block(m, ticks, floats))
+
+
+def _fast_block(m: int, ticks: bytes, floats: bytes) -> StateBlock:
+    """The bundle of agents 0..m-1 `_wire.c` read: its ticks, and its t, states and sigmas."""
     f = np.frombuffer(floats, F8)
     cut = m + m * STATE_DIM
-    block = StateBlock(
+    return StateBlock(
         _arange(m),
         np.frombuffer(ticks, I4),
         f[:m],
         f[m:cut].reshape(m, STATE_DIM),
         f[cut:].reshape(m, SIGMA_DIM),
     )
-    return Tick(run_id, tick, t, block)
 
 
 # the messages of every tick, read by `_wire.c` when well formed (the full checks otherwise)
