@@ -633,6 +633,46 @@ static unsigned char *bytes_of(Buffers *bs, PyObject *obj, Py_ssize_t count, con
     return (unsigned char *)v->buf;
 }
 
+/* Borrow obj's buffer as `count` int64 (numpy's int64: "l" or "q"). */
+static int64_t *int64s(Buffers *bs, PyObject *obj, Py_ssize_t count, int writable,
+                       const char *name)
+{
+    Py_buffer *v = &bs->view[bs->used];
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, v, flags) < 0)
+        return NULL;
+    bs->used++;
+    if (!(is_format(v, "l") || is_format(v, "q")) || v->itemsize != 8) {
+        PyErr_Format(PyExc_TypeError, "%s: expected contiguous int64", name);
+        return NULL;
+    }
+    if (v->len != count * 8) {
+        PyErr_Format(PyExc_ValueError, "%s: %zd bytes, expected %zd int64", name, v->len, count);
+        return NULL;
+    }
+    return (int64_t *)v->buf;
+}
+
+/* Borrow obj's buffer as `count` int32 (numpy's int32: "i", or "l" where a long is 4 bytes). */
+static int32_t *int32s(Buffers *bs, PyObject *obj, Py_ssize_t count, int writable,
+                       const char *name)
+{
+    Py_buffer *v = &bs->view[bs->used];
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, v, flags) < 0)
+        return NULL;
+    bs->used++;
+    if (!(is_format(v, "i") || is_format(v, "l")) || v->itemsize != 4) {
+        PyErr_Format(PyExc_TypeError, "%s: expected contiguous int32", name);
+        return NULL;
+    }
+    if (v->len != count * 4) {
+        PyErr_Format(PyExc_ValueError, "%s: %zd bytes, expected %zd int32", name, v->len, count);
+        return NULL;
+    }
+    return (int32_t *)v->buf;
+}
+
 /* Parse the law's packed parameters (sc, off, hd, obst) of n robots into a Law (obst gives
  * q); 0 with the error set when one is not what it must be. */
 static int law_params(Buffers *bs, PyObject *const *args, Py_ssize_t n, Law *L)
@@ -1494,19 +1534,18 @@ static int run_id_arg(PyObject *const *args, Py_ssize_t nargs, Py_ssize_t want, 
     return (*run = PyUnicode_AsUTF8AndSize(args[at], len)) != NULL;
 }
 
-
 /* agent_tick(payload, run_id: str, tick: int, own (7), sc, off, hd, obst, model, me, dt, steps,
  * H, out (10)) -> bytes or None: the agent process's whole tick in one call on its ordinary
  * path (agents/node.py, Agent.fast_tick): the world's Tick `payload` read as codec.decode reads
- * it (parse_tick, the checker of protocol/_wire.c), accepted only when it is the lockstep Tick
- * of the agent's own tick (>= 1) bundling the row of that tick (agents 0..n-1, every state of
- * that tick); the view PeerBuffer.view gives then (that row, its own row `own`; every row
- * current); its period by `agent_period` (the peer models' one body, ages 0); and, when the
- * period stayed inside the domain of L, the AgentState of tick + 1 encoded as codec.encode
- * encodes it (no report, no plant; peer_ticks all `tick`), with its state and sigma in `out`.
- * None for anything else: the caller takes the Python path, which decides everything (drops,
- * reports, faults), so this call can only make the tick cheaper, never different
- * (tests/test_agent_tick.py). */
+ * it (parse_block_message, the checker of protocol/_wire.c), accepted only when it is the
+ * lockstep Tick of the agent's own tick (>= 1) bundling the row of that tick (agents 0..n-1,
+ * every state of that tick); the view PeerBuffer.view gives then (that row, its own row `own`;
+ * every row current); its period by `agent_period` (the peer models' one body, ages 0); and,
+ * when the period stayed inside the domain of L, the AgentState of tick + 1 encoded as
+ * codec.encode encodes it (no report, no plant; peer_ticks all `tick`), with its state and
+ * sigma in `out`. None for anything else: the caller takes the Python path, which decides
+ * everything (drops, reports, faults), so this call can only make the tick cheaper, never
+ * different (tests/test_agent_tick.py). */
 static PyObject *py_agent_tick(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     Buffers bs = {.used = 0};
@@ -1541,14 +1580,13 @@ static PyObject *py_agent_tick(PyObject *self, PyObject *const *args, Py_ssize_t
         release(&bs);
         return NULL;
     }
-    int64_t tick = -1;
-    double t = 0.0;
-    Py_ssize_t m = 0, len = 7 * n;
-    const unsigned char *ticks = NULL, *floats[3] = {NULL};
-    int ok = parse_tick(pay.buf, pay.len, run, run_len, n, &tick, &t, &m, &ticks, floats);
-    ok = ok && tick == expect && tick >= 1 && m == n;
+    Py_ssize_t len = 7 * n;
+    BlockFields b;
+    int ok = parse_block_message(pay.buf, pay.len, "tick", 6, 0, run, run_len, n, &b);
+    long long tick = b.tick;
+    ok = ok && tick == expect && tick >= 1 && b.m == n;
     for (Py_ssize_t j = 0; ok && j < n; j++)
-        ok = i4(ticks, j) == tick;
+        ok = i4(b.ticks, j) == tick;
     PyObject *result = NULL;
     if (!ok) {
         PyBuffer_Release(&pay);
@@ -1564,7 +1602,7 @@ static PyObject *py_agent_tick(PyObject *self, PyObject *const *args, Py_ssize_t
         NOMEM();
     }
     double *first = mem, *age = first + len, *s = age + n, *s_bad = s + len, *sg0 = s_bad + len;
-    memcpy(first, floats[1], sizeof(double) * (size_t)len); /* the row: little-endian hosts */
+    memcpy(first, b.floats[1], sizeof(double) * (size_t)len); /* the row: little-endian hosts */
     memcpy(first + 7 * p.me, own, sizeof(double) * 7);
     for (Py_ssize_t j = 0; j < n; j++)
         age[j] = 0.0;
@@ -1813,20 +1851,15 @@ static PyObject *py_world_state(PyObject *self, PyObject *const *args, Py_ssize_
         return NULL;
     }
     double *states, *sigmas;
+    int32_t *peer;
     unsigned char *have;
-    Py_buffer *pv = &bs.view[bs.used];
     if (!(states = doubles(&bs, args[6], 7 * n, 1, "states", NULL)) ||
         !(sigmas = doubles(&bs, args[7], 3 * n, 1, "sigmas", NULL)) ||
-        PyObject_GetBuffer(args[8], (pv = &bs.view[bs.used]),
-                           PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0 ||
-        (bs.used++, pv->len != 4 * n * n) ||
+        !(peer = int32s(&bs, args[8], n * n, 1, "peer")) ||
         !(have = bytes_of(&bs, args[9], n, "have"))) {
-        if (!PyErr_Occurred())
-            PyErr_SetString(PyExc_ValueError, "peer: expected (n, n) int32");
         release(&bs);
         return NULL;
     }
-    unsigned char *peer = pv->buf;
     if (PyObject_GetBuffer(args[0], &pay, PyBUF_SIMPLE) < 0) {
         release(&bs);
         return NULL;
@@ -1842,7 +1875,7 @@ static PyObject *py_world_state(PyObject *self, PyObject *const *args, Py_ssize_
     else if (ok) {
         memcpy(states + 7 * index, f.state, 56);
         memcpy(sigmas + 3 * index, f.sigma, 24);
-        memcpy(peer + 4 * n * index, f.peer_ticks, 4 * (size_t)n);
+        memcpy(peer + n * index, f.peer_ticks, 4 * (size_t)n);
         have[index] = 1;
         got = 1;
     }
@@ -2007,7 +2040,8 @@ static PyObject *py_world_tick(PyObject *self, PyObject *const *args, Py_ssize_t
     Py_ssize_t ns;
     const double *before, *states, *sigmas, *hl, *conv;
     double *clr, *out;
-    Py_buffer *pv;
+    const int32_t *peer;
+    int64_t *age;
     if (!(states = doubles(&bs, args[2], -1, 0, "states", &ns)) || ns % 7 || !ns) {
         if (!PyErr_Occurred())
             PyErr_SetString(PyExc_ValueError, "states: expected (n, 7) doubles");
@@ -2017,30 +2051,15 @@ static PyObject *py_world_tick(PyObject *self, PyObject *const *args, Py_ssize_t
     Py_ssize_t n = ns / 7;
     if (!(before = doubles(&bs, args[1], 7 * n, 0, "before", NULL)) ||
         !(sigmas = doubles(&bs, args[3], 3 * n, 0, "sigmas", NULL)) ||
-        PyObject_GetBuffer(args[4], (pv = &bs.view[bs.used]), PyBUF_C_CONTIGUOUS) < 0 ||
-        (bs.used++, pv->len != 4 * n * n) || !law_params(&bs, args + 5, n, &L) ||
+        !(peer = int32s(&bs, args[4], n * n, 0, "peer")) || !law_params(&bs, args + 5, n, &L) ||
         !(hl = doubles(&bs, args[9], n, 0, "hl", NULL)) ||
         !(conv = doubles(&bs, args[12], 4, 0, "conv", NULL)) ||
         !(clr = doubles(&bs, args[16], 12, 1, "clr", NULL)) ||
-        !(out = doubles(&bs, args[17], 2, 1, "out", NULL))) {
-        if (!PyErr_Occurred())
-            PyErr_SetString(PyExc_ValueError, "peer: expected (n, n) int32");
+        !(out = doubles(&bs, args[17], 2, 1, "out", NULL)) ||
+        !(age = int64s(&bs, args[18], n, 1, "age"))) {
         release(&bs);
         return NULL;
     }
-    const unsigned char *peer = pv->buf;
-    Py_buffer *av = &bs.view[bs.used];
-    if (PyObject_GetBuffer(args[18], av, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) {
-        release(&bs);
-        return NULL;
-    }
-    bs.used++;
-    if (av->len != 8 * n) {
-        PyErr_SetString(PyExc_ValueError, "age: expected (n,) int64");
-        release(&bs);
-        return NULL;
-    }
-    int64_t *age = av->buf;
     const double *hb, *allowed, *scale;
     double *worst, *ha;
     if (!(hb = doubles(&bs, args[19], 2 * n, 0, "hitches", NULL)) ||
@@ -2054,11 +2073,9 @@ static PyObject *py_world_tick(PyObject *self, PyObject *const *args, Py_ssize_t
     /* each agent's largest peer age (row_of_block) and whether every view was current */
     int current = 1;
     for (Py_ssize_t i = 0; i < n; i++) {
-        int32_t oldest = i4(peer + 4 * n * i, 0);
-        for (Py_ssize_t j = 1; j < n; j++) {
-            int32_t v = i4(peer + 4 * n * i, j);
-            oldest = v < oldest ? v : oldest;
-        }
+        int32_t oldest = peer[n * i];
+        for (Py_ssize_t j = 1; j < n; j++)
+            oldest = peer[n * i + j] < oldest ? peer[n * i + j] : oldest;
         int64_t a = (int64_t)(tick - 1) - oldest;
         age[i] = a > 0 ? a : 0;
         current &= age[i] == 0;
@@ -2324,26 +2341,6 @@ static double py_hypot(double x, double y)
     double r = csum - 1.0 + (f1 + f2);
     h += r / (2.0 * h);
     return h / scale;
-}
-
-/* Borrow obj's buffer as `count` int64 (numpy's int64: "l" or "q"). */
-static int64_t *int64s(Buffers *bs, PyObject *obj, Py_ssize_t count, int writable,
-                       const char *name)
-{
-    Py_buffer *v = &bs->view[bs->used];
-    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
-    if (PyObject_GetBuffer(obj, v, flags) < 0)
-        return NULL;
-    bs->used++;
-    if (!(is_format(v, "l") || is_format(v, "q")) || v->itemsize != 8) {
-        PyErr_Format(PyExc_TypeError, "%s: expected contiguous int64", name);
-        return NULL;
-    }
-    if (v->len != count * 8) {
-        PyErr_Format(PyExc_ValueError, "%s: %zd bytes, expected %zd int64", name, v->len, count);
-        return NULL;
-    }
-    return (int64_t *)v->buf;
 }
 
 typedef struct {

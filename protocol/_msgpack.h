@@ -318,23 +318,6 @@ static int parse_block_message(const unsigned char *buf, Py_ssize_t size, const 
     return ok && r.p == r.end && (seen & required) == required && newest <= f->tick;
 }
 
-/* A well-formed lockstep Tick (codec.py's Tick with a bundle of agents 0..m-1): its tick, t,
- * the bundle's size m, its ticks (m int32) and its t, state and sigma (m, m*7, m*3 doubles). */
-static int parse_tick(const unsigned char *buf, Py_ssize_t size, const char *run,
-                      Py_ssize_t run_len, Py_ssize_t n_agents, int64_t *tick_out, double *t_out,
-                      Py_ssize_t *m_out, const unsigned char **ticks, const unsigned char **floats)
-{
-    BlockFields f;
-    int ok = parse_block_message(buf, size, "tick", 6, 0, run, run_len, n_agents, &f);
-    *tick_out = f.tick;
-    *t_out = f.t;
-    *m_out = f.m;
-    *ticks = f.ticks;
-    for (int k = 0; k < 3; k++)
-        floats[k] = f.floats[k];
-    return ok;
-}
-
 static const char *const STATE_KEYS[] = {
     "type", "schema", "run_id", "agent", "tick", "t", "state", "sigma", "peer_ticks", "report",
     "plant",

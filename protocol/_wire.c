@@ -67,6 +67,25 @@ static PyObject *py_state(PyObject *self, PyObject *const *args, Py_ssize_t narg
     return out;
 }
 
+/* The bundle of a Tick or a Row `b` read as bytes: its ticks (*ticks) and its t, states and
+ * sigmas one after the other (*floats); 0 with the error set, nothing kept. */
+static int block_bytes(const BlockFields *b, PyObject **ticks, PyObject **floats)
+{
+    Py_ssize_t m = b->m;
+    *ticks = PyBytes_FromStringAndSize((const char *)b->ticks, 4 * m);
+    *floats = PyBytes_FromStringAndSize(NULL, 8 * m * (1 + STATE_DIM + SIGMA_DIM));
+    if (!*ticks || !*floats) {
+        Py_CLEAR(*ticks);
+        Py_CLEAR(*floats);
+        return 0;
+    }
+    char *dst = PyBytes_AS_STRING(*floats);
+    memcpy(dst, b->floats[0], 8 * m);
+    memcpy(dst + 8 * m, b->floats[1], 8 * m * STATE_DIM);
+    memcpy(dst + 8 * m * (1 + STATE_DIM), b->floats[2], 8 * m * SIGMA_DIM);
+    return 1;
+}
+
 /* tick(payload, run_id, n_agents) -> (tick, t, m, ticks bytes, t+state+sigma bytes) or None. */
 static PyObject *py_tick(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
@@ -75,30 +94,15 @@ static PyObject *py_tick(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     Py_ssize_t run_len, n_agents;
     if (!parse_args(args, nargs, "tick", &view, &run, &run_len, &n_agents))
         return NULL;
-    Py_ssize_t m = 0;
-    int64_t tick = -1;
-    double t = 0.0;
-    const unsigned char *ticks = NULL, *floats[3] = {NULL};
-    int ok = parse_tick(view.buf, view.len, run, run_len, n_agents, &tick, &t, &m, &ticks, floats);
-    PyObject *out = NULL;
-    if (ok) {
-        PyObject *tk = PyBytes_FromStringAndSize((const char *)ticks, 4 * m);
-        PyObject *f = PyBytes_FromStringAndSize(NULL, 8 * m * (1 + STATE_DIM + SIGMA_DIM));
-        if (tk && f) {
-            char *dst = PyBytes_AS_STRING(f);
-            memcpy(dst, floats[0], 8 * m);
-            memcpy(dst + 8 * m, floats[1], 8 * m * STATE_DIM);
-            memcpy(dst + 8 * m * (1 + STATE_DIM), floats[2], 8 * m * SIGMA_DIM);
-            out = Py_BuildValue("(LdnNN)", (long long)tick, t, m, tk, f);
-        } else {
-            Py_XDECREF(tk);
-            Py_XDECREF(f);
-        }
-    } else {
-        out = Py_NewRef(Py_None);
-    }
+    BlockFields b;
+    int ok = parse_block_message(view.buf, view.len, "tick", 6, 0, run, run_len, n_agents, &b);
     PyBuffer_Release(&view);
-    return out;
+    PyObject *tk, *f;
+    if (!ok)
+        return Py_NewRef(Py_None);
+    if (!block_bytes(&b, &tk, &f))
+        return NULL;
+    return Py_BuildValue("(LdnNN)", (long long)b.tick, b.t, b.m, tk, f);
 }
 
 /* row(payload, run_id, n_agents) -> (tick, t, ticks bytes, t+state+sigma bytes, peer_age bytes,
@@ -114,36 +118,27 @@ static PyObject *py_row(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     BlockFields b;
     int ok = parse_block_message(view.buf, view.len, "row", 8, 1, run, run_len, n_agents, &b);
     Py_ssize_t m = b.m, pl_len = b.bin_len[1];
-    int64_t tick = b.tick;
-    double t = b.t;
-    const unsigned char *ticks = b.ticks, *const *floats = b.floats, *age = b.bins[0],
-                        *pl = b.bins[1];
+    const unsigned char *age = b.bins[0], *pl = b.bins[1];
     ok = ok && m == n_agents && b.bin_len[0] == 4 * m;
     for (Py_ssize_t i = 0; ok && i < m; i++)
-        ok = i4(ticks, i) == tick && i4(age, i) >= 0;
+        ok = i4(b.ticks, i) == b.tick && i4(age, i) >= 0;
     if (ok && pl)
         ok = pl_len == 8 * m * PLANT_DIM && all_finite(pl, m * PLANT_DIM);
-    PyObject *out = NULL;
-    if (ok) {
-        PyObject *tk = PyBytes_FromStringAndSize((const char *)ticks, 4 * m);
-        PyObject *f = PyBytes_FromStringAndSize(NULL, 8 * m * (1 + STATE_DIM + SIGMA_DIM));
+    PyObject *out = NULL, *tk, *f;
+    if (!ok) {
+        out = Py_NewRef(Py_None);
+    } else if (block_bytes(&b, &tk, &f)) {
         PyObject *ag = PyBytes_FromStringAndSize((const char *)age, 4 * m);
         PyObject *plant = pl ? PyBytes_FromStringAndSize((const char *)pl, pl_len)
                              : Py_NewRef(Py_None);
-        if (tk && f && ag && plant) {
-            char *dst = PyBytes_AS_STRING(f);
-            memcpy(dst, floats[0], 8 * m);
-            memcpy(dst + 8 * m, floats[1], 8 * m * STATE_DIM);
-            memcpy(dst + 8 * m * (1 + STATE_DIM), floats[2], 8 * m * SIGMA_DIM);
-            out = Py_BuildValue("(LdNNNN)", (long long)tick, t, tk, f, ag, plant);
+        if (ag && plant) {
+            out = Py_BuildValue("(LdNNNN)", (long long)b.tick, b.t, tk, f, ag, plant);
         } else {
-            Py_XDECREF(tk);
-            Py_XDECREF(f);
+            Py_DECREF(tk);
+            Py_DECREF(f);
             Py_XDECREF(ag);
             Py_XDECREF(plant);
         }
-    } else {
-        out = Py_NewRef(Py_None);
     }
     PyBuffer_Release(&view);
     return out;
