@@ -477,7 +477,7 @@ def _motion_reference(before, after, half_l1):
 def test_the_kernels_motion_is_the_definition_bit_for_bit():
     from helpers import random_feasible_state
 
-    from trailerflock.world.referee import hitch, motion
+    from trailerflock.world.referee import _motion, hitch, motion
 
     rng = np.random.default_rng(3)
     p = SC.flock_params()
@@ -488,4 +488,5 @@ def test_the_kernels_motion_is_the_definition_bit_for_bit():
         hl = np.full(p.n, p.packed()[0][0]) if rng.integers(2) else rng.uniform(0.1, 0.3, p.n)
         want = _motion_reference(a, b, hl)
         assert motion(a, b, hl).tobytes() == want.tobytes()
-        assert motion(a, b, hl, (hitch(a, hl), None)).tobytes() == want.tobytes()
+        m, hb = _motion(a, hitch(a, hl), b, hl)  # the referee's pass, with known hitches
+        assert m.tobytes() == want.tobytes() and hb.tobytes() == hitch(b, hl).tobytes()

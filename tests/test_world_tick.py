@@ -65,7 +65,7 @@ def _feed(w: WorldNode, samples: list[tuple[str, bytes]]) -> dict:
                     .items()},  # fmt: skip
         "drops": w.drops.counts(),
         "refused": repr(w.refused.__dict__),
-        "referee": (w.referee.worst.tobytes(), w.referee.rows, w.referee._hitch.tobytes()),
+        "referee": (w.referee.worst.tobytes(), w.referee.rows, w.referee.hitches.tobytes()),
         "ending": None if w.ending is None else (w.ending.outcome, w.ending.tick, w.ending.reason),
         "announced": w.announced,
         "next": w.assembler.next_tick,
@@ -220,12 +220,12 @@ def test_the_compiled_referee_judges_as_the_referee_bit_for_bit():
             ref.take(before.copy())
             ref.take(before.copy())
         found = py.take(after.copy())
-        allowed, scale = c.full(n)[c.rows == 1]
+        allowed, scale = c.per_robot[c.rows == 1]
         hitches, worst = np.empty((2, n)), c.worst.copy()
         got = _kernel.world_tick(
             5, before, after, np.zeros((n, 3)), np.full((n, n), 4, np.int32), *packed, hl, True,
             True, convergence(p), 100, RUN, sc.H, np.empty(12), np.empty(2),
-            np.empty(n, np.int64), c._hitch, allowed, scale, worst, hitches,
+            np.empty(n, np.int64), c.hitches, allowed, scale, worst, hitches,
         )  # fmt: skip
         clear = Stepper(p, sc.dt, sc.substeps).clearances(after)
         if not (clear[0] > 0 and clear[4] > 0 and clear[9] > 0):
@@ -234,7 +234,7 @@ def test_the_compiled_referee_judges_as_the_referee_bit_for_bit():
             accepted += 1
             assert got is not None
             assert worst.tobytes() == py.worst.tobytes()
-            assert hitches.tobytes() == py._hitch.tobytes()
+            assert hitches.tobytes() == py.hitches.tobytes()
         else:
             doubted += 1
             assert got is None and worst.tobytes() == c.worst.tobytes()

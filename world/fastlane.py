@@ -1,10 +1,10 @@
 """The world's ordinary tick in compiled calls (`world_state`, `world_tick` in agents/_kernel.c).
 
 On the relay wire in lockstep, a tick of the world is: every agent's AgentState of the row it
-collects (read, checked, kept), then the row taken (clearances, L, P, the stop rules), logged,
-published on P/world/row and announced in the next Tick. `FastLane` does the reading, keeping,
-measuring and encoding of that ordinary tick in C and leaves to Python what it must decide
-itself: the referee's judgement (world/referee.py, numpy), the log, the journal and the puts.
+collects (read, checked, kept), then the row taken (clearances, L, P, the stop rules, the
+referee's judgement), logged, published on P/world/row and announced in the next Tick.
+`FastLane` does the reading, keeping, measuring, judging and encoding of that ordinary tick in
+C and leaves the log, the journal and the puts to Python.
 Anything else (a state it does not accept: malformed, late, early, refused, with a report or a
 plant; a row the stop rules may end; the referee's doubt) goes to the Python path with every
 payload of the row so far, replayed in the order they came: so the lane can only make the tick
@@ -43,8 +43,7 @@ class FastLane:
         self.law = packed
         self.hl = np.full(n, float(packed[0][0]))  # P's L1/2 and the referee's: the nominal
         self.conv = np.ascontiguousarray(convergence(book.p), dtype=np.float64)
-        self.exact_trait = bool(peer_model_of(sc.comm.peer_model).exact_when_current)
-        self.exact_trait = self.exact_trait and book.ideal
+        self.exact_trait = peer_model_of(sc.comm.peer_model).exact_when_current and book.ideal
         self.lbcs = bool(book.lbcs)
         self.last_tick = int(book.last_tick)
         self.clr = np.empty(12)
@@ -107,12 +106,12 @@ class FastLane:
         ref = node.referee
         if ref.rows != len(book.log.t):
             return False  # (never on a run's rows: the referee accepted every logged row)
-        allowed, scale = ref.full(self.n)[ref.rows == 1]
+        allowed, scale = ref.per_robot[ref.rows == 1]
         hitches = np.empty((2, self.n))
         got = _kernel.world_tick(
             k, before, self.states, self.sigmas, self.peer, *self.law, self.hl, self.exact_trait,
             self.lbcs, self.conv, self.last_tick, self.run_id, self.H, self.clr, self.out, age,
-            ref._hitch, allowed, scale, ref.worst, hitches,
+            ref.hitches, allowed, scale, ref.worst, hitches,
         )  # fmt: skip
         if got is None:
             return False  # the stop rules may end the run here, or the referee doubts the row

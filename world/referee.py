@@ -113,20 +113,28 @@ def hitch(state: np.ndarray, half_l1: np.ndarray) -> np.ndarray:
     return out
 
 
-def motion(
-    before: np.ndarray, after: np.ndarray, half_l1: np.ndarray, hitches: tuple | None = None
-) -> np.ndarray:
+def motion(before: np.ndarray, after: np.ndarray, half_l1: np.ndarray) -> np.ndarray:
     """(n, 6): each robot's motion from row `before` to row `after` ((n, 7) each), in
-    `QUANTITIES` (`hitches`: the `hitch` of `before`, and of `after`, if known). A rise of |x|
-    is |after| − |before| on one side of 0, and |after| where the sign changed (it went through
-    0 on the way). Computed by the kernel (`referee_motion`, the world's compiled tick's own);
-    tests/test_referee.py holds it to this definition written in numpy."""
-    b = np.ascontiguousarray(before, dtype=np.float64)
+    `QUANTITIES`. A rise of |x| is |after| − |before| on one side of 0, and |after| where the
+    sign changed (it went through 0 on the way). Computed by the kernel (`referee_motion`, the
+    world's compiled tick's own); tests/test_referee.py holds it to this definition written in
+    numpy."""
     hl = np.ascontiguousarray(half_l1, dtype=np.float64)
-    hb = hitch(b, hl) if hitches is None else np.ascontiguousarray(hitches[0], np.float64)
-    out, ha = np.empty((len(b), 6)), np.empty((2, len(b)))
-    _kernel.motion(b, hb, np.ascontiguousarray(after, dtype=np.float64), hl, ha, out)
-    return out
+    b = np.ascontiguousarray(before, dtype=np.float64)
+    return _motion(b, hitch(b, hl), after, hl)[0]
+
+
+def _motion(
+    before: np.ndarray, hb: np.ndarray, after: np.ndarray, half_l1: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(`motion`, the hitches of `after`) from `before` and its hitches `hb`, in one pass."""
+    n = len(before)
+    out, ha = np.empty((n, 6)), np.empty((2, n))
+    _kernel.motion(np.ascontiguousarray(before, dtype=np.float64),
+                   np.ascontiguousarray(hb, dtype=np.float64),
+                   np.ascontiguousarray(after, dtype=np.float64),
+                   np.ascontiguousarray(half_l1, dtype=np.float64), ha, out)  # fmt: skip
+    return out, ha
 
 
 def ratios(
@@ -197,42 +205,39 @@ class Referee:
         if bounds.lagged is not None:  # unjudged rises do not count towards the worst ratios
             self.scale = tuple(np.where(bounds.lagged[:, None] & (np.arange(6) >= 3), 0.0, sc)
                                for sc in self.scale)  # fmt: skip
+        # (allowed, scale) as (n, 6) contiguous arrays, for a later period and for the first:
+        # the world's compiled tick (`world_tick`) judges rows with them
+        n = len(bounds.half_l1)
+        self.per_robot = tuple(
+            tuple(np.ascontiguousarray(np.broadcast_to(a, (n, 6)), dtype=np.float64)
+                  for a in (self.allowed[first], self.scale[first]))
+            for first in (False, True)
+        )  # fmt: skip
         self.before: np.ndarray | None = None  # the last accepted row
-        self._hitch: np.ndarray | None = None  # its hitches
+        self.hitches: np.ndarray | None = None  # its hitches (2, n)
         self.rows = 0  # rows accepted
         self.worst = np.zeros(len(QUANTITIES))
 
     def take(self, state: np.ndarray) -> Implausible | None:
         """None (and the row becomes the last accepted one) if every robot's motion to `state`
         is plausible; else the first implausible one (the row is not accepted)."""
-        now = hitch(state, self.bounds.half_l1)
-        if self.before is not None:
+        if self.before is None:
+            now = hitch(state, self.bounds.half_l1)
+        else:
             first = self.rows == 1
-            m = motion(self.before, state, self.bounds.half_l1, (self._hitch, now))
+            m, now = _motion(self.before, self.hitches, state, self.bounds.half_l1)
             found = _beyond(m, self.allowed[first])
             if found is not None:
                 return found
             with np.errstate(invalid="ignore"):
                 np.fmax(self.worst, (m * self.scale[first]).max(axis=0), out=self.worst)
-        self.before, self._hitch = state, now
-        self.rows += 1
+        self.accepted(state, now)
         return None
 
-    def full(self, n: int) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
-        """(allowed, scale) of `take` for a later period and for the first, each as (n, 6)
-        contiguous arrays (the world's compiled tick, `world_tick`, judges rows with them)."""
-        if getattr(self, "_full", None) is None:
-            self._full = tuple(
-                tuple(np.ascontiguousarray(np.broadcast_to(a, (n, 6)), dtype=np.float64)
-                      for a in (self.allowed[first], self.scale[first]))
-                for first in (False, True)
-            )  # fmt: skip
-        return self._full
-
     def accepted(self, state: np.ndarray, hitches: np.ndarray) -> None:
-        """What `take` keeps of a row it accepts, for a row judged plausible by `world_tick`
-        (which raised `worst` itself): the row, its hitches (2, n), the count."""
-        self.before, self._hitch = state, hitches
+        """What `take` keeps of a row it accepts (also for a row judged plausible by
+        `world_tick`, which raised `worst` itself): the row, its hitches (2, n), the count."""
+        self.before, self.hitches = state, hitches
         self.rows += 1
 
     def summary(self) -> dict[str, float]:
