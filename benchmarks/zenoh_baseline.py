@@ -304,16 +304,7 @@ def measure(n: int, s: Settings, seconds: float,
             sess = zs.open_session("router", [endpoint], overrides=_overrides(s))
         else:
             sess = zs.open_session("peer", [endpoint], overrides=_overrides(s))
-        alive: set[str] = set()
-        all_alive = threading.Event()
-
-        def on_alive(sample: zenoh.Sample) -> None:
-            if sample.kind == zenoh.SampleKind.PUT:
-                alive.add(str(sample.key_expr))
-            if len(alive) >= n:
-                all_alive.set()
-
-        lsub = sess.liveliness().declare_subscriber(f"bench/{run}/alive/*", on_alive, history=True)
+        lsub, wait_alive = _watch_alive(sess, run, n)
         pub = _publisher(sess, f"bench/{run}/tick", s)
         chain = s.coord == "chain"
         bar = Barrier(n, pub, chain, b"y" * (REPLY_PAD * n) if s.bundle else b"")
@@ -325,8 +316,7 @@ def measure(n: int, s: Settings, seconds: float,
         for i in range(n):
             procs.append(_spawn(["--worker", str(i), "--n", str(n), "--run", run,
                                  "--endpoint", endpoint, *s.argv()]))
-        if not all_alive.wait(60):
-            raise RuntimeError(f"only {len(alive)}/{n} workers came up")
+        wait_alive()
 
         if s.coord == "channel":
             pids = [os.getpid(), *(p.pid for p in procs)]
@@ -543,15 +533,30 @@ def main(argv: list[str] | None = None) -> None:
                   f"{cpu_ms:6.2f} cpu-ms/tick")
 
 
+def _watch_alive(sess: zenoh.Session, run: str, n: int):
+    """(the liveliness subscriber, wait()): wait() returns once n worker processes of `run`
+    have declared their token, and raises after 60 s naming how many did."""
+    alive: set[str] = set()
+    all_alive = threading.Event()
+
+    def on_alive(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            alive.add(str(sample.key_expr))
+        if len(alive) >= n:
+            all_alive.set()
+
+    def wait() -> None:
+        if not all_alive.wait(60):
+            raise RuntimeError(f"only {len(alive)}/{n} workers came up")
+
+    sub = sess.liveliness().declare_subscriber(f"bench/{run}/alive/*", on_alive, history=True)
+    return sub, wait
+
+
 def sink(index: int, run: str, endpoint: str) -> None:
     """A process that subscribes to the ticks and does nothing with them (--put-cost)."""
     sess = zs.open_session("client", [], [endpoint])
-    got = [0]
-
-    def on_tick(sample: zenoh.Sample) -> None:
-        got[0] += 1
-
-    sub = sess.declare_subscriber(f"bench/{run}/tick", on_tick)
+    sub = sess.declare_subscriber(f"bench/{run}/tick", lambda _sample: None)
     token = sess.liveliness().declare_token(f"bench/{run}/alive/{index}")
     sys.stdin.read()
     del sub, token
@@ -578,30 +583,22 @@ def _publishers(sess: zenoh.Session, key: str, run: str, data: bytes) -> list[tu
 def put_cost(n: int, puts: int = 4000, size: int = 700) -> list[tuple[str, float, float, float]]:
     """(variant, wall µs per put call, caller-thread CPU µs per put, process CPU µs per put)
     with n subscriber processes (see the module docstring)."""
-    port = zs.free_port()
-    endpoint = zs.tcp_endpoint(port)
     out = []
     for topology in ("router", "router-proc"):
         run = f"p{os.getpid()}x{time.monotonic_ns() % 10**9}"
+        endpoint = zs.tcp_endpoint(zs.free_port())
         procs: list[subprocess.Popen] = []
         try:
             if topology == "router-proc":
-                port = zs.free_port()
-                endpoint = zs.tcp_endpoint(port)
                 procs.append(_spawn(["--router", endpoint]))
                 time.sleep(0.5)
                 sess = zs.open_session("client", [], [endpoint])
             else:
                 sess = zs.open_session("router", [endpoint])
-            alive: set[str] = set()
-            lsub = sess.liveliness().declare_subscriber(
-                f"bench/{run}/alive/*",
-                lambda smp, seen=alive: seen.add(str(smp.key_expr)), history=True)  # fmt: skip
+            lsub, wait_alive = _watch_alive(sess, run, n)
             for i in range(n):
                 procs.append(_spawn(["--sink", str(i), "--run", run, "--endpoint", endpoint]))
-            deadline = time.monotonic() + 60
-            while len(alive) < n and time.monotonic() < deadline:
-                time.sleep(0.05)
+            wait_alive()
             time.sleep(0.3)
             key = f"bench/{run}/tick"
             data = b"x" * size
